@@ -1,0 +1,240 @@
+"""Recipes: one YAML file per product, loaded into frozen, typed objects.
+
+A recipe says how to run the cell for a product: belt speed, product size,
+camera/light timing, which defect classes to treat and how, the classifier model
+(pinned by its sha256), the goal offset, the voxel size and the scheduling policy.
+:func:`load_recipe` checks each field's rule and the rules that tie fields together
+(the paper's ``l_offset > sqrt(3) * voxel size``), and :func:`check_against_cell`
+the rules that need the machine (belt speed within the belt's limit, the camera
+sequence fitting between the light barrier and the window).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from controller.configuration.cell import CellConfig
+from controller.configuration.schema import ConfigError, ConfigIssue, cross_check, load, rule
+from controller.goals import Treatment
+
+
+class Classifier(enum.StrEnum):
+    SVM = "svm"
+    KNN = "knn"
+
+
+class SchedulingPolicy(enum.StrEnum):
+    EDF = "edf"
+    FIFO = "fifo"
+
+
+def _range(value: tuple[float, float]) -> str | None:
+    lo, hi = value
+    if lo <= 0:
+        return "must be positive"
+    if lo > hi:
+        return "must be [min, max] with min <= max"
+    return None
+
+
+@dataclass(frozen=True)
+class BeltSettings:
+    speed_mm_s: float = field(metadata=rule(gt=0))
+    ramp_mm_s2: float = field(default=500.0, metadata=rule(gt=0))
+
+
+@dataclass(frozen=True)
+class ProductSettings:
+    """The product's size range (mm) and the light-barrier debounce."""
+
+    length_mm: tuple[float, float] = field(metadata=rule(check=_range))
+    width_mm: tuple[float, float] = field(metadata=rule(check=_range))
+    height_mm: tuple[float, float] = field(metadata=rule(check=_range))
+    min_length_mm: float = field(default=20.0, metadata=rule(gt=0))
+    min_gap_mm: float = field(default=5.0, metadata=rule(gt=0))
+    min_spacing_mm: float = field(default=30.0, metadata=rule(ge=0))
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    frame_interval_s: float = field(default=1.0 / 49.0, metadata=rule(gt=0, le=1.0))
+    trigger_offset_mm: float = field(default=0.0)
+    idle_laser: bool = False
+    idle_led: bool = False
+    trigger_pulse_cycles: int = field(default=1, metadata=rule(ge=1, le=100))
+
+
+@dataclass(frozen=True)
+class VisionSettings:
+    classifier: Classifier = Classifier.SVM
+    model_file: str = ""
+    model_sha256: str = field(
+        default="",
+        metadata=rule(
+            check=lambda v: (
+                None
+                if v == "" or (len(v) == 64 and all(c in "0123456789abcdef" for c in v))
+                else "must be 64 lowercase hex digits (sha256)"
+            )
+        ),
+    )
+    min_defect_diameter_mm: float = field(default=3.0, metadata=rule(gt=0))
+    max_object_height_mm: float = field(default=60.0, metadata=rule(gt=0))
+    timeout_s: float = field(default=0.6, metadata=rule(gt=0))
+
+
+@dataclass(frozen=True)
+class DefectClass:
+    treatment: Treatment
+
+
+@dataclass(frozen=True)
+class WaterJetSettings:
+    """Water-jet cut: the jet (pointing down) spirals over the defect disc."""
+
+    standoff_mm: float = field(default=10.0, metadata=rule(gt=0))
+    feed_mm_s: float = field(default=150.0, metadata=rule(gt=0))
+    coverage_margin_mm: float = field(default=1.0, metadata=rule(ge=0))
+    pitch_mm: float = field(default=2.0, metadata=rule(gt=0))
+
+
+@dataclass(frozen=True)
+class MillSettings:
+    """Milling plunge along the approach direction to the depth, then retract."""
+
+    depth_mm: float = field(default=3.0, metadata=rule(gt=0, le=20))
+    feed_mm_s: float = field(default=60.0, metadata=rule(gt=0))
+    dwell_s: float = field(default=0.03, metadata=rule(ge=0))
+
+
+@dataclass(frozen=True)
+class TreatmentSettings:
+    l_offset_mm: float = field(metadata=rule(gt=0))
+    tolerance_mm: float = field(default=1.0, metadata=rule(gt=0))
+    water_jet: WaterJetSettings = field(default_factory=WaterJetSettings)
+    mill: MillSettings = field(default_factory=MillSettings)
+
+
+@dataclass(frozen=True)
+class PlanningSettings:
+    voxel_mm: float = field(default=4.0, metadata=rule(gt=0, le=50))
+    method: str = field(
+        default="complete", metadata=rule(choices=("complete", "greedy", "three_move"))
+    )
+    timeout_s: float = field(default=0.1, metadata=rule(gt=0))
+
+
+@dataclass(frozen=True)
+class SchedulingSettings:
+    policy: SchedulingPolicy = SchedulingPolicy.EDF
+    margin_s: float = field(default=0.05, metadata=rule(ge=0))
+    window_entry_margin_mm: float = field(default=0.0)
+    window_exit_margin_mm: float = field(default=20.0, metadata=rule(ge=0))
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A product recipe (``config/recipes/NAME.yaml``)."""
+
+    name: str = field(metadata=rule(check=lambda v: None if v.strip() else "must not be empty"))
+    product: str
+    belt: BeltSettings
+    product_size: ProductSettings
+    cameras: CameraSettings
+    vision: VisionSettings
+    defects: Mapping[str, DefectClass]
+    treatment: TreatmentSettings
+    planning: PlanningSettings = field(default_factory=PlanningSettings)
+    scheduling: SchedulingSettings = field(default_factory=SchedulingSettings)
+    source_file: str = ""
+
+    def treatment_of(self, defect_class: str) -> Treatment:
+        dc = self.defects.get(defect_class)
+        return dc.treatment if dc is not None else Treatment.IGNORE
+
+
+def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
+    """Load and validate a recipe; raise ConfigError naming file, path, value, rule."""
+    p = Path(path)
+    name = display or str(path)
+    recipe = load(Recipe, p, name)
+    problems: list[tuple[str, Any, str]] = []
+    limit = math.sqrt(3.0) * recipe.planning.voxel_mm
+    if not recipe.treatment.l_offset_mm > limit:
+        problems.append(
+            (
+                "treatment.l_offset_mm",
+                recipe.treatment.l_offset_mm,
+                f"must be > sqrt(3) x planning.voxel_mm = {limit:.3f}"
+                " (the goal must fall in a free voxel)",
+            )
+        )
+    if not recipe.defects:
+        problems.append(("defects", {}, "must name at least one defect class"))
+    if recipe.vision.model_file and not recipe.vision.model_sha256:
+        problems.append(("vision.model_sha256", "", "must pin the model file's sha256"))
+    cross_check(name, problems)
+    import dataclasses
+
+    return dataclasses.replace(recipe, source_file=str(p))
+
+
+def check_against_cell(recipe: Recipe, cell: CellConfig, display: str | None = None) -> None:
+    """Rules that need the machine; raise ConfigError (file = the recipe)."""
+    name = display or recipe.source_file or recipe.name
+    problems: list[tuple[str, Any, str]] = []
+    if recipe.belt.speed_mm_s > cell.belt.max_speed_mm_s:
+        problems.append(
+            (
+                "belt.speed_mm_s",
+                recipe.belt.speed_mm_s,
+                f"must be <= belt.max_speed_mm_s = {cell.belt.max_speed_mm_s} of the cell",
+            )
+        )
+    travel = recipe.belt.speed_mm_s * recipe.cameras.frame_interval_s
+    first = cell.layout.camera_x_mm + recipe.cameras.trigger_offset_mm
+    if first <= 0:
+        problems.append(
+            (
+                "cameras.trigger_offset_mm",
+                recipe.cameras.trigger_offset_mm,
+                "puts the first exposure upstream of the light barrier",
+            )
+        )
+    if first + travel >= cell.layout.window_start_x_mm:
+        problems.append(
+            (
+                "cameras.frame_interval_s",
+                recipe.cameras.frame_interval_s,
+                "the LED exposure would fall inside the working window",
+            )
+        )
+    z_max = cell.axes["z"].max_mm + cell.axes["z"].offset_mm
+    if recipe.product_size.height_mm[1] + recipe.treatment.l_offset_mm >= z_max:
+        problems.append(
+            (
+                "product_size.height_mm",
+                list(recipe.product_size.height_mm),
+                f"with l_offset the tool cannot get above the object (z axis reaches {z_max} mm)",
+            )
+        )
+    if recipe.vision.model_file:
+        model = cell.resolve(recipe.vision.model_file)
+        if not model.is_file():
+            problems.append(("vision.model_file", recipe.vision.model_file, "file not found"))
+    cross_check(name, problems)
+
+
+def validate(recipe_path: str | Path, cell: CellConfig) -> list[ConfigIssue]:
+    """Every issue of a recipe file against a cell (empty when valid)."""
+    try:
+        recipe = load_recipe(recipe_path)
+        check_against_cell(recipe, cell)
+    except ConfigError as exc:
+        return exc.issues
+    return []

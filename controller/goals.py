@@ -1,0 +1,82 @@
+"""What vision hands to the cell: per-object inspection results and defect goals.
+
+Every position here is in the object's belt frame B (mm): the machine frame M at
+the instant the object's leading edge crossed the light barrier (encoder latched
+at ``s0``). A point ``p`` in B is at ``p + (s - s0) * X`` in M, where ``s`` is the
+belt travel in mm. See ARCHITECTURE.md, "Frames and units".
+
+The same types travel through the vision worker's result queue (they pickle) and
+through the oracle that replays sim_hw's ground truth, so the cell cannot tell the
+two apart except by the ``source`` field the report names.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+Vec3 = tuple[float, float, float]
+
+
+class Treatment(enum.StrEnum):
+    """What the tool does to a defect class (recipe ``defects.classes.*.treatment``)."""
+
+    WATER_JET = "water_jet"
+    MILL = "mill"
+    IGNORE = "ignore"
+
+
+class InspectionStatus(enum.StrEnum):
+    OK = "ok"
+    UNINSPECTED = "uninspected"
+
+
+@dataclass(frozen=True)
+class DefectGoal:
+    """One defect to treat, in the object's belt frame B.
+
+    Attributes:
+        defect_id: index of the defect within its object (0, 1, ...).
+        defect_class: class name from the recipe (``dark_spot``, ``dent``, ...).
+        treatment: what to do with it.
+        surface_mm: centroid of the defect region on the object surface, B, mm.
+        normal: outward unit surface normal at ``surface_mm``.
+        goal_mm: the offset point the tool approaches first: ``surface_mm`` plus
+            ``l_offset_mm`` along ``-approach_dir``.
+        approach_dir: unit vector of the tool motion during treatment (towards the
+            surface): straight down (-Z) for the water jet, ``-normal`` for a
+            centripetal milling plunge.
+        radius_mm: radius of the defect region (equivalent disc), mm.
+        area_mm2: area of the defect region on the surface, mm^2.
+        score: classifier confidence in [0, 1].
+    """
+
+    defect_id: int
+    defect_class: str
+    treatment: Treatment
+    surface_mm: Vec3
+    normal: Vec3
+    goal_mm: Vec3
+    approach_dir: Vec3
+    radius_mm: float
+    area_mm2: float
+    score: float = 1.0
+
+
+@dataclass(frozen=True)
+class ObjectInspection:
+    """Result of inspecting one object (one capture bundle).
+
+    ``surface_mm`` is an optional (N, 3) list of closed-surface sample points in B
+    for the planner's voxel workspace; ``None`` when the source has no surface.
+    """
+
+    object_id: int
+    status: InspectionStatus
+    goals: tuple[DefectGoal, ...] = ()
+    reason: str = ""
+    source: str = "pipeline"
+    latency_ms: float = 0.0
+    centroid_mm: Vec3 = (0.0, 0.0, 0.0)
+    size_mm: Vec3 = (0.0, 0.0, 0.0)
+    surface_mm: tuple[Vec3, ...] | None = field(default=None, compare=False)
