@@ -1,0 +1,69 @@
+"""The few libc calls the runtime needs that the ``os`` module does not offer.
+
+Loaded lazily through ``ctypes`` with ``use_errno=True`` so callers can report
+the errno of a refused call. On a system without a usable libc every accessor
+returns ``None`` and the callers fall back or report the step as not applied.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+from collections.abc import Callable
+from typing import Any
+
+# <time.h> / <linux/time.h>
+CLOCK_MONOTONIC = 1
+TIMER_ABSTIME = 1
+
+# <sys/mman.h>
+MCL_CURRENT = 1
+MCL_FUTURE = 2
+
+# <linux/prctl.h>
+PR_SET_TIMERSLACK = 29
+PR_GET_TIMERSLACK = 30
+
+NS_PER_S = 1_000_000_000
+
+
+class Timespec(ctypes.Structure):
+    """``struct timespec``: seconds and nanoseconds."""
+
+    _fields_ = (("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long))
+
+
+@functools.cache
+def libc() -> ctypes.CDLL | None:
+    """The C library, or ``None`` if it cannot be loaded."""
+    name = ctypes.util.find_library("c") or "libc.so.6"
+    try:
+        return ctypes.CDLL(name, use_errno=True)
+    except OSError:
+        return None
+
+
+@functools.cache
+def clock_nanosleep() -> Callable[[int, int, Any, Any], int] | None:
+    """``int clock_nanosleep(clockid, flags, const timespec *req, timespec *rem)``.
+
+    Returns the errno value directly (0 on success), as POSIX specifies. The
+    call releases the interpreter lock while it sleeps (a ``CDLL`` function).
+    """
+    lib = libc()
+    if lib is None or not hasattr(lib, "clock_nanosleep"):
+        return None
+    fn = lib.clock_nanosleep
+    fn.argtypes = (ctypes.c_int, ctypes.c_int, ctypes.POINTER(Timespec), ctypes.c_void_p)
+    fn.restype = ctypes.c_int
+    typed: Callable[[int, int, Any, Any], int] = fn
+    return typed
+
+
+def errno_text(err: int) -> str:
+    """``"EPERM (Operation not permitted)"`` for an errno value."""
+    import errno
+    import os
+
+    return f"{errno.errorcode.get(err, str(err))} ({os.strerror(err)})"
