@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controller.configuration.schema import cross_check, load, rule
+from controller.configuration.schema import RuleError, cross_check, load, rule
 
 
 class BusInterface(enum.StrEnum):
@@ -60,9 +60,10 @@ class CycleConfig:
 
     def __post_init__(self) -> None:
         if self.housekeeping_period_us % self.period_us:
-            raise ValueError(
-                f"cycle.housekeeping_period_us = {self.housekeeping_period_us}: must be a whole"
-                f" multiple of cycle.period_us = {self.period_us}"
+            raise RuleError(
+                "housekeeping_period_us",
+                self.housekeeping_period_us,
+                f"must be a whole multiple of cycle.period_us = {self.period_us}",
             )
 
 
@@ -105,9 +106,11 @@ class AxisConfig:
 
     def __post_init__(self) -> None:
         if self.min_mm >= self.max_mm:
-            raise ValueError(f"min_mm = {self.min_mm}: must be < max_mm = {self.max_mm}")
+            raise RuleError("min_mm", self.min_mm, f"must be < max_mm = {self.max_mm}")
         if not self.min_mm <= self.park_mm <= self.max_mm:
-            raise ValueError(f"park_mm = {self.park_mm}: must lie within [min_mm, max_mm]")
+            raise RuleError(
+                "park_mm", self.park_mm, f"must lie within [{self.min_mm}, {self.max_mm}]"
+            )
 
 
 @dataclass(frozen=True)
@@ -134,9 +137,17 @@ class LayoutConfig:
 
     def __post_init__(self) -> None:
         if self.window_start_x_mm <= self.camera_x_mm:
-            raise ValueError("window_start_x_mm: must be downstream of camera_x_mm")
+            raise RuleError(
+                "window_start_x_mm",
+                self.window_start_x_mm,
+                f"must be > camera_x_mm = {self.camera_x_mm} (downstream of the cameras)",
+            )
         if self.window_end_x_mm <= self.window_start_x_mm:
-            raise ValueError("window_end_x_mm: must be > window_start_x_mm")
+            raise RuleError(
+                "window_end_x_mm",
+                self.window_end_x_mm,
+                f"must be > window_start_x_mm = {self.window_start_x_mm}",
+            )
 
 
 @dataclass(frozen=True)
@@ -208,7 +219,9 @@ class CellConfig:
     io: IoConfig
     cameras: CameraConfig
     ops: OpsConfig = field(default_factory=OpsConfig)
-    base_dir: str = field(default=".", metadata=rule(doc="directory relative paths resolve to"))
+    base_dir: str = field(
+        default=".", metadata=rule(doc="directory relative paths resolve to", internal=True)
+    )
 
     def node(self, name: str) -> NodeConfig:
         for n in self.nodes:

@@ -151,7 +151,7 @@ class Recipe:
     treatment: TreatmentSettings
     planning: PlanningSettings = field(default_factory=PlanningSettings)
     scheduling: SchedulingSettings = field(default_factory=SchedulingSettings)
-    source_file: str = ""
+    source_file: str = field(default="", metadata=rule(doc="the file it came from", internal=True))
 
     def treatment_of(self, defect_class: str) -> Treatment:
         dc = self.defects.get(defect_class)
@@ -176,6 +176,24 @@ def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
         )
     if not recipe.defects:
         problems.append(("defects", {}, "must name at least one defect class"))
+    size = recipe.product_size
+    if size.min_length_mm >= size.length_mm[0]:
+        problems.append(
+            (
+                "product_size.min_length_mm",
+                size.min_length_mm,
+                f"must be < product_size.length_mm min = {size.length_mm[0]}"
+                " (shorter pulses are chatter)",
+            )
+        )
+    if recipe.vision.max_object_height_mm < size.height_mm[1]:
+        problems.append(
+            (
+                "vision.max_object_height_mm",
+                recipe.vision.max_object_height_mm,
+                f"must be >= product_size.height_mm max = {size.height_mm[1]}",
+            )
+        )
     if recipe.vision.model_file and not recipe.vision.model_sha256:
         problems.append(("vision.model_sha256", "", "must pin the model file's sha256"))
     cross_check(name, problems)

@@ -10,13 +10,25 @@ the value and the rule::
 
 Unknown keys are errors (a typo must not pass silently), missing required keys are
 errors, and YAML is read with the safe loader only.
+
+The loader (:class:`StrictLoader`) resolves plain scalars by the YAML 1.2 core
+schema rather than PyYAML's YAML 1.1 defaults, so that ``yes``/``no``/``on``/``off``
+stay strings (only ``true``/``false`` are booleans), ``010`` is ten (not octal
+eight), ``1:30`` is a string (not the sexagesimal 90), ``1e3`` is a number and
+``2024-01-01`` is a string. Hexadecimal ``0x1A`` and octal ``0o17`` integers and
+``_`` between digits (``1_000_000``) are accepted. A key given twice in one mapping
+is an error (PyYAML would silently keep the last one). Fields marked
+``rule(internal=True)`` are filled in by the loader, never by the file.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import enum
 import math
+import re
+import reprlib
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -56,6 +68,24 @@ class ConfigError(ValueError):
         super().__init__("\n".join(str(i) for i in self.issues))
 
 
+class RuleError(ValueError):
+    """Raised by a config dataclass's ``__post_init__`` for a rule that ties fields.
+
+    ``key`` is the field (relative to the dataclass) the message is attached to, so
+    the error reads ``file: cycle.housekeeping_period_us = 150: must be ...``.
+    """
+
+    def __init__(self, key: str, value: Any, text: str) -> None:
+        self.key = key
+        self.value = value
+        self.text = text
+        super().__init__(f"{key} = {_fmt(value)}: {text}")
+
+
+MAX_FILE_BYTES = 1 << 20
+"""Configuration files larger than this (1 MiB) are refused unread."""
+
+
 def rule(
     *,
     gt: float | None = None,
@@ -65,22 +95,53 @@ def rule(
     choices: tuple[str, ...] | None = None,
     check: Callable[[Any], str | None] | None = None,
     doc: str = "",
+    internal: bool = False,
 ) -> dict[str, Any]:
     """Field metadata: numeric bounds, allowed strings, or a custom check.
 
     ``check(value)`` returns ``None`` when fine, else the rule text ("must be ...").
+    ``internal`` fields are set by the loader; a file that names one gets
+    "unknown key".
     """
-    return {"gt": gt, "ge": ge, "lt": lt, "le": le, "choices": choices, "check": check, "doc": doc}
+    return {
+        "gt": gt,
+        "ge": ge,
+        "lt": lt,
+        "le": le,
+        "choices": choices,
+        "check": check,
+        "doc": doc,
+        "internal": internal,
+    }
+
+
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel = 3
+_SHORT.maxlist = 6
+_SHORT.maxdict = 6
+_SHORT.maxstring = 40
+_SHORT.maxother = 40
+_SHORT.maxlong = 40
 
 
 def _fmt(value: Any) -> str:
+    """A value as shown in a message: short, bounded in time and length."""
     if isinstance(value, str):
+        if len(value) > 60:
+            value = value[:57] + "..."
         return repr(value) if value == "" or value.strip() != value else value
     if value is None:
         return "null"
     if isinstance(value, bool):
         return "true" if value else "false"
-    text = repr(value) if not isinstance(value, (int, float)) else str(value)
+    if isinstance(value, int) and value.bit_length() > 190:
+        return f"<integer of {value.bit_length()} bits>"
+    if isinstance(value, (int, float)):
+        return str(value)
+    try:
+        text = _SHORT.repr(value)
+    except Exception:  # a value built by YAML always has a repr; be safe anyway
+        text = f"<{type(value).__name__}>"
     return text if len(text) <= 60 else text[:57] + "..."
 
 
@@ -120,7 +181,7 @@ class _Builder:
                 ]
             if any(o is _INVALID for o in out):
                 return _INVALID
-            return self.check_rules(tuple(out), path, meta)
+            return self.check_rules(tuple(out), path, meta, shown=value)
         if origin in (Mapping, dict, typing.Mapping) or tp is dict:
             if not isinstance(value, dict):
                 self.fail(path, value, "must be a mapping")
@@ -157,10 +218,14 @@ class _Builder:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 self.fail(path, value, "must be a number")
                 return _INVALID
-            if not math.isfinite(float(value)):
+            try:
+                number = float(value)
+            except OverflowError:
+                number = math.inf
+            if not math.isfinite(number):
                 self.fail(path, value, "must be a finite number")
                 return _INVALID
-            return self.check_rules(float(value), path, meta)
+            return self.check_rules(number, path, meta, shown=value)
         if tp is str:
             if not isinstance(value, str):
                 self.fail(path, value, "must be a string")
@@ -168,7 +233,14 @@ class _Builder:
             return self.check_rules(value, path, meta)
         raise TypeError(f"configuration type {tp!r} at {path} is not supported")
 
-    def check_rules(self, value: Any, path: str, meta: Mapping[str, Any]) -> Any:
+    def check_rules(
+        self, value: Any, path: str, meta: Mapping[str, Any], shown: Any = _MISSING
+    ) -> Any:
+        """Apply the field's bounds, choices and check to the converted ``value``.
+
+        Messages show ``shown`` (the value as written in the file) when given.
+        """
+        display = value if shown is _MISSING else shown
         ok = True
         for key, op, text in (
             ("gt", lambda a, b: a > b, "must be > {}"),
@@ -178,17 +250,17 @@ class _Builder:
         ):
             bound = meta.get(key)
             if bound is not None and isinstance(value, (int, float)) and not op(value, bound):
-                self.fail(path, value, text.format(_fmt(bound)))
+                self.fail(path, display, text.format(_fmt(bound)))
                 ok = False
         choices = meta.get("choices")
         if choices is not None and value not in choices:
-            self.fail(path, value, "must be one of " + ", ".join(choices))
+            self.fail(path, display, "must be one of " + ", ".join(choices))
             ok = False
         check = meta.get("check")
         if ok and check is not None:
             problem = check(value)
             if problem:
-                self.fail(path, value, problem)
+                self.fail(path, display, problem)
                 ok = False
         return value if ok else _INVALID
 
@@ -201,14 +273,20 @@ class _Builder:
                 self.fail("", value, "the file must hold a YAML mapping", show_value=False)
             return _INVALID
         hints = typing.get_type_hints(cls)
-        fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+        fields = {
+            f.name: f
+            for f in dataclasses.fields(cls)
+            if f.init and not f.metadata.get("internal", False)
+        }
         kwargs: dict[str, Any] = {}
         bad = False
         for key in value:
-            if key not in fields:
-                sub = f"{path}.{key}" if path else str(key)
+            if not isinstance(key, str) or key not in fields:
+                sub = f"{path}.{_fmt(key)}" if path else _fmt(key)
                 known = ", ".join(sorted(fields))
-                self.fail(sub, None, f"unknown key (known keys at {where}: {known})", False)
+                close = difflib.get_close_matches(str(key), list(fields), n=1)
+                hint = f"did you mean {close[0]}? " if close else ""
+                self.fail(sub, None, f"unknown key ({hint}known keys at {where}: {known})", False)
                 bad = True
         for name, f in fields.items():
             sub = f"{path}.{name}" if path else name
@@ -226,7 +304,10 @@ class _Builder:
             return _INVALID
         try:
             obj = cls(**kwargs)
-        except ValueError as exc:  # cross-field rule raised by __post_init__
+        except RuleError as exc:  # cross-field rule raised by __post_init__
+            self.fail(f"{path}.{exc.key}" if path else exc.key, exc.value, exc.text)
+            return _INVALID
+        except ValueError as exc:  # an older-style rule: the message names the field
             self.fail(path, None, str(exc), show_value=False)
             return _INVALID
         return obj
@@ -249,27 +330,190 @@ def build(cls: type[T], data: Any, file: str) -> T:
     return typing.cast(T, obj)
 
 
-def read_yaml(path: Path, display: str | None = None) -> Any:
-    """Parse ``path`` with the safe loader; raise :class:`ConfigError` naming the file."""
-    name = display or str(path)
+class StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2 core-schema scalars (see the module doc).
+
+    Only ``null``/``~``/empty, ``true``/``false``, decimal/``0x``/``0o`` integers and
+    decimal floats (``1.5``, ``1e3``, ``.inf``, ``.nan``) are resolved; every other
+    plain scalar is a string. Integers longer than :data:`MAX_INT_DIGITS` digits
+    are a YAML error rather than a crash in ``int()``.
+    """
+
+
+# Start from no implicit resolvers at all (not PyYAML's YAML 1.1 set), then add the
+# YAML 1.2 core schema's. add_implicit_resolver copies the dict into the subclass.
+StrictLoader.yaml_implicit_resolvers = {}
+MAX_INT_DIGITS = 1000
+
+_INT_RE = re.compile(
+    r"^(?:[-+]?[0-9]+(?:_[0-9]+)*|0o[0-7]+(?:_[0-7]+)*|0x[0-9a-fA-F]+(?:_[0-9a-fA-F]+)*)$"
+)
+_FLOAT_RE = re.compile(
+    r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+    r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"
+)
+
+StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:null", re.compile(r"^(?:~|null|Null|NULL|)$"), ["~", "n", "N", ""]
+)
+StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
+)
+StrictLoader.add_implicit_resolver("tag:yaml.org,2002:int", _INT_RE, list("-+0123456789"))
+StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_RE, list("-+0123456789."))
+StrictLoader.add_implicit_resolver("tag:yaml.org,2002:merge", re.compile(r"^(?:<<)$"), ["<"])
+
+
+def _construct_int(loader: yaml.SafeLoader, node: yaml.Node) -> int:
+    text = str(loader.construct_scalar(node)).replace("_", "")  # type: ignore[arg-type]
+    sign = -1 if text.startswith("-") else 1
+    text = text.lstrip("+-")
+    if len(text) > MAX_INT_DIGITS:
+        raise yaml.constructor.ConstructorError(
+            None, None, f"integer with more than {MAX_INT_DIGITS} digits", node.start_mark
+        )
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError([ConfigIssue(name, "", "", "file not found")]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError([ConfigIssue(name, "", "", f"cannot be read: {exc}")]) from None
+        if text.startswith("0x"):
+            return sign * int(text[2:], 16)
+        if text.startswith("0o"):
+            return sign * int(text[2:], 8)
+        return sign * int(text, 10)
+    except ValueError as exc:  # explicit !!int on a non-integer
+        raise yaml.constructor.ConstructorError(
+            None, None, f"not an integer: {exc}", node.start_mark
+        ) from None
+
+
+def _construct_float(loader: yaml.SafeLoader, node: yaml.Node) -> float:
+    text = str(loader.construct_scalar(node)).replace("_", "")  # type: ignore[arg-type]
+    low = text.lower()
+    if low in (".inf", "+.inf"):
+        return math.inf
+    if low == "-.inf":
+        return -math.inf
+    if low == ".nan":
+        return math.nan
     try:
-        data = yaml.safe_load(text)
+        return float(text)
+    except ValueError as exc:  # explicit !!float on a non-number
+        raise yaml.constructor.ConstructorError(
+            None, None, f"not a number: {exc}", node.start_mark
+        ) from None
+
+
+StrictLoader.add_constructor("tag:yaml.org,2002:int", _construct_int)
+StrictLoader.add_constructor("tag:yaml.org,2002:float", _construct_float)
+
+
+def _key_text(node: yaml.Node) -> str:
+    return (
+        str(node.value) if isinstance(node, yaml.ScalarNode) else f"<{getattr(node, 'id', 'node')}>"
+    )
+
+
+def duplicate_keys(root: yaml.Node) -> list[tuple[str, int, int]]:
+    """Every key given twice in one mapping: ``(yaml path, first line, again line)``.
+
+    Lines count from 1. Keys compare by their resolved tag and text, so ``1`` and
+    ``"1"`` differ but two ``speed_mm_s`` do not. Merge keys (``<<``) are skipped
+    (a merged mapping may be overridden on purpose). Walks iteratively and visits
+    each node once (aliases share nodes), so deep or self-referencing documents
+    cannot blow the stack or the time.
+    """
+    found: list[tuple[str, int, int]] = []
+    seen: set[int] = set()
+    stack: list[tuple[yaml.Node, str]] = [(root, "")]
+    while stack:
+        node, path = stack.pop()
+        if id(node) in seen:
+            continue
+        seen.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            first: dict[tuple[str, str], int] = {}
+            for key_node, value_node in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                text = _key_text(key_node)
+                sub = f"{path}.{text}" if path else text
+                ident = (key_node.tag, text)
+                line = key_node.start_mark.line + 1
+                if ident in first and isinstance(key_node, yaml.ScalarNode):
+                    found.append((sub, first[ident], line))
+                else:
+                    first.setdefault(ident, line)
+                stack.append((value_node, sub))
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                stack.append((item, f"{path}[{i}]"))
+    found.sort(key=lambda d: d[2])
+    return found
+
+
+def parse_yaml(text: str, name: str) -> Any:
+    """Parse one YAML document with :class:`StrictLoader`; raise :class:`ConfigError`.
+
+    ``name`` is the file name used in messages. Refuses invalid YAML (with line and
+    column), several documents, duplicate keys and an empty document.
+    """
+    try:
+        loader = StrictLoader(text)  # the reader checks the characters here
+        try:
+            node = loader.get_single_node()
+            if node is None:
+                raise ConfigError([ConfigIssue(name, "", "", "the file is empty")])
+            dups = duplicate_keys(node)
+            if dups:
+                raise ConfigError(
+                    [
+                        ConfigIssue(name, path, "", f"duplicate key (line {a}, again at line {b})")
+                        for path, a, b in dups
+                    ]
+                )
+            data = loader.construct_document(node)
+        finally:
+            loader.dispose()
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        context = getattr(exc, "context", None)
+        if context and not str(context).startswith("while "):
+            problem = f"{context}, {problem}"
         raise ConfigError(
             [ConfigIssue(name, "", "", f"not valid YAML{where}: {problem}")]
+        ) from None
+    except RecursionError:
+        raise ConfigError(
+            [ConfigIssue(name, "", "", "not valid YAML: nested too deeply")]
         ) from None
     if data is None:
         raise ConfigError([ConfigIssue(name, "", "", "the file is empty")])
     return data
+
+
+def read_yaml(path: Path, display: str | None = None) -> Any:
+    """Read and parse ``path`` (see :func:`parse_yaml`); raise :class:`ConfigError`.
+
+    Also refuses a missing or unreadable file, one that is not UTF-8 and one larger
+    than :data:`MAX_FILE_BYTES`.
+    """
+    name = display or str(path)
+    try:
+        with path.open("rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise ConfigError([ConfigIssue(name, "", "", "file not found")]) from None
+    except OSError as exc:
+        raise ConfigError([ConfigIssue(name, "", "", f"cannot be read: {exc}")]) from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(
+            [ConfigIssue(name, "", "", f"file too large (more than {MAX_FILE_BYTES} bytes)")]
+        )
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError([ConfigIssue(name, "", "", f"cannot be read: {exc}")]) from None
+    return parse_yaml(text, name)
 
 
 def load(cls: type[T], path: Path, display: str | None = None) -> T:
@@ -280,4 +524,6 @@ def load(cls: type[T], path: Path, display: str | None = None) -> T:
 def cross_check(file: str, problems: list[tuple[str, Any, str]]) -> None:
     """Raise :class:`ConfigError` for cross-field problems ``(path, value, rule)``."""
     if problems:
-        raise ConfigError([ConfigIssue(file, p, _fmt(v), r) for p, v, r in problems])
+        raise ConfigError(
+            [ConfigIssue(file, p, "" if v is None else _fmt(v), r) for p, v, r in problems]
+        )
