@@ -1,0 +1,145 @@
+"""Cell file validation: field rules, cross-field rules, references between sections."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from controller.configuration.cell import CellConfig, load_cell
+from controller.configuration.schema import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+SHOWN = "config/cell.yaml"
+EDS_FILES = ("sim_axis.eds", "sim_belt_drive.eds", "sim_encoder.eds", "sim_io.eds")
+
+
+def make_project(tmp_path: Path) -> Path:
+    """A copy of config/cell.yaml under tmp_path/config with dummy EDS files."""
+    cfg = tmp_path / "config"
+    (cfg / "eds").mkdir(parents=True)
+    shutil.copy(ROOT / "config" / "cell.yaml", cfg / "cell.yaml")
+    for eds in EDS_FILES:
+        (cfg / "eds" / eds).write_text("[FileInfo]\n")
+    return tmp_path
+
+
+@pytest.fixture
+def cell_file(tmp_path: Path) -> Path:
+    return make_project(tmp_path) / "config" / "cell.yaml"
+
+
+def cell_data(cell_file: Path) -> dict[str, Any]:
+    data = yaml.safe_load(cell_file.read_text())
+    assert isinstance(data, dict)
+    return data
+
+
+def messages(cell_file: Path, data: dict[str, Any]) -> list[str]:
+    cell_file.write_text(yaml.safe_dump(data, sort_keys=False))
+    try:
+        load_cell(cell_file, SHOWN)
+    except ConfigError as exc:
+        return [str(i) for i in exc.issues]
+    return []
+
+
+def test_shipped_cell_loads(cell_file: Path) -> None:
+    cell = load_cell(cell_file)
+    assert isinstance(cell, CellConfig)
+    assert cell.axis_names == ("x", "y", "z")
+    assert cell.cycle.period_us == 2000
+    assert cell.node("axis_x").node_id == 1
+    assert cell.resolve("config/eds/sim_io.eds").is_file()
+    assert Path(cell.base_dir) == cell_file.parent.parent.resolve()
+
+
+def test_missing_eds_is_reported(cell_file: Path) -> None:
+    (cell_file.parent / "eds" / "sim_io.eds").unlink()
+    data = cell_data(cell_file)
+    assert messages(cell_file, data) == [
+        f"{SHOWN}: nodes[5].eds = config/eds/sim_io.eds: file not found"
+    ]
+
+
+CASES: list[tuple[str, Any, list[str]]] = [
+    (
+        "cycle.housekeeping_period_us",
+        101000,
+        [
+            "cycle.housekeeping_period_us = 101000: must be a whole multiple of"
+            " cycle.period_us = 2000"
+        ],
+    ),
+    ("cycle.period_us", 100, ["cycle.period_us = 100: must be >= 250"]),
+    ("cycle.realtime.fifo_priority", 100, ["cycle.realtime.fifo_priority = 100: must be <= 99"]),
+    (
+        "cycle.realtime.cpu_affinity",
+        [1, "a"],
+        ["cycle.realtime.cpu_affinity[1] = a: must be an integer"],
+    ),
+    ("axes.x.min_mm", 800.0, ["axes.x.min_mm = 800.0: must be < max_mm = 700.0"]),
+    ("axes.y.park_mm", 400.0, ["axes.y.park_mm = 400.0: must lie within [0.0, 300.0]"]),
+    ("axes.z.counts_per_mm", 0, ["axes.z.counts_per_mm = 0: must be > 0"]),
+    (
+        "layout.window_start_x_mm",
+        40.0,
+        [
+            "layout.window_start_x_mm = 40.0: must be > camera_x_mm = 50.0 (downstream of the"
+            " cameras)"
+        ],
+    ),
+    (
+        "layout.window_end_x_mm",
+        450.0,
+        ["layout.window_end_x_mm = 450.0: must be > window_start_x_mm = 450.0"],
+    ),
+    (
+        "bus.interface",
+        "pcan",
+        ["bus.interface = pcan: must be one of socketcan, virtual, udp_multicast, lockstep"],
+    ),
+    ("master.node_id", 0, ["master.node_id = 0: must be >= 1"]),
+    ("ops.metrics_port", 70000, ["ops.metrics_port = 70000: must be <= 65535"]),
+    ("ops.records_queue", 5, ["ops.records_queue = 5: must be >= 10"]),
+    ("io.inputs.estop_ok", 0, ["io.inputs = [0, 0, 2]: bits must be distinct"]),
+    ("io.outputs.spindle", 8, ["io.outputs.spindle = 8: must be <= 7"]),
+    ("belt.drive", "axis_x", ["belt.drive = axis_x: must name a node with role belt_drive"]),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "expected"), CASES, ids=[c[0] for c in CASES])
+def test_cell_rule(cell_file: Path, path: str, value: Any, expected: list[str]) -> None:
+    data = cell_data(cell_file)
+    *parents, last = path.split(".")
+    node = data
+    for key in parents:
+        node = node[key]
+    node[last] = value
+    assert messages(cell_file, data) == [f"{SHOWN}: {e}" for e in expected]
+
+
+def test_node_references(cell_file: Path) -> None:
+    data = cell_data(cell_file)
+    data["nodes"][1]["node_id"] = 1
+    data["nodes"][2]["node_id"] = 127
+    del data["axes"]["z"]
+    data["axes"]["w"] = dict(data["axes"]["y"])
+    assert messages(cell_file, data) == [
+        f"{SHOWN}: nodes[0].node_id = 1: must be unique",
+        f"{SHOWN}: nodes[1].node_id = 1: must be unique",
+        f"{SHOWN}: nodes[2].node_id = 127: must differ from master.node_id",
+        f"{SHOWN}: axes.w = w: must be one of x, y, z, tilt",
+        f"{SHOWN}: axes.z: missing required axis",
+    ]
+
+
+def test_base_dir_cannot_be_set_from_the_file(cell_file: Path) -> None:
+    data = cell_data(cell_file)
+    data["base_dir"] = "/"
+    msgs = messages(cell_file, data)
+    assert len(msgs) == 1
+    assert msgs[0].startswith(f"{SHOWN}: base_dir: unknown key (")
