@@ -437,25 +437,36 @@ def board_pose_in_machine(
     obj = np.ascontiguousarray(points_m.reshape(-1, 1, 3))
     if corners.shape[0] != obj.shape[0]:
         raise CalibrationError("corner count differs from the board points")
-    ok, rvec, tvec = cv2.solvePnP(obj, corners, k, dist, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not ok:
+    # findChessboardCorners orders the corners by its own image-space convention:
+    # seen from above, a board on the belt may come out turned by 180 degrees or
+    # mirrored against the board's own axes. Try the four orders; keep those that fit
+    # (mirrored ones do not), then the one nearest the prior camera position, else the
+    # one looking down from +Z.
+    cols, rows = board
+    grid = corners.reshape(rows, cols, 2)
+    fits: list[tuple[float, FloatArray, FloatArray, float]] = []
+    for flip_r in (False, True):
+        for flip_c in (False, True):
+            g = grid[::-1] if flip_r else grid
+            g = g[:, ::-1] if flip_c else g
+            cand = np.ascontiguousarray(g.reshape(-1, 1, 2))
+            ok, rvec, tvec = cv2.solvePnP(obj, cand, k, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+            if not ok:
+                continue
+            proj, _ = cv2.projectPoints(obj, rvec, tvec, k, dist)
+            rms = float(np.sqrt(np.mean(np.sum((proj - cand) ** 2, axis=2))))
+            r, _ = cv2.Rodrigues(rvec)
+            centre = -r.T @ tvec.ravel()
+            if prior_centre_m is not None:
+                score = float(np.linalg.norm(centre - np.asarray(prior_centre_m, np.float64)))
+            else:
+                score = -float(centre[2])
+            fits.append(
+                (rms, np.asarray(r, np.float64), np.asarray(tvec, np.float64).ravel(), score)
+            )
+    if not fits:
         raise CalibrationError("solvePnP failed on the belt view")
-    # findChessboardCorners may order the corners of a board either way round (a
-    # 180-degree turn in the board plane). Both orders fit equally well; keep the one
-    # whose camera centre is nearest the prior, else the one looking down from +Z.
-    rev = np.ascontiguousarray(corners[::-1])
-    ok2, rvec2, tvec2 = cv2.solvePnP(obj, rev, k, dist, flags=cv2.SOLVEPNP_ITERATIVE)
-    if ok2:
-        c1 = -cv2.Rodrigues(rvec)[0].T @ tvec.ravel()
-        c2 = -cv2.Rodrigues(rvec2)[0].T @ tvec2.ravel()
-        if prior_centre_m is not None:
-            pc = np.asarray(prior_centre_m, dtype=np.float64)
-            use_rev = bool(np.linalg.norm(c2 - pc) < np.linalg.norm(c1 - pc))
-        else:
-            use_rev = bool(c2[2] > c1[2])
-        if use_rev:
-            corners, rvec, tvec = rev, rvec2, tvec2
-    r, _ = cv2.Rodrigues(rvec)
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, k, dist)
-    rms = float(np.sqrt(np.mean(np.sum((proj - corners) ** 2, axis=2))))
-    return np.asarray(r, np.float64), np.asarray(tvec, np.float64).ravel(), rms
+    best_rms = min(f[0] for f in fits)
+    good = [f for f in fits if f[0] <= 2.0 * best_rms + 0.5]
+    rms, r, t, _ = min(good, key=lambda f: f[3])
+    return r, t, rms
