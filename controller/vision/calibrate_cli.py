@@ -29,6 +29,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -91,15 +92,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def calibrate(args: argparse.Namespace) -> dict[str, object]:
+def calibrate(args: argparse.Namespace) -> dict[str, Any]:
     """Do the work of the command; returns the summary printed."""
     prior = Calibration.load(args.prior) if args.prior is not None else None
     if args.belt is not None and args.belt_origin_mm is None:
         raise CalibrationError("--belt needs --belt-origin-mm X Y")
     cams: list[CameraModel] = []
     mods: list[StereoModule] = []
-    mod_summary = []
-    belt_summary = []
+    mod_summary: list[dict[str, Any]] = []
+    belt_summary: list[dict[str, Any]] = []
     for m, folder in enumerate(args.pairs):
         files = list_pairs(folder)
         imgs = []
@@ -108,7 +109,7 @@ def calibrate(args: argparse.Namespace) -> dict[str, object]:
             ri = cv2.imread(str(rf), cv2.IMREAD_GRAYSCALE)
             if li is None or ri is None:
                 raise CalibrationError(f"{lf if li is None else rf}: unreadable image")
-            imgs.append((li, ri))
+            imgs.append((np.asarray(li, np.uint8), np.asarray(ri, np.uint8)))
         res = calibrate_stereo_pairs(imgs, args.board, args.square_mm, [f.name for f, _ in files])
         r_left = np.eye(3)
         t_left = np.zeros(3)
@@ -125,10 +126,13 @@ def calibrate(args: argparse.Namespace) -> dict[str, object]:
             ):
                 ci = 2 * m + (0 if role == "left" else 1)
                 p = args.belt / f"cam{ci}_belt.png"
-                img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-                if img is None:
+                raw = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+                if raw is None:
                     raise CalibrationError(f"{p}: missing or unreadable belt view")
-                prior_c = prior.cameras[ci].centre_m if prior is not None else None
+                img = np.asarray(raw, np.uint8)
+                prior_c = (
+                    [float(v) for v in prior.cameras[ci].centre_m] if prior is not None else None
+                )
                 try:
                     r, t, rms = board_pose_in_machine(img, k, d, board, pts, prior_c)
                 except CalibrationError as exc:
