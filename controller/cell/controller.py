@@ -1,0 +1,945 @@
+"""The cell logic: tracking, camera sequencing, goals, the state machine, motion.
+
+:class:`CellController.update` is the body of the fast cyclic task: it takes one
+scan's :class:`~controller.cell.io.CellInputs` and returns the scan's
+:class:`~controller.cell.io.CellOutputs`. It steps on the scan time it is given,
+never blocks, never reads a clock, and never raises for bad input: faults become
+state. Slow work (vision, planning, records) happens elsewhere; results arrive
+through sources it polls (``inspections.poll()``, ``planner.poll()``), and what it
+did leaves as :class:`CellEvent` records in ``events`` for the host to drain.
+
+States (see :mod:`controller.cell.statemachine`): STARTUP brings the drives to
+operation enabled and the belt to speed and takes the tool's absolute position;
+WAIT parks the tool at the upstream end of the window; APPROACH follows the planned
+corner points to the goal's offset point while tracking the belt; PROCESS runs the
+treatment relative to the object; NEXT picks the next defect or goes back to WAIT;
+STOPPING, STOPPED, FAULT and ESTOP are the safe states.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from controller.cell.io import AxisCommand, CellFault, CellInputs, CellOutputs
+from controller.cell.planner_service import PlanRequest, PlanResult
+from controller.cell.selection import DefectTask, TaskStatus, Window, select
+from controller.cell.sequencer import CameraSequencer, CaptureRecord, SequencerSettings
+from controller.cell.statemachine import (
+    ANY_OPERATING,
+    CellState,
+    StateMachine,
+    Transition,
+    TransitionLog,
+)
+from controller.cell.tracking import ObjectTracker, TrackedObject, TrackEvent, TrackingSettings
+from controller.configuration.cell import CellConfig
+from controller.configuration.recipe import Recipe
+from controller.goals import InspectionStatus, ObjectInspection, Treatment
+from controller.motion.trajectory import AxisLimits, BeltEstimate, Frame, TrajectoryGenerator
+from controller.motion.treatment import (
+    jet_duration_s,
+    mill_duration_s,
+    mill_program,
+    water_jet_program,
+)
+
+STARTUP_TIMEOUT_S = 10.0
+BELT_AT_SPEED_FRACTION = 0.95
+PATH_LOOKAHEAD_SCANS = 2
+ARRIVAL_TOLERANCE_MM = 0.05
+SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
+
+
+class InspectionSource(Protocol):
+    def poll(self) -> list[ObjectInspection]: ...
+
+
+class PlanService(Protocol):
+    def submit(self, req: PlanRequest) -> bool: ...
+    def poll(self) -> list[PlanResult]: ...
+
+
+@dataclass(frozen=True)
+class CellEvent:
+    """Something the cell did or saw, for the log, the records and the report."""
+
+    kind: str
+    t_s: float
+    s_mm: float
+    object_id: int = 0
+    defect_id: int = -1
+    text: str = ""
+    data: tuple[tuple[str, Any], ...] = ()
+
+
+@dataclass
+class ObjectEntry:
+    obj: TrackedObject
+    recipe: Recipe
+    inspected: InspectionStatus | None = None
+    inspection_reason: str = ""
+    tasks: list[DefectTask] = field(default_factory=list)
+    surface: np.ndarray | None = None
+    in_window: bool = False
+    left: bool = False
+    captured: bool = False
+
+
+@dataclass
+class _Treatment:
+    task: DefectTask
+    kind: Treatment
+    step: int = 0
+    phase: int = 0
+    dwell_left_s: float = 0.0
+    program: Any = None
+
+
+class CellController:
+    """The cyclic cell logic. Construct once; call :meth:`update` every scan."""
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        recipe: Recipe,
+        inspections: InspectionSource,
+        planner: PlanService,
+        on_capture: Callable[[CaptureRecord], None],
+        dead_time_s: float | None = None,
+    ) -> None:
+        self.cell = cell
+        self.recipe = recipe
+        self.recipes: dict[str, Recipe] = {recipe.name: recipe}
+        self.period_s = cell.cycle.period_us / 1e6
+        self.dead_time_s = 2.0 * self.period_s if dead_time_s is None else dead_time_s
+        self.inspections = inspections
+        self.planner = planner
+        self._on_capture = on_capture
+        self.events: deque[CellEvent] = deque()
+        self.objects: dict[int, ObjectEntry] = {}
+        self.tasks: list[DefectTask] = []
+        self._task_seq = 0
+        self.faults: list[CellFault] = []
+        self.fault_text = ""
+        self.cycle = 0
+        self.t_s = 0.0
+        self.belt = BeltEstimate(dead_time_s=self.dead_time_s)
+        self._v_filter = 0.0
+        self._prev_s: float | None = None
+        self.out = CellOutputs()
+        self._start_requested = True
+        self._stop_requested = False
+        self._reset_requested = False
+        self._pending_recipe: Recipe | None = None
+        self._belt_cmd = 0.0
+        self._startup_started_t = 0.0
+        self._active: DefectTask | None = None
+        self._treat: _Treatment | None = None
+        self._plan_ticket = 0
+        self._plan_wait: tuple[int, DefectTask, float] | None = None
+        self._corners: list[tuple[float, float, float]] = []
+        self.plan_ms: list[float] = []
+        self.counters: dict[str, int] = {
+            "objects": 0,
+            "uninspected": 0,
+            "treated": 0,
+            "missed": 0,
+            "ignored": 0,
+            "chatter": 0,
+            "too_close": 0,
+        }
+        self.nominal_tap: Callable[[float, DefectTask, tuple[float, float, float]], None] | None = (
+            None
+        )
+
+        lay = cell.layout
+        self.window = Window(
+            lay.window_start_x_mm + recipe.scheduling.window_entry_margin_mm,
+            lay.window_end_x_mm - recipe.scheduling.window_exit_margin_mm,
+        )
+        ax = [cell.axes[n] for n in ("x", "y", "z")]
+        self.limits = AxisLimits(
+            min_mm=tuple(a.min_mm + a.offset_mm for a in ax),  # type: ignore[arg-type]
+            max_mm=tuple(a.max_mm + a.offset_mm for a in ax),  # type: ignore[arg-type]
+            velocity=tuple(a.max_velocity_mm_s for a in ax),  # type: ignore[arg-type]
+            acceleration=tuple(a.max_acceleration_mm_s2 for a in ax),  # type: ignore[arg-type]
+            jerk=tuple(a.max_jerk_mm_s3 for a in ax),  # type: ignore[arg-type]
+        )
+        self.park_m = (
+            ax[0].park_mm + ax[0].offset_mm,
+            ax[1].park_mm + ax[1].offset_mm,
+            ax[2].park_mm + ax[2].offset_mm,
+        )
+        self.gen = TrajectoryGenerator(self.limits, self.period_s)
+        self.tracker = ObjectTracker(self._tracking_settings(recipe), self._on_track)
+        self.sequencer = CameraSequencer(
+            self._sequencer_settings(recipe), self.period_s, self._captured, self._capture_skipped
+        )
+        self.sm = StateMachine(CellState.STARTUP, self._table(), self._on_transition)
+        self.transitions: list[TransitionLog] = []
+
+    # ------------------------------------------------------------------ settings
+
+    def _tracking_settings(self, r: Recipe) -> TrackingSettings:
+        p = r.product_size
+        return TrackingSettings(
+            p.min_length_mm, p.min_gap_mm, p.min_spacing_mm, stuck_length_mm=3.0 * p.length_mm[1]
+        )
+
+    def _sequencer_settings(self, r: Recipe) -> SequencerSettings:
+        return SequencerSettings(
+            camera_x_mm=self.cell.layout.camera_x_mm,
+            trigger_offset_mm=r.cameras.trigger_offset_mm,
+            frame_interval_s=r.cameras.frame_interval_s,
+            pulse_cycles=r.cameras.trigger_pulse_cycles,
+            idle_laser=r.cameras.idle_laser,
+            idle_led=r.cameras.idle_led,
+            dead_time_s=self.dead_time_s,
+            trigger_delay_s=self.cell.cameras.trigger_delay_us / 1e6,
+            counts_per_mm=self.cell.belt.encoder_counts_per_mm,
+        )
+
+    # ------------------------------------------------------------------ commands
+
+    def request_start(self) -> str:
+        if self.sm.state is not CellState.STOPPED:
+            return f"cannot start in state {self.sm.state}"
+        self._start_requested = True
+        return ""
+
+    def request_stop(self) -> str:
+        self._stop_requested = True
+        return ""
+
+    def request_reset(self) -> str:
+        """Clear a fault or e-stop; refused (with the reason) while its cause persists."""
+        st = self.sm.state
+        if st not in (CellState.FAULT, CellState.ESTOP):
+            return f"nothing to reset in state {st}"
+        cause = self._fault_cause_now()
+        if cause:
+            return f"reset refused: {cause}"
+        self._reset_requested = True
+        return ""
+
+    def request_recipe(self, recipe: Recipe) -> None:
+        """Switch recipe at the next object boundary (already validated)."""
+        self._pending_recipe = recipe
+
+    # ------------------------------------------------------------------ events
+
+    def _emit(self, kind: str, text: str = "", obj: int = 0, defect: int = -1, **data: Any) -> None:
+        self.events.append(
+            CellEvent(
+                kind, self.t_s, self.belt.s_mm, obj, defect, text, tuple(sorted(data.items()))
+            )
+        )
+
+    def _on_transition(self, log: TransitionLog) -> None:
+        self.transitions.append(log)
+        self._emit("transition", f"{log.source} -> {log.target}: {log.reason}")
+
+    def _on_track(self, ev: TrackEvent, obj: TrackedObject | None, s_mm: float, text: str) -> None:
+        if ev is TrackEvent.TRIGGERED and obj is not None:
+            self._apply_pending_recipe()
+            obj.recipe = self.recipe.name
+            entry = ObjectEntry(obj, self.recipe)
+            self.objects[obj.object_id] = entry
+            self.counters["objects"] += 1
+            self._emit("triggered", text, obj.object_id, s0_mm=obj.s0_mm, recipe=self.recipe.name)
+            if "too_close" in obj.flags:
+                self.counters["too_close"] += 1
+                self._uninspected(
+                    entry, "too_close: leading edge within min_spacing_mm of the previous"
+                )
+            elif self.sm.state in (CellState.STOPPED, CellState.FAULT, CellState.ESTOP):
+                self._uninspected(entry, f"cell in {self.sm.state}")
+            else:
+                self.sequencer.add(obj.object_id, obj.s0_mm, obj.s0_counts, obj.recipe)
+        elif ev is TrackEvent.LENGTH and obj is not None:
+            self._emit("length", text, obj.object_id, length_mm=obj.length_mm or 0.0)
+        elif ev is TrackEvent.CHATTER:
+            self.counters["chatter"] += 1
+            self._emit("chatter", text)
+        elif ev is TrackEvent.STUCK:
+            self._emit("barrier_stuck", text)
+        elif ev is TrackEvent.RELEASED:
+            self._emit("barrier_released", text)
+
+    def _apply_pending_recipe(self) -> None:
+        r = self._pending_recipe
+        if r is None:
+            return
+        self._pending_recipe = None
+        old = self.recipe.name
+        self.recipe = r
+        self.recipes[r.name] = r
+        self.tracker.set_settings(self._tracking_settings(r))
+        self.sequencer.set_settings(self._sequencer_settings(r))
+        self._emit("recipe_changed", f"{old} -> {r.name}", recipe=r.name)
+
+    def _captured(self, rec: CaptureRecord) -> None:
+        entry = self.objects.get(rec.object_id)
+        if entry is not None:
+            entry.captured = True
+        self._emit(
+            "captured",
+            "",
+            rec.object_id,
+            pattern_counts=rec.pattern.counts,
+            led_counts=rec.led.counts,
+        )
+        self._on_capture(rec)
+
+    def _capture_skipped(self, object_id: int, reason: str) -> None:
+        entry = self.objects.get(object_id)
+        if entry is not None:
+            self._uninspected(entry, reason)
+
+    def _uninspected(self, entry: ObjectEntry, reason: str) -> None:
+        if entry.inspected is not None:
+            return
+        entry.inspected = InspectionStatus.UNINSPECTED
+        entry.inspection_reason = reason
+        self.counters["uninspected"] += 1
+        self._emit("uninspected", reason, entry.obj.object_id)
+
+    # ------------------------------------------------------------------ goals
+
+    def _take_inspections(self) -> None:
+        for insp in self.inspections.poll():
+            entry = self.objects.get(insp.object_id)
+            if entry is None or entry.inspected is not None:
+                continue
+            if insp.status is not InspectionStatus.OK:
+                self._uninspected(entry, insp.reason or "vision gave no result")
+                continue
+            entry.inspected = InspectionStatus.OK
+            if insp.surface_mm:
+                entry.surface = np.asarray(insp.surface_mm, dtype=np.float64)
+            rcp = entry.recipe
+            self._emit(
+                "goals_received",
+                f"{len(insp.goals)} goals",
+                insp.object_id,
+                goals=len(insp.goals),
+                latency_ms=insp.latency_ms,
+            )
+            for g in insp.goals:
+                treatment = rcp.treatment_of(g.defect_class)
+                self._task_seq += 1
+                task = DefectTask(insp.object_id, entry.obj.s0_mm, g, self._task_seq, rcp.name)
+                if treatment is Treatment.IGNORE:
+                    task.status = TaskStatus.IGNORED
+                    task.reason = f"class {g.defect_class} is not treated by recipe {rcp.name}"
+                    self.counters["ignored"] += 1
+                    self._emit("defect_ignored", task.reason, insp.object_id, g.defect_id)
+                elif not self._within_limits(g.goal_mm, g.surface_mm, entry):
+                    task.status = TaskStatus.MISSED
+                    task.reason = "goal outside the software limits"
+                    self.counters["missed"] += 1
+                    self._emit("defect_missed", task.reason, insp.object_id, g.defect_id)
+                else:
+                    task.treat_s = self._treat_duration(task, rcp, treatment)
+                entry.tasks.append(task)
+                if task.status is TaskStatus.PENDING:
+                    self.tasks.append(task)
+
+    def _within_limits(
+        self,
+        goal_b: tuple[float, float, float],
+        surf_b: tuple[float, float, float],
+        entry: ObjectEntry,
+    ) -> bool:
+        lim = self.limits
+        for p in (goal_b, surf_b):
+            if not (lim.min_mm[1] <= p[1] <= lim.max_mm[1]):
+                return False
+        return lim.min_mm[2] <= goal_b[2] <= lim.max_mm[2]
+
+    def _treat_duration(self, task: DefectTask, rcp: Recipe, kind: Treatment) -> float:
+        tr = rcp.treatment
+        if kind is Treatment.WATER_JET:
+            return jet_duration_s(
+                task.goal.radius_mm + tr.water_jet.coverage_margin_mm,
+                tr.water_jet.pitch_mm,
+                tr.water_jet.feed_mm_s,
+            )
+        return mill_duration_s(tr.l_offset_mm, tr.mill.depth_mm, tr.mill.feed_mm_s, tr.mill.dwell_s)
+
+    # ------------------------------------------------------------------ window
+
+    def _update_window(self) -> None:
+        s = self.belt.s_mm
+        lay = self.cell.layout
+        done: list[int] = []
+        for oid, e in self.objects.items():
+            lead = e.obj.x_machine(s)
+            if not e.in_window and lead >= lay.window_start_x_mm:
+                e.in_window = True
+                self._emit("entered_window", "", oid)
+            length = (
+                e.obj.length_mm
+                if e.obj.length_mm is not None
+                else e.recipe.product_size.length_mm[1]
+            )
+            if lead - length > lay.window_end_x_mm and not e.left:
+                e.left = True
+                done.append(oid)
+        for oid in done:
+            e = self.objects[oid]
+            if e.inspected is None:
+                self._uninspected(e, "no vision result before the object left the window")
+            for t in e.tasks:
+                if t.status is TaskStatus.PENDING:
+                    self._miss(t, "object left the window")
+            self._emit(
+                "left_window",
+                "",
+                oid,
+                status=str(e.inspected or "uninspected"),
+                treated=sum(t.status is TaskStatus.TREATED for t in e.tasks),
+                missed=sum(t.status is TaskStatus.MISSED for t in e.tasks),
+                ignored=sum(t.status is TaskStatus.IGNORED for t in e.tasks),
+            )
+            del self.objects[oid]
+        self.tasks = [t for t in self.tasks if t.status in (TaskStatus.PENDING, TaskStatus.ACTIVE)]
+
+    def _miss(self, task: DefectTask, reason: str) -> None:
+        task.status = TaskStatus.MISSED
+        task.reason = reason
+        self.counters["missed"] += 1
+        self._emit("defect_missed", reason, task.object_id, task.goal.defect_id)
+
+    # ------------------------------------------------------------------ faults
+
+    def _fault_cause_now(self) -> str:
+        i = self._last_inputs
+        if i is None:
+            return ""
+        if self.sm.state is CellState.ESTOP and not i.estop_ok:
+            return "e-stop chain still open"
+        if not i.field_ok:
+            return "field bus fault still present: " + "; ".join(str(f) for f in i.faults[:3])
+        if self.tracker.stuck:
+            return "light barrier still blocked"
+        return ""
+
+    # ------------------------------------------------------------------ table
+
+    def _table(self) -> list[Transition]:
+        return [
+            Transition(
+                ANY_OPERATING, CellState.ESTOP, "e-stop chain open", lambda: not self._inp.estop_ok
+            ),
+            Transition(
+                CellState.STOPPING,
+                CellState.ESTOP,
+                "e-stop chain open",
+                lambda: not self._inp.estop_ok,
+            ),
+            Transition(
+                CellState.STOPPED,
+                CellState.ESTOP,
+                "e-stop chain open",
+                lambda: not self._inp.estop_ok,
+            ),
+            Transition(
+                CellState.FAULT,
+                CellState.ESTOP,
+                "e-stop chain open",
+                lambda: not self._inp.estop_ok,
+            ),
+            Transition(ANY_OPERATING, CellState.FAULT, "fault", lambda: bool(self.fault_text)),
+            Transition(CellState.STOPPING, CellState.FAULT, "fault", lambda: bool(self.fault_text)),
+            Transition(
+                ANY_OPERATING, CellState.STOPPING, "stop requested", lambda: self._stop_requested
+            ),
+            Transition(
+                CellState.STARTUP,
+                CellState.WAIT,
+                "drives enabled, belt at speed",
+                self._startup_done,
+            ),
+            Transition(
+                CellState.STARTUP,
+                CellState.FAULT,
+                "start-up timed out",
+                lambda: self.t_s - self._startup_started_t > STARTUP_TIMEOUT_S,
+            ),
+            Transition(
+                CellState.WAIT,
+                CellState.APPROACH,
+                "defect chosen, path planned",
+                self._approach_ready,
+            ),
+            Transition(
+                CellState.APPROACH, CellState.PROCESS, "at the goal, tracking", self._arrived
+            ),
+            Transition(
+                CellState.APPROACH, CellState.NEXT, "approach abandoned", self._approach_abandoned
+            ),
+            Transition(CellState.PROCESS, CellState.NEXT, "treatment done", self._treatment_done),
+            Transition(
+                CellState.NEXT,
+                CellState.APPROACH,
+                "next defect chosen, path planned",
+                self._approach_ready,
+            ),
+            Transition(CellState.NEXT, CellState.WAIT, "nothing left in reach", self._nothing_next),
+            Transition(
+                CellState.STOPPING, CellState.STOPPED, "axes at rest, belt stopped", self._stopped
+            ),
+            Transition(
+                CellState.STOPPED,
+                CellState.STARTUP,
+                "start requested",
+                lambda: self._start_requested,
+            ),
+            Transition(CellState.FAULT, CellState.STARTUP, "reset", lambda: self._reset_requested),
+            Transition(CellState.ESTOP, CellState.STARTUP, "reset", lambda: self._reset_requested),
+        ]
+
+    # ------------------------------------------------------------------ guards
+
+    _last_inputs: CellInputs | None = None
+
+    @property
+    def _inp(self) -> CellInputs:
+        assert self._last_inputs is not None
+        return self._last_inputs
+
+    def _startup_done(self) -> bool:
+        i = self._inp
+        speed = self.recipe.belt.speed_mm_s
+        return (
+            i.axes_enabled
+            and i.belt_enabled
+            and i.belt_v_mm_s >= BELT_AT_SPEED_FRACTION * speed
+            and self._homed
+        )
+
+    def _approach_ready(self) -> bool:
+        return bool(self._corners) and self._active is not None
+
+    def _arrived(self) -> bool:
+        return not self._corners and self.gen.finished and self._active is not None
+
+    def _approach_abandoned(self) -> bool:
+        return self._active is None
+
+    def _treatment_done(self) -> bool:
+        return self._treat is None
+
+    def _nothing_next(self) -> bool:
+        return self._plan_wait is None and not self._corners and self._active is None
+
+    def _stopped(self) -> bool:
+        i = self._inp
+        return self.gen.finished and abs(i.belt_v_mm_s) < 1.0
+
+    # ------------------------------------------------------------------ the scan
+
+    def update(self, inp: CellInputs) -> CellOutputs:
+        """One scan. Never raises for bad input; faults become state."""
+        self._last_inputs = inp
+        self.cycle = inp.cycle
+        self.t_s = inp.t_s
+        self._belt_estimate(inp)
+        self._collect_faults(inp)
+        self.tracker.scan(inp.light_barrier, inp.belt_s_mm, inp.belt_counts, self.recipe.name)
+        lights = self.sequencer.scan(inp.t_s, inp.belt_s_mm, inp.belt_counts, self.belt.v_mm_s)
+        self._take_inspections()
+        self._take_plans()
+        self._update_window()
+        prev = self.sm.state
+        state = self.sm.step(inp.cycle, inp.t_s)
+        if self.sm.changed:
+            self._enter(prev, state)
+        self._act(state)
+        out = self.out
+        out.camera_trigger = lights.trigger
+        out.laser = lights.laser
+        out.led = lights.led
+        self._start_requested = False
+        self._reset_requested = False
+        return out
+
+    def _belt_estimate(self, inp: CellInputs) -> None:
+        self.belt.s_mm = inp.belt_s_mm
+        self.belt.v_mm_s = inp.belt_v_mm_s
+
+    def _collect_faults(self, inp: CellInputs) -> None:
+        for f in inp.faults:
+            self.faults.append(f)
+            if not self.fault_text and self.sm.state not in (CellState.STOPPED,):
+                self.fault_text = str(f)
+            self._emit("fault", str(f), data_code=f.code)
+        for text in inp.scheduler_faults:
+            if not self.fault_text:
+                self.fault_text = text
+            self._emit("fault", text)
+        if (
+            inp.axes_fault
+            and not self.fault_text
+            and self.sm.state
+            in (
+                CellState.WAIT,
+                CellState.APPROACH,
+                CellState.PROCESS,
+                CellState.NEXT,
+            )
+        ):
+            self.fault_text = "axis drive in fault"
+        if (
+            self.tracker.stuck
+            and not self.fault_text
+            and self.sm.state
+            in (
+                CellState.WAIT,
+                CellState.APPROACH,
+                CellState.PROCESS,
+                CellState.NEXT,
+            )
+        ):
+            self.fault_text = "light barrier stuck: objects cannot be tracked"
+
+    _homed = False
+
+    def _enter(self, prev: CellState, state: CellState) -> None:
+        out = self.out
+        if state in (CellState.FAULT, CellState.ESTOP, CellState.STOPPING):
+            out.water_jet = False
+            out.spindle = False
+            if self._active is not None:
+                reason = (
+                    "fault"
+                    if state is CellState.FAULT
+                    else ("e-stop" if state is CellState.ESTOP else "stop")
+                )
+                self._miss(self._active, f"interrupted by {reason}")
+            self._active = None
+            self._treat = None
+            self._corners = []
+            self._plan_wait = None
+            for t in self.tasks:
+                if t.status is TaskStatus.PENDING:
+                    self._miss(t, f"cell in {state}")
+        if state is CellState.STOPPING:
+            self._stop_requested = False
+            self.gen.brake()
+        if state is CellState.STARTUP:
+            self._startup_started_t = self.t_s
+            self._homed = False
+            self.fault_text = ""
+        if state is CellState.WAIT:
+            self.gen.set_target_machine(self.park_m)
+        if state is CellState.NEXT:
+            # Hold position relative to the object just treated while choosing.
+            pass
+
+    def _act(self, state: CellState) -> None:
+        i = self._inp
+        out = self.out
+        speed = self.recipe.belt.speed_mm_s
+        ramp = self.recipe.belt.ramp_mm_s2 * self.period_s
+        if state in (
+            CellState.STARTUP,
+            CellState.WAIT,
+            CellState.APPROACH,
+            CellState.PROCESS,
+            CellState.NEXT,
+        ):
+            target_speed = speed
+        elif state is CellState.ESTOP:
+            target_speed = 0.0
+            self._belt_cmd = 0.0
+        else:
+            target_speed = 0.0
+        self._belt_cmd += max(
+            -ramp * 4 if state is CellState.FAULT else -ramp,
+            min(ramp, target_speed - self._belt_cmd),
+        )
+        out.belt_velocity_mm_s = self._belt_cmd
+        out.belt_enable = (
+            state not in (CellState.STOPPED, CellState.ESTOP) or abs(i.belt_v_mm_s) > 1.0
+        )
+
+        if state is CellState.STARTUP:
+            out.axes = AxisCommand.FAULT_RESET if i.axes_fault else AxisCommand.ENABLE
+            out.water_jet = out.spindle = False
+            if i.axes_enabled and not self._homed:
+                # Absolute encoders: take the actual position, then park.
+                self.gen.reset(i.tool_m, self.belt)
+                self.gen.set_target_machine(self.park_m)
+                self._homed = True
+            self._step_motion(i)
+            return
+        if state in (CellState.FAULT,):
+            out.axes = AxisCommand.HALT
+            out.water_jet = out.spindle = False
+            self._hold_actual(i)
+            return
+        if state is CellState.ESTOP:
+            out.axes = AxisCommand.QUICK_STOP
+            out.water_jet = out.spindle = False
+            self._hold_actual(i)
+            return
+        if state is CellState.STOPPED:
+            out.axes = AxisCommand.DISABLE
+            out.water_jet = out.spindle = False
+            self._hold_actual(i)
+            return
+        out.axes = AxisCommand.ENABLE
+        if state is CellState.STOPPING:
+            self._step_motion(i)
+            return
+        if state in (CellState.WAIT, CellState.NEXT):
+            self._choose_and_plan()
+        elif state is CellState.APPROACH:
+            self._follow_corners()
+        elif state is CellState.PROCESS:
+            self._process()
+        self._step_motion(i)
+
+    def _hold_actual(self, i: CellInputs) -> None:
+        self.gen.reset(i.tool_m, self.belt)
+        self.out.tool_setpoint_m = list(i.tool_m)
+        self.out.tool_velocity_m = [0.0, 0.0, 0.0]
+
+    def _step_motion(self, i: CellInputs) -> None:
+        p = self.gen.step(self.belt)
+        self.out.tool_setpoint_m = p
+        self.out.tool_velocity_m = list(self.gen.velocity)
+
+    # ------------------------------------------------------------------ approach
+
+    def _approach_time(self, task: DefectTask) -> float:
+        d = self.gen.duration_to(Frame.BELT, task.s0_mm, task.goal.goal_mm, self.belt)
+        return d * 1.25 + self.period_s * 4
+
+    def _choose_and_plan(self) -> None:
+        if self._plan_wait is not None:
+            _ticket, task, t_sub = self._plan_wait
+            timeout = self.recipes[task.recipe].planning.timeout_s
+            if self.t_s - t_sub > timeout:
+                self._plan_wait = None
+                self._active = None
+                self._miss(task, f"plan did not arrive within {timeout * 1000:.0f} ms")
+            return
+        if self._corners:
+            return
+        if self.sm.state is CellState.WAIT and self.cycle % SELECT_EVERY_SCANS:
+            return
+        pending = [t for t in self.tasks if t.status is TaskStatus.PENDING]
+        if not pending:
+            return
+        rcp = self.recipe
+        dec = select(
+            pending,
+            rcp.scheduling.policy.value,
+            self.belt.predicted(),
+            self.belt.v_mm_s,
+            self.window,
+            self._approach_time,
+            rcp.scheduling.margin_s,
+        )
+        for task, reason in dec.missed:
+            self._miss(task, reason)
+        task = dec.chosen
+        if task is None:
+            return
+        task.status = TaskStatus.ACTIVE
+        self._active = task
+        self._plan_ticket += 1
+        start_b, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
+        if self.sm.state is CellState.WAIT:
+            # Parked in M, the tool drifts upstream in B while the plan is made.
+            start_b[0] -= self.belt.v_mm_s * self.recipes[task.recipe].planning.timeout_s
+        req = PlanRequest(
+            ticket=self._plan_ticket,
+            start_b=(start_b[0], start_b[1], start_b[2]),
+            goal_b=task.goal.goal_mm,
+            method=self.recipes[task.recipe].planning.method,
+            clearance_z_mm=self.cell.tool.clearance_z_mm,
+            obstacles=self._obstacles_for(task),
+            cell_mm=self.recipes[task.recipe].planning.voxel_mm,
+            inflate_mm=self.cell.tool.radius_mm + self.cell.tool.safety_margin_mm,
+        )
+        if not self.planner.submit(req):
+            self._active = None
+            self._miss(task, "planner queue full")
+            return
+        self._plan_wait = (self._plan_ticket, task, self.t_s)
+
+    def _obstacles_for(self, task: DefectTask) -> tuple[np.ndarray, ...]:
+        obs: list[np.ndarray] = []
+        for e in self.objects.values():
+            if e.surface is None:
+                continue
+            shift = np.array([task.s0_mm - e.obj.s0_mm, 0.0, 0.0])
+            obs.append(e.surface + shift)
+        return tuple(obs)
+
+    def _take_plans(self) -> None:
+        for res in self.planner.poll():
+            self.plan_ms.append(res.plan_ms)
+            if self._plan_wait is None or res.ticket != self._plan_wait[0]:
+                continue
+            _, task, _ = self._plan_wait
+            self._plan_wait = None
+            if not res.ok or not res.corners:
+                self._active = None
+                self._miss(task, f"no path: {res.reason}")
+                continue
+            self._corners = list(res.corners)
+            self._start_corner(task)
+
+    def _start_corner(self, task: DefectTask) -> None:
+        if self._corners:
+            c = self._corners[0]
+            self.gen.set_target_belt(task.s0_mm, c)
+
+    def _follow_corners(self) -> None:
+        task = self._active
+        if task is None:
+            return
+        # Give up if the goal can no longer be treated inside the window.
+        x_goal = task.goal.goal_mm[0] + (self.belt.predicted() - task.s0_mm)
+        left_s = (self.window.end_mm - x_goal) / max(self.belt.v_mm_s, 1e-6)
+        if left_s < task.treat_s:
+            self._corners = []
+            self._active = None
+            self._miss(task, "approach too slow: the window ends before the treatment would")
+            return
+        if self._corners and self.gen.finished:
+            self._corners.pop(0)
+            self._start_corner(task)
+
+    # ------------------------------------------------------------------ process
+
+    def _enter_process(self, task: DefectTask) -> None:
+        rcp = self.recipes[task.recipe]
+        kind = rcp.treatment_of(task.goal.defect_class)
+        tr = _Treatment(task, kind)
+        if kind is Treatment.WATER_JET:
+            wj = rcp.treatment.water_jet
+            tr.program = water_jet_program(
+                task.goal.radius_mm + wj.coverage_margin_mm,
+                wj.pitch_mm,
+                wj.feed_mm_s,
+                self.period_s,
+            )
+        else:
+            m = rcp.treatment.mill
+            tr.program = mill_program(
+                task.goal.approach_dir,
+                rcp.treatment.l_offset_mm,
+                m.depth_mm,
+                m.feed_mm_s,
+                m.dwell_s,
+            )
+        self._treat = tr
+        self._emit("treatment_started", str(kind), task.object_id, task.goal.defect_id)
+
+    def _process(self) -> None:
+        tr = self._treat
+        if tr is None:
+            if self._active is not None:
+                self._enter_process(self._active)
+                tr = self._treat
+            if tr is None:
+                return
+        task = tr.task
+        g = task.goal.goal_mm
+        out = self.out
+        if tr.kind is Treatment.WATER_JET:
+            prog = tr.program
+            n = len(prog.offsets)
+            if tr.step < n:
+                j = min(tr.step + PATH_LOOKAHEAD_SCANS, n - 1)
+                off = prog.offsets[j]
+                vel = prog.velocities[j]
+                self.gen.set_target_belt(
+                    task.s0_mm,
+                    (g[0] + off[0], g[1] + off[1], g[2] + off[2]),
+                    vel,
+                    phase_sync=False,
+                    minimum_duration=PATH_LOOKAHEAD_SCANS * self.period_s,
+                )
+                out.water_jet = True
+                tr.step += 1
+            else:
+                out.water_jet = False
+                self._finish_treatment(tr)
+        else:
+            prog = tr.program
+            out.spindle = True
+            if tr.phase == 0:
+                self.gen.set_target_belt(
+                    task.s0_mm,
+                    (
+                        g[0] + prog.plunge_offset[0],
+                        g[1] + prog.plunge_offset[1],
+                        g[2] + prog.plunge_offset[2],
+                    ),
+                    velocity_cap=prog.feed_cap,
+                )
+                tr.phase = 1
+            elif tr.phase == 1 and self.gen.finished:
+                tr.phase = 2
+                tr.dwell_left_s = prog.dwell_s
+            elif tr.phase == 2:
+                tr.dwell_left_s -= self.period_s
+                if tr.dwell_left_s <= 0:
+                    self.gen.set_target_belt(task.s0_mm, g)
+                    tr.phase = 3
+            elif tr.phase == 3 and self.gen.finished:
+                out.spindle = False
+                self._finish_treatment(tr)
+        if self.nominal_tap is not None and self._treat is not None:
+            self.nominal_tap(
+                self.t_s, task, (self.gen.target[0], self.gen.target[1], self.gen.target[2])
+            )
+
+    def _finish_treatment(self, tr: _Treatment) -> None:
+        task = tr.task
+        task.status = TaskStatus.TREATED
+        self.counters["treated"] += 1
+        self._emit("defect_treated", str(tr.kind), task.object_id, task.goal.defect_id)
+        self._treat = None
+        self._active = None
+        # Hold still relative to the object while the next defect is chosen.
+        p, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
+        self.gen.set_target_belt(task.s0_mm, p)
+
+    # ------------------------------------------------------------------ status
+
+    def snapshot(self) -> dict[str, Any]:
+        """A JSON-ready status for the control socket and metrics."""
+        return {
+            "state": str(self.sm.state),
+            "cycle": self.cycle,
+            "t_s": self.t_s,
+            "recipe": self.recipe.name,
+            "pending_recipe": self._pending_recipe.name if self._pending_recipe else None,
+            "belt_mm_s": self.belt.v_mm_s,
+            "objects_in_cell": len(self.objects),
+            "active": list(self._active.key) if self._active else None,
+            "counters": dict(self.counters),
+            "fault": self.fault_text,
+            "pending_defects": sum(t.status is TaskStatus.PENDING for t in self.tasks),
+        }
+
+    def _on_enter_process_hook(self) -> None:
+        return None
+
+
+def _norm(v: tuple[float, float, float]) -> float:
+    return math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)

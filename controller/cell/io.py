@@ -1,0 +1,77 @@
+"""The cell logic's process image: what it reads each scan and what it writes.
+
+The field-bus adapter fills :class:`CellInputs` from the drives, encoder and I/O
+module (positions already in the machine frame M, mm) and turns
+:class:`CellOutputs` back into CiA 402 / CiA 401 commands. The cell logic sees
+nothing else of the bus, so the same logic runs on real hardware, on sim_hw across
+processes, and in lockstep.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+
+class AxisCommand(enum.StrEnum):
+    """What the cell asks of every axis drive this scan."""
+
+    ENABLE = "enable"
+    HALT = "halt"
+    QUICK_STOP = "quick_stop"
+    DISABLE = "disable"
+    FAULT_RESET = "fault_reset"
+
+
+@dataclass(frozen=True)
+class CellFault:
+    """A fault as the cell sees it: which device, node, code and value, and text."""
+
+    device: str
+    node_id: int
+    code: int
+    value: float
+    text: str
+
+    def __str__(self) -> str:
+        return (
+            f"{self.device} (node {self.node_id}): {self.text}"
+            f" [code 0x{self.code:04X}, value {self.value:g}]"
+        )
+
+
+@dataclass(frozen=True)
+class CellInputs:
+    """One scan's inputs (units: s, mm, mm/s; positions in M)."""
+
+    cycle: int
+    t_s: float
+    belt_s_mm: float
+    belt_counts: int
+    belt_v_mm_s: float
+    light_barrier: bool
+    estop_ok: bool
+    guard_closed: bool
+    tool_m: tuple[float, float, float]
+    axes_enabled: bool
+    axes_fault: bool
+    belt_enabled: bool
+    field_ok: bool
+    faults: tuple[CellFault, ...] = ()
+    scheduler_faults: tuple[str, ...] = ()
+
+
+@dataclass
+class CellOutputs:
+    """One scan's outputs; the adapter converts M to axis coordinates."""
+
+    tool_setpoint_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    tool_velocity_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    axes: AxisCommand = AxisCommand.DISABLE
+    belt_velocity_mm_s: float = 0.0
+    belt_enable: bool = False
+    camera_trigger: bool = False
+    laser: bool = False
+    led: bool = False
+    water_jet: bool = False
+    spindle: bool = False

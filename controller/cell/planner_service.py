@@ -1,0 +1,151 @@
+"""Approach planning as a service the cyclic task polls and never waits on.
+
+The cell asks for a path at the start of each approach, from where the tool will
+be, to the defect goal, in the target object's belt frame B (where every nearby
+object stands still). A :class:`PlanRequest` carries the surfaces of the objects
+around (shifted into that frame); the answer is a list of corner points in B the
+motion layer follows as a chain of Ruckig targets.
+
+* :class:`InlinePlanService` answers on the next poll (lockstep: deterministic;
+  the planning time is measured and reported, not simulated).
+* :class:`ThreadPlanService` runs the planner in a worker thread (real time): the
+  planner's numpy/scikit-image kernels release the GIL; the cyclic task only puts
+  requests into a queue and polls results.
+
+Methods: ``three_move`` (up to the clearance plane, across, down: no workspace
+needed), and the voxel planners of :mod:`controller.planning` (``complete``, the
+default, and the paper's ``greedy``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    ticket: int
+    start_b: Vec3
+    goal_b: Vec3
+    method: str
+    clearance_z_mm: float
+    obstacles: tuple[np.ndarray, ...] = field(default=(), compare=False)
+    cell_mm: float = 4.0
+    inflate_mm: float = 5.0
+    bounds_min: Vec3 = (-400.0, -150.0, 0.0)
+    bounds_max: Vec3 = (300.0, 150.0, 200.0)
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    ticket: int
+    corners: tuple[Vec3, ...]
+    ok: bool
+    reason: str = ""
+    plan_ms: float = 0.0
+    method: str = ""
+
+
+def three_move(req: PlanRequest) -> PlanResult:
+    """Up to the clearance plane, across above the goal, straight down to it."""
+    sx, sy, sz = req.start_b
+    gx, gy, gz = req.goal_b
+    z = max(req.clearance_z_mm, sz, gz)
+    corners: list[Vec3] = []
+    if z - sz > 0.5:
+        corners.append((sx, sy, z))
+    if math.hypot(gx - sx, gy - sy) > 0.5:
+        corners.append((gx, gy, z))
+    corners.append((gx, gy, gz))
+    return PlanResult(req.ticket, tuple(corners), True, method="three_move")
+
+
+def voxel_plan(req: PlanRequest) -> PlanResult:
+    """The voxel planners of :mod:`controller.planning` on the request's obstacles."""
+    from controller.planning import NoPathError
+    from controller.planning.cell_adapter import plan_corners
+
+    try:
+        corners = plan_corners(req)
+    except NoPathError as exc:
+        return PlanResult(req.ticket, (), False, reason=str(exc), method=req.method)
+    return PlanResult(req.ticket, tuple(corners), True, method=req.method)
+
+
+def run_plan(req: PlanRequest) -> PlanResult:
+    t0 = time.perf_counter()
+    try:
+        res = three_move(req) if req.method == "three_move" else voxel_plan(req)
+    except Exception as exc:  # a planner bug must not reach the cyclic task
+        res = PlanResult(req.ticket, (), False, reason=f"planner error: {exc!r}", method=req.method)
+    ms = (time.perf_counter() - t0) * 1000.0
+    return PlanResult(res.ticket, res.corners, res.ok, res.reason, ms, res.method)
+
+
+class InlinePlanService:
+    """Plans when asked; the result is there on the next poll (deterministic)."""
+
+    def __init__(self, planner: Callable[[PlanRequest], PlanResult] = run_plan) -> None:
+        self._planner = planner
+        self._done: list[PlanResult] = []
+
+    def submit(self, req: PlanRequest) -> bool:
+        self._done.append(self._planner(req))
+        return True
+
+    def poll(self) -> list[PlanResult]:
+        out, self._done = self._done, []
+        return out
+
+    def close(self) -> None:
+        return None
+
+
+class ThreadPlanService:
+    """Plans in a worker thread; submit and poll never block."""
+
+    def __init__(
+        self, planner: Callable[[PlanRequest], PlanResult] = run_plan, depth: int = 8
+    ) -> None:
+        self._planner = planner
+        self._in: queue.Queue[PlanRequest | None] = queue.Queue(maxsize=depth)
+        self._out: queue.Queue[PlanResult] = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="planner", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            req = self._in.get()
+            if req is None:
+                return
+            self._out.put(self._planner(req))
+
+    def submit(self, req: PlanRequest) -> bool:
+        try:
+            self._in.put_nowait(req)
+        except queue.Full:
+            return False
+        return True
+
+    def poll(self) -> list[PlanResult]:
+        out: list[PlanResult] = []
+        while True:
+            try:
+                out.append(self._out.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        with contextlib.suppress(queue.Full):
+            self._in.put_nowait(None)
+        self._thread.join(timeout=1.0)

@@ -1,0 +1,212 @@
+"""Camera and light sequencer: two exposures per object, laser grid then LED.
+
+When an object's leading edge reaches the camera position (``camera_x_mm`` plus the
+recipe's ``trigger_offset_mm``), the sequencer switches the laser on and the LED
+off, pulses the camera trigger, and records the belt position of the exposure;
+one frame interval later (1/49 s by default) it switches the laser off and the LED
+on and pulses again; then the lights go back to their idle state.
+
+Outputs written in one scan take effect ``dead_time_s`` after the encoder sample
+that scan read (the sample's age plus the bus and I/O actuation delay), and the
+camera exposes ``trigger_delay_s`` after its trigger input. The sequencer fires
+early by that much and records the *predicted* belt position and encoder count
+at the exposure, so vision can place both images in the object's belt frame.
+
+Lights switch one scan before each pulse, so they are steady during the exposure.
+Only one object is imaged at a time: an object whose first exposure would fall
+before the previous object's sequence ends is skipped and reported ``too_close``.
+Steps on the scan time it is given; nothing reads a clock.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+
+class Phase(enum.Enum):
+    PENDING = 0
+    PATTERN_LIGHTS = 1
+    PATTERN_PULSE = 2
+    INTERVAL = 3
+    LED_LIGHTS = 4
+    LED_PULSE = 5
+    DONE = 6
+
+
+@dataclass(frozen=True)
+class Exposure:
+    """One exposure: predicted belt travel (mm), encoder count and time (s)."""
+
+    s_mm: float
+    counts: int
+    t_s: float
+
+
+@dataclass(frozen=True)
+class CaptureRecord:
+    """What one trigger sequence produced, for the bundle's ``meta.json``."""
+
+    object_id: int
+    s0_mm: float
+    s0_counts: int
+    pattern: Exposure
+    led: Exposure
+    belt_velocity_mm_s: float
+    recipe: str
+
+
+@dataclass(frozen=True)
+class SequencerSettings:
+    camera_x_mm: float
+    trigger_offset_mm: float
+    frame_interval_s: float
+    pulse_cycles: int
+    idle_laser: bool
+    idle_led: bool
+    dead_time_s: float
+    trigger_delay_s: float
+    counts_per_mm: float
+
+
+@dataclass
+class _Capture:
+    object_id: int
+    s0_mm: float
+    s0_counts: int
+    recipe: str
+    settings: SequencerSettings
+    phase: Phase = Phase.PENDING
+    phase_cycles: int = 0
+    pattern: Exposure | None = None
+    led_time_s: float = 0.0
+
+
+@dataclass
+class LightOutputs:
+    laser: bool = False
+    led: bool = False
+    trigger: bool = False
+
+
+class CameraSequencer:
+    """Drives laser, LED and camera trigger from tracked objects' positions."""
+
+    def __init__(
+        self,
+        settings: SequencerSettings,
+        period_s: float,
+        on_capture: Callable[[CaptureRecord], None],
+        on_skip: Callable[[int, str], None],
+    ) -> None:
+        self.settings = settings
+        self.period_s = period_s
+        self._on_capture = on_capture
+        self._on_skip = on_skip
+        self._queue: deque[_Capture] = deque()
+        self._active: _Capture | None = None
+        self.out = LightOutputs(laser=settings.idle_laser, led=settings.idle_led)
+
+    def set_settings(self, settings: SequencerSettings) -> None:
+        """Applies to objects added from now on (a recipe change)."""
+        self.settings = settings
+
+    @property
+    def busy(self) -> bool:
+        return self._active is not None or bool(self._queue)
+
+    def add(self, object_id: int, s0_mm: float, s0_counts: int, recipe: str) -> None:
+        self._queue.append(_Capture(object_id, s0_mm, s0_counts, recipe, self.settings))
+
+    def _trigger_s(self, cap: _Capture) -> float:
+        st = cap.settings
+        return cap.s0_mm + st.camera_x_mm + st.trigger_offset_mm
+
+    def _predict(
+        self, cap: _Capture, s_mm: float, counts: int, v_mm_s: float, t_s: float
+    ) -> Exposure:
+        st = cap.settings
+        lead = st.dead_time_s + st.trigger_delay_s
+        ds = v_mm_s * lead
+        return Exposure(s_mm + ds, counts + round(ds * st.counts_per_mm), t_s + lead)
+
+    def scan(self, t_s: float, s_mm: float, counts: int, v_mm_s: float) -> LightOutputs:
+        """One scan: belt travel ``s_mm`` / ``counts`` sampled for this scan, time ``t_s``."""
+        out = self.out
+        cap = self._active
+        if cap is None and self._queue:
+            nxt = self._queue[0]
+            st = nxt.settings
+            # Start preparing the lights one scan before the predicted trigger point.
+            lead_mm = v_mm_s * (st.dead_time_s + st.trigger_delay_s + self.period_s)
+            if s_mm + lead_mm >= self._trigger_s(nxt):
+                cap = self._queue.popleft()
+                self._active = cap
+                cap.phase = Phase.PATTERN_LIGHTS
+                cap.phase_cycles = 0
+        # Objects that passed their trigger point while another was being imaged.
+        while self._queue and self._active is not None:
+            nxt = self._queue[0]
+            st = nxt.settings
+            lead_mm = v_mm_s * (st.dead_time_s + st.trigger_delay_s)
+            if s_mm + lead_mm >= self._trigger_s(nxt):
+                self._queue.popleft()
+                self._on_skip(
+                    nxt.object_id, "too_close: previous object's camera sequence still running"
+                )
+            else:
+                break
+        if cap is None:
+            out.laser, out.led, out.trigger = (
+                self.settings.idle_laser,
+                self.settings.idle_led,
+                False,
+            )
+            return out
+        st = cap.settings
+        cap.phase_cycles += 1
+        if cap.phase is Phase.PATTERN_LIGHTS:
+            out.laser, out.led, out.trigger = True, False, False
+            cap.phase, cap.phase_cycles = Phase.PATTERN_PULSE, 0
+        elif cap.phase is Phase.PATTERN_PULSE:
+            out.laser, out.led = True, False
+            if cap.phase_cycles == 1:
+                out.trigger = True
+                cap.pattern = self._predict(cap, s_mm, counts, v_mm_s, t_s)
+                cap.led_time_s = t_s + st.frame_interval_s
+            elif cap.phase_cycles > st.pulse_cycles:
+                out.trigger = False
+                cap.phase, cap.phase_cycles = Phase.INTERVAL, 0
+        elif cap.phase is Phase.INTERVAL:
+            out.trigger = False
+            # The LED goes on one scan before its pulse; the laser goes off with it.
+            if t_s + self.period_s + 1e-9 >= cap.led_time_s - self.period_s / 2:
+                out.laser, out.led = False, True
+                cap.phase, cap.phase_cycles = Phase.LED_LIGHTS, 0
+        elif cap.phase is Phase.LED_LIGHTS:
+            out.laser, out.led = False, True
+            out.trigger = True
+            led = self._predict(cap, s_mm, counts, v_mm_s, t_s)
+            assert cap.pattern is not None
+            cap.phase, cap.phase_cycles = Phase.LED_PULSE, 1
+            self._on_capture(
+                CaptureRecord(
+                    cap.object_id,
+                    cap.s0_mm,
+                    cap.s0_counts,
+                    cap.pattern,
+                    led,
+                    v_mm_s,
+                    cap.recipe,
+                )
+            )
+        elif cap.phase is Phase.LED_PULSE:
+            out.laser, out.led = False, True
+            if cap.phase_cycles > st.pulse_cycles:
+                out.trigger = False
+                out.laser, out.led = st.idle_laser, st.idle_led
+                cap.phase = Phase.DONE
+                self._active = None
+        return out

@@ -1,0 +1,104 @@
+"""A table-driven state machine: states, guarded transitions, one ``step()``.
+
+Each transition is ``(source, target, reason, guard)``; ``source`` may be
+:data:`ANY_OPERATING` to apply from every state listed as operating. ``step()``
+evaluates the transitions of the current state in table order and takes the first
+whose guard holds; every transition is logged with its reason. Requesting a
+transition that the table does not hold is a bug: :class:`ImpossibleTransitionError`
+names both states.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+
+class CellState(enum.StrEnum):
+    STARTUP = "STARTUP"
+    WAIT = "WAIT"
+    APPROACH = "APPROACH"
+    PROCESS = "PROCESS"
+    NEXT = "NEXT"
+    STOPPING = "STOPPING"
+    STOPPED = "STOPPED"
+    FAULT = "FAULT"
+    ESTOP = "ESTOP"
+
+
+OPERATING: frozenset[CellState] = frozenset(
+    {CellState.STARTUP, CellState.WAIT, CellState.APPROACH, CellState.PROCESS, CellState.NEXT}
+)
+ANY_OPERATING = "ANY_OPERATING"
+
+
+class ImpossibleTransitionError(RuntimeError):
+    def __init__(self, source: CellState, target: CellState) -> None:
+        super().__init__(f"no transition {source} -> {target} in the cell's table")
+        self.source = source
+        self.target = target
+
+
+@dataclass(frozen=True)
+class Transition:
+    source: CellState | str
+    target: CellState
+    reason: str
+    guard: Callable[[], bool]
+
+
+@dataclass(frozen=True)
+class TransitionLog:
+    cycle: int
+    t_s: float
+    source: CellState
+    target: CellState
+    reason: str
+
+
+class StateMachine:
+    """Runs a transition table; ``on_transition`` hears every change."""
+
+    def __init__(
+        self,
+        initial: CellState,
+        table: Sequence[Transition],
+        on_transition: Callable[[TransitionLog], None],
+        operating: frozenset[CellState] = OPERATING,
+    ) -> None:
+        self.state = initial
+        self.table = tuple(table)
+        self._on = on_transition
+        self._operating = operating
+        self.entered_t_s = 0.0
+        self.entered_cycle = 0
+        self.changed = True
+
+    def _applies(self, tr: Transition, state: CellState) -> bool:
+        if tr.source == ANY_OPERATING:
+            return state in self._operating and tr.target != state
+        return tr.source == state
+
+    def step(self, cycle: int, t_s: float) -> CellState:
+        """Take at most one transition; return the (possibly new) state."""
+        self.changed = False
+        for tr in self.table:
+            if self._applies(tr, self.state) and tr.guard():
+                self._go(tr.target, tr.reason, cycle, t_s)
+                break
+        return self.state
+
+    def request(self, target: CellState, reason: str, cycle: int, t_s: float) -> None:
+        """Force a transition the table holds (guards aside), e.g. from a command."""
+        if not any(self._applies(tr, self.state) and tr.target == target for tr in self.table):
+            raise ImpossibleTransitionError(self.state, target)
+        self._go(target, reason, cycle, t_s)
+
+    def _go(self, target: CellState, reason: str, cycle: int, t_s: float) -> None:
+        log = TransitionLog(cycle, t_s, self.state, target, reason)
+        self.state = target
+        self.entered_t_s = t_s
+        self.entered_cycle = cycle
+        self.changed = True
+        self._on(log)

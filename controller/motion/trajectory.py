@@ -1,0 +1,302 @@
+"""Jerk-limited, belt-compensated setpoints for the gantry (Ruckig community edition).
+
+The generator keeps the commanded tool state (position, velocity, acceleration per
+axis) in the machine frame M, mm. It works in one of two frames:
+
+* ``M`` (parking, moves with no object): Ruckig steps towards a static target in M.
+* an object's belt frame ``B`` (approach and treatment): relative to the belt the
+  object stands still, so the target is static in B and Ruckig plans there, with
+  the X velocity bounds shifted by the belt velocity so the *machine* velocity stays
+  within the axis limit (``v_M = v_B + v_belt``). Each setpoint is then
+  ``p_M = p_B + (s_pred - s0) X`` and ``v_M = v_B + v_belt X``, where ``s_pred`` is
+  the belt travel predicted for the instant the drive applies the setpoint (the
+  encoder sample's age plus the bus dead time, :class:`BeltEstimate`).
+
+Switching frames converts the current state, so the setpoint never jumps. Software
+limits clamp every setpoint (the clamp is reported, never silent).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    Synchronization,
+    Trajectory,
+)
+
+AXES = 3
+X = 0
+
+
+@dataclass(frozen=True)
+class AxisLimits:
+    """Per-axis limits in the machine frame (mm, mm/s, mm/s^2, mm/s^3)."""
+
+    min_mm: tuple[float, float, float]
+    max_mm: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    acceleration: tuple[float, float, float]
+    jerk: tuple[float, float, float]
+
+
+class Frame(enum.Enum):
+    MACHINE = "M"
+    BELT = "B"
+
+
+@dataclass
+class BeltEstimate:
+    """Belt travel and velocity as the motion layer sees them in one scan.
+
+    ``s_mm`` is the encoder sample read this scan, ``v_mm_s`` its velocity estimate,
+    ``dead_time_s`` the time from that sample to the drive applying a setpoint.
+    """
+
+    s_mm: float = 0.0
+    v_mm_s: float = 0.0
+    dead_time_s: float = 0.0
+
+    def predicted(self) -> float:
+        """Belt travel (mm) when the setpoint computed now takes effect."""
+        return self.s_mm + self.v_mm_s * self.dead_time_s
+
+
+class TrajectoryGenerator:
+    """One Ruckig instance stepping every scan; targets in M or in an object's B."""
+
+    def __init__(self, limits: AxisLimits, period_s: float) -> None:
+        self.limits = limits
+        self.period_s = period_s
+        self._otg = Ruckig(AXES, period_s)
+        self._calc = Ruckig(AXES)
+        self._inp = InputParameter(AXES)
+        self._out = OutputParameter(AXES)
+        self._traj = Trajectory(AXES)
+        self.position = [0.0, 0.0, 0.0]
+        self.velocity = [0.0, 0.0, 0.0]
+        self.acceleration = [0.0, 0.0, 0.0]
+        self.frame = Frame.MACHINE
+        self.frame_s0 = 0.0
+        self.target = [0.0, 0.0, 0.0]
+        self.target_velocity = [0.0, 0.0, 0.0]
+        self.velocity_scale = 1.0
+        self.velocity_cap: tuple[float, float, float] | None = None
+        self.minimum_duration: float | None = None
+        self.phase_sync = True
+        self.braking = False
+        self.finished = True
+        self.clamped = False
+        self.error = ""
+        self._last_pred = 0.0
+        self._last_vb = 0.0
+
+    def reset(self, position_m: Sequence[float], belt: BeltEstimate | None = None) -> None:
+        """Take the measured position (M) as the commanded state, at rest."""
+        if belt is not None:
+            self._last_pred = belt.predicted()
+            self._last_vb = belt.v_mm_s
+        self.position = list(position_m)
+        self.velocity = [0.0, 0.0, 0.0]
+        self.acceleration = [0.0, 0.0, 0.0]
+        self.frame = Frame.MACHINE
+        self.target = list(position_m)
+        self.target_velocity = [0.0, 0.0, 0.0]
+        self.finished = True
+
+    # -- frames ---------------------------------------------------------------------
+
+    def state_in(self, frame: Frame, s0: float) -> tuple[list[float], list[float]]:
+        """The last commanded position and velocity in ``frame`` (M, or B of ``s0``).
+
+        Uses the belt prediction that went with that setpoint, so the conversion is
+        exact whatever the belt did since.
+        """
+        p = list(self.position)
+        v = list(self.velocity)
+        if frame is Frame.BELT:
+            p[X] -= self._last_pred - s0
+            v[X] -= self._last_vb
+        return p, v
+
+    def brake(self) -> None:
+        """Come to rest in M as fast as the limits allow (a controlled stop)."""
+        self.set_target_machine(self.position)
+        self.braking = True
+
+    def set_target_machine(self, target_m: Sequence[float], velocity_scale: float = 1.0) -> None:
+        """A static target in M (parking)."""
+        self.braking = False
+        self.frame = Frame.MACHINE
+        self.target = list(target_m)
+        self.target_velocity = [0.0, 0.0, 0.0]
+        self.velocity_scale = velocity_scale
+        self.velocity_cap = None
+        self.minimum_duration = None
+        self.phase_sync = True
+        self.finished = False
+
+    def set_target_belt(
+        self,
+        s0_mm: float,
+        target_b: Sequence[float],
+        target_velocity_b: Sequence[float] = (0.0, 0.0, 0.0),
+        velocity_scale: float = 1.0,
+        phase_sync: bool = True,
+        velocity_cap: tuple[float, float, float] | None = None,
+        minimum_duration: float | None = None,
+    ) -> None:
+        """A target in the belt frame of the object latched at ``s0_mm``.
+
+        ``velocity_cap`` bounds the belt-relative speed per axis (mm/s), e.g. a feed
+        rate along a line; ``minimum_duration`` (s) makes Ruckig take at least that
+        long, which turns a target a few scans ahead on a path into path following.
+        """
+        self.braking = False
+        self.frame = Frame.BELT
+        self.frame_s0 = s0_mm
+        self.target = list(target_b)
+        self.target_velocity = list(target_velocity_b)
+        self.velocity_scale = velocity_scale
+        self.velocity_cap = velocity_cap
+        self.minimum_duration = minimum_duration
+        self.phase_sync = phase_sync
+        self.finished = False
+
+    # -- Ruckig input -----------------------------------------------------------------
+
+    def _fill(
+        self,
+        inp: InputParameter,
+        frame: Frame,
+        s0: float,
+        target: Sequence[float],
+        target_velocity: Sequence[float],
+        belt: BeltEstimate,
+        velocity_scale: float,
+        phase_sync: bool,
+        start: tuple[Sequence[float], Sequence[float], Sequence[float]] | None = None,
+        velocity_cap: tuple[float, float, float] | None = None,
+        minimum_duration: float | None = None,
+    ) -> None:
+        lim = self.limits
+        if start is None:
+            p, v = self.state_in(frame, s0)
+            a = list(self.acceleration)
+        else:
+            p, v, a = list(start[0]), list(start[1]), list(start[2])
+        vmax = [x * velocity_scale for x in lim.velocity]
+        if velocity_cap is not None:
+            vmax = [min(a, max(b, 1.0)) for a, b in zip(vmax, velocity_cap, strict=True)]
+        vmin = [-x for x in vmax]
+        if frame is Frame.BELT:
+            vb = belt.v_mm_s
+            vmax[X] = max(vmax[X] - vb, 1.0)
+            vmin[X] = min(vmin[X] - vb, -1.0)
+            # The state may start outside the shifted bounds (e.g. parked in M).
+            vmin[X] = min(vmin[X], v[X] - 1e-6)
+            vmax[X] = max(vmax[X], v[X] + 1e-6)
+        inp.current_position = p
+        inp.current_velocity = v
+        inp.current_acceleration = a
+        inp.target_position = list(target)
+        inp.target_velocity = list(target_velocity)
+        inp.target_acceleration = [0.0, 0.0, 0.0]
+        inp.max_velocity = vmax
+        inp.min_velocity = vmin
+        inp.max_acceleration = list(lim.acceleration)
+        inp.max_jerk = list(lim.jerk)
+        inp.synchronization = Synchronization.Phase if phase_sync else Synchronization.Time
+        inp.minimum_duration = minimum_duration
+        inp.control_interface = ControlInterface.Position
+
+    def duration_to(
+        self,
+        frame: Frame,
+        s0: float,
+        target: Sequence[float],
+        belt: BeltEstimate,
+        start: tuple[Sequence[float], Sequence[float], Sequence[float]] | None = None,
+        velocity_scale: float = 1.0,
+    ) -> float:
+        """Time (s) Ruckig needs from the current (or ``start``) state to ``target``.
+
+        Returns ``math.inf`` when Ruckig finds no trajectory.
+        """
+        inp = InputParameter(AXES)
+        self._fill(inp, frame, s0, target, (0.0, 0.0, 0.0), belt, velocity_scale, True, start)
+        try:
+            res = self._calc.calculate(inp, self._traj)
+        except RuntimeError:
+            return math.inf
+        if res not in (Result.Working, Result.Finished):
+            return math.inf
+        return float(self._traj.duration)
+
+    # -- the scan -----------------------------------------------------------------------
+
+    def step(self, belt: BeltEstimate) -> list[float]:
+        """Advance one period; return the machine-frame setpoint (clamped to limits)."""
+        inp = self._inp
+        self._fill(
+            inp,
+            self.frame,
+            self.frame_s0,
+            self.target,
+            self.target_velocity,
+            belt,
+            self.velocity_scale,
+            self.phase_sync,
+            velocity_cap=self.velocity_cap,
+            minimum_duration=self.minimum_duration,
+        )
+        if self.braking:
+            inp.control_interface = ControlInterface.Velocity
+            inp.target_velocity = [0.0, 0.0, 0.0]
+            inp.synchronization = Synchronization.No
+        try:
+            res = self._otg.update(inp, self._out)
+        except RuntimeError as exc:
+            self.error = str(exc)
+            res = Result.Error
+        if res in (Result.Working, Result.Finished):
+            p = list(self._out.new_position)
+            v = list(self._out.new_velocity)
+            a = list(self._out.new_acceleration)
+            self.finished = res == Result.Finished
+            self.error = ""
+        else:
+            # Hold: keep the frame-relative position, no new motion.
+            p, _ = self.state_in(self.frame, self.frame_s0)
+            v = [0.0, 0.0, 0.0]
+            a = [0.0, 0.0, 0.0]
+            self.error = self.error or f"ruckig result {res}"
+        if self.frame is Frame.BELT:
+            p[X] += belt.predicted() - self.frame_s0
+            v[X] += belt.v_mm_s
+        self.clamped = False
+        lim = self.limits
+        for i in range(AXES):
+            if p[i] < lim.min_mm[i]:
+                p[i], v[i], a[i] = lim.min_mm[i], 0.0, 0.0
+                self.clamped = True
+            elif p[i] > lim.max_mm[i]:
+                p[i], v[i], a[i] = lim.max_mm[i], 0.0, 0.0
+                self.clamped = True
+        self.position, self.velocity, self.acceleration = p, v, a
+        self._last_pred = belt.predicted()
+        self._last_vb = belt.v_mm_s
+        return p
+
+    def distance_to_target(self) -> float:
+        """Distance (mm) from the commanded state to the target in the current frame."""
+        p, _ = self.state_in(self.frame, self.frame_s0)
+        return math.dist(p, self.target)

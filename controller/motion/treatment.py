@@ -1,0 +1,113 @@
+"""Treatment programs, relative to a defect goal in the object's belt frame B.
+
+* Water jet: the jet points straight down. With the valve open, the nozzle spirals
+  outward from above the defect centre (at the goal height) to the defect radius
+  plus a coverage margin, with the recipe's pitch, then closes the ring once. Speed
+  is the recipe feed, capped so the centripetal acceleration stays bounded near the
+  centre and ramped at both ends. The program is a list of per-scan offsets and
+  velocities; the motion layer follows it with Ruckig a few scans ahead.
+* Milling: with the spindle on, plunge from the goal along the approach direction by
+  ``l_offset + depth`` at the feed rate, dwell, retract to the goal.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+Vec3 = tuple[float, float, float]
+
+CENTRIPETAL_LIMIT_MM_S2 = 4000.0
+RAMP_S = 0.03
+MIN_RADIUS_MM = 0.3
+
+
+@dataclass(frozen=True)
+class JetProgram:
+    """Per-scan offsets (mm, B, relative to the goal) and velocities (mm/s)."""
+
+    offsets: tuple[Vec3, ...]
+    velocities: tuple[Vec3, ...]
+    radius_mm: float
+
+
+def water_jet_program(
+    radius_mm: float, pitch_mm: float, feed_mm_s: float, period_s: float
+) -> JetProgram:
+    """Spiral out to ``radius_mm`` with ``pitch_mm`` between turns, then one ring."""
+    radius_mm = max(radius_mm, pitch_mm / 2.0)
+    offsets: list[Vec3] = []
+    theta = 0.0
+    r = 0.0
+    t = 0.0
+    ring_left = 2.0 * math.pi
+    k = pitch_mm / (2.0 * math.pi)
+    speed_prev = 0.0
+    max_steps = 200_000
+    while len(offsets) < max_steps:
+        ramp_in = min(1.0, (t + period_s) / RAMP_S)
+        cap = math.sqrt(CENTRIPETAL_LIMIT_MM_S2 * max(r, MIN_RADIUS_MM))
+        speed = min(feed_mm_s, cap, speed_prev + feed_mm_s * period_s / RAMP_S) * ramp_in
+        speed = max(speed, 1.0)
+        speed_prev = speed
+        ds = speed * period_s
+        if r < radius_mm:
+            dtheta = ds / math.hypot(max(r, MIN_RADIUS_MM), k)
+            theta += dtheta
+            r = min(radius_mm, k * theta)
+        else:
+            dtheta = ds / radius_mm
+            theta += dtheta
+            ring_left -= dtheta
+            if ring_left <= 0:
+                break
+        offsets.append((r * math.cos(theta), r * math.sin(theta), 0.0))
+        t += period_s
+    # Ramp out: come back to rest at the last point.
+    last = offsets[-1] if offsets else (0.0, 0.0, 0.0)
+    offsets.extend([last] * math.ceil(RAMP_S / period_s))
+    velocities: list[Vec3] = []
+    for i in range(len(offsets)):
+        a = offsets[max(i - 1, 0)]
+        b = offsets[min(i + 1, len(offsets) - 1)]
+        span = (min(i + 1, len(offsets) - 1) - max(i - 1, 0)) * period_s or period_s
+        velocities.append(((b[0] - a[0]) / span, (b[1] - a[1]) / span, (b[2] - a[2]) / span))
+    return JetProgram(tuple(offsets), tuple(velocities), radius_mm)
+
+
+def jet_duration_s(radius_mm: float, pitch_mm: float, feed_mm_s: float) -> float:
+    """Estimate of the jet program's duration (s) without building it."""
+    radius_mm = max(radius_mm, pitch_mm / 2.0)
+    length = math.pi * radius_mm**2 / pitch_mm + 2.0 * math.pi * radius_mm
+    return length / feed_mm_s + 3.0 * RAMP_S + 0.02
+
+
+@dataclass(frozen=True)
+class MillProgram:
+    """Plunge target (offset from the goal, B), feed cap per axis, dwell."""
+
+    plunge_offset: Vec3
+    feed_cap: Vec3
+    dwell_s: float
+    plunge_mm: float
+
+
+def mill_program(
+    approach_dir: Vec3, l_offset_mm: float, depth_mm: float, feed_mm_s: float, dwell_s: float
+) -> MillProgram:
+    n = math.sqrt(sum(c * c for c in approach_dir)) or 1.0
+    d = (approach_dir[0] / n, approach_dir[1] / n, approach_dir[2] / n)
+    length = l_offset_mm + depth_mm
+    offset = (d[0] * length, d[1] * length, d[2] * length)
+    cap = (
+        max(abs(d[0]) * feed_mm_s, 1.0),
+        max(abs(d[1]) * feed_mm_s, 1.0),
+        max(abs(d[2]) * feed_mm_s, 1.0),
+    )
+    return MillProgram(offset, cap, dwell_s, length)
+
+
+def mill_duration_s(l_offset_mm: float, depth_mm: float, feed_mm_s: float, dwell_s: float) -> float:
+    """Estimate of plunge + dwell + retract (s)."""
+    length = l_offset_mm + depth_mm
+    return length / feed_mm_s * 1.3 + dwell_s + 0.08
