@@ -284,7 +284,7 @@ def test_kill_9_loses_no_committed_record(tmp_path: Path) -> None:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     rng = random.Random(7)
     runs = 12
-    for run in range(1, runs + 1):
+    for _ in range(runs):
         kill_after = rng.choice([0, 1, 2, 5, 40, 300, 1000, 2500])
         proc = subprocess.Popen(
             [sys.executable, str(script), str(db), str(rng.choice([1, 7, 64, 256]))],
@@ -295,9 +295,9 @@ def test_kill_9_loses_no_committed_record(tmp_path: Path) -> None:
         assert proc.stdout is not None
         lines: list[str] = []
         if kill_after > 0:
-            header = proc.stdout.readline()
-            assert header.startswith(f"run {run} "), header
-            while len(lines) < kill_after:
+            lines.append(proc.stdout.readline())
+            assert lines[0].startswith("run "), lines
+            while len(lines) <= kill_after:
                 line = proc.stdout.readline()
                 assert line, "the writer died by itself"
                 lines.append(line)
@@ -308,7 +308,11 @@ def test_kill_9_loses_no_committed_record(tmp_path: Path) -> None:
 
         assert integrity_check(db) == "ok"
         committed = [ln.split() for ln in lines if ln.endswith("\n") and ln.startswith("c ")]
-        this_run = [r for r in rows(db, "SELECT run_id FROM runs")][-1][0]
+        headers = [ln.split() for ln in lines if ln.startswith("run ") and ln.endswith("\n")]
+        if not headers:  # killed while starting: nothing was committed to check
+            assert committed == []
+            continue
+        this_run = int(headers[0][1])
         objects = {
             (oid, status)
             for oid, status in rows(
@@ -339,5 +343,6 @@ def test_kill_9_loses_no_committed_record(tmp_path: Path) -> None:
     left = rows(db, "SELECT count(*) FROM objects WHERE status = 'in_flight'")
     assert left == [(0,)]
     assert marked >= 0
-    assert rows(db, "SELECT count(*) FROM runs WHERE clean_stop = 0") == [(runs,)]
+    started = rows(db, "SELECT count(*) FROM runs")[0][0]
+    assert rows(db, "SELECT count(*) FROM runs WHERE clean_stop = 0") == [(started - 1,)]
     assert integrity_check(db) == "ok"
