@@ -1,0 +1,136 @@
+"""Planning in millimetres for the cell: workspace + start/goal points -> corner points.
+
+:func:`plan_in_mm` raises on failure; :func:`run_plan_job` never raises and is what a
+planning worker process runs (its argument and result pickle), so that the cyclic
+task only submits jobs and polls for results.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from controller.planning.goals import GoalUnreachableError, goal_cell
+from controller.planning.search import Cell, NoPathError, path_length, plan_path
+from controller.planning.smoothing import shortcut
+from controller.planning.workspace import Workspace
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A planned approach, in the belt frame B of the workspace's object (mm).
+
+    ``corners_mm`` (K, 3): the points for the motion layer to follow as a chain of
+    targets, from the exact start to the exact goal; each straight piece keeps to free
+    cells. ``cells``: the 26-connected cell path found by the search. Lengths in mm:
+    ``cell_path_length_mm`` between cell centres, ``length_mm`` along the corners.
+    ``planning_time_s``: wall time of search and smoothing (not of building the
+    workspace). ``tag`` is passed through from the job.
+    """
+
+    method: str
+    corners_mm: npt.NDArray[np.float64]
+    cells: list[Cell]
+    cell_path_length_mm: float
+    length_mm: float
+    planning_time_s: float
+    tag: object = None
+
+
+@dataclass(frozen=True)
+class PlanFailure:
+    """No plan. ``reason`` is the text to record with the missed defect; ``kind`` is
+    ``"no_path"`` (start/goal blocked or no free path) or ``"error"`` (a bug or bad input).
+    """
+
+    method: str
+    reason: str
+    kind: str
+    planning_time_s: float
+    tag: object = None
+
+
+@dataclass(frozen=True)
+class PlanJob:
+    """Everything a planning worker needs: picklable, no references into the cell."""
+
+    workspace: Workspace
+    start_mm: tuple[float, float, float]
+    goal_mm: tuple[float, float, float]
+    method: str = "complete"
+    options: dict[str, object] = field(default_factory=dict)
+    smooth: bool = True
+    allow_touching: bool = False
+    tag: object = None
+
+
+def plan_in_mm(
+    workspace: Workspace,
+    start_mm: Sequence[float],
+    goal_mm: Sequence[float],
+    method: str = "complete",
+    smooth: bool = True,
+    allow_touching: bool = False,
+    **options: object,
+) -> PlanResult:
+    """Plan the tool centre from ``start_mm`` to ``goal_mm`` (both in B, mm).
+
+    Uses ``workspace.occupied`` (obstacles inflated by the tool clearance). With
+    ``smooth`` the cell path is shortcut to a few corners (by the conservative
+    line-of-sight test, or the grazing one with ``allow_touching``; see
+    :func:`controller.planning.smoothing.line_of_sight`); without, every cell centre is
+    a corner. The exact start and goal points are the first and last corners.
+
+    Raises GoalUnreachableError (a NoPathError) when the goal lies outside the grid
+    or in an occupied cell, NoPathError when the start does or no path exists; the
+    ``reason`` says which and why. ValueError/TypeError for bad method or options.
+    """
+    t0 = time.perf_counter()
+    try:
+        start = goal_cell(workspace, start_mm, what="start")
+    except GoalUnreachableError as exc:
+        raise NoPathError(exc.reason) from None
+    goal = goal_cell(workspace, goal_mm, what="goal")
+    cells = plan_path(workspace.occupied, start, goal, method, **options)
+    a = workspace.to_cell_coords(np.asarray(start_mm, dtype=np.float64).reshape(3))
+    b = workspace.to_cell_coords(np.asarray(goal_mm, dtype=np.float64).reshape(3))
+    pts = np.vstack((a, np.asarray(cells, dtype=np.float64), b))
+    if smooth:
+        pts = pts[shortcut(workspace.occupied, pts, allow_touching)]
+    # drop repeated points (a start or goal exactly at its cell centre)
+    step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    pts = np.vstack((pts[:1], pts[1:][step > 1e-12]))
+    if len(pts) == 1:
+        pts = np.vstack((pts, pts))
+    corners = workspace.centre_mm(pts)
+    corners[0] = np.asarray(start_mm, dtype=np.float64)
+    corners[-1] = np.asarray(goal_mm, dtype=np.float64)
+    length = float(np.linalg.norm(np.diff(corners, axis=0), axis=1).sum())
+    return PlanResult(
+        method=method,
+        corners_mm=corners,
+        cells=cells,
+        cell_path_length_mm=path_length(cells) * workspace.cell_mm,
+        length_mm=length,
+        planning_time_s=time.perf_counter() - t0,
+    )
+
+
+def run_plan_job(job: PlanJob) -> PlanResult | PlanFailure:
+    """Run one job; never raises. For a worker process (e.g. a ProcessPoolExecutor)."""
+    t0 = time.perf_counter()
+    try:
+        result = plan_in_mm(job.workspace, job.start_mm, job.goal_mm, job.method, job.smooth,
+                            job.allow_touching, **dict(job.options))
+    except NoPathError as exc:
+        return PlanFailure(job.method, exc.reason, "no_path", time.perf_counter() - t0, job.tag)
+    except Exception as exc:  # a worker must report, not die: the cell records the reason
+        return PlanFailure(job.method, f"planner error: {exc!r}", "error",
+                           time.perf_counter() - t0, job.tag)
+    return PlanResult(result.method, result.corners_mm, result.cells,
+                      result.cell_path_length_mm, result.length_mm, result.planning_time_s,
+                      job.tag)
