@@ -1,0 +1,134 @@
+"""``cellctl``: talk to the running cell controller over its control socket.
+
+Usage::
+
+    cellctl [--socket PATH] [--timeout S] status [--json]
+    cellctl start | stop | reset [--json]
+    cellctl recipe load NAME [--json]
+    cellctl bundles on|off [--json]
+
+The socket defaults to ``$CELL_CONTROLLER_SOCKET`` or
+``/run/cell-controller/control.sock``. Exit codes: 0 ok, 1 the controller refused
+(the error is printed on stderr), 2 usage error, 3 no controller answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Iterator, Mapping, Sequence
+from typing import Any, TextIO
+
+from controller.ops.control import ControlClientError, request
+
+DEFAULT_SOCKET = "/run/cell-controller/control.sock"
+SOCKET_ENV = "CELL_CONTROLLER_SOCKET"
+
+EXIT_OK = 0
+EXIT_REFUSED = 1
+EXIT_USAGE = 2
+EXIT_NO_DAEMON = 3
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``cellctl``."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--json", action="store_true", default=argparse.SUPPRESS, help="print the raw reply"
+    )
+    parser = argparse.ArgumentParser(
+        prog="cellctl", description="Control the cell controller daemon.", parents=[common]
+    )
+    parser.add_argument(
+        "--socket",
+        default=os.environ.get(SOCKET_ENV, DEFAULT_SOCKET),
+        help=f"control socket (default: ${SOCKET_ENV} or {DEFAULT_SOCKET})",
+    )
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub.add_parser("status", parents=[common], help="state, objects, faults, cycle statistics")
+    sub.add_parser("start", parents=[common], help="start production")
+    sub.add_parser("stop", parents=[common], help="controlled stop")
+    sub.add_parser("reset", parents=[common], help="reset a fault once its cause is gone")
+    recipe = sub.add_parser("recipe", help="recipe commands")
+    recipe_sub = recipe.add_subparsers(dest="recipe_command", metavar="SUBCOMMAND", required=True)
+    load = recipe_sub.add_parser(
+        "load", parents=[common], help="validate and switch at the next object boundary"
+    )
+    load.add_argument("name", help="recipe name (config/recipes/NAME.yaml)")
+    bundles = sub.add_parser("bundles", parents=[common], help="save capture bundles on/off")
+    bundles.add_argument("switch", choices=("on", "off"))
+    return parser
+
+
+def payload_of(args: argparse.Namespace) -> dict[str, Any]:
+    """The request for the parsed command line."""
+    if args.command == "recipe":
+        return {"cmd": "recipe_load", "name": args.name}
+    if args.command == "bundles":
+        return {"cmd": "bundles", "on": args.switch == "on"}
+    return {"cmd": args.command}
+
+
+def _flatten(value: Any, prefix: str = "") -> Iterator[tuple[str, str]]:
+    if isinstance(value, Mapping):
+        if not value and prefix:
+            yield prefix, "-"
+        for k, v in value.items():
+            yield from _flatten(v, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(value, (list, tuple)):
+        yield prefix, ", ".join(str(v) for v in value) if value else "-"
+    elif isinstance(value, bool):
+        yield prefix, "yes" if value else "no"
+    elif value is None:
+        yield prefix, "-"
+    elif isinstance(value, float):
+        yield prefix, f"{value:.6g}"
+    else:
+        yield prefix, str(value)
+
+
+def format_reply(reply: Mapping[str, Any]) -> str:
+    """A readable rendering of an ``ok`` reply: ``key: value`` lines, nested keys
+    dotted; ``ok`` alone when there is nothing else to say."""
+    body = {k: v for k, v in reply.items() if k not in ("ok", "id")}
+    if not body:
+        return "ok"
+    pairs = list(_flatten(body))
+    width = max(len(k) for k, _ in pairs)
+    return "\n".join(f"{k + ':':<{width + 1}} {v}" for k, v in pairs)
+
+
+def main(
+    argv: Sequence[str] | None = None, out: TextIO | None = None, err: TextIO | None = None
+) -> int:
+    """Run ``cellctl``; returns the exit code (see the module doc)."""
+    stdout = out if out is not None else sys.stdout
+    stderr = err if err is not None else sys.stderr
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
+    as_json = getattr(args, "json", False)
+    try:
+        reply = request(args.socket, payload_of(args), timeout_s=args.timeout)
+    except ControlClientError as exc:
+        print(f"cellctl: {exc}", file=stderr)
+        return EXIT_NO_DAEMON
+    if as_json:
+        print(json.dumps(reply, indent=2, sort_keys=True), file=stdout)
+    ok = reply.get("ok") is True
+    if not ok:
+        if not as_json:
+            print(f"cellctl: {args.command}: {reply.get('error', 'refused')}", file=stderr)
+        return EXIT_REFUSED
+    if not as_json:
+        print(format_reply(reply), file=stdout)
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
