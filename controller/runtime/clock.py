@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import time
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 from controller.runtime import _libc
@@ -48,15 +49,22 @@ class MonotonicClock:
     off. Without ``clock_nanosleep`` in libc it falls back to ``time.sleep`` of
     the remaining time (``sleep_method`` says which one is in use).
 
+    ``on_wake``, if given, is called between the sleep and the spin (also when
+    no sleep was needed): the scheduler uses it to lengthen the interpreter's
+    switch interval for the busy part of a cycle.
+
     One instance holds a preallocated ``timespec``: use one instance per thread
     (:meth:`with_spin` makes a copy).
     """
 
-    def __init__(self, spin_us: int = DEFAULT_SPIN_US) -> None:
+    def __init__(
+        self, spin_us: int = DEFAULT_SPIN_US, on_wake: Callable[[], None] | None = None
+    ) -> None:
         """Create the clock.
 
         Args:
             spin_us: busy-wait tail before each deadline, microseconds (>= 0).
+            on_wake: called after the sleep, before the spin (None = nothing).
 
         Raises:
             ConfigError: ``spin_us`` is negative or not an integer.
@@ -65,6 +73,7 @@ class MonotonicClock:
             raise ConfigError("spin_us", spin_us, "must be an integer >= 0")
         self.spin_us = spin_us
         self._spin_ns = spin_us * NS_PER_US
+        self._on_wake = on_wake
         self._ts = _libc.Timespec()
         self._ts_ptr = ctypes.pointer(self._ts)
         self._nanosleep = _libc.clock_nanosleep()
@@ -74,9 +83,9 @@ class MonotonicClock:
             else "time.sleep (no clock_nanosleep in libc)"
         )
 
-    def with_spin(self, spin_us: int) -> MonotonicClock:
-        """A new clock on the same time line with another spin tail (microseconds)."""
-        return MonotonicClock(spin_us)
+    def with_spin(self, spin_us: int, on_wake: Callable[[], None] | None = None) -> MonotonicClock:
+        """A new clock on the same time line with another spin tail (us) and wake hook."""
+        return MonotonicClock(spin_us, on_wake)
 
     def now_ns(self) -> int:
         """``CLOCK_MONOTONIC`` in nanoseconds."""
@@ -96,6 +105,8 @@ class MonotonicClock:
                 ts.tv_nsec = wake_ns % NS_PER_S
                 while fn(_libc.CLOCK_MONOTONIC, _libc.TIMER_ABSTIME, self._ts_ptr, None) == _EINTR:
                     pass
+        if self._on_wake is not None:
+            self._on_wake()
         while now() < deadline_ns:
             pass
 

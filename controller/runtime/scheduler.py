@@ -13,13 +13,21 @@ Two ways to run the same task code
       :mod:`controller.runtime.rtsetup` (SCHED_FIFO, affinity, timer slack) and
       sleeps on :class:`~controller.runtime.clock.MonotonicClock` with the spin
       tail ``spin_us``. All other tasks run, in priority order, in one "slow"
-      thread at normal priority without a spin. The slow thread cannot delay
-      the fast one: it starts a body only outside the fast task's busy window
-      (from ``spin_us + SLOW_GUARD_US`` before a fast release until that cycle
-      is done), and the shortened interpreter switch interval
-      (``switch_interval_us``, below ``spin_us``) makes a long slow body hand the
-      interpreter lock back to the fast thread within the spin tail. A slow body
-      must therefore not sit inside one long C call that keeps the lock.
+      thread at normal priority without a spin.
+
+      Both threads share the interpreter lock, so the slow thread keeps out of
+      the fast task's way in three steps. (1) It never wakes up or starts a
+      body inside the fast task's busy window (from ``spin_us + SLOW_GUARD_US``
+      before a fast release to the end of that cycle): when its next due time
+      falls there, it blocks on an eventfd that the fast task signals at the
+      end of its cycle, so slow work starts right after a fast cycle. (2) While
+      the fast task sleeps, the switch interval is short (``switch_interval_us``,
+      below ``spin_us``): a slow body still running when the fast task wakes
+      hands the lock over within the spin tail. (3) While the fast task is busy
+      the interval is long (``busy_switch_interval_us``): a thread that wakes
+      meanwhile waits for the cycle to end instead of forcing a hand-over. A
+      slow body must not sit in one long C call that keeps the lock, and other
+      threads of the process should block rather than poll.
     * Lockstep, :meth:`Scheduler.step`: each call advances a
       :class:`~controller.runtime.clock.VirtualClock` by one base tick and runs
       every due task in priority order, in the caller's thread. Runs are
@@ -46,7 +54,9 @@ import contextlib
 import enum
 import os
 import select
+import sys
 import threading
+import time
 import traceback
 from collections import deque
 from collections.abc import Callable
@@ -71,13 +81,15 @@ DEFAULT_BASE_TICK_US = 1_000
 DEFAULT_SPIN_US = 150
 DEFAULT_WATCHDOG_SENSITIVITY = 3
 DEFAULT_MAX_FAULTS = 1_024
+DEFAULT_BUSY_SWITCH_INTERVAL_US = 5_000
+"""CPython's own default switch interval, us; used while the fast task is busy."""
 
 SLOW_GUARD_US = 100
 """Extra margin before the fast thread's wake-up inside which no slow body starts, us."""
 START_MARGIN_US = 5_000
 """Delay from ``start()`` to the first release, us (threads are ready by then)."""
-STOP_POLL_US = 50_000
-"""Longest uninterrupted sleep of the slow thread, so that ``stop()`` is prompt, us."""
+GAP_TIMEOUT_PERIODS = 2
+"""Fast periods the slow thread waits beyond a due time for the fast task's signal."""
 HEALTH_GRACE_PERIODS = 1
 """Periods of the fast task allowed beyond the watchdog sensitivity before unhealthy."""
 SCHEDULER_FAULT_TASK = "<scheduler>"
@@ -197,9 +209,14 @@ class SchedulerConfig:
             start, re-enable at stop (add a housekeeping task that calls
             :func:`~controller.runtime.rtsetup.collect_garbage`); ``"default"``:
             leave the collector alone.
-        switch_interval_us: interpreter switch interval while running, us
-            (0 = leave Python's default of 5000 us); must be below ``spin_us``
-            when both are set.
+        switch_interval_us: interpreter switch interval while the fast task sleeps, us;
+            below ``spin_us``, so that a slow thread holding the interpreter lock hands
+            it to the waking fast task within the spin tail (0 = leave the interval
+            alone, also during cycles).
+        busy_switch_interval_us: switch interval from the fast task's wake-up to the
+            end of its cycle, us; longer than a cycle, so that a thread waking
+            meanwhile waits instead of forcing a hand-over (which would wait for that
+            thread to get a CPU: a priority inversion of milliseconds under load).
         timer_slack_ns: timer slack of the fast thread, ns (None = kernel default).
         histogram_range_us: range of the statistics histograms, us (1 us bins).
         max_faults: faults kept until drained; older ones are dropped (counted).
@@ -216,6 +233,7 @@ class SchedulerConfig:
     mlockall: bool = True
     gc_policy: rtsetup.GcPolicy = "freeze_disable"
     switch_interval_us: int = rtsetup.DEFAULT_SWITCH_INTERVAL_US
+    busy_switch_interval_us: int = DEFAULT_BUSY_SWITCH_INTERVAL_US
     timer_slack_ns: int | None = rtsetup.DEFAULT_TIMER_SLACK_NS
     histogram_range_us: int = DEFAULT_RANGE_US
     max_faults: int = DEFAULT_MAX_FAULTS
@@ -260,7 +278,14 @@ class SchedulerConfig:
                 "interpreter lock back before its deadline",
             )
         if self.timer_slack_ns is not None:
-            need_int("timer_slack_ns", self.timer_slack_ns, 1)
+            need_int("busy_switch_interval_us", self.busy_switch_interval_us, 1)
+        if self.switch_interval_us > 0 and self.busy_switch_interval_us <= self.switch_interval_us:
+            raise ConfigError(
+                "busy_switch_interval_us",
+                self.busy_switch_interval_us,
+                f"must be above switch_interval_us = {self.switch_interval_us}",
+            )
+        need_int("timer_slack_ns", self.timer_slack_ns, 1)
         need_int("histogram_range_us", self.histogram_range_us, 1)
         need_int("max_faults", self.max_faults, 1)
 
@@ -308,8 +333,12 @@ class _TaskRunner:
         self.slot = 0
         self.cycle = 0
 
-    def run_cycle(self, clock: Clock) -> None:
-        """Run the cycle released at ``next_release_ns`` and move to the next slot."""
+    def run_cycle(self, clock: Clock, start: int) -> None:
+        """Run the cycle released at ``next_release_ns`` and move to the next slot.
+
+        ``start`` is the clock time the thread woke up for this cycle (ns): lateness
+        is measured to it, execution time from it, so dispatch counts as execution.
+        """
         release = self.next_release_ns
         cycle = self.cycle
         slot = self.slot
@@ -317,7 +346,6 @@ class _TaskRunner:
         ctx.now_ns = release
         ctx.cycle = cycle
         ctx.slot = slot
-        start = clock.now_ns()
         try:
             self.body(ctx)
         except Exception as err:
@@ -392,7 +420,10 @@ class Scheduler:
         self._origin_ns = 0
         self._tick = 0
         self._wake_fd = -1
+        self._poller = select.poll()
         self._slow_waiting = False
+        self._slow_due_ns = 0
+        self._guard_ns = (config.spin_us + SLOW_GUARD_US) * NS_PER_US
         self._fast: _TaskRunner | None = None
         self._ready = threading.Barrier(1)
         self._go = threading.Event()
@@ -537,7 +568,7 @@ class Scheduler:
         ran = 0
         for r in self._ordered:
             if r.next_release_ns <= tick_ns:
-                r.run_cycle(clock)
+                r.run_cycle(clock, clock.now_ns())
                 ran += 1
         return ran
 
@@ -581,7 +612,7 @@ class Scheduler:
         ]
         if slow:
             self._threads.append(
-                threading.Thread(target=self._slow_main, args=(slow,), name="rt-slow")
+                threading.Thread(target=self._slow_main, args=(fast, slow), name="rt-slow")
             )
         for t in self._threads:
             t.daemon = True
@@ -596,34 +627,39 @@ class Scheduler:
         self._running = True
         self._go.set()
 
-    def _fast_clock(self) -> Clock:
-        clock = self._clock
-        if isinstance(clock, MonotonicClock):
-            return clock.with_spin(self.config.spin_us)
-        return clock
-
-    def _slow_clock(self) -> Clock:
-        clock = self._clock
-        if isinstance(clock, MonotonicClock):
-            return clock.with_spin(0)
-        return clock
-
     def _fast_main(self, runner: _TaskRunner) -> None:
         cfg = self.config
-        clock = self._fast_clock()
+        short_s = cfg.switch_interval_us / US_PER_S
+        busy_s = cfg.busy_switch_interval_us / US_PER_S
+        flip = cfg.switch_interval_us > 0
+        setswitch = sys.setswitchinterval
+
+        def on_wake() -> None:
+            setswitch(busy_s)
+
+        base = self._clock
+        clock: Clock = base
+        if isinstance(base, MonotonicClock):
+            clock = base.with_spin(cfg.spin_us, on_wake if flip else None)
         self._thread_rt_steps = rtsetup.apply_thread_rt(
             cfg.fifo_priority, cfg.cpu_affinity, cfg.timer_slack_ns
         )
         self._ready.wait()
         self._go.wait()
         wake_fd = self._wake_fd
+        guard_ns = self._guard_ns
+        # The same time line; calling it directly saves a method call on the hot path.
+        now_ns = time.monotonic_ns if isinstance(base, MonotonicClock) else clock.now_ns
         try:
             while not self._stop_requested:
                 clock.sleep_until(runner.next_release_ns)
+                woke = now_ns()
                 if self._stop_requested:
                     break
-                runner.run_cycle(clock)
-                if self._slow_waiting:
+                runner.run_cycle(clock, woke)
+                if flip:
+                    setswitch(short_s)
+                if self._slow_waiting and self._slow_due_ns < runner.next_release_ns - guard_ns:
                     os.eventfd_write(wake_fd, 1)
         except Exception as err:  # a bug in the runtime itself, not in a task body
             tb = traceback.format_exc()
@@ -637,24 +673,25 @@ class Scheduler:
                 clock.now_ns(),
             )
 
-    def _wait_for_fast_gap(self, clock: Clock) -> None:
-        """Block (without the interpreter lock) while the fast task is busy or about to be."""
-        fast = self._fast
-        if fast is None:
-            return
-        guard_ns = (self.config.spin_us + SLOW_GUARD_US) * NS_PER_US
-        release = fast.next_release_ns
-        if clock.now_ns() < release - guard_ns:
-            return
-        fd = self._wake_fd
+    def _in_gap(self, fast: _TaskRunner, now_ns: int, due_ns: int) -> bool:
+        """Whether ``now`` and ``due`` both lie in the gap before the fast task's next wake."""
+        limit = fast.next_release_ns - self._guard_ns
+        return now_ns < limit and due_ns < limit
+
+    def _wait_for_gap(self, fast: _TaskRunner, clock: Clock, due_ns: int) -> None:
+        """Block, without the interpreter lock, until the fast task opens the gap holding
+        ``due_ns`` (or a fallback timeout passes, or stop is requested)."""
         self._drain_wake_fd()
+        self._slow_due_ns = due_ns
         self._slow_waiting = True
         try:
-            if fast.next_release_ns == release and not self._stop_requested:
-                timeout_ms = max(1, (fast.period_ns * 2) // NS_PER_MS)
-                poller = select.poll()
-                poller.register(fd, select.POLLIN)
-                poller.poll(timeout_ms)
+            now = clock.now_ns()
+            if not self._in_gap(fast, now, due_ns) and not self._stop_requested:
+                # The fast task's signal, or stop(), ends the wait; the timeout only
+                # covers a fast thread that died.
+                wait_ns = max(due_ns - now, 0) + GAP_TIMEOUT_PERIODS * fast.period_ns
+                timeout_ms = max(1, wait_ns // NS_PER_MS)
+                self._poller.poll(timeout_ms)
         finally:
             self._slow_waiting = False
         self._drain_wake_fd()
@@ -663,26 +700,35 @@ class Scheduler:
         with contextlib.suppress(BlockingIOError):
             os.eventfd_read(self._wake_fd)
 
-    def _slow_main(self, runners: list[_TaskRunner]) -> None:
-        clock = self._slow_clock()
+    def _slow_main(self, fast: _TaskRunner, runners: list[_TaskRunner]) -> None:
+        base = self._clock
+        clock = base.with_spin(0) if isinstance(base, MonotonicClock) else base
+        self._poller = select.poll()
+        self._poller.register(self._wake_fd, select.POLLIN)
         self._ready.wait()
         self._go.wait()
-        poll_ns = STOP_POLL_US * NS_PER_US
         current: _TaskRunner | None = None
         try:
             while not self._stop_requested:
                 due = min(r.next_release_ns for r in runners)
                 now = clock.now_ns()
+                if not self._in_gap(fast, now, due):
+                    # Never wake or start a body inside the fast task's busy window:
+                    # let the fast task signal the end of its cycle instead.
+                    self._wait_for_gap(fast, clock, max(due, now))
+                    continue
                 if due > now:
-                    clock.sleep_until(min(due, now + poll_ns))
+                    clock.sleep_until(due)  # within the current gap
                     continue
                 for r in runners:
                     if self._stop_requested:
                         break
-                    if r.next_release_ns <= clock.now_ns():
+                    now = clock.now_ns()
+                    if r.next_release_ns <= now:
+                        if not self._in_gap(fast, now, now):
+                            self._wait_for_gap(fast, clock, now)
                         current = r
-                        self._wait_for_fast_gap(clock)
-                        r.run_cycle(clock)
+                        r.run_cycle(clock, clock.now_ns())
         except Exception as err:  # a bug in the runtime itself, not in a task body
             tb = traceback.format_exc()
             name = current.name if current is not None else SCHEDULER_FAULT_TASK
