@@ -7,9 +7,9 @@ defect: the surface point offset by ``l_offset_mm`` along the treatment directio
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from controller.planning.search import Cell, NoPathError
 from controller.planning.workspace import Workspace
@@ -69,7 +69,7 @@ def check_goal_clearance(l_offset_mm: float, cell_mm: float, inflation_mm: float
         )
 
 
-def goal_cell(workspace: Workspace, goal_mm: Sequence[float], what: str = "goal") -> Cell:
+def goal_cell(workspace: Workspace, goal_mm: npt.ArrayLike, what: str = "goal") -> Cell:
     """Cell of a goal point (B, mm) if it is free; else raise GoalUnreachableError.
 
     The reason tells whether the point is outside the grid, inside an obstacle

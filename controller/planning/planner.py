@@ -8,7 +8,6 @@ task only submits jobs and polls for results.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,8 +69,8 @@ class PlanJob:
 
 def plan_in_mm(
     workspace: Workspace,
-    start_mm: Sequence[float],
-    goal_mm: Sequence[float],
+    start_mm: npt.ArrayLike,
+    goal_mm: npt.ArrayLike,
     method: str = "complete",
     smooth: bool = True,
     allow_touching: bool = False,

@@ -53,7 +53,7 @@ def _cubes_at(pts: FloatArray) -> npt.NDArray[np.int64]:
     return out
 
 
-def segment_cells(p0: Sequence[float], p1: Sequence[float]) -> npt.NDArray[np.int64]:
+def segment_cells(p0: npt.ArrayLike, p1: npt.ArrayLike) -> npt.NDArray[np.int64]:
     """All cells whose closed cube the segment ``p0 -> p1`` touches (cell coordinates).
 
     Exact supercover: the segment is cut where it crosses a cube face; every piece
@@ -79,7 +79,7 @@ def _blocked(occupied: BoolGrid, cells: npt.NDArray[np.int64]) -> npt.NDArray[np
 
 
 def line_of_sight(
-    occupied: BoolGrid, p0: Sequence[float], p1: Sequence[float], allow_touching: bool = False
+    occupied: BoolGrid, p0: npt.ArrayLike, p1: npt.ArrayLike, allow_touching: bool = False
 ) -> bool:
     """Whether the segment ``p0 -> p1`` (cell coordinates) keeps to free cells.
 

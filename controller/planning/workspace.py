@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -87,8 +86,8 @@ def belt_to_machine(points_b_mm: npt.ArrayLike, s_mm: float, s0_mm: float) -> Fl
 
 
 def machine_box_in_belt_frame(
-    lo_m_mm: Sequence[float],
-    hi_m_mm: Sequence[float],
+    lo_m_mm: npt.ArrayLike,
+    hi_m_mm: npt.ArrayLike,
     s0_mm: float,
     s_from_mm: float,
     s_to_mm: float,
@@ -108,8 +107,8 @@ def machine_box_in_belt_frame(
 
 
 def reach_in_belt_frame(
-    lo_m_mm: Sequence[float],
-    hi_m_mm: Sequence[float],
+    lo_m_mm: npt.ArrayLike,
+    hi_m_mm: npt.ArrayLike,
     s0_mm: float,
     s_from_mm: float,
     s_to_mm: float,
@@ -128,51 +127,53 @@ def reach_in_belt_frame(
     return lo, hi
 
 
-@dataclass
 class Workspace:
     """Voxel grid in the belt frame B of the object being treated.
 
     ``origin_mm``: B coordinates (mm) of the centre of cell (0, 0, 0); ``cell_mm``:
     edge of a cell (mm); ``shape``: cells along x, y, z; ``inflation_mm``: tool radius
     plus safety margin (mm) by which obstacles are grown. Build one with
-    :meth:`from_bounds`, then mark the belt, machine parts and objects.
+    :meth:`from_bounds`, then mark the belt, machine parts and objects. Raises
+    ValueError on a bad cell size, inflation or shape. Plain data: it pickles, so it
+    can be sent to a planning worker process.
     """
 
-    origin_mm: FloatArray
-    cell_mm: float
-    shape: tuple[int, int, int]
-    inflation_mm: float = 0.0
-    raw: BoolArray = field(init=False, repr=False)
-    occupied: BoolArray = field(init=False, repr=False)
-    limits: BoolArray = field(init=False, repr=False)
-    owner: npt.NDArray[np.int16] = field(init=False, repr=False)
-    names: list[str] = field(init=False, repr=False)
+    def __init__(
+        self,
+        origin_mm: npt.ArrayLike,
+        cell_mm: float,
+        shape: Sequence[int],
+        inflation_mm: float = 0.0,
+    ) -> None:
+        self.origin_mm: FloatArray = np.array(origin_mm, dtype=np.float64).reshape(3)
+        if not (math.isfinite(cell_mm) and cell_mm > 0):
+            raise ValueError(f"cell_mm = {cell_mm}: must be a finite number > 0")
+        if not (math.isfinite(inflation_mm) and inflation_mm >= 0):
+            raise ValueError(f"inflation_mm = {inflation_mm}: must be a finite number >= 0")
+        dims = tuple(int(n) for n in shape)
+        if len(dims) != 3 or min(dims) < 1:
+            raise ValueError(f"shape = {tuple(shape)}: must be three cell counts >= 1")
+        self.shape: tuple[int, int, int] = (dims[0], dims[1], dims[2])
+        self.cell_mm = float(cell_mm)
+        self.inflation_mm = float(inflation_mm)
+        self.raw: BoolArray = np.zeros(self.shape, dtype=np.bool_)
+        self.occupied: BoolArray = np.zeros(self.shape, dtype=np.bool_)
+        self.limits: BoolArray = np.zeros(self.shape, dtype=np.bool_)
+        self.owner: npt.NDArray[np.int16] = np.zeros(self.shape, dtype=np.int16)
+        self.names: list[str] = ["free"]
 
-    def __post_init__(self) -> None:
-        self.origin_mm = np.array(self.origin_mm, dtype=np.float64).reshape(3)
-        if not (math.isfinite(self.cell_mm) and self.cell_mm > 0):
-            raise ValueError(f"cell_mm = {self.cell_mm}: must be a finite number > 0")
-        if not (math.isfinite(self.inflation_mm) and self.inflation_mm >= 0):
-            raise ValueError(f"inflation_mm = {self.inflation_mm}: must be a finite number >= 0")
-        shape = tuple(int(n) for n in self.shape)
-        if len(shape) != 3 or min(shape) < 1:
-            raise ValueError(f"shape = {self.shape}: must be three cell counts >= 1")
-        self.shape = (shape[0], shape[1], shape[2])
-        self.cell_mm = float(self.cell_mm)
-        self.inflation_mm = float(self.inflation_mm)
-        self.raw = np.zeros(self.shape, dtype=np.bool_)
-        self.occupied = np.zeros(self.shape, dtype=np.bool_)
-        self.limits = np.zeros(self.shape, dtype=np.bool_)
-        self.owner = np.zeros(self.shape, dtype=np.int16)
-        self.names = ["free"]
+    def __repr__(self) -> str:
+        return (f"Workspace(origin_mm={self.origin_mm.tolist()}, cell_mm={self.cell_mm}, "
+                f"shape={self.shape}, inflation_mm={self.inflation_mm}, "
+                f"occupied={int(self.occupied.sum())} cells)")
 
     # ------------------------------------------------------------------ construction
 
     @classmethod
     def from_bounds(
         cls,
-        lo_mm: Sequence[float],
-        hi_mm: Sequence[float],
+        lo_mm: npt.ArrayLike,
+        hi_mm: npt.ArrayLike,
         cell_mm: float,
         inflation_mm: float = 0.0,
     ) -> Workspace:
@@ -294,7 +295,7 @@ class Workspace:
         blocked = np.broadcast_to(z <= top_mm + self.inflation_mm, self.shape)
         self._apply((slice(None), slice(None), slice(None)), raw, blocked, code)
 
-    def mark_box(self, lo_mm: Sequence[float], hi_mm: Sequence[float], name: str = "box") -> None:
+    def mark_box(self, lo_mm: npt.ArrayLike, hi_mm: npt.ArrayLike, name: str = "box") -> None:
         """Mark an axis-aligned box ``[lo_mm, hi_mm]`` of B (mm) as an obstacle.
 
         Inflation is exact: a cell is blocked when its centre is within ``inflation_mm``
@@ -318,7 +319,7 @@ class Workspace:
         blocked = d2 <= self.inflation_mm**2
         self._apply(box, raw, blocked, code)
 
-    def mark_outside(self, lo_mm: Sequence[float], hi_mm: Sequence[float],
+    def mark_outside(self, lo_mm: npt.ArrayLike, hi_mm: npt.ArrayLike,
                      name: str = "outside the tool's reach") -> None:
         """Block every cell whose centre lies outside the box ``[lo_mm, hi_mm]`` of B (mm).
 
@@ -328,7 +329,7 @@ class Workspace:
         lo = np.asarray(lo_mm, dtype=np.float64)
         hi = np.asarray(hi_mm, dtype=np.float64)
         code = self._register(name)
-        full = (slice(None), slice(None), slice(None))
+        full = (slice(0, self.shape[0]), slice(0, self.shape[1]), slice(0, self.shape[2]))
         cx, cy, cz = self._centres(full)
         out = ((cx < lo[0]) | (cx > hi[0])) | ((cy < lo[1]) | (cy > hi[1])) | (
             (cz < lo[2]) | (cz > hi[2]))
@@ -370,8 +371,8 @@ class Workspace:
     def mark_implicit(
         self,
         inside: InsideTest,
-        lo_mm: Sequence[float],
-        hi_mm: Sequence[float],
+        lo_mm: npt.ArrayLike,
+        hi_mm: npt.ArrayLike,
         name: str = "object",
     ) -> None:
         """Mark a solid given by an inside test, within its bounding box ``[lo_mm, hi_mm]``.
