@@ -123,6 +123,10 @@ class BeltConfig:
     acceleration_mm_s2: float = field(default=1000.0, metadata=rule(gt=0))
     max_encoder_step_mm: float = field(default=5.0, metadata=rule(gt=0))
     frozen_cycles: int = field(default=25, metadata=rule(ge=2))
+    drive_pdo_every_cycles: int = field(
+        default=10,
+        metadata=rule(ge=1, le=240, doc="belt drive RPDO/TPDO every n-th SYNC (bus load)"),
+    )
 
 
 @dataclass(frozen=True)
@@ -258,7 +262,8 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
             problems.append((f"nodes[{i}].node_id", n.node_id, "must be unique"))
         if n.node_id == cell.master.node_id:
             problems.append((f"nodes[{i}].node_id", n.node_id, "must differ from master.node_id"))
-        if not (base / n.eds).is_file() and not Path(n.eds).is_file():
+        eds = Path(n.eds)  # relative to the project root, never to the working directory
+        if not (eds if eds.is_absolute() else base / eds).is_file():
             problems.append((f"nodes[{i}].eds", n.eds, "file not found"))
     roles = {n.name: n.role for n in cell.nodes}
     for axis, a in cell.axes.items():

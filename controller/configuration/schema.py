@@ -129,7 +129,8 @@ def _fmt(value: Any) -> str:
     if isinstance(value, str):
         if len(value) > 60:
             value = value[:57] + "..."
-        return repr(value) if value == "" or value.strip() != value else value
+        plain = value and value.strip() == value and value.isprintable()
+        return value if plain else repr(value)
     if value is None:
         return "null"
     if isinstance(value, bool):
@@ -190,9 +191,9 @@ class _Builder:
             result: dict[Any, Any] = {}
             for k, v in value.items():
                 if not isinstance(k, str):
-                    self.fail(f"{path}.{k}", k, "key must be a string")
+                    self.fail(f"{path}.{_fmt(k)}", k, "key must be a string")
                     continue
-                conv = self.convert(val_t, v, f"{path}.{k}", {})
+                conv = self.convert(val_t, v, f"{path}.{_fmt(k)}", {})
                 if conv is not _INVALID:
                     result[k] = conv
             return types.MappingProxyType(result)
@@ -406,9 +407,9 @@ StrictLoader.add_constructor("tag:yaml.org,2002:float", _construct_float)
 
 
 def _key_text(node: yaml.Node) -> str:
-    return (
-        str(node.value) if isinstance(node, yaml.ScalarNode) else f"<{getattr(node, 'id', 'node')}>"
-    )
+    if isinstance(node, yaml.ScalarNode):
+        return _fmt(str(node.value))
+    return f"<{getattr(node, 'id', 'node')}>"
 
 
 def duplicate_keys(root: yaml.Node) -> list[tuple[str, int, int]]:

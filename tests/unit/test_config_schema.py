@@ -231,3 +231,9 @@ def test_every_duplicate_is_reported() -> None:
         "f.yaml: c[0].d: duplicate key (line 4, again at line 4)",
         "f.yaml: a: duplicate key (line 1, again at line 5)",
     ]
+
+
+def test_keys_with_control_characters_are_quoted(tmp_path: Path) -> None:
+    assert messages(tmp_path, POTATO + '"bad\\nkey": 1\n')[0].startswith(
+        f"{SHOWN}: 'bad\\nkey': unknown key ("
+    )
