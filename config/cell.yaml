@@ -84,6 +84,7 @@ belt:
   acceleration_mm_s2: 1000
   max_encoder_step_mm: 5.0      # one cycle's travel beyond this is an encoder jump
   frozen_cycles: 25             # belt commanded to move but encoder still this many cycles
+  drive_pdo_every_cycles: 10    # belt drive PDOs every n-th SYNC (keeps the bus load < 60 %)
 
 layout:
   light_barrier_height_mm: 10.0

@@ -1,0 +1,145 @@
+"""Opening the cell's CAN bus from its configuration, and recording traffic to a trace.
+
+:func:`open_bus` opens ``socketcan`` (can0 / vcan0), python-can's ``virtual``,
+``udp_multicast`` (only inside a private network namespace that holds nothing but
+``lo``: multicast must never leave the machine) or ``lockstep`` (an endpoint of a
+:class:`~drivers.lockstep.LockstepHub`). :class:`TraceRecorder` writes every frame
+in the canutils ``.log`` format that ``can.LogReader`` reads, with timestamps from
+the time it is given (virtual time in lockstep, so equal seeds give equal files).
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Final
+
+import can
+
+from controller.configuration.cell import BusConfig, BusInterface
+from drivers.lockstep import LockstepHub
+
+NS_PER_S: Final = 1_000_000_000
+NS_PER_US: Final = 1_000
+CAN_ERR_FLAG: Final = 0x20000000
+CAN_ERR_BUSERROR: Final = 0x00000080
+LOOPBACK: Final = "lo"
+
+
+class BusOpenError(RuntimeError):
+    """The bus cannot (or must not) be opened; the message names interface and cause."""
+
+
+def network_interfaces() -> list[str]:
+    """Names of the network interfaces of this process's network namespace (netlink)."""
+    return [name for _, name in socket.if_nameindex()]
+
+
+def in_private_netns() -> bool:
+    """True when this network namespace holds only ``lo`` (a private namespace)."""
+    return network_interfaces() == [LOOPBACK]
+
+
+def open_bus(
+    bus: BusConfig,
+    *,
+    receive_own_messages: bool = False,
+    hub: LockstepHub | None = None,
+) -> can.BusABC:
+    """Open the configured bus.
+
+    Args:
+        bus: interface, channel, bit rate, FD flag and extra python-can options.
+        receive_own_messages: deliver frames sent on this bus back to it.
+        hub: the lockstep hub (required for ``interface: lockstep``).
+
+    Raises:
+        BusOpenError: udp_multicast outside a private network namespace, lockstep
+            without a hub, or python-can failing to open the interface.
+    """
+    options = dict(bus.options)
+    if bus.interface is BusInterface.LOCKSTEP:
+        if hub is None:
+            raise BusOpenError("lockstep bus: no LockstepHub given (open_bus(..., hub=hub))")
+        return hub.connect(bus.channel, receive_own_messages=receive_own_messages)
+    if bus.interface is BusInterface.UDP_MULTICAST:
+        names = network_interfaces()
+        if names != [LOOPBACK]:
+            raise BusOpenError(
+                f"udp_multicast bus {bus.channel}: refused outside a private network namespace"
+                f" (this namespace has {', '.join(names)}; multicast would leave the machine)."
+                " Run inside `unshare -n` with `ip link set lo up;"
+                " ip route add 239.0.0.0/8 dev lo`."
+            )
+    kwargs: dict[str, Any] = {"receive_own_messages": receive_own_messages}
+    if bus.interface is BusInterface.SOCKETCAN or bus.interface is BusInterface.UDP_MULTICAST:
+        kwargs["fd"] = bus.fd
+    kwargs.update(options)
+    try:
+        return can.Bus(interface=str(bus.interface), channel=bus.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise BusOpenError(f"{bus.interface} bus {bus.channel}: cannot open: {exc}") from exc
+
+
+class TraceRecorder:
+    """Writes frames to a canutils ``.log`` file (``(s.us) channel ID#DATA R|T``).
+
+    Timestamps are ``(t_ns - start_ns)`` formatted from integers, so the file depends
+    only on the frames and the times given, never on the wall clock.
+
+    Args:
+        path: file to write (truncated).
+        channel: channel name written on each line.
+        start_ns: time that becomes 0.000000 in the file.
+    """
+
+    def __init__(self, path: str | Path, channel: str = "can0", start_ns: int = 0) -> None:
+        self.path = Path(path)
+        self.channel = channel
+        self.start_ns = start_ns
+        self.frames = 0
+        self._file: IO[str] | None = open(self.path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
+        self._last_t_ns = -1
+        self._prefix = ""
+        self._ids: dict[int, str] = {}
+
+    def record(self, msg: can.Message, t_ns: int, rx: bool) -> None:
+        """Append one frame seen at ``t_ns`` (ns), received (``rx``) or sent."""
+        f = self._file
+        if f is None:
+            return
+        if t_ns != self._last_t_ns:
+            self._last_t_ns = t_ns
+            sec, usec = divmod((t_ns - self.start_ns) // NS_PER_US, 1_000_000)
+            self._prefix = f"({sec}.{usec:06d}) {self.channel} "
+        self.frames += 1
+        if msg.is_error_frame:
+            f.write(f"{self._prefix}{CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#\n")
+            return
+        key = msg.arbitration_id | (1 << 31 if msg.is_extended_id else 0)
+        ident = self._ids.get(key)
+        if ident is None:
+            ident = (
+                f"{msg.arbitration_id:08X}#" if msg.is_extended_id else f"{msg.arbitration_id:03X}#"
+            )
+            self._ids[key] = ident
+        data = "R" if msg.is_remote_frame else msg.data.hex().upper()
+        f.write(self._prefix + ident + data + (" R\n" if rx else " T\n"))
+
+    def close(self) -> None:
+        """Flush and close the file (idempotent)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> TraceRecorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,1366 @@
+"""The cell's CANopen master: start-up by SDO, then a non-blocking cyclic read/write.
+
+:class:`CellMaster` owns the bus. :meth:`CellMaster.start_up` brings every node of
+``config/cell.yaml`` up (boot-up, identity, PDO mapping and supervision times
+configured by SDO from the node's EDS, CSP/PV modes, NMT start). It blocks, but only
+through the ``now_ns_fn`` and ``wait_fn`` it is given, so in lockstep it steps the
+virtual clock and the plant, and in real time it sleeps; it leaves no thread behind.
+
+Every cycle then:
+
+    image = master.read(now_ns)      # TPDOs of the last SYNC, EMCY, heartbeats
+    ...                              # cell logic
+    master.write(command, now_ns)    # SYNC, then every RPDO; master heartbeat
+
+Neither call blocks, raises or performs SDO: every problem becomes a
+:class:`~drivers.canopen.image.Fault` in the next image.
+
+Timing of CSP: the RPDO sent in cycle n is actuated by the drive at SYNC n+1 and
+reached at SYNC n+2; its TPDO is read in cycle n+3. The following error compares the
+actual position with the demand sent :data:`CSP_DEAD_CYCLES` cycles earlier.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Final
+
+import can
+
+from controller.configuration.cell import AxisConfig, CellConfig, NodeConfig, NodeRole
+from drivers.bus import TraceRecorder
+from drivers.busload import LOAD_REFUSE, LOAD_WARN, frame_bits_worst
+from drivers.canopen import objects as o
+from drivers.canopen.cia402 import DriveRequest, DriveState, decode_statusword, next_controlword
+from drivers.canopen.eds import Eds, EdsError, ObjectInfo
+from drivers.canopen.emcy import decode_emcy, emcy_text
+from drivers.canopen.image import (
+    AxisCommand,
+    AxisImage,
+    BeltCommand,
+    BeltImage,
+    BusHealth,
+    Fault,
+    FaultKind,
+    FieldCommand,
+    FieldImage,
+    IoImage,
+    Outputs,
+)
+from drivers.canopen.sdo import (
+    SdoError,
+    abort_text,
+    download_request,
+    parse_response,
+    segment_upload_request,
+    upload_request,
+)
+
+NS_PER_S: Final = 1_000_000_000
+NS_PER_MS: Final = 1_000_000
+NS_PER_US: Final = 1_000
+US_PER_S: Final = 1_000_000
+CSP_DEAD_CYCLES: Final = 3
+"""Cycles from writing a CSP setpoint to reading the position that reached it."""
+DEMAND_RING: Final = 16
+BELT_VELOCITY_WINDOW: Final = 8
+"""Cycles the belt velocity is averaged over."""
+BOOT_LISTEN_S: Final = 0.1
+"""Listen this long for boot-up messages before resetting silent nodes' communication."""
+SDO_POLL_S: Final = 0.0005
+FAULT_CODE_PDO_TIMEOUT: Final = 0x8250
+FAULT_CODE_BUS: Final = 0x8100
+FAULT_CODE_NODE_RESET: Final = 0x8140
+INTERPOLATION_MANTISSA_MAX: Final = 255
+DECIMAL: Final = 10
+PERIOD_EXPONENT_US: Final = -6
+BUS_DEVICE: Final = "bus"
+
+AXIS_RPDO: Final = ((o.CONTROLWORD, 0), (o.TARGET_POSITION, 0))
+AXIS_TPDO: Final = ((o.STATUSWORD, 0), (o.POSITION_ACTUAL_VALUE, 0))
+BELT_RPDO: Final = ((o.CONTROLWORD, 0), (o.TARGET_VELOCITY, 0))
+BELT_TPDO: Final = ((o.STATUSWORD, 0), (o.VELOCITY_ACTUAL_VALUE, 0))
+ENCODER_TPDO: Final = ((o.ENCODER_POSITION_VALUE, 0),)
+IO_TPDO: Final = ((o.DIGITAL_INPUTS_8, o.IO_FIRST_BLOCK),)
+IO_RPDO: Final = ((o.DIGITAL_OUTPUTS_8, o.IO_FIRST_BLOCK),)
+
+REQUIRED: Final = {
+    NodeRole.AXIS: (
+        (o.CONTROLWORD, 0),
+        (o.STATUSWORD, 0),
+        (o.MODES_OF_OPERATION, 0),
+        (o.POSITION_ACTUAL_VALUE, 0),
+        (o.TARGET_POSITION, 0),
+        (o.SUPPORTED_DRIVE_MODES, 0),
+    ),
+    NodeRole.BELT_DRIVE: (
+        (o.CONTROLWORD, 0),
+        (o.STATUSWORD, 0),
+        (o.MODES_OF_OPERATION, 0),
+        (o.VELOCITY_ACTUAL_VALUE, 0),
+        (o.TARGET_VELOCITY, 0),
+    ),
+    NodeRole.ENCODER: ((o.ENCODER_POSITION_VALUE, 0),),
+    NodeRole.IO: (
+        (o.DIGITAL_INPUTS_8, o.IO_FIRST_BLOCK),
+        (o.DIGITAL_OUTPUTS_8, o.IO_FIRST_BLOCK),
+    ),
+}
+"""Objects a node of each role must have (checked in its EDS before start-up)."""
+
+NowFn = Callable[[], int]
+WaitFn = Callable[[float], None]
+
+
+class StartupError(RuntimeError):
+    """Start-up failed; names the node, its id and the object concerned."""
+
+    def __init__(self, node: str, node_id: int, obj: str, reason: str) -> None:
+        self.node = node
+        self.node_id = node_id
+        self.object = obj
+        super().__init__(f"node {node} (id {node_id}) object {obj}: {reason}")
+
+
+@dataclass(frozen=True)
+class NodeReport:
+    """What start-up learned about one node."""
+
+    name: str
+    node_id: int
+    role: NodeRole
+    eds: str
+    vendor_id: int
+    product_code: int
+    revision: int
+    serial: int
+    device_type: int
+
+
+@dataclass(frozen=True)
+class BusLoadEstimate:
+    """Configured cyclic traffic and its worst-case load (bit stuffing, DOMAIN.md)."""
+
+    bits_per_cycle: float
+    frames_per_cycle: float
+    period_us: int
+    bitrate: int
+
+    @property
+    def load(self) -> float:
+        return self.bits_per_cycle / (self.period_us / US_PER_S * self.bitrate)
+
+
+@dataclass(frozen=True)
+class StartupReport:
+    """Result of :meth:`CellMaster.start_up`."""
+
+    nodes: tuple[NodeReport, ...]
+    bus_load: BusLoadEstimate
+    warnings: tuple[str, ...]
+    started_ns: int
+    finished_ns: int
+    sdo_transfers: int
+
+
+@dataclass
+class _Pdo:
+    """A PDO channel the master configures: number 0-3, COB-ID, mapping, period."""
+
+    number: int
+    cob_id: int
+    entries: tuple[tuple[int, int], ...]
+    codec: struct.Struct
+    every: int
+
+
+@dataclass
+class _Node:
+    cfg: NodeConfig
+    eds: Eds
+    last_hb_ns: int = -1
+    nmt_state: int = -1
+    booted: bool = False
+    hb_lost: bool = False
+    sdo_rx: list[bytes] = field(default_factory=list)
+    tpdo: _Pdo | None = None
+    rpdo: _Pdo | None = None
+    tpdo_seen_cycle: int = 0
+    tpdo_data: bytes = b""
+    tpdo_fresh: bool = False
+    tpdo_missing: bool = False
+
+    @property
+    def name(self) -> str:
+        return self.cfg.name
+
+    @property
+    def node_id(self) -> int:
+        return self.cfg.node_id
+
+
+@dataclass
+class _Axis:
+    name: str
+    cfg: AxisConfig
+    node: _Node
+    msg: can.Message
+    min_counts: int
+    max_counts: int
+    fe_window_counts: float
+    statusword: int = 0
+    state: DriveState = DriveState.UNKNOWN
+    position: int = 0
+    prev_position: int = 0
+    prev_cycle: int = 0
+    have_position: bool = False
+    velocity_mm_s: float = 0.0
+    controlword: int = 0
+    command: AxisCommand = field(default_factory=lambda: AxisCommand(0.0, DriveRequest.DISABLE))
+    demand: list[int] = field(default_factory=lambda: [0] * DEMAND_RING)
+    enabled_cycles: int = 0
+    fe_active: bool = False
+    limit_active: bool = False
+    fault_seen: bool = False
+    following_error_mm: float = 0.0
+    demand_mm: float = 0.0
+
+
+def _struct_for(eds: Eds, entries: tuple[tuple[int, int], ...], node: NodeConfig) -> struct.Struct:
+    codes = "<"
+    for index, sub in entries:
+        info = _require(eds, node, index, sub)
+        code = info.struct_code
+        if code is None or not info.pdo_mappable:
+            raise StartupError(
+                node.name, node.node_id, _obj(index, sub), "cannot be mapped to a PDO"
+            )
+        codes += code
+    return struct.Struct(codes)
+
+
+def _obj(index: int, sub: int) -> str:
+    return f"0x{index:04X}:{sub}"
+
+
+def _require(eds: Eds, node: NodeConfig, index: int, sub: int) -> ObjectInfo:
+    info = eds.info(index, sub)
+    if info is None:
+        raise StartupError(
+            node.name, node.node_id, _obj(index, sub), f"missing from the EDS {eds.path}"
+        )
+    return info
+
+
+def interpolation_period(period_us: int) -> tuple[int, int]:
+    """0x60C2 (mantissa, exponent of 10) for a period in us: 2000 us -> (2, -3)."""
+    mantissa, exponent = period_us, PERIOD_EXPONENT_US
+    while mantissa % DECIMAL == 0 and mantissa > 0:
+        mantissa //= DECIMAL
+        exponent += 1
+    if mantissa > INTERPOLATION_MANTISSA_MAX:
+        raise ValueError(f"period {period_us} us cannot be written as 0x60C2 mantissa/exponent")
+    return mantissa, exponent
+
+
+def estimate_bus_load(cell: CellConfig) -> BusLoadEstimate:
+    """Worst-case load of the configured cyclic traffic (SYNC, PDOs, heartbeats)."""
+    period_us = cell.cycle.period_us
+    dlc = {
+        NodeRole.AXIS: ((6, 1), (6, 1)),
+        NodeRole.BELT_DRIVE: (
+            (6, cell.belt.drive_pdo_every_cycles),
+            (6, cell.belt.drive_pdo_every_cycles),
+        ),
+        NodeRole.ENCODER: ((4, 1),),
+        NodeRole.IO: ((1, 1), (1, 1)),
+    }
+    bits = float(frame_bits_worst(0))
+    frames = 1.0
+    for node in cell.nodes:
+        for length, every in dlc[node.role]:
+            bits += frame_bits_worst(length) / every
+            frames += 1.0 / every
+    cycles_per_slave_hb = cell.master.slave_heartbeat_ms * 1000 / period_us
+    cycles_per_master_hb = cell.master.heartbeat_ms * 1000 / period_us
+    hb = frame_bits_worst(1)
+    bits += len(cell.nodes) * hb / cycles_per_slave_hb + hb / cycles_per_master_hb
+    frames += len(cell.nodes) / cycles_per_slave_hb + 1 / cycles_per_master_hb
+    return BusLoadEstimate(bits, frames, period_us, cell.bus.bitrate)
+
+
+class CellMaster:
+    """CANopen master of one cell.
+
+    Args:
+        cell: the machine (``config/cell.yaml``).
+        bus: an open python-can bus (see :func:`drivers.bus.open_bus`); the master is
+            its only user from construction on.
+        trace: records every frame sent and received, timestamped with the times
+            given to the master.
+
+    Raises:
+        StartupError: an EDS lacks an object its role needs (e.g. no 0x607A or no CSP
+            bit in 0x6502 for an axis); the message names node and object.
+    """
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        bus: can.BusABC,
+        *,
+        trace: TraceRecorder | None = None,
+        dead_cycles: int = CSP_DEAD_CYCLES,
+    ) -> None:
+        self.cell = cell
+        self.bus = bus
+        self.trace = trace
+        self.dead_cycles = dead_cycles
+        self.period_ns = cell.cycle.period_us * NS_PER_US
+        self.cycle = 0
+        self._now_ns = 0
+        self.nodes: dict[str, _Node] = {}
+        self._by_id: dict[int, _Node] = {}
+        for n in cell.nodes:
+            try:
+                eds = Eds(cell.resolve(n.eds), n.node_id)
+            except EdsError as exc:
+                raise StartupError(n.name, n.node_id, "EDS", str(exc)) from exc
+            node = _Node(n, eds)
+            self.nodes[n.name] = node
+            self._by_id[n.node_id] = node
+        self._check_eds()
+        self._build_pdos()
+        self._faults: list[Fault] = []
+        self._rx_frames = 0
+        self._silent_cycles = 0
+        self._silent_reported = False
+        self._error_frames_total = 0
+        self._error_frames_cycle = 0
+        self._operational = False
+        self._last_hb_tx_ns = -(1 << 62)
+        self._sync = can.Message(arbitration_id=o.SYNC_COB_ID, data=b"", is_extended_id=False)
+        self._hb = can.Message(
+            arbitration_id=o.HEARTBEAT_BASE + cell.master.node_id,
+            data=bytes([o.NmtState.OPERATIONAL]),
+            is_extended_id=False,
+        )
+        self._sdo_count = 0
+        self._consumer_ns = int(
+            cell.master.consumer_factor * cell.master.slave_heartbeat_ms * NS_PER_MS
+        )
+        self._dispatch: dict[int, Callable[[_Node, bytes], None]] = {}
+        self._dispatch_node: dict[int, _Node] = {}
+        for node in self.nodes.values():
+            nid = node.node_id
+            self._route(o.HEARTBEAT_BASE + nid, node, self._on_heartbeat)
+            self._route(o.EMCY_BASE + nid, node, self._on_emcy)
+            self._route(o.SDO_TX_BASE + nid, node, self._on_sdo)
+            if node.tpdo is not None:
+                self._route(node.tpdo.cob_id, node, self._on_tpdo)
+
+    # --- construction ---------------------------------------------------------------------
+
+    def _route(self, cob: int, node: _Node, handler: Callable[[_Node, bytes], None]) -> None:
+        self._dispatch[cob] = handler
+        self._dispatch_node[cob] = node
+
+    def _check_eds(self) -> None:
+        for node in self.nodes.values():
+            for index, sub in REQUIRED[node.cfg.role]:
+                _require(node.eds, node.cfg, index, sub)
+            if node.cfg.role is NodeRole.AXIS:
+                self._check_mode(node, o.OperationMode.CYCLIC_SYNC_POSITION)
+            elif node.cfg.role is NodeRole.BELT_DRIVE and node.eds.has(o.SUPPORTED_DRIVE_MODES):
+                self._check_mode(node, o.OperationMode.PROFILE_VELOCITY)
+
+    def _check_mode(self, node: _Node, mode: o.OperationMode, modes: int | None = None) -> None:
+        value = node.eds.default_int(o.SUPPORTED_DRIVE_MODES) if modes is None else modes
+        if not value >> o.SUPPORTED_MODE_BIT[mode] & 1:
+            where = "EDS" if modes is None else "device"
+            raise StartupError(
+                node.name,
+                node.node_id,
+                _obj(o.SUPPORTED_DRIVE_MODES, 0),
+                f"{where} does not support {mode.name} (supported drive modes 0x{value:08X},"
+                f" bit {o.SUPPORTED_MODE_BIT[mode]} clear)",
+            )
+
+    def _build_pdos(self) -> None:
+        cell = self.cell
+        self._axes: dict[str, _Axis] = {}
+        roles: dict[NodeRole, tuple[tuple[tuple[int, int], ...] | None, ...]] = {
+            NodeRole.AXIS: (AXIS_RPDO, AXIS_TPDO),
+            NodeRole.BELT_DRIVE: (BELT_RPDO, BELT_TPDO),
+            NodeRole.ENCODER: (None, ENCODER_TPDO),
+            NodeRole.IO: (IO_RPDO, IO_TPDO),
+        }
+        for node in self.nodes.values():
+            rx, tx = roles[node.cfg.role]
+            every = cell.belt.drive_pdo_every_cycles if node.cfg.role is NodeRole.BELT_DRIVE else 1
+            nid = node.node_id
+            if rx is not None:
+                node.rpdo = _Pdo(
+                    0, o.RPDO_BASES[0] + nid, rx, _struct_for(node.eds, rx, node.cfg), every
+                )
+            if tx is not None:
+                node.tpdo = _Pdo(
+                    0, o.TPDO_BASES[0] + nid, tx, _struct_for(node.eds, tx, node.cfg), every
+                )
+        for axis_name, acfg in cell.axes.items():
+            node = self.nodes[acfg.node]
+            assert node.rpdo is not None
+            msg = can.Message(
+                arbitration_id=node.rpdo.cob_id,
+                data=bytearray(node.rpdo.codec.size),
+                is_extended_id=False,
+            )
+            cpm = acfg.counts_per_mm
+            self._axes[axis_name] = _Axis(
+                axis_name,
+                acfg,
+                node,
+                msg,
+                min_counts=round(acfg.min_mm * cpm),
+                max_counts=round(acfg.max_mm * cpm),
+                fe_window_counts=acfg.following_error_window_mm * cpm,
+            )
+        self._belt_node = self.nodes[cell.belt.drive]
+        self._enc_node = self.nodes[cell.belt.encoder]
+        self._io_node = self.nodes[cell.io.node]
+        assert self._belt_node.rpdo is not None and self._io_node.rpdo is not None
+        self._belt_msg = can.Message(
+            arbitration_id=self._belt_node.rpdo.cob_id,
+            data=bytearray(self._belt_node.rpdo.codec.size),
+            is_extended_id=False,
+        )
+        self._io_msg = can.Message(
+            arbitration_id=self._io_node.rpdo.cob_id,
+            data=bytearray(self._io_node.rpdo.codec.size),
+            is_extended_id=False,
+        )
+        self._belt_cw = 0
+        self._belt_cmd = BeltCommand(0.0, DriveRequest.DISABLE)
+        self._belt_state = DriveState.UNKNOWN
+        self._belt_sw = 0
+        self._belt_velocity_mm_s = 0.0
+        self._belt_limit_active = False
+        self._belt_fault_seen = False
+        self._enc_raw = 0
+        self._enc_unwrapped = 0
+        self._enc_origin: int | None = None
+        self._enc_history = [0] * (BELT_VELOCITY_WINDOW + 1)
+        self._enc_samples = 0
+        self._enc_still_cycles = 0
+        self._enc_frozen_active = False
+        self._inputs = 0
+        out = cell.io.outputs
+        self._out_bits = (
+            1 << out.camera_trigger,
+            1 << out.laser,
+            1 << out.led,
+            1 << out.water_jet,
+            1 << out.spindle,
+        )
+
+    # --- bus primitives -------------------------------------------------------------------
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self._fault(
+                BUS_DEVICE, 0, FAULT_CODE_BUS, 0.0, f"send failed: {exc}", FaultKind.BUS_ERROR
+            )
+            return
+        if self.trace is not None:
+            self.trace.record(msg, self._now_ns, rx=False)
+
+    def _send_raw(self, cob: int, data: bytes) -> None:
+        self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+
+    def _fault(
+        self, device: str, node_id: int, code: int, value: float, text: str, kind: FaultKind
+    ) -> None:
+        self._faults.append(Fault(device, node_id, code, float(value), text, kind))
+
+    def _pump(self) -> int:
+        """Receive and dispatch everything queued; returns the number of frames."""
+        n = 0
+        bus = self.bus
+        dispatch = self._dispatch
+        nodes = self._dispatch_node
+        trace = self.trace
+        while True:
+            try:
+                msg = bus.recv(0.0)
+            except (can.CanError, OSError) as exc:
+                self._fault(
+                    BUS_DEVICE,
+                    0,
+                    FAULT_CODE_BUS,
+                    0.0,
+                    f"receive failed: {exc}",
+                    FaultKind.BUS_ERROR,
+                )
+                break
+            if msg is None:
+                break
+            n += 1
+            if trace is not None:
+                trace.record(msg, self._now_ns, rx=True)
+            if msg.is_error_frame:
+                self._error_frames_cycle += 1
+                self._error_frames_total += 1
+                continue
+            handler = dispatch.get(msg.arbitration_id)
+            if handler is not None:
+                handler(nodes[msg.arbitration_id], bytes(msg.data))
+        return n
+
+    def _on_heartbeat(self, node: _Node, data: bytes) -> None:
+        if not data:
+            return
+        state = data[0] & o.NMT_STATE_TOGGLE_MASK
+        node.last_hb_ns = self._now_ns
+        if state == o.NmtState.BOOT_UP:
+            node.booted = True
+            if self._operational:
+                self._fault(
+                    node.name,
+                    node.node_id,
+                    FAULT_CODE_NODE_RESET,
+                    0.0,
+                    "unexpected boot-up: the node reset and lost its configuration",
+                    FaultKind.NODE_RESET,
+                )
+        node.nmt_state = state
+        if node.hb_lost:
+            node.hb_lost = False
+
+    def _on_emcy(self, node: _Node, data: bytes) -> None:
+        e = decode_emcy(node.node_id, data)
+        if e.code == o.EMCY_ERROR_RESET:
+            return
+        self._fault(
+            node.name,
+            node.node_id,
+            e.code,
+            float(e.register),
+            f"EMCY {e.text} (error register 0x{e.register:02X})",
+            FaultKind.EMCY,
+        )
+
+    def _on_sdo(self, node: _Node, data: bytes) -> None:
+        node.sdo_rx.append(bytes(data))
+
+    def _on_tpdo(self, node: _Node, data: bytes) -> None:
+        node.tpdo_data = data
+        node.tpdo_fresh = True
+
+    # --- start-up -------------------------------------------------------------------------
+
+    def start_up(self, now_ns_fn: NowFn, wait_fn: WaitFn) -> StartupReport:
+        """Boot, identify, configure and start every node (blocking).
+
+        Args:
+            now_ns_fn: current time (ns) on the controller's clock.
+            wait_fn: wait ``seconds``; in lockstep it advances the virtual clock and
+                steps the plant, in real time it sleeps.
+
+        Returns:
+            What was found and configured, the estimated bus load and warnings.
+
+        Raises:
+            StartupError: a node did not boot or answer, an SDO was aborted, a
+                required object is missing or the bus load exceeds 80 %. The
+                message names node, node id and object.
+        """
+        started = now_ns_fn()
+        self._operational = False
+        warnings: list[str] = []
+        estimate = estimate_bus_load(self.cell)
+        if estimate.load > LOAD_REFUSE:
+            raise StartupError(
+                BUS_DEVICE,
+                0,
+                "bus",
+                f"estimated worst-case bus load {estimate.load:.0%} exceeds {LOAD_REFUSE:.0%}"
+                f" ({estimate.bits_per_cycle:.0f} bits per {estimate.period_us} us"
+                f" at {estimate.bitrate} bit/s)",
+            )
+        if estimate.load > LOAD_WARN:
+            warnings.append(
+                f"estimated worst-case bus load {estimate.load:.0%} above {LOAD_WARN:.0%}"
+            )
+        self._wait_boot(now_ns_fn, wait_fn)
+        reports = []
+        for node in self.nodes.values():
+            reports.append(self._configure(node, now_ns_fn, wait_fn, warnings))
+        for node in self.nodes.values():
+            self._nmt(o.NmtCommand.START, node.node_id, now_ns_fn)
+        deadline = now_ns_fn() + int(self.cell.master.boot_timeout_s * NS_PER_S)
+        while True:
+            self._now_ns = now_ns_fn()
+            self._pump()
+            pending = [n for n in self.nodes.values() if n.nmt_state != o.NmtState.OPERATIONAL]
+            if not pending:
+                break
+            if self._now_ns > deadline:
+                n = pending[0]
+                raise StartupError(
+                    n.name,
+                    n.node_id,
+                    f"heartbeat 0x{o.HEARTBEAT_BASE + n.node_id:03X}",
+                    "no OPERATIONAL heartbeat after NMT start",
+                )
+            wait_fn(SDO_POLL_S)
+        self._start_cyclic()
+        return StartupReport(
+            tuple(reports), estimate, tuple(warnings), started, now_ns_fn(), self._sdo_count
+        )
+
+    def _start_cyclic(self) -> None:
+        self._operational = True
+        self._faults.clear()
+        now = self._now_ns
+        for node in self.nodes.values():
+            node.tpdo_seen_cycle = self.cycle
+            node.tpdo_fresh = False
+            node.tpdo_missing = False
+            node.hb_lost = False
+            node.last_hb_ns = max(node.last_hb_ns, now)
+        self._silent_cycles = 0
+        self._silent_reported = False
+        for ax in self._axes.values():
+            ax.have_position = False
+            ax.enabled_cycles = 0
+            ax.command = AxisCommand(0.0, DriveRequest.DISABLE)
+            ax.fault_seen = False
+        self._enc_origin = None
+        self._enc_samples = 0
+        self._belt_fault_seen = False
+
+    def _nmt(self, cmd: o.NmtCommand, node_id: int, now_ns_fn: NowFn) -> None:
+        self._now_ns = now_ns_fn()
+        self._send_raw(o.NMT_COB_ID, bytes([cmd, node_id]))
+
+    def _wait_boot(self, now_ns_fn: NowFn, wait_fn: WaitFn) -> None:
+        for node in self.nodes.values():
+            node.booted = False
+            node.nmt_state = -1
+        t0 = now_ns_fn()
+        listen_end = t0 + int(BOOT_LISTEN_S * NS_PER_S)
+        deadline = t0 + int(self.cell.master.boot_timeout_s * NS_PER_S)
+        reset_sent = False
+        while True:
+            self._now_ns = now_ns_fn()
+            self._pump()
+            pending = [n for n in self.nodes.values() if not n.booted]
+            if not pending:
+                return
+            if not reset_sent and self._now_ns >= listen_end:
+                for n in pending:
+                    self._nmt(o.NmtCommand.RESET_COMMUNICATION, n.node_id, now_ns_fn)
+                reset_sent = True
+            if self._now_ns > deadline:
+                n = pending[0]
+                raise StartupError(
+                    n.name,
+                    n.node_id,
+                    f"boot-up 0x{o.HEARTBEAT_BASE + n.node_id:03X}",
+                    f"no boot-up within {self.cell.master.boot_timeout_s} s (node not answering)",
+                )
+            wait_fn(SDO_POLL_S)
+
+    def _sdo_exchange(
+        self, node: _Node, request: bytes, index: int, sub: int, now_ns_fn: NowFn, wait_fn: WaitFn
+    ) -> bytes:
+        node.sdo_rx.clear()
+        self._now_ns = now_ns_fn()
+        self._send_raw(o.SDO_RX_BASE + node.node_id, request)
+        self._sdo_count += 1
+        deadline = self._now_ns + int(self.cell.master.sdo_timeout_s * NS_PER_S)
+        while True:
+            self._now_ns = now_ns_fn()
+            self._pump()
+            if node.sdo_rx:
+                return node.sdo_rx.pop(0)
+            if self._now_ns > deadline:
+                raise StartupError(
+                    node.name,
+                    node.node_id,
+                    _obj(index, sub),
+                    f"no SDO response within {self.cell.master.sdo_timeout_s} s",
+                )
+            wait_fn(SDO_POLL_S)
+
+    def sdo_read(self, name: str, index: int, sub: int, now_ns_fn: NowFn, wait_fn: WaitFn) -> bytes:
+        """Upload ``index:sub`` from node ``name`` (blocking; start-up/service only).
+
+        Raises:
+            StartupError: timeout; SdoError: abort.
+        """
+        node = self.nodes[name]
+        resp = parse_response(
+            self._sdo_exchange(node, upload_request(index, sub), index, sub, now_ns_fn, wait_fn)
+        )
+        if resp is None:
+            raise SdoError(node.node_id, index, sub, 0, "malformed response")
+        if resp.kind == "abort":
+            raise SdoError(node.node_id, index, sub, resp.abort_code, abort_text(resp.abort_code))
+        if resp.kind == "upload":
+            return resp.data
+        if resp.kind != "upload_segmented":
+            raise SdoError(node.node_id, index, sub, 0, f"unexpected response {resp.kind}")
+        data = b""
+        toggle = 0
+        while True:
+            seg = parse_response(
+                self._sdo_exchange(
+                    node, segment_upload_request(toggle), index, sub, now_ns_fn, wait_fn
+                )
+            )
+            if seg is None or seg.kind == "abort":
+                code = seg.abort_code if seg is not None else 0
+                raise SdoError(node.node_id, index, sub, code, abort_text(code))
+            data += seg.data
+            toggle ^= o.SDO_SEGMENT_TOGGLE
+            if seg.last:
+                return data
+
+    def sdo_write(
+        self, name: str, index: int, sub: int, value: int, now_ns_fn: NowFn, wait_fn: WaitFn
+    ) -> None:
+        """Download an integer to ``index:sub``, encoded by the node's EDS type (blocking).
+
+        Raises:
+            StartupError: object not in the EDS or timeout; SdoError: abort.
+        """
+        node = self.nodes[name]
+        info = _require(node.eds, node.cfg, index, sub)
+        code = info.struct_code
+        if code is None:
+            raise StartupError(node.name, node.node_id, _obj(index, sub), "not a numeric object")
+        if code.islower() and code != "f" and value >= 1 << (info.bits - 1):
+            value -= 1 << info.bits
+        data = struct.pack("<" + code, value)
+        resp = parse_response(
+            self._sdo_exchange(
+                node, download_request(index, sub, data), index, sub, now_ns_fn, wait_fn
+            )
+        )
+        if resp is None or resp.kind != "download":
+            abort = resp.abort_code if resp is not None else 0
+            raise SdoError(node.node_id, index, sub, abort, abort_text(abort))
+
+    def _read_u32(self, node: _Node, index: int, sub: int, now: NowFn, wait: WaitFn) -> int:
+        try:
+            data = self.sdo_read(node.name, index, sub, now, wait)
+        except SdoError as exc:
+            raise StartupError(node.name, node.node_id, _obj(index, sub), str(exc)) from exc
+        return int.from_bytes(data[:4].ljust(4, b"\0"), "little")
+
+    def _write(
+        self,
+        node: _Node,
+        index: int,
+        sub: int,
+        value: int,
+        now: NowFn,
+        wait: WaitFn,
+        warnings: list[str] | None = None,
+    ) -> None:
+        """Write ``value``; with ``warnings`` given the object is optional (absent: skip)."""
+        if warnings is not None and not node.eds.has(index, sub):
+            return
+        try:
+            self.sdo_write(node.name, index, sub, value, now, wait)
+        except SdoError as exc:
+            if warnings is not None and exc.code in (o.SdoAbort.NO_OBJECT, o.SdoAbort.NO_SUBINDEX):
+                warnings.append(f"{node.name}: optional {_obj(index, sub)} absent in the device")
+                return
+            raise StartupError(node.name, node.node_id, _obj(index, sub), str(exc)) from exc
+
+    def _configure(self, node: _Node, now: NowFn, wait: WaitFn, warnings: list[str]) -> NodeReport:
+        ident = [
+            self._read_u32(node, o.IDENTITY, s, now, wait) if node.eds.has(o.IDENTITY, s) else 0
+            for s in (
+                o.IDENTITY_VENDOR_ID,
+                o.IDENTITY_PRODUCT_CODE,
+                o.IDENTITY_REVISION,
+                o.IDENTITY_SERIAL,
+            )
+        ]
+        device_type = self._read_u32(node, o.DEVICE_TYPE, 0, now, wait)
+        expected = {
+            NodeRole.AXIS: o.PROFILE_DRIVE,
+            NodeRole.BELT_DRIVE: o.PROFILE_DRIVE,
+            NodeRole.ENCODER: o.PROFILE_ENCODER,
+            NodeRole.IO: o.PROFILE_IO,
+        }[node.cfg.role]
+        if device_type & o.DEVICE_PROFILE_MASK != expected:
+            warnings.append(f"{node.name}: device type 0x{device_type:08X} is not CiA {expected}")
+        cell = self.cell
+        role = node.cfg.role
+        if role is NodeRole.AXIS:
+            modes = self._read_u32(node, o.SUPPORTED_DRIVE_MODES, 0, now, wait)
+            self._check_mode(node, o.OperationMode.CYCLIC_SYNC_POSITION, modes)
+        # PDOs: disable all, then map and enable the ones used.
+        for base_comm, base_map in (
+            (o.RPDO_COMM_BASE, o.RPDO_MAP_BASE),
+            (o.TPDO_COMM_BASE, o.TPDO_MAP_BASE),
+        ):
+            used = node.rpdo if base_comm == o.RPDO_COMM_BASE else node.tpdo
+            for n in range(len(o.TPDO_BASES)):
+                if not node.eds.has(base_comm + n, o.PDO_COMM_COB_ID):
+                    continue
+                cob_default = node.eds.default_int(base_comm + n, o.PDO_COMM_COB_ID)
+                cob = cob_default & o.COB_ID_MASK_11BIT
+                self._write(
+                    node, base_comm + n, o.PDO_COMM_COB_ID, cob | o.PDO_COB_ID_INVALID, now, wait
+                )
+                if used is None or used.number != n:
+                    continue
+                self._write(node, base_map + n, o.PDO_MAP_COUNT, 0, now, wait)
+                for k, (index, sub) in enumerate(used.entries, start=1):
+                    info = _require(node.eds, node.cfg, index, sub)
+                    self._write(
+                        node, base_map + n, k, (index << 16) | (sub << 8) | info.bits, now, wait
+                    )
+                self._write(node, base_map + n, o.PDO_MAP_COUNT, len(used.entries), now, wait)
+                self._write(
+                    node, base_comm + n, o.PDO_COMM_TRANSMISSION_TYPE, used.every, now, wait
+                )
+                if base_comm == o.TPDO_COMM_BASE:
+                    self._write(node, base_comm + n, o.PDO_COMM_EVENT_TIMER, 0, now, wait, warnings)
+                self._write(node, base_comm + n, o.PDO_COMM_COB_ID, used.cob_id, now, wait)
+        # SYNC and supervision.
+        self._write(node, o.COB_ID_SYNC, 0, o.SYNC_COB_ID, now, wait, warnings)
+        self._write(node, o.COMM_CYCLE_PERIOD, 0, cell.cycle.period_us, now, wait, warnings)
+        self._write(node, o.PRODUCER_HEARTBEAT_TIME, 0, cell.master.slave_heartbeat_ms, now, wait)
+        consumer_ms = round(cell.master.consumer_factor * cell.master.heartbeat_ms)
+        if node.eds.has(o.CONSUMER_HEARTBEAT_TIME, 1):
+            self._write(
+                node,
+                o.CONSUMER_HEARTBEAT_TIME,
+                1,
+                (cell.master.node_id << o.CONSUMER_HEARTBEAT_NODE_SHIFT) | consumer_ms,
+                now,
+                wait,
+            )
+        elif role in (NodeRole.AXIS, NodeRole.BELT_DRIVE):
+            warnings.append(f"{node.name}: no heartbeat consumer 0x1016: no drive-side watchdog")
+        if role is NodeRole.AXIS:
+            acfg = next(a for a in cell.axes.values() if a.node == node.name)
+            cpm = acfg.counts_per_mm
+            mantissa, exponent = interpolation_period(cell.cycle.period_us)
+            self._write(
+                node, o.MODES_OF_OPERATION, 0, o.OperationMode.CYCLIC_SYNC_POSITION, now, wait
+            )
+            self._write(
+                node,
+                o.INTERPOLATION_TIME_PERIOD,
+                o.INTERPOLATION_PERIOD_MANTISSA,
+                mantissa,
+                now,
+                wait,
+            )
+            self._write(
+                node,
+                o.INTERPOLATION_TIME_PERIOD,
+                o.INTERPOLATION_PERIOD_EXPONENT,
+                exponent,
+                now,
+                wait,
+            )
+            self._write(
+                node,
+                o.SOFTWARE_POSITION_LIMIT,
+                o.SOFTWARE_LIMIT_MIN,
+                round(acfg.min_mm * cpm),
+                now,
+                wait,
+                warnings,
+            )
+            self._write(
+                node,
+                o.SOFTWARE_POSITION_LIMIT,
+                o.SOFTWARE_LIMIT_MAX,
+                round(acfg.max_mm * cpm),
+                now,
+                wait,
+                warnings,
+            )
+            self._write(
+                node,
+                o.FOLLOWING_ERROR_WINDOW,
+                0,
+                round(acfg.following_error_window_mm * cpm),
+                now,
+                wait,
+                warnings,
+            )
+            self._write(
+                node,
+                o.QUICK_STOP_DECELERATION,
+                0,
+                round(acfg.quick_stop_deceleration_mm_s2 * cpm),
+                now,
+                wait,
+                warnings,
+            )
+            self._write(
+                node,
+                o.PROFILE_DECELERATION,
+                0,
+                round(acfg.max_acceleration_mm_s2 * cpm),
+                now,
+                wait,
+                warnings,
+            )
+            self._write(
+                node,
+                o.QUICK_STOP_OPTION_CODE,
+                0,
+                o.QUICK_STOP_OPTION_RAMP_THEN_DISABLED,
+                now,
+                wait,
+                warnings,
+            )
+            self._check_display(node, o.OperationMode.CYCLIC_SYNC_POSITION, now, wait)
+        elif role is NodeRole.BELT_DRIVE:
+            dcpm = cell.belt.drive_counts_per_mm
+            self._write(node, o.MODES_OF_OPERATION, 0, o.OperationMode.PROFILE_VELOCITY, now, wait)
+            acc = round(cell.belt.acceleration_mm_s2 * dcpm)
+            self._write(node, o.PROFILE_ACCELERATION, 0, acc, now, wait, warnings)
+            self._write(node, o.PROFILE_DECELERATION, 0, acc, now, wait, warnings)
+            self._write(node, o.QUICK_STOP_DECELERATION, 0, 2 * acc, now, wait, warnings)
+            self._write(
+                node,
+                o.QUICK_STOP_OPTION_CODE,
+                0,
+                o.QUICK_STOP_OPTION_RAMP_THEN_DISABLED,
+                now,
+                wait,
+                warnings,
+            )
+            self._check_display(node, o.OperationMode.PROFILE_VELOCITY, now, wait)
+        return NodeReport(
+            node.name,
+            node.node_id,
+            role,
+            str(node.eds.path),
+            ident[0],
+            ident[1],
+            ident[2],
+            ident[3],
+            device_type,
+        )
+
+    def _check_display(self, node: _Node, mode: o.OperationMode, now: NowFn, wait: WaitFn) -> None:
+        if not node.eds.has(o.MODES_OF_OPERATION_DISPLAY):
+            return
+        raw = self._read_u32(node, o.MODES_OF_OPERATION_DISPLAY, 0, now, wait) & 0xFF
+        if raw != mode:
+            raise StartupError(
+                node.name,
+                node.node_id,
+                _obj(o.MODES_OF_OPERATION_DISPLAY, 0),
+                f"modes of operation display is {raw}, expected {int(mode)} ({mode.name})",
+            )
+
+    # --- cyclic ---------------------------------------------------------------------------
+
+    def read(self, now_ns: int) -> FieldImage:
+        """Everything received since the last cycle, decoded and checked (never blocks).
+
+        Args:
+            now_ns: the cycle's time (ns) on the controller's clock.
+        """
+        self._now_ns = now_ns
+        self.cycle += 1
+        cycle = self.cycle
+        self._error_frames_cycle = 0
+        n = self._pump()
+        self._rx_frames = n
+        mc = self.cell.master
+        if n == 0:
+            self._silent_cycles += 1
+            if self._silent_cycles >= mc.tpdo_missing_cycles and not self._silent_reported:
+                self._silent_reported = True
+                self._fault(
+                    BUS_DEVICE,
+                    0,
+                    FAULT_CODE_BUS,
+                    float(self._silent_cycles),
+                    f"bus silent for {self._silent_cycles} cycles",
+                    FaultKind.BUS_SILENT,
+                )
+        else:
+            self._silent_cycles = 0
+            self._silent_reported = False
+        if self._error_frames_cycle:
+            self._fault(
+                BUS_DEVICE,
+                0,
+                FAULT_CODE_BUS,
+                float(self._error_frames_cycle),
+                f"{self._error_frames_cycle} error frame(s) on the bus",
+                FaultKind.BUS_ERROR,
+            )
+        lost: list[str] = []
+        for node in self.nodes.values():
+            self._supervise(node, cycle, now_ns)
+            if node.hb_lost or node.tpdo_missing:
+                lost.append(node.name)
+        axes = {name: self._axis_image(ax, cycle) for name, ax in self._axes.items()}
+        belt = self._belt_image(cycle)
+        io = self._io_image()
+        faults = tuple(self._faults)
+        self._faults.clear()
+        for node in self.nodes.values():
+            node.tpdo_fresh = False
+        health = BusHealth(
+            not lost and not self._error_frames_cycle and self._silent_cycles == 0,
+            n,
+            self._error_frames_total,
+            self._silent_cycles,
+            tuple(lost),
+        )
+        return FieldImage(now_ns, cycle, axes, belt, io, health, faults)
+
+    def _supervise(self, node: _Node, cycle: int, now_ns: int) -> None:
+        mc = self.cell.master
+        if (
+            node.last_hb_ns >= 0
+            and not node.hb_lost
+            and now_ns - node.last_hb_ns > self._consumer_ns
+        ):
+            node.hb_lost = True
+            self._fault(
+                node.name,
+                node.node_id,
+                o.EMCY_HEARTBEAT_ERROR,
+                (now_ns - node.last_hb_ns) / NS_PER_MS,
+                f"heartbeat lost (none for more than {self._consumer_ns / NS_PER_MS:.0f} ms)",
+                FaultKind.HEARTBEAT_LOST,
+            )
+        pdo = node.tpdo
+        if pdo is None:
+            return
+        if node.tpdo_fresh:
+            node.tpdo_seen_cycle = cycle
+            node.tpdo_missing = False
+        else:
+            missed = cycle - node.tpdo_seen_cycle
+            if missed >= mc.tpdo_missing_cycles * pdo.every and not node.tpdo_missing:
+                node.tpdo_missing = True
+                self._fault(
+                    node.name,
+                    node.node_id,
+                    FAULT_CODE_PDO_TIMEOUT,
+                    float(missed),
+                    f"TPDO 0x{pdo.cob_id:03X} missing for {missed} cycles",
+                    FaultKind.TPDO_MISSING,
+                )
+
+    def _axis_image(self, ax: _Axis, cycle: int) -> AxisImage:
+        node = ax.node
+        cpm = ax.cfg.counts_per_mm
+        fresh = node.tpdo_fresh and len(node.tpdo_data) >= node.tpdo.codec.size  # type: ignore[union-attr]
+        if fresh:
+            sw, pos = node.tpdo.codec.unpack_from(node.tpdo_data)  # type: ignore[union-attr]
+            ax.statusword = sw
+            ax.state = decode_statusword(sw)
+            if ax.have_position:
+                gap = max(1, cycle - ax.prev_cycle)
+                ax.velocity_mm_s = (pos - ax.position) / cpm / (gap * self.period_ns / NS_PER_S)
+            ax.position = pos
+            ax.prev_cycle = cycle
+            ax.have_position = True
+        state = ax.state
+        enabled = state is DriveState.OPERATION_ENABLED
+        faulted = state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
+        if faulted and not ax.fault_seen:
+            self._fault(
+                node.name,
+                node.node_id,
+                0,
+                float(ax.statusword),
+                f"drive state {state.value} (statusword 0x{ax.statusword:04X})",
+                FaultKind.DRIVE_FAULT,
+            )
+        ax.fault_seen = faulted
+        ax.enabled_cycles = (
+            ax.enabled_cycles + 1 if enabled and fresh else (ax.enabled_cycles if enabled else 0)
+        )
+        demand = ax.demand[(cycle - self.dead_cycles) % DEMAND_RING]
+        error_counts = 0.0
+        if enabled and ax.enabled_cycles > self.dead_cycles and fresh:
+            error_counts = float(demand - ax.position)
+            over = abs(error_counts) > ax.fe_window_counts
+            if over and not ax.fe_active:
+                self._fault(
+                    node.name,
+                    node.node_id,
+                    o.EMCY_FOLLOWING_ERROR,
+                    error_counts / cpm,
+                    f"following error {error_counts / cpm:.3f} mm beyond"
+                    f" {ax.cfg.following_error_window_mm} mm",
+                    FaultKind.FOLLOWING_ERROR,
+                )
+            ax.fe_active = over
+        elif not enabled:
+            ax.fe_active = False
+        online = not (node.hb_lost or node.tpdo_missing)
+        return AxisImage(
+            ax.name,
+            node.node_id,
+            state,
+            enabled,
+            faulted,
+            ax.statusword,
+            ax.position / cpm,
+            ax.velocity_mm_s,
+            demand / cpm,
+            error_counts / cpm,
+            fresh,
+            online,
+        )
+
+    def _belt_image(self, cycle: int) -> BeltImage:
+        bcfg = self.cell.belt
+        dnode = self._belt_node
+        if (
+            dnode.tpdo_fresh
+            and dnode.tpdo is not None
+            and len(dnode.tpdo_data) >= dnode.tpdo.codec.size
+        ):
+            sw, vel = dnode.tpdo.codec.unpack_from(dnode.tpdo_data)
+            self._belt_sw = sw
+            self._belt_state = decode_statusword(sw)
+            self._belt_velocity_mm_s = vel / bcfg.drive_counts_per_mm
+        faulted = self._belt_state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
+        if faulted and not self._belt_fault_seen:
+            self._fault(
+                dnode.name,
+                dnode.node_id,
+                0,
+                float(self._belt_sw),
+                f"drive state {self._belt_state.value} (statusword 0x{self._belt_sw:04X})",
+                FaultKind.DRIVE_FAULT,
+            )
+        self._belt_fault_seen = faulted
+        enode = self._enc_node
+        fresh = (
+            enode.tpdo_fresh
+            and enode.tpdo is not None
+            and len(enode.tpdo_data) >= enode.tpdo.codec.size
+        )
+        cpm = bcfg.encoder_counts_per_mm
+        if fresh:
+            assert enode.tpdo is not None
+            (raw,) = enode.tpdo.codec.unpack_from(enode.tpdo_data)
+            raw &= o.ENCODER_COUNT_MODULUS - 1
+            if self._enc_origin is None:
+                self._enc_unwrapped = raw
+                self._enc_origin = raw
+                delta = 0
+            else:
+                half = o.ENCODER_COUNT_MODULUS >> 1
+                delta = ((raw - self._enc_raw + half) % o.ENCODER_COUNT_MODULUS) - half
+                self._enc_unwrapped += delta
+                step_mm = abs(delta) / cpm
+                if step_mm > bcfg.max_encoder_step_mm:
+                    self._fault(
+                        enode.name,
+                        enode.node_id,
+                        o.EMCY_POSITION_SENSOR,
+                        step_mm,
+                        f"encoder jump of {step_mm:.1f} mm in one cycle",
+                        FaultKind.ENCODER_JUMP,
+                    )
+                moving = abs(self._belt_velocity_mm_s) * self.period_ns / NS_PER_S * cpm >= 1.0
+                if delta == 0 and moving:
+                    self._enc_still_cycles += 1
+                    if self._enc_still_cycles >= bcfg.frozen_cycles and not self._enc_frozen_active:
+                        self._enc_frozen_active = True
+                        self._fault(
+                            enode.name,
+                            enode.node_id,
+                            o.EMCY_POSITION_SENSOR,
+                            float(self._enc_still_cycles),
+                            f"encoder frozen for {self._enc_still_cycles} cycles while the belt"
+                            " drive moves",
+                            FaultKind.ENCODER_FROZEN,
+                        )
+                else:
+                    self._enc_still_cycles = 0
+                    self._enc_frozen_active = False
+            self._enc_raw = raw
+            self._enc_history[self._enc_samples % len(self._enc_history)] = self._enc_unwrapped
+            self._enc_samples += 1
+        velocity = 0.0
+        k = min(self._enc_samples - 1, BELT_VELOCITY_WINDOW)
+        if k > 0:
+            hist = self._enc_history
+            newest = hist[(self._enc_samples - 1) % len(hist)]
+            oldest = hist[(self._enc_samples - 1 - k) % len(hist)]
+            velocity = (newest - oldest) / cpm / (k * self.period_ns / NS_PER_S)
+        origin = self._enc_origin if self._enc_origin is not None else self._enc_unwrapped
+        online = not (enode.hb_lost or enode.tpdo_missing or dnode.hb_lost or dnode.tpdo_missing)
+        return BeltImage(
+            self._enc_unwrapped,
+            self._enc_raw,
+            (self._enc_unwrapped - origin) / cpm,
+            velocity,
+            fresh,
+            self._belt_state,
+            self._belt_state is DriveState.OPERATION_ENABLED,
+            self._belt_velocity_mm_s,
+            online,
+        )
+
+    def _io_image(self) -> IoImage:
+        node = self._io_node
+        fresh = (
+            node.tpdo_fresh
+            and node.tpdo is not None
+            and len(node.tpdo_data) >= node.tpdo.codec.size
+        )
+        if fresh:
+            assert node.tpdo is not None
+            (self._inputs,) = node.tpdo.codec.unpack_from(node.tpdo_data)
+        ins = self.cell.io.inputs
+        raw = self._inputs
+        online = not (node.hb_lost or node.tpdo_missing)
+        beam = bool(raw >> ins.light_barrier & 1)
+        return IoImage(
+            beam == ins.light_barrier_active_high,
+            bool(raw >> ins.estop_ok & 1) and online,
+            bool(raw >> ins.guard_closed & 1),
+            raw,
+            fresh,
+            online,
+        )
+
+    def write(self, cmd: FieldCommand, now_ns: int) -> None:
+        """Send SYNC, then every RPDO (axes, I/O, belt drive on its divider), and the
+        master heartbeat when due. Never blocks or raises.
+
+        Axis targets are mm in axis coordinates; a target outside [min_mm, max_mm] is
+        clamped and reported as a SOFT_LIMIT fault (once per excursion). While an axis
+        is not operation enabled (or HALT is requested) its actual position is sent.
+        """
+        self._now_ns = now_ns
+        cycle = self.cycle
+        self._send(self._sync)
+        for name, ax in self._axes.items():
+            c = cmd.axes.get(name)
+            if c is not None:
+                ax.command = c
+            self._write_axis(ax, cycle)
+        self._write_io(cmd.outputs)
+        if cmd.belt is not None:
+            self._belt_cmd = cmd.belt
+        if cycle % self.cell.belt.drive_pdo_every_cycles == 0:
+            self._write_belt()
+        if now_ns - self._last_hb_tx_ns >= self.cell.master.heartbeat_ms * NS_PER_MS:
+            self._last_hb_tx_ns = now_ns
+            self._send(self._hb)
+
+    def _write_axis(self, ax: _Axis, cycle: int) -> None:
+        c = ax.command
+        cw = next_controlword(ax.state, c.request, ax.controlword)
+        ax.controlword = cw
+        if ax.state is DriveState.OPERATION_ENABLED and c.request is DriveRequest.ENABLE:
+            target = round(c.target_mm * ax.cfg.counts_per_mm)
+            clamped = min(max(target, ax.min_counts), ax.max_counts)
+            if clamped != target:
+                if not ax.limit_active:
+                    ax.limit_active = True
+                    node = ax.node
+                    self._fault(
+                        node.name,
+                        node.node_id,
+                        o.EMCY_SOFTWARE_LIMIT,
+                        c.target_mm,
+                        f"axis {ax.name} target {c.target_mm:.3f} mm outside"
+                        f" [{ax.cfg.min_mm}, {ax.cfg.max_mm}] mm: clamped",
+                        FaultKind.SOFT_LIMIT,
+                    )
+            else:
+                ax.limit_active = False
+            target = clamped
+        else:
+            target = ax.position
+        ax.demand[cycle % DEMAND_RING] = target
+        ax.node.rpdo.codec.pack_into(ax.msg.data, 0, cw, target)  # type: ignore[union-attr]
+        self._send(ax.msg)
+
+    def _write_io(self, out: Outputs) -> None:
+        b = self._out_bits
+        value = (
+            (b[0] if out.camera_trigger else 0)
+            | (b[1] if out.laser else 0)
+            | (b[2] if out.led else 0)
+            | (b[3] if out.water_jet else 0)
+            | (b[4] if out.spindle else 0)
+        )
+        self._io_node.rpdo.codec.pack_into(self._io_msg.data, 0, value)  # type: ignore[union-attr]
+        self._send(self._io_msg)
+
+    def _write_belt(self) -> None:
+        bcfg = self.cell.belt
+        c = self._belt_cmd
+        cw = next_controlword(self._belt_state, c.request, self._belt_cw)
+        self._belt_cw = cw
+        v = c.velocity_mm_s
+        limited = min(max(v, -bcfg.max_speed_mm_s), bcfg.max_speed_mm_s)
+        if limited != v:
+            if not self._belt_limit_active:
+                self._belt_limit_active = True
+                node = self._belt_node
+                self._fault(
+                    node.name,
+                    node.node_id,
+                    o.EMCY_SOFTWARE_LIMIT,
+                    v,
+                    f"belt velocity {v:.1f} mm/s beyond {bcfg.max_speed_mm_s} mm/s: clamped",
+                    FaultKind.SOFT_LIMIT,
+                )
+        else:
+            self._belt_limit_active = False
+        if c.request is not DriveRequest.ENABLE:
+            limited = 0.0
+        counts = round(limited * bcfg.drive_counts_per_mm)
+        self._belt_node.rpdo.codec.pack_into(self._belt_msg.data, 0, cw, counts)  # type: ignore[union-attr]
+        self._send(self._belt_msg)
+
+    # --- helpers for the cell --------------------------------------------------------------
+
+    def hold_command(
+        self, image: FieldImage, request: DriveRequest = DriveRequest.ENABLE
+    ) -> FieldCommand:
+        """A command that keeps every axis where it is (its actual position)."""
+        return FieldCommand(
+            {n: AxisCommand(a.position_mm, request) for n, a in image.axes.items()},
+            self._belt_cmd,
+            Outputs(),
+        )
+
+    @property
+    def axis_names(self) -> tuple[str, ...]:
+        return tuple(self._axes)
+
+    def emcy_text(self, code: int) -> str:
+        """Readable text of an EMCY error code."""
+        return emcy_text(code)
+
+
+def axes_targets(image: FieldImage) -> Mapping[str, float]:
+    """Actual axis positions of an image (mm, axis coordinates) by axis name."""
+    return {n: a.position_mm for n, a in image.axes.items()}

@@ -1,0 +1,372 @@
+"""The simulated field devices: CSP axis drive, PV belt drive, CiA 406 encoder, CiA 401 I/O.
+
+Each is a :class:`~sim_hw.node.SimNode` whose live objects come from its physics.
+Units inside a device are the device's: counts, counts/s, counts/s^2 (as on the bus).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
+
+from drivers.canopen import objects as o
+from drivers.canopen.cia402 import DriveState
+from drivers.canopen.eds import Eds
+from sim_hw.cia402_device import DriveStateMachine
+from sim_hw.node import Send, SimNode, Value
+
+NS_PER_S: Final = 1_000_000_000
+DEFAULT_BANDWIDTH_HZ: Final = 40.0
+FOLLOWING_ERROR_DEFAULT_COUNTS: Final = 2000
+EXPONENT_BASE: Final = 10.0
+BRAKE_MARGIN: Final = 0.7
+"""Share of the acceleration limit the position loop plans to brake with."""
+DEFAULT_INTERPOLATION_S: Final = 0.002
+INT8_SIGN: Final = 0x80
+INT8_RANGE: Final = 0x100
+_HALT: Final = int(o.Controlword.HALT)
+_SW_FOLLOWS: Final = int(o.Statusword.DRIVE_FOLLOWS_COMMAND)
+_SW_FOLLOWING_ERROR: Final = int(o.Statusword.FOLLOWING_ERROR)
+_SW_LIMIT: Final = int(o.Statusword.INTERNAL_LIMIT_ACTIVE)
+_SW_TARGET_REACHED: Final = int(o.Statusword.TARGET_REACHED)
+_CSP: Final = int(o.OperationMode.CYCLIC_SYNC_POSITION)
+_PV: Final = int(o.OperationMode.PROFILE_VELOCITY)
+_PARAMETERS: Final = frozenset(
+    {
+        o.INTERPOLATION_TIME_PERIOD,
+        o.SOFTWARE_POSITION_LIMIT,
+        o.FOLLOWING_ERROR_WINDOW,
+        o.QUICK_STOP_DECELERATION,
+        o.PROFILE_ACCELERATION,
+        o.PROFILE_DECELERATION,
+    }
+)
+
+
+@dataclass(frozen=True)
+class DriveDynamics:
+    """What the motor and its position loop can do (counts units).
+
+    Attributes:
+        bandwidth_hz: position loop bandwidth (P gain = 2 pi f, 1/s).
+        max_velocity: counts/s.
+        max_acceleration: counts/s^2.
+    """
+
+    bandwidth_hz: float
+    max_velocity: float
+    max_acceleration: float
+
+
+class Cia402Drive(SimNode):
+    """Common part of the simulated CiA 402 drives: state machine and objects."""
+
+    def __init__(self, name: str, node_id: int, eds: Eds, send: Send) -> None:
+        super().__init__(name, node_id, eds, send)
+        self.sm = DriveStateMachine()
+        self.mode = 0
+        self.position = 0.0
+        """counts."""
+        self.velocity = 0.0
+        """counts/s."""
+        self.halt = False
+        self.qs_decel = 1.0
+        self.profile_accel = 1.0
+        self.profile_decel = 1.0
+        self.live[(o.STATUSWORD, 0)] = self.statusword
+        self.live[(o.MODES_OF_OPERATION_DISPLAY, 0)] = lambda: self.mode
+        self.live[(o.POSITION_ACTUAL_VALUE, 0)] = lambda: round(self.position)
+        self.live[(o.VELOCITY_ACTUAL_VALUE, 0)] = lambda: round(self.velocity)
+        self.refresh_parameters()
+
+    def statusword(self) -> int:
+        return self.sm.statusword(self.status_extra())
+
+    def status_extra(self) -> int:
+        return 0
+
+    def on_write(self, index: int, sub: int, value: Value) -> None:
+        if index == o.CONTROLWORD:
+            before = self.sm.state
+            cw = int(value)
+            self.sm.controlword(cw)
+            self.halt = bool(cw & _HALT)
+            if self.sm.state is not before:
+                self.on_state_change(before, self.sm.state)
+        elif index == o.MODES_OF_OPERATION:
+            self.mode = int(value)
+        elif index in _PARAMETERS:
+            self.refresh_parameters()
+
+    def refresh_parameters(self) -> None:
+        """Re-read the parameters the motion uses every step from the dictionary."""
+        self.qs_decel = float(max(1, self.get_int(o.QUICK_STOP_DECELERATION)))
+        self.profile_accel = float(max(1, self.get_int(o.PROFILE_ACCELERATION)))
+        self.profile_decel = float(max(1, self.get_int(o.PROFILE_DECELERATION)))
+
+    def on_state_change(self, before: DriveState, after: DriveState) -> None:
+        """Hook for the motion part."""
+
+    def on_heartbeat_lost(self, node_id: int, t_ns: int) -> None:
+        """Drive watchdog: the master is gone -> fault reaction (quick stop ramp), FAULT."""
+        self.trip(o.EMCY_HEARTBEAT_ERROR, persistent=False, send_emcy=False)
+
+    def trip(self, code: int, persistent: bool = False, send_emcy: bool = True) -> None:
+        """Drive fault (fault injection or watchdog): fault reaction, then FAULT."""
+        if self.sm.fault(code, persistent) and send_emcy:
+            self.emcy(code, o.ERROR_REGISTER_GENERIC | o.ERROR_REGISTER_CURRENT)
+
+    def clear_fault_cause(self) -> None:
+        self.sm.fault_cause_active = False
+
+    def on_reset(self) -> None:
+        self.sm = DriveStateMachine()
+        self.mode = 0
+        self.refresh_parameters()
+
+    def _stop_ramp(self, decel: float, dt: float) -> bool:
+        """Decelerate at ``decel`` counts/s^2; True once stopped."""
+        dv = decel * dt
+        if abs(self.velocity) <= dv:
+            self.position += self.velocity * dt / 2.0
+            self.velocity = 0.0
+            return True
+        step = math.copysign(dv, self.velocity)
+        self.position += (self.velocity - step / 2.0) * dt
+        self.velocity -= step
+        return False
+
+    def _reactions(self, dt: float) -> bool:
+        """Quick stop / fault reaction ramps; True if one is running."""
+        s = self.sm.state
+        if s is DriveState.QUICK_STOP_ACTIVE:
+            if self._stop_ramp(self.qs_decel, dt):
+                self.sm.quick_stop_done()
+            return True
+        if s is DriveState.FAULT_REACTION_ACTIVE:
+            if self._stop_ramp(self.qs_decel, dt):
+                self.sm.fault_reaction_done()
+            return True
+        if s is not DriveState.OPERATION_ENABLED:
+            self.velocity = 0.0
+            return True
+        return False
+
+
+class AxisDrive(Cia402Drive):
+    """CiA 402 drive in cyclic synchronous position (mode 8).
+
+    At each SYNC the received target 0x607A (clamped to the software limits 0x607D)
+    becomes the end of a linear interpolation over the interpolation period 0x60C2;
+    the position loop follows it with velocity feed-forward from the setpoint
+    difference, a P gain set by the bandwidth and the velocity and acceleration limits
+    of :class:`DriveDynamics`, so the following error is real.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        node_id: int,
+        eds: Eds,
+        send: Send,
+        dynamics: DriveDynamics,
+        initial_counts: float = 0.0,
+    ) -> None:
+        super().__init__(name, node_id, eds, send)
+        self.dyn = dynamics
+        self.position = float(initial_counts)
+        self.ref_start = self.position
+        self.ref_end = self.position
+        self.ref_t0_ns = 0
+        self.v_ff = 0.0
+        self.reference = self.position
+        self.limited = False
+        self.live[(o.POSITION_DEMAND_VALUE, 0)] = lambda: round(self.reference)
+        self.live[(o.FOLLOWING_ERROR_ACTUAL_VALUE, 0)] = lambda: round(
+            self.reference - self.position
+        )
+        self.live[(o.SUPPORTED_DRIVE_MODES, 0)] = lambda: self.eds.default_int(
+            o.SUPPORTED_DRIVE_MODES
+        )
+        self.interpolation_s = DEFAULT_INTERPOLATION_S
+        self.limit_lo = -(1 << 31)
+        self.limit_hi = (1 << 31) - 1
+        self.fe_window = float(FOLLOWING_ERROR_DEFAULT_COUNTS)
+        self.refresh_parameters()
+
+    def status_extra(self) -> int:
+        extra = 0
+        error = abs(self.reference - self.position)
+        if self.sm.state is DriveState.OPERATION_ENABLED and self.mode == _CSP:
+            extra |= _SW_FOLLOWS
+            if error > self.fe_window:
+                extra |= _SW_FOLLOWING_ERROR
+        if self.limited:
+            extra |= _SW_LIMIT
+        if abs(self.velocity) < 1.0 and error < 1.0:
+            extra |= _SW_TARGET_REACHED
+        return extra
+
+    def refresh_parameters(self) -> None:
+        super().refresh_parameters()
+        if not hasattr(self, "limit_lo"):
+            return
+        m = self.get_int(o.INTERPOLATION_TIME_PERIOD, o.INTERPOLATION_PERIOD_MANTISSA)
+        e = self.get_int(o.INTERPOLATION_TIME_PERIOD, o.INTERPOLATION_PERIOD_EXPONENT)
+        if e >= INT8_SIGN:
+            e -= INT8_RANGE
+        period = m * EXPONENT_BASE**e
+        self.interpolation_s = period if period > 0 else DEFAULT_INTERPOLATION_S
+        lo = self.get_int(o.SOFTWARE_POSITION_LIMIT, o.SOFTWARE_LIMIT_MIN)
+        hi = self.get_int(o.SOFTWARE_POSITION_LIMIT, o.SOFTWARE_LIMIT_MAX)
+        if lo >= hi:
+            lo, hi = -(1 << 31), (1 << 31) - 1
+        self.limit_lo, self.limit_hi = lo, hi
+        self.fe_window = float(
+            self.get_int(o.FOLLOWING_ERROR_WINDOW) or FOLLOWING_ERROR_DEFAULT_COUNTS
+        )
+
+    def on_state_change(self, before: DriveState, after: DriveState) -> None:
+        if after is DriveState.OPERATION_ENABLED:
+            self._hold()
+
+    def _hold(self) -> None:
+        self.ref_start = self.ref_end = self.reference = self.position
+        self.v_ff = 0.0
+
+    def on_sync(self, t_ns: int) -> None:
+        if self.sm.state is not DriveState.OPERATION_ENABLED or self.mode != _CSP:
+            return
+        if self.halt:
+            self._hold()
+            return
+        target = self.get_int(o.TARGET_POSITION)
+        clamped = min(max(target, self.limit_lo), self.limit_hi)
+        self.limited = clamped != target
+        self.ref_start = self.ref_end
+        self.ref_end = float(clamped)
+        self.ref_t0_ns = t_ns
+        self.v_ff = (self.ref_end - self.ref_start) / self.interpolation_s
+
+    def advance(self, t_ns: int, dt_s: float) -> None:
+        if dt_s <= 0.0:
+            return
+        if self._reactions(dt_s):
+            self.reference = self.position
+            return
+        if self.halt or self.mode != _CSP:
+            if self._stop_ramp(self.profile_decel, dt_s):
+                self._hold()
+            self.reference = self.position
+            return
+        period = self.interpolation_s
+        frac = (t_ns - self.ref_t0_ns) / NS_PER_S / period
+        if frac >= 1.0:
+            r_end = self.ref_end
+            v_ff = 0.0 if (t_ns - self.ref_t0_ns) / NS_PER_S - dt_s >= period else self.v_ff
+        else:
+            r_end = self.ref_start + (self.ref_end - self.ref_start) * frac
+            v_ff = self.v_ff
+        self.reference = r_end
+        dyn = self.dyn
+        gain = min(1.0, 2.0 * math.pi * dyn.bandwidth_hz * dt_s)
+        error = r_end - self.position - v_ff * dt_s
+        v_fb = gain * error / dt_s
+        # Never faster than the axis can still brake within the remaining error.
+        v_brake = math.sqrt(2.0 * BRAKE_MARGIN * dyn.max_acceleration * abs(error))
+        v_fb = min(max(v_fb, -v_brake), v_brake)
+        v_cmd = v_ff + v_fb
+        vmax = dyn.max_velocity
+        v_cmd = min(max(v_cmd, -vmax), vmax)
+        dv_max = dyn.max_acceleration * dt_s
+        v_new = min(max(v_cmd, self.velocity - dv_max), self.velocity + dv_max)
+        self.position += 0.5 * (self.velocity + v_new) * dt_s
+        self.velocity = v_new
+
+
+class BeltDrive(Cia402Drive):
+    """CiA 402 drive in profile velocity mode (3): ramps to target velocity 0x60FF."""
+
+    def status_extra(self) -> int:
+        target = (
+            self.get_int(o.TARGET_VELOCITY) if self.sm.state is DriveState.OPERATION_ENABLED else 0
+        )
+        return _SW_TARGET_REACHED if abs(self.velocity - target) < 1.0 else 0
+
+    def advance(self, t_ns: int, dt_s: float) -> None:
+        if dt_s <= 0.0 or self._reactions(dt_s):
+            return
+        target = 0.0
+        if self.mode == _PV and not self.halt:
+            target = float(self.get_int(o.TARGET_VELOCITY))
+        accelerating = abs(target) > abs(self.velocity)
+        dv = (self.profile_accel if accelerating else self.profile_decel) * dt_s
+        v_new = min(max(target, self.velocity - dv), self.velocity + dv)
+        self.position += 0.5 * (self.velocity + v_new) * dt_s
+        self.velocity = v_new
+
+
+class Encoder(SimNode):
+    """CiA 406 encoder on the belt: 32-bit position 0x6004 that wraps.
+
+    Args:
+        count_fn: the true count (unwrapped, int) from the plant.
+    """
+
+    def __init__(
+        self, name: str, node_id: int, eds: Eds, send: Send, count_fn: Callable[[], int]
+    ) -> None:
+        super().__init__(name, node_id, eds, send)
+        self.count_fn = count_fn
+        self.frozen_at: int | None = None
+        self.offset = 0
+        self.live[(o.ENCODER_POSITION_VALUE, 0)] = self.raw_count
+
+    def raw_count(self) -> int:
+        """The 32-bit count as sent (frozen / jumped by fault injection)."""
+        if self.frozen_at is not None:
+            return self.frozen_at
+        return (self.count_fn() + self.offset) % o.ENCODER_COUNT_MODULUS
+
+
+class IoModule(SimNode):
+    """CiA 401 module: 8 inputs 0x6000:1 from the plant, 8 outputs 0x6200:1 to it.
+
+    On loss of the master's heartbeat the outputs go to 0 (jet, spindle, lights off).
+
+    Args:
+        inputs_fn: the input byte now.
+        outputs_fn: called with the new output byte whenever it changes.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        node_id: int,
+        eds: Eds,
+        send: Send,
+        inputs_fn: Callable[[], int],
+        outputs_fn: Callable[[int], None],
+    ) -> None:
+        super().__init__(name, node_id, eds, send)
+        self.inputs_fn = inputs_fn
+        self.outputs_fn = outputs_fn
+        self.outputs = 0
+        self.live[(o.DIGITAL_INPUTS_8, o.IO_FIRST_BLOCK)] = inputs_fn
+
+    def on_write(self, index: int, sub: int, value: Value) -> None:
+        if index == o.DIGITAL_OUTPUTS_8 and sub == o.IO_FIRST_BLOCK:
+            self._set_outputs(int(value))
+
+    def _set_outputs(self, value: int) -> None:
+        if value != self.outputs:
+            self.outputs = value
+            self.outputs_fn(value)
+
+    def on_heartbeat_lost(self, node_id: int, t_ns: int) -> None:
+        self._set_outputs(0)
+
+    def on_reset(self) -> None:
+        self._set_outputs(0)

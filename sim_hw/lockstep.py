@@ -1,0 +1,95 @@
+"""Controller master and simulated plant wired together in lockstep, in one thread.
+
+:class:`LockstepRig` owns a virtual time line (integer ns), a
+:class:`~drivers.lockstep.LockstepHub`, the plant on one endpoint and the master's
+bus on another. It is the smallest harness for tests and benchmarks; the cell's
+``controller simulate`` can use it or wire the same parts to its own virtual clock:
+
+    rig = LockstepRig(cell, objects=objs, trace_path="trace.log")
+    rig.start_up()
+    for _ in range(n):
+        image = rig.master.read(rig.now_ns)
+        rig.master.write(command_from(image), rig.now_ns)
+        rig.advance_cycle()          # virtual time += period, plant steps to it
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Final
+
+from controller.configuration.cell import BusConfig, BusInterface, CellConfig
+from drivers.bus import TraceRecorder, open_bus
+from drivers.canopen.master import CellMaster, StartupReport
+from drivers.lockstep import LockstepHub
+from sim_hw.objects import TuberSpec
+from sim_hw.plant import SimPlant
+
+NS_PER_S: Final = 1_000_000_000
+NS_PER_US: Final = 1_000
+
+
+class LockstepRig:
+    """Master + plant on a lockstep hub with a virtual clock.
+
+    Args:
+        cell: the machine; its bus section is replaced by a lockstep bus.
+        objects: tubers for the plant.
+        trace_path: record every frame the master sends and receives there.
+        axis_eds: per node name, an EDS the simulated device loads instead.
+        encoder_initial_count: encoder count at belt travel 0.
+        boot_delay_ns: devices power on this long after t = 0.
+    """
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        *,
+        objects: Sequence[TuberSpec] = (),
+        trace_path: str | Path | None = None,
+        axis_eds: dict[str, Path] | None = None,
+        encoder_initial_count: int = 0,
+        boot_delay_ns: int = 0,
+    ) -> None:
+        self.cell = dataclasses.replace(cell, bus=BusConfig(BusInterface.LOCKSTEP, "lockstep"))
+        self.now_ns = 0
+        self.period_ns = cell.cycle.period_us * NS_PER_US
+        self.hub = LockstepHub(self._now)
+        self.plant_bus = self.hub.connect("plant")
+        self.plant = SimPlant(
+            self.cell,
+            self.plant_bus,
+            objects=objects,
+            axis_eds=axis_eds,
+            encoder_initial_count=encoder_initial_count,
+            boot_delay_ns=boot_delay_ns,
+        )
+        self.trace = TraceRecorder(trace_path) if trace_path is not None else None
+        self.master_bus = open_bus(self.cell.bus, hub=self.hub)
+        self.master = CellMaster(self.cell, self.master_bus, trace=self.trace)
+
+    def _now(self) -> int:
+        return self.now_ns
+
+    def wait(self, seconds: float) -> None:
+        """Advance virtual time by ``seconds`` and step the plant (the master's wait_fn)."""
+        self.now_ns += max(1, round(seconds * NS_PER_S))
+        self.plant.step(self.now_ns)
+
+    def start_up(self) -> StartupReport:
+        """Run the master's start-up on the virtual clock."""
+        return self.master.start_up(self._now, self.wait)
+
+    def advance_cycle(self) -> None:
+        """Virtual time += one cycle period; the plant steps to it."""
+        self.now_ns += self.period_ns
+        self.plant.step(self.now_ns)
+
+    def close(self) -> None:
+        """Close the trace file and the endpoints."""
+        if self.trace is not None:
+            self.trace.close()
+        self.master_bus.shutdown()
+        self.plant_bus.shutdown()

@@ -1,0 +1,452 @@
+"""A simulated CANopen slave (CiA 301): object dictionary from an EDS, NMT, SDO server,
+heartbeat producer and consumer, EMCY, and PDOs on SYNC as the master mapped them.
+
+A device (drive, encoder, I/O) subclasses :class:`SimNode` and provides live
+objects (``self.live[(index, sub)] = getter``) and reacts to writes
+(:meth:`SimNode.on_write`), to SYNC (:meth:`SimNode.on_sync`) and to the loss of a
+consumed heartbeat (:meth:`SimNode.on_heartbeat_lost`). The node never reads a clock:
+every entry point takes the plant's time ``t_ns``.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
+
+from drivers.canopen import objects as o
+from drivers.canopen.eds import STRUCT_BITS, VISIBLE_STRING, Eds
+from drivers.canopen.emcy import encode_emcy
+from drivers.canopen.sdo import (
+    SdoCommand,
+    abort_frame,
+    download_response,
+    parse_request,
+    upload_response,
+    upload_segment,
+)
+
+NS_PER_MS: Final = 1_000_000
+COMM_AREA_END: Final = 0x2000
+"""Objects below this index are the communication profile (reset by reset communication)."""
+Value = int | float | str | bytes
+Send = Callable[[int, bytes], None]
+
+
+@dataclass
+class _TxPdo:
+    cob_id: int
+    transmission_type: int
+    codec: struct.Struct
+    getters: tuple[Callable[[], Value], ...]
+    count: int = 0
+
+
+@dataclass
+class _RxPdo:
+    cob_id: int
+    transmission_type: int
+    codec: struct.Struct
+    entries: tuple[tuple[int, int], ...]
+    pending: bytes | None = None
+
+
+@dataclass
+class _Consumer:
+    node_id: int
+    time_ns: int
+    last_ns: int = -1
+    armed: bool = False
+
+
+class SimNode:
+    """One simulated slave on the bus.
+
+    Args:
+        name: the node name of the cell file.
+        node_id: CANopen node id (1-127).
+        eds: its object dictionary (defaults become the initial values).
+        send: ``send(cob_id, data)`` puts a frame on the bus.
+    """
+
+    def __init__(self, name: str, node_id: int, eds: Eds, send: Send) -> None:
+        self.name = name
+        self.node_id = node_id
+        self.eds = eds
+        self._send_frame = send
+        self.live: dict[tuple[int, int], Callable[[], Value]] = {}
+        self.values: dict[tuple[int, int], Value] = {}
+        self.nmt_state = o.NmtState.BOOT_UP
+        self.powered = False
+        # Fault injection.
+        self.silent = False
+        self.drop_tpdos = 0
+        self.delay_tpdo_cycles = 0
+        self._delayed: deque[tuple[int, int, bytes]] = deque()
+        self._sync_count = 0
+        self._tpdos: list[_TxPdo] = []
+        self._rpdos: dict[int, _RxPdo] = {}
+        self._consumers: dict[int, _Consumer] = {}
+        self._pdo_dirty = True
+        self._segment: bytes = b""
+        self._segment_toggle = 0
+        self._next_hb_ns = 0
+        self.on_routes_changed: Callable[[], None] = lambda: None
+        """Called when the COB-IDs this node listens to change (the plant rebuilds routes)."""
+        self._hb_period_ns = 0
+        self._load_defaults(comm_only=False)
+
+    # --- dictionary -------------------------------------------------------------------
+
+    def _load_defaults(self, comm_only: bool) -> None:
+        for info in self.eds.variables():
+            if comm_only and not o.DEVICE_TYPE <= info.index < COMM_AREA_END:
+                continue
+            default = info.default
+            if default is None:
+                default = "" if info.data_type == VISIBLE_STRING else 0
+            self.values[(info.index, info.sub)] = default
+        self._config_changed()
+        self._hb_period_ns = self.get_int(o.PRODUCER_HEARTBEAT_TIME) * NS_PER_MS
+
+    def _config_changed(self) -> None:
+        self._pdo_dirty = True
+        self.on_routes_changed()
+
+    def get(self, index: int, sub: int = 0) -> Value:
+        """Current value of ``index:sub`` (live objects are read from the device)."""
+        getter = self.live.get((index, sub))
+        if getter is not None:
+            return getter()
+        return self.values.get((index, sub), 0)
+
+    def get_int(self, index: int, sub: int = 0) -> int:
+        v = self.get(index, sub)
+        return int(v) if isinstance(v, int | float) else 0
+
+    def set_value(self, index: int, sub: int, value: Value) -> None:
+        """Store a value (from SDO or RPDO) and let the device react."""
+        self.values[(index, sub)] = value
+        if index < COMM_AREA_END:
+            if o.RPDO_COMM_BASE <= index < o.TPDO_MAP_BASE + len(o.TPDO_BASES) or index in (
+                o.CONSUMER_HEARTBEAT_TIME,
+                o.COB_ID_SYNC,
+            ):
+                self._config_changed()
+            elif index == o.PRODUCER_HEARTBEAT_TIME:
+                self._hb_period_ns = int(value) * NS_PER_MS
+        self.on_write(index, sub, value)
+
+    # --- device hooks -------------------------------------------------------------------
+
+    def on_write(self, index: int, sub: int, value: Value) -> None:
+        """A value was written by SDO or RPDO."""
+
+    def on_sync(self, t_ns: int) -> None:
+        """SYNC received (after the synchronous RPDOs were applied)."""
+
+    def on_heartbeat_lost(self, node_id: int, t_ns: int) -> None:
+        """A consumed heartbeat exceeded its consumer time."""
+
+    def on_reset(self) -> None:
+        """NMT reset node: the application restarts."""
+
+    def advance(self, t_ns: int, dt_s: float) -> None:
+        """Physics of the device over ``dt_s`` ending at ``t_ns``."""
+
+    # --- bus output ---------------------------------------------------------------------
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        if not self.silent and self.powered:
+            self._send_frame(cob_id, data)
+
+    def emcy(self, code: int, register: int = o.ERROR_REGISTER_GENERIC, extra: bytes = b"") -> None:
+        """Send an EMCY frame (also while stopped, as CiA 301 allows)."""
+        self.values[(o.ERROR_REGISTER, 0)] = register
+        cob = self.get_int(o.COB_ID_EMCY) & o.COB_ID_MASK_11BIT
+        if not self.get_int(o.COB_ID_EMCY) & o.PDO_COB_ID_INVALID:
+            self.send(cob, encode_emcy(code, register, extra))
+
+    # --- NMT and boot -------------------------------------------------------------------
+
+    def power_on(self, t_ns: int) -> None:
+        """Boot: send the boot-up message and enter PRE-OPERATIONAL."""
+        self.powered = True
+        self._boot(t_ns)
+
+    def _boot(self, t_ns: int) -> None:
+        self.nmt_state = o.NmtState.PRE_OPERATIONAL
+        self._consumers.clear()
+        self._config_changed()
+        self.send(o.HEARTBEAT_BASE + self.node_id, bytes([o.NmtState.BOOT_UP]))
+        self._next_hb_ns = t_ns
+
+    def handle_nmt(self, data: bytes, t_ns: int) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id) or not self.powered:
+            return
+        cmd = data[0]
+        if cmd == o.NmtCommand.START:
+            self.nmt_state = o.NmtState.OPERATIONAL
+            self._rebuild()
+        elif cmd == o.NmtCommand.STOP:
+            self.nmt_state = o.NmtState.STOPPED
+        elif cmd == o.NmtCommand.PRE_OPERATIONAL:
+            self.nmt_state = o.NmtState.PRE_OPERATIONAL
+        elif cmd == o.NmtCommand.RESET_NODE:
+            self._load_defaults(comm_only=False)
+            self.on_reset()
+            self._boot(t_ns)
+        elif cmd == o.NmtCommand.RESET_COMMUNICATION:
+            self._load_defaults(comm_only=True)
+            self._boot(t_ns)
+
+    # --- SDO server ---------------------------------------------------------------------
+
+    def handle_sdo(self, data: bytes) -> None:
+        if self.nmt_state == o.NmtState.STOPPED or self.silent:
+            return
+        req = parse_request(data)
+        tx = o.SDO_TX_BASE + self.node_id
+        if req is None:
+            return
+        if req.command is SdoCommand.UPLOAD_SEGMENT:
+            if not self._segment:
+                self.send(tx, abort_frame(0, 0, o.SdoAbort.INVALID_COMMAND))
+                return
+            frame, self._segment = upload_segment(self._segment, req.toggle)
+            self.send(tx, frame)
+            return
+        info = self.eds.info(req.index, req.sub)
+        if info is None:
+            code = o.SdoAbort.NO_SUBINDEX if self.eds.has(req.index) else o.SdoAbort.NO_OBJECT
+            self.send(tx, abort_frame(req.index, req.sub, code))
+            return
+        if req.command is SdoCommand.INITIATE_UPLOAD:
+            if info.access == "wo":
+                self.send(tx, abort_frame(req.index, req.sub, o.SdoAbort.WRITE_ONLY))
+                return
+            value = self.get(req.index, req.sub)
+            raw = self._encode(info.struct_code, value)
+            frame, rest = upload_response(req.index, req.sub, raw)
+            self._segment = rest
+            self.send(tx, frame)
+            return
+        if req.command is SdoCommand.INITIATE_DOWNLOAD:
+            if not info.writable:
+                self.send(tx, abort_frame(req.index, req.sub, o.SdoAbort.READ_ONLY))
+                return
+            fmt = info.struct_code
+            if fmt is None or len(req.data) != STRUCT_BITS[fmt] // 8:
+                self.send(tx, abort_frame(req.index, req.sub, o.SdoAbort.LENGTH_MISMATCH))
+                return
+            (value,) = struct.unpack("<" + fmt, req.data)
+            problem = self._check_write(req.index, req.sub, int(value))
+            if problem:
+                self.send(tx, abort_frame(req.index, req.sub, problem))
+                return
+            self.set_value(req.index, req.sub, value)
+            self.send(tx, download_response(req.index, req.sub))
+            return
+        self.send(tx, abort_frame(req.index, req.sub, o.SdoAbort.INVALID_COMMAND))
+
+    @staticmethod
+    def _encode(code: str | None, value: Value) -> bytes:
+        if code is None or isinstance(value, str | bytes):
+            if isinstance(value, str):
+                return value.encode()
+            return value if isinstance(value, bytes) else str(value).encode()
+        if code in "fd":
+            return struct.pack("<" + code, float(value))
+        v = int(value)
+        bits = STRUCT_BITS[code]
+        v &= (1 << bits) - 1
+        if code.islower() and v >= 1 << (bits - 1):
+            v -= 1 << bits
+        return struct.pack("<" + code, v)
+
+    def _check_write(self, index: int, sub: int, value: int) -> int:
+        """SDO abort code for an invalid PDO mapping write, else 0."""
+        is_map = o.RPDO_MAP_BASE <= index < o.RPDO_MAP_BASE + len(o.RPDO_BASES) or (
+            o.TPDO_MAP_BASE <= index < o.TPDO_MAP_BASE + len(o.TPDO_BASES)
+        )
+        if not is_map:
+            return 0
+        if sub == o.PDO_MAP_COUNT:
+            total = 0
+            for k in range(1, value + 1):
+                entry = self.get_int(index, k)
+                info = self.eds.info(entry >> 16, (entry >> 8) & 0xFF)
+                if info is None or not info.pdo_mappable:
+                    return o.SdoAbort.CANNOT_MAP
+                total += entry & 0xFF
+            if total > o.CAN_MAX_DLC * 8:
+                return o.SdoAbort.PDO_TOO_LONG
+        return 0
+
+    # --- PDOs ---------------------------------------------------------------------------
+
+    def _getter(self, index: int, sub: int) -> Callable[[], Value]:
+        live = self.live.get((index, sub))
+        if live is not None:
+            return live
+        values = self.values
+        return lambda: values.get((index, sub), 0)
+
+    def _rebuild(self) -> None:
+        self._tpdos = []
+        self._rpdos = {}
+        for n in range(len(o.TPDO_BASES)):
+            comm = o.TPDO_COMM_BASE + n
+            if (comm, o.PDO_COMM_COB_ID) in self.values:
+                cob = self.get_int(comm, o.PDO_COMM_COB_ID)
+                if not cob & o.PDO_COB_ID_INVALID:
+                    entries = self._mapping(o.TPDO_MAP_BASE + n)
+                    codes = "<" + "".join(self._code(i, s) for i, s in entries)
+                    self._tpdos.append(
+                        _TxPdo(
+                            cob & o.COB_ID_MASK_11BIT,
+                            self.get_int(comm, o.PDO_COMM_TRANSMISSION_TYPE),
+                            struct.Struct(codes),
+                            tuple(self._getter(i, s) for i, s in entries),
+                        )
+                    )
+            comm = o.RPDO_COMM_BASE + n
+            if (comm, o.PDO_COMM_COB_ID) in self.values:
+                cob = self.get_int(comm, o.PDO_COMM_COB_ID)
+                if not cob & o.PDO_COB_ID_INVALID:
+                    entries = self._mapping(o.RPDO_MAP_BASE + n)
+                    codes = "<" + "".join(self._code(i, s) for i, s in entries)
+                    self._rpdos[cob & o.COB_ID_MASK_11BIT] = _RxPdo(
+                        cob & o.COB_ID_MASK_11BIT,
+                        self.get_int(comm, o.PDO_COMM_TRANSMISSION_TYPE),
+                        struct.Struct(codes),
+                        entries,
+                    )
+        self._consumers = {}
+        for sub in range(1, 128):
+            if (o.CONSUMER_HEARTBEAT_TIME, sub) not in self.values:
+                break
+            v = self.get_int(o.CONSUMER_HEARTBEAT_TIME, sub)
+            nid = (v >> o.CONSUMER_HEARTBEAT_NODE_SHIFT) & o.NODE_ID_MASK
+            ms = v & o.CONSUMER_HEARTBEAT_TIME_MASK
+            if nid and ms:
+                self._consumers[nid] = _Consumer(nid, ms * NS_PER_MS)
+        self._pdo_dirty = False
+
+    def _mapping(self, index: int) -> tuple[tuple[int, int], ...]:
+        count = self.get_int(index, o.PDO_MAP_COUNT)
+        out = []
+        for k in range(1, count + 1):
+            entry = self.get_int(index, k)
+            out.append((entry >> 16, (entry >> 8) & 0xFF))
+        return tuple(out)
+
+    def _code(self, index: int, sub: int) -> str:
+        info = self.eds.info(index, sub)
+        code = info.struct_code if info is not None else None
+        return code or "B"
+
+    @property
+    def sync_cob_id(self) -> int:
+        return self.get_int(o.COB_ID_SYNC) & o.COB_ID_MASK_11BIT
+
+    def rpdo_cob_ids(self) -> list[int]:
+        if self._pdo_dirty:
+            self._rebuild()
+        return list(self._rpdos)
+
+    def consumed_nodes(self) -> list[int]:
+        if self._pdo_dirty:
+            self._rebuild()
+        return list(self._consumers)
+
+    def handle_rpdo(self, cob_id: int, data: bytes) -> None:
+        if self.nmt_state != o.NmtState.OPERATIONAL:
+            return
+        if self._pdo_dirty:
+            self._rebuild()
+        pdo = self._rpdos.get(cob_id)
+        if pdo is None:
+            return
+        if len(data) < pdo.codec.size:
+            self.emcy(o.EMCY_PDO_LENGTH, o.ERROR_REGISTER_COMMUNICATION)
+            return
+        if pdo.transmission_type <= o.TRANSMISSION_SYNC_MAX:
+            pdo.pending = bytes(data[: pdo.codec.size])
+        else:
+            self._apply(pdo, bytes(data[: pdo.codec.size]))
+
+    def _apply(self, pdo: _RxPdo, data: bytes) -> None:
+        for (index, sub), value in zip(pdo.entries, pdo.codec.unpack(data), strict=True):
+            self.set_value(index, sub, value)
+
+    def handle_sync(self, t_ns: int) -> None:
+        """SYNC: sample and send the synchronous TPDOs, apply the synchronous RPDOs."""
+        if self.nmt_state != o.NmtState.OPERATIONAL or not self.powered:
+            return
+        if self._pdo_dirty:
+            self._rebuild()
+        self._sync_count += 1
+        for pdo in self._tpdos:
+            tt = pdo.transmission_type
+            if not o.TRANSMISSION_SYNC_EVERY <= tt <= o.TRANSMISSION_SYNC_MAX:
+                continue
+            pdo.count += 1
+            if pdo.count < tt:
+                continue
+            pdo.count = 0
+            data = pdo.codec.pack(*[g() for g in pdo.getters])
+            self._send_tpdo(pdo.cob_id, data)
+        while self._delayed and self._delayed[0][0] <= self._sync_count:
+            _, cob, data = self._delayed.popleft()
+            self.send(cob, data)
+        for rp in self._rpdos.values():
+            if rp.pending is not None:
+                data, rp.pending = rp.pending, None
+                self._apply(rp, data)
+        self.on_sync(t_ns)
+
+    def _send_tpdo(self, cob: int, data: bytes) -> None:
+        if self.drop_tpdos > 0:
+            self.drop_tpdos -= 1
+            return
+        if self.delay_tpdo_cycles > 0:
+            self._delayed.append((self._sync_count + self.delay_tpdo_cycles, cob, data))
+            return
+        self.send(cob, data)
+
+    # --- heartbeat ----------------------------------------------------------------------
+
+    def handle_heartbeat(self, node_id: int, data: bytes, t_ns: int) -> None:
+        c = self._consumers.get(node_id)
+        if c is None or not data:
+            return
+        c.last_ns = t_ns
+        c.armed = True
+
+    def tick(self, t_ns: int) -> None:
+        """Timers at ``t_ns``: heartbeat production and consumer supervision."""
+        if not self.powered:
+            return
+        period = self._hb_period_ns
+        if period > 0:
+            if t_ns >= self._next_hb_ns:
+                self.send(o.HEARTBEAT_BASE + self.node_id, bytes([self.nmt_state]))
+                self._next_hb_ns += period
+                if self._next_hb_ns <= t_ns:
+                    self._next_hb_ns = t_ns + period
+        else:
+            self._next_hb_ns = t_ns
+        if not self._consumers:
+            return
+        if self._pdo_dirty:
+            self._rebuild()
+        for c in self._consumers.values():
+            if c.armed and t_ns - c.last_ns > c.time_ns:
+                c.armed = False
+                self.emcy(
+                    o.EMCY_HEARTBEAT_ERROR, o.ERROR_REGISTER_COMMUNICATION, bytes([c.node_id])
+                )
+                self.on_heartbeat_lost(c.node_id, t_ns)
