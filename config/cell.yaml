@@ -48,7 +48,7 @@ axes:
     max_acceleration_mm_s2: 20000
     max_jerk_mm_s3: 1000000
     quick_stop_deceleration_mm_s2: 30000
-    following_error_window_mm: 2.0
+    following_error_window_mm: 5.0
     park_mm: 60.0
   y:
     node: axis_y
@@ -60,7 +60,7 @@ axes:
     max_acceleration_mm_s2: 20000
     max_jerk_mm_s3: 1000000
     quick_stop_deceleration_mm_s2: 30000
-    following_error_window_mm: 2.0
+    following_error_window_mm: 5.0
     park_mm: 150.0
   z:
     node: axis_z
@@ -72,7 +72,7 @@ axes:
     max_acceleration_mm_s2: 15000
     max_jerk_mm_s3: 800000
     quick_stop_deceleration_mm_s2: 30000
-    following_error_window_mm: 2.0
+    following_error_window_mm: 5.0
     park_mm: 120.0
 
 belt:

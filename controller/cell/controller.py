@@ -51,7 +51,6 @@ from controller.motion.treatment import (
 
 STARTUP_TIMEOUT_S = 10.0
 BELT_AT_SPEED_FRACTION = 0.95
-PATH_LOOKAHEAD_SCANS = 2
 ARRIVAL_TOLERANCE_MM = 0.05
 SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
 
@@ -99,6 +98,8 @@ class _Treatment:
     phase: int = 0
     dwell_left_s: float = 0.0
     program: Any = None
+    point: tuple[float, float, float] | None = None
+    point_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class CellController:
@@ -112,12 +113,18 @@ class CellController:
         planner: PlanService,
         on_capture: Callable[[CaptureRecord], None],
         dead_time_s: float | None = None,
+        io_dead_time_s: float | None = None,
     ) -> None:
         self.cell = cell
         self.recipe = recipe
         self.recipes: dict[str, Recipe] = {recipe.name: recipe}
         self.period_s = cell.cycle.period_us / 1e6
-        self.dead_time_s = 2.0 * self.period_s if dead_time_s is None else dead_time_s
+        # From the encoder sample a scan reads (taken at the previous SYNC) to the drive
+        # reaching the setpoint that scan sends: actuated at the next SYNC, reached one
+        # cycle later (CSP interpolation) = 3 cycles. Outputs of the I/O module act at
+        # the next SYNC = 2 cycles.
+        self.dead_time_s = 3.0 * self.period_s if dead_time_s is None else dead_time_s
+        self.io_dead_time_s = 2.0 * self.period_s if io_dead_time_s is None else io_dead_time_s
         self.inspections = inspections
         self.planner = planner
         self._on_capture = on_capture
@@ -200,7 +207,7 @@ class CellController:
             pulse_cycles=r.cameras.trigger_pulse_cycles,
             idle_laser=r.cameras.idle_laser,
             idle_led=r.cameras.idle_led,
-            dead_time_s=self.dead_time_s,
+            dead_time_s=self.io_dead_time_s,
             trigger_delay_s=self.cell.cameras.trigger_delay_us / 1e6,
             counts_per_mm=self.cell.belt.encoder_counts_per_mm,
         )
@@ -247,12 +254,20 @@ class CellController:
 
     def _on_track(self, ev: TrackEvent, obj: TrackedObject | None, s_mm: float, text: str) -> None:
         if ev is TrackEvent.TRIGGERED and obj is not None:
-            self._apply_pending_recipe()
+            self._apply_pending_recipe(obj.object_id)
             obj.recipe = self.recipe.name
             entry = ObjectEntry(obj, self.recipe)
             self.objects[obj.object_id] = entry
             self.counters["objects"] += 1
-            self._emit("triggered", text, obj.object_id, s0_mm=obj.s0_mm, recipe=self.recipe.name)
+            self._emit(
+                "triggered",
+                text,
+                obj.object_id,
+                s0_mm=obj.s0_mm,
+                s0_counts=obj.s0_counts,
+                recipe=self.recipe.name,
+                flags=",".join(sorted(obj.flags)),
+            )
             if "too_close" in obj.flags:
                 self.counters["too_close"] += 1
                 self._uninspected(
@@ -272,7 +287,7 @@ class CellController:
         elif ev is TrackEvent.RELEASED:
             self._emit("barrier_released", text)
 
-    def _apply_pending_recipe(self) -> None:
+    def _apply_pending_recipe(self, first_object_id: int) -> None:
         r = self._pending_recipe
         if r is None:
             return
@@ -282,7 +297,7 @@ class CellController:
         self.recipes[r.name] = r
         self.tracker.set_settings(self._tracking_settings(r))
         self.sequencer.set_settings(self._sequencer_settings(r))
-        self._emit("recipe_changed", f"{old} -> {r.name}", recipe=r.name)
+        self._emit("recipe_changed", f"{old} -> {r.name}", first_object_id, recipe=r.name)
 
     def _captured(self, rec: CaptureRecord) -> None:
         entry = self.objects.get(rec.object_id)
@@ -339,12 +354,12 @@ class CellController:
                     task.status = TaskStatus.IGNORED
                     task.reason = f"class {g.defect_class} is not treated by recipe {rcp.name}"
                     self.counters["ignored"] += 1
-                    self._emit("defect_ignored", task.reason, insp.object_id, g.defect_id)
+                    self._emit_defect("defect_ignored", task)
                 elif not self._within_limits(g.goal_mm, g.surface_mm, entry):
                     task.status = TaskStatus.MISSED
                     task.reason = "goal outside the software limits"
                     self.counters["missed"] += 1
-                    self._emit("defect_missed", task.reason, insp.object_id, g.defect_id)
+                    self._emit_defect("defect_missed", task)
                 else:
                     task.treat_s = self._treat_duration(task, rcp, treatment)
                 entry.tasks.append(task)
@@ -401,8 +416,14 @@ class CellController:
                     self._miss(t, "object left the window")
             self._emit(
                 "left_window",
-                "",
+                e.inspection_reason,
                 oid,
+                recipe=e.recipe.name,
+                s0_mm=e.obj.s0_mm,
+                s0_counts=e.obj.s0_counts,
+                length_mm=e.obj.length_mm if e.obj.length_mm is not None else -1.0,
+                flags=",".join(sorted(e.obj.flags)),
+                seen=len(e.tasks),
                 status=str(e.inspected or "uninspected"),
                 treated=sum(t.status is TaskStatus.TREATED for t in e.tasks),
                 missed=sum(t.status is TaskStatus.MISSED for t in e.tasks),
@@ -415,7 +436,22 @@ class CellController:
         task.status = TaskStatus.MISSED
         task.reason = reason
         self.counters["missed"] += 1
-        self._emit("defect_missed", reason, task.object_id, task.goal.defect_id)
+        self._emit_defect("defect_missed", task)
+
+    def _emit_defect(self, kind: str, task: DefectTask) -> None:
+        g = task.goal
+        rcp = self.recipes.get(task.recipe, self.recipe)
+        self._emit(
+            kind,
+            task.reason,
+            task.object_id,
+            g.defect_id,
+            defect_class=g.defect_class,
+            treatment=str(rcp.treatment_of(g.defect_class)),
+            x_mm=g.surface_mm[0],
+            y_mm=g.surface_mm[1],
+            z_mm=g.surface_mm[2],
+        )
 
     # ------------------------------------------------------------------ faults
 
@@ -435,9 +471,7 @@ class CellController:
 
     def _table(self) -> list[Transition]:
         return [
-            Transition(
-                ANY_OPERATING, CellState.ESTOP, "e-stop chain open", lambda: not self._inp.estop_ok
-            ),
+            Transition(ANY_OPERATING, CellState.ESTOP, "e-stop chain open", self._estop_open),
             Transition(
                 CellState.STOPPING,
                 CellState.ESTOP,
@@ -514,6 +548,15 @@ class CellController:
     def _inp(self) -> CellInputs:
         assert self._last_inputs is not None
         return self._last_inputs
+
+    def _estop_open(self) -> bool:
+        i = self._inp
+        # Before the I/O module has reported once, its inputs mean nothing.
+        if i.io_online:
+            self._io_seen = True
+        if self.sm.state is CellState.STARTUP and not self._io_seen:
+            return False
+        return not i.estop_ok
 
     def _startup_done(self) -> bool:
         i = self._inp
@@ -611,6 +654,7 @@ class CellController:
             self.fault_text = "light barrier stuck: objects cannot be tracked"
 
     _homed = False
+    _io_seen = False
 
     def _enter(self, prev: CellState, state: CellState) -> None:
         out = self.out
@@ -679,7 +723,10 @@ class CellController:
                 self.gen.reset(i.tool_m, self.belt)
                 self.gen.set_target_machine(self.park_m)
                 self._homed = True
-            self._step_motion(i)
+            if self._homed:
+                self._step_motion(i)
+            else:
+                self._hold_actual(i)
             return
         if state in (CellState.FAULT,):
             out.axes = AxisCommand.HALT
@@ -714,7 +761,13 @@ class CellController:
         self.out.tool_velocity_m = [0.0, 0.0, 0.0]
 
     def _step_motion(self, i: CellInputs) -> None:
-        p = self.gen.step(self.belt)
+        tr = self._treat
+        if tr is not None and tr.point is not None:
+            # A streamed path point (the water-jet spiral), exact, no generator.
+            p = self.gen.set_state_belt(tr.task.s0_mm, tr.point, tr.point_velocity, self.belt)
+            tr.point = None
+        else:
+            p = self.gen.step(self.belt)
         self.out.tool_setpoint_m = p
         self.out.tool_velocity_m = list(self.gen.velocity)
 
@@ -726,12 +779,12 @@ class CellController:
 
     def _choose_and_plan(self) -> None:
         if self._plan_wait is not None:
-            _ticket, task, t_sub = self._plan_wait
-            timeout = self.recipes[task.recipe].planning.timeout_s
+            _ticket, waiting, t_sub = self._plan_wait
+            timeout = self.recipes[waiting.recipe].planning.timeout_s
             if self.t_s - t_sub > timeout:
                 self._plan_wait = None
                 self._active = None
-                self._miss(task, f"plan did not arrive within {timeout * 1000:.0f} ms")
+                self._miss(waiting, f"plan did not arrive within {timeout * 1000:.0f} ms")
             return
         if self._corners:
             return
@@ -750,8 +803,8 @@ class CellController:
             self._approach_time,
             rcp.scheduling.margin_s,
         )
-        for task, reason in dec.missed:
-            self._miss(task, reason)
+        for missed, reason in dec.missed:
+            self._miss(missed, reason)
         task = dec.chosen
         if task is None:
             return
@@ -863,16 +916,10 @@ class CellController:
             prog = tr.program
             n = len(prog.offsets)
             if tr.step < n:
-                j = min(tr.step + PATH_LOOKAHEAD_SCANS, n - 1)
-                off = prog.offsets[j]
-                vel = prog.velocities[j]
-                self.gen.set_target_belt(
-                    task.s0_mm,
-                    (g[0] + off[0], g[1] + off[1], g[2] + off[2]),
-                    vel,
-                    phase_sync=False,
-                    minimum_duration=PATH_LOOKAHEAD_SCANS * self.period_s,
-                )
+                off = prog.offsets[tr.step]
+                vel = prog.velocities[tr.step]
+                tr.point = (g[0] + off[0], g[1] + off[1], g[2] + off[2])
+                tr.point_velocity = vel
                 out.water_jet = True
                 tr.step += 1
             else:
@@ -912,7 +959,8 @@ class CellController:
         task = tr.task
         task.status = TaskStatus.TREATED
         self.counters["treated"] += 1
-        self._emit("defect_treated", str(tr.kind), task.object_id, task.goal.defect_id)
+        task.reason = ""
+        self._emit_defect("defect_treated", task)
         self._treat = None
         self._active = None
         # Hold still relative to the object while the next defect is chosen.

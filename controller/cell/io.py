@@ -57,6 +57,7 @@ class CellInputs:
     axes_fault: bool
     belt_enabled: bool
     field_ok: bool
+    io_online: bool = True
     faults: tuple[CellFault, ...] = ()
     scheduler_faults: tuple[str, ...] = ()
 

@@ -70,16 +70,39 @@ def three_move(req: PlanRequest) -> PlanResult:
     return PlanResult(req.ticket, tuple(corners), True, method="three_move")
 
 
-def voxel_plan(req: PlanRequest) -> PlanResult:
-    """The voxel planners of :mod:`controller.planning` on the request's obstacles."""
-    from controller.planning import NoPathError
-    from controller.planning.cell_adapter import plan_corners
+PLAN_MARGIN_XY_MM = 60.0
+PLAN_MARGIN_Z_MM = 30.0
 
+
+def voxel_plan(req: PlanRequest) -> PlanResult:
+    """The voxel planners of :mod:`controller.planning` on the request's obstacles.
+
+    The workspace covers the box spanned by start and goal plus a margin, in the
+    target object's belt frame: the belt surface and every obstacle surface (sample
+    points, filled as columns down to the belt) inflated by the tool radius plus the
+    safety margin.
+    """
+    from controller.planning import NoPathError, Workspace, plan_in_mm
+
+    start = np.asarray(req.start_b, dtype=np.float64)
+    goal = np.asarray(req.goal_b, dtype=np.float64)
+    lo = np.minimum(start, goal) - np.array([PLAN_MARGIN_XY_MM, PLAN_MARGIN_XY_MM, 0.0])
+    hi = np.maximum(start, goal) + np.array(
+        [PLAN_MARGIN_XY_MM, PLAN_MARGIN_XY_MM, PLAN_MARGIN_Z_MM]
+    )
+    lo[2] = -req.cell_mm
+    ws = Workspace.from_bounds(lo, hi, req.cell_mm, req.inflate_mm)
+    ws.mark_belt(0.0)
+    for i, pts in enumerate(req.obstacles):
+        inside = np.all((pts >= lo - req.inflate_mm) & (pts <= hi + req.inflate_mm), axis=1)
+        if np.any(inside):
+            ws.mark_point_cloud(pts, fill="columns", name=f"object{i}")
     try:
-        corners = plan_corners(req)
+        res = plan_in_mm(ws, req.start_b, req.goal_b, method=req.method)
     except NoPathError as exc:
-        return PlanResult(req.ticket, (), False, reason=str(exc), method=req.method)
-    return PlanResult(req.ticket, tuple(corners), True, method=req.method)
+        return PlanResult(req.ticket, (), False, reason=exc.reason, method=req.method)
+    corners = tuple((float(c[0]), float(c[1]), float(c[2])) for c in res.corners_mm[1:])
+    return PlanResult(req.ticket, corners, True, method=req.method)
 
 
 def run_plan(req: PlanRequest) -> PlanResult:
@@ -92,12 +115,20 @@ def run_plan(req: PlanRequest) -> PlanResult:
     return PlanResult(res.ticket, res.corners, res.ok, res.reason, ms, res.method)
 
 
+def warm_up(planner: Callable[[PlanRequest], PlanResult] = run_plan) -> float:
+    """Plan once on a tiny scene so imports and caches are ready (returns ms)."""
+    obstacle = np.array([[0.0, 0.0, 20.0], [10.0, 0.0, 20.0], [0.0, 10.0, 20.0]])
+    req = PlanRequest(0, (-40.0, 0.0, 60.0), (5.0, 5.0, 40.0), "complete", 60.0, (obstacle,))
+    return planner(req).plan_ms
+
+
 class InlinePlanService:
     """Plans when asked; the result is there on the next poll (deterministic)."""
 
     def __init__(self, planner: Callable[[PlanRequest], PlanResult] = run_plan) -> None:
         self._planner = planner
         self._done: list[PlanResult] = []
+        warm_up(planner)
 
     def submit(self, req: PlanRequest) -> bool:
         self._done.append(self._planner(req))
@@ -118,6 +149,7 @@ class ThreadPlanService:
         self, planner: Callable[[PlanRequest], PlanResult] = run_plan, depth: int = 8
     ) -> None:
         self._planner = planner
+        warm_up(planner)
         self._in: queue.Queue[PlanRequest | None] = queue.Queue(maxsize=depth)
         self._out: queue.Queue[PlanResult] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="planner", daemon=True)

@@ -35,6 +35,8 @@ from ruckig import (
 
 AXES = 3
 X = 0
+EDGE_MARGIN_MM = 5.0
+"""A belt-frame target is kept this far inside the X travel of the machine."""
 
 
 @dataclass(frozen=True)
@@ -96,6 +98,7 @@ class TrajectoryGenerator:
         self.finished = True
         self.clamped = False
         self.error = ""
+        self.errors = 0
         self._last_pred = 0.0
         self._last_vb = 0.0
 
@@ -214,7 +217,7 @@ class TrajectoryGenerator:
         inp.min_velocity = vmin
         inp.max_acceleration = list(lim.acceleration)
         inp.max_jerk = list(lim.jerk)
-        inp.synchronization = Synchronization.Phase if phase_sync else Synchronization.Time
+        inp.synchronization = Synchronization.Phase if phase_sync else Synchronization.No
         inp.minimum_duration = minimum_duration
         inp.control_interface = ControlInterface.Position
 
@@ -235,7 +238,7 @@ class TrajectoryGenerator:
         self._fill(inp, frame, s0, target, (0.0, 0.0, 0.0), belt, velocity_scale, True, start)
         try:
             res = self._calc.calculate(inp, self._traj)
-        except RuntimeError:
+        except Exception:  # RuckigError
             return math.inf
         if res not in (Result.Working, Result.Finished):
             return math.inf
@@ -243,15 +246,78 @@ class TrajectoryGenerator:
 
     # -- the scan -----------------------------------------------------------------------
 
+    def _update(self, inp: InputParameter) -> Result:
+        """Ruckig update with fall-backs for its rare numerical failures.
+
+        Phase synchronization can fail when one axis barely moves; then time
+        synchronization, then none, is tried. Returns the last result.
+        """
+        res = Result.Error
+        for sync in (inp.synchronization, Synchronization.Time, Synchronization.No):
+            inp.synchronization = sync
+            try:
+                res = self._otg.update(inp, self._out)
+            except Exception as exc:  # RuckigError on invalid input; never raise here
+                self.error = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+                continue
+            if res in (Result.Working, Result.Finished):
+                self.error = ""
+                return res
+        return res
+
+    def set_state_belt(
+        self,
+        s0_mm: float,
+        position_b: Sequence[float],
+        velocity_b: Sequence[float],
+        belt: BeltEstimate,
+    ) -> list[float]:
+        """Stream a precomputed belt-frame path point as this scan's setpoint.
+
+        For smooth paths generated with bounded acceleration and jerk (the water-jet
+        spiral): no Ruckig in between, so the path is followed exactly. The frame
+        becomes that object's; the next Ruckig target starts from this state.
+        """
+        offset = belt.predicted() - s0_mm
+        p = [position_b[0] + offset, position_b[1], position_b[2]]
+        v = [velocity_b[0] + belt.v_mm_s, velocity_b[1], velocity_b[2]]
+        a = [(v[i] - self.velocity[i]) / self.period_s for i in range(AXES)]
+        self.frame = Frame.BELT
+        self.frame_s0 = s0_mm
+        self.target = list(position_b)
+        self.target_velocity = list(velocity_b)
+        self.finished = False
+        return self._commit(p, v, a, belt)
+
+    def _reachable_target(self, belt: BeltEstimate) -> tuple[list[float], list[float]]:
+        """The target, with its X kept inside the machine's X travel at this instant.
+
+        A belt-frame goal upstream of the travel (not yet reachable) or downstream of it
+        (already gone) becomes the travel's edge, held still in M (moving at -v_belt in
+        B), so the tool waits there instead of running into the software limit.
+        """
+        target = list(self.target)
+        vel = list(self.target_velocity)
+        if self.frame is Frame.BELT:
+            offset = belt.predicted() - self.frame_s0
+            lo = self.limits.min_mm[X] + EDGE_MARGIN_MM - offset
+            hi = self.limits.max_mm[X] - EDGE_MARGIN_MM - offset
+            if target[X] < lo:
+                target[X], vel[X] = lo, -belt.v_mm_s
+            elif target[X] > hi:
+                target[X], vel[X] = hi, -belt.v_mm_s
+        return target, vel
+
     def step(self, belt: BeltEstimate) -> list[float]:
         """Advance one period; return the machine-frame setpoint (clamped to limits)."""
         inp = self._inp
+        target, target_velocity = self._reachable_target(belt)
         self._fill(
             inp,
             self.frame,
             self.frame_s0,
-            self.target,
-            self.target_velocity,
+            target,
+            target_velocity,
             belt,
             self.velocity_scale,
             self.phase_sync,
@@ -262,26 +328,27 @@ class TrajectoryGenerator:
             inp.control_interface = ControlInterface.Velocity
             inp.target_velocity = [0.0, 0.0, 0.0]
             inp.synchronization = Synchronization.No
-        try:
-            res = self._otg.update(inp, self._out)
-        except RuntimeError as exc:
-            self.error = str(exc)
-            res = Result.Error
+        res = self._update(inp)
         if res in (Result.Working, Result.Finished):
             p = list(self._out.new_position)
             v = list(self._out.new_velocity)
             a = list(self._out.new_acceleration)
-            self.finished = res == Result.Finished
-            self.error = ""
+            self.finished = res == Result.Finished and target == self.target
         else:
-            # Hold: keep the frame-relative position, no new motion.
-            p, _ = self.state_in(self.frame, self.frame_s0)
-            v = [0.0, 0.0, 0.0]
+            # No trajectory this scan: coast one period on the current velocity (no jump
+            # in position or velocity); the next scan tries again.
+            p, v = self.state_in(self.frame, self.frame_s0)
+            p = [p[i] + v[i] * self.period_s for i in range(AXES)]
             a = [0.0, 0.0, 0.0]
-            self.error = self.error or f"ruckig result {res}"
+            self.errors += 1
         if self.frame is Frame.BELT:
             p[X] += belt.predicted() - self.frame_s0
             v[X] += belt.v_mm_s
+        return self._commit(p, v, a, belt)
+
+    def _commit(
+        self, p: list[float], v: list[float], a: list[float], belt: BeltEstimate
+    ) -> list[float]:
         self.clamped = False
         lim = self.limits
         for i in range(AXES):

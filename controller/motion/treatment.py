@@ -17,8 +17,9 @@ from dataclasses import dataclass
 
 Vec3 = tuple[float, float, float]
 
-CENTRIPETAL_LIMIT_MM_S2 = 4000.0
-RAMP_S = 0.03
+CENTRIPETAL_LIMIT_MM_S2 = 12000.0
+TURN_JERK_MM_S3 = 400_000.0
+RAMP_S = 0.06
 MIN_RADIUS_MM = 0.3
 
 
@@ -34,26 +35,36 @@ class JetProgram:
 def water_jet_program(
     radius_mm: float, pitch_mm: float, feed_mm_s: float, period_s: float
 ) -> JetProgram:
-    """Spiral out to ``radius_mm`` with ``pitch_mm`` between turns, then one ring."""
+    """Spiral out to ``radius_mm`` with ``pitch_mm`` between turns, then one ring.
+
+    The speed along the path is the feed, capped by the centripetal acceleration
+    (``v <= sqrt(a_c r)``) and by the jerk of turning (``v^3 / r^2 <= J``) near the
+    centre, and ramped up and down with a smoothstep, so the per-scan points can be
+    streamed as setpoints without a trajectory generator in between.
+    """
     radius_mm = max(radius_mm, pitch_mm / 2.0)
+    k = pitch_mm / (2.0 * math.pi)
+    ramp_steps = max(1, math.ceil(RAMP_S / period_s))
+    # First pass: the path as (r, theta) samples at a fine arc-length step.
     offsets: list[Vec3] = []
     theta = 0.0
     r = 0.0
-    t = 0.0
     ring_left = 2.0 * math.pi
-    k = pitch_mm / (2.0 * math.pi)
-    speed_prev = 0.0
+    t = 0.0
     max_steps = 200_000
     while len(offsets) < max_steps:
-        ramp_in = min(1.0, (t + period_s) / RAMP_S)
-        cap = math.sqrt(CENTRIPETAL_LIMIT_MM_S2 * max(r, MIN_RADIUS_MM))
-        speed = min(feed_mm_s, cap, speed_prev + feed_mm_s * period_s / RAMP_S) * ramp_in
-        speed = max(speed, 1.0)
-        speed_prev = speed
+        rr = max(r, MIN_RADIUS_MM)
+        cap = min(
+            feed_mm_s,
+            math.sqrt(CENTRIPETAL_LIMIT_MM_S2 * rr),
+            (TURN_JERK_MM_S3 * rr * rr) ** (1.0 / 3.0),
+        )
+        x = min(1.0, (t + period_s) / RAMP_S)
+        ramp = x * x * (3.0 - 2.0 * x)
+        speed = max(cap * ramp, 0.5)
         ds = speed * period_s
         if r < radius_mm:
-            dtheta = ds / math.hypot(max(r, MIN_RADIUS_MM), k)
-            theta += dtheta
+            theta += ds / math.hypot(rr, k)
             r = min(radius_mm, k * theta)
         else:
             dtheta = ds / radius_mm
@@ -63,14 +74,25 @@ def water_jet_program(
                 break
         offsets.append((r * math.cos(theta), r * math.sin(theta), 0.0))
         t += period_s
-    # Ramp out: come back to rest at the last point.
-    last = offsets[-1] if offsets else (0.0, 0.0, 0.0)
-    offsets.extend([last] * math.ceil(RAMP_S / period_s))
+    # Ramp down: decelerate along the ring's tangent with a smoothstep, then rest.
+    if offsets:
+        last = offsets[-1]
+        prev = offsets[-2] if len(offsets) > 1 else last
+        vx = (last[0] - prev[0]) / period_s
+        vy = (last[1] - prev[1]) / period_s
+        px, py = last[0], last[1]
+        for i in range(1, ramp_steps + 1):
+            x = i / ramp_steps
+            f = 1.0 - x * x * (3.0 - 2.0 * x)
+            px += vx * f * period_s
+            py += vy * f * period_s
+            offsets.append((px, py, 0.0))
     velocities: list[Vec3] = []
-    for i in range(len(offsets)):
+    n = len(offsets)
+    for i in range(n):
         a = offsets[max(i - 1, 0)]
-        b = offsets[min(i + 1, len(offsets) - 1)]
-        span = (min(i + 1, len(offsets) - 1) - max(i - 1, 0)) * period_s or period_s
+        b = offsets[min(i + 1, n - 1)]
+        span = (min(i + 1, n - 1) - max(i - 1, 0)) * period_s or period_s
         velocities.append(((b[0] - a[0]) / span, (b[1] - a[1]) / span, (b[2] - a[2]) / span))
     return JetProgram(tuple(offsets), tuple(velocities), radius_mm)
 
@@ -79,7 +101,7 @@ def jet_duration_s(radius_mm: float, pitch_mm: float, feed_mm_s: float) -> float
     """Estimate of the jet program's duration (s) without building it."""
     radius_mm = max(radius_mm, pitch_mm / 2.0)
     length = math.pi * radius_mm**2 / pitch_mm + 2.0 * math.pi * radius_mm
-    return length / feed_mm_s + 3.0 * RAMP_S + 0.02
+    return length / feed_mm_s + 2.0 * RAMP_S + 0.06
 
 
 @dataclass(frozen=True)

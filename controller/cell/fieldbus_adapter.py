@@ -1,0 +1,96 @@
+"""Between the field bus and the cell logic: axis coordinates <-> machine frame.
+
+:func:`to_inputs` turns the master's :class:`~drivers.canopen.image.FieldImage`
+(axis coordinates, CiA 402 states, raw faults) into the cell's
+:class:`~controller.cell.io.CellInputs` (machine frame M, booleans, readable
+faults); :class:`CommandBuilder` turns :class:`~controller.cell.io.CellOutputs`
+back into a :class:`~drivers.canopen.image.FieldCommand`. Both are cheap enough
+for every scan.
+"""
+
+from __future__ import annotations
+
+from controller.cell.io import AxisCommand, CellFault, CellInputs, CellOutputs
+from controller.configuration.cell import CellConfig
+from drivers.canopen.cia402 import DriveRequest, DriveState
+from drivers.canopen.image import AxisCommand as FieldAxisCommand
+from drivers.canopen.image import BeltCommand, FieldCommand, FieldImage, Outputs
+
+NS_PER_S = 1e9
+TOOL_AXES = ("x", "y", "z")
+
+_REQUEST = {
+    AxisCommand.ENABLE: DriveRequest.ENABLE,
+    AxisCommand.HALT: DriveRequest.HALT,
+    AxisCommand.QUICK_STOP: DriveRequest.QUICK_STOP,
+    AxisCommand.DISABLE: DriveRequest.DISABLE,
+    AxisCommand.FAULT_RESET: DriveRequest.FAULT_RESET,
+}
+
+
+class InputAdapter:
+    """FieldImage -> CellInputs, with the axis offsets of the cell file."""
+
+    def __init__(self, cell: CellConfig) -> None:
+        self.offsets = tuple(cell.axes[n].offset_mm for n in TOOL_AXES)
+        self.t0_ns: int | None = None
+
+    def __call__(self, img: FieldImage, scheduler_faults: tuple[str, ...] = ()) -> CellInputs:
+        if self.t0_ns is None:
+            self.t0_ns = img.t_ns
+        axes = img.axes
+        tool = tuple(
+            axes[n].position_mm + off for n, off in zip(TOOL_AXES, self.offsets, strict=True)
+        )
+        faults = tuple(CellFault(f.device, f.node_id, f.code, f.value, f.text) for f in img.faults)
+        belt = img.belt
+        drive_fault = any(
+            a.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE) for a in axes.values()
+        )
+        return CellInputs(
+            cycle=img.cycle,
+            t_s=(img.t_ns - self.t0_ns) / NS_PER_S,
+            belt_s_mm=belt.position_mm,
+            belt_counts=belt.encoder_counts,
+            belt_v_mm_s=belt.velocity_mm_s,
+            light_barrier=img.io.light_barrier,
+            estop_ok=img.io.estop_ok,
+            guard_closed=img.io.guard_closed,
+            tool_m=(tool[0], tool[1], tool[2]),
+            axes_enabled=img.all_axes_enabled,
+            axes_fault=drive_fault,
+            belt_enabled=belt.drive_operation_enabled,
+            field_ok=img.bus.ok and not drive_fault,
+            io_online=img.io.online and img.io.fresh,
+            faults=faults,
+            scheduler_faults=scheduler_faults,
+        )
+
+
+class CommandBuilder:
+    """CellOutputs -> FieldCommand (machine frame to axis coordinates)."""
+
+    def __init__(self, cell: CellConfig) -> None:
+        self.offsets = tuple(cell.axes[n].offset_mm for n in TOOL_AXES)
+
+    def __call__(self, out: CellOutputs) -> FieldCommand:
+        req = _REQUEST[out.axes]
+        sp = out.tool_setpoint_m
+        axes = {n: FieldAxisCommand(sp[i] - self.offsets[i], req) for i, n in enumerate(TOOL_AXES)}
+        if out.axes is AxisCommand.QUICK_STOP:
+            belt_req = DriveRequest.QUICK_STOP
+        elif out.belt_enable:
+            belt_req = DriveRequest.ENABLE
+        else:
+            belt_req = DriveRequest.DISABLE
+        return FieldCommand(
+            axes=axes,
+            belt=BeltCommand(out.belt_velocity_mm_s, belt_req),
+            outputs=Outputs(
+                camera_trigger=out.camera_trigger,
+                laser=out.laser,
+                led=out.led,
+                water_jet=out.water_jet,
+                spindle=out.spindle,
+            ),
+        )

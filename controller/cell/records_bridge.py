@@ -1,0 +1,123 @@
+"""Cell events -> production records (one row per object and per defect).
+
+The cell logic emits :class:`~controller.cell.controller.CellEvent` records; the
+host drains them outside the cyclic task (housekeeping) and hands them here, which
+turns them into :mod:`controller.ops.records` rows and puts them on the bounded
+writer queue (never blocking).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+
+from controller.cell.controller import CellEvent
+from controller.ops.records import (
+    DefectOutcome,
+    DefectRecord,
+    EventRecord,
+    ObjectRecord,
+    ObjectStatus,
+    RecipeChangeRecord,
+    Record,
+)
+
+_OUTCOME = {
+    "defect_treated": DefectOutcome.TREATED,
+    "defect_missed": DefectOutcome.MISSED,
+    "defect_ignored": DefectOutcome.IGNORED,
+}
+_LOGGED = {"fault", "transition", "chatter", "barrier_stuck", "barrier_released", "uninspected"}
+
+
+class RecordsBridge:
+    """Keeps per-object state between events and produces records.
+
+    ``put`` is the writer's non-blocking put; ``wall`` gives the wall-clock time
+    (Unix s) stamped on object rows (``time.time`` by default).
+    """
+
+    def __init__(
+        self, put: Callable[[Record], bool], wall: Callable[[], float] = time.time
+    ) -> None:
+        self._put = put
+        self._wall = wall
+        self._triggered_at: dict[int, float] = {}
+        self.records = 0
+        self.rejected = 0
+
+    def _send(self, rec: Record) -> None:
+        self.records += 1
+        if not self._put(rec):
+            self.rejected += 1
+
+    def feed(self, events: Iterable[CellEvent]) -> None:
+        for ev in events:
+            d = dict(ev.data)
+            if ev.kind == "triggered":
+                now = self._wall()
+                self._triggered_at[ev.object_id] = now
+                self._send(
+                    ObjectRecord(
+                        object_id=ev.object_id,
+                        recipe=str(d.get("recipe", "")),
+                        status=ObjectStatus.IN_FLIGHT,
+                        triggered_at_mm=float(d.get("s0_mm", ev.s_mm)),
+                        latch_counts=int(d.get("s0_counts", 0)),
+                        triggered_at_s=now,
+                        flags=tuple(f for f in str(d.get("flags", "")).split(",") if f),
+                    )
+                )
+            elif ev.kind == "left_window":
+                status = ObjectStatus.DONE if d.get("status") == "ok" else ObjectStatus.UNINSPECTED
+                length = float(d.get("length_mm", -1.0))
+                self._send(
+                    ObjectRecord(
+                        object_id=ev.object_id,
+                        recipe=str(d.get("recipe", "")),
+                        status=status,
+                        triggered_at_mm=float(d.get("s0_mm", 0.0)),
+                        latch_counts=int(d.get("s0_counts", 0)),
+                        triggered_at_s=self._triggered_at.pop(ev.object_id, self._wall()),
+                        length_mm=None if length < 0 else length,
+                        flags=tuple(f for f in str(d.get("flags", "")).split(",") if f),
+                        defects_seen=int(d.get("seen", 0)),
+                        defects_treated=int(d.get("treated", 0)),
+                        defects_missed=int(d.get("missed", 0)),
+                        left_at_s=self._wall(),
+                        reason=ev.text,
+                    )
+                )
+            elif ev.kind in _OUTCOME:
+                self._send(
+                    DefectRecord(
+                        object_id=ev.object_id,
+                        defect_id=ev.defect_id,
+                        defect_class=str(d.get("defect_class", "")),
+                        treatment=str(d.get("treatment", "")),
+                        x_mm=float(d.get("x_mm", 0.0)),
+                        y_mm=float(d.get("y_mm", 0.0)),
+                        z_mm=float(d.get("z_mm", 0.0)),
+                        outcome=_OUTCOME[ev.kind],
+                        reason=ev.text,
+                        time_s=ev.t_s,
+                    )
+                )
+            elif ev.kind == "recipe_changed":
+                old, _, new = ev.text.partition(" -> ")
+                self._send(
+                    RecipeChangeRecord(self._wall(), old, new, True, ev.object_id or None, ev.text)
+                )
+            elif ev.kind == "recipe_refused":
+                self._send(
+                    RecipeChangeRecord(
+                        self._wall(),
+                        str(d.get("current", "")),
+                        str(d.get("recipe", "")),
+                        False,
+                        None,
+                        ev.text,
+                    )
+                )
+            elif ev.kind in _LOGGED:
+                self._send(EventRecord(self._wall(), ev.kind, ev.text))

@@ -1,0 +1,714 @@
+"""``controller simulate``: a whole production run in lockstep with sim_hw.
+
+Controller and plant share one process and one thread on a virtual clock: the
+cyclic scheduler steps one base tick at a time and runs, in priority order, the
+plant (physics up to now, frames received so far), the cell's field-bus scan
+(read -> update -> write) and the housekeeping task (records, vision results). The
+bus between them is the lockstep hub (python-can ``BusABC``), so the controller's
+real CANopen master and the plant's CANopen slaves exchange real frames. The same
+seed gives a byte-identical report (wall-clock figures aside: ``wall_s``,
+``plan_ms``, ``cycle.exec_us``, ``vision_latency_ms`` in pipeline mode) and trace.
+
+Outputs in ``--out``: ``report.json``, ``trace.log`` (canutils format,
+``can.LogReader`` reads it), ``production.sqlite`` and PNG plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.cell.controller import CellController, CellEvent
+from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
+from controller.cell.planner_service import InlinePlanService
+from controller.cell.records_bridge import RecordsBridge
+from controller.cell.sequencer import CaptureRecord
+from controller.configuration.cell import CellConfig, load_cell
+from controller.configuration.recipe import (
+    Recipe,
+    SchedulingPolicy,
+    check_against_cell,
+    load_recipe,
+)
+from controller.configuration.schema import ConfigError
+from controller.goals import ObjectInspection, Treatment
+from controller.ops.records import RecordWriter
+from controller.runtime.clock import VirtualClock
+from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec
+from drivers.bus import TraceRecorder
+from drivers.canopen.master import CellMaster, StartupError
+from drivers.lockstep import LockstepHub
+from sim_hw.objects import DefectMix, ProductRange, generate_objects
+from sim_hw.oracle import OracleVision
+from sim_hw.plant import SimPlant
+from sim_hw.scoring import (
+    CycleLog,
+    TrueObject,
+    jet_removed,
+    match_true_defect,
+    mill_removed,
+    tracking_errors,
+)
+
+NS_PER_S = 1_000_000_000
+HOUSEKEEPING_PRIORITY = 5
+SCAN_PRIORITY = 30
+PLANT_PRIORITY = 31
+BOOT_DELAY_NS = 100_000_000
+TAIL_MM = 150.0  # run on until the last object is this far past the window end
+MAX_SIM_S_PER_OBJECT = 6.0
+
+
+@dataclass
+class TreatmentTrace:
+    object_id: int
+    defect_id: int
+    kind: str
+    surface_b: tuple[float, float, float]
+    approach: tuple[float, float, float]
+    radius_mm: float
+    defect_class: str
+    t_start: float
+    t_end: float = math.inf
+    cmd_t: list[float] = field(default_factory=list)
+    cmd_offset: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    report: dict[str, Any]
+    trace_sha256: str
+    transitions: list[str]
+
+
+class CameraLink:
+    """Captures from the cell -> the vision side (oracle or pipeline), and back."""
+
+    def __init__(self, oracle: OracleVision) -> None:
+        self.oracle = oracle
+        self.captures = 0
+
+    def on_capture(self, rec: CaptureRecord) -> None:
+        self.captures += 1
+        self.oracle.submit(rec, self.oracle.now_s)
+
+    def poll(self) -> list[ObjectInspection]:
+        return self.oracle.poll()
+
+
+class LockstepRun:
+    """One lockstep production run; :meth:`run` returns the report."""
+
+    def __init__(
+        self,
+        cell: CellConfig,
+        recipe: Recipe,
+        objects: int,
+        seed: int,
+        out: Path,
+        *,
+        vision: str = "oracle",
+        policy: str | None = None,
+        gap_mm: tuple[float, float] = (60.0, 200.0),
+        progress: Callable[[float], None] | None = None,
+        write_files: bool = True,
+    ) -> None:
+        if policy is not None:
+            recipe = dataclasses.replace(
+                recipe,
+                scheduling=dataclasses.replace(recipe.scheduling, policy=SchedulingPolicy(policy)),
+            )
+        self.cell = cell
+        self.recipe = recipe
+        self.seed = seed
+        self.out = out
+        self.vision = vision
+        self.progress = progress
+        self.write_files = write_files
+        self.period_ns = cell.cycle.period_us * 1000
+        rng = np.random.default_rng(seed)
+        ps = recipe.product_size
+        product = ProductRange(ps.length_mm, ps.width_mm, ps.height_mm)
+        self.specs = generate_objects(rng, objects, product, DefectMix(), gap_mm)
+        self.clock = VirtualClock()
+        self.hub = LockstepHub(now_ns=self.clock.now_ns)
+        plant_bus = self.hub.connect("plant")
+        master_bus = self.hub.connect("master")
+        out.mkdir(parents=True, exist_ok=True)
+        self.trace = TraceRecorder(out / "trace.log") if write_files else None
+        self.plant = SimPlant(cell, plant_bus, objects=self.specs, boot_delay_ns=BOOT_DELAY_NS)
+        self.master = CellMaster(cell, master_bus, trace=self.trace)
+        self.oracle = OracleVision(
+            self.plant,
+            self._recipe_named,
+            cell.layout.camera_x_mm + recipe.cameras.trigger_offset_mm,
+        )
+        self.link = CameraLink(self.oracle)
+        self.planner = InlinePlanService()
+        self.ctrl = CellController(cell, recipe, self.link, self.planner, self.link.on_capture)
+        self.adapter = InputAdapter(cell)
+        self.builder = CommandBuilder(cell)
+        self.log = CycleLog()
+        self.events: list[CellEvent] = []
+        self.treatments: dict[tuple[int, int], TreatmentTrace] = {}
+        self.exec_us: list[float] = []
+        self.writer: RecordWriter | None = None
+        self.bridge: RecordsBridge | None = None
+        if write_files:
+            db = out / "production.sqlite"
+            for suffix in ("", "-wal", "-shm"):
+                Path(str(db) + suffix).unlink(missing_ok=True)
+            self.writer = RecordWriter(db, recipe=recipe.name, synchronous="NORMAL")
+            self.bridge = RecordsBridge(self.writer.put)
+        self.sched = Scheduler(
+            SchedulerConfig(
+                base_tick_us=cell.cycle.period_us,
+                spin_us=0,
+                watchdog_sensitivity=cell.cycle.watchdog_sensitivity,
+                fifo_priority=None,
+                mlockall=False,
+                gc_policy="default",
+                switch_interval_us=0,
+            ),
+            self.clock,
+        )
+        self.sched.add_task(
+            TaskSpec("plant", cell.cycle.period_us, PLANT_PRIORITY, self._plant_task)
+        )
+        self.sched.add_task(TaskSpec("scan", cell.cycle.period_us, SCAN_PRIORITY, self._scan_task))
+        self.sched.add_task(
+            TaskSpec(
+                "housekeeping",
+                cell.cycle.housekeeping_period_us,
+                HOUSEKEEPING_PRIORITY,
+                self._housekeeping,
+            )
+        )
+        self._t0_ns = 0
+        self._last_d = self.plant.placed[-1].d_mm if self.plant.placed else 0.0
+        self._done = False
+
+    def _recipe_named(self, name: str) -> Recipe:
+        return self.ctrl.recipes.get(name, self.recipe)
+
+    # ------------------------------------------------------------------ tasks
+
+    def _t_s(self, now_ns: int) -> float:
+        return (now_ns - self._t0_ns) / NS_PER_S
+
+    def _plant_task(self, ctx: TaskContext) -> None:
+        p = self.plant
+        p.step(ctx.now_ns)
+        self.log.append(
+            self._t_s(ctx.now_ns), p.belt_travel_mm, p.tool_position_m(), p.water_jet, p.spindle
+        )
+
+    def _scan_task(self, ctx: TaskContext) -> None:
+        t0 = time.perf_counter()
+        img = self.master.read(ctx.now_ns)
+        faults = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in self.sched.drain_faults())
+        inp = self.adapter(img, faults)
+        self.oracle.now_s = inp.t_s
+        out = self.ctrl.update(inp)
+        self.master.write(self.builder(out), ctx.now_ns)
+        self._probe(inp.t_s)
+        self.exec_us.append((time.perf_counter() - t0) * 1e6)
+
+    def _probe(self, t_s: float) -> None:
+        c = self.ctrl
+        tr = c._treat
+        if tr is None:
+            return
+        task = tr.task
+        key = task.key
+        trace = self.treatments.get(key)
+        if trace is None:
+            g = task.goal
+            kind = "water_jet" if tr.kind is Treatment.WATER_JET else "mill"
+            trace = TreatmentTrace(
+                task.object_id,
+                g.defect_id,
+                kind,
+                g.surface_mm,
+                g.approach_dir,
+                g.radius_mm,
+                g.defect_class,
+                t_s,
+            )
+            self.treatments[key] = trace
+        pos = c.gen.position
+        pred = c.belt.predicted()
+        cmd_b = (pos[0] - (pred - task.s0_mm), pos[1], pos[2])
+        surf = task.goal.surface_mm
+        trace.cmd_t.append(t_s)
+        trace.cmd_offset.append((cmd_b[0] - surf[0], cmd_b[1] - surf[1], cmd_b[2] - surf[2]))
+
+    def _housekeeping(self, ctx: TaskContext) -> None:
+        self.oracle.process(self._t_s(ctx.now_ns))
+        self._drain_events()
+
+    def _drain_events(self) -> None:
+        evs = list(self.ctrl.events)
+        self.ctrl.events.clear()
+        for ev in evs:
+            if ev.kind == "defect_treated":
+                tr = self.treatments.get((ev.object_id, ev.defect_id))
+                if tr is not None:
+                    tr.t_end = ev.t_s
+        self.events.extend(evs)
+        if self.bridge is not None:
+            self.bridge.feed(evs)
+
+    # ------------------------------------------------------------------ run
+
+    def _wait(self, seconds: float) -> None:
+        steps = max(1, math.ceil(seconds * NS_PER_S / self.period_ns))
+        for _ in range(steps):
+            self.clock.advance(self.period_ns)
+            self.plant.step(self.clock.now_ns())
+
+    def run(self) -> RunResult:
+        wall0 = time.perf_counter()
+        self.plant.step(0)
+        report_start = self.master.start_up(self.clock.now_ns, self._wait)
+        startup_s = (self.clock.now_ns() - BOOT_DELAY_NS) / NS_PER_S
+        self._t0_ns = self.clock.now_ns()
+        self.adapter.t0_ns = self._t0_ns
+        self.oracle.t0_ns = self._t0_ns
+        lay = self.cell.layout
+        v = self.recipe.belt.speed_mm_s
+        end_travel = (
+            self._last_d + lay.window_end_x_mm + TAIL_MM + self.recipe.product_size.length_mm[1]
+        )
+        max_s = MAX_SIM_S_PER_OBJECT * max(1, len(self.specs)) + 10.0
+        last_frac = -1.0
+        ticks = 0
+        while True:
+            self.sched.step()
+            ticks += 1
+            travel = self.plant.belt_travel_mm
+            if travel >= end_travel or self._t_s(self.clock.now_ns()) > max_s:
+                break
+            if self.progress is not None and ticks % 250 == 0:
+                frac = min(1.0, travel / end_travel)
+                if frac - last_frac >= 0.01:
+                    self.progress(frac)
+                    last_frac = frac
+        self._drain_events()
+        if self.progress is not None:
+            self.progress(1.0)
+        sim_s = self._t_s(self.clock.now_ns())
+        if self.trace is not None:
+            self.trace.close()
+        if self.writer is not None:
+            self.writer.flush(10.0)
+            self.writer.close(10.0)
+        report = self._report(
+            sim_s, time.perf_counter() - wall0, startup_s, v, report_start.warnings
+        )
+        sha = ""
+        if self.write_files:
+            sha = hashlib.sha256((self.out / "trace.log").read_bytes()).hexdigest()
+        trans = [f"{t.cycle} {t.source}->{t.target} {t.reason}" for t in self.ctrl.transitions]
+        return RunResult(report, sha, trans)
+
+    # ------------------------------------------------------------------ scoring
+
+    def _report(
+        self, sim_s: float, wall_s: float, startup_s: float, v: float, warnings: tuple[str, ...]
+    ) -> dict[str, Any]:
+        cell, plant = self.cell, self.plant
+        beam = cell.layout.light_barrier_height_mm
+        trues = [TrueObject(p.spec, -p.d_mm, beam) for p in plant.placed]
+        # Objects that went all the way through the window.
+        end_x = cell.layout.window_end_x_mm
+        passed = [
+            i for i, p in enumerate(plant.placed) if plant.belt_travel_mm - p.d_mm > end_x + 50.0
+        ]
+        matched = self.oracle.matched  # controller object id -> plant index
+        ctrl_of = {v2: k for k, v2 in matched.items()}
+        shifts = self._frame_shifts()
+        rcp = self.recipe
+        tol = rcp.treatment.tolerance_mm
+        reach = rcp.treatment.water_jet.pitch_mm / 2.0 + tol
+        min_d = rcp.vision.min_defect_diameter_mm
+
+        # Per true defect: treatable? detected? treated? removed?
+        true_treatable = 0
+        detected = 0
+        removed = 0
+        treated_true: set[tuple[int, int]] = set()
+        false_treatments = 0
+        errors: list[np.ndarray] = []
+        removed_keys: set[tuple[int, int]] = set()
+        for key, tr in self.treatments.items():
+            oid = key[0]
+            pidx = matched.get(oid)
+            if pidx is None:
+                false_treatments += 1
+                continue
+            obj = trues[pidx]
+            surf_true = np.asarray(tr.surface_b) - np.array([shifts.get(oid, 0.0), 0.0, 0.0])
+            k, _dist = match_true_defect(obj, surf_true, tr.radius_mm + 3.0)
+            if k < 0:
+                false_treatments += 1
+                continue
+            dfc, p, _n = obj.spec.defects_in_b(beam)[k]
+            if rcp.treatment_of(dfc.defect_class) is Treatment.IGNORE:
+                false_treatments += 1
+                continue
+            treated_true.add((pidx, k))
+            t_end = tr.t_end if math.isfinite(tr.t_end) else sim_s
+            ts = self.log.t_s[: self.log.n]
+            sel_window = (ts >= tr.t_start - 0.01) & (ts <= t_end + 0.02)
+            if tr.kind == "water_jet":
+                sel = sel_window & self.log.jet[: self.log.n]
+                ok = jet_removed(obj, p, dfc.radius_mm, self.log, sel, reach)
+            else:
+                sel = sel_window & self.log.spindle[: self.log.n]
+                ok = mill_removed(
+                    obj, p, np.asarray(tr.approach), rcp.treatment.mill.depth_mm, tol, self.log, sel
+                )
+            if ok:
+                removed_keys.add((pidx, k))
+            # Tracking error while treating (offsets are relative to the goal's surface point).
+            e = tracking_errors(obj, _as_treated(tr), p, self.log, 2 * cell.cycle.period_us / 1e6)
+            errors.append(e)
+        for i in passed:
+            obj = trues[i]
+            for k, (dfc, _p, _n) in enumerate(obj.spec.defects_in_b(beam)):
+                if 2 * dfc.radius_mm < min_d:
+                    continue
+                if rcp.treatment_of(dfc.defect_class) is Treatment.IGNORE:
+                    continue
+                true_treatable += 1
+                if i in ctrl_of:
+                    detected += 1
+                if (i, k) in removed_keys:
+                    removed += 1
+        missed_reasons: dict[str, int] = {}
+        missed = 0
+        infeasible = 0
+        for ev in self.events:
+            if ev.kind == "defect_missed":
+                missed += 1
+                reason = ev.text.split(":")[0]
+                missed_reasons[reason] = missed_reasons.get(reason, 0) + 1
+                if reason.startswith(("infeasible", "left the window", "object left the window")):
+                    infeasible += 1
+        feasible = max(true_treatable - infeasible, 0)
+        all_err = np.concatenate(errors) if errors else np.zeros(0)
+        tasks_stats: Any = self.sched.stats().get("tasks", {})
+        scan_stats: Any = tasks_stats.get("scan", {})
+        exec_arr = np.asarray(self.exec_us) if self.exec_us else np.zeros(1)
+        c = self.ctrl.counters
+        bus_bits = self._bus_load()
+        report: dict[str, Any] = {
+            "seed": self.seed,
+            "recipe": rcp.name,
+            "policy": rcp.scheduling.policy.value,
+            "vision": self.vision,
+            "objects": c["objects"],
+            "objects_generated": len(self.specs),
+            "objects_uninspected": c["uninspected"],
+            "defects": {
+                "true": true_treatable,
+                "detected": detected,
+                "treated": c["treated"],
+                "removed": removed,
+                "missed": missed,
+                "missed_reasons": dict(sorted(missed_reasons.items())),
+                "false_treatments": false_treatments,
+                "ignored": c["ignored"],
+                "feasible": feasible,
+                "removed_of_feasible_pct": round(100.0 * removed / feasible, 3)
+                if feasible
+                else None,
+                "removed_of_treated_pct": round(100.0 * removed / c["treated"], 3)
+                if c["treated"]
+                else None,
+            },
+            "tracking_error_mm": {
+                "samples": int(all_err.size),
+                "rms": _r(float(np.sqrt(np.mean(all_err**2)))) if all_err.size else None,
+                "p99": _r(float(np.percentile(all_err, 99))) if all_err.size else None,
+                "max": _r(float(all_err.max())) if all_err.size else None,
+            },
+            "cycle": {
+                "period_us": cell.cycle.period_us,
+                "cycles": int(scan_stats.get("cycles", 0)) if isinstance(scan_stats, dict) else 0,
+                "lateness_us": {
+                    "p99": 0.0,
+                    "max": 0.0,
+                    "note": "virtual clock: lockstep cycles are never late",
+                },
+                "exec_us": {
+                    "p50": _r(float(np.percentile(exec_arr, 50))),
+                    "p99": _r(float(np.percentile(exec_arr, 99))),
+                    "max": _r(float(exec_arr.max())),
+                    "note": "wall time of the scan body (read, update, write) in lockstep",
+                },
+                "overruns": int(scan_stats.get("overruns", 0))
+                if isinstance(scan_stats, dict)
+                else 0,
+                "lost": int(scan_stats.get("lost_cycles", 0))
+                if isinstance(scan_stats, dict)
+                else 0,
+            },
+            "bus_load_pct": bus_bits,
+            "vision_latency_ms": {
+                "mode": self.vision,
+                "virtual_ms": self.oracle.latency_s * 1000.0,
+            },
+            "plan_ms": _pcts(self.ctrl.plan_ms),
+            "belt_speed_mm_s": v,
+            "startup_s": _r(startup_s),
+            "startup_warnings": list(warnings),
+            "state_transitions": len(self.ctrl.transitions),
+            "faults": [str(f) for f in self.ctrl.faults[:20]],
+            "final_state": str(self.ctrl.sm.state),
+            "sim_duration_s": _r(sim_s),
+            "wall_s": _r(wall_s),
+            "realtime_factor": _r(sim_s / wall_s) if wall_s > 0 else None,
+            "records": self.bridge.records if self.bridge else 0,
+        }
+        return report
+
+    def _frame_shifts(self) -> dict[int, float]:
+        """Per controller object id: controller belt frame minus true belt frame (X, mm)."""
+        return dict(self.oracle.shifts)
+
+    def _bus_load(self) -> float | None:
+        """Worst-case bus load (%, with full bit stuffing) over the cyclic phase of the trace."""
+        if self.trace is None:
+            return None
+        from drivers.busload import frame_bits_worst
+
+        t_start = (self._t0_ns - 0) / NS_PER_S
+        bits = 0
+        t_first = t_last = None
+        with open(self.out / "trace.log", encoding="ascii") as f:
+            for line in f:
+                ts_text, _, rest = line.partition(" ")
+                t = float(ts_text.strip("()"))
+                if t < t_start:
+                    continue
+                frame = rest.split(" ")[1]
+                ident, _, data = frame.partition("#")
+                if data == "R":
+                    data = ""
+                bits += frame_bits_worst(len(data) // 2, extended=len(ident) > 3)
+                t_first = t if t_first is None else t_first
+                t_last = t
+        if t_first is None or t_last is None or t_last <= t_first:
+            return None
+        return _r(100.0 * bits / ((t_last - t_first) * self.cell.bus.bitrate))
+
+
+def _as_treated(tr: TreatmentTrace) -> Any:
+    from sim_hw.scoring import Treated
+
+    t = Treated(
+        tr.object_id, tr.defect_id, tr.kind, tr.surface_b, tr.surface_b, tr.approach, tr.radius_mm
+    )
+    t.cmd_t = tr.cmd_t
+    t.cmd_offset = tr.cmd_offset
+    return t
+
+
+def _r(x: float) -> float:
+    return round(x, 4)
+
+
+def _pcts(values: list[float]) -> dict[str, Any]:
+    if not values:
+        return {"count": 0}
+    a = np.asarray(values)
+    return {
+        "count": int(a.size),
+        "p50": _r(float(np.percentile(a, 50))),
+        "p99": _r(float(np.percentile(a, 99))),
+        "max": _r(float(a.max())),
+    }
+
+
+# ---------------------------------------------------------------------- plots
+
+
+def write_plots(run: LockstepRun, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    log = run.log
+    n = log.n
+    t = log.t_s[:n]
+    fig, ax = plt.subplots(figsize=(10, 4))
+    ax.plot(t, log.tool[:n, 0], label="tool x (M)", lw=0.8)
+    ax.plot(
+        t,
+        log.s_true[:n] - log.s_true[0] + run.cell.layout.window_start_x_mm,
+        label="belt travel + window start",
+        lw=0.6,
+        alpha=0.6,
+    )
+    ax.fill_between(
+        t, 0, 1, where=log.jet[:n], transform=ax.get_xaxis_transform(), alpha=0.2, label="jet on"
+    )
+    ax.fill_between(
+        t,
+        0,
+        1,
+        where=log.spindle[:n],
+        transform=ax.get_xaxis_transform(),
+        alpha=0.2,
+        color="red",
+        label="spindle on",
+    )
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("x (mm)")
+    ax.set_xlim(t[0], min(t[-1], t[0] + 6.0))
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("Tool vs belt (first 6 s)")
+    fig.tight_layout()
+    fig.savefig(out / "tool_vs_belt.png", dpi=110)
+    plt.close(fig)
+    files.append("tool_vs_belt.png")
+
+    errs = []
+    beam = run.cell.layout.light_barrier_height_mm
+    trues = [TrueObject(p.spec, -p.d_mm, beam) for p in run.plant.placed]
+    shifts = run._frame_shifts()
+    for key, tr in run.treatments.items():
+        pidx = run.oracle.matched.get(key[0])
+        if pidx is None:
+            continue
+        obj = trues[pidx]
+        surf_true = np.asarray(tr.surface_b) - np.array([shifts.get(key[0], 0.0), 0.0, 0.0])
+        k, _ = match_true_defect(obj, surf_true, tr.radius_mm + 3.0)
+        if k < 0:
+            continue
+        p = obj.spec.defects_in_b(beam)[k][1]
+        errs.append(
+            tracking_errors(obj, _as_treated(tr), p, run.log, 2 * run.cell.cycle.period_us / 1e6)
+        )
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if errs:
+        ax.hist(np.concatenate(errs), bins=60)
+    ax.set_xlabel("tracking error during treatment (mm)")
+    ax.set_ylabel("cycles")
+    ax.set_title("Tracking error")
+    fig.tight_layout()
+    fig.savefig(out / "tracking_error_hist.png", dpi=110)
+    plt.close(fig)
+    files.append("tracking_error_hist.png")
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ex = np.asarray(run.exec_us) if run.exec_us else np.zeros(1)
+    ax.hist(ex, bins=80, log=True)
+    ax.set_xlabel("scan execution time (us, wall, lockstep)")
+    ax.set_ylabel("cycles")
+    ax.set_title("Cycle: lateness is 0 on the virtual clock; execution time shown")
+    fig.tight_layout()
+    fig.savefig(out / "cycle_hist.png", dpi=110)
+    plt.close(fig)
+    files.append("cycle_hist.png")
+    return files
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cell", default="config/cell.yaml", help="cell file")
+    parser.add_argument("--recipe", default="config/recipes/potato.yaml", help="recipe file")
+    parser.add_argument("--objects", type=int, default=20, help="objects on the belt")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the plant")
+    parser.add_argument("--out", default="runs/sim", help="output folder")
+    parser.add_argument("--vision", choices=("oracle", "pipeline"), default="oracle")
+    parser.add_argument("--policy", choices=("edf", "fifo", "both"), default=None)
+    parser.add_argument(
+        "--gap-mm", type=float, nargs=2, default=(60.0, 200.0), metavar=("MIN", "MAX")
+    )
+    parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _bar(label: str) -> Callable[[float], None]:
+    def show(frac: float) -> None:
+        width = 40
+        filled = int(width * frac)
+        sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {frac * 100:5.1f}%")
+        if frac >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        cell = load_cell(args.cell)
+        recipe = load_recipe(args.recipe)
+        check_against_cell(recipe, cell)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    policies = ["edf", "fifo"] if args.policy == "both" else [args.policy]
+    reports = {}
+    main: RunResult | None = None
+    main_run: LockstepRun | None = None
+    for i, pol in enumerate(policies):
+        sub = out if i == 0 else out / f"policy_{pol}"
+        try:
+            lr = LockstepRun(
+                cell,
+                recipe,
+                args.objects,
+                args.seed,
+                sub,
+                vision=args.vision,
+                policy=pol,
+                gap_mm=tuple(args.gap_mm),
+                progress=None
+                if args.quiet
+                else _bar(f"simulate {pol or recipe.scheduling.policy.value}"),
+            )
+            res = lr.run()
+        except StartupError as exc:
+            print(f"start-up failed: {exc}", file=sys.stderr)
+            return 1
+        reports[pol or recipe.scheduling.policy.value] = res.report
+        if i == 0:
+            main, main_run = res, lr
+    assert main is not None and main_run is not None
+    report = main.report
+    if len(reports) > 1:
+        report["policy_comparison"] = {
+            k: {
+                "removed": r["defects"]["removed"],
+                "treated": r["defects"]["treated"],
+                "missed": r["defects"]["missed"],
+            }
+            for k, r in reports.items()
+        }
+    report["trace_sha256"] = main.trace_sha256
+    if not args.no_plots:
+        report["plots"] = write_plots(main_run, out)
+    (out / "report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    print(json.dumps(report, indent=2, sort_keys=True))
+    return 0

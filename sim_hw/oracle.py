@@ -1,0 +1,163 @@
+"""The oracle: sim_hw's ground truth published as goals through the vision interface.
+
+Only behind an explicit option (``controller simulate --vision oracle``), named in
+the report. It plays a perfect vision system: for each capture the controller made,
+it finds the object that was in front of the cameras at the pattern exposure, and
+reports its true defects and surface in the *controller's* belt frame of that
+object, converted with the encoder counts the controller recorded in the capture
+meta (as the real pipeline does). Results come back after a fixed virtual latency,
+so lockstep runs stay repeatable.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from controller.cell.sequencer import CaptureRecord
+from controller.configuration.recipe import Recipe
+from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment
+from sim_hw.objects import _sphere_directions
+from sim_hw.plant import ExposureEvent, SimPlant
+
+IN_VIEW_TOLERANCE_MM = 40.0
+SURFACE_SAMPLES = 1500
+UP = (0.0, 0.0, 1.0)
+DOWN = (0.0, 0.0, -1.0)
+
+
+def goal_for(
+    surface: tuple[float, float, float],
+    normal: tuple[float, float, float],
+    treatment: Treatment,
+    l_offset_mm: float,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Goal point and approach direction for a treatment (see controller.goals)."""
+    d = (-normal[0], -normal[1], -normal[2]) if treatment is Treatment.MILL else DOWN
+    goal = (
+        surface[0] - l_offset_mm * d[0],
+        surface[1] - l_offset_mm * d[1],
+        surface[2] - l_offset_mm * d[2],
+    )
+    return goal, d
+
+
+class OracleVision:
+    """An inspection source fed from captures; ``poll()`` releases after ``latency_s``."""
+
+    def __init__(
+        self,
+        plant: SimPlant,
+        recipes: Callable[[str], Recipe],
+        camera_x_mm: float,
+        latency_s: float = 0.06,
+    ) -> None:
+        self.plant = plant
+        self.recipes = recipes
+        self.camera_x_mm = camera_x_mm
+        self.latency_s = latency_s
+        self._pending: deque[tuple[float, ObjectInspection]] = deque()
+        self._captures: deque[tuple[CaptureRecord, float]] = deque()
+        self.now_s = 0.0
+        self.t0_ns = 0
+        self.matched: dict[int, int] = {}  # controller object id -> plant object index
+        self.shifts: dict[int, float] = {}  # controller belt frame x - true belt frame x, mm
+
+    def submit(self, rec: CaptureRecord, now_s: float) -> None:
+        self._captures.append((rec, now_s))
+
+    def _exposure_near(self, t_s: float) -> ExposureEvent | None:
+        best, best_dt = None, math.inf
+        for ev in reversed(self.plant.exposures[-8:]):
+            dt = abs((ev.t_ns - self.t0_ns) / 1e9 - t_s)
+            if dt < best_dt:
+                best, best_dt = ev, dt
+        return best if best_dt < 0.01 else None
+
+    def _inspect(self, rec: CaptureRecord) -> ObjectInspection:
+        ev = self._exposure_near(rec.pattern.t_s)
+        if ev is None:
+            return ObjectInspection(
+                rec.object_id,
+                InspectionStatus.UNINSPECTED,
+                reason="camera gave no image",
+                source="oracle",
+            )
+        plant = self.plant
+        best, best_d = -1, math.inf
+        for i, p in enumerate(plant.placed):
+            lead_x = ev.belt_travel_mm - p.d_mm
+            d = abs(lead_x - self.camera_x_mm)
+            if d < best_d:
+                best, best_d = i, d
+        if best < 0 or best_d > IN_VIEW_TOLERANCE_MM:
+            return ObjectInspection(
+                rec.object_id,
+                InspectionStatus.UNINSPECTED,
+                reason="no object in view",
+                source="oracle",
+            )
+        self.matched[rec.object_id] = best
+        placed = plant.placed[best]
+        spec = placed.spec
+        recipe = self.recipes(rec.recipe)
+        # True belt frame -> controller's belt frame of this object.
+        shift = (ev.belt_travel_mm - placed.d_mm) - (rec.pattern.s_mm - rec.s0_mm)
+        self.shifts[rec.object_id] = shift
+        beam = plant.cell.layout.light_barrier_height_mm
+        goals = []
+        for k, (dfc, pt, nv) in enumerate(spec.defects_in_b(beam)):
+            if 2.0 * dfc.radius_mm < recipe.vision.min_defect_diameter_mm:
+                continue
+            surf = (float(pt[0] + shift), float(pt[1]), float(pt[2]))
+            nrm = (float(nv[0]), float(nv[1]), float(nv[2]))
+            treatment = recipe.treatment_of(dfc.defect_class)
+            goal, approach = goal_for(surf, nrm, treatment, recipe.treatment.l_offset_mm)
+            goals.append(
+                DefectGoal(
+                    defect_id=k,
+                    defect_class=dfc.defect_class,
+                    treatment=treatment,
+                    surface_mm=surf,
+                    normal=nrm,
+                    goal_mm=goal,
+                    approach_dir=approach,
+                    radius_mm=dfc.radius_mm,
+                    area_mm2=math.pi * dfc.radius_mm**2,
+                    score=1.0,
+                )
+            )
+        dirs = _sphere_directions(SURFACE_SAMPLES)
+        pts = spec.surface_body(dirs) @ spec.rotation.T + np.asarray(placed.centre_b)
+        pts[:, 0] += shift
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        centroid = tuple(float(c) for c in pts.mean(axis=0))
+        return ObjectInspection(
+            rec.object_id,
+            InspectionStatus.OK,
+            tuple(goals),
+            source="oracle",
+            latency_ms=self.latency_s * 1000.0,
+            centroid_mm=(centroid[0], centroid[1], centroid[2]),
+            size_mm=(float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(hi[2] - lo[2])),
+            surface_mm=tuple((float(a), float(b), float(c)) for a, b, c in pts),
+        )
+
+    def process(self, now_s: float) -> None:
+        """Inspect captures whose LED exposure has happened."""
+        self.now_s = now_s
+        while self._captures:
+            rec, t_sub = self._captures[0]
+            if now_s < rec.led.t_s + 0.002:
+                break
+            self._captures.popleft()
+            self._pending.append((t_sub + self.latency_s, self._inspect(rec)))
+
+    def poll(self) -> list[ObjectInspection]:
+        out = []
+        while self._pending and self._pending[0][0] <= self.now_s + 1e-9:
+            out.append(self._pending.popleft()[1])
+        return out

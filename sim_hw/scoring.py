@@ -1,0 +1,214 @@
+"""Scoring a simulation run against sim_hw's ground truth.
+
+The plant logs, every cycle, the true belt travel, the actual tool position (M) and
+whether the jet valve and the spindle were on; each true object is known by its
+belt coordinate ``u_mm``: its leading edge (at the light-barrier height) is at
+``x = u_mm + s_true`` in M, and its true belt frame is M shifted by that. A true
+defect at ``p`` (its true belt frame) is therefore at ``p + (u + s_true) X`` in M.
+
+* A water-jet defect is *removed* when, with the valve open and the nozzle above
+  the surface, the jet's footprint passed within ``pitch / 2 + tolerance`` of every
+  point of the defect's disc (checked on the disc's projection onto the belt
+  plane, in the object's frame).
+* A milled defect is removed when, with the spindle on, the tool tip came within
+  ``tolerance`` of the defect's axis (through its centre along the goal's approach
+  direction) at least ``depth - tolerance`` below the surface.
+* Tracking error: during each treatment, the distance between the actual tool and
+  where it should be relative to the *true* defect: the true defect position plus
+  the controller's commanded offset from its goal (the spiral or plunge offset),
+  matched at the instant the drive applies the command.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim_hw.objects import TuberSpec
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class CycleLog:
+    """Per-cycle truth, appended by the simulation driver (preallocated chunks)."""
+
+    capacity: int = 1 << 16
+    n: int = 0
+    t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
+    s_true: FloatArray = field(default_factory=lambda: np.zeros(0))
+    tool: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    jet: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    spindle: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    lateness_us: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        self._grow(self.capacity)
+
+    def _grow(self, cap: int) -> None:
+        def g(a: NDArray[Any], shape: tuple[int, ...], dtype: type) -> NDArray[Any]:
+            b: NDArray[Any] = np.zeros(shape, dtype=dtype)
+            b[: self.n] = a[: self.n]
+            return b
+
+        self.t_s = g(self.t_s, (cap,), np.float64)
+        self.s_true = g(self.s_true, (cap,), np.float64)
+        self.tool = g(self.tool, (cap, 3), np.float64)
+        self.jet = g(self.jet, (cap,), bool)
+        self.spindle = g(self.spindle, (cap,), bool)
+        self.capacity = cap
+
+    def append(
+        self, t_s: float, s_true: float, tool: Sequence[float], jet: bool, spindle: bool
+    ) -> None:
+        if self.n >= self.capacity:
+            self._grow(self.capacity * 2)
+        i = self.n
+        self.t_s[i] = t_s
+        self.s_true[i] = s_true
+        self.tool[i] = tool
+        self.jet[i] = jet
+        self.spindle[i] = spindle
+        self.n += 1
+
+
+@dataclass(frozen=True)
+class TrueObject:
+    spec: TuberSpec
+    u_mm: float
+    beam_height_mm: float
+
+
+@dataclass
+class Treated:
+    """One treatment the controller performed, as it logged it."""
+
+    object_id: int
+    defect_id: int
+    kind: str  # water_jet | mill
+    goal_surface_b: tuple[float, float, float]
+    goal_b: tuple[float, float, float]
+    approach_dir: tuple[float, float, float]
+    radius_mm: float
+    t_start: float = 0.0
+    t_end: float = 0.0
+    true_index: int = -1  # index into TrueObject list
+    cmd_t: list[float] = field(default_factory=list)
+    cmd_offset: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+@dataclass
+class DefectScore:
+    object_index: int
+    defect_index: int
+    defect_class: str
+    treatment: str
+    detected: bool = False
+    treated: bool = False
+    removed: bool = False
+    missed_reason: str = ""
+
+
+def defect_truth_m(obj: TrueObject, p_b: FloatArray, s_true: FloatArray) -> FloatArray:
+    """True M positions (K, 3) of a point ``p_b`` of ``obj``'s true frame at ``s_true`` (K,)."""
+    out = np.tile(p_b, (len(s_true), 1))
+    out[:, 0] += obj.u_mm + s_true
+    return out
+
+
+def jet_removed(
+    obj: TrueObject,
+    centre_b: FloatArray,
+    radius_mm: float,
+    log: CycleLog,
+    sel: NDArray[np.bool_],
+    reach_mm: float,
+) -> bool:
+    """Did the jet footprint cover the defect disc (projection on the belt plane)?"""
+    if not np.any(sel):
+        return False
+    tool = log.tool[: log.n][sel]
+    s = log.s_true[: log.n][sel]
+    rel = tool.copy()
+    rel[:, 0] -= obj.u_mm + s  # tool in the object's true frame
+    above = rel[:, 2] > centre_b[2]
+    rel = rel[above]
+    if rel.shape[0] == 0:
+        return False
+    # Disc sample points around the centre, in the belt plane.
+    rings = np.linspace(0.0, radius_mm, 5)
+    pts = [(0.0, 0.0)]
+    for r in rings[1:]:
+        n = max(8, int(2 * math.pi * r / 0.7))
+        pts += [
+            (r * math.cos(2 * math.pi * k / n), r * math.sin(2 * math.pi * k / n)) for k in range(n)
+        ]
+    disc = np.asarray(pts) + centre_b[:2]
+    # Densify the path between samples (the jet moves continuously).
+    d = np.linalg.norm(disc[:, None, :] - rel[None, :, :2], axis=2).min(axis=1)
+    return bool(np.all(d <= reach_mm))
+
+
+def mill_removed(
+    obj: TrueObject,
+    centre_b: FloatArray,
+    approach: FloatArray,
+    depth_mm: float,
+    tol_mm: float,
+    log: CycleLog,
+    sel: NDArray[np.bool_],
+) -> bool:
+    if not np.any(sel):
+        return False
+    tool = log.tool[: log.n][sel]
+    s = log.s_true[: log.n][sel]
+    rel = tool.copy()
+    rel[:, 0] -= obj.u_mm + s
+    a = approach / (np.linalg.norm(approach) or 1.0)
+    v = rel - centre_b
+    along = v @ a  # depth below the surface along the approach direction
+    lateral = np.linalg.norm(v - np.outer(along, a), axis=1)
+    ok = (lateral <= tol_mm) & (along >= depth_mm - tol_mm)
+    return bool(np.any(ok))
+
+
+def tracking_errors(
+    obj: TrueObject,
+    tr: Treated,
+    centre_b: FloatArray,
+    log: CycleLog,
+    apply_delay_s: float,
+) -> FloatArray:
+    """Tool distance (mm) to where it should be relative to the true defect."""
+    if not tr.cmd_t:
+        return np.zeros(0)
+    t_cmd = np.asarray(tr.cmd_t) + apply_delay_s
+    off = np.asarray(tr.cmd_offset)
+    t_log = log.t_s[: log.n]
+    idx = np.searchsorted(t_log, t_cmd - 1e-9)
+    ok = idx < log.n
+    idx = idx[ok]
+    off = off[ok]
+    tool = log.tool[idx]
+    s = log.s_true[idx]
+    want = defect_truth_m(obj, centre_b, s) + off
+    return np.asarray(np.linalg.norm(tool - want, axis=1))
+
+
+def match_true_defect(
+    obj: TrueObject, surface_b: Sequence[float], max_dist_mm: float
+) -> tuple[int, float]:
+    """Index of the true defect nearest to a reported surface point (-1 if none near)."""
+    best, best_d = -1, math.inf
+    for i, (_d, p, _n) in enumerate(obj.spec.defects_in_b(obj.beam_height_mm)):
+        dist = float(np.linalg.norm(np.asarray(surface_b) - p))
+        if dist < best_d:
+            best, best_d = i, dist
+    if best_d > max_dist_mm:
+        return -1, best_d
+    return best, best_d
