@@ -137,17 +137,20 @@ def _os_error_detail(err: OSError) -> str:
     return _libc.errno_text(code)
 
 
-def set_fifo(priority: int | None) -> RtStep:
-    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (1..99; None = skip)."""
+def set_fifo(priority: int | None, name: str = "sched_fifo") -> RtStep:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (1..99; None = skip).
+
+    ``name`` is the step's name in the report (the slow thread reports its own).
+    """
     if priority is None:
-        return RtStep("sched_fifo", False, False, "not requested (SCHED_OTHER)")
+        return RtStep(name, False, False, "not requested (SCHED_OTHER)")
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as err:
-        return RtStep("sched_fifo", True, False, f"{_os_error_detail(err)}: {_PERMISSION_HINT}")
+        return RtStep(name, True, False, f"{_os_error_detail(err)}: {_PERMISSION_HINT}")
     except (AttributeError, ValueError) as err:
-        return RtStep("sched_fifo", True, False, f"not supported here: {err}")
-    return RtStep("sched_fifo", True, True, f"SCHED_FIFO priority {priority}")
+        return RtStep(name, True, False, f"not supported here: {err}")
+    return RtStep(name, True, True, f"SCHED_FIFO priority {priority}")
 
 
 def set_affinity(cpus: Sequence[int]) -> RtStep:
@@ -168,18 +171,23 @@ def set_affinity(cpus: Sequence[int]) -> RtStep:
     return RtStep("cpu_affinity", True, True, f"pinned to CPU {sorted(set(cpus))}")
 
 
-def set_timer_slack(slack_ns: int | None = DEFAULT_TIMER_SLACK_NS) -> RtStep:
-    """Set the calling thread's timer slack to ``slack_ns`` (ns; None = skip)."""
+def set_timer_slack(
+    slack_ns: int | None = DEFAULT_TIMER_SLACK_NS, name: str = "timer_slack"
+) -> RtStep:
+    """Set the calling thread's timer slack to ``slack_ns`` (ns; None = skip).
+
+    ``name`` is the step's name in the report.
+    """
     if slack_ns is None:
-        return RtStep("timer_slack", False, False, "not requested (kernel default, 50 us)")
+        return RtStep(name, False, False, "not requested (kernel default, 50 us)")
     lib = _libc.libc()
     if lib is None:
-        return RtStep("timer_slack", True, False, "no libc")
+        return RtStep(name, True, False, "no libc")
     ret = lib.prctl(_libc.PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0)
     if ret != 0:
-        return RtStep("timer_slack", True, False, _libc.errno_text(ctypes.get_errno()))
+        return RtStep(name, True, False, _libc.errno_text(ctypes.get_errno()))
     now = lib.prctl(_libc.PR_GET_TIMERSLACK, 0, 0, 0, 0)
-    return RtStep("timer_slack", True, True, f"{now} ns")
+    return RtStep(name, True, True, f"{now} ns")
 
 
 def apply_thread_rt(

@@ -25,9 +25,12 @@ Two ways to run the same task code
       below ``spin_us``): a slow body still running when the fast task wakes
       hands the lock over within the spin tail. (3) While the fast task is busy
       the interval is long (``busy_switch_interval_us``): a thread that wakes
-      meanwhile waits for the cycle to end instead of forcing a hand-over. A
-      slow body must not sit in one long C call that keeps the lock, and other
-      threads of the process should block rather than poll.
+      meanwhile waits for the cycle to end instead of forcing a hand-over.
+      (4) The slow thread runs under SCHED_FIFO at a low priority
+      (``slow_fifo_priority``), so that no normal process preempts it while it
+      holds the lock. A slow body must not sit in one long C call that keeps
+      the lock, and other threads of the process should block rather than poll:
+      any thread that holds the lock when the OS preempts it delays the fast task.
     * Lockstep, :meth:`Scheduler.step`: each call advances a
       :class:`~controller.runtime.clock.VirtualClock` by one base tick and runs
       every due task in priority order, in the caller's thread. Runs are
@@ -81,6 +84,8 @@ DEFAULT_BASE_TICK_US = 1_000
 DEFAULT_SPIN_US = 150
 DEFAULT_WATCHDOG_SENSITIVITY = 3
 DEFAULT_MAX_FAULTS = 1_024
+DEFAULT_SLOW_FIFO_PRIORITY = 1
+"""SCHED_FIFO priority of the slow thread: above every normal process, below the fast task."""
 DEFAULT_BUSY_SWITCH_INTERVAL_US = 5_000
 """CPython's own default switch interval, us; used while the fast task is busy."""
 
@@ -203,6 +208,11 @@ class SchedulerConfig:
         spin_us: busy-wait tail before each fast-task deadline, us (>= 0, 0 = off).
         watchdog_sensitivity: overruns in a row that raise a fault (>= 1).
         fifo_priority: SCHED_FIFO priority of the fast thread (1..99), None = SCHED_OTHER.
+        slow_fifo_priority: SCHED_FIFO priority of the slow thread (1..99, below
+            ``fifo_priority``), None = SCHED_OTHER. A normal process must not preempt
+            the slow thread while it holds the interpreter lock: the fast task would
+            wait for the lock until the slow thread gets a CPU again (milliseconds on
+            a loaded machine). Keep slow bodies light: they run above normal processes.
         cpu_affinity: CPUs the fast thread is pinned to; empty = not pinned.
         mlockall: lock the process's memory at start.
         gc_policy: ``"freeze_disable"``: collect, ``gc.freeze()``, ``gc.disable()`` at
@@ -229,6 +239,7 @@ class SchedulerConfig:
     spin_us: int = DEFAULT_SPIN_US
     watchdog_sensitivity: int = DEFAULT_WATCHDOG_SENSITIVITY
     fifo_priority: int | None = rtsetup.DEFAULT_FIFO_PRIORITY
+    slow_fifo_priority: int | None = DEFAULT_SLOW_FIFO_PRIORITY
     cpu_affinity: tuple[int, ...] = ()
     mlockall: bool = True
     gc_policy: rtsetup.GcPolicy = "freeze_disable"
@@ -256,6 +267,18 @@ class SchedulerConfig:
                     "fifo_priority",
                     self.fifo_priority,
                     f"must be from {rtsetup.FIFO_PRIORITY_MIN} to {rtsetup.FIFO_PRIORITY_MAX}",
+                )
+        if self.slow_fifo_priority is not None:
+            need_int("slow_fifo_priority", self.slow_fifo_priority, rtsetup.FIFO_PRIORITY_MIN)
+            top = rtsetup.FIFO_PRIORITY_MAX if self.fifo_priority is None else self.fifo_priority
+            if self.slow_fifo_priority > top or (
+                self.fifo_priority is not None and self.slow_fifo_priority >= self.fifo_priority
+            ):
+                raise ConfigError(
+                    "slow_fifo_priority",
+                    self.slow_fifo_priority,
+                    f"must be from {rtsetup.FIFO_PRIORITY_MIN} to below fifo_priority = "
+                    f"{self.fifo_priority}",
                 )
         if not isinstance(self.cpu_affinity, tuple):
             raise ConfigError("cpu_affinity", self.cpu_affinity, "must be a tuple of CPU numbers")
@@ -417,6 +440,7 @@ class Scheduler:
         self._process_rt = rtsetup.ProcessRt()
         self._rt_steps: list[rtsetup.RtStep] = []
         self._thread_rt_steps: list[rtsetup.RtStep] = []
+        self._slow_rt_steps: list[rtsetup.RtStep] = []
         self._origin_ns = 0
         self._tick = 0
         self._wake_fd = -1
@@ -703,6 +727,11 @@ class Scheduler:
     def _slow_main(self, fast: _TaskRunner, runners: list[_TaskRunner]) -> None:
         base = self._clock
         clock = base.with_spin(0) if isinstance(base, MonotonicClock) else base
+        cfg = self.config
+        self._slow_rt_steps = [
+            rtsetup.set_fifo(cfg.slow_fifo_priority, "slow_sched_fifo"),
+            rtsetup.set_timer_slack(cfg.timer_slack_ns, "slow_timer_slack"),
+        ]
         self._poller = select.poll()
         self._poller.register(self._wake_fd, select.POLLIN)
         self._ready.wait()
@@ -809,7 +838,8 @@ class Scheduler:
         if self._mode != "realtime":
             return None
         return rtsetup.RtReport(
-            tuple(self._thread_rt_steps) + tuple(self._rt_steps), rtsetup.system_facts()
+            tuple(self._thread_rt_steps + self._slow_rt_steps + self._rt_steps),
+            rtsetup.system_facts(),
         )
 
     def stats(self) -> dict[str, object]:

@@ -78,6 +78,8 @@ def test_duplicate_or_empty_name_and_bad_body() -> None:
         ("watchdog_sensitivity", 0, "must be >= 1"),
         ("fifo_priority", 0, "must be >= 1"),
         ("fifo_priority", 100, "must be from 1 to 99"),
+        ("slow_fifo_priority", 80, "must be from 1 to below fifo_priority = 80"),
+        ("busy_switch_interval_us", 50, "must be above switch_interval_us = 50"),
         ("cpu_affinity", [1], "must be a tuple"),
         ("cpu_affinity", (1, 1), "lists a CPU twice"),
         ("gc_policy", "sometimes", "must be one of freeze_disable, default"),

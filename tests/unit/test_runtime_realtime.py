@@ -98,6 +98,8 @@ def test_real_clock_loop_runs_stops_cleanly_and_fills_statistics() -> None:
         "sched_fifo",
         "cpu_affinity",
         "timer_slack",
+        "slow_sched_fifo",
+        "slow_timer_slack",
         "mlockall",
         "gc",
         "switch_interval",
