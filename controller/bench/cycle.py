@@ -79,6 +79,8 @@ START_MARGIN_NS = 5_000_000
 JOIN_SLACK_S = 5.0
 """Time allowed beyond a slice for a loop thread to end, s."""
 
+STALL_US = 1_000
+"""Wake-ups this late (us) or later are counted as stalls in the summary."""
 TARGET_LATENESS_RATIO = 1.3
 TARGET_EXEC_FRACTION = 0.15
 TARGET_LOST_CYCLES = 0
@@ -318,7 +320,7 @@ def run_sleep_slice(s: BenchSettings, body: CanScanBody, seconds: float) -> tupl
 
 def _loop_summary(stats: TaskStats) -> dict[str, object]:
     snap = stats.snapshot()
-    return {
+    out = {
         key: snap[key]
         for key in (
             "cycles",
@@ -329,6 +331,8 @@ def _loop_summary(stats: TaskStats) -> dict[str, object]:
             "exec_us",
         )
     }
+    out[f"wakeups_late_{STALL_US}us_or_more"] = stats.lateness.count_at_least_us(STALL_US)
+    return out
 
 
 def _ratio(a: object, b: object) -> float | None:
@@ -473,12 +477,18 @@ def format_text(result: dict[str, object]) -> str:
     loops = result["loops"]
     assert isinstance(loops, dict)
     keys = ("p50", "p99", "p99_9", "max")
-    head = "lateness us p50/p99/p99.9/max      exec us p50/p99/p99.9/max        cycles lost"
+    head = (
+        "lateness us p50/p99/p99.9/max      exec us p50/p99/p99.9/max        cycles lost "
+        f"late>={STALL_US}us"
+    )
     lines = [f"{'loop':<10} {head}"]
     for name, snap in loops.items():
         lat = "/".join(_fmt(_pick(snap, "lateness_us", k)) for k in keys)
         exe = "/".join(_fmt(_pick(snap, "exec_us", k)) for k in keys)
-        lines.append(f"{name:<10} {lat:<34} {exe:<32} {snap['cycles']:>6} {snap['lost_cycles']}")
+        stalls = snap[f"wakeups_late_{STALL_US}us_or_more"]
+        lines.append(
+            f"{name:<10} {lat:<34} {exe:<32} {snap['cycles']:>6} {snap['lost_cycles']:>4} {stalls}"
+        )
     lines.append("")
     lines.append("scheduler / floor: " + json.dumps(result["ratios_scheduler_over_floor"]))
     targets = result["targets"]

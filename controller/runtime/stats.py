@@ -104,6 +104,11 @@ class Histogram:
         self.min_ns = min(self.min_ns, other.min_ns)
         self.max_ns = max(self.max_ns, other.max_ns)
 
+    def count_at_least_us(self, threshold_us: int) -> int:
+        """Samples of ``threshold_us`` (us, a whole number of bins) or more."""
+        idx = min(max(threshold_us * NS_PER_US // self.bin_ns, 0), self._last)
+        return int(np.array(self._bins, dtype=np.uint64)[idx:].sum())
+
     def percentile_us(self, quantile: float) -> float | None:
         """The ``quantile`` (0..1) in microseconds, or ``None`` without samples."""
         return self._percentiles_us((quantile,))[0]

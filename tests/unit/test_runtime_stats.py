@@ -48,6 +48,15 @@ def test_overflow_counts_and_reports_the_max() -> None:
     assert snap["p50"] == 11.0  # 10 us lies in the bin [10, 11) us: rounded up to its edge
 
 
+def test_count_at_least() -> None:
+    h = Histogram(range_us=100)
+    for v_us in (1, 5, 50, 99, 500):
+        h.add(v_us * US)
+    assert h.count_at_least_us(50) == 3
+    assert h.count_at_least_us(0) == 5
+    assert h.count_at_least_us(1_000) == 1  # beyond the range: the overflow bin
+
+
 def test_negative_samples_land_in_the_first_bin() -> None:
     h = Histogram(range_us=100)
     h.add(-3 * US)
