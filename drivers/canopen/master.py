@@ -17,7 +17,9 @@ Neither call blocks, raises or performs SDO: every problem becomes a
 
 Timing of CSP: the RPDO sent in cycle n is actuated by the drive at SYNC n+1 and
 reached at SYNC n+2; its TPDO is read in cycle n+3. The following error compares the
-actual position with the demand sent :data:`CSP_DEAD_CYCLES` cycles earlier.
+actual position with the demand sent :data:`CSP_DEAD_CYCLES` cycles earlier (the
+smallest of the errors against the demands one cycle either side, so a TPDO that
+arrives one cycle early or late does not count as an error).
 """
 
 from __future__ import annotations
@@ -451,7 +453,9 @@ class CellMaster:
         self._enc_raw = 0
         self._enc_unwrapped = 0
         self._enc_origin: int | None = None
+        self._enc_cycle = 0
         self._enc_history = [0] * (BELT_VELOCITY_WINDOW + 1)
+        self._enc_history_cycle = [0] * (BELT_VELOCITY_WINDOW + 1)
         self._enc_samples = 0
         self._enc_still_cycles = 0
         self._enc_frozen_active = False
@@ -1097,10 +1101,17 @@ class CellMaster:
         ax.enabled_cycles = (
             ax.enabled_cycles + 1 if enabled and fresh else (ax.enabled_cycles if enabled else 0)
         )
-        demand = ax.demand[(cycle - self.dead_cycles) % DEMAND_RING]
+        ring = ax.demand
+        demand = ring[(cycle - self.dead_cycles) % DEMAND_RING]
         error_counts = 0.0
-        if enabled and ax.enabled_cycles > self.dead_cycles and fresh:
+        if enabled and ax.enabled_cycles > self.dead_cycles + 1 and fresh:
             error_counts = float(demand - ax.position)
+            # A TPDO one cycle early or late (bus or process jitter) is not an error:
+            # take the smallest error against the neighbouring demands.
+            for k in (self.dead_cycles - 1, self.dead_cycles + 1):
+                alt = float(ring[(cycle - k) % DEMAND_RING] - ax.position)
+                if abs(alt) < abs(error_counts):
+                    error_counts = alt
             over = abs(error_counts) > ax.fe_window_counts
             if over and not ax.fe_active:
                 self._fault(
@@ -1173,7 +1184,8 @@ class CellMaster:
                 half = o.ENCODER_COUNT_MODULUS >> 1
                 delta = ((raw - self._enc_raw + half) % o.ENCODER_COUNT_MODULUS) - half
                 self._enc_unwrapped += delta
-                step_mm = abs(delta) / cpm
+                gap = max(1, cycle - self._enc_cycle)
+                step_mm = abs(delta) / cpm / gap
                 if step_mm > bcfg.max_encoder_step_mm:
                     self._fault(
                         enode.name,
@@ -1201,15 +1213,18 @@ class CellMaster:
                     self._enc_still_cycles = 0
                     self._enc_frozen_active = False
             self._enc_raw = raw
+            self._enc_cycle = cycle
             self._enc_history[self._enc_samples % len(self._enc_history)] = self._enc_unwrapped
+            self._enc_history_cycle[self._enc_samples % len(self._enc_history)] = cycle
             self._enc_samples += 1
         velocity = 0.0
         k = min(self._enc_samples - 1, BELT_VELOCITY_WINDOW)
         if k > 0:
-            hist = self._enc_history
-            newest = hist[(self._enc_samples - 1) % len(hist)]
-            oldest = hist[(self._enc_samples - 1 - k) % len(hist)]
-            velocity = (newest - oldest) / cpm / (k * self.period_ns / NS_PER_S)
+            hist, when = self._enc_history, self._enc_history_cycle
+            i_new = (self._enc_samples - 1) % len(hist)
+            i_old = (self._enc_samples - 1 - k) % len(hist)
+            span = max(1, when[i_new] - when[i_old])
+            velocity = (hist[i_new] - hist[i_old]) / cpm / (span * self.period_ns / NS_PER_S)
         origin = self._enc_origin if self._enc_origin is not None else self._enc_unwrapped
         online = not (enode.hb_lost or enode.tpdo_missing or dnode.hb_lost or dnode.tpdo_missing)
         return BeltImage(

@@ -1,0 +1,106 @@
+"""``python -m sim_hw``: every field device of the cell, in real time, on the cell's bus.
+
+    python -m sim_hw --cell config/cell.yaml \\
+        [--bus-interface udp_multicast --bus-channel 239.74.163.2] \\
+        [--objects N --seed S] [--third-party-eds] [--control /tmp/sim.sock]
+
+``--third-party-eds`` makes every axis drive load ``../shared/data/eds/cia402_drive.eds``
+(relative to the project root) instead of ``config/eds/sim_axis.eds``. ``--control``
+serves fault injection (see :mod:`sim_hw.control`). SIGTERM/SIGINT stop it cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from controller.configuration.cell import BusConfig, BusInterface, NodeRole, load_cell
+from drivers.bus import BusOpenError, open_bus
+from sim_hw.control import ControlServer
+from sim_hw.objects import DefectMix, ProductRange, generate_objects
+from sim_hw.plant import SimPlant
+from sim_hw.runner import run_realtime
+
+THIRD_PARTY_EDS = Path("..") / "shared" / "data" / "eds" / "cia402_drive.eds"
+DEFAULT_GAP_MM = (40.0, 120.0)
+
+
+def third_party_eds_path(project_root: str | Path) -> Path:
+    """Where the third-party drive EDS is expected: ``<root>/../shared/data/eds/``."""
+    return (Path(project_root) / THIRD_PARTY_EDS).resolve()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim_hw", description=__doc__.splitlines()[0])
+    p.add_argument("--cell", default="config/cell.yaml")
+    p.add_argument(
+        "--bus-interface", choices=[b.value for b in BusInterface if b.value != "lockstep"]
+    )
+    p.add_argument("--bus-channel")
+    p.add_argument("--objects", type=int, default=0, help="number of tubers on the belt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--third-party-eds", action="store_true")
+    p.add_argument("--control", help="Unix socket path for fault injection")
+    p.add_argument("--encoder-initial-count", type=int, default=0)
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    args = p.parse_args(argv)
+    cell = load_cell(args.cell)
+    if args.bus_interface or args.bus_channel:
+        bus_cfg = BusConfig(
+            BusInterface(args.bus_interface or cell.bus.interface),
+            args.bus_channel or cell.bus.channel,
+            cell.bus.bitrate,
+            cell.bus.fd,
+            cell.bus.options,
+        )
+        cell = dataclasses.replace(cell, bus=bus_cfg)
+    axis_eds: dict[str, Path] = {}
+    if args.third_party_eds:
+        eds = third_party_eds_path(cell.base_dir)
+        if not eds.is_file():
+            print(f"sim_hw: --third-party-eds: {eds} not found", file=sys.stderr)
+            return 2
+        axis_eds = {n.name: eds for n in cell.nodes if n.role is NodeRole.AXIS}
+    objects = generate_objects(
+        np.random.default_rng(args.seed), args.objects, ProductRange(), DefectMix(), DEFAULT_GAP_MM
+    )
+    try:
+        bus = open_bus(cell.bus)
+    except BusOpenError as exc:
+        print(f"sim_hw: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    plant = SimPlant(
+        cell,
+        bus,
+        objects=objects,
+        axis_eds=axis_eds,
+        encoder_initial_count=args.encoder_initial_count,
+    )
+    control = ControlServer(args.control, plant) if args.control else None
+    print(
+        f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}", flush=True
+    )
+    try:
+        run_realtime(plant, bus, control=control, stop=stop, duration_s=args.duration)
+    finally:
+        if control is not None:
+            control.close()
+        bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
