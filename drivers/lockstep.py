@@ -88,7 +88,14 @@ class LockstepHub:
         copy.is_rx = True
         copy.bitrate_switch = False
         copy.error_state_indicator = False
-        self._fan_out(sender, copy)
+        self.frames += 1
+        for ep in self._endpoints:
+            if ep is sender and not ep.receive_own_messages:
+                continue
+            if ep.on_frame is not None:
+                ep.on_frame(copy)
+            else:
+                ep.queue.append(copy)
 
     def _fan_out(self, sender: LockstepBus, copy: can.Message) -> None:
         self.frames += 1
@@ -127,6 +134,11 @@ class LockstepBus(can.BusABC):
     def send_data(self, arbitration_id: int, data: bytes) -> None:
         """Fast path: send a classical 11-bit data frame given as id and bytes."""
         self.hub._deliver_data(self, arbitration_id, data)
+
+    def sender(self) -> Callable[[int, bytes], None]:
+        """A ``send(arbitration_id, data)`` function bound to this endpoint (fastest path)."""
+        deliver = self.hub._deliver_data
+        return lambda arbitration_id, data: deliver(self, arbitration_id, data)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The oldest queued frame, or None at once (lockstep never waits)."""

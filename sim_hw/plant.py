@@ -182,6 +182,10 @@ class SimPlant:
                 node = self.io
             self.nodes[n.name] = node
         self._node_list = list(self.nodes.values())
+        if isinstance(bus, LockstepBus):
+            fast = bus.sender()
+            for node in self._node_list:
+                node._send_frame = fast
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
         self._routes_dirty = True
         for node in self._node_list:
@@ -258,21 +262,28 @@ class SimPlant:
         handlers = self._routes.get(msg.arbitration_id)
         if handlers is None:
             return
-        data = bytes(msg.data)
+        data = msg.data if type(msg.data) is bytes else bytes(msg.data)
         for h in handlers:
             h(data, t_ns)
 
     def step(self, now_ns: int) -> None:
         """Lockstep: process the frames received so far at their times, advance to ``now_ns``."""
         bus = self.bus
-        while True:
-            msg = bus.recv(0.0)
-            if msg is None:
-                break
-            t = round(msg.timestamp * NS_PER_S) if self._lockstep else now_ns
-            t = min(max(t, self.t_ns), now_ns)
-            self.advance_to(t)
-            self.handle_frame(msg, t)
+        if isinstance(bus, LockstepBus):
+            queue = bus.queue
+            while queue:
+                msg = queue.popleft()
+                t = min(max(round(msg.timestamp * NS_PER_S), self.t_ns), now_ns)
+                if t > self.t_ns:
+                    self.advance_to(t)
+                self.handle_frame(msg, t)
+        else:
+            while True:
+                received = bus.recv(0.0)
+                if received is None:
+                    break
+                self.advance_to(now_ns)
+                self.handle_frame(received, now_ns)
         self.advance_to(now_ns)
 
     def advance_to(self, t_ns: int) -> None:

@@ -1,0 +1,27 @@
+"""``controller bench bus``: load measured from a recorded lockstep trace."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from controller.bench.bus import configure, measure, record_lockstep
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_bus_load_of_the_cell_from_a_trace(tmp_path: Path) -> None:
+    trace = tmp_path / "trace.log"
+    record_lockstep(str(ROOT / "config/cell.yaml"), trace, 0.4)
+    result = measure(trace, 1_000_000)
+    assert result["cycle_us"] == 2000.0
+    assert result["frames_per_cycle_by_id"]["0x080"] == 1.0
+    assert result["load_exact"] <= result["load_worst_case_stuffing"] < 0.6
+    assert result["meets_target"]
+
+
+def test_cli_options() -> None:
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    args = parser.parse_args(["--trace", "x.log", "--json"])
+    assert args.trace == "x.log" and args.json
