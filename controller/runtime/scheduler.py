@@ -441,6 +441,7 @@ class Scheduler:
         self._rt_steps: list[rtsetup.RtStep] = []
         self._thread_rt_steps: list[rtsetup.RtStep] = []
         self._slow_rt_steps: list[rtsetup.RtStep] = []
+        self._system_facts: dict[str, object] = {}
         self._origin_ns = 0
         self._tick = 0
         self._wake_fd = -1
@@ -642,6 +643,7 @@ class Scheduler:
             t.daemon = True
             t.start()
         self._ready.wait()
+        self._system_facts = rtsetup.system_facts()
         now = self._clock.now_ns()
         first = now + START_MARGIN_US * NS_PER_US
         self._origin_ns = now
@@ -729,8 +731,8 @@ class Scheduler:
         clock = base.with_spin(0) if isinstance(base, MonotonicClock) else base
         cfg = self.config
         self._slow_rt_steps = [
-            rtsetup.set_fifo(cfg.slow_fifo_priority, "slow_sched_fifo"),
             rtsetup.set_timer_slack(cfg.timer_slack_ns, "slow_timer_slack"),
+            rtsetup.set_fifo(cfg.slow_fifo_priority, "slow_sched_fifo"),
         ]
         self._poller = select.poll()
         self._poller.register(self._wake_fd, select.POLLIN)
@@ -834,12 +836,15 @@ class Scheduler:
         raise KeyError(name)
 
     def rt_report(self) -> rtsetup.RtReport | None:
-        """The real-time steps in force since :meth:`start` (None in lockstep or before)."""
+        """The real-time steps in force since :meth:`start` (None in lockstep or before).
+
+        Its system facts were read at start, with the set-up in force.
+        """
         if self._mode != "realtime":
             return None
         return rtsetup.RtReport(
             tuple(self._thread_rt_steps + self._slow_rt_steps + self._rt_steps),
-            rtsetup.system_facts(),
+            self._system_facts,
         )
 
     def stats(self) -> dict[str, object]:
