@@ -49,6 +49,7 @@ _EPS = 1e-10
 # Any value keeps the result exact; these were chosen by `controller bench plan`.
 _BATCH_F = 0.5
 _BATCH_H = 2.0
+_BATCH_MIN = 128
 
 
 class NoPathError(Exception):
@@ -184,6 +185,7 @@ class _Padded:
         nx, ny, nz = grid.shape
         padded = np.ones((nx + 2, ny + 2, nz + 2), dtype=np.bool_)
         padded[1:-1, 1:-1, 1:-1] = grid
+        self.shape = padded.shape
         self.free: npt.NDArray[np.bool_] = ~padded.ravel()
         self.size = self.free.size
         self.sy = nz + 2
@@ -250,39 +252,23 @@ def _straight(a: Cell, b: Cell) -> list[Cell]:
 # --------------------------------------------------------------------------- complete: A*
 
 
-class _BoxSums:
-    """Occupied-cell counts of axis-aligned boxes of the padded grid in O(1) (integral volume).
+def _free_boxes(pad: _Padded, target: tuple[int, int, int]) -> npt.NDArray[np.bool_]:
+    """Flat mask of the padded grid: cells whose whole box to ``target`` (padded) is free.
 
-    A node whose box to the target holds no occupied cell is exactly ``octile`` away
-    from it (a straight staircase inside the box is a shortest path), so the search
-    need not go on from there.
+    From such a cell the target is exactly ``octile`` away (a straight staircase inside
+    the box is a shortest path), so a search need not go on from there. Computed per
+    octant around the target by running ANDs along x, then y, then z.
     """
-
-    def __init__(self, pad: _Padded, grid: BoolGrid) -> None:
-        nx, ny, nz = grid.shape
-        table = np.zeros((nx + 3, ny + 3, nz + 3), dtype=np.int32)
-        occ = ~pad.free.reshape(nx + 2, ny + 2, nz + 2)
-        np.cumsum(occ, axis=0, dtype=np.int32, out=table[1:, 1:, 1:])
-        np.cumsum(table, axis=1, out=table)
-        np.cumsum(table, axis=2, out=table)
-        self.flat = table.ravel()
-        self.sy = nz + 3
-        self.sx = (ny + 3) * (nz + 3)
-
-    def empty(
-        self,
-        x: npt.NDArray[np.int64], y: npt.NDArray[np.int64], z: npt.NDArray[np.int64],
-        target: tuple[int, int, int],
-    ) -> npt.NDArray[np.bool_]:
-        """For padded coordinates: is the box between each cell and ``target`` (padded) free?"""
-        x0, x1 = np.minimum(x, target[0]) * self.sx, (np.maximum(x, target[0]) + 1) * self.sx
-        y0, y1 = np.minimum(y, target[1]) * self.sy, (np.maximum(y, target[1]) + 1) * self.sy
-        z0, z1 = np.minimum(z, target[2]), np.maximum(z, target[2]) + 1
-        t = self.flat
-        total = (t[x1 + y1 + z1] - t[x0 + y1 + z1] - t[x1 + y0 + z1] - t[x1 + y1 + z0]
-                 + t[x0 + y0 + z1] + t[x0 + y1 + z0] + t[x1 + y0 + z0] - t[x0 + y0 + z0])
-        out: npt.NDArray[np.bool_] = total == 0
-        return out
+    free = pad.free.reshape(pad.shape)
+    out = np.empty(pad.shape, dtype=np.bool_)
+    for sx in (slice(target[0], None), slice(target[0], None, -1)):
+        for sy in (slice(target[1], None), slice(target[1], None, -1)):
+            for sz in (slice(target[2], None), slice(target[2], None, -1)):
+                m = np.logical_and.accumulate(free[sx, sy, sz], axis=0)
+                m = np.logical_and.accumulate(m, axis=1)
+                out[sx, sy, sz] = np.logical_and.accumulate(m, axis=2)
+    flat: npt.NDArray[np.bool_] = out.ravel()
+    return flat
 
 
 class _Front:
@@ -293,18 +279,20 @@ class _Front:
     best path cost found so far. A node is pushed again whenever its cost improves
     (label-correcting), so the order of expansion never changes the result, only the
     work. A node with a free box to the target is not pushed: its exact completion is
-    offered as a candidate path instead (see :class:`_BoxSums`). ``work`` counts
+    offered as a candidate path instead (see :func:`_free_boxes`). ``work`` counts
     expanded nodes plus a per-round overhead.
     """
 
     # one numpy round costs about as much as expanding this many nodes in it
     ROUND_WORK = 150
 
-    def __init__(self, pad: _Padded, boxes: _BoxSums, source: Cell, target: Cell) -> None:
-        self.pad, self.boxes, self.source, self.target = pad, boxes, source, target
+    def __init__(self, pad: _Padded, source: Cell, target: Cell) -> None:
+        self.pad, self.source, self.target = pad, source, target
         self.target_pad = (target[0] + 1, target[1] + 1, target[2] + 1)
+        self.direct = _free_boxes(pad, self.target_pad)
         self.src = pad.index(source)
-        self.cost = np.full(pad.size, np.inf)
+        # -inf on blocked cells: no candidate cost ever improves on it
+        self.cost = np.where(pad.free, np.inf, -np.inf)
         self.parent = np.empty(pad.size, dtype=np.int64)
         self.cost[self.src] = 0.0
         self.open_idx = np.zeros(0, dtype=np.int64)
@@ -320,7 +308,7 @@ class _Front:
         t = self.target_pad
         h = _octile_xyz(x - t[0], y - t[1], z - t[2])
         f = costs + h
-        direct = self.boxes.empty(x, y, z, t)
+        direct = self.direct[nodes]
         if direct.any():
             k = int(np.argmin(np.where(direct, f, np.inf)))
             if f[k] < self.done_cost:
@@ -348,8 +336,19 @@ class _Front:
         """
         pad, cost = self.pad, self.cost
         ghf = self.open_ghf
-        sel = ghf[:, 2] <= self.f_min + _BATCH_F
-        sel &= ghf[:, 1] <= ghf[sel, 1].min() + _BATCH_H
+        n_open = len(ghf)
+        if n_open <= _BATCH_MIN:
+            sel = np.ones(n_open, dtype=np.bool_)
+        else:
+            sel = ghf[:, 2] <= self.f_min + _BATCH_F
+            if np.count_nonzero(sel) < _BATCH_MIN:  # take the _BATCH_MIN least f
+                sel = ghf[:, 2] <= np.partition(ghf[:, 2], _BATCH_MIN - 1)[_BATCH_MIN - 1]
+            else:  # many near the least f: prefer the least h (nearest the target)
+                h = np.where(sel, ghf[:, 1], np.inf)
+                near = h <= h.min() + _BATCH_H
+                if np.count_nonzero(near) < _BATCH_MIN:
+                    near = h <= np.partition(h, _BATCH_MIN - 1)[_BATCH_MIN - 1]
+                sel = near
         batch, batch_g = self.open_idx[sel], ghf[sel, 0]
         keep = ~sel
         self.open_idx, self.open_ghf = self.open_idx[keep], ghf[keep]
@@ -358,8 +357,7 @@ class _Front:
         nb = (batch[:, None] + pad.offsets).ravel()
         cand = (batch_g[:, None] + pad.weights).ravel()
         src = np.repeat(batch, pad.offsets.size)
-        ok = pad.free[nb]
-        ok[ok] = cand[ok] < cost[nb[ok]] - _EPS
+        ok = cand < cost[nb] - _EPS
         nb, cand, src = nb[ok], cand[ok], src[ok]
         if nb.size:
             np.minimum.at(cost, nb, cand)
@@ -402,8 +400,7 @@ def _astar(grid: BoolGrid, s: Cell, g: Cell) -> list[Cell]:
     if s == g:
         return [s]
     pad = _Padded(grid)
-    boxes = _BoxSums(pad, grid)
-    fwd, bwd = _Front(pad, boxes, s, g), _Front(pad, boxes, g, s)
+    fwd, bwd = _Front(pad, s, g), _Front(pad, g, s)
     stamp = np.empty(pad.size, dtype=np.int64)
     best, meet = math.inf, -1
     fwd.prune(best)
