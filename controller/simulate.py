@@ -195,6 +195,8 @@ class LockstepRun:
                 self._housekeeping,
             )
         )
+        self.after_plant_step: list[Callable[[], None]] = []
+        """Called after every plant step (tests watch the truth with these)."""
         self._t0_ns = 0
         self._last_d = self.plant.placed[-1].d_mm if self.plant.placed else 0.0
         self._done = False
@@ -213,6 +215,8 @@ class LockstepRun:
         self.log.append(
             self._t_s(ctx.now_ns), p.belt_travel_mm, p.tool_position_m(), p.water_jet, p.spindle
         )
+        for hook in self.after_plant_step:
+            hook()
 
     def _scan_task(self, ctx: TaskContext) -> None:
         t0 = time.perf_counter()

@@ -655,6 +655,7 @@ class CellController:
 
     _homed = False
     _io_seen = False
+    _retracting = False
 
     def _enter(self, prev: CellState, state: CellState) -> None:
         out = self.out
@@ -683,7 +684,16 @@ class CellController:
             self._homed = False
             self.fault_text = ""
         if state is CellState.WAIT:
-            self.gen.set_target_machine(self.park_m)
+            clearance = self.cell.tool.clearance_z_mm
+            if self.gen.frame is Frame.BELT and self.gen.position[2] < clearance - 1.0:
+                # Straight up first, still moving with the object just treated, so the
+                # way back to the park position passes above everything on the belt.
+                s0 = self.gen.frame_s0
+                p, _ = self.gen.state_in(Frame.BELT, s0)
+                self.gen.set_target_belt(s0, (p[0], p[1], clearance))
+                self._retracting = True
+            else:
+                self.gen.set_target_machine(self.park_m)
         if state is CellState.NEXT:
             # Hold position relative to the object just treated while choosing.
             pass
@@ -747,7 +757,11 @@ class CellController:
         if state is CellState.STOPPING:
             self._step_motion(i)
             return
-        if state in (CellState.WAIT, CellState.NEXT):
+        if state is CellState.WAIT and self._retracting:
+            if self.gen.finished:
+                self._retracting = False
+                self.gen.set_target_machine(self.park_m)
+        elif state in (CellState.WAIT, CellState.NEXT):
             self._choose_and_plan()
         elif state is CellState.APPROACH:
             self._follow_corners()
@@ -774,8 +788,7 @@ class CellController:
     # ------------------------------------------------------------------ approach
 
     def _approach_time(self, task: DefectTask) -> float:
-        d = self.gen.duration_to(Frame.BELT, task.s0_mm, task.goal.goal_mm, self.belt)
-        return d * 1.25 + self.period_s * 4
+        return self.gen.duration_to(Frame.BELT, task.s0_mm, task.goal.goal_mm, self.belt)
 
     def _choose_and_plan(self) -> None:
         if self._plan_wait is not None:
@@ -912,6 +925,17 @@ class CellController:
         task = tr.task
         g = task.goal.goal_mm
         out = self.out
+        x_goal = g[0] + (self.belt.predicted() - task.s0_mm)
+        if x_goal > self.cell.layout.window_end_x_mm:
+            # The object is leaving the window: stop treating, hold relative to it.
+            out.water_jet = False
+            out.spindle = False
+            self._treat = None
+            self._active = None
+            self._miss(task, "window ended during treatment")
+            p, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
+            self.gen.set_target_belt(task.s0_mm, (p[0], p[1], max(p[2], g[2])))
+            return
         if tr.kind is Treatment.WATER_JET:
             prog = tr.program
             n = len(prog.offsets)

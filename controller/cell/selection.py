@@ -20,6 +20,11 @@ from dataclasses import dataclass, field
 
 from controller.goals import DefectGoal
 
+APPROACH_FACTOR = 1.25
+"""Planned paths are longer than the straight Ruckig move the estimate is based on."""
+APPROACH_OVERHEAD_S = 0.008
+"""Planning hand-over and settling at the goal, s."""
+
 
 class TaskStatus(enum.StrEnum):
     PENDING = "pending"
@@ -76,8 +81,9 @@ def select(
 ) -> Decision:
     """Pick the next task (or none) and list the tasks that can no longer be done.
 
-    ``approach_s(task)`` is the time the tool needs to reach the goal from where it
-    is (s); ``task.treat_s`` the treatment time; ``v_mm_s`` the belt velocity.
+    ``approach_s(task)`` is the time Ruckig needs to bring the tool straight to the
+    goal from where it is (s); the path may be longer (``APPROACH_FACTOR``).
+    ``task.treat_s`` is the treatment time; ``v_mm_s`` the belt velocity.
     """
     missed: list[tuple[DefectTask, str]] = []
     ready: list[tuple[float, int, DefectTask]] = []
@@ -93,7 +99,7 @@ def select(
             missed.append((task, f"left the window before treatment (x = {x_now:.1f} mm)"))
             continue
         t_app = approach_s(task)
-        need = t_app + task.treat_s + margin_s
+        need = t_app * APPROACH_FACTOR + APPROACH_OVERHEAD_S + task.treat_s + margin_s
         if not math.isfinite(t_app):
             missed.append((task, "no trajectory to the goal"))
             continue
@@ -101,6 +107,7 @@ def select(
             left_ms = t_exit * 1000
             missed.append((task, f"infeasible: needs {need * 1000:.0f} ms, {left_ms:.0f} ms left"))
             continue
+        # Ready: even a tool as fast as Ruckig says gets there after the goal entered.
         is_ready = t_app >= t_enter
         if fifo_head is None:
             fifo_head = task

@@ -35,6 +35,7 @@ from ruckig import (
 
 AXES = 3
 X = 0
+RETRY_ACCEL_SCALE = 1.05
 EDGE_MARGIN_MM = 5.0
 """A belt-frame target is kept this far inside the X travel of the machine."""
 
@@ -197,16 +198,22 @@ class TrajectoryGenerator:
         else:
             p, v, a = list(start[0]), list(start[1]), list(start[2])
         vmax = [x * velocity_scale for x in lim.velocity]
-        if velocity_cap is not None:
-            vmax = [min(a, max(b, 1.0)) for a, b in zip(vmax, velocity_cap, strict=True)]
         vmin = [-x for x in vmax]
         if frame is Frame.BELT:
+            # Machine-frame bounds seen from the belt: v_M = v_B + v_belt.
             vb = belt.v_mm_s
             vmax[X] = max(vmax[X] - vb, 1.0)
             vmin[X] = min(vmin[X] - vb, -1.0)
-            # The state may start outside the shifted bounds (e.g. parked in M).
-            vmin[X] = min(vmin[X], v[X] - 1e-6)
-            vmax[X] = max(vmax[X], v[X] + 1e-6)
+        if velocity_cap is not None:
+            # A feed rate is relative to the object (belt frame).
+            for i in range(AXES):
+                c = max(velocity_cap[i], 1.0)
+                vmax[i] = max(min(vmax[i], c), 1.0)
+                vmin[i] = min(max(vmin[i], -c), -1.0)
+        # The state may start outside the bounds (e.g. parked in M while tracking B).
+        for i in range(AXES):
+            vmin[i] = min(vmin[i], v[i] - 1e-6)
+            vmax[i] = max(vmax[i], v[i] + 1e-6)
         inp.current_position = p
         inp.current_velocity = v
         inp.current_acceleration = a
@@ -236,15 +243,31 @@ class TrajectoryGenerator:
         """
         inp = InputParameter(AXES)
         self._fill(inp, frame, s0, target, (0.0, 0.0, 0.0), belt, velocity_scale, True, start)
+        # Ruckig can fail numerically on a state sitting at an acceleration limit; the
+        # last attempts loosen the limit a little, which changes the estimate by < 1 %.
+        accel = list(inp.max_acceleration)
+        for scale, sync in (
+            (1.0, Synchronization.Phase),
+            (1.0, Synchronization.Time),
+            (1.0, Synchronization.No),
+            (RETRY_ACCEL_SCALE, Synchronization.Time),
+        ):
+            inp.synchronization = sync
+            inp.max_acceleration = [a * scale for a in accel]
+            try:
+                res = self._calc.calculate(inp, self._traj)
+            except Exception:  # RuckigError: numerically hard input; try the next one
+                continue
+            if res in (Result.Working, Result.Finished):
+                return float(self._traj.duration)
+        # Last resort for an estimate: the same move from zero acceleration.
+        inp.current_acceleration = [0.0, 0.0, 0.0]
+        inp.max_acceleration = accel
         try:
             res = self._calc.calculate(inp, self._traj)
-        except Exception:  # RuckigError
+        except Exception:
             return math.inf
-        if res not in (Result.Working, Result.Finished):
-            return math.inf
-        return float(self._traj.duration)
-
-    # -- the scan -----------------------------------------------------------------------
+        return float(self._traj.duration) if res in (Result.Working, Result.Finished) else math.inf
 
     def _update(self, inp: InputParameter) -> Result:
         """Ruckig update with fall-backs for its rare numerical failures.
@@ -253,8 +276,16 @@ class TrajectoryGenerator:
         synchronization, then none, is tried. Returns the last result.
         """
         res = Result.Error
-        for sync in (inp.synchronization, Synchronization.Time, Synchronization.No):
+        first = inp.synchronization
+        accel = list(inp.max_acceleration)
+        for scale, sync in (
+            (1.0, first),
+            (1.0, Synchronization.Time),
+            (1.0, Synchronization.No),
+            (RETRY_ACCEL_SCALE, Synchronization.Time),
+        ):
             inp.synchronization = sync
+            inp.max_acceleration = [a * scale for a in accel]
             try:
                 res = self._otg.update(inp, self._out)
             except Exception as exc:  # RuckigError on invalid input; never raise here

@@ -1,0 +1,115 @@
+"""Whole production runs in lockstep: counts, tracking error, determinism, no collision."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.cell.statemachine import CellState
+from controller.configuration.cell import load_cell
+from controller.configuration.recipe import load_recipe
+from controller.ops.records import integrity_check
+from controller.simulate import LockstepRun
+
+ROOT = Path(__file__).resolve().parents[2]
+WALL_KEYS = ("wall_s", "realtime_factor", "plan_ms", "cycle")
+
+
+@pytest.fixture(scope="module")
+def cell():  # type: ignore[no-untyped-def]
+    return load_cell(ROOT / "config" / "cell.yaml")
+
+
+@pytest.fixture(scope="module")
+def recipe():  # type: ignore[no-untyped-def]
+    return load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+
+
+@pytest.fixture(scope="module")
+def run20(cell, recipe, tmp_path_factory):  # type: ignore[no-untyped-def]
+    out = tmp_path_factory.mktemp("sim20")
+    lr = LockstepRun(cell, recipe, 20, 3, out, gap_mm=(150.0, 350.0))
+    states: list[str] = []
+    tool_outside: list[bool] = []
+    plant = lr.plant
+
+    def watch() -> None:
+        st = lr.ctrl.sm.state
+        states.append(str(st))
+        if st in (CellState.APPROACH, CellState.WAIT, CellState.NEXT):
+            inside = plant.points_inside_objects_m(np.asarray([plant.tool_position_m()]))
+            tool_outside.append(not bool(inside[0]))
+
+    lr.after_plant_step.append(watch)
+    res = lr.run()
+    return lr, res, states, tool_outside
+
+
+def test_twenty_objects_are_tracked_treated_and_recorded(run20) -> None:  # type: ignore[no-untyped-def]
+    lr, res, _states, _ = run20
+    rep = res.report
+    d = rep["defects"]
+    assert rep["objects"] == 20
+    assert rep["objects_uninspected"] == 0
+    assert rep["vision"] == "oracle"
+    assert d["true"] > 10
+    assert d["treated"] >= 0.8 * d["feasible"]
+    assert d["removed"] == d["treated"]  # every treatment with oracle goals removes its defect
+    assert d["false_treatments"] == 0
+    assert d["removed_of_feasible_pct"] >= 90.0
+    assert rep["final_state"] not in ("FAULT", "ESTOP")
+    assert not rep["faults"]
+    # Every triggered object left a record row, the database is intact.
+    db = lr.out / "production.sqlite"
+    assert integrity_check(db) == "ok"
+    import sqlite3
+
+    con = sqlite3.connect(db)
+    rows = con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status").fetchall()
+    con.close()
+    counts = dict(rows)
+    assert counts.get("done", 0) + counts.get("uninspected", 0) == 20
+    assert counts.get("in_flight", 0) == 0
+
+
+def test_tracking_error_during_treatment_within_bounds(run20) -> None:  # type: ignore[no-untyped-def]
+    _lr, res, _s, _ = run20
+    te = res.report["tracking_error_mm"]
+    assert te["samples"] > 500
+    assert te["rms"] <= 0.3
+    assert te["max"] <= 1.0
+
+
+def test_approach_never_brings_the_tool_into_an_object(run20) -> None:  # type: ignore[no-untyped-def]
+    _lr, _res, states, outside = run20
+    assert "APPROACH" in states and len(outside) > 1000
+    assert all(outside)
+
+
+def test_outputs_written(run20) -> None:  # type: ignore[no-untyped-def]
+    lr, res, _s, _ = run20
+    import can
+
+    frames = list(can.LogReader(str(lr.out / "trace.log")))
+    assert len(frames) > 10_000
+    assert any(f.arbitration_id == 0x080 for f in frames)  # SYNC
+    assert 0 < res.report["bus_load_pct"] < 60.0
+
+
+def _strip(report: dict) -> dict:  # type: ignore[type-arg]
+    return {k: v for k, v in report.items() if k not in WALL_KEYS}
+
+
+def test_same_seed_gives_identical_report_and_trace(cell, recipe, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    a = LockstepRun(cell, recipe, 4, 11, tmp_path / "a").run()
+    b = LockstepRun(cell, recipe, 4, 11, tmp_path / "b").run()
+    assert a.trace_sha256 == b.trace_sha256
+    assert json.dumps(_strip(a.report), sort_keys=True) == json.dumps(
+        _strip(b.report), sort_keys=True
+    )
+    assert a.transitions == b.transitions
+    c = LockstepRun(cell, recipe, 4, 12, tmp_path / "c").run()
+    assert c.trace_sha256 != a.trace_sha256
