@@ -65,6 +65,7 @@ from controller.runtime.scheduler import (
 from controller.runtime.stats import Histogram, TaskStats
 
 NS_PER_US = 1_000
+NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
 US_PER_S = 1_000_000
 
@@ -398,7 +399,7 @@ def run_bench(s: BenchSettings) -> dict[str, object]:
     loops["scheduler"]["faults"] = faults
     if s.housekeeping_us > 0:
         loops["scheduler"]["housekeeping"] = _loop_summary(hk_stats)
-    loops["sleep"]["drift_ms"] = drift_ns / NS_PER_US / 1_000
+    loops["sleep"]["drift_ms"] = drift_ns / NS_PER_MS
 
     a, b = loops["scheduler"], loops["floor"]
     ratios: dict[str, float | None] = {}

@@ -10,6 +10,7 @@ scheduler reads and sleeps on a clock, so the same task code runs in real time
 from __future__ import annotations
 
 import ctypes
+import errno
 import time
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
@@ -22,7 +23,7 @@ NS_PER_S = 1_000_000_000
 DEFAULT_SPIN_US = 150
 """Default spin tail: sleep to ``deadline - 150 us``, then busy-wait (DOMAIN.md)."""
 
-_EINTR = 4
+_EINTR = errno.EINTR
 
 
 @runtime_checkable

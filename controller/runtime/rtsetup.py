@@ -47,6 +47,7 @@ from typing import Literal
 from controller.runtime import _libc
 
 NS_PER_US = 1_000
+NS_PER_S = 1_000_000_000
 US_PER_S = 1_000_000
 DEFAULT_FIFO_PRIORITY = 80
 FIFO_PRIORITY_MIN = 1
@@ -350,7 +351,7 @@ def system_facts() -> dict[str, object]:
         "rlimit_rtprio": [limit(rtprio[0]), limit(rtprio[1])],
         "rlimit_memlock": [limit(memlock[0]), limit(memlock[1])],
         "euid": os.geteuid(),
-        "clock_monotonic_resolution_ns": time.clock_getres(time.CLOCK_MONOTONIC) * 1e9,
+        "clock_monotonic_resolution_ns": time.clock_getres(time.CLOCK_MONOTONIC) * NS_PER_S,
         "clock_nanosleep": _libc.clock_nanosleep() is not None,
         "python": platform.python_version(),
         "switch_interval_us": sys.getswitchinterval() * US_PER_S,

@@ -630,7 +630,6 @@ class Scheduler:
         self._rt_steps = self._process_rt.apply(cfg.mlockall, cfg.gc_policy, cfg.switch_interval_us)
         self._wake_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
         self._stop_requested = False
-        self._ready = threading.Barrier(1 + 1 + (1 if slow else 0))
         self._go = threading.Event()
         self._threads = [
             threading.Thread(target=self._fast_main, args=(fast,), name=f"rt-{fast.name}")
@@ -639,6 +638,7 @@ class Scheduler:
             self._threads.append(
                 threading.Thread(target=self._slow_main, args=(fast, slow), name="rt-slow")
             )
+        self._ready = threading.Barrier(len(self._threads) + 1)  # the threads and this one
         for t in self._threads:
             t.daemon = True
             t.start()

@@ -40,6 +40,7 @@ DEFAULT_BIN_US = 1
 DEFAULT_RANGE_US = 20_000
 PERCENTILES: tuple[tuple[str, float], ...] = (("p50", 0.50), ("p99", 0.99), ("p99_9", 0.999))
 
+_BIN_BYTES = 8  # one unsigned 64-bit counter per bin
 _NO_MIN = 1 << 63
 _NO_MAX = -(1 << 63)
 
@@ -68,7 +69,7 @@ class Histogram:
         self.range_us = range_us
         n_bins = range_us // bin_us
         self._last = n_bins  # index of the overflow bin
-        self._bins = array("Q", bytes(8 * (n_bins + 1)))
+        self._bins = array("Q", bytes(_BIN_BYTES * (n_bins + 1)))
         self.count = 0
         self.sum_ns = 0
         self.min_ns = _NO_MIN
