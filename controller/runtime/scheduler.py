@@ -209,7 +209,8 @@ class SchedulerConfig:
         watchdog_sensitivity: overruns in a row that raise a fault (>= 1).
         fifo_priority: SCHED_FIFO priority of the fast thread (1..99), None = SCHED_OTHER.
         slow_fifo_priority: SCHED_FIFO priority of the slow thread (1..99, below
-            ``fifo_priority``), None = SCHED_OTHER. A normal process must not preempt
+            ``fifo_priority``), None = SCHED_OTHER; not applied when ``fifo_priority``
+            is None. A normal process must not preempt
             the slow thread while it holds the interpreter lock: the fast task would
             wait for the lock until the slow thread gets a CPU again (milliseconds on
             a loaded machine). Keep slow bodies light: they run above normal processes.
@@ -730,9 +731,11 @@ class Scheduler:
         base = self._clock
         clock = base.with_spin(0) if isinstance(base, MonotonicClock) else base
         cfg = self.config
+        # Never above the fast thread: without SCHED_FIFO there, none here either.
+        slow_priority = None if cfg.fifo_priority is None else cfg.slow_fifo_priority
         self._slow_rt_steps = [
             rtsetup.set_timer_slack(cfg.timer_slack_ns, "slow_timer_slack"),
-            rtsetup.set_fifo(cfg.slow_fifo_priority, "slow_sched_fifo"),
+            rtsetup.set_fifo(slow_priority, "slow_sched_fifo"),
         ]
         self._poller = select.poll()
         self._poller.register(self._wake_fd, select.POLLIN)

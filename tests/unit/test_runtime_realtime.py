@@ -111,6 +111,23 @@ def test_real_clock_loop_runs_stops_cleanly_and_fills_statistics() -> None:
     assert fifo is not None and fifo.requested and fifo.detail
 
 
+def test_slow_thread_is_never_made_real_time_above_a_normal_fast_thread() -> None:
+    config = SchedulerConfig(base_tick_us=1000, mlockall=False, fifo_priority=None)
+    sched = Scheduler(config, MonotonicClock())
+    sched.add_task(TaskSpec("scan", 2000, 20, lambda ctx: None))
+    sched.add_task(TaskSpec("hk", 20_000, 1, lambda ctx: None))
+    sched.start()
+    try:
+        time.sleep(0.05)
+    finally:
+        assert sched.stop(timeout_s=STOP_TIMEOUT_S)
+    report = sched.rt_report()
+    assert report is not None
+    for name in ("sched_fifo", "slow_sched_fifo"):
+        step = report.step(name)
+        assert step is not None and not step.requested
+
+
 def test_stop_before_start_and_twice_is_harmless() -> None:
     sched = Scheduler(SchedulerConfig(mlockall=False), MonotonicClock())
     assert sched.stop() is True
