@@ -66,7 +66,7 @@ PARK_MM = (10.0, 0.0, 120.0)
 DEFAULT_CELL_MM = 4.0
 DEFAULT_INFLATION_MM = 5.0  # tool radius 3 + safety margin 2 (config/cell.yaml)
 DEFAULT_L_OFFSET_MM = 10.0  # config/recipes/potato.yaml
-DEFAULT_SCENES = 30
+DEFAULT_SCENES = 50
 DEFAULT_GOALS = 4
 TARGET_P99_MS = 50.0
 TARGET_LENGTH_RATIO = 1.01
@@ -318,6 +318,13 @@ def _blocked_kind(reason: str) -> str:
     return "".join(c for c in why if not c.isdigit()).replace("  ", " ").strip()
 
 
+def _reason_kind(reason: str) -> str:
+    """A planner's failure reason without cells and numbers ("greedy: stuck", ...)."""
+    head = reason.split(" at cell")[0].split(" from start")[0]
+    words = [w for w in head.split() if not any(c.isdigit() for c in w)]
+    return " ".join(words)
+
+
 def _percentiles(values: list[float]) -> dict[str, float | int | None]:
     if not values:
         return {"p50": None, "p99": None, "max": None, "n": 0}
@@ -453,7 +460,7 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
                     if path is None:
                         if solvable:
                             tally.failed_solvable += 1
-                            key = reason.split(" at cell")[0].split(" from start")[0]
+                            key = _reason_kind(reason)
                             tally.reasons[key] = tally.reasons.get(key, 0) + 1
                         continue
                     if not _valid(occ, path, s, g):

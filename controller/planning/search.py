@@ -9,9 +9,9 @@ it in the belt frame B of the object being treated).
 
 Methods behind :func:`plan_path`:
 
-* ``"complete"`` (default): A* with the exact 26-connected free-space distance as
-  heuristic, run in batches so that numpy does the per-node work. It finds a path
-  whenever one exists and returns a shortest one.
+* ``"complete"`` (default): bidirectional A* with the exact 26-connected free-space
+  distance (octile) as heuristic, run in batches so that numpy does the per-node
+  work. It finds a path whenever one exists and returns a shortest one.
 * ``"greedy"``: the seed paper's rule, kept as the baseline. From the current cell it
   steps to the free, unvisited 26-neighbour nearest the goal. It may get stuck;
   it then raises :class:`NoPathError` with the reason, after at most a step budget.
@@ -43,13 +43,18 @@ METHODS: tuple[str, ...] = ("complete", "greedy", "mcp")
 # A path can lose at most this much per step, so at most 1e-10 relative.
 _EPS = 1e-10
 
-# Batch widths of the A* (cells): each round expands the open nodes whose f is within
+# Batches of the A* (cells): each round expands the open nodes whose f is within
 # _BATCH_F of the smallest f and, among those, whose h is within _BATCH_H of the
-# smallest h. Wider batches mean fewer numpy rounds but more wasted expansions.
-# Any value keeps the result exact; these were chosen by `controller bench plan`.
+# smallest h, but at least the _BATCH_MIN best ones. A numpy round costs about as
+# much as expanding ~100 nodes in it, so small batches waste rounds and large ones
+# expand nodes a sequential A* would never touch. Any value keeps the result exact;
+# these were chosen by measurement (docs/benchmarks.md, Planning).
 _BATCH_F = 0.5
 _BATCH_H = 2.0
 _BATCH_MIN = 128
+
+# Cells (beyond the start-goal box) within which the free-box shortcut is looked for.
+_DIRECT_MARGIN = 8
 
 
 class NoPathError(Exception):
@@ -200,6 +205,15 @@ class _Padded:
         self.weights: npt.NDArray[np.float64] = np.sqrt(np.abs(deltas).sum(axis=1)).astype(
             np.float64
         )
+        self._blank: npt.NDArray[np.float64] | None = None
+
+    @property
+    def blank_costs(self) -> npt.NDArray[np.float64]:
+        """Costs before a search: inf on free cells, -inf on blocked ones (so that no
+        candidate cost ever improves on a blocked cell)."""
+        if self._blank is None:
+            self._blank = np.where(self.free, np.inf, -np.inf)
+        return self._blank
 
     def index(self, cell: Cell) -> int:
         return (cell[0] + 1) * self.sx + (cell[1] + 1) * self.sy + (cell[2] + 1)
@@ -249,21 +263,27 @@ def _straight(a: Cell, b: Cell) -> list[Cell]:
     return out
 
 
-# --------------------------------------------------------------------------- complete: A*
+# --------------------------------------------------------------------------- complete
 
 
-def _free_boxes(pad: _Padded, target: tuple[int, int, int]) -> npt.NDArray[np.bool_]:
-    """Flat mask of the padded grid: cells whose whole box to ``target`` (padded) is free.
+def _free_boxes(pad: _Padded, target: tuple[int, int, int], lo: Sequence[int],
+                hi: Sequence[int]) -> npt.NDArray[np.bool_]:
+    """Flat mask of the padded grid: cells whose whole box to ``target`` is free.
 
     From such a cell the target is exactly ``octile`` away (a straight staircase inside
-    the box is a shortest path), so a search need not go on from there. Computed per
-    octant around the target by running ANDs along x, then y, then z.
+    the box is a shortest path), so a search need not go on from there. Only cells in
+    the padded-index box ``[lo, hi)`` (which holds the target) are looked at; the rest
+    are left False, which only costs the shortcut. Computed per octant around the
+    target by running ANDs along x, then y, then z.
     """
     free = pad.free.reshape(pad.shape)
-    out = np.empty(pad.shape, dtype=np.bool_)
-    for sx in (slice(target[0], None), slice(target[0], None, -1)):
-        for sy in (slice(target[1], None), slice(target[1], None, -1)):
-            for sz in (slice(target[2], None), slice(target[2], None, -1)):
+    out = np.zeros(pad.shape, dtype=np.bool_)
+    tx, ty, tz = target
+    x0, y0, z0 = lo
+    x1, y1, z1 = hi
+    for sx in (slice(tx, x1), slice(tx, x0 - 1 if x0 > 0 else None, -1)):
+        for sy in (slice(ty, y1), slice(ty, y0 - 1 if y0 > 0 else None, -1)):
+            for sz in (slice(tz, z1), slice(tz, z0 - 1 if z0 > 0 else None, -1)):
                 m = np.logical_and.accumulate(free[sx, sy, sz], axis=0)
                 m = np.logical_and.accumulate(m, axis=1)
                 out[sx, sy, sz] = np.logical_and.accumulate(m, axis=2)
@@ -289,10 +309,13 @@ class _Front:
     def __init__(self, pad: _Padded, source: Cell, target: Cell) -> None:
         self.pad, self.source, self.target = pad, source, target
         self.target_pad = (target[0] + 1, target[1] + 1, target[2] + 1)
-        self.direct = _free_boxes(pad, self.target_pad)
+        # the shortcut is looked for around the start-goal box only (it is an optimisation)
+        lo = [max(1, min(a, b) + 1 - _DIRECT_MARGIN) for a, b in zip(source, target, strict=True)]
+        hi = [min(n - 1, max(a, b) + 2 + _DIRECT_MARGIN)
+              for a, b, n in zip(source, target, pad.shape, strict=True)]
+        self.direct = _free_boxes(pad, self.target_pad, lo, hi)
         self.src = pad.index(source)
-        # -inf on blocked cells: no candidate cost ever improves on it
-        self.cost = np.where(pad.free, np.inf, -np.inf)
+        self.cost = pad.blank_costs.copy()
         self.parent = np.empty(pad.size, dtype=np.int64)
         self.cost[self.src] = 0.0
         self.open_idx = np.zeros(0, dtype=np.int64)
@@ -441,7 +464,10 @@ def _greedy(grid: BoolGrid, s: Cell, g: Cell, max_steps: int | None) -> list[Cel
 
     Ties go to the first neighbour in (dx, dy, dz) lexicographic order, so the walk is
     deterministic. The visited set keeps it from looping; it fails when every
-    neighbour is occupied or visited, or after ``max_steps`` steps.
+    neighbour is occupied or visited, or after ``max_steps`` steps. The paper stops
+    "within the tolerance" of the goal; on the grid that is the last step onto the
+    goal cell, which the rule takes as soon as the goal is a neighbour (at distance 0
+    it beats every other neighbour).
     """
     if max_steps is None:
         max_steps = 8 * max(abs(a - b) for a, b in zip(s, g, strict=True)) + 64

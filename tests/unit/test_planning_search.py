@@ -294,3 +294,41 @@ def test_octile_and_path_length() -> None:
     assert path_length([(0, 0, 0), (1, 1, 1), (2, 1, 1)]) == pytest.approx(math.sqrt(3) + 1)
     with pytest.raises(ValueError, match="not 26-neighbours"):
         path_length([(0, 0, 0), (2, 0, 0)])
+
+
+def test_long_grid_with_far_apart_ends() -> None:
+    """Start and goal farther apart than the free-box shortcut's margin, round obstacles."""
+    rng = np.random.default_rng(12)
+    occ = np.zeros((70, 22, 12), dtype=bool)
+    x, y, z = np.indices(occ.shape)
+    for _ in range(9):
+        c = rng.uniform((5, 2, 0), (65, 20, 6))
+        r = rng.uniform(2.0, 5.0)
+        occ |= (x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2 <= r * r
+    occ[:, :, 0] = True  # the belt
+    free = np.argwhere(~occ[:4, :, 1:4])
+    s = tuple(int(v) for v in free[0] + (0, 0, 1))
+    free = np.argwhere(~occ[-4:, :, 1:4])
+    g = tuple(int(v) for v in free[-1] + (66, 0, 1))
+    best = dijkstra_length(occ, s, g)  # type: ignore[arg-type]
+    path = plan_path(occ, s, g)
+    assert_valid(occ, path, s, g)  # type: ignore[arg-type]
+    assert path_length(path) == pytest.approx(best, rel=1e-9)
+
+
+def test_free_box_mask_matches_brute_force() -> None:
+    from controller.planning.search import _free_boxes, _Padded
+
+    rng = np.random.default_rng(4)
+    occ = rng.random((20, 15, 10)) < 0.04
+    pad = _Padded(occ)
+    free = pad.free.reshape(pad.shape)
+    target = (9, 7, 5)
+    lo, hi = (3, 2, 1), (17, 14, 11)
+    mask = _free_boxes(pad, target, lo, hi).reshape(pad.shape)
+    for v in itertools.product(*(range(n) for n in pad.shape)):
+        inside = all(a <= c < b for a, c, b in zip(lo, v, hi, strict=True))
+        a = [min(p, q) for p, q in zip(v, target, strict=True)]
+        b = [max(p, q) + 1 for p, q in zip(v, target, strict=True)]
+        expected = inside and bool(free[a[0]:b[0], a[1]:b[1], a[2]:b[2]].all())
+        assert mask[v] == expected, v
