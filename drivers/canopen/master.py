@@ -454,6 +454,9 @@ class CellMaster:
         self._enc_unwrapped = 0
         self._enc_origin: int | None = None
         self._enc_cycle = 0
+        self._enc_sync_ns = 0
+        self._sync_sent_ns = 0
+        """Time of the last SYNC sent: the TPDOs read next answer it (ns)."""
         self._enc_history = [0] * (BELT_VELOCITY_WINDOW + 1)
         self._enc_history_cycle = [0] * (BELT_VELOCITY_WINDOW + 1)
         self._enc_samples = 0
@@ -1184,7 +1187,9 @@ class CellMaster:
                 half = o.ENCODER_COUNT_MODULUS >> 1
                 delta = ((raw - self._enc_raw + half) % o.ENCODER_COUNT_MODULUS) - half
                 self._enc_unwrapped += delta
-                gap = max(1, cycle - self._enc_cycle)
+                # Cycles between the SYNCs the two samples answer (a late or lost cycle
+                # of the controller spreads the same travel over more time).
+                gap = max(1.0, (self._sync_sent_ns - self._enc_sync_ns) / self.period_ns)
                 step_mm = abs(delta) / cpm / gap
                 if step_mm > bcfg.max_encoder_step_mm:
                     self._fault(
@@ -1214,8 +1219,11 @@ class CellMaster:
                     self._enc_frozen_active = False
             self._enc_raw = raw
             self._enc_cycle = cycle
+            self._enc_sync_ns = self._sync_sent_ns
             self._enc_history[self._enc_samples % len(self._enc_history)] = self._enc_unwrapped
-            self._enc_history_cycle[self._enc_samples % len(self._enc_history)] = cycle
+            self._enc_history_cycle[self._enc_samples % len(self._enc_history)] = (
+                self._sync_sent_ns
+            )
             self._enc_samples += 1
         velocity = 0.0
         k = min(self._enc_samples - 1, BELT_VELOCITY_WINDOW)
@@ -1223,8 +1231,8 @@ class CellMaster:
             hist, when = self._enc_history, self._enc_history_cycle
             i_new = (self._enc_samples - 1) % len(hist)
             i_old = (self._enc_samples - 1 - k) % len(hist)
-            span = max(1, when[i_new] - when[i_old])
-            velocity = (hist[i_new] - hist[i_old]) / cpm / (span * self.period_ns / NS_PER_S)
+            span_ns = max(self.period_ns, when[i_new] - when[i_old])
+            velocity = (hist[i_new] - hist[i_old]) / cpm / (span_ns / NS_PER_S)
         origin = self._enc_origin if self._enc_origin is not None else self._enc_unwrapped
         online = not (enode.hb_lost or enode.tpdo_missing or dnode.hb_lost or dnode.tpdo_missing)
         return BeltImage(
@@ -1272,6 +1280,7 @@ class CellMaster:
         """
         self._now_ns = now_ns
         cycle = self.cycle
+        self._sync_sent_ns = now_ns
         self._send(self._sync)
         for name, ax in self._axes.items():
             c = cmd.axes.get(name)
