@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import Any
 
 Vec3 = tuple[float, float, float]
 
@@ -67,8 +68,9 @@ class DefectGoal:
 class ObjectInspection:
     """Result of inspecting one object (one capture bundle).
 
-    ``surface_mm`` is an optional (N, 3) list of closed-surface sample points in B
-    for the planner's voxel workspace; ``None`` when the source has no surface.
+    ``surface_mm`` is an optional (N, 3) float array of closed-surface sample points
+    in B (mm) for the planner's voxel workspace; ``None`` when the source has none.
+    It is built by the producer (vision worker, camera link), never in the cycle.
     """
 
     object_id: int
@@ -79,4 +81,4 @@ class ObjectInspection:
     latency_ms: float = 0.0
     centroid_mm: Vec3 = (0.0, 0.0, 0.0)
     size_mm: Vec3 = (0.0, 0.0, 0.0)
-    surface_mm: tuple[Vec3, ...] | None = field(default=None, compare=False)
+    surface_mm: Any = field(default=None, compare=False)

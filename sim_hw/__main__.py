@@ -49,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--control", help="Unix socket path for fault injection")
     p.add_argument("--encoder-initial-count", type=int, default=0)
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument(
+        "--camera-dir", help="write one file per camera exposure here (ground truth, oracle mode)"
+    )
+    p.add_argument("--gap-mm", type=float, nargs=2, default=DEFAULT_GAP_MM, metavar=("MIN", "MAX"))
     args = p.parse_args(argv)
     cell = load_cell(args.cell)
     if args.bus_interface or args.bus_channel:
@@ -68,7 +72,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         axis_eds = {n.name: eds for n in cell.nodes if n.role is NodeRole.AXIS}
     objects = generate_objects(
-        np.random.default_rng(args.seed), args.objects, ProductRange(), DefectMix(), DEFAULT_GAP_MM
+        np.random.default_rng(args.seed),
+        args.objects,
+        ProductRange(),
+        DefectMix(),
+        tuple(args.gap_mm),
     )
     try:
         bus = open_bus(cell.bus)
@@ -90,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
         encoder_initial_count=args.encoder_initial_count,
     )
     control = ControlServer(args.control, plant) if args.control else None
+    if args.camera_dir:
+        from sim_hw.cameras import TruthCameraWriter
+
+        TruthCameraWriter(plant, args.camera_dir, cell.layout.camera_x_mm)
     print(
         f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}", flush=True
     )

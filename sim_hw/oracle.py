@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -86,65 +87,18 @@ class OracleVision:
                 reason="camera gave no image",
                 source="oracle",
             )
-        plant = self.plant
-        best, best_d = -1, math.inf
-        for i, p in enumerate(plant.placed):
-            lead_x = ev.belt_travel_mm - p.d_mm
-            d = abs(lead_x - self.camera_x_mm)
-            if d < best_d:
-                best, best_d = i, d
-        if best < 0 or best_d > IN_VIEW_TOLERANCE_MM:
+        truth = truth_in_view(self.plant, ev, self.camera_x_mm)
+        if truth is None:
             return ObjectInspection(
                 rec.object_id,
                 InspectionStatus.UNINSPECTED,
                 reason="no object in view",
                 source="oracle",
             )
-        self.matched[rec.object_id] = best
-        placed = plant.placed[best]
-        spec = placed.spec
-        recipe = self.recipes(rec.recipe)
-        # True belt frame -> controller's belt frame of this object.
-        shift = (ev.belt_travel_mm - placed.d_mm) - (rec.pattern.s_mm - rec.s0_mm)
+        self.matched[rec.object_id] = int(truth["object_index"])
+        insp, shift = inspection_from_truth(truth, rec, self.recipes(rec.recipe), self.latency_s)
         self.shifts[rec.object_id] = shift
-        beam = plant.cell.layout.light_barrier_height_mm
-        goals = []
-        for k, (dfc, pt, nv) in enumerate(spec.defects_in_b(beam)):
-            if 2.0 * dfc.radius_mm < recipe.vision.min_defect_diameter_mm:
-                continue
-            surf = (float(pt[0] + shift), float(pt[1]), float(pt[2]))
-            nrm = (float(nv[0]), float(nv[1]), float(nv[2]))
-            treatment = recipe.treatment_of(dfc.defect_class)
-            goal, approach = goal_for(surf, nrm, treatment, recipe.treatment.l_offset_mm)
-            goals.append(
-                DefectGoal(
-                    defect_id=k,
-                    defect_class=dfc.defect_class,
-                    treatment=treatment,
-                    surface_mm=surf,
-                    normal=nrm,
-                    goal_mm=goal,
-                    approach_dir=approach,
-                    radius_mm=dfc.radius_mm,
-                    area_mm2=math.pi * dfc.radius_mm**2,
-                    score=1.0,
-                )
-            )
-        dirs = _sphere_directions(SURFACE_SAMPLES)
-        pts = spec.surface_body(dirs) @ spec.rotation.T + np.asarray(placed.centre_b)
-        pts[:, 0] += shift
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
-        centroid = tuple(float(c) for c in pts.mean(axis=0))
-        return ObjectInspection(
-            rec.object_id,
-            InspectionStatus.OK,
-            tuple(goals),
-            source="oracle",
-            latency_ms=self.latency_s * 1000.0,
-            centroid_mm=(centroid[0], centroid[1], centroid[2]),
-            size_mm=(float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(hi[2] - lo[2])),
-            surface_mm=tuple((float(a), float(b), float(c)) for a, b, c in pts),
-        )
+        return insp
 
     def process(self, now_s: float) -> None:
         """Inspect captures whose LED exposure has happened."""
@@ -161,3 +115,103 @@ class OracleVision:
         while self._pending and self._pending[0][0] <= self.now_s + 1e-9:
             out.append(self._pending.popleft()[1])
         return out
+
+
+def truth_in_view(plant: SimPlant, ev: ExposureEvent, camera_x_mm: float) -> dict[str, Any] | None:
+    """Ground truth of the object in front of the cameras at exposure ``ev``, in M (mm).
+
+    JSON-ready: ``object_index``, ``belt_travel_mm``, ``defects`` (class, surface
+    point, outward normal, radius) and ``surface`` (sample points of the surface),
+    all at the instant of the exposure.
+    """
+    best, best_d = -1, math.inf
+    for i, p in enumerate(plant.placed):
+        d = abs((ev.belt_travel_mm - p.d_mm) - camera_x_mm)
+        if d < best_d:
+            best, best_d = i, d
+    if best < 0 or best_d > IN_VIEW_TOLERANCE_MM:
+        return None
+    placed = plant.placed[best]
+    spec = placed.spec
+    shift = ev.belt_travel_mm - placed.d_mm  # true belt frame -> M at the exposure
+    beam = plant.cell.layout.light_barrier_height_mm
+    defects = []
+    for dfc, pt, nv in spec.defects_in_b(beam):
+        defects.append(
+            {
+                "class": dfc.defect_class,
+                "surface_mm": [float(pt[0] + shift), float(pt[1]), float(pt[2])],
+                "normal": [float(nv[0]), float(nv[1]), float(nv[2])],
+                "radius_mm": float(dfc.radius_mm),
+            }
+        )
+    dirs = _sphere_directions(SURFACE_SAMPLES)
+    pts = spec.surface_body(dirs) @ spec.rotation.T + np.asarray(placed.centre_b)
+    pts[:, 0] += shift
+    return {
+        "object_index": best,
+        "d_mm": float(placed.d_mm),
+        "exposure_index": ev.index,
+        "t_ns": ev.t_ns,
+        "encoder_count": ev.encoder_count,
+        "belt_travel_mm": ev.belt_travel_mm,
+        "laser": ev.laser,
+        "led": ev.led,
+        "defects": defects,
+        "surface_mm": np.round(pts, 3).tolist(),
+    }
+
+
+def inspection_from_truth(
+    truth: dict[str, Any], rec: CaptureRecord, recipe: Recipe, latency_s: float
+) -> tuple[ObjectInspection, float]:
+    """The truth at the pattern exposure, in the controller's belt frame of the object.
+
+    As vision does: a point seen at ``p`` (M) at the exposure is at
+    ``p - (s_exposure - s0)`` in B, with the belt travel the controller recorded for
+    the exposure and for the leading edge. Returns the inspection and the X shift
+    from the true belt frame to the controller's (for scoring).
+    """
+    back = rec.pattern.s_mm - rec.s0_mm
+    goals = []
+    for k, d in enumerate(truth["defects"]):
+        radius = float(d["radius_mm"])
+        if 2.0 * radius < recipe.vision.min_defect_diameter_mm:
+            continue
+        sm = d["surface_mm"]
+        surf = (float(sm[0]) - back, float(sm[1]), float(sm[2]))
+        nv = d["normal"]
+        nrm = (float(nv[0]), float(nv[1]), float(nv[2]))
+        treatment = recipe.treatment_of(str(d["class"]))
+        goal, approach = goal_for(surf, nrm, treatment, recipe.treatment.l_offset_mm)
+        goals.append(
+            DefectGoal(
+                defect_id=k,
+                defect_class=str(d["class"]),
+                treatment=treatment,
+                surface_mm=surf,
+                normal=nrm,
+                goal_mm=goal,
+                approach_dir=approach,
+                radius_mm=radius,
+                area_mm2=math.pi * radius**2,
+                score=1.0,
+            )
+        )
+    pts = np.asarray(truth["surface_mm"], dtype=np.float64)
+    pts[:, 0] -= back
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    c = pts.mean(axis=0)
+    insp = ObjectInspection(
+        rec.object_id,
+        InspectionStatus.OK,
+        tuple(goals),
+        source="oracle",
+        latency_ms=latency_s * 1000.0,
+        centroid_mm=(float(c[0]), float(c[1]), float(c[2])),
+        size_mm=(float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(hi[2] - lo[2])),
+        surface_mm=pts,
+    )
+    # true frame x + (s_true_exposure - d) - back = controller frame x
+    shift = float(truth["belt_travel_mm"]) - float(truth.get("d_mm", 0.0)) - back
+    return insp, shift

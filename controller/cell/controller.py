@@ -336,8 +336,8 @@ class CellController:
                 self._uninspected(entry, insp.reason or "vision gave no result")
                 continue
             entry.inspected = InspectionStatus.OK
-            if insp.surface_mm:
-                entry.surface = np.asarray(insp.surface_mm, dtype=np.float64)
+            if insp.surface_mm is not None and len(insp.surface_mm):
+                entry.surface = insp.surface_mm
             rcp = entry.recipe
             self._emit(
                 "goals_received",

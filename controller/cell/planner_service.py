@@ -8,9 +8,10 @@ motion layer follows as a chain of Ruckig targets.
 
 * :class:`InlinePlanService` answers on the next poll (lockstep: deterministic;
   the planning time is measured and reported, not simulated).
-* :class:`ThreadPlanService` runs the planner in a worker thread (real time): the
-  planner's numpy/scikit-image kernels release the GIL; the cyclic task only puts
-  requests into a queue and polls results.
+* :class:`ProcessPlanService` runs the planner in a worker process (the daemon): the
+  cyclic task only puts requests into a queue and polls results, and no planner
+  code can hold the interpreter lock the cyclic thread needs.
+* :class:`ThreadPlanService` runs it in a thread of the same process (tests, tools).
 
 Methods: ``three_move`` (up to the clearance plane, across, down: no workspace
 needed), and the voxel planners of :mod:`controller.planning` (``complete``, the
@@ -26,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -181,3 +183,62 @@ class ThreadPlanService:
         with contextlib.suppress(queue.Full):
             self._in.put_nowait(None)
         self._thread.join(timeout=1.0)
+
+
+def _plan_worker(requests: Any, results: Any) -> None:
+    warm_up()
+    results.put(None)  # ready
+    while True:
+        req = requests.get()
+        if req is None:
+            return
+        results.put(run_plan(req))
+
+
+class ProcessPlanService:
+    """Plans in a separate process; submit and poll never block the caller."""
+
+    def __init__(self, depth: int = 8, start_timeout_s: float = 30.0) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._in: Any = ctx.Queue(maxsize=depth)
+        self._out: Any = ctx.Queue()
+        self._proc = ctx.Process(
+            target=_plan_worker, args=(self._in, self._out), name="planner", daemon=True
+        )
+        self._proc.start()
+        first = self._out.get(timeout=start_timeout_s)  # the worker is warm
+        if first is not None:
+            self._pending_first: list[PlanResult] = [first]
+        else:
+            self._pending_first = []
+
+    def submit(self, req: PlanRequest) -> bool:
+        if not self._proc.is_alive():
+            return False
+        try:
+            self._in.put_nowait(req)
+        except queue.Full:
+            return False
+        return True
+
+    def poll(self) -> list[PlanResult]:
+        out, self._pending_first = self._pending_first, []
+        while True:
+            try:
+                out.append(self._out.get_nowait())
+            except queue.Empty:
+                return out
+
+    @property
+    def alive(self) -> bool:
+        return bool(self._proc.is_alive())
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._in.put_nowait(None)
+        self._proc.join(timeout=1.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=1.0)
