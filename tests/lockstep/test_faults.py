@@ -1,0 +1,364 @@
+"""Fault reactions in lockstep: each fault injected through sim_hw, its time to a safe
+state measured on the bus, recovery by reset, and no record lost.
+
+Measuring: a tap endpoint on the lockstep hub sees every frame with its virtual time.
+For each fault the test finds the first frame that carries it (or, for a fault that
+is an absence of frames, the cycle where the configured supervision limit is
+reached), then the first cycle whose RPDOs are safe: every axis controlword asks for
+a halt (bit 8) or a quick stop / disable (bit 2 clear), and the I/O module's output
+byte has the water jet and the spindle off. The reaction time is counted in cycles,
+the fault's cycle being cycle 1: ``1`` means the scan that read the frame wrote safe
+outputs. In lockstep the plant's TPDOs of a SYNC are stamped with the next tick and
+read by the scan of that tick, so this is the same count as on a real bus, where a
+frame that arrived during cycle n is read at the start of cycle n + 1. The plant's
+truth (jet, spindle) is checked one cycle later, when it has acted on the RPDOs.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import pytest
+
+from controller.cell.statemachine import CellState
+from controller.configuration.cell import CellConfig, NodeRole, load_cell
+from controller.configuration.recipe import Recipe, load_recipe
+from controller.simulate import LockstepRun
+from drivers.canopen import objects as o
+
+ROOT = Path(__file__).resolve().parents[2]
+HALT_BIT = 0x0100
+QUICK_STOP_BIT = 0x0004  # low = quick stop (or voltage disabled)
+MASTER = "master"
+PLANT = "plant"
+
+
+@pytest.fixture(scope="module")
+def cell() -> CellConfig:
+    return load_cell(ROOT / "config" / "cell.yaml")
+
+
+@pytest.fixture(scope="module")
+def recipe() -> Recipe:
+    return load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+
+
+@dataclass(frozen=True)
+class Frame:
+    t_ns: int
+    cob: int
+    data: bytes
+    error: bool
+    sender: str
+
+
+@dataclass
+class Step:
+    """Run ``act`` once, at the first plant step where ``when`` holds."""
+
+    name: str
+    when: Callable[[], bool]
+    act: Callable[[], None]
+    t_ns: int = -1
+    cycle: int = -1
+
+
+@dataclass
+class Truth:
+    t_ns: int
+    state: CellState
+    jet: bool
+    spindle: bool
+
+
+@dataclass
+class Scenario:
+    """A lockstep production run with a script of fault injections and commands."""
+
+    lr: LockstepRun
+    cell: CellConfig
+    steps: list[Step] = field(default_factory=list)
+    frames: list[Frame] = field(default_factory=list)
+    truth: list[Truth] = field(default_factory=list)
+    replies: dict[str, str] = field(default_factory=dict)
+    _next: int = 0
+
+    @classmethod
+    def make(
+        cls,
+        cell: CellConfig,
+        recipe: Recipe,
+        out: Path,
+        *,
+        objects: int = 6,
+        seed: int = 5,
+        gap_mm: tuple[float, float] = (150.0, 350.0),
+    ) -> Scenario:
+        lr = LockstepRun(cell, recipe, objects, seed, out, gap_mm=gap_mm)
+        sc = cls(lr, cell)
+        lr.hub.connect("tap", on_frame=sc._on_frame)
+        lr.after_plant_step.append(sc._after_plant_step)
+        return sc
+
+    # --- script ------------------------------------------------------------------
+
+    def at(self, name: str, when: Callable[[], bool], act: Callable[[], None]) -> Scenario:
+        self.steps.append(Step(name, when, act))
+        return self
+
+    def after(self, name: str, cycles: int, act: Callable[[], None]) -> Scenario:
+        """``act`` ``cycles`` plant steps after the previous step ran."""
+        prev = len(self.steps) - 1
+        period = self.period_ns
+
+        def when() -> bool:
+            p = self.steps[prev]
+            return p.t_ns >= 0 and self.lr.plant.t_ns >= p.t_ns + cycles * period
+
+        return self.at(name, when, act)
+
+    def reset_when_accepted(self, name: str, every_cycles: int = 25) -> Scenario:
+        """Ask for a reset every ``every_cycles`` until it is accepted (replies kept)."""
+        period = self.period_ns
+        prev = len(self.steps) - 1
+        tries: list[str] = []
+
+        def when() -> bool:
+            p = self.steps[prev]
+            if p.t_ns < 0 or (self.lr.plant.t_ns - p.t_ns) % (every_cycles * period):
+                return False
+            reply = self.lr.ctrl.request_reset()
+            tries.append(reply)
+            self.replies[name] = reply
+            return reply == ""
+
+        return self.at(name, when, lambda: None)
+
+    def step(self, name: str) -> Step:
+        return next(s for s in self.steps if s.name == name)
+
+    @property
+    def period_ns(self) -> int:
+        return self.cell.cycle.period_us * 1000
+
+    def _on_frame(self, msg: can.Message) -> None:
+        self.frames.append(
+            Frame(
+                round(msg.timestamp * 1e9),
+                msg.arbitration_id,
+                bytes(msg.data),
+                msg.is_error_frame,
+                str(msg.channel),
+            )
+        )
+
+    def _after_plant_step(self) -> None:
+        lr = self.lr
+        plant = lr.plant
+        self.truth.append(Truth(plant.t_ns, lr.ctrl.sm.state, plant.water_jet, plant.spindle))
+        while self._next < len(self.steps):
+            s = self.steps[self._next]
+            if not s.when():
+                return
+            s.t_ns = plant.t_ns
+            s.cycle = lr.ctrl.cycle
+            s.act()
+            self._next += 1
+
+    def run(self) -> None:
+        self.res = self.lr.run()
+        undone = [s.name for s in self.steps if s.t_ns < 0]
+        assert not undone, f"script steps never ran: {undone}"
+
+    # --- analysis ----------------------------------------------------------------
+
+    def node_id(self, name: str) -> int:
+        return next(n.node_id for n in self.cell.nodes if n.name == name)
+
+    @property
+    def axis_ids(self) -> list[int]:
+        return [n.node_id for n in self.cell.nodes if n.role is NodeRole.AXIS]
+
+    @property
+    def io_id(self) -> int:
+        return self.node_id(self.cell.io.node)
+
+    def first_frame(self, pred: Callable[[Frame], bool], after_ns: int = 0) -> Frame:
+        for f in self.frames:
+            if f.t_ns >= after_ns and pred(f):
+                return f
+        raise AssertionError("no frame carries the fault")
+
+    def master_cycles(self, from_ns: int) -> Iterator[tuple[int, list[Frame]]]:
+        """The master's frames grouped by cycle (same time stamp), from ``from_ns``."""
+        group: list[Frame] = []
+        t = -1
+        for f in self.frames:
+            if f.sender != MASTER or f.t_ns < from_ns:
+                continue
+            if f.t_ns != t and group:
+                yield t, group
+                group = []
+            t = f.t_ns
+            group.append(f)
+        if group:
+            yield t, group
+
+    def cycle_safe(self, frames: list[Frame], quick_stop: bool = False) -> bool:
+        rpdo = {f.cob: f.data for f in frames}
+        for nid in self.axis_ids:
+            data = rpdo.get(o.RPDO_BASES[0] + nid)
+            if data is None:
+                return False
+            cw = int.from_bytes(data[:2], "little")
+            stopped = not cw & QUICK_STOP_BIT
+            if not (stopped or (cw & HALT_BIT and not quick_stop)):
+                return False
+        io = rpdo.get(o.RPDO_BASES[0] + self.io_id)
+        if io is None:
+            return False
+        outs = self.cell.io.outputs
+        return not (io[0] >> outs.water_jet & 1 or io[0] >> outs.spindle & 1)
+
+    def reaction_cycles(self, visible_ns: int, quick_stop: bool = False) -> int:
+        """Cycles from the fault's cycle (1) to the first cycle with safe RPDOs."""
+        for t, frames in self.master_cycles(visible_ns):
+            if self.cycle_safe(frames, quick_stop):
+                return (t - visible_ns) // self.period_ns + 1
+        raise AssertionError("outputs never became safe")
+
+    def safe_until(self, from_ns: int, until_ns: int, quick_stop: bool = False) -> bool:
+        """Every master cycle in [from_ns, until_ns) has safe RPDOs."""
+        for t, frames in self.master_cycles(from_ns):
+            if t >= until_ns:
+                break
+            if not self.cycle_safe(frames, quick_stop):
+                return False
+        return True
+
+    def truth_at(self, t_ns: int) -> Truth:
+        return next(x for x in self.truth if x.t_ns >= t_ns)
+
+    def last_frame_of(self, cob: int, before_ns: int) -> Frame:
+        found = [f for f in self.frames if f.cob == cob and f.t_ns <= before_ns]
+        assert found
+        return found[-1]
+
+    def treated_after(self, t_ns: int) -> int:
+        return sum(1 for e in self.lr.events if e.kind == "defect_treated" and e.t_s_ns >= t_ns)
+
+    def events(self, kind: str) -> list[str]:
+        return [e.text for e in self.lr.events if e.kind == kind]
+
+    def records_complete(self) -> None:
+        """Every triggered object has a final row (none left in flight)."""
+        triggered = {e.object_id for e in self.lr.events if e.kind == "triggered"}
+        left = {e.object_id for e in self.lr.events if e.kind == "left_window"}
+        assert triggered and triggered == left
+        con = sqlite3.connect(self.lr.out / "production.sqlite")
+        try:
+            rows = dict(con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status"))
+        finally:
+            con.close()
+        assert rows.get("in_flight", 0) == 0
+        assert sum(rows.values()) == len(triggered)
+
+
+def jet_on(sc: Scenario) -> Callable[[], bool]:
+    return lambda: sc.lr.plant.water_jet and sc.lr.ctrl.sm.state is CellState.PROCESS
+
+
+def state_is(sc: Scenario, state: CellState) -> Callable[[], bool]:
+    return lambda: sc.lr.ctrl.sm.state is state
+
+
+def t_s_of(sc: Scenario, t_ns: int) -> float:
+    return (t_ns - sc.lr._t0_ns) / 1e9
+
+
+def treated_since(sc: Scenario, t_ns: int) -> int:
+    t_s = t_s_of(sc, t_ns)
+    return sum(1 for e in sc.lr.events if e.kind == "defect_treated" and e.t_s >= t_s)
+
+
+IO_ACTUATION_CYCLES = 2
+REACTIONS: dict[str, tuple[int, int]] = {}
+"""Fault -> (cycles to safe RPDOs, cycles to safe plant outputs); printed at the end."""
+
+
+def record(name: str, cycles: int, sc: Scenario, visible_ns: int) -> None:
+    """Keep the measurement; check the plant's truth follows the RPDOs.
+
+    The I/O module applies a synchronous RPDO at the next SYNC, which the plant
+    handles one cycle after that: jet and spindle are off on the plant at most
+    ``IO_ACTUATION_CYCLES`` after the safe RPDO.
+    """
+    t = visible_ns + (cycles - 1) * sc.period_ns
+    truth = sc.truth_at(t + IO_ACTUATION_CYCLES * sc.period_ns)
+    assert not truth.jet and not truth.spindle
+    REACTIONS[name] = (cycles, cycles + IO_ACTUATION_CYCLES)
+
+
+# ---------------------------------------------------------------------- e-stop
+
+
+def test_estop_quick_stops_in_the_same_cycle_and_recovers(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    sc.at("open", jet_on(sc), lambda: plant.open_estop(True))
+    sc.after("refused", 100, lambda: sc.replies.__setitem__("open", sc.lr.ctrl.request_reset()))
+    sc.after("close", 10, lambda: plant.open_estop(False))
+    sc.after("settle", 2, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    io_tpdo = o.TPDO_BASES[0] + sc.io_id
+    estop_bit = cell.io.inputs.estop_ok
+    opened = sc.step("open").t_ns
+    f = sc.first_frame(
+        lambda f: f.cob == io_tpdo and not f.data[0] >> estop_bit & 1 and f.sender == PLANT, opened
+    )
+    cycles = sc.reaction_cycles(f.t_ns, quick_stop=True)
+    assert cycles <= 1
+    record("estop", cycles, sc, f.t_ns)
+    # No motion command until the reset.
+    assert sc.safe_until(f.t_ns, sc.step("reset").t_ns, quick_stop=True)
+    assert sc.replies["open"] == "reset refused: e-stop chain still open"
+    assert sc.replies["reset"] == ""
+    assert treated_since(sc, sc.step("reset").t_ns) > 0
+    assert sc.res.report["final_state"] == "WAIT"
+    sc.records_complete()
+
+
+# ---------------------------------------------------------------------- drives
+
+
+@pytest.mark.parametrize("persistent", [False, True])
+def test_drive_fault_halts_every_axis_and_resets_when_the_cause_is_gone(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path, persistent: bool
+) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    sc.at("trip", jet_on(sc), lambda: plant.trip_drive_fault("axis_y", 0x2310, persistent))
+    sc.after("try", 50, lambda: sc.replies.__setitem__("try", sc.lr.ctrl.request_reset()))
+    sc.after("clear", 5, lambda: plant.clear_drive_fault("axis_y"))
+    sc.after("settle", 2, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    emcy = o.EMCY_BASE + sc.node_id("axis_y")
+    f = sc.first_frame(lambda f: f.cob == emcy, sc.step("trip").t_ns)
+    cycles = sc.reaction_cycles(f.t_ns)
+    assert cycles <= 2
+    record("drive fault (EMCY)", cycles, sc, f.t_ns)
+    assert sc.safe_until(f.t_ns, sc.step("reset").t_ns)
+    faults = sc.events("fault")
+    assert any("over-current" in t for t in faults), faults
+    print(sc.replies, sc.res.transitions)
+    assert sc.replies["reset"] == ""
+    assert treated_since(sc, sc.step("reset").t_ns) > 0
+    sc.records_complete()
