@@ -50,6 +50,7 @@ from controller.motion.treatment import (
 )
 
 STARTUP_TIMEOUT_S = 10.0
+FAULT_RESET_TIMEOUT_S = 0.1  # a drive still in FAULT this long after the reset: cause persists
 BELT_AT_SPEED_FRACTION = 0.95
 ARRIVAL_TOLERANCE_MM = 0.05
 SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
@@ -461,8 +462,11 @@ class CellController:
             return ""
         if self.sm.state is CellState.ESTOP and not i.estop_ok:
             return "e-stop chain still open"
-        if not i.field_ok:
-            return "field bus fault still present: " + "; ".join(str(f) for f in i.faults[:3])
+        if not i.field_ok and not i.axes_fault:
+            # A drive in FAULT is not a reason to refuse: only the fault reset that
+            # STARTUP sends can tell whether its cause is gone (see _drive_fault_persists).
+            now = "; ".join(str(f) for f in i.faults[:3]) or self.fault_text
+            return "field bus fault still present: " + now
         if self.tracker.stuck:
             return "light barrier still blocked"
         return ""
@@ -500,6 +504,12 @@ class CellController:
                 CellState.WAIT,
                 "drives enabled, belt at speed",
                 self._startup_done,
+            ),
+            Transition(
+                CellState.STARTUP,
+                CellState.FAULT,
+                "drive fault persists after fault reset",
+                self._drive_fault_persists,
             ),
             Transition(
                 CellState.STARTUP,
@@ -557,6 +567,12 @@ class CellController:
         if self.sm.state is CellState.STARTUP and not self._io_seen:
             return False
         return not i.estop_ok
+
+    def _drive_fault_persists(self) -> bool:
+        if self._inp.axes_fault and self.t_s - self._startup_started_t > FAULT_RESET_TIMEOUT_S:
+            self.fault_text = "axis drive still in fault after fault reset: its cause persists"
+            return True
+        return False
 
     def _startup_done(self) -> bool:
         i = self._inp

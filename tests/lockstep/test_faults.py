@@ -285,6 +285,12 @@ def treated_since(sc: Scenario, t_ns: int) -> int:
     return sum(1 for e in sc.lr.events if e.kind == "defect_treated" and e.t_s >= t_s)
 
 
+def resumed_after_reset(transitions: list[str]) -> bool:
+    """The last reset was followed by a start-up that reached WAIT."""
+    k = max(i for i, t in enumerate(transitions) if t.endswith("->STARTUP reset"))
+    return transitions[k + 1 : k + 2] == ["STARTUP->WAIT drives enabled, belt at speed"]
+
+
 IO_ACTUATION_CYCLES = 2
 REACTIONS: dict[str, tuple[int, int]] = {}
 """Fault -> (cycles to safe RPDOs, cycles to safe plant outputs); printed at the end."""
@@ -344,21 +350,28 @@ def test_drive_fault_halts_every_axis_and_resets_when_the_cause_is_gone(
 ) -> None:
     sc = Scenario.make(cell, recipe, tmp_path)
     plant = sc.lr.plant
+    ctrl = sc.lr.ctrl
     sc.at("trip", jet_on(sc), lambda: plant.trip_drive_fault("axis_y", 0x2310, persistent))
-    sc.after("try", 50, lambda: sc.replies.__setitem__("try", sc.lr.ctrl.request_reset()))
-    sc.after("clear", 5, lambda: plant.clear_drive_fault("axis_y"))
-    sc.after("settle", 2, lambda: None)
-    sc.reset_when_accepted("reset", 5)
+    sc.after("try", 50, lambda: sc.replies.__setitem__("try", ctrl.request_reset()))
+    if persistent:
+        # The drive refuses the fault reset; the cell is back in FAULT with the reason.
+        sc.after("clear", 200, lambda: plant.clear_drive_fault("axis_y"))
+        sc.reset_when_accepted("reset", 5)
     sc.run()
     emcy = o.EMCY_BASE + sc.node_id("axis_y")
     f = sc.first_frame(lambda f: f.cob == emcy, sc.step("trip").t_ns)
     cycles = sc.reaction_cycles(f.t_ns)
     assert cycles <= 2
     record("drive fault (EMCY)", cycles, sc, f.t_ns)
-    assert sc.safe_until(f.t_ns, sc.step("reset").t_ns)
+    assert sc.safe_until(f.t_ns, sc.step("try").t_ns)
     faults = sc.events("fault")
     assert any("over-current" in t for t in faults), faults
-    print(sc.replies, sc.res.transitions)
-    assert sc.replies["reset"] == ""
-    assert treated_since(sc, sc.step("reset").t_ns) > 0
+    assert sc.replies["try"] == ""
+    trans = [t.split(" ", 1)[1] for t in sc.res.transitions]
+    resumed = sc.step("reset" if persistent else "try").t_ns
+    if persistent:
+        assert "STARTUP->FAULT drive fault persists after fault reset" in trans
+        assert sc.safe_until(f.t_ns, resumed)
+    assert resumed_after_reset(trans)
+    assert treated_since(sc, resumed) > 0
     sc.records_complete()
