@@ -634,12 +634,21 @@ class CellController:
         self.belt.s_mm = inp.belt_s_mm
         self.belt.v_mm_s = inp.belt_v_mm_s
 
+    def _belt_position_lost(self, why: str) -> None:
+        """The encoder failed: where the objects now in the cell are is unknown, so
+        none of them may be treated (their pending defects are missed on FAULT)."""
+        for entry in self.objects.values():
+            entry.obj.flags.add("position_lost")
+            self._uninspected(entry, f"belt position lost: {why}")
+
     def _collect_faults(self, inp: CellInputs) -> None:
         for f in inp.faults:
             self.faults.append(f)
             if not self.fault_text and self.sm.state not in (CellState.STOPPED,):
                 self.fault_text = str(f)
             self._emit("fault", str(f), data_code=f.code)
+            if f.device == self.cell.belt.encoder:
+                self._belt_position_lost(str(f))
         for text in inp.scheduler_faults:
             if not self.fault_text:
                 self.fault_text = text

@@ -16,6 +16,7 @@ truth (jet, spindle) is checked one cycle later, when it has acted on the RPDOs.
 
 from __future__ import annotations
 
+import dataclasses
 import sqlite3
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ from controller.configuration.cell import CellConfig, NodeRole, load_cell
 from controller.configuration.recipe import Recipe, load_recipe
 from controller.simulate import LockstepRun
 from drivers.canopen import objects as o
+from drivers.canopen.master import CSP_DEAD_CYCLES
 
 ROOT = Path(__file__).resolve().parents[2]
 HALT_BIT = 0x0100
@@ -138,6 +140,10 @@ class Scenario:
 
         return self.at(name, when, lambda: None)
 
+    def transitions(self) -> list[str]:
+        """``SOURCE->TARGET reason`` of every transition, in order."""
+        return [t.split(" ", 1)[1] for t in self.res.transitions]
+
     def step(self, name: str) -> Step:
         return next(s for s in self.steps if s.name == name)
 
@@ -225,10 +231,16 @@ class Scenario:
         return not (io[0] >> outs.water_jet & 1 or io[0] >> outs.spindle & 1)
 
     def reaction_cycles(self, visible_ns: int, quick_stop: bool = False) -> int:
-        """Cycles from the fault's cycle (1) to the first cycle with safe RPDOs."""
+        """Scan cycles from the fault's cycle (1) to the first cycle with safe RPDOs."""
+        for n, (_t, frames) in enumerate(self.master_cycles(visible_ns), start=1):
+            if self.cycle_safe(frames, quick_stop):
+                return n
+        raise AssertionError("outputs never became safe")
+
+    def safe_time_ns(self, visible_ns: int, quick_stop: bool = False) -> int:
         for t, frames in self.master_cycles(visible_ns):
             if self.cycle_safe(frames, quick_stop):
-                return (t - visible_ns) // self.period_ns + 1
+                return t
         raise AssertionError("outputs never became safe")
 
     def safe_until(self, from_ns: int, until_ns: int, quick_stop: bool = False) -> bool:
@@ -303,10 +315,11 @@ def record(name: str, cycles: int, sc: Scenario, visible_ns: int) -> None:
     handles one cycle after that: jet and spindle are off on the plant at most
     ``IO_ACTUATION_CYCLES`` after the safe RPDO.
     """
-    t = visible_ns + (cycles - 1) * sc.period_ns
+    t = sc.safe_time_ns(visible_ns)
     truth = sc.truth_at(t + IO_ACTUATION_CYCLES * sc.period_ns)
     assert not truth.jet and not truth.spindle
     REACTIONS[name] = (cycles, cycles + IO_ACTUATION_CYCLES)
+    print(f"\nREACTION {name}: {cycles} cycle(s) to safe RPDOs")
 
 
 # ---------------------------------------------------------------------- e-stop
@@ -375,3 +388,196 @@ def test_drive_fault_halts_every_axis_and_resets_when_the_cause_is_gone(
     assert resumed_after_reset(trans)
     assert treated_since(sc, resumed) > 0
     sc.records_complete()
+
+
+def test_silent_node_faults_after_the_tpdo_supervision_and_resets_once_back(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    ctrl = sc.lr.ctrl
+    sc.at("silence", jet_on(sc), lambda: plant.silence_node("axis_z", True))
+    sc.after("try", 100, lambda: sc.replies.__setitem__("try", ctrl.request_reset()))
+    sc.after("back", 5, lambda: plant.silence_node("axis_z", False))
+    sc.after("settle", 5, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    tpdo = o.TPDO_BASES[0] + sc.node_id("axis_z")
+    last = sc.last_frame_of(tpdo, sc.step("silence").t_ns)
+    visible = last.t_ns + cell.master.tpdo_missing_cycles * sc.period_ns
+    cycles = sc.reaction_cycles(visible)
+    assert cycles <= 2
+    record("node silent (TPDO missing)", cycles, sc, visible)
+    assert sc.safe_until(visible, sc.step("reset").t_ns)
+    assert sc.replies["try"].startswith("reset refused: field bus fault still present")
+    assert "axis_z" in sc.replies["try"]
+    assert any("TPDO 0x183 missing" in t for t in sc.events("fault"))
+    assert resumed_after_reset(sc.transitions())
+    assert treated_since(sc, sc.step("reset").t_ns) > 0
+    sc.records_complete()
+
+
+def test_silent_bus_faults(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    names = list(plant.nodes)
+    sc.at("silence", jet_on(sc), lambda: [plant.silence_node(n, True) for n in names])
+    sc.after("back", 100, lambda: [plant.silence_node(n, False) for n in names])
+    sc.after("settle", 5, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    last = max(f.t_ns for f in sc.frames if f.sender == PLANT and f.t_ns <= sc.step("silence").t_ns)
+    visible = last + cell.master.tpdo_missing_cycles * sc.period_ns
+    cycles = sc.reaction_cycles(visible)
+    assert cycles <= 2
+    record("bus silent", cycles, sc, visible)
+    assert any("bus silent" in t for t in sc.events("fault"))
+    assert resumed_after_reset(sc.transitions())
+    sc.records_complete()
+
+
+def test_error_frames_fault(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    sc.at("errors", jet_on(sc), lambda: plant.send_error_frames(2))
+    sc.after("settle", 20, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    f = sc.first_frame(lambda f: f.error, sc.step("errors").t_ns)
+    cycles = sc.reaction_cycles(f.t_ns)
+    assert cycles <= 2
+    record("bus error frames", cycles, sc, f.t_ns)
+    assert any("error frame" in t for t in sc.events("fault"))
+    assert resumed_after_reset(sc.transitions())
+    sc.records_complete()
+
+
+def test_encoder_jump_faults_and_objects_in_the_cell_are_not_treated_after(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    jump = round(4 * cell.belt.max_encoder_step_mm * cell.belt.encoder_counts_per_mm)
+    in_cell: list[int] = []
+
+    def do_jump() -> None:
+        in_cell.extend(sc.lr.ctrl.objects)
+        plant.jump_encoder(jump)
+
+    sc.at("jump", jet_on(sc), do_jump)
+    sc.after("settle", 20, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    enc = o.TPDO_BASES[0] + sc.node_id(cell.belt.encoder)
+    before = int.from_bytes(sc.last_frame_of(enc, sc.step("jump").t_ns).data[:4], "little")
+    f = sc.first_frame(
+        lambda f: f.cob == enc and int.from_bytes(f.data[:4], "little") - before > jump // 2,
+        sc.step("jump").t_ns,
+    )
+    cycles = sc.reaction_cycles(f.t_ns)
+    assert cycles <= 2
+    record("encoder jump", cycles, sc, f.t_ns)
+    assert any("encoder jump" in t for t in sc.events("fault"))
+    # Their positions are unknown now: nothing of theirs may be treated after, and
+    # those not inspected yet are recorded uninspected with the reason.
+    t_jump = t_s_of(sc, f.t_ns)
+    late = [
+        e.object_id
+        for e in sc.lr.events
+        if e.kind == "defect_treated" and e.object_id in in_cell and e.t_s >= t_jump
+    ]
+    assert in_cell and not late
+    lost = [e for e in sc.lr.events if e.kind == "left_window" and e.object_id in in_cell]
+    assert lost and all("position_lost" in dict(e.data)["flags"] for e in lost)
+    assert resumed_after_reset(sc.transitions())
+    sc.records_complete()
+
+
+def test_encoder_freeze_faults(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    sc.at("freeze", jet_on(sc), lambda: plant.freeze_encoder(True))
+    sc.after("release", 60, lambda: plant.freeze_encoder(False))
+    sc.after("settle", 20, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    enc = o.TPDO_BASES[0] + sc.node_id(cell.belt.encoder)
+    frozen = [f for f in sc.frames if f.cob == enc and f.t_ns >= sc.step("freeze").t_ns]
+    # The frozen_cycles-th sample equal to its predecessor makes the freeze visible.
+    same = 0
+    visible = -1
+    prev = sc.last_frame_of(enc, sc.step("freeze").t_ns).data
+    for f in frozen:
+        same = same + 1 if f.data == prev else 0
+        prev = f.data
+        if same == cell.belt.frozen_cycles:
+            visible = f.t_ns
+            break
+    assert visible > 0
+    cycles = sc.reaction_cycles(visible)
+    assert cycles <= 2
+    record("encoder frozen", cycles, sc, visible)
+    assert any("encoder frozen" in t for t in sc.events("fault"))
+    assert resumed_after_reset(sc.transitions())
+    sc.records_complete()
+
+
+def test_following_error_of_a_jammed_axis_faults(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    drive = plant.axes["x"]
+    dyn = drive.dyn
+    moving = lambda: abs(drive.velocity) > 0.5 * dyn.max_velocity / 1.2  # noqa: E731
+    sc.at(
+        "jam",
+        lambda: sc.lr.ctrl.sm.state is CellState.APPROACH and moving(),
+        lambda: setattr(drive, "dyn", dataclasses.replace(dyn, max_velocity=1.0)),
+    )
+    sc.after("free", 50, lambda: setattr(drive, "dyn", dyn))
+    sc.after("settle", 50, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    nid = sc.node_id("axis_x")
+    cpm = cell.axes["x"].counts_per_mm
+    window = cell.axes["x"].following_error_window_mm * cpm
+    demand: dict[int, int] = {}
+    visible = -1
+    for f in sc.frames:
+        if f.cob == o.RPDO_BASES[0] + nid:
+            demand[f.t_ns] = int.from_bytes(f.data[2:6], "little", signed=True)
+        elif f.cob == o.TPDO_BASES[0] + nid and f.t_ns >= sc.step("jam").t_ns:
+            pos = int.from_bytes(f.data[2:6], "little", signed=True)
+            errs = [
+                abs(demand.get(f.t_ns - k * sc.period_ns, pos) - pos)
+                for k in (CSP_DEAD_CYCLES - 1, CSP_DEAD_CYCLES, CSP_DEAD_CYCLES + 1)
+            ]
+            if min(errs) > window:
+                visible = f.t_ns
+                break
+    assert visible > 0
+    cycles = sc.reaction_cycles(visible)
+    assert cycles <= 2
+    record("following error", cycles, sc, visible)
+    assert any("following error" in t for t in sc.events("fault"))
+    assert resumed_after_reset(sc.transitions())
+    sc.records_complete()
+
+
+def test_node_reset_faults(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path)
+    plant = sc.lr.plant
+    ctrl = sc.lr.ctrl
+    sc.at("reset_node", jet_on(sc), lambda: plant.power_cycle_node("axis_z"))
+    sc.after("try", 100, lambda: sc.replies.__setitem__("try", ctrl.request_reset()))
+    sc.run()
+    boot = o.HEARTBEAT_BASE + sc.node_id("axis_z")
+    f = sc.first_frame(
+        lambda f: f.cob == boot and f.data[:1] == b"\x00", sc.step("reset_node").t_ns
+    )
+    cycles = sc.reaction_cycles(f.t_ns)
+    assert cycles <= 2
+    record("node reset (boot-up)", cycles, sc, f.t_ns)
+    assert any("unexpected boot-up" in t for t in sc.events("fault"))
+    print(sc.replies)
