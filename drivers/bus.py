@@ -25,6 +25,8 @@ NS_PER_US: Final = 1_000
 CAN_ERR_FLAG: Final = 0x20000000
 CAN_ERR_BUSERROR: Final = 0x00000080
 LOOPBACK: Final = "lo"
+TRACE_BATCH_LINES: Final = 2048
+"""Trace lines formatted before they are written to the file together."""
 
 
 class BusOpenError(RuntimeError):
@@ -103,20 +105,30 @@ class TraceRecorder:
         self._last_t_ns = -1
         self._prefix = ""
         self._ids: dict[int, str] = {}
+        self._lines: list[str] = []
+        """Formatted lines not yet handed to the file (written in batches)."""
+
+    def _set_time(self, t_ns: int) -> None:
+        self._last_t_ns = t_ns
+        sec, usec = divmod((t_ns - self.start_ns) // NS_PER_US, 1_000_000)
+        self._prefix = f"({sec}.{usec:06d}) {self.channel} "
 
     def record(self, msg: can.Message, t_ns: int, rx: bool) -> None:
         """Append one frame seen at ``t_ns`` (ns), received (``rx``) or sent."""
-        f = self._file
-        if f is None:
+        if self._file is None:
+            return
+        if msg.is_error_frame:
+            if t_ns != self._last_t_ns:
+                self._set_time(t_ns)
+            self.frames += 1
+            self._append(f"{self._prefix}{CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#\n")
+            return
+        if not msg.is_extended_id and not msg.is_remote_frame:
+            self.record_data(msg.arbitration_id, bytes(msg.data), t_ns, rx)
             return
         if t_ns != self._last_t_ns:
-            self._last_t_ns = t_ns
-            sec, usec = divmod((t_ns - self.start_ns) // NS_PER_US, 1_000_000)
-            self._prefix = f"({sec}.{usec:06d}) {self.channel} "
+            self._set_time(t_ns)
         self.frames += 1
-        if msg.is_error_frame:
-            f.write(f"{self._prefix}{CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#\n")
-            return
         key = msg.arbitration_id | (1 << 31 if msg.is_extended_id else 0)
         ident = self._ids.get(key)
         if ident is None:
@@ -125,11 +137,43 @@ class TraceRecorder:
             )
             self._ids[key] = ident
         data = "R" if msg.is_remote_frame else msg.data.hex().upper()
-        f.write(self._prefix + ident + data + (" R\n" if rx else " T\n"))
+        self._append(self._prefix + ident + data + (" R\n" if rx else " T\n"))
+
+    def record_data(self, arbitration_id: int, data: bytes, t_ns: int, rx: bool) -> None:
+        """Fast path of :meth:`record` for a classical data frame with an 11-bit id."""
+        if self._file is None:
+            return
+        if t_ns != self._last_t_ns:
+            self._set_time(t_ns)
+        self.frames += 1
+        ident = self._ids.get(arbitration_id)
+        if ident is None:
+            ident = self._ids[arbitration_id] = f"{arbitration_id:03X}#"
+        lines = self._lines
+        lines.append(self._prefix + ident + data.hex().upper() + (" R\n" if rx else " T\n"))
+        if len(lines) >= TRACE_BATCH_LINES:
+            self._spill()
+
+    def _append(self, line: str) -> None:
+        self._lines.append(line)
+        if len(self._lines) >= TRACE_BATCH_LINES:
+            self._spill()
+
+    def _spill(self) -> None:
+        if self._file is not None and self._lines:
+            self._file.write("".join(self._lines))
+        self._lines.clear()
+
+    def flush(self) -> None:
+        """Hand the pending lines to the file and flush it."""
+        self._spill()
+        if self._file is not None:
+            self._file.flush()
 
     def close(self) -> None:
-        """Flush and close the file (idempotent)."""
+        """Write what is pending, flush and close the file (idempotent)."""
         if self._file is not None:
+            self._spill()
             self._file.close()
             self._file = None
 

@@ -254,15 +254,21 @@ class SimPlant:
 
     def handle_frame(self, msg: can.Message, t_ns: int) -> None:
         """Process one received frame at plant time ``t_ns`` (>= the plant's time)."""
-        self.frames_rx += 1
         if msg.is_error_frame or msg.is_remote_frame:
+            self.frames_rx += 1
             return
+        self.handle_data(
+            msg.arbitration_id, msg.data if type(msg.data) is bytes else bytes(msg.data), t_ns
+        )
+
+    def handle_data(self, cob_id: int, data: bytes, t_ns: int) -> None:
+        """Process one received classical data frame at plant time ``t_ns``."""
+        self.frames_rx += 1
         if self._routes_dirty:
             self._rebuild_routes()
-        handlers = self._routes.get(msg.arbitration_id)
+        handlers = self._routes.get(cob_id)
         if handlers is None:
             return
-        data = msg.data if type(msg.data) is bytes else bytes(msg.data)
         for h in handlers:
             h(data, t_ns)
 
@@ -271,12 +277,19 @@ class SimPlant:
         bus = self.bus
         if isinstance(bus, LockstepBus):
             queue = bus.queue
+            handle_data = self.handle_data
             while queue:
-                msg = queue.popleft()
-                t = min(max(round(msg.timestamp * NS_PER_S), self.t_ns), now_ns)
+                t, cob, data, _, full = queue.popleft()
+                if t < self.t_ns:
+                    t = self.t_ns
+                if t > now_ns:
+                    t = now_ns
                 if t > self.t_ns:
                     self.advance_to(t)
-                self.handle_frame(msg, t)
+                if full is None:
+                    handle_data(cob, data, t)
+                else:
+                    self.handle_frame(full, t)
         else:
             while True:
                 received = bus.recv(0.0)

@@ -25,6 +25,7 @@ arrives one cycle early or late does not count as an error).
 from __future__ import annotations
 
 import struct
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Final
@@ -59,6 +60,7 @@ from drivers.canopen.sdo import (
     segment_upload_request,
     upload_request,
 )
+from drivers.lockstep import Frame, LockstepBus
 
 NS_PER_S: Final = 1_000_000_000
 NS_PER_MS: Final = 1_000_000
@@ -344,9 +346,10 @@ class CellMaster:
         self._operational = False
         self._last_hb_tx_ns = -(1 << 62)
         self._sync = can.Message(arbitration_id=o.SYNC_COB_ID, data=b"", is_extended_id=False)
+        self._hb_data = bytes([o.NmtState.OPERATIONAL])
         self._hb = can.Message(
             arbitration_id=o.HEARTBEAT_BASE + cell.master.node_id,
-            data=bytes([o.NmtState.OPERATIONAL]),
+            data=self._hb_data,
             is_extended_id=False,
         )
         self._sdo_count = 0
@@ -362,6 +365,18 @@ class CellMaster:
             self._route(o.SDO_TX_BASE + nid, node, self._on_sdo)
             if node.tpdo is not None:
                 self._route(node.tpdo.cob_id, node, self._on_tpdo)
+        self._tpdo_by_cob = {
+            cob: self._dispatch_node[cob]
+            for cob, handler in self._dispatch.items()
+            if handler == self._on_tpdo
+        }
+        # In lockstep the master shares the process with the hub: it sends and reads
+        # frames as (id, data) without building a can.Message for each.
+        self._fast_send: Callable[[int, bytes], None] | None = None
+        self._fast_queue: deque[Frame] | None = None
+        if isinstance(bus, LockstepBus):
+            self._fast_send = bus.sender()
+            self._fast_queue = bus.queue
 
     # --- construction ---------------------------------------------------------------------
 
@@ -486,7 +501,25 @@ class CellMaster:
             self.trace.record(msg, self._now_ns, rx=False)
 
     def _send_raw(self, cob: int, data: bytes) -> None:
+        fast = self._fast_send
+        if fast is not None:
+            data = bytes(data)
+            fast(cob, data)
+            if self.trace is not None:
+                self.trace.record_data(cob, data, self._now_ns, rx=False)
+            return
         self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+
+    def _send_frame(self, msg: can.Message, data: bytes) -> None:
+        """Send the preallocated classical frame ``msg`` with ``data`` (its length)."""
+        fast = self._fast_send
+        if fast is not None:
+            fast(msg.arbitration_id, data)
+            if self.trace is not None:
+                self.trace.record_data(msg.arbitration_id, data, self._now_ns, rx=False)
+            return
+        msg.data[:] = data
+        self._send(msg)
 
     def _fault(
         self, device: str, node_id: int, code: int, value: float, text: str, kind: FaultKind
@@ -495,6 +528,46 @@ class CellMaster:
 
     def _pump(self) -> int:
         """Receive and dispatch everything queued; returns the number of frames."""
+        queue = self._fast_queue
+        if queue is None:
+            return self._pump_bus()
+        n = 0
+        trace = self.trace
+        now = self._now_ns
+        tpdo_nodes = self._tpdo_by_cob
+        dispatch = self._dispatch
+        nodes = self._dispatch_node
+        while queue:
+            _, cob, data, _, full = queue.popleft()
+            n += 1
+            if full is not None:
+                self._receive(full)
+                continue
+            if trace is not None:
+                trace.record_data(cob, data, now, rx=True)
+            node = tpdo_nodes.get(cob)
+            if node is not None:
+                node.tpdo_data = data
+                node.tpdo_fresh = True
+                continue
+            handler = dispatch.get(cob)
+            if handler is not None:
+                handler(nodes[cob], data)
+        return n
+
+    def _receive(self, msg: can.Message) -> None:
+        """Trace and dispatch one received frame (the general path)."""
+        if self.trace is not None:
+            self.trace.record(msg, self._now_ns, rx=True)
+        if msg.is_error_frame:
+            self._error_frames_cycle += 1
+            self._error_frames_total += 1
+            return
+        handler = self._dispatch.get(msg.arbitration_id)
+        if handler is not None:
+            handler(self._dispatch_node[msg.arbitration_id], bytes(msg.data))
+
+    def _pump_bus(self) -> int:
         n = 0
         bus = self.bus
         dispatch = self._dispatch
@@ -1221,9 +1294,7 @@ class CellMaster:
             self._enc_cycle = cycle
             self._enc_sync_ns = self._sync_sent_ns
             self._enc_history[self._enc_samples % len(self._enc_history)] = self._enc_unwrapped
-            self._enc_history_cycle[self._enc_samples % len(self._enc_history)] = (
-                self._sync_sent_ns
-            )
+            self._enc_history_cycle[self._enc_samples % len(self._enc_history)] = self._sync_sent_ns
             self._enc_samples += 1
         velocity = 0.0
         k = min(self._enc_samples - 1, BELT_VELOCITY_WINDOW)
@@ -1281,7 +1352,7 @@ class CellMaster:
         self._now_ns = now_ns
         cycle = self.cycle
         self._sync_sent_ns = now_ns
-        self._send(self._sync)
+        self._send_frame(self._sync, b"")
         for name, ax in self._axes.items():
             c = cmd.axes.get(name)
             if c is not None:
@@ -1294,7 +1365,7 @@ class CellMaster:
             self._write_belt()
         if now_ns - self._last_hb_tx_ns >= self.cell.master.heartbeat_ms * NS_PER_MS:
             self._last_hb_tx_ns = now_ns
-            self._send(self._hb)
+            self._send_frame(self._hb, self._hb_data)
 
     def _write_axis(self, ax: _Axis, cycle: int) -> None:
         c = ax.command
@@ -1322,8 +1393,7 @@ class CellMaster:
         else:
             target = ax.position
         ax.demand[cycle % DEMAND_RING] = target
-        ax.node.rpdo.codec.pack_into(ax.msg.data, 0, cw, target)  # type: ignore[union-attr]
-        self._send(ax.msg)
+        self._send_frame(ax.msg, ax.node.rpdo.codec.pack(cw, target))  # type: ignore[union-attr]
 
     def _write_io(self, out: Outputs) -> None:
         b = self._out_bits
@@ -1334,8 +1404,7 @@ class CellMaster:
             | (b[3] if out.water_jet else 0)
             | (b[4] if out.spindle else 0)
         )
-        self._io_node.rpdo.codec.pack_into(self._io_msg.data, 0, value)  # type: ignore[union-attr]
-        self._send(self._io_msg)
+        self._send_frame(self._io_msg, self._io_node.rpdo.codec.pack(value))  # type: ignore[union-attr]
 
     def _write_belt(self) -> None:
         bcfg = self.cell.belt
@@ -1361,8 +1430,7 @@ class CellMaster:
         if c.request is not DriveRequest.ENABLE:
             limited = 0.0
         counts = round(limited * bcfg.drive_counts_per_mm)
-        self._belt_node.rpdo.codec.pack_into(self._belt_msg.data, 0, cw, counts)  # type: ignore[union-attr]
-        self._send(self._belt_msg)
+        self._send_frame(self._belt_msg, self._belt_node.rpdo.codec.pack(cw, counts))  # type: ignore[union-attr]
 
     # --- helpers for the cell --------------------------------------------------------------
 
