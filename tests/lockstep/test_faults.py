@@ -312,11 +312,12 @@ def record(name: str, cycles: int, sc: Scenario, visible_ns: int) -> None:
     """Keep the measurement; check the plant's truth follows the RPDOs.
 
     The I/O module applies a synchronous RPDO at the next SYNC, which the plant
-    handles one cycle after that: jet and spindle are off on the plant at most
+    handles one cycle after that: jet and spindle are off on the plant
     ``IO_ACTUATION_CYCLES`` after the safe RPDO.
     """
     t = sc.safe_time_ns(visible_ns)
-    truth = sc.truth_at(t + IO_ACTUATION_CYCLES * sc.period_ns)
+    t_sync = next(t2 for t2, _ in sc.master_cycles(t + 1))  # the SYNC that applies it
+    truth = sc.truth_at(t_sync + 1)
     assert not truth.jet and not truth.spindle
     REACTIONS[name] = (cycles, cycles + IO_ACTUATION_CYCLES)
     print(f"\nREACTION {name}: {cycles} cycle(s) to safe RPDOs")
@@ -581,3 +582,44 @@ def test_node_reset_faults(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> 
     record("node reset (boot-up)", cycles, sc, f.t_ns)
     assert any("unexpected boot-up" in t for t in sc.events("fault"))
     print(sc.replies)
+
+
+# ---------------------------------------------------------------------- cycles
+
+
+def test_lost_cycles_beyond_the_watchdog_stop_the_cell(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    """Scans that overrun (a stalled machine) lose slots; ``watchdog_sensitivity``
+    overruns in a row are a fault: FAULT (axes halt, belt ramps down), then reset."""
+    sc = Scenario.make(cell, recipe, tmp_path)
+    lr = sc.lr
+    runner = next(r for r in lr.sched._runners if r.name == "scan")
+    body = runner.body
+    stall = {"left": 0}
+    overrun_ends: list[int] = []
+
+    def slow_scan(ctx: object) -> None:
+        body(ctx)  # type: ignore[arg-type]
+        if stall["left"] > 0:
+            stall["left"] -= 1
+            lr.clock.advance(sc.period_ns + sc.period_ns // 2)  # this scan takes 1.5 periods
+            overrun_ends.append(lr.clock.now_ns())
+
+    runner.body = slow_scan
+    sens = cell.cycle.watchdog_sensitivity
+    sc.at("stall", jet_on(sc), lambda: stall.__setitem__("left", sens + 2))
+    sc.after("settle", 100, lambda: None)
+    sc.reset_when_accepted("reset", 5)
+    sc.run()
+    # The watchdog fault is raised at the end of the sens-th overrun in a row.
+    visible = overrun_ends[sens - 1]
+    cycles = sc.reaction_cycles(visible)
+    assert cycles <= 2
+    record("lost cycles beyond the watchdog", cycles, sc, visible)
+    assert any("overruns in a row" in t for t in sc.events("fault"))
+    trans = sc.transitions()
+    assert any(t.endswith("->FAULT fault") for t in trans)
+    assert resumed_after_reset(trans)
+    assert sc.res.report["cycle"]["lost"] >= sens
+    sc.records_complete()
