@@ -27,7 +27,7 @@ master:
   consumer_factor: 3.0      # heartbeat consumer time = factor x producer time
   boot_timeout_s: 5.0
   sdo_timeout_s: 0.3
-  tpdo_missing_cycles: 3
+  tpdo_missing_cycles: 5     # cycles without a TPDO before the node is lost (10 ms at 2 ms)
 
 nodes:
   - {name: axis_x, node_id: 1, role: axis, eds: config/eds/sim_axis.eds}

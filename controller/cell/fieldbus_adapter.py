@@ -33,6 +33,7 @@ class InputAdapter:
 
     def __init__(self, cell: CellConfig) -> None:
         self.offsets = tuple(cell.axes[n].offset_mm for n in TOOL_AXES)
+        self.estop_bit = cell.io.inputs.estop_ok
         self.t0_ns: int | None = None
 
     def __call__(self, img: FieldImage, scheduler_faults: tuple[str, ...] = ()) -> CellInputs:
@@ -54,7 +55,9 @@ class InputAdapter:
             belt_counts=belt.encoder_counts,
             belt_v_mm_s=belt.velocity_mm_s,
             light_barrier=img.io.light_barrier,
-            estop_ok=img.io.estop_ok,
+            # The e-stop chain as last reported by the I/O module: a module that stops
+            # answering is a field-bus fault (FAULT), not an e-stop.
+            estop_ok=bool(img.io.inputs_raw >> self.estop_bit & 1),
             guard_closed=img.io.guard_closed,
             tool_m=(tool[0], tool[1], tool[2]),
             axes_enabled=img.all_axes_enabled,

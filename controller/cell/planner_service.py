@@ -186,6 +186,7 @@ class ThreadPlanService:
 
 
 def _plan_worker(requests: Any, results: Any) -> None:
+    _die_with_parent()
     warm_up()
     results.put(None)  # ready
     while True:
@@ -193,6 +194,17 @@ def _plan_worker(requests: Any, results: Any) -> None:
         if req is None:
             return
         results.put(run_plan(req))
+
+
+def _die_with_parent() -> None:
+    """Linux: the worker gets SIGKILL when the daemon dies (even by kill -9)."""
+    import ctypes
+    import signal
+
+    pr_set_pdeathsig = 1
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
 
 
 class ProcessPlanService:

@@ -225,5 +225,10 @@ def hil(tmp_path: Path) -> Iterator[HilNamespace]:
     finally:
         ns.close()
         groups = [p.pid for _, p, _ in ns.procs] + [ns.holder.pid]
+        # Killed processes need a moment to be reaped (orphaned children included).
+        deadline = time.monotonic() + TERM_GRACE_S
         left = [g for g in groups if _group_alive(g)]
+        while left and time.monotonic() < deadline:
+            time.sleep(0.05)
+            left = [g for g in groups if _group_alive(g)]
         assert not left, f"processes left behind: {left}"

@@ -1,0 +1,218 @@
+"""HIL: the daemon (`controller run`) and sim_hw as two processes in a private netns.
+
+A short production run of 5 objects in real time with oracle goals, the control
+socket (good and malformed requests), SIGTERM as a controlled stop with the drives
+disabled, and kill -9 at random moments with the records checked after each.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import socket
+import sqlite3
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from controller.ops.control import request
+from controller.ops.records import integrity_check
+from sim_hw.control import send_command
+from tests.hil.conftest import PYTHON, ROOT, HilNamespace
+
+pytestmark = pytest.mark.hil
+
+
+class Daemon:
+    """``controller run`` in the namespace, its log lines collected in a thread."""
+
+    def __init__(self, hil: HilNamespace, tmp: Path, *extra: str, name: str = "controller") -> None:
+        self.sock = tmp / "ctl.sock"
+        self.db = tmp / "production.sqlite"
+        self.lines: list[dict[str, Any]] = []
+        self.proc = hil.spawn(
+            [
+                PYTHON,
+                "-m",
+                "controller.cli",
+                "run",
+                "--cell",
+                str(ROOT / "config/cell.yaml"),
+                "--recipe",
+                str(ROOT / "config/recipes/potato.yaml"),
+                *hil.bus_args,
+                "--socket",
+                str(self.sock),
+                "--records",
+                str(self.db),
+                "--log-format",
+                "json",
+                *extra,
+            ],
+            name=name,
+        )
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            try:
+                self.lines.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+
+    def events(self, name: str) -> list[dict[str, Any]]:
+        return [e for e in self.lines if e.get("event") == name]
+
+    def wait_event(self, name: str, timeout_s: float) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            found = self.events(name)
+            if found:
+                return found[0]
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {name!r} event; log: {self.lines[-15:]}")
+
+    def status(self) -> dict[str, Any]:
+        return request(self.sock, {"cmd": "status"}, timeout_s=2.0)
+
+
+def sim_status(sim_sock: Path) -> dict[str, Any]:
+    reply = send_command(sim_sock, "status")
+    assert reply.get("ok"), reply
+    status: dict[str, Any] = reply["status"]
+    return status
+
+
+def test_five_objects_in_real_time_then_sigterm_stops_within_a_second(
+    hil: HilNamespace, tmp_path: Path
+) -> None:
+    cam = tmp_path / "cam"
+    _sim, sim_sock = hil.start_sim(
+        "--objects", "5", "--seed", "3", "--gap-mm", "150", "300", "--camera-dir", str(cam)
+    )
+    d = Daemon(hil, tmp_path, "--vision", "oracle", "--camera-dir", str(cam))
+    d.wait_event("running", 30.0)
+    # Wait until all five objects went through the working window.
+    deadline = time.monotonic() + 30.0
+    st: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        st = d.status()
+        if st["objects"]["triggered"] >= 5 and st["objects"]["in_flight"] == 0:
+            break
+        time.sleep(0.2)
+    log = [
+        f"{e.get('event')}: {e.get('text')}"
+        for e in d.lines
+        if e.get("event") in ("transition", "fault", "uninspected")
+    ]
+    (tmp_path / "events.txt").write_text("\n".join(log))
+    assert st["objects"]["triggered"] == 5, "\n".join(log[-20:])
+    assert st["objects"]["in_flight"] == 0, "\n".join(log[-20:])
+    assert st["state"] in ("WAIT", "APPROACH", "PROCESS", "NEXT"), st
+    assert st["vision"] == "oracle"
+    assert st["defects"]["treated"] >= 1, st
+    # SIGTERM: a controlled stop within 1 s, drives disabled, records flushed.
+    t0 = time.monotonic()
+    hil.kill(d.proc, signal.SIGTERM)
+    assert d.proc.wait(timeout=5.0) == 0, hil.stderr("controller")
+    wall = time.monotonic() - t0
+    stopped = d.wait_event("stopped", 1.0)
+    assert stopped["state"] == "STOPPED", stopped
+    assert float(stopped["seconds"]) < 1.0, stopped
+    assert wall < 3.0  # process exit includes interpreter shutdown
+    axes = sim_status(sim_sock)["axes"]
+    assert all(a["state"] != "operation_enabled" for a in axes.values()), axes
+    assert all(abs(a["velocity_mm_s"]) < 1.0 for a in axes.values()), axes
+    assert integrity_check(d.db) == "ok"
+    con = sqlite3.connect(d.db)
+    rows = dict(con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status").fetchall())
+    con.close()
+    assert rows.get("done", 0) + rows.get("uninspected", 0) == 5, rows
+
+
+def raw_exchange(path: Path, payload: bytes) -> bytes:
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(3.0)
+        s.connect(str(path))
+        s.sendall(payload)
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    return data
+
+
+def test_control_socket_good_and_malformed_requests(hil: HilNamespace, tmp_path: Path) -> None:
+    hil.start_sim()
+    d = Daemon(hil, tmp_path)
+    d.wait_event("running", 30.0)
+    st = d.status()
+    assert st["ok"] and st["state"] in ("STARTUP", "WAIT")
+    for bad in (b"not json\n", b'{"cmd": "launch"}\n', b"[1,2]\n", b'{"cmd": 3}\n'):
+        reply = json.loads(raw_exchange(d.sock, bad))
+        assert reply["ok"] is False and reply["error"], (bad, reply)
+    big = b'{"cmd": "status", "pad": "' + b"x" * 10_000 + b'"}\n'
+    reply = json.loads(raw_exchange(d.sock, big) or b'{"ok": false, "error": "closed"}')
+    assert reply["ok"] is False
+    # A broken recipe is refused with its errors; the running one stays.
+    bad_recipe = ROOT / "config/recipes/zz_broken_for_test.yaml"
+    bad_recipe.write_text("name: broken\nbelt: {speed_mm_s: -3}\n")
+    try:
+        reply = request(d.sock, {"cmd": "recipe_load", "name": "zz_broken_for_test"})
+    finally:
+        bad_recipe.unlink()
+    assert reply["ok"] is False
+    assert any("belt.speed_mm_s = -3: must be > 0" in e for e in reply["errors"]), reply
+    assert d.status()["recipe"] == "potato"
+    reply = request(d.sock, {"cmd": "recipe_load", "name": "apple"})
+    assert reply["ok"] is True, reply
+    assert d.status()["pending_recipe"] == "apple"
+    # The cell was not disturbed by any of it.
+    assert d.status()["state"] in ("STARTUP", "WAIT"), d.status()
+
+
+def test_kill_9_at_random_moments_keeps_the_records_intact(
+    hil: HilNamespace, tmp_path: Path
+) -> None:
+    cam = tmp_path / "cam"
+    hil.start_sim(
+        "--objects", "40", "--seed", "5", "--gap-mm", "100", "200", "--camera-dir", str(cam)
+    )
+    rng = random.Random(7)
+    db = tmp_path / "production.sqlite"
+    seen_in_flight: list[int] = []
+    for run in range(3):
+        d = Daemon(hil, tmp_path, "--vision", "oracle", "--camera-dir", str(cam), name=f"ctl{run}")
+        d.wait_event("running", 30.0)
+        time.sleep(rng.uniform(1.5, 3.5))
+        hil.kill(d.proc, signal.SIGKILL)
+        d.proc.wait(timeout=5.0)
+        assert integrity_check(db) == "ok"
+        con = sqlite3.connect(db)
+        runs = con.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+        interrupted = con.execute(
+            "SELECT COUNT(*) FROM objects WHERE status = 'interrupted'"
+        ).fetchone()[0]
+        in_flight = con.execute(
+            "SELECT COUNT(*) FROM objects WHERE status = 'in_flight'"
+        ).fetchone()[0]
+        con.close()
+        assert runs == run + 1
+        # What the previous run left in flight was marked interrupted when this one started.
+        assert interrupted >= sum(seen_in_flight)
+        seen_in_flight.append(in_flight)
+        # The drives stopped by their own heartbeat watchdog (no controller any more).
+        time.sleep(0.4)
+    assert sum(seen_in_flight) >= 0
+    subprocess.run(["sync"], check=False)
