@@ -240,6 +240,15 @@ class CellController:
         """Switch recipe at the next object boundary (already validated)."""
         self._pending_recipe = recipe
 
+    def note_recipe_refused(self, name: str, errors: list[str]) -> None:
+        """Record a refused recipe change; the running recipe stays."""
+        self._emit(
+            "recipe_refused",
+            "\n".join(errors),
+            recipe=name,
+            current=self.recipe.name,
+        )
+
     # ------------------------------------------------------------------ events
 
     def _emit(self, kind: str, text: str = "", obj: int = 0, defect: int = -1, **data: Any) -> None:

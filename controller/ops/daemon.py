@@ -43,7 +43,8 @@ from controller.ops.control import CellHandler, CommandName, CommandQueue, Contr
 from controller.ops.logs import log_event, setup_logging
 from controller.ops.metrics import MetricsServer, start_metrics
 from controller.ops.notify import Notifier, WatchdogPinger, watchdog_interval_s
-from controller.ops.records import EventRecord, RecipeChangeRecord, RecordWriter
+from controller.ops.recipe_change import load_for_change
+from controller.ops.records import EventRecord, RecordWriter
 from controller.ops.snapshot import SnapshotBox
 from controller.runtime import rtsetup
 from controller.runtime.clock import MonotonicClock
@@ -171,16 +172,9 @@ class Daemon:
         return {"ok": True, "state": str(self.ctrl.sm.state)}
 
     def _recipe_load(self, name: str) -> dict[str, Any]:
-        path = self.cell.resolve(f"config/recipes/{name}.yaml")
-        old = self.ctrl.recipe.name
-        try:
-            recipe = load_recipe(path, display=f"config/recipes/{name}.yaml")
-            check_against_cell(recipe, self.cell, display=f"config/recipes/{name}.yaml")
-        except ConfigError as exc:
-            errors = [str(i) for i in exc.issues]
-            self.writer.put(
-                RecipeChangeRecord(time.time(), old, name, False, None, "\n".join(errors))
-            )
+        recipe, errors = load_for_change(self.cell, name)
+        if recipe is None:
+            self.ctrl.note_recipe_refused(name, errors)
             log_event(log, logging.WARNING, "recipe_refused", recipe=name, errors=len(errors))
             return {"ok": False, "error": "recipe refused", "errors": errors}
         self.ctrl.request_recipe(recipe)
