@@ -24,6 +24,7 @@ arrives one cycle early or late does not count as an error).
 
 from __future__ import annotations
 
+import math
 import struct
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -1372,9 +1373,11 @@ class CellMaster:
         cw = next_controlword(ax.state, c.request, ax.controlword)
         ax.controlword = cw
         if ax.state is DriveState.OPERATION_ENABLED and c.request is DriveRequest.ENABLE:
-            target = round(c.target_mm * ax.cfg.counts_per_mm)
+            finite = math.isfinite(c.target_mm)
+            # A setpoint that is not a number never reaches the drive: it holds.
+            target = round(c.target_mm * ax.cfg.counts_per_mm) if finite else ax.position
             clamped = min(max(target, ax.min_counts), ax.max_counts)
-            if clamped != target:
+            if clamped != target or not finite:
                 if not ax.limit_active:
                     ax.limit_active = True
                     node = ax.node
@@ -1384,7 +1387,8 @@ class CellMaster:
                         o.EMCY_SOFTWARE_LIMIT,
                         c.target_mm,
                         f"axis {ax.name} target {c.target_mm:.3f} mm outside"
-                        f" [{ax.cfg.min_mm}, {ax.cfg.max_mm}] mm: clamped",
+                        f" [{ax.cfg.min_mm}, {ax.cfg.max_mm}] mm: "
+                        + ("clamped" if finite else "holding"),
                         FaultKind.SOFT_LIMIT,
                     )
             else:
