@@ -22,6 +22,7 @@ import json
 import math
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,7 +43,7 @@ from controller.configuration.recipe import (
     load_recipe,
 )
 from controller.configuration.schema import ConfigError
-from controller.goals import ObjectInspection, Treatment
+from controller.goals import InspectionStatus, ObjectInspection, Treatment
 from controller.ops.records import RecordWriter
 from controller.runtime.clock import VirtualClock
 from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec
@@ -51,7 +52,7 @@ from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.oracle import OracleVision
-from sim_hw.plant import SimPlant
+from sim_hw.plant import ExposureEvent, SimPlant
 from sim_hw.scoring import (
     CycleLog,
     TrueObject,
@@ -92,19 +93,130 @@ class RunResult:
     transitions: list[str]
 
 
+class PipelineVision:
+    """The real vision pipeline on images sim_hw renders for each capture (lockstep).
+
+    sim_hw renders the four cameras' images at the true exposures; the bundle's meta
+    is the controller's capture record; the vision pipeline inspects it in this
+    thread (so runs stay repeatable) and the result is released after a fixed
+    virtual latency. The wall time each inspection took is measured and reported.
+    """
+
+    def __init__(
+        self, plant: SimPlant, recipe: Recipe, cell: CellConfig, seed: int, latency_s: float = 0.15
+    ) -> None:
+        from controller.vision.calibration import Calibration
+        from controller.vision.pipeline import VisionPipeline, VisionSettings
+        from sim_hw.scene.rig import CameraRig
+
+        calib_path = cell.resolve(cell.cameras.calibration_file)
+        self.rig = CameraRig.from_calibration(calib_path)
+        v = recipe.vision
+        settings = VisionSettings(
+            classifier=v.classifier.value,
+            model_file=v.model_file,
+            model_sha256=v.model_sha256,
+            min_defect_diameter_mm=v.min_defect_diameter_mm,
+            max_object_height_mm=v.max_object_height_mm,
+            max_object_length_mm=recipe.product_size.length_mm[1] + 20.0,
+            l_offset_mm=recipe.treatment.l_offset_mm,
+            voxel_mm=recipe.planning.voxel_mm,
+            treatments={k: str(dc.treatment) for k, dc in recipe.defects.items()},
+        )
+        self.pipeline = VisionPipeline(Calibration.load(calib_path), settings)
+        self.plant = plant
+        self.cell = cell
+        self.seed = seed
+        self.latency_s = latency_s
+        self.now_s = 0.0
+        self.t0_ns = 0
+        self._captures: deque[CaptureRecord] = deque()
+        self._pending: deque[tuple[float, ObjectInspection]] = deque()
+        self.matched: dict[int, int] = {}
+        self.shifts: dict[int, float] = {}
+        self.wall_ms: list[float] = []
+
+    def submit(self, rec: CaptureRecord, now_s: float) -> None:
+        self._captures.append(rec)
+
+    def _exposure(self, t_s: float) -> ExposureEvent | None:
+        best, best_dt = None, math.inf
+        for ev in reversed(self.plant.exposures[-8:]):
+            dt = abs((ev.t_ns - self.t0_ns) / 1e9 - t_s)
+            if dt < best_dt:
+                best, best_dt = ev, dt
+        return best if best_dt < 0.01 else None
+
+    def process(self, now_s: float) -> None:
+        from controller.vision.bundle import BundleMeta
+        from sim_hw.cameras import render_capture
+        from sim_hw.oracle import truth_in_view
+
+        self.now_s = now_s
+        while self._captures:
+            rec = self._captures[0]
+            if now_s < rec.led.t_s + 0.002:
+                break
+            self._captures.popleft()
+            pat, led = self._exposure(rec.pattern.t_s), self._exposure(rec.led.t_s)
+            truth = truth_in_view(self.plant, pat, self.cell.layout.camera_x_mm) if pat else None
+            if pat is None or led is None or truth is None:
+                insp = ObjectInspection(
+                    rec.object_id, InspectionStatus.UNINSPECTED, reason="camera gave no image"
+                )
+            else:
+                idx = int(truth["object_index"])
+                self.matched[rec.object_id] = idx
+                placed = self.plant.placed[idx]
+                self.shifts[rec.object_id] = (pat.belt_travel_mm - placed.d_mm) - (
+                    rec.pattern.s_mm - rec.s0_mm
+                )
+                bundle: Any = render_capture(
+                    self.plant, self.rig, pat, led, idx, self.seed, rec.recipe
+                )
+                bundle = dataclasses.replace(
+                    bundle,
+                    meta=BundleMeta(
+                        object_id=rec.object_id,
+                        recipe=rec.recipe,
+                        counts_per_mm=self.cell.belt.encoder_counts_per_mm,
+                        s0_counts=rec.s0_counts,
+                        pattern_counts=rec.pattern.counts,
+                        led_counts=rec.led.counts,
+                        pattern_t_s=rec.pattern.t_s,
+                        led_t_s=rec.led.t_s,
+                        velocity_mm_s=rec.belt_velocity_mm_s,
+                        camera_count=bundle.meta.camera_count,
+                    ),
+                )
+                t0 = time.perf_counter()
+                insp = self.pipeline.inspect(bundle)
+                self.wall_ms.append((time.perf_counter() - t0) * 1000.0)
+            self._pending.append((now_s + self.latency_s, insp))
+
+    def poll(self) -> list[ObjectInspection]:
+        out = []
+        while self._pending and self._pending[0][0] <= self.now_s + 1e-9:
+            out.append(self._pending.popleft()[1])
+        return out
+
+
 class CameraLink:
     """Captures from the cell -> the vision side (oracle or pipeline), and back."""
 
-    def __init__(self, oracle: OracleVision) -> None:
-        self.oracle = oracle
+    def __init__(self, vision: OracleVision | PipelineVision) -> None:
+        self.vision = vision
         self.captures = 0
+        self.delivered: list[ObjectInspection] = []
 
     def on_capture(self, rec: CaptureRecord) -> None:
         self.captures += 1
-        self.oracle.submit(rec, self.oracle.now_s)
+        self.vision.submit(rec, self.vision.now_s)
 
     def poll(self) -> list[ObjectInspection]:
-        return self.oracle.poll()
+        out = self.vision.poll()
+        self.delivered.extend(out)
+        return out
 
 
 class LockstepRun:
@@ -149,11 +261,15 @@ class LockstepRun:
         self.trace = TraceRecorder(out / "trace.log") if write_files else None
         self.plant = SimPlant(cell, plant_bus, objects=self.specs, boot_delay_ns=BOOT_DELAY_NS)
         self.master = CellMaster(cell, master_bus, trace=self.trace)
-        self.oracle = OracleVision(
-            self.plant,
-            self._recipe_named,
-            cell.layout.camera_x_mm + recipe.cameras.trigger_offset_mm,
-        )
+        self.oracle: OracleVision | PipelineVision
+        if vision == "pipeline":
+            self.oracle = PipelineVision(self.plant, recipe, cell, seed)
+        else:
+            self.oracle = OracleVision(
+                self.plant,
+                self._recipe_named,
+                cell.layout.camera_x_mm + recipe.cameras.trigger_offset_mm,
+            )
         self.link = CameraLink(self.oracle)
         self.planner = InlinePlanService()
         self.ctrl = CellController(cell, recipe, self.link, self.planner, self.link.on_capture)
@@ -341,7 +457,6 @@ class LockstepRun:
             i for i, p in enumerate(plant.placed) if plant.belt_travel_mm - p.d_mm > end_x + 50.0
         ]
         matched = self.oracle.matched  # controller object id -> plant index
-        ctrl_of = {v2: k for k, v2 in matched.items()}
         shifts = self._frame_shifts()
         rcp = self.recipe
         tol = rcp.treatment.tolerance_mm
@@ -389,6 +504,19 @@ class LockstepRun:
             # Tracking error while treating (offsets are relative to the goal's surface point).
             e = tracking_errors(obj, _as_treated(tr), p, self.log, 2 * cell.cycle.period_us / 1e6)
             errors.append(e)
+        # Which true defects a reported goal points at (within its radius + 3 mm).
+        seen: set[tuple[int, int]] = set()
+        for insp in self.link.delivered:
+            pidx = matched.get(insp.object_id)
+            if pidx is None:
+                continue
+            for g in insp.goals:
+                surf_true = np.asarray(g.surface_mm) - np.array(
+                    [shifts.get(insp.object_id, 0.0), 0.0, 0.0]
+                )
+                k, _d = match_true_defect(trues[pidx], surf_true, g.radius_mm + 3.0)
+                if k >= 0:
+                    seen.add((pidx, k))
         for i in passed:
             obj = trues[i]
             for k, (dfc, _p, _n) in enumerate(obj.spec.defects_in_b(beam)):
@@ -397,7 +525,7 @@ class LockstepRun:
                 if rcp.treatment_of(dfc.defect_class) is Treatment.IGNORE:
                     continue
                 true_treatable += 1
-                if i in ctrl_of:
+                if (i, k) in seen:
                     detected += 1
                 if (i, k) in removed_keys:
                     removed += 1
@@ -474,6 +602,11 @@ class LockstepRun:
             "vision_latency_ms": {
                 "mode": self.vision,
                 "virtual_ms": self.oracle.latency_s * 1000.0,
+                **(
+                    {"wall": _pcts(self.oracle.wall_ms)}
+                    if isinstance(self.oracle, PipelineVision)
+                    else {}
+                ),
             },
             "plan_ms": _pcts(self.ctrl.plan_ms),
             "belt_speed_mm_s": v,

@@ -45,3 +45,44 @@ class TruthCameraWriter:
         tmp.write_text(json.dumps(doc), encoding="utf-8")
         os.replace(tmp, final)
         self.written += 1
+
+
+def render_capture(
+    plant: SimPlant,
+    rig: object,
+    pattern: ExposureEvent,
+    led: ExposureEvent,
+    object_index: int,
+    seed: int,
+    recipe: str,
+) -> object:
+    """Render the bundle the four cameras took at these two exposures (lockstep).
+
+    The images show the object where it truly was at each exposure; the bundle's
+    meta is left for the controller to fill with its own capture record (the
+    encoder counts it latched and predicted), as a real frame grabber's images
+    carry no belt position. Returns the :class:`controller.vision.bundle.CaptureBundle`.
+    """
+    import numpy as np
+
+    from sim_hw.scene.render import render_bundle
+
+    placed = plant.placed[object_index]
+    cpm = plant.cell.belt.encoder_counts_per_mm
+    lead_pattern = pattern.belt_travel_mm - placed.d_mm
+    lead_led = led.belt_travel_mm - placed.d_mm
+    bundle, _gt = render_bundle(
+        placed.spec,
+        object_index,
+        0,
+        round(lead_pattern * cpm),
+        round(lead_led * cpm),
+        cpm,
+        rig,  # type: ignore[arg-type]
+        np.random.default_rng(seed * 100_003 + object_index),
+        beam_height_mm=plant.cell.layout.light_barrier_height_mm,
+        velocity_mm_s=max(plant.belt_velocity_mm_s, 1.0),
+        pattern_t_s=pattern.t_ns / 1e9,
+        recipe=recipe,
+    )
+    return bundle
