@@ -775,7 +775,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--objects", type=int, default=20, help="objects on the belt")
     parser.add_argument("--seed", type=int, default=1, help="seed of the plant")
     parser.add_argument("--out", default="runs/sim", help="output folder")
-    parser.add_argument("--vision", choices=("oracle", "pipeline"), default="oracle")
+    parser.add_argument(
+        "--vision",
+        choices=("pipeline", "oracle"),
+        default="pipeline",
+        help="goals from the vision pipeline on rendered images (default), or sim_hw's"
+        " ground truth through the same interface (oracle; the report names it)",
+    )
     parser.add_argument("--policy", choices=("edf", "fifo", "both"), default=None)
     parser.add_argument(
         "--gap-mm", type=float, nargs=2, default=(60.0, 200.0), metavar=("MIN", "MAX")
