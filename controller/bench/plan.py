@@ -46,13 +46,16 @@ from importlib.metadata import version
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial import cKDTree
 
 from controller.planning import (
     NoPathError,
     Workspace,
     goal_cell,
     path_length,
+    plan_in_mm,
     plan_path,
+    sample_polyline,
     smooth_path,
 )
 from controller.planning.reference import dijkstra_path, reachable
@@ -64,6 +67,7 @@ WINDOW_LO_MM = (0.0, -150.0, 0.0)
 WINDOW_HI_MM = (600.0, 150.0, 150.0)
 PARK_MM = (10.0, 0.0, 120.0)
 DEFAULT_CELL_MM = 4.0
+TOOL_RADIUS_MM = 3.0  # config/cell.yaml
 DEFAULT_INFLATION_MM = 5.0  # tool radius 3 + safety margin 2 (config/cell.yaml)
 DEFAULT_L_OFFSET_MM = 10.0  # config/recipes/potato.yaml
 DEFAULT_SCENES = 50
@@ -195,6 +199,7 @@ class Scene:
     tubers: list[Tuber]
     approaches: list[Approach] = field(default_factory=list)
     build_ms: float = 0.0
+    surface_trees: list[cKDTree] = field(default_factory=list)
 
 
 def new_workspace(cell_mm: float, inflation_mm: float) -> Workspace:
@@ -295,6 +300,25 @@ def trap_scene(rng: np.random.Generator, cell_mm: float, inflation_mm: float,
 
 
 # --------------------------------------------------------------------------- measuring
+
+
+def _surface_samples(t: Tuber, n: int = 40000) -> FloatArray:
+    """Dense points of a tuber's true surface (fixed seed: the same for every call)."""
+    return t.surface(unit_vectors(np.random.default_rng(0), n))
+
+
+def _clearance(scene: Scene, corners_mm: FloatArray) -> tuple[float, bool]:
+    """Least distance (mm) from a corner path to the true tuber surfaces, and whether
+    any sample of it lies inside a tuber."""
+    pts = sample_polyline(corners_mm, 0.5)
+    best, inside = math.inf, False
+    if not scene.surface_trees:
+        scene.surface_trees = [cKDTree(_surface_samples(t)) for t in scene.tubers]
+    for t, tree in zip(scene.tubers, scene.surface_trees, strict=True):
+        d, _ = tree.query(pts)
+        best = min(best, float(d.min()))
+        inside = inside or bool(t.inside(pts).any())
+    return (-best if inside else best), inside
 
 
 def _timed(fn: Callable[[], list[tuple[int, int, int]]]
@@ -401,7 +425,8 @@ def _valid(occ: npt.NDArray[np.bool_], path: list[tuple[int, int, int]],
 
 
 def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_offset_mm: float,
-              goals: int, reference: bool) -> dict[str, object]:
+              goals: int, reference: bool, tool_radius_mm: float = TOOL_RADIUS_MM
+              ) -> dict[str, object]:
     """Build the scenes, run every planner on every approach, return the JSON-ready result."""
     command = (f"controller bench plan --scenes {scenes} --seed {seed} --cell-mm {cell_mm:g} "
                f"--inflation-mm {inflation_mm:g} --l-offset-mm {l_offset_mm:g} --goals {goals}"
@@ -422,6 +447,7 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
     blocked_reasons: dict[str, int] = {}
     corners: list[int] = []
     smooth_ms: list[float] = []
+    clearance: list[tuple[float, bool]] = []
     reference_ms: list[float] = []
     by_style: dict[str, dict[str, int]] = {}
     for scene in all_scenes:
@@ -478,6 +504,9 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
                     t0 = time.perf_counter()
                     corners.append(len(smooth_path(occ, path)))
                     smooth_ms.append((time.perf_counter() - t0) * 1e3)
+                    if scene.tubers:
+                        plan = plan_in_mm(scene.workspace, ap.start_mm, ap.goal_mm)
+                        clearance.append(_clearance(scene, plan.corners_mm))
 
     builds = [sc.build_ms for sc in all_scenes]
     out: dict[str, object] = {
@@ -501,6 +530,18 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
         out[kind] = {m: tallies[kind][m].summary(n_solvable) for m in methods}
     out["smoothing"] = {"corners": _percentiles([float(c) for c in corners]),
                         "time_ms": _percentiles(smooth_ms)}
+    gaps = [c for c, _ in clearance]
+    out["clearance_to_tubers_mm"] = {
+        "what": "least distance from the smoothed corner path (exact start and goal) to the "
+                "true surface of any tuber, sampled every 0.5 mm; goals are l_offset away",
+        "min": round(min(gaps), 3) if gaps else None,
+        "p1": round(float(np.percentile(gaps, 1)), 3) if gaps else None,
+        "p50": round(float(np.percentile(gaps, 50)), 3) if gaps else None,
+        "below_tool_radius": sum(1 for c in gaps if c < tool_radius_mm),
+        "inside_a_tuber": sum(1 for _, inside in clearance if inside),
+        "n": len(gaps),
+        "tool_radius_mm": tool_radius_mm,
+    }
     out["workspace_build_ms"] = _percentiles(builds)
     out["reference_ms"] = _percentiles(reference_ms)
     complete = tallies["all"]["complete"]

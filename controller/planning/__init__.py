@@ -16,7 +16,14 @@ from controller.planning.goals import (
     check_offset_condition,
     goal_cell,
 )
-from controller.planning.planner import PlanFailure, PlanJob, PlanResult, plan_in_mm, run_plan_job
+from controller.planning.planner import (
+    PlanFailure,
+    PlanJob,
+    PlanResult,
+    plan_in_mm,
+    run_plan_job,
+    sample_polyline,
+)
 from controller.planning.search import (
     METHODS,
     Cell,
@@ -58,6 +65,7 @@ __all__ = [
     "plan_path",
     "reach_in_belt_frame",
     "run_plan_job",
+    "sample_polyline",
     "segment_cells",
     "smooth_path",
 ]

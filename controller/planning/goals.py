@@ -51,21 +51,26 @@ def check_offset_condition(l_offset_mm: float, cell_mm: float) -> None:
 
 
 def check_goal_clearance(l_offset_mm: float, cell_mm: float, inflation_mm: float) -> None:
-    """Refuse a goal offset that the obstacle inflation would swallow.
+    """Refuse a goal offset that the obstacle inflation could swallow (worst case).
 
     With obstacles grown by ``inflation_mm`` (tool radius + margin), a goal cell is
-    blocked by its own object when its centre is within ``inflation_mm`` of an inside
-    cell centre. The goal cell's centre is at most half a cell diagonal from the goal,
-    and inside centres lie inside the object, so ``l_offset > inflation + sqrt(3)/2 *
-    l_cell`` keeps it free. Raises ValueError naming the three values.
+    blocked by its own object when its centre is within ``inflation_mm`` of one of
+    the object's voxels (cubes of inside cells). The goal cell's centre is at most half
+    a cell diagonal from the goal, and every voxel of the object lies within half a
+    cell diagonal of it, so ``l_offset > inflation + sqrt(3) * l_cell`` keeps the goal
+    cell free: the paper's condition with the tool clearance added. Raises
+    ValueError naming the three values. This is a guarantee, not a prediction: goals
+    that break it are usually still free, and :func:`goal_cell` checks each at run
+    time (with 4 mm cells, 5 mm inflation and a 10 mm offset the guarantee needs
+    11.9 mm, yet ``controller bench plan`` found every such goal free).
     """
     check_offset_condition(l_offset_mm, cell_mm)
-    limit = inflation_mm + 0.5 * SQRT3 * cell_mm
+    limit = inflation_mm + SQRT3 * cell_mm
     if not l_offset_mm > limit:
         raise ValueError(
-            f"goal offset l_offset = {l_offset_mm:g} mm must exceed tool clearance + half a "
-            f"cell diagonal = {inflation_mm:g} mm + sqrt(3)/2 * {cell_mm:g} mm = {limit:.3f} mm, "
-            "or the goal falls in the inflated object"
+            f"goal offset l_offset = {l_offset_mm:g} mm must exceed tool clearance + a cell "
+            f"diagonal = {inflation_mm:g} mm + sqrt(3) * {cell_mm:g} mm = {limit:.3f} mm, "
+            "or the goal may fall in the inflated object"
         )
 
 

@@ -7,6 +7,7 @@ task only submits jobs and polls for results.
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, field
 
@@ -117,6 +118,24 @@ def plan_in_mm(
         length_mm=length,
         planning_time_s=time.perf_counter() - t0,
     )
+
+
+def sample_polyline(corners_mm: npt.ArrayLike, step_mm: float = 0.5) -> npt.NDArray[np.float64]:
+    """Points along a corner polyline (K, 3), at most ``step_mm`` apart, ends included.
+
+    Same frame and unit as the corners. For checking a plan against ground truth, e.g.
+    that no point comes within the tool radius of an object (add the belt travel to
+    move them into the machine frame at a given encoder reading).
+    """
+    pts = np.asarray(corners_mm, dtype=np.float64).reshape(-1, 3)
+    if step_mm <= 0:
+        raise ValueError(f"step_mm = {step_mm}: must be > 0")
+    out = [pts[:1]]
+    for a, b in itertools.pairwise(pts):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_mm)))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.vstack(out)
 
 
 def run_plan_job(job: PlanJob) -> PlanResult | PlanFailure:

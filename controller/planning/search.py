@@ -115,8 +115,8 @@ def plan_path(
     Raises :class:`NoPathError` when start or goal lies outside the grid or in an
     occupied cell (the message says which, and the index), or when no path exists
     (or, for greedy, when the rule gets stuck or runs out of steps). Raises
-    ValueError for an unknown method or a malformed grid, TypeError for an unknown
-    option.
+    ValueError for an unknown method, a malformed grid or a cell that is not three
+    integers, TypeError for an unknown option.
     """
     grid = _as_grid(occupied)
     s = _checked_cell(grid, start, "start")
@@ -152,11 +152,9 @@ def _as_grid(occupied: BoolGrid) -> BoolGrid:
 
 
 def _checked_cell(grid: BoolGrid, cell: Sequence[int], name: str) -> Cell:
-    if len(cell) != 3:
-        raise NoPathError(f"{name} {tuple(cell)} is not a 3-D cell index")
+    if len(cell) != 3 or any(int(v) != v for v in cell):
+        raise ValueError(f"{name} {tuple(cell)} is not a 3-D integer cell index")
     c = (int(cell[0]), int(cell[1]), int(cell[2]))
-    if any(int(v) != v for v in cell):
-        raise NoPathError(f"{name} {tuple(cell)} is not an integer cell index")
     if not all(0 <= v < n for v, n in zip(c, grid.shape, strict=True)):
         raise NoPathError(f"{name} cell {c} is outside the grid of shape {grid.shape}")
     if grid[c]:

@@ -25,19 +25,18 @@ The grid keeps three masks, all indexed ``(x, y, z)``:
 * ``raw``: cells whose centre is inside an obstacle (belt, machine parts, objects);
 * ``occupied``: what the planner avoids: ``raw`` inflated so that every free cell
   centre is farther than ``inflation_mm`` (tool radius + safety margin) from every
-  obstacle (exactly, for the belt and boxes; from the inside cell centres, for
+  obstacle (exactly, for the belt and boxes; from the cubes of the inside cells, for
   objects), plus cells outside the tool's reach (``limits``);
 * ``limits``: cells the tool centre may not enter for another reason than an
   obstacle (outside the gantry's reach).
 
 About the clearance this buys: a free cell's centre is more than ``inflation_mm``
-from the obstacles as sampled. The true surface of an object can be up to half a
-cell diagonal (``sqrt(3)/2 * cell_mm``) nearer than its nearest inside cell centre,
-and a point on a straight move between free cells can be another half diagonal
-from the nearest free centre; so the tool centre keeps at least
-``inflation_mm - sqrt(3) * cell_mm`` from a true object surface in the worst case
-(``inflation_mm`` itself from the belt and boxes, less half a diagonal between cell
-centres). Choose the safety margin with that in mind.
+from the belt, the boxes and the cubes of the objects' inside cells. Those cubes
+cover a smooth object up to a fraction of a cell, and a point of a straight move
+between free cells stays within half a cell diagonal of a free centre; no hard
+bound on the true clearance follows, but ``controller bench plan`` measures it
+against the true surfaces (docs/benchmarks.md, Planning: with 4 mm cells and 5 mm
+inflation the corner paths kept at least 5.0 mm from every tuber).
 """
 
 from __future__ import annotations
@@ -125,6 +124,31 @@ def reach_in_belt_frame(
     lo[0] -= a
     hi[0] -= b
     return lo, hi
+
+
+def cube_distance_sq(solid: BoolArray, reach: int) -> FloatArray:
+    """Squared distance (in cells) from each cell centre to the nearest cube of a solid cell.
+
+    The cube of cell ``o`` is ``o +- 1/2`` along each axis, so from a centre ``k`` cells
+    away along an axis the gap is ``|k| - 1/2`` (0 for k = 0). The squared distance is the
+    sum of those per axis, minimised over solid cells: a separable min-plus transform,
+    done axis by axis over offsets up to ``reach`` cells (farther cells get inf). The
+    array must leave ``reach`` cells of room around the solid.
+    """
+    out: FloatArray = np.where(solid, 0.0, np.inf)
+    for axis in range(3):
+        n = out.shape[axis]
+        acc = out.copy()
+        for d in range(1, min(reach, n - 1) + 1):
+            cost = (d - 0.5) ** 2
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis], hi[axis] = slice(0, n - d), slice(d, n)
+            a, b = tuple(lo), tuple(hi)
+            np.minimum(acc[a], out[b] + cost, out=acc[a])
+            np.minimum(acc[b], out[a] + cost, out=acc[b])
+        out = acc
+    return out
 
 
 class Workspace:
@@ -341,24 +365,27 @@ class Workspace:
         """Mark a solid given as a boolean block of cells whose (0, 0, 0) sits at cell
         index ``offset`` (may reach outside the grid), and inflate it.
 
-        Inflation uses the Euclidean distance transform between cell centres: a cell is
-        blocked when its centre is within ``inflation_mm`` of an inside cell's centre.
+        The solid is its cells' cubes (the voxels). A cell is blocked when its centre
+        is within ``inflation_mm`` of one of them (not of their centres: that would
+        leave the tool up to half a cell diagonal less room than planned). Exact, by a
+        separable min-plus transform (see :func:`cube_distance_sq`).
         """
         solid = np.asarray(solid, dtype=np.bool_)
         code = self._register(name)
         if not solid.any():
             return
-        pad = math.floor(self.inflation_mm / self.cell_mm + 1e-9)
+        reach = math.floor(self.inflation_mm / self.cell_mm + 0.5 + 1e-9)
         off = np.asarray(offset, dtype=np.int64)
-        # the solid, padded by the inflation, in its own index frame
-        big = np.zeros(tuple(np.array(solid.shape) + 2 * pad), dtype=np.bool_)
-        big[pad:pad + solid.shape[0], pad:pad + solid.shape[1], pad:pad + solid.shape[2]] = solid
-        if pad > 0:
-            dist = ndimage.distance_transform_edt(~big, sampling=self.cell_mm)
-            blocked = dist <= self.inflation_mm + 1e-9
+        # the solid, padded by the inflation's reach, in its own index frame
+        big = np.zeros(tuple(np.array(solid.shape) + 2 * reach), dtype=np.bool_)
+        big[reach:reach + solid.shape[0], reach:reach + solid.shape[1],
+            reach:reach + solid.shape[2]] = solid
+        if self.inflation_mm > 0:
+            d2 = cube_distance_sq(big, reach) * self.cell_mm**2
+            blocked = d2 <= self.inflation_mm**2 + 1e-9
         else:
             blocked = big
-        start = off - pad
+        start = off - reach
         lo = np.maximum(start, 0)
         hi = np.minimum(start + np.array(big.shape), np.array(self.shape))
         if np.any(hi <= lo):

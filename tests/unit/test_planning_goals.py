@@ -30,16 +30,16 @@ def test_offset_condition() -> None:
 
 
 def test_goal_clearance_condition() -> None:
-    check_goal_clearance(10.0, 4.0, 5.0)  # 5 + 3.46 = 8.46
+    check_goal_clearance(12.0, 4.0, 5.0)  # 5 + 6.93 = 11.93
     with pytest.raises(ValueError) as err:
-        check_goal_clearance(8.0, 4.0, 5.0)
-    assert "8 mm" in str(err.value) and "5 mm" in str(err.value) and "4 mm" in str(err.value)
+        check_goal_clearance(10.0, 4.0, 5.0)
+    assert "10 mm" in str(err.value) and "5 mm" in str(err.value) and "4 mm" in str(err.value)
 
 
 def test_goal_offset_by_the_condition_lands_in_a_free_cell() -> None:
     """Goals at l_offset above a sphere's surface (in every direction) are free."""
     cell, inflation, r = 4.0, 5.0, 25.0
-    l_offset = inflation + 0.5 * math.sqrt(3) * cell + 0.01
+    l_offset = inflation + math.sqrt(3) * cell + 0.01
     check_goal_clearance(l_offset, cell, inflation)
     ws = Workspace.from_bounds((0, 0, 0), (120, 120, 120), cell, inflation)
     centre = np.array([60.7, 59.3, 61.1])

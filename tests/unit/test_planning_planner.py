@@ -18,6 +18,7 @@ from controller.planning import (
     plan_in_mm,
     plan_path,
     run_plan_job,
+    sample_polyline,
 )
 from controller.planning.search import path_length
 
@@ -102,3 +103,23 @@ def test_plan_job_returns_failures_as_data_and_pickles() -> None:
     err = run_plan_job(PlanJob(ws, START, GOAL, method="nonsense"))
     assert isinstance(err, PlanFailure) and err.kind == "error"
     assert "unknown planning method" in err.reason
+
+
+def test_sample_polyline() -> None:
+    corners = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [10.0, 3.0, 4.0]])
+    pts = sample_polyline(corners, step_mm=1.0)
+    assert pts[0].tolist() == [0.0, 0.0, 0.0] and pts[-1].tolist() == [10.0, 3.0, 4.0]
+    assert len(pts) == 1 + 10 + 5
+    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).max() <= 1.0 + 1e-12
+    with pytest.raises(ValueError, match="step_mm"):
+        sample_polyline(corners, 0.0)
+
+
+def test_planned_corners_stay_out_of_the_true_object() -> None:
+    ws = scene()
+    centre, axes = np.array([150.0, 0.0, 25.0]), np.array([40.0, 25.0, 25.0])
+    res = plan_in_mm(ws, START, GOAL)
+    pts = sample_polyline(res.corners_mm, 0.25)
+    rho = np.sqrt((((pts - centre) / axes) ** 2).sum(axis=1))
+    assert rho.min() > 1.0  # never inside the ellipsoid
+    assert pts[:, 2].min() > 0.0  # nor in the belt

@@ -233,6 +233,10 @@ def test_bad_arguments() -> None:
         plan_path(occ.astype(np.uint8), (0, 0, 0), (1, 1, 1))
     with pytest.raises(ValueError, match="3-D"):
         plan_path(np.zeros((4, 4), dtype=bool), (0, 0, 0), (1, 1, 1))
+    with pytest.raises(ValueError, match="integer cell index"):
+        plan_path(occ, (0, 0, 0.5), (1, 1, 1))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="integer cell index"):
+        plan_path(occ, (0, 0), (1, 1, 1))
 
 
 # ---------------------------------------------------------------- greedy

@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from controller.planning import (
     Workspace,
@@ -101,20 +100,36 @@ def test_box_inflation_is_exact() -> None:
 
 
 def test_implicit_fill_and_inflation_radius() -> None:
-    cell, r, inflation = 2.0, 11.0, 5.0
-    ws = Workspace.from_bounds((0, 0, 0), (60, 60, 60), cell_mm=cell, inflation_mm=inflation)
-    centre = np.array([30.3, 29.1, 30.7])
+    cell, r, inflation = 2.0, 8.0, 5.0
+    ws = Workspace.from_bounds((0, 0, 0), (40, 40, 40), cell_mm=cell, inflation_mm=inflation)
+    centre = np.array([20.3, 19.1, 20.7])
     ws.mark_implicit(sphere(centre, r), centre - r, centre + r, name="ball")
     c = centres(ws)
     d = np.linalg.norm(c - centre, axis=-1)
     assert (ws.raw == (d <= r)).all()  # cells whose centre is inside
-    # inflated: exactly the cells within `inflation` of an inside cell centre
+    # inflated: exactly the cells whose centre is within `inflation` of an inside cell's cube
     inside = c[ws.raw]
-    nearest, _ = cKDTree(inside).query(c.reshape(-1, 3))
+    flat = c.reshape(-1, 3)
+    gap = np.maximum(np.abs(flat[:, None, :] - inside[None, :, :]) - cell / 2, 0.0)
+    nearest = np.sqrt((gap**2).sum(axis=-1)).min(axis=1)
     assert (ws.occupied.reshape(-1) == (nearest <= inflation + 1e-9)).all()
-    # and so, in physical terms, a shell between r + inflation - cell diagonal and r + inflation
-    assert ws.occupied[d <= r + inflation - math.sqrt(3) * cell].all()
-    assert not ws.occupied[d > r + inflation + 1e-9].any()
+    # so, in physical terms: everything within the inflation of the ball is blocked, and
+    # nothing beyond it by more than the cubes' overhang (half a cell diagonal)
+    assert ws.occupied[d <= r + inflation].all()
+    assert not ws.occupied[d > r + inflation + math.sqrt(3) * cell / 2].any()
+
+
+def test_inflation_by_cubes_on_a_single_cell() -> None:
+    ws = Workspace.from_bounds((0, 0, 0), (40, 40, 40), cell_mm=4.0, inflation_mm=5.0)
+    solid = np.zeros((1, 1, 1), dtype=bool)
+    solid[0, 0, 0] = True
+    ws.mark_solid(solid, (5, 5, 5))
+    # the cube of cell (5, 5, 5) is 2 mm from axis neighbours' centres, 2.83 mm from face
+    # diagonals', 3.46 mm from corner diagonals', 6 mm from two cells away: 5 mm blocks 3^3
+    expected = np.zeros(ws.shape, dtype=bool)
+    expected[4:7, 4:7, 4:7] = True
+    assert (ws.occupied == expected).all()
+    assert ws.raw.sum() == 1
 
 
 def test_implicit_fill_crossing_the_grid_edge() -> None:
