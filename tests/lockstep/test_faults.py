@@ -25,9 +25,11 @@ from pathlib import Path
 import can
 import pytest
 
+from controller.cell.controller import InspectionSource
 from controller.cell.statemachine import CellState
 from controller.configuration.cell import CellConfig, NodeRole, load_cell
 from controller.configuration.recipe import Recipe, load_recipe
+from controller.goals import InspectionStatus, ObjectInspection
 from controller.simulate import LockstepRun
 from drivers.canopen import objects as o
 from drivers.canopen.master import CSP_DEAD_CYCLES
@@ -96,8 +98,8 @@ class Scenario:
         recipe: Recipe,
         out: Path,
         *,
-        objects: int = 6,
-        seed: int = 5,
+        objects: int = 8,
+        seed: int = 7,
         gap_mm: tuple[float, float] = (150.0, 350.0),
     ) -> Scenario:
         lr = LockstepRun(cell, recipe, objects, seed, out, gap_mm=gap_mm)
@@ -260,9 +262,6 @@ class Scenario:
         assert found
         return found[-1]
 
-    def treated_after(self, t_ns: int) -> int:
-        return sum(1 for e in self.lr.events if e.kind == "defect_treated" and e.t_s_ns >= t_ns)
-
     def events(self, kind: str) -> list[str]:
         return [e.text for e in self.lr.events if e.kind == kind]
 
@@ -281,7 +280,9 @@ class Scenario:
 
 
 def jet_on(sc: Scenario) -> Callable[[], bool]:
-    return lambda: sc.lr.plant.water_jet and sc.lr.ctrl.sm.state is CellState.PROCESS
+    """While a treatment runs: the water jet or the spindle is on."""
+    p = sc.lr.plant
+    return lambda: (p.water_jet or p.spindle) and sc.lr.ctrl.sm.state is CellState.PROCESS
 
 
 def state_is(sc: Scenario, state: CellState) -> Callable[[], bool]:
@@ -422,8 +423,13 @@ def test_silent_bus_faults(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> 
     sc = Scenario.make(cell, recipe, tmp_path)
     plant = sc.lr.plant
     names = list(plant.nodes)
-    sc.at("silence", jet_on(sc), lambda: [plant.silence_node(n, True) for n in names])
-    sc.after("back", 100, lambda: [plant.silence_node(n, False) for n in names])
+
+    def silence(on: bool) -> None:
+        for n in names:
+            plant.silence_node(n, on)
+
+    sc.at("silence", jet_on(sc), lambda: silence(True))
+    sc.after("back", 100, lambda: silence(False))
     sc.after("settle", 5, lambda: None)
     sc.reset_when_accepted("reset", 5)
     sc.run()
@@ -622,4 +628,143 @@ def test_lost_cycles_beyond_the_watchdog_stop_the_cell(
     assert any(t.endswith("->FAULT fault") for t in trans)
     assert resumed_after_reset(trans)
     assert sc.res.report["cycle"]["lost"] >= sens
+    sc.records_complete()
+
+
+# ---------------------------------------------------------------------- vision, tracking
+
+
+class FaultyVision:
+    """Wraps the run's inspection source: a crashed worker reports the objects it held
+    uninspected (what the worker's restart path does), a hung one never answers, and
+    one goal can be moved outside the software limits."""
+
+    def __init__(self, inner: InspectionSource) -> None:
+        self.inner = inner
+        self.crashed: set[int] = set()
+        self.hung: set[int] = set()
+        self.out_of_reach: set[int] = set()
+
+    def poll(self) -> list[ObjectInspection]:
+        out = []
+        for insp in self.inner.poll():
+            oid = insp.object_id
+            if oid in self.hung:
+                continue
+            if oid in self.crashed:
+                insp = ObjectInspection(
+                    oid, InspectionStatus.UNINSPECTED, reason="vision worker crashed (restarted)"
+                )
+            elif oid in self.out_of_reach and insp.goals:
+                g = insp.goals[0]
+                far = (g.goal_mm[0], 10_000.0, g.goal_mm[2])
+                insp = dataclasses.replace(
+                    insp, goals=(dataclasses.replace(g, goal_mm=far), *insp.goals[1:])
+                )
+            out.append(insp)
+        return out
+
+
+def test_vision_crash_hang_and_unreachable_goal_keep_the_cell_running(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    sc = Scenario.make(cell, recipe, tmp_path, objects=8, seed=7)
+    vision = FaultyVision(sc.lr.ctrl.inspections)
+    vision.crashed = {2}
+    vision.hung = {3}
+    vision.out_of_reach = {5}
+    sc.lr.ctrl.inspections = vision
+    sc.run()
+    rows = left_rows(sc)
+    assert rows[2] == ("uninspected", "vision worker crashed (restarted)")
+    assert rows[3] == ("uninspected", "no vision result before the object left the window")
+    missed = [e for e in sc.lr.events if e.kind == "defect_missed" and e.object_id == 5]
+    assert any(e.text == "goal outside the software limits" for e in missed)
+    assert sc.res.report["final_state"] == "WAIT"
+    assert not any(t.endswith("FAULT fault") for t in sc.transitions())
+    assert treated_since(sc, 0) > 0
+    sc.records_complete()
+
+
+def left_rows(sc: Scenario) -> dict[int, tuple[str, str]]:
+    """Object id -> (status, reason) of its final row in the production records."""
+    con = sqlite3.connect(sc.lr.out / "production.sqlite")
+    try:
+        rows = con.execute("SELECT object_id, status, reason FROM objects").fetchall()
+    finally:
+        con.close()
+    return {int(r[0]): (str(r[1]), str(r[2] or "")) for r in rows}
+
+
+def test_barrier_chatter_between_objects_makes_no_ghosts_and_loses_no_object(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    """sim_hw's chatter (the reported beam toggling every 2 ms, 1 mm of belt) switched
+    on whenever the beam is really clear, several times in every gap."""
+    sc = Scenario.make(cell, recipe, tmp_path, objects=6, seed=7)
+    plant = sc.lr.plant
+
+    def flicker() -> None:
+        clear = not plant.light_barrier_blocked and plant.belt_velocity_mm_s > 100.0
+        on = clear and (plant.t_ns // 40_000_000) % 2 == 0
+        plant.chatter_light_barrier(2.0 if on else 0.0)
+
+    sc.lr.after_plant_step.append(flicker)
+    sc.run()
+    rep = sc.res.report
+    passed = [p for p in plant.placed if plant.belt_travel_mm - p.d_mm > 0.0]
+    assert sc.lr.ctrl.counters["chatter"] > 10
+    assert rep["objects"] == len(passed) == len(plant.placed)
+    assert len(sc.lr.oracle.matched) == rep["objects"]  # every object is a real one
+    assert rep["objects_uninspected"] == 0
+    con = sqlite3.connect(sc.lr.out / "production.sqlite")
+    try:
+        (chatter,) = con.execute("SELECT COUNT(*) FROM events WHERE kind = 'chatter'").fetchone()
+    finally:
+        con.close()
+    assert chatter == sc.lr.ctrl.counters["chatter"]
+    sc.records_complete()
+
+
+def test_objects_too_close_are_recorded_uninspected_and_the_cell_keeps_running(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    """Two short pulses with leading edges closer than min_spacing_mm (a stuck-then-
+    released beam between real objects): both objects, the second flagged too_close."""
+    sc = Scenario.make(cell, recipe, tmp_path, objects=4, seed=7)
+    plant = sc.lr.plant
+    ps = recipe.product_size
+    v = recipe.belt.speed_mm_s
+    mm = lambda d: round(d / v * 1000 / 2) * 2  # noqa: E731  belt mm -> whole cycles (ms)
+    first = ps.min_length_mm + 2.0
+    gap = ps.min_gap_mm + 1.0
+    assert first + gap < ps.min_spacing_mm
+
+    def beam_clear_for(mm_clear: float) -> Callable[[], bool]:
+        since: dict[str, float | None] = {"s": None}
+
+        def when() -> bool:
+            if plant.light_barrier_blocked or sc.lr.ctrl.sm.state is not CellState.WAIT:
+                since["s"] = None
+                return False
+            start = since["s"]
+            if start is None:
+                start = since["s"] = plant.belt_travel_mm
+            return plant.belt_travel_mm - start > mm_clear
+
+        return when
+
+    sc.at("block", beam_clear_for(60.0), lambda: plant.stick_light_barrier(True))
+    sc.after("gap", mm(first) // 2, lambda: plant.stick_light_barrier(False))
+    sc.after("block2", mm(gap) // 2, lambda: plant.stick_light_barrier(True))
+    sc.after("release", mm(first) // 2, lambda: plant.stick_light_barrier(None))
+    sc.run()
+    flagged = [e for e in sc.lr.events if e.kind == "triggered" and "too_close" in str(e.data)]
+    assert len(flagged) == 1
+    rows = left_rows(sc)
+    assert rows[flagged[0].object_id][0] == "uninspected"
+    assert rows[flagged[0].object_id][1].startswith("too_close")
+    assert sc.lr.ctrl.counters["too_close"] == 1
+    assert not any(t.endswith("FAULT fault") for t in sc.transitions())
+    assert treated_since(sc, sc.step("release").t_ns) > 0
     sc.records_complete()
