@@ -32,6 +32,11 @@ _SW_FOLLOWING_ERROR: Final = int(o.Statusword.FOLLOWING_ERROR)
 _SW_LIMIT: Final = int(o.Statusword.INTERNAL_LIMIT_ACTIVE)
 _SW_TARGET_REACHED: Final = int(o.Statusword.TARGET_REACHED)
 _CSP: Final = int(o.OperationMode.CYCLIC_SYNC_POSITION)
+_CONTROLWORD: Final = o.CONTROLWORD
+_MODES_OF_OPERATION: Final = o.MODES_OF_OPERATION
+_TARGET_POSITION_KEY: Final = (o.TARGET_POSITION, 0)
+_ENABLED: Final = DriveState.OPERATION_ENABLED
+_NUMBER: Final = (int, float)
 _PV: Final = int(o.OperationMode.PROFILE_VELOCITY)
 _PARAMETERS: Final = frozenset(
     {
@@ -88,14 +93,15 @@ class Cia402Drive(SimNode):
         return 0
 
     def on_write(self, index: int, sub: int, value: Value) -> None:
-        if index == o.CONTROLWORD:
-            before = self.sm.state
+        if index == _CONTROLWORD:
+            sm = self.sm
+            before = sm.state
             cw = int(value)
-            self.sm.controlword(cw)
+            sm.controlword(cw)
             self.halt = bool(cw & _HALT)
-            if self.sm.state is not before:
-                self.on_state_change(before, self.sm.state)
-        elif index == o.MODES_OF_OPERATION:
+            if sm.state is not before:
+                self.on_state_change(before, sm.state)
+        elif index == _MODES_OF_OPERATION:
             self.mode = int(value)
         elif index in _PARAMETERS:
             self.refresh_parameters()
@@ -237,12 +243,16 @@ class AxisDrive(Cia402Drive):
         self.v_ff = 0.0
 
     def on_sync(self, t_ns: int) -> None:
-        if self.sm.state is not DriveState.OPERATION_ENABLED or self.mode != _CSP:
+        if self.sm.state is not _ENABLED or self.mode != _CSP:
             return
         if self.halt:
             self._hold()
             return
-        target = self.get_int(o.TARGET_POSITION)
+        if _TARGET_POSITION_KEY in self.live:
+            target = self.get_int(o.TARGET_POSITION)
+        else:  # get_int without the live lookup (the target is a plain value)
+            v = self.values.get(_TARGET_POSITION_KEY, 0)
+            target = int(v) if isinstance(v, _NUMBER) else 0
         clamped = min(max(target, self.limit_lo), self.limit_hi)
         self.limited = clamped != target
         self.ref_start = self.ref_end

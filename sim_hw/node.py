@@ -33,6 +33,21 @@ COMM_AREA_END: Final = 0x2000
 """Objects below this index are the communication profile (reset by reset communication)."""
 Value = int | float | str | bytes
 Send = Callable[[int, bytes], None]
+_OPERATIONAL: Final = o.NmtState.OPERATIONAL
+_SYNC_EVERY: Final = o.TRANSMISSION_SYNC_EVERY
+_SYNC_MAX: Final = o.TRANSMISSION_SYNC_MAX
+
+
+def _sampler(codec: struct.Struct, getters: tuple[Callable[[], Value], ...]) -> Callable[[], bytes]:
+    """A function that samples the mapped objects and packs them (one call per PDO)."""
+    pack = codec.pack
+    if len(getters) == 1:
+        (g0,) = getters
+        return lambda: pack(g0())
+    if len(getters) == 2:
+        g0, g1 = getters
+        return lambda: pack(g0(), g1())
+    return lambda: pack(*[g() for g in getters])
 
 
 @dataclass
@@ -42,6 +57,7 @@ class _TxPdo:
     codec: struct.Struct
     getters: tuple[Callable[[], Value], ...]
     count: int = 0
+    sample: Callable[[], bytes] = bytes
 
 
 @dataclass
@@ -51,6 +67,8 @@ class _RxPdo:
     codec: struct.Struct
     entries: tuple[tuple[int, int], ...]
     pending: bytes | None = None
+    device_only: bool = False
+    """Every mapped object is outside the communication area (plain store + on_write)."""
 
 
 @dataclass
@@ -87,7 +105,9 @@ class SimNode:
         self._delayed: deque[tuple[int, int, bytes]] = deque()
         self._sync_count = 0
         self._tpdos: list[_TxPdo] = []
+        self._sync_tpdos: list[_TxPdo] = []
         self._rpdos: dict[int, _RxPdo] = {}
+        self._sync_rpdos: list[_RxPdo] = []
         self._consumers: dict[int, _Consumer] = {}
         self._pdo_dirty = True
         self._segment: bytes = b""
@@ -304,12 +324,15 @@ class SimNode:
                 if not cob & o.PDO_COB_ID_INVALID:
                     entries = self._mapping(o.TPDO_MAP_BASE + n)
                     codes = "<" + "".join(self._code(i, s) for i, s in entries)
+                    codec = struct.Struct(codes)
+                    getters = tuple(self._getter(i, s) for i, s in entries)
                     self._tpdos.append(
                         _TxPdo(
                             cob & o.COB_ID_MASK_11BIT,
                             self.get_int(comm, o.PDO_COMM_TRANSMISSION_TYPE),
-                            struct.Struct(codes),
-                            tuple(self._getter(i, s) for i, s in entries),
+                            codec,
+                            getters,
+                            sample=_sampler(codec, getters),
                         )
                     )
             comm = o.RPDO_COMM_BASE + n
@@ -323,7 +346,12 @@ class SimNode:
                         self.get_int(comm, o.PDO_COMM_TRANSMISSION_TYPE),
                         struct.Struct(codes),
                         entries,
+                        device_only=all(i >= COMM_AREA_END for i, _ in entries),
                     )
+        self._sync_tpdos = [
+            p for p in self._tpdos if _SYNC_EVERY <= p.transmission_type <= _SYNC_MAX
+        ]
+        self._sync_rpdos = [p for p in self._rpdos.values() if p.transmission_type <= _SYNC_MAX]
         self._consumers = {}
         for sub in range(1, 128):
             if (o.CONSUMER_HEARTBEAT_TIME, sub) not in self.values:
@@ -362,8 +390,9 @@ class SimNode:
             self._rebuild()
         return list(self._consumers)
 
-    def handle_rpdo(self, cob_id: int, data: bytes) -> None:
-        if self.nmt_state != o.NmtState.OPERATIONAL:
+    def handle_rpdo(self, cob_id: int, data: bytes, t_ns: int = 0) -> None:
+        """An RPDO frame (``t_ns`` is unused: RPDOs act at SYNC or at once)."""
+        if self.nmt_state != _OPERATIONAL:
             return
         if self._pdo_dirty:
             self._rebuild()
@@ -379,30 +408,45 @@ class SimNode:
             self._apply(pdo, bytes(data[: pdo.codec.size]))
 
     def _apply(self, pdo: _RxPdo, data: bytes) -> None:
+        if pdo.device_only:
+            # set_value without the communication-area checks (none of these is there).
+            values = self.values
+            on_write = self.on_write
+            for key, value in zip(pdo.entries, pdo.codec.unpack(data), strict=True):
+                values[key] = value
+                on_write(key[0], key[1], value)
+            return
         for (index, sub), value in zip(pdo.entries, pdo.codec.unpack(data), strict=True):
             self.set_value(index, sub, value)
 
     def handle_sync(self, t_ns: int) -> None:
         """SYNC: sample and send the synchronous TPDOs, apply the synchronous RPDOs."""
-        if self.nmt_state != o.NmtState.OPERATIONAL or not self.powered:
+        self.sync_frame(b"", t_ns)
+
+    def sync_frame(self, data: bytes, t_ns: int) -> None:
+        """:meth:`handle_sync` with the signature of a frame handler ``(data, t_ns)``."""
+        if self.nmt_state != _OPERATIONAL or not self.powered:
             return
         if self._pdo_dirty:
             self._rebuild()
         self._sync_count += 1
-        for pdo in self._tpdos:
+        for pdo in self._sync_tpdos:
             tt = pdo.transmission_type
-            if not o.TRANSMISSION_SYNC_EVERY <= tt <= o.TRANSMISSION_SYNC_MAX:
-                continue
-            pdo.count += 1
-            if pdo.count < tt:
-                continue
-            pdo.count = 0
-            data = pdo.codec.pack(*[g() for g in pdo.getters])
-            self._send_tpdo(pdo.cob_id, data)
-        while self._delayed and self._delayed[0][0] <= self._sync_count:
-            _, cob, data = self._delayed.popleft()
-            self.send(cob, data)
-        for rp in self._rpdos.values():
+            if tt != _SYNC_EVERY:
+                pdo.count += 1
+                if pdo.count < tt:
+                    continue
+                pdo.count = 0
+            data = pdo.sample()
+            if self.drop_tpdos > 0 or self.delay_tpdo_cycles > 0:
+                self._send_tpdo(pdo.cob_id, data)
+            elif not self.silent:
+                self._send_frame(pdo.cob_id, data)
+        if self._delayed:
+            while self._delayed and self._delayed[0][0] <= self._sync_count:
+                _, cob, data = self._delayed.popleft()
+                self.send(cob, data)
+        for rp in self._sync_rpdos:
             if rp.pending is not None:
                 data, rp.pending = rp.pending, None
                 self._apply(rp, data)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -238,7 +239,7 @@ class SimPlant:
 
     @staticmethod
     def _sync_handler(node: SimNode) -> Callable[[bytes, int], None]:
-        return lambda data, t: node.handle_sync(t)
+        return node.sync_frame
 
     @staticmethod
     def _sdo_handler(node: SimNode) -> Callable[[bytes, int], None]:
@@ -246,7 +247,7 @@ class SimPlant:
 
     @staticmethod
     def _rpdo_handler(node: SimNode, cob: int) -> Callable[[bytes, int], None]:
-        return lambda data, t: node.handle_rpdo(cob, data)
+        return functools.partial(node.handle_rpdo, cob)
 
     @staticmethod
     def _hb_handler(node: SimNode, nid: int) -> Callable[[bytes, int], None]:
