@@ -750,10 +750,12 @@ class CellController:
             self._belt_cmd = 0.0
         else:
             target_speed = 0.0
-        self._belt_cmd += max(
-            -ramp * 4 if state is CellState.FAULT else -ramp,
-            min(ramp, target_speed - self._belt_cmd),
-        )
+        if state in (CellState.FAULT, CellState.STOPPING, CellState.STOPPED):
+            # Stopping: the belt's own limit, not the recipe's gentle production ramp.
+            down = max(ramp, self.cell.belt.acceleration_mm_s2 * self.period_s)
+        else:
+            down = ramp
+        self._belt_cmd += max(-down, min(ramp, target_speed - self._belt_cmd))
         out.belt_velocity_mm_s = self._belt_cmd
         out.belt_enable = (
             state not in (CellState.STOPPED, CellState.ESTOP) or abs(i.belt_v_mm_s) > 1.0

@@ -242,7 +242,7 @@ def check_against_cell(recipe: Recipe, cell: CellConfig, display: str | None = N
             )
         )
     if recipe.vision.model_file:
-        model = cell.resolve(recipe.vision.model_file)
+        model = model_path(recipe, cell)
         if not model.is_file():
             problems.append(("vision.model_file", recipe.vision.model_file, "file not found"))
     cross_check(name, problems)
@@ -256,3 +256,18 @@ def validate(recipe_path: str | Path, cell: CellConfig) -> list[ConfigIssue]:
     except ConfigError as exc:
         return exc.issues
     return []
+
+
+def model_path(recipe: Recipe, cell: CellConfig) -> Path:
+    """The recipe's classifier model file: relative paths are from the project root of
+    the recipe file (the folder holding its ``config/``), else from the cell's."""
+    p = Path(recipe.vision.model_file)
+    if p.is_absolute():
+        return p
+    if recipe.source_file:
+        from controller.configuration.cell import _project_root
+
+        cand = _project_root(Path(recipe.source_file)) / p
+        if cand.is_file():
+            return cand
+    return cell.resolve(recipe.vision.model_file)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import random
+import re
+import shutil
 import signal
 import socket
 import sqlite3
@@ -28,6 +30,31 @@ from tests.hil.conftest import PYTHON, ROOT, HilNamespace
 pytestmark = pytest.mark.hil
 
 
+def relaxed_cell(tmp: Path) -> Path:
+    """The cell file with supervision loose enough for a loaded 2-vCPU VM.
+
+    These tests check the sequence across processes, not the fault thresholds (the
+    fault tests do, in lockstep and in tests/hil/test_hil_fieldbus.py): a stall of
+    the machine must not turn them into e-stop tests.
+    """
+    text = (ROOT / "config/cell.yaml").read_text()
+    for key, value in (
+        ("watchdog_sensitivity", "50"),
+        ("tpdo_missing_cycles", "50"),
+        ("consumer_factor", "8.0"),
+    ):
+        text = re.sub(rf"(\n\s*{key}:)\s*[0-9.]+", rf"\1 {value}", text)
+    text = text.replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
+    text = text.replace("calibration_file: config/", f"calibration_file: {ROOT}/config/")
+    out = tmp / "config" / "cell.yaml"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    recipes = tmp / "config" / "recipes"
+    if not recipes.exists():
+        shutil.copytree(ROOT / "config" / "recipes", recipes)
+    return out
+
+
 class Daemon:
     """``controller run`` in the namespace, its log lines collected in a thread."""
 
@@ -42,7 +69,7 @@ class Daemon:
                 "controller.cli",
                 "run",
                 "--cell",
-                str(ROOT / "config/cell.yaml"),
+                str(relaxed_cell(tmp)),
                 "--recipe",
                 str(ROOT / "config/recipes/potato.yaml"),
                 *hil.bus_args,
@@ -166,7 +193,7 @@ def test_control_socket_good_and_malformed_requests(hil: HilNamespace, tmp_path:
     reply = json.loads(raw_exchange(d.sock, big) or b'{"ok": false, "error": "closed"}')
     assert reply["ok"] is False
     # A broken recipe is refused with its errors; the running one stays.
-    bad_recipe = ROOT / "config/recipes/zz_broken_for_test.yaml"
+    bad_recipe = tmp_path / "config/recipes/zz_broken_for_test.yaml"
     bad_recipe.write_text("name: broken\nbelt: {speed_mm_s: -3}\n")
     try:
         reply = request(d.sock, {"cmd": "recipe_load", "name": "zz_broken_for_test"})
