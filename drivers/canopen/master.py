@@ -564,6 +564,8 @@ class CellMaster:
             self._error_frames_cycle += 1
             self._error_frames_total += 1
             return
+        if msg.is_extended_id or msg.is_remote_frame:
+            return  # not a frame of this cell's CANopen network (11-bit data frames)
         handler = self._dispatch.get(msg.arbitration_id)
         if handler is not None:
             handler(self._dispatch_node[msg.arbitration_id], bytes(msg.data))
@@ -596,6 +598,8 @@ class CellMaster:
                 self._error_frames_cycle += 1
                 self._error_frames_total += 1
                 continue
+            if msg.is_extended_id or msg.is_remote_frame:
+                continue  # not a frame of this cell's CANopen network
             handler = dispatch.get(msg.arbitration_id)
             if handler is not None:
                 handler(nodes[msg.arbitration_id], bytes(msg.data))
@@ -1132,7 +1136,8 @@ class CellMaster:
         pdo = node.tpdo
         if pdo is None:
             return
-        if node.tpdo_fresh:
+        if node.tpdo_fresh and len(node.tpdo_data) >= pdo.codec.size:
+            # A frame shorter than the mapping (or a remote frame) is not the TPDO.
             node.tpdo_seen_cycle = cycle
             node.tpdo_missing = False
         else:
