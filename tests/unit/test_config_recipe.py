@@ -49,6 +49,9 @@ def cell(project: Path) -> CellConfig:
 def potato() -> dict[str, Any]:
     data = yaml.safe_load((ROOT / "config" / "recipes" / "potato.yaml").read_text())
     assert isinstance(data, dict)
+    model = data.get("vision", {}).get("model_file")
+    if model:  # the copy is written elsewhere: keep pointing at the shipped model
+        data["vision"]["model_file"] = str(ROOT / model)
     return data
 
 
@@ -293,6 +296,7 @@ def test_no_defect_classes(tmp_path: Path) -> None:
 def test_model_file_needs_its_checksum(tmp_path: Path) -> None:
     data = potato()
     set_path(data, "vision.model_file", "models/potato.skops")
+    set_path(data, "vision.model_sha256", "")
     assert messages_for(tmp_path, data) == [
         f"{SHOWN}: vision.model_sha256 = '': must pin the model file's sha256"
     ]
