@@ -7,6 +7,7 @@ the loader takes the expected size as an argument.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -165,10 +166,11 @@ def test_corrupt_bundle_loads_or_raises_bundle_error(
     shutil.rmtree(folder, ignore_errors=True)
     shutil.copytree(template, folder)
     for m in metas:
-        try:
+        # An earlier mutation may already have broken the document.
+        with contextlib.suppress(
+            KeyError, TypeError, json.JSONDecodeError, UnicodeDecodeError, AttributeError
+        ):
             mutate_meta(folder, m)
-        except (KeyError, TypeError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-            pass  # an earlier mutation already broke the document
     for m in images:
         if (folder / m[1]).exists():
             mutate_image(folder, m)
