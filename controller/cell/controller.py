@@ -53,6 +53,9 @@ STARTUP_TIMEOUT_S = 10.0
 FAULT_RESET_TIMEOUT_S = 0.1  # a drive still in FAULT this long after the reset: cause persists
 BELT_AT_SPEED_FRACTION = 0.95
 ARRIVAL_TOLERANCE_MM = 0.05
+PRE_GOAL_MM = 10.0
+"""The planner's goal lies this far back from the defect goal along the approach line;
+the last leg is straight along the treatment direction, which the tool follows anyway."""
 SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
 
 
@@ -690,6 +693,7 @@ class CellController:
     _homed = False
     _io_seen = False
     _retracting = False
+    _plan_prefix: list[tuple[float, float, float]] = []  # noqa: RUF012 - replaced, not mutated
 
     def _enter(self, prev: CellState, state: CellState) -> None:
         out = self.out
@@ -720,11 +724,12 @@ class CellController:
         if state is CellState.WAIT:
             clearance = self.cell.tool.clearance_z_mm
             if self.gen.frame is Frame.BELT and self.gen.position[2] < clearance - 1.0:
-                # Straight up first, still moving with the object just treated, so the
-                # way back to the park position passes above everything on the belt.
+                # Straight up first (from the retreat point), still moving with the
+                # object just treated, so the way back to the park position passes
+                # above everything on the belt.
                 s0 = self.gen.frame_s0
-                p, _ = self.gen.state_in(Frame.BELT, s0)
-                self.gen.set_target_belt(s0, (p[0], p[1], clearance))
+                t = self.gen.target
+                self.gen.set_target_belt(s0, (t[0], t[1], clearance))
                 self._retracting = True
             else:
                 self.gen.set_target_machine(self.park_m)
@@ -861,13 +866,25 @@ class CellController:
         self._active = task
         self._plan_ticket += 1
         start_b, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
+        prefix: list[tuple[float, float, float]] = []
+        if self.sm.state is CellState.NEXT and self.gen.frame is Frame.BELT:
+            # Where the tool will be: the retreat point it is backing out to, in the
+            # new task's frame (a point p' of frame s0' is p' + (s0 - s0') in frame s0).
+            t = self.gen.target
+            shift = task.s0_mm - self.gen.frame_s0
+            start_b = [t[0] + shift, t[1], t[2]]
+            prefix = [(start_b[0], start_b[1], start_b[2])]
         if self.sm.state is CellState.WAIT:
             # Parked in M, the tool drifts upstream in B while the plan is made.
             start_b[0] -= self.belt.v_mm_s * self.recipes[task.recipe].planning.timeout_s
+        g, d = task.goal.goal_mm, task.goal.approach_dir
+        back = PRE_GOAL_MM  # plan to a point this far back on the approach line
+        pre = (g[0] - d[0] * back, g[1] - d[1] * back, g[2] - d[2] * back)
         req = PlanRequest(
             ticket=self._plan_ticket,
             start_b=(start_b[0], start_b[1], start_b[2]),
-            goal_b=task.goal.goal_mm,
+            goal_b=pre,
+            final_b=g,
             method=self.recipes[task.recipe].planning.method,
             clearance_z_mm=self.cell.tool.clearance_z_mm,
             obstacles=self._obstacles_for(task),
@@ -879,6 +896,7 @@ class CellController:
             self._miss(task, "planner queue full")
             return
         self._plan_wait = (self._plan_ticket, task, self.t_s)
+        self._plan_prefix = prefix
 
     def _obstacles_for(self, task: DefectTask) -> tuple[np.ndarray, ...]:
         obs: list[np.ndarray] = []
@@ -900,7 +918,7 @@ class CellController:
                 self._active = None
                 self._miss(task, f"no path: {res.reason}")
                 continue
-            self._corners = list(res.corners)
+            self._corners = [*self._plan_prefix, *res.corners]
             self._start_corner(task)
 
     def _start_corner(self, task: DefectTask) -> None:
@@ -1023,9 +1041,11 @@ class CellController:
         self._emit_defect("defect_treated", task)
         self._treat = None
         self._active = None
-        # Hold still relative to the object while the next defect is chosen.
-        p, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
-        self.gen.set_target_belt(task.s0_mm, p)
+        # Back out along the approach line to where the planner can start from, and
+        # hold there relative to the object while the next defect is chosen.
+        g, d = task.goal.goal_mm, task.goal.approach_dir
+        retreat = (g[0] - d[0] * PRE_GOAL_MM, g[1] - d[1] * PRE_GOAL_MM, g[2] - d[2] * PRE_GOAL_MM)
+        self.gen.set_target_belt(task.s0_mm, retreat)
 
     # ------------------------------------------------------------------ status
 

@@ -46,6 +46,9 @@ class PlanRequest:
     inflate_mm: float = 5.0
     bounds_min: Vec3 = (-400.0, -150.0, 0.0)
     bounds_max: Vec3 = (300.0, 150.0, 200.0)
+    final_b: Vec3 | None = None
+    """The goal itself when ``goal_b`` is a point before it on the approach line: the
+    last leg runs straight along the treatment direction (the tool's own line)."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,8 @@ def run_plan(req: PlanRequest) -> PlanResult:
     t0 = time.perf_counter()
     try:
         res = three_move(req) if req.method == "three_move" else voxel_plan(req)
+        if res.ok and req.final_b is not None:
+            res = PlanResult(res.ticket, (*res.corners, req.final_b), True, method=res.method)
     except Exception as exc:  # a planner bug must not reach the cyclic task
         res = PlanResult(req.ticket, (), False, reason=f"planner error: {exc!r}", method=req.method)
     ms = (time.perf_counter() - t0) * 1000.0
