@@ -15,8 +15,10 @@ Usage::
   from that view (solvePnP with the module's intrinsics); the right camera follows
   through the stereo extrinsics. Without ``--belt`` the poses are in the module's
   left-camera frame (the file says so in the camera names).
-* ``--prior FILE``: a rough calibration (e.g. the design) to tell which way round the
-  belt board's corners were found.
+* ``--prior FILE``: a rough calibration (e.g. the design drawing's poses) to tell which
+  way round the belt board's corners were found. A plain chessboard lying on the belt
+  looks the same turned by 180 degrees; without a prior the camera is assumed on the
+  side the board's x axis points away from... which is a guess: give ``--prior``.
 
 Prints per module the stereo RMS reprojection error (px) and per camera the belt-view
 RMS; writes the calibration file (OpenCV FileStorage YAML, see

@@ -79,6 +79,29 @@ class CameraModel:
         uv, _ = cv2.projectPoints(p, rvec, self.t.reshape(3, 1), self.k, self.dist)
         return np.asarray(uv.reshape(-1, 2), dtype=np.float64)
 
+    def project_fast(self, points_m: FloatArray) -> FloatArray:
+        """Same as :meth:`project` (k1, k2, p1, p2, k3 model), vectorised in numpy."""
+        q = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        qx, qy, qz = q[:, 0].copy(), q[:, 1].copy(), q[:, 2].copy()
+        r, t = self.r, self.t
+        cx = r[0, 0] * qx + r[0, 1] * qy + r[0, 2] * qz + t[0]
+        cy = r[1, 0] * qx + r[1, 1] * qy + r[1, 2] * qz + t[1]
+        cz = r[2, 0] * qx + r[2, 1] * qy + r[2, 2] * qz + t[2]
+        z = np.where(np.abs(cz) < 1e-9, 1e-9, cz)
+        x = cx / z
+        y = cy / z
+        d = np.zeros(5)
+        d[: min(5, self.dist.size)] = self.dist.ravel()[:5]
+        k1, k2, p1, p2, k3 = d
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        k = self.k
+        u = k[0, 0] * xd + k[0, 1] * yd + k[0, 2]
+        v = k[1, 1] * yd + k[1, 2]
+        return np.stack([u, v], axis=1)
+
     def pixel_rays_m(self) -> FloatArray:
         """Unit ray directions in M of every pixel centre, shape (H, W, 3)."""
         w, h = self.size

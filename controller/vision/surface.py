@@ -127,6 +127,7 @@ class RadialSurface:
         dirs: FloatArray,
         steps: int = 48,
         t_hint: FloatArray | None = None,
+        march_unhinted: bool = False,
     ) -> FloatArray:
         """Distance (mm) along each ray to its first surface hit; NaN where it misses.
 
@@ -134,7 +135,8 @@ class RadialSurface:
         hint, the ray is marched in ``steps`` equal steps through the bounding sphere
         and the first crossing refined by bisection; with ``t_hint`` (a nearby hit
         distance, NaN for a ray that misses) a secant search starts there and falls
-        back to the march for rays where it does not settle on a first crossing.
+        back to the march for rays where it does not settle on a first crossing (and,
+        with ``march_unhinted``, for the rays without a hint).
         """
         n = origins.shape[0]
         out = np.full(n, np.nan)
@@ -156,7 +158,11 @@ class RadialSurface:
             out[cand[ok_idx]] = ok_t
             failed = np.ones(cand.size, bool)
             failed[ok_idx] = False
-            todo = cand[failed]
+            if march_unhinted:
+                rest = todo[~np.isfinite(t_hint[todo])]
+                todo = np.concatenate([cand[failed], rest])
+            else:
+                todo = cand[failed]
         if todo.size:
             out[todo] = self._march(origins[todo], dirs[todo], t_in[todo], t_out[todo], steps)
         return out

@@ -38,7 +38,7 @@ def _supersampled_rays(cam: CameraModel, ss: int) -> FloatArray:
         rays_c = np.concatenate([und, np.ones((und.shape[0], 1))], axis=1)
         if len(_RAYS) >= 4:
             _RAYS.pop(next(iter(_RAYS)))
-        _RAYS[key] = rays_c @ cam.r
+        _RAYS[key] = (rays_c @ cam.r).astype(np.float32)
     return _RAYS[key]
 
 
@@ -63,18 +63,23 @@ def render_board_view(
     ss = 2
     rays_m = _supersampled_rays(cam, ss)
     o = cam.centre_m
-    # Into board coordinates.
+    # Into board coordinates (column-wise float32 for speed).
     o_b = board_r_m.T @ (o - board_t_m)
-    d_b = rays_m @ board_r_m
-    t = -o_b[2] / np.where(np.abs(d_b[:, 2]) < 1e-9, 1e-9, d_b[:, 2])
-    p = o_b[None, :2] + d_b[:, :2] * t[:, None]
+    rb = board_r_m.astype(np.float32)
+    rx, ry, rz = rays_m[:, 0], rays_m[:, 1], rays_m[:, 2]
+    dbx = rx * rb[0, 0] + ry * rb[1, 0] + rz * rb[2, 0]
+    dby = rx * rb[0, 1] + ry * rb[1, 1] + rz * rb[2, 1]
+    dbz = rx * rb[0, 2] + ry * rb[1, 2] + rz * rb[2, 2]
+    dbz = np.where(np.abs(dbz) < 1e-9, np.float32(1e-9), dbz)
+    t = np.float32(-o_b[2]) / dbz
     cols, rows = board
-    u = p[:, 0] / square_mm + 1.0
-    v = p[:, 1] / square_mm + 1.0
-    inside = (u >= 0) & (u < cols + 1) & (v >= 0) & (v < rows + 1) & (t > 0)
-    margin = (u >= -1) & (u < cols + 2) & (v >= -1) & (v < rows + 2) & (t > 0)
-    parity = (np.floor(u).astype(np.int64) + np.floor(v).astype(np.int64)) % 2 == 0
-    val = np.full(u.shape, 60.0)
+    u = (np.float32(o_b[0]) + dbx * t) / np.float32(square_mm) + 1.0
+    v = (np.float32(o_b[1]) + dby * t) / np.float32(square_mm) + 1.0
+    front = t > 0
+    inside = (u >= 0) & (u < cols + 1) & (v >= 0) & (v < rows + 1) & front
+    margin = (u >= -1) & (u < cols + 2) & (v >= -1) & (v < rows + 2) & front
+    parity = (np.floor(u).astype(np.int32) + np.floor(v).astype(np.int32)) % 2 == 0
+    val = np.full(u.shape, 60.0, np.float32)
     val[margin] = 220.0
     val[inside & parity] = 25.0
     img = val.reshape(h * ss, w * ss)

@@ -36,6 +36,10 @@ FloatArray = NDArray[np.float64]
 GRID_ROWS = 320
 GRID_COLS = 640
 SKIN_BGR = np.array([0.40, 0.60, 0.76])
+PALETTES: dict[str, NDArray[np.float64]] = {
+    "potato": SKIN_BGR,
+    "apple": np.array([0.16, 0.24, 0.70]),
+}
 BELT_GREY = 0.11
 DEFECT_COLOURS: dict[str, tuple[tuple[float, float, float], float]] = {
     # class: (target BGR, blend strength)
@@ -111,8 +115,9 @@ class TuberModel:
     """A tuber tabulated for rendering: radius, normals and albedo on a spherical grid
     of its body frame."""
 
-    def __init__(self, tuber: TuberSpec, beam_height_mm: float) -> None:
+    def __init__(self, tuber: TuberSpec, beam_height_mm: float, palette: str = "potato") -> None:
         self.tuber = tuber
+        self.skin = PALETTES.get(palette, SKIN_BGR)
         self.centre_b = tuber.centre_b(beam_height_mm)
         self.rot = tuber.rotation
         dirs = grid_directions(GRID_ROWS, GRID_COLS)
@@ -136,7 +141,7 @@ class TuberModel:
         grain = rng.normal(0.0, 1.0, (GRID_ROWS, GRID_COLS)).astype(np.float32)
         grain = cv2.GaussianBlur(grain, (0, 0), 0.8).reshape(-1) * 0.06
         tint = rng.normal(0.0, 0.03, 3)
-        base = SKIN_BGR * (1.0 + tint)
+        base = self.skin * (1.0 + tint)
         shade = (1.0 + mott + grain)[:, None]
         albedo = base[None, :] * shade
         labels = np.full(flat.shape[0], -1, np.int16)
@@ -478,12 +483,13 @@ def render_bundle(
         beam_height_mm: light-barrier beam height above the belt (defines B's origin).
         velocity_mm_s: belt speed (meta only; the LED time follows from the counts).
         pattern_t_s: time stamp of the laser exposure (s).
-        recipe: recipe name written into meta.json.
+        recipe: recipe name written into meta.json; ``apple...`` recipes get an
+            apple's red skin, the others a potato's.
 
     Returns:
         The bundle (images + meta) and the ground truth in B.
     """
-    model = TuberModel(tuber, beam_height_mm)
+    model = TuberModel(tuber, beam_height_mm, "apple" if recipe.startswith("apple") else "potato")
     pat_mm = (pattern_counts - s0_counts) / counts_per_mm
     led_mm = (led_counts - s0_counts) / counts_per_mm
     dt = (led_mm - pat_mm) / velocity_mm_s if velocity_mm_s > 0 else 1.0 / 49.0
@@ -513,6 +519,7 @@ def render_scene(
     counts_per_mm: float = 20.0,
     x_cam_mm: float = 50.0,
     beam_height_mm: float = 10.0,
+    recipe: str = "potato",
 ) -> tuple[CaptureBundle, GroundTruth]:
     """Convenience: trigger the exposures when the tuber's centre is under the cameras.
 
@@ -534,4 +541,5 @@ def render_scene(
         rng,
         beam_height_mm=beam_height_mm,
         velocity_mm_s=velocity_mm_s,
+        recipe=recipe,
     )

@@ -10,7 +10,8 @@ side, each looking down obliquely (40 degrees from vertical) at the target point
 (x_cam, 0, 25) from 500 mm. Within a module the left and right cameras are 52 mm
 apart along X and both aim at the target: 6 degrees of parallax. Each module carries a
 51 x 51 laser-dot projector between its cameras (dot pitch ~15 px in the images) and
-an LED at the same place; a third LED lights from above.
+an LED at the same place; a third LED lights from upstream at 40 degrees elevation
+(raking light, so that relief shows in the LED images).
 """
 
 from __future__ import annotations
@@ -173,5 +174,7 @@ class CameraRig:
             pitch = DOT_PITCH_PX / FOCAL_PX
             projectors.append(Projector(r, t, pitch, DOT_COUNT // 2, 0.16 * pitch))
             leds.append(Light(centre + np.array([0.0, 0.0, 40.0]), 0.38))
-        leds.append(Light(np.array([target[0], 0.0, 650.0]), 0.42))
+        # A raking LED bar upstream, 40 degrees above the belt: relief (dents, bumps)
+        # shows as bright and dark flanks along X.
+        leds.append(Light(np.array([target[0] - 480.0, 0.0, 400.0]), 0.45))
         return cls(calib, tuple(projectors), tuple(leds))

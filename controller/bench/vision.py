@@ -1,0 +1,236 @@
+"""``controller bench vision``: accuracy and latency of the vision pipeline, SVM vs KNN.
+
+Renders ``--objects`` seeded scenes (``sim_hw.scene``; the seed must not be one the
+shipped models were trained on, see ``config/models/*.json``), runs the pipeline on
+each bundle once per classifier, and scores against the renderer's ground truth:
+
+* surface reconstruction error (mm; distance of points to the true surface): the
+  triangulated stereo points, the closed surface where it was observed, and the whole
+  closed surface including the filled-in unseen parts;
+* defects of diameter >= 3 mm: recall, precision, class accuracy, centroid error
+  (B, mm) - a detection matches a true defect within its radius + 2 mm;
+* per-object latency of ``VisionPipeline.inspect`` on one core (OpenCV single
+  threaded), p50 / p99;
+* the pipeline's SGBM settings on the Middlebury "motorcycle" pair shipped by
+  scikit-image (mean absolute disparity error, share of pixels off by > 2 px, valid
+  share).
+
+Prints one JSON document (``--json``) or a short table; ``--out FILE`` also writes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGETS = {
+    "surface_median_mm": 0.7,
+    "surface_p90_mm": 2.0,
+    "recall": 0.97,
+    "precision": 0.95,
+    "class_accuracy": 0.95,
+    "centroid_p90_mm": 1.5,
+    "latency_p99_ms": 150.0,
+}
+TRAINING_SEEDS = range(1000, 1100)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--objects", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--recipe", default="potato")
+    parser.add_argument("--calib", type=Path, default=None, help="calibration file")
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    parser.add_argument("--skip-middlebury", action="store_true")
+
+
+def _pct(v: list[float] | np.ndarray, q: float) -> float:
+    a = np.asarray(v, dtype=np.float64)
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+def middlebury() -> dict[str, float]:
+    """SGBM (the pipeline's block size, penalties and filters) on skimage's pair."""
+    import cv2
+    import skimage.data
+
+    from controller.vision import stereo
+
+    left, right, gt = skimage.data.stereo_motorcycle()
+    gl = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
+    gr = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+    bs = stereo.BLOCK_SIZE
+    sgbm = cv2.StereoSGBM.create(
+        minDisparity=0,
+        numDisparities=64,
+        blockSize=bs,
+        P1=8 * bs * bs,
+        P2=32 * bs * bs,
+        disp12MaxDiff=1,
+        uniquenessRatio=8,
+        speckleWindowSize=60,
+        speckleRange=2,
+        mode=cv2.StereoSGBM_MODE_SGBM_3WAY,
+    )
+    t = time.perf_counter()
+    raw = sgbm.compute(gl, gr)
+    ms = (time.perf_counter() - t) * 1e3
+    disp = raw.astype(np.float32) / 16.0
+    valid_est = raw > 0
+    valid_gt = np.isfinite(gt)
+    both = valid_est & valid_gt
+    err = np.abs(disp[both] - gt[both])
+    return {
+        "mean_abs_error_px": float(err.mean()),
+        "median_abs_error_px": float(np.median(err)),
+        "bad_2px_percent": float(100.0 * (err > 2.0).mean()),
+        "valid_percent": float(100.0 * both.sum() / valid_gt.sum()),
+        "sgbm_ms": ms,
+        "num_disparities": 64,
+    }
+
+
+def run_bench(args: argparse.Namespace) -> dict[str, Any]:
+    import cv2
+
+    from controller.vision.calibration import Calibration
+    from controller.vision.classifier import load_classifier
+    from controller.vision.pipeline import REPO_ROOT, VisionPipeline, default_settings
+    from controller.vision.training import match_detections, scenes
+    from sim_hw.scene import CameraRig
+
+    cv2.setNumThreads(1)
+    calib_path = args.calib or REPO_ROOT / "config/calibration/sim_rig.yaml"
+    calib = Calibration.load(calib_path)
+    rig = CameraRig.default()
+    pipes = {}
+    for kind in ("svm", "knn"):
+        st = default_settings(kind, args.recipe)
+        # Score every class: treat all (goals do not change the detections).
+        clf = load_classifier(st.model_path(), st.model_sha256)
+        pipes[kind] = VisionPipeline(calib, st, clf)
+    raw_err: list[np.ndarray] = []
+    obs_err: list[np.ndarray] = []
+    all_err: list[np.ndarray] = []
+    per: dict[str, dict[str, Any]] = {
+        k: {"lat": [], "true": 0, "det": 0, "match": 0, "correct": 0, "cerr": [], "conf": {}}
+        for k in pipes
+    }
+    uninspected = {k: 0 for k in pipes}
+    defect_free_with_goals = {k: 0 for k in pipes}
+    defect_free = 0
+    t0 = time.perf_counter()
+    for _, bundle, gt in scenes(args.recipe, args.objects, args.seed, rig):
+        if not gt.defects:
+            defect_free += 1
+        for k, pipe in pipes.items():
+            t = time.perf_counter()
+            ins = pipe.inspect(bundle)  # type: ignore[arg-type]
+            per[k]["lat"].append((time.perf_counter() - t) * 1e3)
+            if ins.status != "ok":
+                uninspected[k] += 1
+            if not gt.defects and ins.goals:
+                defect_free_with_goals[k] += 1
+        # Scores need the intermediate data: analyse once more (not timed).
+        an = pipes["svm"].analyse(bundle)  # type: ignore[arg-type]
+        raw_err.append(gt.surface_distance(an.points_b))
+        obs_err.append(gt.surface_distance(an.model.sample_points(True)))
+        all_err.append(gt.surface_distance(an.model.sample_points(False)))
+        for k, pipe in pipes.items():
+            an.detections = pipe._classify_and_merge(an.candidates, an.model)
+            m = match_detections(an, gt)
+            p = per[k]
+            p["true"] += m.true_total
+            p["det"] += m.detected
+            p["match"] += m.matched
+            p["correct"] += m.class_correct
+            p["cerr"] += m.centroid_errors_mm
+            for tc, row in m.confusion.items():
+                for pc, n in row.items():
+                    p["conf"].setdefault(tc, {}).setdefault(pc, 0)
+                    p["conf"][tc][pc] += n
+    wall = time.perf_counter() - t0
+    raw = np.concatenate(raw_err)
+    obs = np.concatenate(obs_err)
+    full = np.concatenate(all_err)
+    out: dict[str, Any] = {
+        "objects": args.objects,
+        "seed": args.seed,
+        "recipe": args.recipe,
+        "calibration": str(calib_path),
+        "defect_free_objects": defect_free,
+        "surface": {
+            "points_median_mm": float(np.median(raw)),
+            "points_p90_mm": _pct(raw, 90),
+            "observed_surface_median_mm": float(np.median(obs)),
+            "observed_surface_p90_mm": _pct(obs, 90),
+            "closed_surface_median_mm": float(np.median(full)),
+            "closed_surface_p90_mm": _pct(full, 90),
+        },
+        "classifiers": {},
+        "targets": TARGETS,
+        "wall_s": wall,
+        "threads": "OpenCV 1 thread; BLAS threads as set in the environment",
+    }
+    for k, p in per.items():
+        out["classifiers"][k] = {
+            "recall": p["match"] / max(p["true"], 1),
+            "precision": p["match"] / max(p["det"], 1),
+            "class_accuracy": p["correct"] / max(p["match"], 1),
+            "true_defects": p["true"],
+            "detections": p["det"],
+            "matched": p["match"],
+            "centroid_median_mm": _pct(p["cerr"], 50),
+            "centroid_p90_mm": _pct(p["cerr"], 90),
+            "latency_p50_ms": _pct(p["lat"], 50),
+            "latency_p99_ms": _pct(p["lat"], 99),
+            "uninspected": uninspected[k],
+            "defect_free_objects_with_goals": defect_free_with_goals[k],
+            "confusion": p["conf"],
+        }
+    if not args.skip_middlebury:
+        out["middlebury_motorcycle"] = middlebury()
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    if args.seed in TRAINING_SEEDS:
+        print(f"bench vision: seed {args.seed} is a training seed; pick another", file=sys.stderr)
+        return 2
+    res = run_bench(args)
+    text = json.dumps(res, indent=2)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    if args.json:
+        print(text)
+    else:
+        s = res["surface"]
+        print(
+            f"surface (observed) median {s['observed_surface_median_mm']:.2f} mm, "
+            f"p90 {s['observed_surface_p90_mm']:.2f} mm; points median "
+            f"{s['points_median_mm']:.2f} mm"
+        )
+        for k, c in res["classifiers"].items():
+            print(
+                f"{k}: recall {c['recall']:.3f} precision {c['precision']:.3f} class acc "
+                f"{c['class_accuracy']:.3f} centroid p90 {c['centroid_p90_mm']:.2f} mm "
+                f"latency p50 {c['latency_p50_ms']:.0f} ms p99 {c['latency_p99_ms']:.0f} ms"
+            )
+        if "middlebury_motorcycle" in res:
+            m = res["middlebury_motorcycle"]
+            print(
+                f"middlebury motorcycle: mean error {m['mean_abs_error_px']:.2f} px, "
+                f"bad>2px {m['bad_2px_percent']:.1f} %, valid {m['valid_percent']:.1f} %"
+            )
+    return 0

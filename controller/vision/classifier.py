@@ -1,0 +1,120 @@
+"""Defect classifiers (SVM or KNN) stored as skops files pinned by their SHA-256.
+
+A model file holds a scikit-learn ``Pipeline`` (``StandardScaler`` then an RBF ``SVC``
+with sigmoid-calibrated probabilities, or ``KNeighborsClassifier``) trained on the features of
+:mod:`controller.vision.defects`. Its classes are the defect classes plus ``none``
+(a candidate region that is skin, not a defect). Next to it, ``<file>.sha256`` holds
+the hex digest that the recipe pins; :func:`load_classifier` refuses a file whose
+digest differs from the pinned one, and loads only the scikit-learn types it expects.
+
+Public API: :func:`file_sha256`, :func:`load_classifier`, :func:`save_classifier`,
+:func:`make_classifier`, :class:`ClassifierError`, :data:`NONE_CLASS`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+NONE_CLASS = "none"
+KINDS = ("svm", "knn")
+
+
+class ClassifierError(Exception):
+    """A model file is missing, does not match its pinned checksum, or is not a model."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 16), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def make_classifier(kind: str) -> Any:
+    """An untrained pipeline for ``kind`` (``svm`` or ``knn``)."""
+    from sklearn.calibration import CalibratedClassifierCV
+    from sklearn.neighbors import KNeighborsClassifier
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    if kind == "svm":
+        svc = SVC(C=10.0, gamma="scale", class_weight="balanced")
+        est: Any = CalibratedClassifierCV(svc, method="sigmoid", cv=3, ensemble=False)
+    elif kind == "knn":
+        est = KNeighborsClassifier(n_neighbors=5, weights="distance")
+    else:
+        raise ClassifierError(f"classifier {kind!r}: must be one of {', '.join(KINDS)}")
+    return Pipeline([("scale", StandardScaler()), ("clf", est)])
+
+
+def save_classifier(model: Any, path: str | Path) -> str:
+    """Write ``model`` as skops plus ``<path>.sha256``; returns the digest."""
+    import skops.io as sio
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    sio.dump(model, p)
+    digest = file_sha256(p)
+    Path(str(p) + ".sha256").write_text(f"{digest}  {p.name}\n")
+    return digest
+
+
+_TRUSTED_PREFIXES = ("sklearn.", "numpy.", "builtins.")
+
+
+def load_classifier(path: str | Path, sha256: str) -> Any:
+    """Load a model file after checking its SHA-256 against the pinned ``sha256``.
+
+    Raises:
+        ClassifierError: the file is missing, no checksum is pinned, the checksum
+            differs, or the file holds types other than scikit-learn / numpy ones.
+    """
+    import skops.io as sio
+
+    p = Path(path)
+    if not p.is_file():
+        raise ClassifierError(f"{p}: model file not found")
+    if not sha256:
+        raise ClassifierError(f"{p}: no sha256 pinned for the model file; refusing to load")
+    digest = file_sha256(p)
+    if digest.lower() != sha256.strip().lower():
+        raise ClassifierError(
+            f"{p}: sha256 {digest} differs from the pinned {sha256.strip()}; refusing to load"
+        )
+    try:
+        untrusted = sio.get_untrusted_types(file=p)
+    except Exception as exc:
+        raise ClassifierError(f"{p}: not a skops model file ({exc})") from exc
+    bad = [t for t in untrusted if not t.startswith(_TRUSTED_PREFIXES)]
+    if bad:
+        raise ClassifierError(f"{p}: holds unexpected types {bad}; refusing to load")
+    try:
+        return sio.load(p, trusted=untrusted)
+    except Exception as exc:
+        raise ClassifierError(f"{p}: cannot load ({exc})") from exc
+
+
+def pinned_sha256(path: str | Path) -> str:
+    """The digest written next to a model file by :func:`save_classifier` ('' if none)."""
+    side = Path(str(path) + ".sha256")
+    if not side.is_file():
+        return ""
+    text = side.read_text().split()
+    return text[0] if text else ""
+
+
+def predict(model: Any, features: NDArray[np.float64]) -> tuple[list[str], NDArray[np.float64]]:
+    """Class names and (N, n_classes) probabilities of feature rows."""
+    if features.shape[0] == 0:
+        return [], np.zeros((0, len(model.classes_)))
+    proba = np.asarray(model.predict_proba(features), dtype=np.float64)
+    classes = [str(c) for c in model.classes_]
+    return [classes[i] for i in np.argmax(proba, axis=1)], proba

@@ -1,0 +1,348 @@
+"""Candidate defect regions in a registered LED view, and their features.
+
+Input per stereo module: the LED image registered onto the module's rectified-left
+pattern window (belt travel between the exposures undone), the object mask, per-pixel
+B points (mm) and their radial deviation from the smooth closed surface (mm).
+
+Candidates: colour and brightness residuals against the surrounding skin (a
+normalized Gaussian estimate over the object that ignores outliers), in CIE Lab,
+scaled by their robust spread; pixels far off (hysteresis 4 / 2.5 sigma) form regions.
+
+Features (one row per region, :data:`FEATURE_NAMES`): mean dL, da, db against the
+skin; 10th and 90th percentile and spread of dL; shading dipoles along the image
+direction of +Z and along image x (about M's X: the raking LED lights from upstream, so
+a bump is bright on its upstream flank, a dent on its downstream one); equivalent
+diameter (mm) and area (mm^2); elongation; mean, min and max 3D deviation from the
+smooth surface (mm); the cosine between view ray and normal; the mean dL of the ring
+around the region.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+FEATURE_NAMES = (
+    "dL",
+    "da",
+    "db",
+    "dL_p10",
+    "dL_p90",
+    "dL_std",
+    "dipole",
+    "dipole_x",
+    "diameter_mm",
+    "area_mm2",
+    "elongation",
+    "dev_mean_mm",
+    "dev_min_mm",
+    "dev_max_mm",
+    "view_cos",
+    "ring_dL",
+)
+
+STRONG_SIGMA = 4.0
+WEAK_SIGMA = 2.5
+BACKGROUND_SIGMA_PX = 8.0
+L_BACKGROUND_SIGMA_PX = 4.0
+RIM_PX = 7.0
+HALF_PEAK = 0.45
+FAINT_PEAK = 8.0
+
+
+@dataclass
+class Candidate:
+    """A candidate region of one module's view, with its 3D data in B."""
+
+    module: int
+    pixels: tuple[NDArray[np.intp], NDArray[np.intp]]
+    centroid_b: FloatArray
+    normal_b: FloatArray
+    area_mm2: float
+    view_cos: float
+    features: FloatArray
+    shading_centroid_b: FloatArray | None = None
+
+
+def _norm_blur(
+    val: NDArray[np.float32], weight: NDArray[np.float32], sigma: float
+) -> NDArray[np.float32]:
+    num = cv2.GaussianBlur(val * weight, (0, 0), sigma)
+    den = cv2.GaussianBlur(weight, (0, 0), sigma)
+    return np.asarray(num / np.maximum(den, 1e-4), dtype=np.float32)
+
+
+def find_candidates(
+    led_bgr: NDArray[np.uint8],
+    mask: NDArray[np.bool_],
+    points_b: NDArray[np.float32],
+    deviation_mm: NDArray[np.float32],
+    pixel_area_mm2: NDArray[np.float32],
+    normals_b: NDArray[np.float32],
+    view_b: NDArray[np.float32],
+    up_image: FloatArray,
+    module: int,
+    min_area_px: int = 8,
+) -> list[Candidate]:
+    """Candidate regions and their features in one registered view.
+
+    Args:
+        led_bgr: (h, w, 3) registered LED image.
+        mask: (h, w) object mask.
+        points_b: (h, w, 3) B points (mm) of the object pixels (NaN elsewhere).
+        deviation_mm: (h, w) radial deviation of the measured surface from the smooth
+            closed surface (mm, + outward), NaN where not measured.
+        pixel_area_mm2: (h, w) surface area seen by each pixel.
+        normals_b: (h, w, 3) unit surface normals.
+        view_b: (h, w, 3) unit vectors from the surface towards the camera.
+        up_image: (2,) unit image direction of +Z at the object.
+        module: module index (kept in the candidates).
+        min_area_px: smallest strong core kept (px).
+    """
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    if inner.sum() < 50:
+        return []
+    res, z = residuals(led_bgr, inner)
+    # Seeds away from the silhouette, where shading and the belt blur the colours.
+    edge = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
+    seed_ok = edge > RIM_PX
+    strong = ((z > STRONG_SIGMA) & seed_ok).astype(np.uint8)
+    weak = ((z > WEAK_SIGMA) & (edge > RIM_PX - 3.0)).astype(np.uint8)
+    # Join the bright and dark lobes of a shading pattern before labelling.
+    joined = cv2.morphologyEx(weak, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) & (
+        edge > RIM_PX - 3.0
+    ).astype(np.uint8)
+    _n, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
+    ns, seeds, sstats, _ = cv2.connectedComponentsWithStats(strong, connectivity=8)
+    out: list[Candidate] = []
+    taken = np.zeros(z.shape, bool)
+    # Strongest seeds first, so that a faint seed inside a strong region is skipped.
+    order = sorted(
+        range(1, ns), key=lambda s_: -float(z[seeds == s_].max()) if sstats[s_, 4] else 0.0
+    )
+    for k in order:
+        if sstats[k, cv2.CC_STAT_AREA] < min_area_px:
+            continue
+        sy, sx = np.nonzero(seeds == k)
+        if taken[sy, sx].mean() > 0.5:
+            continue
+        j = int(np.bincount(labels[sy, sx]).argmax())
+        if j == 0:
+            continue
+        x, y = stats[j, cv2.CC_STAT_LEFT], stats[j, cv2.CC_STAT_TOP]
+        w, h = stats[j, cv2.CC_STAT_WIDTH], stats[j, cv2.CC_STAT_HEIGHT]
+        comp = labels[y : y + h, x : x + w] == j
+        zc = np.where(comp, z[y : y + h, x : x + w], 0.0)
+        # The region: half the seed's peak contrast (tight on strong spots, the full
+        # extent of faint ones), the connected part holding the seed, lobes joined.
+        peak = float(np.percentile(z[sy, sx], 95))
+        thr = max(WEAK_SIGMA, HALF_PEAK * peak)
+        sel = (zc > thr).astype(np.uint8)
+        if peak < FAINT_PEAK:
+            sel = cv2.morphologyEx(sel, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) & comp
+        m2, lab2 = cv2.connectedComponents(sel.astype(np.uint8), connectivity=8)
+        if m2 <= 1:
+            continue
+        hits = lab2[sy - y, sx - x]
+        hits = hits[hits > 0]
+        if hits.size == 0:
+            continue
+        keep = lab2 == int(np.bincount(hits).argmax())
+        ys, xs = np.nonzero(keep)
+        ys = ys + y
+        xs = xs + x
+        # A faint seed's region may swallow a stronger one found before: skip it then.
+        overlap = taken[ys, xs]
+        if overlap.mean() > 0.3:
+            continue
+        ys, xs = ys[~overlap], xs[~overlap]
+        if ys.size < min_area_px:
+            continue
+        taken[ys, xs] = True
+        region = np.zeros(z.shape, bool)
+        region[ys, xs] = True
+        cand = _describe(
+            ys,
+            xs,
+            res,
+            points_b,
+            deviation_mm,
+            pixel_area_mm2,
+            normals_b,
+            view_b,
+            up_image,
+            region,
+            inner,
+            module,
+        )
+        if cand is not None:
+            cand.shading_centroid_b = _dipole_centre(ys, xs, res, points_b, inner)
+            out.append(cand)
+    return out
+
+
+def _dipole_centre(
+    ys: NDArray[np.intp],
+    xs: NDArray[np.intp],
+    res: NDArray[np.float32],
+    points_b: NDArray[np.float32],
+    inner: NDArray[np.bool_],
+) -> FloatArray | None:
+    """Centre of a shading pattern: the midpoint of its bright and dark lobes (B, mm).
+
+    A bump lit from above is bright on its upper flank and dark on the lower one;
+    its centre lies between. Lobes are the brightness residuals beyond 1.5 x their
+    robust spread within a disc around the region (2.5 x its radius).
+    """
+    cy, cx = float(ys.mean()), float(xs.mean())
+    rad = 2.5 * math.sqrt(ys.size / math.pi) + 3.0
+    h, w = inner.shape
+    y0, y1 = max(int(cy - rad), 0), min(int(cy + rad) + 1, h)
+    x0, x1 = max(int(cx - rad), 0), min(int(cx + rad) + 1, w)
+    gy, gx = np.mgrid[y0:y1, x0:x1]
+    disc = ((gy - cy) ** 2 + (gx - cx) ** 2 <= rad * rad) & inner[y0:y1, x0:x1]
+    dl = res[y0:y1, x0:x1, 0]
+    pts = points_b[y0:y1, x0:x1].astype(np.float64)
+    ok = disc & np.isfinite(pts[..., 0])
+    if ok.sum() < 8:
+        return None
+    pts = np.where(ok[..., None], pts, 0.0)
+    t = 1.5 * max(_mad(dl[ok]), 0.02)
+    cents = []
+    for sign in (1.0, -1.0):
+        wgt = np.where(ok, np.maximum(sign * dl - t, 0.0), 0.0)
+        if float(wgt.sum()) <= 0.05:
+            continue
+        cents.append((pts * wgt[..., None]).sum(axis=(0, 1)) / float(wgt.sum()))
+    if not cents:
+        return None
+    return np.asarray(np.mean(cents, axis=0), dtype=np.float64)
+
+
+def residuals(
+    led_bgr: NDArray[np.uint8], inner: NDArray[np.bool_]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Residuals against the surrounding skin and their combined z-score.
+
+    Returns (res, z): ``res`` (h, w, 3) = (relative L change, a change, b change) in
+    CIE Lab (L as a fraction of the skin's, a and b in Lab units); ``z`` (h, w) the
+    root sum of squares of the residuals over their robust spread (floors 6 % and
+    1.5 units), zero outside ``inner``.
+    """
+    lab = np.asarray(
+        cv2.cvtColor(led_bgr.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab), dtype=np.float32
+    )
+    floors = np.array([0.06, 1.5, 1.5])
+    weight = inner.astype(np.float32)
+    res = np.zeros_like(lab)
+    z = np.zeros(inner.shape, np.float32)
+    for _ in range(2):
+        bg = np.stack(
+            [
+                _norm_blur(
+                    lab[..., c], weight, L_BACKGROUND_SIGMA_PX if c == 0 else BACKGROUND_SIGMA_PX
+                )
+                for c in range(3)
+            ],
+            -1,
+        )
+        res = lab - bg
+        res[..., 0] = res[..., 0] / np.maximum(bg[..., 0], 5.0)
+        sel = weight > 0
+        scale = np.array([_mad(res[..., c][sel]) for c in range(3)])
+        scale = np.maximum(scale, floors)
+        z = np.sqrt(np.sum((res / scale) ** 2, axis=-1)).astype(np.float32)
+        weight = (inner & (z < WEAK_SIGMA)).astype(np.float32)
+    zb = np.asarray(cv2.GaussianBlur(z, (0, 0), 0.8), dtype=np.float32)
+    zb[~inner] = 0.0
+    return res.astype(np.float32), zb
+
+
+def _mad(v: NDArray[np.float32]) -> float:
+    if v.size == 0:
+        return 1.0
+    med = float(np.median(v))
+    return float(1.4826 * np.median(np.abs(v - med)))
+
+
+def _describe(
+    ys: NDArray[np.intp],
+    xs: NDArray[np.intp],
+    res: NDArray[np.float32],
+    points_b: NDArray[np.float32],
+    deviation_mm: NDArray[np.float32],
+    pixel_area_mm2: NDArray[np.float32],
+    normals_b: NDArray[np.float32],
+    view_b: NDArray[np.float32],
+    up_image: FloatArray,
+    region: NDArray[np.bool_],
+    inner: NDArray[np.bool_],
+    module: int,
+) -> Candidate | None:
+    pts = points_b[ys, xs].astype(np.float64)
+    ok = np.isfinite(pts[:, 0])
+    if ok.sum() < 4:
+        return None
+    area_px = pixel_area_mm2[ys, xs].astype(np.float64)
+    area_px = np.where(np.isfinite(area_px), area_px, 0.0)
+    wts = area_px[ok]
+    if wts.sum() <= 0:
+        return None
+    centroid = (pts[ok] * wts[:, None]).sum(axis=0) / wts.sum()
+    area = float(area_px.sum())
+    nrm = normals_b[ys, xs][ok].astype(np.float64).mean(axis=0)
+    nrm /= max(float(np.linalg.norm(nrm)), 1e-9)
+    vc = float(np.clip(np.sum(view_b[ys, xs][ok].mean(axis=0) * nrm), 0.0, 1.0))
+    dl = res[ys, xs, 0].astype(np.float64)
+    da = res[ys, xs, 1].astype(np.float64)
+    db = res[ys, xs, 2].astype(np.float64)
+    # Shading dipole over the region grown by 2 px, along the image "up" direction.
+    grown = cv2.dilate(region.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    gy, gx = np.nonzero(grown & inner)
+    cy, cx = float(ys.mean()), float(xs.mean())
+    proj = (gx - cx) * up_image[0] + (gy - cy) * up_image[1]
+    dip = float(np.sum(res[gy, gx, 0] * proj) / max(float(np.sum(np.abs(proj))), 1.0))
+    projx = gx - cx
+    dipx = float(np.sum(res[gy, gx, 0] * projx) / max(float(np.sum(np.abs(projx))), 1.0))
+    ring = grown & ~region & inner
+    ring_dl = float(res[..., 0][ring].mean()) if np.any(ring) else 0.0
+    dev = deviation_mm[ys, xs].astype(np.float64)
+    dev = dev[np.isfinite(dev)]
+    dev_mean = float(dev.mean()) if dev.size else 0.0
+    dev_min = float(np.percentile(dev, 10)) if dev.size else 0.0
+    dev_max = float(np.percentile(dev, 90)) if dev.size else 0.0
+    if xs.size >= 3:
+        cov = np.cov(np.stack([xs, ys]).astype(np.float64))
+        ev = np.linalg.eigvalsh(cov)
+        elong = float(math.sqrt(max(ev[1], 1e-6) / max(ev[0], 1e-6)))
+    else:
+        elong = 1.0
+    diameter = 2.0 * math.sqrt(max(area, 0.0) / math.pi)
+    feats = np.array(
+        [
+            dl.mean(),
+            da.mean(),
+            db.mean(),
+            np.percentile(dl, 10),
+            np.percentile(dl, 90),
+            dl.std(),
+            dip,
+            dipx,
+            diameter,
+            area,
+            min(elong, 10.0),
+            dev_mean,
+            dev_min,
+            dev_max,
+            vc,
+            ring_dl,
+        ],
+        dtype=np.float64,
+    )
+    return Candidate(module, (ys, xs), centroid, nrm, area, vc, feats)

@@ -1,0 +1,581 @@
+"""The vision pipeline: one capture bundle in, one :class:`ObjectInspection` out.
+
+Everything it reports is in the object's belt frame B (mm): M at the instant the
+object's leading edge crossed the light barrier. A bundle's encoder counts give the
+belt travel at each exposure, so a B point ``p`` was at ``p + travel * X`` in M then.
+
+Per bundle:
+
+1. Per stereo module: rectify the laser images, SGBM with the disparity range bounded
+   by the region of B an object can occupy, per-pixel height bounds, speckle filter
+   (:mod:`controller.vision.stereo`); triangulate into B.
+2. The object region by contour in the module's LED image, brought onto the
+   rectified view (first at a mean height, then point by point); stereo points
+   outside it are dropped (the belt's laser grid is ambiguous).
+3. Both modules' points merged in B; closed surface with the unseen parts filled
+   and normals (:mod:`controller.vision.model3d`).
+4. Dense B points per pixel (holes filled), the LED image re-registered with them,
+   candidate regions and features (:mod:`controller.vision.defects`); SVM or KNN
+   (:mod:`controller.vision.classifier`); the two modules' detections of one defect
+   merged; centroid (on the surface), normal and area in B.
+5. Goals for the classes whose treatment is not ``ignore``: milling plunges along
+   ``-normal`` (goal = surface + l_offset * normal), the water jet points straight
+   down (goal = surface + l_offset * Z).
+
+Public API: :class:`VisionSettings`, :class:`VisionPipeline` (``inspect(bundle) ->
+ObjectInspection`` never raises for a bad bundle: it returns an ``uninspected``
+result with the reason), ``VisionPipeline.analyse(bundle) -> Analysis`` (the
+intermediate data, for training and benchmarks; raises).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment
+from controller.vision.bundle import BundleError, CaptureBundle
+from controller.vision.calibration import Calibration
+from controller.vision.classifier import NONE_CLASS, load_classifier, pinned_sha256, predict
+from controller.vision.defects import Candidate, find_candidates
+from controller.vision.model3d import SurfaceModel, fit_surface
+from controller.vision.stereo import ModuleResult, SearchBox, StereoModuleRig
+
+FloatArray = NDArray[np.float64]
+
+DEFAULT_TREATMENTS: dict[str, str] = {
+    "dark_spot": "water_jet",
+    "greening": "mill",
+    "dent": "mill",
+    "bump": "mill",
+}
+REPO_ROOT = Path(__file__).resolve().parents[2]
+MASK_REF_HEIGHT_MM = 25.0
+# Measured points further than this from the closed surface are not trusted (mm).
+MAX_DEVIATION_MM = 3.0
+# Classes seen mainly through shading: located by both lobes of the pattern.
+SHADING_CLASSES = frozenset({"bump"})
+
+
+@dataclass(frozen=True)
+class VisionSettings:
+    """Vision part of a recipe.
+
+    Attributes:
+        classifier: ``svm`` or ``knn``.
+        model_file: classifier model (skops); relative paths are from the repo root.
+        model_sha256: pinned SHA-256 of ``model_file``.
+        min_defect_diameter_mm: smallest defect reported (equivalent diameter; a
+            region is kept from 0.7 x this, the measured size of a just-large-enough
+            defect scatters).
+        max_object_height_mm: top of the disparity search above the belt.
+        max_object_length_mm: length of the B region searched behind the leading edge.
+        max_object_halfwidth_mm: half width of the B region searched across the belt.
+        l_offset_mm: goal standoff from the surface along the treatment direction.
+        voxel_mm: the planner's voxel size; ``l_offset_mm`` must exceed sqrt(3) x it.
+        treatments: class name -> ``water_jet`` | ``mill`` | ``ignore``.
+    """
+
+    classifier: str = "svm"
+    model_file: str = "config/models/potato_svm.skops"
+    model_sha256: str = ""
+    min_defect_diameter_mm: float = 3.0
+    max_object_height_mm: float = 60.0
+    max_object_length_mm: float = 120.0
+    max_object_halfwidth_mm: float = 60.0
+    l_offset_mm: float = 10.0
+    voxel_mm: float = 4.0
+    treatments: Mapping[str, str] = field(default_factory=lambda: dict(DEFAULT_TREATMENTS))
+
+    def __post_init__(self) -> None:
+        if self.classifier not in ("svm", "knn"):
+            raise ValueError(f"vision.classifier = {self.classifier!r}: must be svm or knn")
+        for name, val in (
+            ("min_defect_diameter_mm", self.min_defect_diameter_mm),
+            ("max_object_height_mm", self.max_object_height_mm),
+            ("max_object_length_mm", self.max_object_length_mm),
+            ("max_object_halfwidth_mm", self.max_object_halfwidth_mm),
+            ("voxel_mm", self.voxel_mm),
+        ):
+            if not (val > 0 and math.isfinite(val)):
+                raise ValueError(f"vision.{name} = {val}: must be > 0")
+        if not self.l_offset_mm > math.sqrt(3.0) * self.voxel_mm:
+            raise ValueError(
+                f"vision.l_offset_mm = {self.l_offset_mm}: must be > sqrt(3) x voxel_mm "
+                f"= {math.sqrt(3.0) * self.voxel_mm:.2f}"
+            )
+        for cls, tr in self.treatments.items():
+            if tr not in {t.value for t in Treatment}:
+                raise ValueError(
+                    f"vision.treatments.{cls} = {tr!r}: must be water_jet, mill or ignore"
+                )
+
+    def model_path(self) -> Path:
+        p = Path(self.model_file)
+        return p if p.is_absolute() else REPO_ROOT / p
+
+
+def default_settings(classifier: str = "svm", recipe: str = "potato") -> VisionSettings:
+    """Settings with the shipped model of ``recipe`` pinned by its sidecar checksum."""
+    model = f"config/models/{recipe}_{classifier}.skops"
+    sha = pinned_sha256(REPO_ROOT / model)
+    return VisionSettings(classifier=classifier, model_file=model, model_sha256=sha)
+
+
+@dataclass
+class Detection:
+    """A defect after merging the modules' candidates (B, mm)."""
+
+    defect_class: str
+    score: float
+    centroid_b: FloatArray
+    normal_b: FloatArray
+    area_mm2: float
+    candidates: list[Candidate]
+
+
+@dataclass
+class Analysis:
+    """Intermediate results of one bundle (for training, benchmarks and tests)."""
+
+    model: SurfaceModel
+    points_b: FloatArray
+    modules: list[ModuleResult]
+    candidates: list[Candidate]
+    detections: list[Detection]
+    timings_ms: dict[str, float]
+
+
+class VisionPipeline:
+    """Inspects capture bundles with one calibration, recipe settings and classifier.
+
+    Args:
+        calibration: cameras and modules (poses machine -> camera).
+        settings: the recipe's vision settings.
+        classifier: a fitted model (see :mod:`controller.vision.classifier`); when
+            None the settings' model file is loaded (checksum-pinned); pass
+            ``False``-like ``classifier=None`` with ``load_model=False`` to run
+            without classification (every candidate is dropped).
+    """
+
+    def __init__(
+        self,
+        calibration: Calibration,
+        settings: VisionSettings,
+        classifier: Any | None = None,
+        load_model: bool = True,
+    ) -> None:
+        self.calibration = calibration
+        self.settings = settings
+        if classifier is None and load_model:
+            classifier = load_classifier(settings.model_path(), settings.model_sha256)
+        self.classifier = classifier
+        self.modules = [StereoModuleRig(calibration, m) for m in range(len(calibration.modules))]
+        self.box = SearchBox(
+            -(settings.max_object_length_mm + 5.0),
+            5.0,
+            settings.max_object_halfwidth_mm,
+            settings.max_object_height_mm,
+        )
+
+    # --- public -------------------------------------------------------------------
+
+    def inspect(self, bundle: CaptureBundle) -> ObjectInspection:
+        """Inspect one bundle; never raises (a failure makes the object uninspected)."""
+        t0 = time.perf_counter()
+        oid = int(getattr(getattr(bundle, "meta", None), "object_id", -1))
+        try:
+            an = self.analyse(bundle)
+            result = self._result(oid, an)
+        except (BundleError, ValueError) as exc:
+            return ObjectInspection(
+                oid,
+                InspectionStatus.UNINSPECTED,
+                reason=f"bad bundle: {exc}",
+                latency_ms=(time.perf_counter() - t0) * 1e3,
+            )
+        except Exception as exc:  # any failure of the vision code: uninspected
+            return ObjectInspection(
+                oid,
+                InspectionStatus.UNINSPECTED,
+                reason=f"vision error: {type(exc).__name__}: {exc}",
+                latency_ms=(time.perf_counter() - t0) * 1e3,
+            )
+        lat = (time.perf_counter() - t0) * 1e3
+        return ObjectInspection(
+            result.object_id,
+            result.status,
+            result.goals,
+            result.reason,
+            result.source,
+            lat,
+            result.centroid_mm,
+            result.size_mm,
+            result.surface_mm,
+        )
+
+    def analyse(self, bundle: CaptureBundle) -> Analysis:
+        """All intermediate results of one bundle.
+
+        Raises:
+            BundleError: the bundle does not fit the calibration.
+            ValueError: no object found (too few surface points).
+        """
+        tm: dict[str, float] = {}
+        t = time.perf_counter()
+        cams = self.calibration.cameras
+        bundle.validate(cams[0].size)
+        if bundle.meta.camera_count != len(cams):
+            raise BundleError(
+                f"bundle has {bundle.meta.camera_count} cameras, calibration {len(cams)}"
+            )
+        pat = bundle.meta.pattern_travel_mm
+        led = bundle.meta.led_travel_mm
+        results: list[ModuleResult] = []
+        masks: list[NDArray[np.bool_]] = []
+        levels: list[float] = []
+        pts_all: list[FloatArray] = []
+        for rig in self.modules:
+            mod = self.calibration.modules[rig.module]
+            # Object region first: the LED image brought onto the rectified window at a
+            # mean height (same camera, so a height error moves it by well under 2 px).
+            x0, y0, x1, y1 = rig.window(self.box, pat)
+            plane = self._plane_points(rig, x0, y0, x1 - x0, y1 - y0, pat, MASK_REF_HEIGHT_MM, 2)
+            reg = self._register(rig, bundle.led[mod.left], plane, led)
+            mask_half, level = _object_mask(reg)
+            mask_c = (
+                cv2.resize(
+                    mask_half.astype(np.uint8),
+                    (2 * reg.shape[1], 2 * reg.shape[0]),
+                    interpolation=cv2.INTER_NEAREST,
+                )[: y1 - y0, : x1 - x0]
+                > 0
+            )
+            ys, xs = np.nonzero(mask_c)
+            if ys.size < 200:
+                raise ValueError(f"module {rig.module}: no object in the LED view")
+            m = 10
+            win = (
+                max(x0 + int(xs.min()) - m, 0),
+                max(y0 + int(ys.min()) - m, 0),
+                min(x0 + int(xs.max()) + m + 1, rig.size[0]),
+                min(y0 + int(ys.max()) + m + 1, rig.size[1]),
+            )
+            res = rig.compute(
+                bundle.pattern[mod.left],
+                bundle.pattern[mod.right],
+                win,
+                self.settings.max_object_height_mm,
+                pat,
+            )
+            mask = mask_c[win[1] - y0 : win[3] - y0, win[0] - x0 : win[2] - x0]
+            mask = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            p = res.points_b
+            ok = mask & np.isfinite(p[..., 0]) & (p[..., 2] > 1.5)
+            results.append(res)
+            masks.append(mask)
+            levels.append(level)
+            pts_all.append(p[ok].astype(np.float64))
+        tm["stereo"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        points = np.concatenate(pts_all, axis=0) if pts_all else np.zeros((0, 3))
+        model = fit_surface(points)
+        tm["surface"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        candidates: list[Candidate] = []
+        for rig, res, mask, level in zip(self.modules, results, masks, levels, strict=True):
+            mod = self.calibration.modules[rig.module]
+            candidates += self._module_defects(
+                rig, res, mask, level, bundle.led[mod.left], model, pat, led
+            )
+        tm["defects"] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        detections = self._classify_and_merge(candidates, model)
+        tm["classify"] = (time.perf_counter() - t) * 1e3
+        return Analysis(model, points, results, candidates, detections, tm)
+
+    # --- steps --------------------------------------------------------------------
+
+    def _plane_points(
+        self,
+        rig: StereoModuleRig,
+        x0: int,
+        y0: int,
+        w: int,
+        h: int,
+        travel: float,
+        z: float,
+        step: int = 1,
+    ) -> FloatArray:
+        """B points where the window's rays (every ``step`` px) meet the plane at z."""
+        uu, vv = np.meshgrid(
+            np.arange(x0, x0 + w, step, dtype=np.float64),
+            np.arange(y0, y0 + h, step, dtype=np.float64),
+        )
+        origin, rays = rig.rays_rect_to_m(uu, vv)
+        t = (z - origin[2]) / np.minimum(rays[..., 2], -1e-6)
+        p = origin + rays * t[..., None]
+        p[..., 0] -= travel
+        return np.asarray(p, dtype=np.float64)
+
+    def _register(
+        self, rig: StereoModuleRig, led_img: NDArray[np.uint8], points_b: FloatArray, led: float
+    ) -> NDArray[np.uint8]:
+        """The LED image resampled at the pixels of the rectified window whose B points
+        are ``points_b`` (h, w, 3): undoes the belt travel between the exposures."""
+        h, w = points_b.shape[:2]
+        pm = points_b.reshape(-1, 3).copy()
+        pm[:, 0] += led
+        uv = rig.left.project_fast(pm).reshape(h, w, 2).astype(np.float32)
+        return np.asarray(
+            cv2.remap(led_img, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR), dtype=np.uint8
+        )
+
+    def _module_defects(
+        self,
+        rig: StereoModuleRig,
+        res: ModuleResult,
+        mask0: NDArray[np.bool_],
+        level: float,
+        led_img: NDArray[np.uint8],
+        model: SurfaceModel,
+        pat: float,
+        led: float,
+    ) -> list[Candidate]:
+        h, w = res.disparity.shape
+        disp = res.disparity
+        valid = np.isfinite(disp) & mask0
+        d0 = np.where(valid, disp, 0.0).astype(np.float32)
+        wv = valid.astype(np.float32)
+        num = cv2.GaussianBlur(d0, (0, 0), 1.2)
+        den = cv2.GaussianBlur(wv, (0, 0), 1.2)
+        dsm = np.where(den > 0.3, num / np.maximum(den, 1e-6), np.nan)
+        uu, vv = np.meshgrid(
+            np.arange(res.x0, res.x0 + w, dtype=np.float64),
+            np.arange(res.y0, res.y0 + h, dtype=np.float64),
+        )
+        raw = rig.rect_pixels_to_b(uu, vv, dsm, pat).reshape(-1, 3)
+        # Keep measured points that agree with the closed surface along their own ray;
+        # elsewhere (holes, dark spots where the laser grid matched one period off) take
+        # the closed surface's hit.
+        inm = mask0.reshape(-1)
+        origin_m, rays = rig.rays_rect_to_m(uu.reshape(-1)[inm], vv.reshape(-1)[inm])
+        origin_b = origin_m - np.array([pat, 0.0, 0.0])
+        t_raw = np.linalg.norm(raw[inm] - origin_b, axis=1)
+        t_mod = model.raycast(origin_b, rays, t_hint=t_raw)
+        agree = np.abs(t_raw - t_mod) < MAX_DEVIATION_MM
+        sel = np.where(agree, t_raw, t_mod)
+        pts = np.full((h * w, 3), np.nan)
+        pts[inm] = origin_b + rays * sel[:, None]
+        good = np.zeros(h * w, bool)
+        good[np.flatnonzero(inm)[agree]] = True
+        dev = np.full(h * w, np.nan)
+        if np.any(good):
+            rm, rp = model.radius_at(raw[good])
+            dev[good] = rp - rm
+        pts = pts.reshape(h, w, 3)
+        on_obj = mask0 & np.isfinite(pts[..., 0]) & (pts[..., 2] > 0.5)
+        belt = rig.belt_points_b(res.x0, res.y0, w, h, pat)
+        reg_pts = np.where(on_obj[..., None], pts, belt)
+        reg = self._register(rig, led_img, reg_pts, led)
+        mask = _object_mask(reg, level)[0] & on_obj
+        pts = np.where(mask[..., None], pts, np.nan)
+        dev_img = np.where(good & mask.reshape(-1), dev, np.nan).reshape(h, w).astype(np.float32)
+        # Normals, view directions and pixel footprints.
+        fm = pts.reshape(-1, 3)
+        okm = mask.reshape(-1)
+        normals = np.full((h * w, 3), np.nan)
+        if np.any(okm):
+            normals[okm] = model.normal_at(fm[okm])
+        cam_b = rig.left.centre_m - np.array([pat, 0.0, 0.0])
+        view = cam_b - fm
+        dist = np.linalg.norm(view, axis=1)
+        view /= np.maximum(dist, 1e-9)[:, None]
+        cosv = np.abs(np.sum(normals * view, axis=1))
+        # Footprint of a pixel: (range / f)^2 / cos(view, normal).
+        area = (dist / rig.f) ** 2 / np.maximum(cosv, 0.2)
+        area_img = np.where(okm, area, np.nan).reshape(h, w).astype(np.float32)
+        # Image direction of +Z at the object's centre.
+        c = model.centre_b + np.array([pat, 0.0, 0.0])
+        pr = rig.to_rect(np.stack([c, c + np.array([0.0, 0.0, 10.0])]))
+        up = (pr[1, :2] / pr[1, 2]) - (pr[0, :2] / pr[0, 2])
+        up = up / max(float(np.linalg.norm(up)), 1e-9)
+        cands = find_candidates(
+            reg,
+            mask,
+            pts.astype(np.float32),
+            dev_img,
+            area_img,
+            normals.reshape(h, w, 3).astype(np.float32),
+            view.reshape(h, w, 3).astype(np.float32),
+            up,
+            rig.module,
+        )
+        # Put each centroid back on the measured surface (the mean of a curved patch lies
+        # inside it): keep its direction from the centre, take the measured radius of
+        # the pixels whose points lie near that direction.
+        for cand in cands:
+            ys, xs = cand.pixels
+            cand.centroid_b = _onto_surface(cand.centroid_b, pts, model.centre_b, (ys, xs))
+            if cand.shading_centroid_b is not None:
+                cand.shading_centroid_b = _onto_surface(
+                    cand.shading_centroid_b, pts, model.centre_b, None
+                )
+        return cands
+
+    def _classify_and_merge(self, cands: list[Candidate], model: SurfaceModel) -> list[Detection]:
+        if not cands or self.classifier is None:
+            return []
+        feats = np.stack([c.features for c in cands])
+        _, proba = predict(self.classifier, feats)
+        classes = [str(c) for c in self.classifier.classes_]
+        # Cluster candidates of the same defect (seen by both modules).
+        n = len(cands)
+        parent = list(range(n))
+
+        def find(i: int) -> int:
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        for i in range(n):
+            for j in range(i + 1, n):
+                if cands[i].module == cands[j].module:
+                    continue
+                di = 2 * math.sqrt(cands[i].area_mm2 / math.pi)
+                dj = 2 * math.sqrt(cands[j].area_mm2 / math.pi)
+                lim = max(3.0, 0.35 * (di + dj))
+                if np.linalg.norm(cands[i].centroid_b - cands[j].centroid_b) < lim:
+                    parent[find(i)] = find(j)
+        groups: dict[int, list[int]] = {}
+        for i in range(n):
+            groups.setdefault(find(i), []).append(i)
+        dets: list[Detection] = []
+        min_d = 0.7 * self.settings.min_defect_diameter_mm
+        for members in groups.values():
+            wts = np.array([max(cands[i].view_cos, 0.05) ** 2 for i in members])
+            pr = (proba[members] * wts[:, None]).sum(axis=0) / wts.sum()
+            k = int(np.argmax(pr))
+            cls = classes[k]
+            if cls == NONE_CLASS:
+                continue
+            cents: list[FloatArray] = []
+            for i in members:
+                sc = cands[i].shading_centroid_b
+                cents.append(
+                    sc if cls in SHADING_CLASSES and sc is not None else cands[i].centroid_b
+                )
+            cen = (np.stack(cents) * wts[:, None]).sum(0) / wts.sum()
+            best = members[int(np.argmax(wts))]
+            area = cands[best].area_mm2
+            if 2.0 * math.sqrt(area / math.pi) < min_d:
+                continue
+            nrm = model.normal_at(cen[None, :])[0]
+            dets.append(
+                Detection(cls, float(pr[k]), cen, nrm, float(area), [cands[i] for i in members])
+            )
+        return dets
+
+    def _result(self, oid: int, an: Analysis) -> ObjectInspection:
+        goals: list[DefectGoal] = []
+        lo = self.settings.l_offset_mm
+        for det in an.detections:
+            tr = Treatment(self.settings.treatments.get(det.defect_class, Treatment.IGNORE.value))
+            if tr is Treatment.IGNORE:
+                continue
+            s = det.centroid_b
+            n = det.normal_b
+            approach = -n if tr is Treatment.MILL else np.array([0.0, 0.0, -1.0])
+            goal = s - lo * approach
+            goals.append(
+                DefectGoal(
+                    defect_id=len(goals),
+                    defect_class=det.defect_class,
+                    treatment=tr,
+                    surface_mm=_v3(s),
+                    normal=_v3(n),
+                    goal_mm=_v3(goal),
+                    approach_dir=_v3(approach),
+                    radius_mm=float(math.sqrt(det.area_mm2 / math.pi)),
+                    area_mm2=det.area_mm2,
+                    score=det.score,
+                )
+            )
+        pts = an.model.sample_points()
+        lo_p, hi_p = pts.min(axis=0), pts.max(axis=0)
+        return ObjectInspection(
+            object_id=oid,
+            status=InspectionStatus.OK,
+            goals=tuple(goals),
+            centroid_mm=_v3(pts.mean(axis=0)),
+            size_mm=_v3(hi_p - lo_p),
+            surface_mm=tuple(_v3(p) for p in pts),
+        )
+
+
+def _onto_surface(
+    p: FloatArray,
+    pts: FloatArray,
+    centre: FloatArray,
+    pixels: tuple[NDArray[np.intp], NDArray[np.intp]] | None,
+    cone_mm: float = 1.5,
+) -> FloatArray:
+    """``p`` moved along its direction from ``centre`` onto the measured points
+    ``pts`` (h, w, 3): the median radius of the points within ``cone_mm`` of that ray
+    (of ``pixels`` if given, else of all)."""
+    cand = pts[pixels] if pixels is not None else pts.reshape(-1, 3)
+    cand = cand[np.isfinite(cand[:, 0])]
+    q = p - centre
+    nq = float(np.linalg.norm(q))
+    if nq < 1e-6 or cand.shape[0] == 0:
+        return p
+    d = q / nq
+    rel = cand - centre
+    along = rel @ d
+    perp = np.linalg.norm(rel - along[:, None] * d, axis=1)
+    near = (perp < cone_mm) & (along > 0)
+    if near.sum() < 3:
+        near = perp < 2.0 * cone_mm
+        if near.sum() < 3:
+            return p
+    return np.asarray(centre + d * float(np.median(along[near])), dtype=np.float64)
+
+
+def _v3(v: FloatArray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _object_mask(
+    reg_bgr: NDArray[np.uint8], level: float | None = None
+) -> tuple[NDArray[np.bool_], float]:
+    """The object in a registered LED window, by contour.
+
+    The belt is dark and grey, skin (and its defects) coloured: threshold the colour
+    saturation (Otsu over the window unless ``level`` is given), together with the
+    brightness above twice the belt's, close small gaps, fill the largest outer
+    contour. Returns (mask, saturation threshold used).
+    """
+    hsv = cv2.cvtColor(cv2.GaussianBlur(reg_bgr, (5, 5), 1.2), cv2.COLOR_BGR2HSV)
+    sat = hsv[..., 1]
+    val = hsv[..., 2]
+    if level is None:
+        otsu, _ = cv2.threshold(sat, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        level = float(otsu)
+    belt_v = float(np.median(val[sat <= level])) if np.any(sat <= level) else 0.0
+    th0 = (((sat > level) & (val > 12)) | (val > 2.0 * belt_v + 20.0)).astype(np.uint8) * 255
+    th = np.asarray(cv2.morphologyEx(th0, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)), np.uint8)
+    contours, _ = cv2.findContours(th, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = np.zeros(sat.shape, np.uint8)
+    if contours:
+        big = max(contours, key=cv2.contourArea)
+        cv2.drawContours(out, [big], -1, 255, thickness=cv2.FILLED)
+    return np.asarray(out > 0), float(level)

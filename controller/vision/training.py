@@ -1,0 +1,132 @@
+"""Labelled data from the scene renderer, and scoring against its ground truth.
+
+Offline tools only (training, benchmark): they import ``sim_hw.scene`` for scenes and
+ground truth, which the running cell never does.
+
+* :func:`product_for` - the product range and defect mix of a recipe name.
+* :func:`render_dataset` - renders seeded objects, runs the pipeline without a
+  classifier and labels each candidate region with the class of the true defect it
+  lies on (or ``none``).
+* :func:`match_detections` - one-to-one matching of detections to true defects by
+  distance in B.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.vision.classifier import NONE_CLASS
+from controller.vision.defects import Candidate
+from controller.vision.pipeline import Analysis, VisionPipeline, VisionSettings
+from sim_hw.objects import DefectMix, ProductRange, TuberSpec, generate_objects
+from sim_hw.scene import CameraRig, GroundTruth, render_scene
+
+FloatArray = NDArray[np.float64]
+
+MATCH_SLACK_MM = 2.0
+
+
+def product_for(recipe: str) -> ProductRange:
+    """Size range of the product of a recipe (``potato`` or ``apple``)."""
+    if recipe.startswith("apple"):
+        return ProductRange(length_mm=(58.0, 80.0), width_mm=(58.0, 80.0), height_mm=(50.0, 70.0))
+    return ProductRange()
+
+
+def scenes(
+    recipe: str, n: int, seed: int, rig: CameraRig
+) -> Iterator[tuple[TuberSpec, object, GroundTruth]]:
+    """``n`` seeded (tuber, bundle, ground truth) triples for ``recipe``."""
+    rng = np.random.default_rng(seed)
+    objs = generate_objects(rng, n, product_for(recipe), DefectMix(), (30.0, 60.0))
+    for i, obj in enumerate(objs):
+        vel = float(rng.uniform(200.0, 500.0))
+        bundle, gt = render_scene(obj, i, rig, rng, velocity_mm_s=vel, recipe=recipe)
+        yield obj, bundle, gt
+
+
+def label_candidates(cands: list[Candidate], gt: GroundTruth) -> list[str]:
+    """Class of the true defect each candidate's centroid lies on, else ``none``."""
+    labels = []
+    for c in cands:
+        best = NONE_CLASS
+        best_d = math.inf
+        for d in gt.defects:
+            dist = float(np.linalg.norm(c.centroid_b - np.asarray(d.centre_b)))
+            if dist <= d.radius_mm + MATCH_SLACK_MM and dist < best_d:
+                best, best_d = d.defect_class, dist
+        labels.append(best)
+    return labels
+
+
+@dataclass
+class Dataset:
+    features: FloatArray
+    labels: list[str]
+    objects: int
+    seed: int
+
+
+def render_dataset(recipe: str, n: int, seed: int, rig: CameraRig) -> Dataset:
+    """Candidate features and labels from ``n`` rendered objects."""
+    pipe = VisionPipeline(rig.calibration, VisionSettings(), None, load_model=False)
+    feats: list[FloatArray] = []
+    labels: list[str] = []
+    for _, bundle, gt in scenes(recipe, n, seed, rig):
+        try:
+            an = pipe.analyse(bundle)  # type: ignore[arg-type]
+        except ValueError:
+            continue
+        feats += [c.features for c in an.candidates]
+        labels += label_candidates(an.candidates, gt)
+    x = np.stack(feats) if feats else np.zeros((0, 1))
+    return Dataset(x, labels, n, seed)
+
+
+@dataclass
+class MatchResult:
+    true_total: int
+    detected: int
+    matched: int
+    class_correct: int
+    centroid_errors_mm: list[float]
+    confusion: dict[str, dict[str, int]]
+
+
+def match_detections(an: Analysis, gt: GroundTruth, min_diameter_mm: float = 3.0) -> MatchResult:
+    """Greedy one-to-one matching (nearest first) of detections to true defects of
+    diameter >= ``min_diameter_mm``; a pair matches within radius + 2 mm."""
+    truths = [d for d in gt.defects if 2.0 * d.radius_mm >= min_diameter_mm]
+    pairs = []
+    for i, det in enumerate(an.detections):
+        for j, d in enumerate(truths):
+            dist = float(np.linalg.norm(det.centroid_b - np.asarray(d.centre_b)))
+            if dist <= d.radius_mm + MATCH_SLACK_MM:
+                pairs.append((dist, i, j))
+    pairs.sort()
+    used_d: set[int] = set()
+    used_t: set[int] = set()
+    errs: list[float] = []
+    correct = 0
+    confusion: dict[str, dict[str, int]] = {}
+    for dist, i, j in pairs:
+        if i in used_d or j in used_t:
+            continue
+        used_d.add(i)
+        used_t.add(j)
+        errs.append(dist)
+        t_cls = truths[j].defect_class
+        p_cls = an.detections[i].defect_class
+        confusion.setdefault(t_cls, {}).setdefault(p_cls, 0)
+        confusion[t_cls][p_cls] += 1
+        correct += int(t_cls == p_cls)
+    for j, d in enumerate(truths):
+        if j not in used_t:
+            confusion.setdefault(d.defect_class, {}).setdefault("missed", 0)
+            confusion[d.defect_class]["missed"] += 1
+    return MatchResult(len(truths), len(an.detections), len(used_d), correct, errs, confusion)
