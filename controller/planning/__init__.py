@@ -7,6 +7,7 @@
   greedy planner and a scikit-image Dijkstra; :class:`NoPathError`.
 * :mod:`.smoothing`: line-of-sight shortcutting of a cell path to corners.
 * :mod:`.planner`: :func:`plan_in_mm` and the picklable job for a planning worker.
+* :mod:`.worker`: :class:`PlanningWorker`, a process to submit jobs to and poll.
 * :mod:`.reference`: slow, plain searches the planners are checked against.
 """
 
@@ -33,6 +34,7 @@ from controller.planning.search import (
     plan_path,
 )
 from controller.planning.smoothing import line_of_sight, segment_cells, smooth_path
+from controller.planning.worker import PlanningWorker
 from controller.planning.workspace import (
     Workspace,
     belt_shift_mm,
@@ -50,6 +52,7 @@ __all__ = [
     "PlanFailure",
     "PlanJob",
     "PlanResult",
+    "PlanningWorker",
     "Workspace",
     "belt_shift_mm",
     "belt_to_machine",

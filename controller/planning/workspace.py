@@ -36,7 +36,8 @@ cover a smooth object up to a fraction of a cell, and a point of a straight move
 between free cells stays within half a cell diagonal of a free centre; no hard
 bound on the true clearance follows, but ``controller bench plan`` measures it
 against the true surfaces (docs/benchmarks.md, Planning: with 4 mm cells and 5 mm
-inflation the corner paths kept at least 5.0 mm from every tuber).
+inflation the corner paths kept at least 3.9 mm from every tuber, p1 4.4 mm; measured
+to the cube centres instead, it was 2.3 mm).
 """
 
 from __future__ import annotations

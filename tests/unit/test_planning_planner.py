@@ -123,3 +123,27 @@ def test_planned_corners_stay_out_of_the_true_object() -> None:
     rho = np.sqrt((((pts - centre) / axes) ** 2).sum(axis=1))
     assert rho.min() > 1.0  # never inside the ellipsoid
     assert pts[:, 2].min() > 0.0  # nor in the belt
+
+
+def test_planning_worker_runs_jobs_in_another_process() -> None:
+    import time
+
+    from controller.planning.worker import PlanningWorker
+
+    ws = scene()
+    worker = PlanningWorker()
+    try:
+        good = worker.submit(PlanJob(ws, START, GOAL, tag="a"))
+        bad = worker.submit(PlanJob(ws, START, (150.0, 0.0, 25.0), tag="b"))
+        outcomes: dict[int, PlanResult | PlanFailure] = {}
+        deadline = time.monotonic() + 60.0
+        while len(outcomes) < 2 and time.monotonic() < deadline:
+            outcomes.update(worker.poll())  # never blocks
+            time.sleep(0.01)
+        assert worker.pending == 0
+        result, failure = outcomes[good], outcomes[bad]
+        assert isinstance(result, PlanResult) and result.tag == "a"
+        assert result.cells == plan_in_mm(ws, START, GOAL).cells
+        assert isinstance(failure, PlanFailure) and "inside object 3" in failure.reason
+    finally:
+        worker.close()
