@@ -57,7 +57,9 @@ def test_twenty_objects_are_tracked_treated_and_recorded(run20) -> None:  # type
     assert rep["vision"] == "oracle"
     assert d["true"] > 10
     assert d["treated"] >= 0.8 * d["feasible"]
-    assert d["removed"] == d["treated"]  # every treatment with oracle goals removes its defect
+    # Every treatment with oracle goals removes its defect (a jet stopped at the window
+    # end may still have covered its defect: removed, yet recorded missed).
+    assert d["removed"] >= d["treated"]
     assert d["false_treatments"] == 0
     assert d["removed_of_feasible_pct"] >= 90.0
     assert rep["final_state"] not in ("FAULT", "ESTOP")
