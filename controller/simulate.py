@@ -835,6 +835,9 @@ def run(args: argparse.Namespace) -> int:
         except StartupError as exc:
             print(f"start-up failed: {exc}", file=sys.stderr)
             return 1
+        except Exception as exc:  # e.g. a model file whose checksum differs: say so, cleanly
+            print(f"simulate: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 2
         reports[pol or recipe.scheduling.policy.value] = res.report
         if i == 0:
             main, main_run = res, lr

@@ -75,7 +75,7 @@ def three_move(req: PlanRequest) -> PlanResult:
     return PlanResult(req.ticket, tuple(corners), True, method="three_move")
 
 
-PLAN_MARGIN_XY_MM = 60.0
+PLAN_MARGIN_XY_MM = 150.0
 PLAN_MARGIN_Z_MM = 30.0
 
 
