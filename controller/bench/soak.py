@@ -1,0 +1,425 @@
+"""``controller bench soak --minutes M``: the daemon and sim_hw in real time, faults
+injected at random times and cleared, for M minutes; prints one JSON report.
+
+Both processes run in a private network namespace (``unshare -n``, loopback only,
+``239.0.0.0/8`` routed to ``lo``) on python-can's ``udp_multicast`` transport, so no
+frame leaves the machine; it needs root. This process stays outside and talks to
+both through their Unix control sockets: sim_hw's fault injection line protocol
+(:mod:`sim_hw.control`) and the daemon's control socket (:mod:`controller.ops.control`,
+what ``cellctl`` uses).
+
+Each fault is injected while the cell is working (WAIT or busy), must bring the cell
+to FAULT or ESTOP (detected), is then cleared at sim_hw, and the cell is reset until
+the reset is accepted and the cell is back in WAIT (handled). The report:
+
+* ``cycles``, ``lost_cycles``, ``overruns`` of the daemon's fast task;
+* ``faults``: injected, detected, handled, per kind, the unhandled ones, and
+  faults nobody injected (the cell's own; recorded, then reset like the others);
+* ``records``: objects seen by the cell, object rows written (must be equal),
+  rows still in flight when the daemon stopped, records dropped;
+* ``rss_kib``: the daemon's resident memory at start (cell in WAIT) and at the end,
+  and the growth in percent.
+
+Exit code 0 when every injected fault was handled, no other fault happened and the
+records are complete,
+1 otherwise, 2 when the soak cannot run here (no root, no ``unshare``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import random
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from controller.ops.control import ControlClientError, request
+from sim_hw.control import send_command
+
+ROOT = Path(__file__).resolve().parents[2]
+GROUP = "239.74.163.2"
+NS_SETUP = "ip link set lo up && ip route add 239.0.0.0/8 dev lo"
+RT_PRIORITY = 40
+READY_S = 30.0
+DETECT_S = 5.0
+RECOVER_S = 30.0
+POLL_S = 0.2
+STOP_S = 20.0
+OBJECTS_PER_MINUTE = 120  # at 0.5 m/s and 150-300 mm gaps about 100 pass a minute
+
+
+@dataclass(frozen=True)
+class FaultKind:
+    """A fault sim_hw can inject, how to clear it, and what the cell must show."""
+
+    name: str
+    inject: str
+    clear: str | None
+    hold_s: float = 0.5
+
+
+FAULTS: tuple[FaultKind, ...] = (
+    FaultKind("estop", "estop open", "estop close"),
+    FaultKind("drive_fault", "trip axis_y 0x2310", None),
+    FaultKind("drive_fault_persistent", "trip axis_x 0x3210 persistent", "clear axis_x", 1.0),
+    FaultKind("node_silent", "silence axis_z on", "silence axis_z off"),
+    FaultKind("encoder_silent", "silence belt_encoder on", "silence belt_encoder off"),
+    FaultKind("tpdo_drop", "drop axis_x 10", None),
+    FaultKind("error_frames", "errorframes 3", None),
+    FaultKind("encoder_jump", "encoder jump 2000", None),
+    FaultKind("encoder_freeze", "encoder freeze", "encoder release", 1.0),
+)
+
+
+@dataclass
+class Tally:
+    injected: int = 0
+    detected: int = 0
+    handled: int = 0
+    per_kind: dict[str, list[int]] = field(default_factory=dict)
+    unhandled: list[str] = field(default_factory=list)
+
+    def count(self, kind: str, column: int) -> None:
+        self.per_kind.setdefault(kind, [0, 0, 0])[column] += 1
+
+
+class Namespace:
+    """A private network namespace (a holder process) and processes started in it."""
+
+    def __init__(self, workdir: Path, lifetime_s: float) -> None:
+        self.workdir = workdir
+        self.holder = subprocess.Popen(
+            ["unshare", "-n", "sh", "-c", f"{NS_SETUP} && exec sleep {math.ceil(lifetime_s)}"],
+            start_new_session=True,
+        )
+        self.procs: list[tuple[subprocess.Popen[bytes], IO[bytes]]] = []
+        deadline = time.monotonic() + 5.0
+        while True:
+            out = subprocess.run(self.enter(["ip", "route"]), capture_output=True, text=True)
+            if "239.0.0.0/8" in out.stdout:
+                break
+            if time.monotonic() > deadline or self.holder.poll() is not None:
+                self.close()
+                raise RuntimeError(f"network namespace not ready: {out.stderr.strip()}")
+            time.sleep(0.02)
+        names = subprocess.run(
+            self.enter([sys.executable, "-c", "import socket; print(socket.if_nameindex())"]),
+            capture_output=True,
+            text=True,
+        ).stdout
+        if "'lo'" not in names or names.count(",") > 1:
+            self.close()
+            raise RuntimeError(f"namespace has more than loopback: {names.strip()}")
+
+    def enter(self, argv: Sequence[str]) -> list[str]:
+        return ["nsenter", f"--net=/proc/{self.holder.pid}/ns/net", "--", *argv]
+
+    def spawn(self, argv: Sequence[str], name: str) -> subprocess.Popen[bytes]:
+        if shutil.which("chrt"):
+            argv = ["chrt", "-f", str(RT_PRIORITY), *argv]
+        log = open(self.workdir / f"{name}.log", "wb")  # noqa: SIM115
+        env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            self.enter(argv),
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
+        self.procs.append((proc, log))
+        return proc
+
+    def close(self) -> None:
+        for proc, _ in self.procs:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc, log in self.procs:
+            try:
+                proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=5.0)
+            log.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.holder.pid, signal.SIGKILL)
+        self.holder.wait(timeout=5.0)
+
+
+def _cannot_run() -> str | None:
+    if os.geteuid() != 0:
+        return "the soak needs root for unshare -n"
+    for tool in ("unshare", "nsenter", "ip"):
+        if shutil.which(tool) is None:
+            return f"the soak needs {tool}"
+    return None
+
+
+def rss_kib(pid: int) -> int:
+    """Resident set size (KiB) of ``pid`` from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(POLL_S)
+    return cond()
+
+
+class Soak:
+    def __init__(self, args: argparse.Namespace, workdir: Path) -> None:
+        self.args = args
+        self.workdir = workdir
+        self.ctrl_sock = workdir / "control.sock"
+        self.sim_sock = workdir / "sim.sock"
+        self.db = workdir / "production.sqlite"
+        self.rng = random.Random(args.seed)
+        self.tally = Tally()
+        self.last_status: dict[str, Any] = {}
+        self.spontaneous: list[str] = []
+
+    def status(self) -> dict[str, Any]:
+        try:
+            reply = request(self.ctrl_sock, {"cmd": "status"}, timeout_s=2.0)
+        except ControlClientError:
+            return self.last_status
+        st = reply.get("status", reply)
+        if isinstance(st, dict) and "state" in st:
+            self.last_status = st
+        return self.last_status
+
+    def state(self) -> str:
+        return str(self.status().get("state", ""))
+
+    def sim(self, line: str) -> bool:
+        try:
+            return bool(send_command(self.sim_sock, line).get("ok"))
+        except OSError:
+            return False
+
+    def reset(self) -> bool:
+        try:
+            reply = request(self.ctrl_sock, {"cmd": "reset"}, timeout_s=2.0)
+        except ControlClientError:
+            return False
+        return reply.get("ok") is True
+
+    def recover(self) -> bool:
+        """Ask for a reset until the cell is back in WAIT (refusals are expected while
+        the cause persists or during start-up)."""
+        deadline = time.monotonic() + RECOVER_S
+        while time.monotonic() < deadline:
+            st = self.state()
+            if st == "WAIT":
+                return True
+            if st in ("FAULT", "ESTOP"):
+                self.reset()
+            time.sleep(POLL_S)
+        return False
+
+    def one_fault(self, fault: FaultKind) -> None:
+        t = self.tally
+        t.injected += 1
+        t.count(fault.name, 0)
+        if not self.sim(fault.inject):
+            t.unhandled.append(f"{fault.name}: injection refused")
+            return
+        if not _wait(lambda: self.state() in ("FAULT", "ESTOP"), DETECT_S):
+            t.unhandled.append(f"{fault.name}: not detected (state {self.state()})")
+            if fault.clear:
+                self.sim(fault.clear)
+            return
+        t.detected += 1
+        t.count(fault.name, 1)
+        time.sleep(fault.hold_s)
+        if fault.clear:
+            self.sim(fault.clear)
+        if self.recover():
+            t.handled += 1
+            t.count(fault.name, 2)
+        else:
+            t.unhandled.append(
+                f"{fault.name}: not recovered (state {self.state()}, fault"
+                f" {self.last_status.get('faults', {}).get('active')})"
+            )
+
+    def run(self) -> dict[str, Any]:
+        a = self.args
+        seconds = a.minutes * 60.0
+        cam = self.workdir / "camera"
+        cam.mkdir(exist_ok=True)
+        objects = max(10, math.ceil(a.minutes * OBJECTS_PER_MINUTE))
+        ns = Namespace(self.workdir, seconds + 300.0)
+        bus = ["--bus-interface", "udp_multicast", "--bus-channel", GROUP]
+        cell = str(ROOT / a.cell)
+        try:
+            ns.spawn(
+                [
+                    sys.executable,
+                    "-m",
+                    "sim_hw",
+                    "--cell",
+                    cell,
+                    *bus,
+                    "--objects",
+                    str(objects),
+                    "--seed",
+                    str(a.seed),
+                    "--gap-mm",
+                    "150",
+                    "300",
+                    "--camera-dir",
+                    str(cam),
+                    "--control",
+                    str(self.sim_sock),
+                ],
+                "sim_hw",
+            )
+            if not _wait(self.sim_sock.exists, READY_S):
+                raise RuntimeError("sim_hw did not open its control socket")
+            daemon = ns.spawn(
+                [
+                    sys.executable,
+                    "-m",
+                    "controller.cli",
+                    "run",
+                    "--cell",
+                    cell,
+                    "--recipe",
+                    str(ROOT / a.recipe),
+                    *bus,
+                    "--socket",
+                    str(self.ctrl_sock),
+                    "--records",
+                    str(self.db),
+                    "--vision",
+                    "oracle",
+                    "--camera-dir",
+                    str(cam),
+                ],
+                "daemon",
+            )
+            if not _wait(lambda: self.state() == "WAIT", READY_S):
+                raise RuntimeError(f"the cell did not reach WAIT (state {self.state()!r})")
+            rss0 = rss_kib(daemon.pid)
+            t_end = time.monotonic() + seconds
+            next_fault = time.monotonic() + self.rng.expovariate(1.0 / a.fault_every_s)
+            while time.monotonic() < t_end:
+                st = self.state()
+                if st in ("FAULT", "ESTOP"):
+                    # Not injected: a fault of the cell itself; record it and recover.
+                    self.spontaneous.append(str(self.last_status.get("faults", {}).get("active")))
+                    self.recover()
+                elif time.monotonic() >= next_fault and st == "WAIT":
+                    self.one_fault(self.rng.choice(FAULTS))
+                    next_fault = time.monotonic() + self.rng.expovariate(1.0 / a.fault_every_s)
+                time.sleep(POLL_S)
+            final = self.status()
+            rss1 = rss_kib(daemon.pid)
+            daemon.send_signal(signal.SIGTERM)
+            try:
+                code = daemon.wait(timeout=STOP_S)
+            except subprocess.TimeoutExpired:
+                code = -1
+        finally:
+            ns.close()
+        return self.report(final, rss0, rss1, code)
+
+    def report(self, final: dict[str, Any], rss0: int, rss1: int, exit_code: int) -> dict[str, Any]:
+        rows: dict[str, int] = {}
+        with contextlib.closing(sqlite3.connect(self.db)) as con:
+            rows = dict(con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status"))
+        cyc = final.get("cycle", {})
+        objs = final.get("objects", {})
+        seen = int(objs.get("triggered", 0))
+        written = sum(rows.values())
+        t = self.tally
+        rep = {
+            "minutes": self.args.minutes,
+            "seed": self.args.seed,
+            "transport": "udp_multicast in a private network namespace",
+            "cycles": int(cyc.get("count", 0)),
+            "lost_cycles": int(cyc.get("lost", 0)),
+            "overruns": int(cyc.get("overruns", 0)),
+            "faults": {
+                "injected": t.injected,
+                "detected": t.detected,
+                "handled": t.handled,
+                "per_kind": {
+                    k: dict(zip(("injected", "detected", "handled"), v, strict=True))
+                    for k, v in sorted(t.per_kind.items())
+                },
+                "unhandled": t.unhandled,
+                "not_injected": self.spontaneous,
+            },
+            "records": {
+                "objects_seen": seen,
+                "object_rows": written,
+                "by_status": rows,
+                "equal": seen == written,
+                "dropped": int(final.get("records", {}).get("dropped", 0)),
+            },
+            "rss_kib": {
+                "start": rss0,
+                "end": rss1,
+                "growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2) if rss0 else None,
+            },
+            "daemon_exit_code": exit_code,
+            "workdir": str(self.workdir),
+        }
+        return rep
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--minutes", type=float, default=1.0, help="soak duration")
+    parser.add_argument("--seed", type=int, default=1, help="seed of faults and objects")
+    parser.add_argument("--cell", default="config/cell.yaml", help="cell file")
+    parser.add_argument("--recipe", default="config/recipes/potato.yaml", help="recipe file")
+    parser.add_argument(
+        "--fault-every-s", type=float, default=15.0, help="mean time between injected faults"
+    )
+    parser.add_argument("--out", default="runs/soak", help="folder for logs and records")
+
+
+def run(args: argparse.Namespace) -> int:
+    why = _cannot_run()
+    if why:
+        print(json.dumps({"error": why}))
+        return 2
+    workdir = Path(args.out).resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    for stale in ("control.sock", "sim.sock"):
+        (workdir / stale).unlink(missing_ok=True)
+    for suffix in ("", "-wal", "-shm"):
+        (workdir / f"production.sqlite{suffix}").unlink(missing_ok=True)
+    try:
+        rep = Soak(args, workdir).run()
+    except RuntimeError as exc:
+        print(json.dumps({"error": str(exc), "workdir": str(workdir)}))
+        return 1
+    print(json.dumps(rep, indent=2, sort_keys=True))
+    ok = (
+        rep["faults"]["handled"] == rep["faults"]["injected"]
+        and not rep["faults"]["not_injected"]
+        and rep["records"]["equal"]
+        and rep["daemon_exit_code"] == 0
+    )
+    return 0 if ok else 1
