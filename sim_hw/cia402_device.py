@@ -30,6 +30,13 @@ _VOLTAGE_STATES = frozenset(
 )
 
 
+_BASE_STATUSWORD = {
+    state: bits | _REMOTE | (_VOLTAGE_ENABLED if state in _VOLTAGE_STATES else 0)
+    for state, bits in STATUSWORD_OF_STATE.items()
+}
+"""Statusword of each state with the remote and voltage-enabled bits (no extra bits)."""
+
+
 class DriveStateMachine:
     """Device-side CiA 402 state machine.
 
@@ -120,7 +127,4 @@ class DriveStateMachine:
 
     def statusword(self, extra: int = 0) -> int:
         """Statusword 0x6041: state bits, voltage enabled, remote, plus ``extra`` bits."""
-        sw = STATUSWORD_OF_STATE[self.state] | _REMOTE | extra
-        if self.state in _VOLTAGE_STATES:
-            sw |= _VOLTAGE_ENABLED
-        return sw
+        return _BASE_STATUSWORD[self.state] | extra

@@ -35,8 +35,11 @@ _CSP: Final = int(o.OperationMode.CYCLIC_SYNC_POSITION)
 _CONTROLWORD: Final = o.CONTROLWORD
 _MODES_OF_OPERATION: Final = o.MODES_OF_OPERATION
 _TARGET_POSITION_KEY: Final = (o.TARGET_POSITION, 0)
+_TARGET_VELOCITY_KEY: Final = (o.TARGET_VELOCITY, 0)
 _ENABLED: Final = DriveState.OPERATION_ENABLED
 _NUMBER: Final = (int, float)
+TWO_PI: Final = 2.0 * math.pi
+BRAKE_FACTOR: Final = 2.0 * BRAKE_MARGIN
 _PV: Final = int(o.OperationMode.PROFILE_VELOCITY)
 _PARAMETERS: Final = frozenset(
     {
@@ -205,7 +208,7 @@ class AxisDrive(Cia402Drive):
     def status_extra(self) -> int:
         extra = 0
         error = abs(self.reference - self.position)
-        if self.sm.state is DriveState.OPERATION_ENABLED and self.mode == _CSP:
+        if self.sm.state is _ENABLED and self.mode == _CSP:
             extra |= _SW_FOLLOWS
             if error > self.fe_window:
                 extra |= _SW_FOLLOWING_ERROR
@@ -253,7 +256,11 @@ class AxisDrive(Cia402Drive):
         else:  # get_int without the live lookup (the target is a plain value)
             v = self.values.get(_TARGET_POSITION_KEY, 0)
             target = int(v) if isinstance(v, _NUMBER) else 0
-        clamped = min(max(target, self.limit_lo), self.limit_hi)
+        clamped = target  # min(max(target, lo), hi)
+        if self.limit_lo > clamped:
+            clamped = self.limit_lo
+        if self.limit_hi < clamped:
+            clamped = self.limit_hi
         self.limited = clamped != target
         self.ref_start = self.ref_end
         self.ref_end = float(clamped)
@@ -263,7 +270,7 @@ class AxisDrive(Cia402Drive):
     def advance(self, t_ns: int, dt_s: float) -> None:
         if dt_s <= 0.0:
             return
-        if self._reactions(dt_s):
+        if self.sm.state is not _ENABLED and self._reactions(dt_s):
             self.reference = self.position
             return
         if self.halt or self.mode != _CSP:
@@ -272,27 +279,45 @@ class AxisDrive(Cia402Drive):
             self.reference = self.position
             return
         period = self.interpolation_s
-        frac = (t_ns - self.ref_t0_ns) / NS_PER_S / period
+        elapsed = (t_ns - self.ref_t0_ns) / NS_PER_S
+        frac = elapsed / period
         if frac >= 1.0:
             r_end = self.ref_end
-            v_ff = 0.0 if (t_ns - self.ref_t0_ns) / NS_PER_S - dt_s >= period else self.v_ff
+            v_ff = 0.0 if elapsed - dt_s >= period else self.v_ff
         else:
             r_end = self.ref_start + (self.ref_end - self.ref_start) * frac
             v_ff = self.v_ff
         self.reference = r_end
         dyn = self.dyn
-        gain = min(1.0, 2.0 * math.pi * dyn.bandwidth_hz * dt_s)
-        error = r_end - self.position - v_ff * dt_s
+        # The clamps below are min(max(x, lo), hi) written out (same results, NaN too).
+        gain = TWO_PI * dyn.bandwidth_hz * dt_s
+        if not gain < 1.0:
+            gain = 1.0
+        position = self.position
+        velocity = self.velocity
+        error = r_end - position - v_ff * dt_s
         v_fb = gain * error / dt_s
         # Never faster than the axis can still brake within the remaining error.
-        v_brake = math.sqrt(2.0 * BRAKE_MARGIN * dyn.max_acceleration * abs(error))
-        v_fb = min(max(v_fb, -v_brake), v_brake)
+        v_brake = math.sqrt(BRAKE_FACTOR * dyn.max_acceleration * abs(error))
+        if -v_brake > v_fb:
+            v_fb = -v_brake
+        if v_brake < v_fb:
+            v_fb = v_brake
         v_cmd = v_ff + v_fb
         vmax = dyn.max_velocity
-        v_cmd = min(max(v_cmd, -vmax), vmax)
+        if -vmax > v_cmd:
+            v_cmd = -vmax
+        if vmax < v_cmd:
+            v_cmd = vmax
         dv_max = dyn.max_acceleration * dt_s
-        v_new = min(max(v_cmd, self.velocity - dv_max), self.velocity + dv_max)
-        self.position += 0.5 * (self.velocity + v_new) * dt_s
+        v_new = v_cmd
+        lo = velocity - dv_max
+        if lo > v_new:
+            v_new = lo
+        hi = velocity + dv_max
+        if hi < v_new:
+            v_new = hi
+        self.position = position + 0.5 * (velocity + v_new) * dt_s
         self.velocity = v_new
 
 
@@ -306,15 +331,27 @@ class BeltDrive(Cia402Drive):
         return _SW_TARGET_REACHED if abs(self.velocity - target) < 1.0 else 0
 
     def advance(self, t_ns: int, dt_s: float) -> None:
-        if dt_s <= 0.0 or self._reactions(dt_s):
+        if dt_s <= 0.0 or (self.sm.state is not _ENABLED and self._reactions(dt_s)):
             return
         target = 0.0
         if self.mode == _PV and not self.halt:
-            target = float(self.get_int(o.TARGET_VELOCITY))
-        accelerating = abs(target) > abs(self.velocity)
+            if _TARGET_VELOCITY_KEY in self.live:
+                target = float(self.get_int(o.TARGET_VELOCITY))
+            else:  # get_int without the live lookup (the target is a plain value)
+                v = self.values.get(_TARGET_VELOCITY_KEY, 0)
+                target = float(int(v) if isinstance(v, _NUMBER) else 0)
+        velocity = self.velocity
+        accelerating = abs(target) > abs(velocity)
         dv = (self.profile_accel if accelerating else self.profile_decel) * dt_s
-        v_new = min(max(target, self.velocity - dv), self.velocity + dv)
-        self.position += 0.5 * (self.velocity + v_new) * dt_s
+        # min(max(target, lo), hi) written out (same results).
+        v_new = target
+        lo = velocity - dv
+        if lo > v_new:
+            v_new = lo
+        hi = velocity + dv
+        if hi < v_new:
+            v_new = hi
+        self.position += 0.5 * (velocity + v_new) * dt_s
         self.velocity = v_new
 
 

@@ -183,6 +183,7 @@ class SimPlant:
                 node = self.io
             self.nodes[n.name] = node
         self._node_list = list(self.nodes.values())
+        self._axis_list = list(self.axes.values())
         if isinstance(bus, LockstepBus):
             fast = bus.sender()
             for node in self._node_list:
@@ -308,20 +309,22 @@ class SimPlant:
                 node.power_on(max(self.t_ns, self._boot_at_ns))
         if t_ns <= self.t_ns:
             return
+        axes = self._axis_list
+        bd = self.belt_drive
         while self.t_ns < t_ns:
             t_next = min(t_ns, self.t_ns + MAX_STEP_NS)
             dt = (t_next - self.t_ns) / NS_PER_S
             self.t_ns = t_next
-            for axis in self.axes.values():
+            for axis in axes:
                 axis.advance(t_next, dt)
-            bd = self.belt_drive
             if bd is not None:
                 v0 = bd.velocity
                 bd.advance(t_next, dt)
                 self.travel_mm += 0.5 * (v0 + bd.velocity) * dt / self.cell.belt.drive_counts_per_mm
         if self._booted:
+            t = self.t_ns
             for node in self._node_list:
-                node.tick(self.t_ns)
+                node.tick(t)
 
     # --- physics accessors --------------------------------------------------------------------
 
