@@ -36,6 +36,9 @@ from ruckig import (
 AXES = 3
 X = 0
 RETRY_ACCEL_SCALE = 1.05
+SNAP_MM = 1e-6
+SNAP_MM_S = 1e-5
+SNAP_MM_S2 = 1e-2
 EDGE_MARGIN_MM = 5.0
 """A belt-frame target is kept this far inside the X travel of the machine."""
 
@@ -214,6 +217,16 @@ class TrajectoryGenerator:
         for i in range(AXES):
             vmin[i] = min(vmin[i], v[i] - 1e-6)
             vmax[i] = max(vmax[i], v[i] + 1e-6)
+        # An axis already at its target (within float noise) is put exactly there:
+        # Ruckig's position step fails on displacements of ~1e-8 mm with other axes
+        # moving.
+        for i in range(AXES):
+            if (
+                abs(target[i] - p[i]) < SNAP_MM
+                and abs(v[i] - target_velocity[i]) < SNAP_MM_S
+                and abs(a[i]) < SNAP_MM_S2
+            ):
+                p[i], v[i], a[i] = target[i], target_velocity[i], 0.0
         inp.current_position = p
         inp.current_velocity = v
         inp.current_acceleration = a
@@ -366,12 +379,26 @@ class TrajectoryGenerator:
             a = list(self._out.new_acceleration)
             self.finished = res == Result.Finished and target == self.target
         else:
-            # No trajectory this scan: coast one period on the current velocity (no jump
-            # in position or velocity); the next scan tries again.
-            p, v = self.state_in(self.frame, self.frame_s0)
-            p = [p[i] + v[i] * self.period_s for i in range(AXES)]
-            a = [0.0, 0.0, 0.0]
+            # No position trajectory this scan: come to rest relative to the frame with
+            # the velocity interface (jerk-limited, no jump); the next scan tries again.
             self.errors += 1
+            inp.control_interface = ControlInterface.Velocity
+            inp.target_velocity = [0.0, 0.0, 0.0]
+            inp.synchronization = Synchronization.No
+            inp.max_acceleration = list(self.limits.acceleration)
+            try:
+                res = self._otg.update(inp, self._out)
+            except Exception:  # the velocity interface has no position constraints
+                res = Result.Error
+            if res in (Result.Working, Result.Finished):
+                p = list(self._out.new_position)
+                v = list(self._out.new_velocity)
+                a = list(self._out.new_acceleration)
+            else:
+                p, v = self.state_in(self.frame, self.frame_s0)
+                p = [p[i] + v[i] * self.period_s for i in range(AXES)]
+                a = [0.0, 0.0, 0.0]
+            self.finished = False
         if self.frame is Frame.BELT:
             p[X] += belt.predicted() - self.frame_s0
             v[X] += belt.v_mm_s
