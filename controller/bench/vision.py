@@ -9,8 +9,10 @@ each bundle once per classifier, and scores against the renderer's ground truth:
   closed surface including the filled-in unseen parts;
 * defects of diameter >= 3 mm: recall, precision, class accuracy, centroid error
   (B, mm) - a detection matches a true defect within its radius + 2 mm;
-* per-object latency of ``VisionPipeline.inspect`` on one core (OpenCV single
-  threaded), p50 / p99;
+* per-object latency of ``VisionPipeline.inspect`` on one core (OpenCV and BLAS single
+  threaded), p50 / p99: ``latency_*`` is the process CPU time per object (what one
+  core spends, unaffected by other load on a shared machine), ``latency_wall_*`` the
+  elapsed time as measured;
 * the pipeline's SGBM settings on the Middlebury "motorcycle" pair shipped by
   scikit-image (mean absolute disparity error, share of pixels off by > 2 px, valid
   share).
@@ -28,7 +30,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+# One core: BLAS threads are fixed before numpy loads (OpenCV is set in run_bench).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 TARGETS = {
     "surface_median_mm": 0.7,
@@ -121,7 +127,16 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     obs_err: list[np.ndarray] = []
     all_err: list[np.ndarray] = []
     per: dict[str, dict[str, Any]] = {
-        k: {"lat": [], "true": 0, "det": 0, "match": 0, "correct": 0, "cerr": [], "conf": {}}
+        k: {
+            "lat": [],
+            "cpu": [],
+            "true": 0,
+            "det": 0,
+            "match": 0,
+            "correct": 0,
+            "cerr": [],
+            "conf": {},
+        }
         for k in pipes
     }
     uninspected = {k: 0 for k in pipes}
@@ -133,7 +148,9 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             defect_free += 1
         for k, pipe in pipes.items():
             t = time.perf_counter()
+            c = time.process_time()
             ins = pipe.inspect(bundle)  # type: ignore[arg-type]
+            per[k]["cpu"].append((time.process_time() - c) * 1e3)
             per[k]["lat"].append((time.perf_counter() - t) * 1e3)
             if ins.status != "ok":
                 uninspected[k] += 1
@@ -190,8 +207,10 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             "matched": p["match"],
             "centroid_median_mm": _pct(p["cerr"], 50),
             "centroid_p90_mm": _pct(p["cerr"], 90),
-            "latency_p50_ms": _pct(p["lat"], 50),
-            "latency_p99_ms": _pct(p["lat"], 99),
+            "latency_p50_ms": _pct(p["cpu"], 50),
+            "latency_p99_ms": _pct(p["cpu"], 99),
+            "latency_wall_p50_ms": _pct(p["lat"], 50),
+            "latency_wall_p99_ms": _pct(p["lat"], 99),
             "uninspected": uninspected[k],
             "defect_free_objects_with_goals": defect_free_with_goals[k],
             "confusion": p["conf"],
@@ -202,8 +221,6 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
     if args.seed in TRAINING_SEEDS:
         print(f"bench vision: seed {args.seed} is a training seed; pick another", file=sys.stderr)
         return 2

@@ -45,13 +45,16 @@ FEATURE_NAMES = (
     "dev_max_mm",
     "view_cos",
     "ring_dL",
+    "relief",
 )
 
 STRONG_SIGMA = 4.0
 WEAK_SIGMA = 2.5
 BACKGROUND_SIGMA_PX = 8.0
-L_BACKGROUND_SIGMA_PX = 4.0
+L_BACKGROUND_SIGMA_PX = 7.0
 RIM_PX = 7.0
+RELIEF_SIGMA_PX = 3.0
+RELIEF_FLOOR = 0.01
 HALF_PEAK = 0.45
 FAINT_PEAK = 8.0
 
@@ -89,6 +92,7 @@ def find_candidates(
     up_image: FloatArray,
     module: int,
     min_area_px: int = 8,
+    max_radius_px: float = 14.0,
 ) -> list[Candidate]:
     """Candidate regions and their features in one registered view.
 
@@ -104,6 +108,7 @@ def find_candidates(
         up_image: (2,) unit image direction of +Z at the object.
         module: module index (kept in the candidates).
         min_area_px: smallest strong core kept (px).
+        max_radius_px: largest radius of a faint region around its seed's peak (px).
     """
     inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     if inner.sum() < 50:
@@ -145,6 +150,11 @@ def find_candidates(
         thr = max(WEAK_SIGMA, HALF_PEAK * peak)
         sel = (zc > thr).astype(np.uint8)
         if peak < FAINT_PEAK:
+            # A faint seed would spread over the skin texture: keep it to a disc
+            # around its peak (no relief defect is wider than ~15 mm).
+            iy, ix = np.unravel_index(int(np.argmax(np.where(seeds == k, z, 0.0))), z.shape)
+            gy, gx = np.mgrid[y : y + h, x : x + w]
+            sel &= ((gy - iy) ** 2 + (gx - ix) ** 2 <= max_radius_px**2).astype(np.uint8)
             sel = cv2.morphologyEx(sel, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) & comp
         m2, lab2 = cv2.connectedComponents(sel.astype(np.uint8), connectivity=8)
         if m2 <= 1:
@@ -230,10 +240,11 @@ def residuals(
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Residuals against the surrounding skin and their combined z-score.
 
-    Returns (res, z): ``res`` (h, w, 3) = (relative L change, a change, b change) in
-    CIE Lab (L as a fraction of the skin's, a and b in Lab units); ``z`` (h, w) the
-    root sum of squares of the residuals over their robust spread (floors 6 % and
-    1.5 units), zero outside ``inner``.
+    Returns (res, z): ``res`` (h, w, 4) = (relative L change, a change, b change) in
+    CIE Lab (L as a fraction of the skin's, a and b in Lab units), then the relief
+    slope (fall of the smoothed relative L along image x, per px); ``z`` (h, w) the
+    root sum of squares of the four over their robust spread (floors 6 %, 1.5 units,
+    1.5 units, 0.01), zero outside ``inner``.
     """
     lab = np.asarray(
         cv2.cvtColor(led_bgr.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab), dtype=np.float32
@@ -259,6 +270,17 @@ def residuals(
         scale = np.maximum(scale, floors)
         z = np.sqrt(np.sum((res / scale) ** 2, axis=-1)).astype(np.float32)
         weight = (inner & (z < WEAK_SIGMA)).astype(np.float32)
+    # Relief under the raking light: a bright upstream and a dark downstream flank,
+    # i.e. a brightness slope along image x (about M's X) at the defect's scale.
+    sm = _norm_blur(res[..., 0].astype(np.float32), inner.astype(np.float32), RELIEF_SIGMA_PX)
+    slope = np.zeros_like(sm)
+    k = round(RELIEF_SIGMA_PX)
+    slope[:, k:-k] = (sm[:, : -2 * k] - sm[:, 2 * k :]) / 2.0
+    inner_k = cv2.erode(inner.astype(np.uint8), np.ones((1, 2 * k + 1), np.uint8)) > 0
+    slope[~inner_k] = 0.0
+    s_scale = max(_mad(slope[inner_k]) if np.any(inner_k) else 0.0, RELIEF_FLOOR)
+    z = np.sqrt(z * z + (slope / s_scale) ** 2).astype(np.float32)
+    res = np.concatenate([res, slope[..., None]], axis=-1)
     zb = np.asarray(cv2.GaussianBlur(z, (0, 0), 0.8), dtype=np.float32)
     zb[~inner] = 0.0
     return res.astype(np.float32), zb
@@ -342,6 +364,7 @@ def _describe(
             dev_max,
             vc,
             ring_dl,
+            float(res[ys, xs, 3].mean()),
         ],
         dtype=np.float64,
     )

@@ -426,8 +426,12 @@ class VisionPipeline:
             ys, xs = cand.pixels
             cand.centroid_b = _onto_surface(cand.centroid_b, pts, model.centre_b, (ys, xs))
             if cand.shading_centroid_b is not None:
+                # The lobes lie within a few radii of the region: search there only.
+                m = 24
+                y0, y1 = max(int(ys.min()) - m, 0), min(int(ys.max()) + m + 1, h)
+                x0, x1 = max(int(xs.min()) - m, 0), min(int(xs.max()) + m + 1, w)
                 cand.shading_centroid_b = _onto_surface(
-                    cand.shading_centroid_b, pts, model.centre_b, None
+                    cand.shading_centroid_b, pts[y0:y1, x0:x1], model.centre_b, None
                 )
         return cands
 
@@ -518,7 +522,7 @@ class VisionPipeline:
             goals=tuple(goals),
             centroid_mm=_v3(pts.mean(axis=0)),
             size_mm=_v3(hi_p - lo_p),
-            surface_mm=tuple(_v3(p) for p in pts),
+            surface_mm=tuple(map(tuple, pts.tolist())),
         )
 
 

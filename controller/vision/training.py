@@ -4,9 +4,10 @@ Offline tools only (training, benchmark): they import ``sim_hw.scene`` for scene
 ground truth, which the running cell never does.
 
 * :func:`product_for` - the product range and defect mix of a recipe name.
-* :func:`render_dataset` - renders seeded objects, runs the pipeline without a
-  classifier and labels each candidate region with the class of the true defect it
-  lies on (or ``none``).
+* :func:`render_dataset` - renders seeded objects (with :data:`TRAINING_MIX`, richer
+  in relief defects than production), runs the pipeline without a classifier and
+  labels each candidate region with the class of the true defect it lies on (or
+  ``none``).
 * :func:`match_detections` - one-to-one matching of detections to true defects by
   distance in B.
 """
@@ -38,12 +39,20 @@ def product_for(recipe: str) -> ProductRange:
     return ProductRange()
 
 
+# Training sees relief defects (faint in the LED images) more often than production.
+TRAINING_MIX = DefectMix(
+    mean_count=2.0,
+    class_weights=(("dark_spot", 0.25), ("greening", 0.2), ("dent", 0.25), ("bump", 0.3)),
+)
+
+
 def scenes(
-    recipe: str, n: int, seed: int, rig: CameraRig
+    recipe: str, n: int, seed: int, rig: CameraRig, mix: DefectMix | None = None
 ) -> Iterator[tuple[TuberSpec, object, GroundTruth]]:
-    """``n`` seeded (tuber, bundle, ground truth) triples for ``recipe``."""
+    """``n`` seeded (tuber, bundle, ground truth) triples for ``recipe`` (default
+    defect mix: the production one of ``sim_hw.objects``)."""
     rng = np.random.default_rng(seed)
-    objs = generate_objects(rng, n, product_for(recipe), DefectMix(), (30.0, 60.0))
+    objs = generate_objects(rng, n, product_for(recipe), mix or DefectMix(), (30.0, 60.0))
     for i, obj in enumerate(objs):
         vel = float(rng.uniform(200.0, 500.0))
         bundle, gt = render_scene(obj, i, rig, rng, velocity_mm_s=vel, recipe=recipe)
@@ -77,7 +86,7 @@ def render_dataset(recipe: str, n: int, seed: int, rig: CameraRig) -> Dataset:
     pipe = VisionPipeline(rig.calibration, VisionSettings(), None, load_model=False)
     feats: list[FloatArray] = []
     labels: list[str] = []
-    for _, bundle, gt in scenes(recipe, n, seed, rig):
+    for _, bundle, gt in scenes(recipe, n, seed, rig, TRAINING_MIX):
         try:
             an = pipe.analyse(bundle)  # type: ignore[arg-type]
         except ValueError:

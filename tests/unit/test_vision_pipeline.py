@@ -1,0 +1,136 @@
+"""Pipeline on seeded rendered scenes: reconstruction and localisation accuracy, goals."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from controller.goals import InspectionStatus, Treatment
+from controller.vision.bundle import CaptureBundle
+from controller.vision.pipeline import VisionPipeline, VisionSettings, default_settings
+from sim_hw.objects import DefectMix, DefectSpec, ProductRange, TuberSpec, generate_objects
+from sim_hw.scene import CameraRig, GroundTruth, render_scene
+
+
+def _unit(v: tuple[float, float, float]) -> tuple[float, float, float]:
+    n = math.sqrt(sum(x * x for x in v))
+    return (v[0] / n, v[1] / n, v[2] / n)
+
+
+def _tuber(defects: tuple[DefectSpec, ...], seed: int = 3) -> TuberSpec:
+    return TuberSpec(
+        object_index=0,
+        semi_axes_mm=(36.0, 27.0, 21.0),
+        deform=(0.03, -0.01, 0.01, 1.0, 0.01),
+        yaw_deg=12.0,
+        y_mm=-6.0,
+        gap_before_mm=40.0,
+        defects=defects,
+        texture_seed=seed,
+    )
+
+
+@pytest.fixture(scope="module")
+def rig() -> CameraRig:
+    return CameraRig.default()
+
+
+@pytest.fixture(scope="module")
+def pipe(rig: CameraRig) -> VisionPipeline:
+    return VisionPipeline(rig.calibration, default_settings("svm"))
+
+
+@pytest.fixture(scope="module")
+def spotted(rig: CameraRig) -> tuple[CaptureBundle, GroundTruth]:
+    defects = (
+        DefectSpec("dark_spot", (0.0, 0.0, 1.0), 5.0),
+        DefectSpec("greening", _unit((0.45, -0.55, 0.7)), 4.0),
+    )
+    return render_scene(_tuber(defects), 1, rig, np.random.default_rng(11))
+
+
+def test_reconstruction_accuracy(
+    rig: CameraRig, pipe: VisionPipeline, spotted: tuple[CaptureBundle, GroundTruth]
+) -> None:
+    objs = generate_objects(np.random.default_rng(77), 2, ProductRange(), DefectMix(), (30, 60))
+    scenes = [spotted] + [
+        render_scene(o, i, rig, np.random.default_rng(i)) for i, o in enumerate(objs)
+    ]
+    for bundle, gt in scenes:
+        an = pipe.analyse(bundle)
+        pts = gt.surface_distance(an.points_b)
+        surf = gt.surface_distance(an.model.sample_points(observed_only=True))
+        assert np.median(pts) < 0.7
+        assert np.percentile(pts, 90) < 2.0
+        assert np.median(surf) < 0.7
+        assert np.percentile(surf, 90) < 2.0
+        # Object centre and height in B.
+        assert np.linalg.norm(an.model.centre_b[:2] - np.asarray(gt.centre_b)[:2]) < 3.0
+
+
+def test_defects_located_and_goals(
+    pipe: VisionPipeline, spotted: tuple[CaptureBundle, GroundTruth]
+) -> None:
+    bundle, gt = spotted
+    res = pipe.inspect(bundle)
+    assert res.status is InspectionStatus.OK
+    assert len(res.goals) == len(gt.defects)
+    lo = pipe.settings.l_offset_mm
+    for d in gt.defects:
+        dist = [math.dist(g.surface_mm, d.centre_b) for g in res.goals]
+        g = res.goals[int(np.argmin(dist))]
+        assert min(dist) < 1.5
+        assert g.defect_class == d.defect_class
+        assert np.dot(g.normal, d.normal_b) > math.cos(math.radians(15))
+        assert g.area_mm2 == pytest.approx(d.area_mm2, rel=0.35)
+        s, n = np.asarray(g.surface_mm), np.asarray(g.normal)
+        if g.treatment is Treatment.MILL:
+            np.testing.assert_allclose(g.approach_dir, -n, atol=1e-9)
+            np.testing.assert_allclose(g.goal_mm, s + lo * n, atol=1e-9)
+        else:
+            assert g.treatment is Treatment.WATER_JET
+            np.testing.assert_allclose(g.approach_dir, (0.0, 0.0, -1.0))
+            np.testing.assert_allclose(g.goal_mm, s + lo * np.array([0.0, 0.0, 1.0]), atol=1e-9)
+    assert res.surface_mm is not None and len(res.surface_mm) > 1000
+
+
+def test_ignored_class_gets_no_goal(
+    rig: CameraRig, spotted: tuple[CaptureBundle, GroundTruth]
+) -> None:
+    st = default_settings("svm")
+    st = replace(st, treatments={**st.treatments, "greening": "ignore"})
+    res = VisionPipeline(rig.calibration, st).inspect(spotted[0])
+    assert [g.defect_class for g in res.goals] == ["dark_spot"]
+
+
+def test_defect_free_object_has_no_goals(rig: CameraRig, pipe: VisionPipeline) -> None:
+    for seed in (5, 6):
+        bundle, _ = render_scene(_tuber((), seed), 2, rig, np.random.default_rng(seed))
+        res = pipe.inspect(bundle)
+        assert res.status is InspectionStatus.OK
+        assert res.goals == ()
+
+
+def test_bad_bundle_is_uninspected(
+    pipe: VisionPipeline, spotted: tuple[CaptureBundle, GroundTruth]
+) -> None:
+    bundle = spotted[0]
+    small = CaptureBundle(bundle.meta, tuple(p[:100] for p in bundle.pattern), bundle.led)
+    res = pipe.inspect(small)
+    assert res.status is InspectionStatus.UNINSPECTED
+    assert "cam0_pattern.png" in res.reason
+    empty = CaptureBundle(bundle.meta, tuple(np.zeros_like(p) for p in bundle.pattern), bundle.led)
+    res2 = pipe.inspect(empty)
+    assert res2.status is InspectionStatus.UNINSPECTED
+
+
+def test_settings_validation() -> None:
+    with pytest.raises(ValueError, match=r"l_offset_mm = 5.0: must be > sqrt\(3\)"):
+        VisionSettings(l_offset_mm=5.0, voxel_mm=4.0)
+    with pytest.raises(ValueError, match=r"vision\.treatments\.dent = 'laser'"):
+        VisionSettings(treatments={"dent": "laser"})
+    with pytest.raises(ValueError, match="svm or knn"):
+        VisionSettings(classifier="tree")

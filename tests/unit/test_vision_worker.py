@@ -1,0 +1,121 @@
+"""The vision worker process: results, crash restart, timeouts, bad bundles."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.goals import InspectionStatus, ObjectInspection
+from controller.vision.bundle import save_bundle
+from controller.vision.pipeline import default_settings
+from controller.vision.worker import VisionWorker
+from sim_hw.objects import DefectMix, ProductRange, generate_objects
+from sim_hw.scene import CameraRig, render_scene
+
+CALIB = Path(__file__).resolve().parents[2] / "config" / "calibration" / "sim_rig.yaml"
+WAIT_S = 120.0  # generous: the machine may be busy; nothing here asserts a duration
+
+
+def _wait(cond: Callable[[], bool]) -> None:
+    end = time.monotonic() + WAIT_S
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError("condition not reached")
+        time.sleep(0.01)
+
+
+def _collect(w: VisionWorker, n: int) -> list[ObjectInspection]:
+    got: list[ObjectInspection] = []
+    _wait(lambda: bool(got.extend(w.poll())) or len(got) >= n)
+    return got
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    rig = CameraRig.default()
+    rng = np.random.default_rng(21)
+    objs = generate_objects(rng, 2, ProductRange(), DefectMix(), (30, 60))
+    root = tmp_path_factory.mktemp("bundles")
+    out = []
+    for i, o in enumerate(objs):
+        b, _ = render_scene(o, i, rig, rng)
+        out.append(save_bundle(b, root / f"b{i}"))
+    return out
+
+
+class _Clock:
+    """A clock the test moves by hand (timeouts fire only when it is advanced)."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture(scope="module")
+def worker() -> Iterator[tuple[VisionWorker, _Clock]]:
+    clock = _Clock()
+    w = VisionWorker(
+        CALIB,
+        default_settings("svm"),
+        max_pending=2,
+        timeout_s=5.0,
+        kill_after_s=1e9,
+        clock=clock,
+    )
+    try:
+        _wait(lambda: bool(w.poll() or True) and w.ready)
+        yield w, clock
+    finally:
+        w.close()
+
+
+def test_restart_after_crash(worker: tuple[VisionWorker, _Clock], bundles: list[Path]) -> None:
+    w, _ = worker
+    assert w.submit(10, bundles[0])
+    ok = _collect(w, 1)
+    assert [r.object_id for r in ok] == [10]
+    assert ok[0].status is InspectionStatus.OK
+    # Kill the child while it holds an object.
+    assert w.submit(11, bundles[1])
+    pid = w.pid
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    lost = _collect(w, 1)
+    assert [(r.object_id, r.status) for r in lost] == [(11, InspectionStatus.UNINSPECTED)]
+    assert "crash" in lost[0].reason
+    assert w.restarts == 1
+    assert w.pid != pid
+    # The next object is inspected by the new worker.
+    _wait(lambda: bool(w.poll() or True) and w.ready)
+    assert w.submit(12, bundles[1])
+    nxt = _collect(w, 1)
+    assert [(r.object_id, r.status) for r in nxt] == [(12, InspectionStatus.OK)]
+    # A missing bundle folder makes its object uninspected, not the worker fail.
+    assert w.submit(13, bundles[0].parent / "absent")
+    bad = _collect(w, 1)
+    assert bad[0].status is InspectionStatus.UNINSPECTED
+    assert "bundle folder not found" in bad[0].reason
+
+
+def test_timeout_and_full_queue(worker: tuple[VisionWorker, _Clock], bundles: list[Path]) -> None:
+    w, clock = worker
+    assert w.submit(1, bundles[0])
+    assert w.submit(2, bundles[1])
+    assert not w.submit(3, bundles[1])  # full: refused at once
+    clock.now += 6.0  # past the deadline before any result could be read
+    res = w.poll()
+    assert {r.object_id for r in res} == {1, 2}
+    assert all(r.status is InspectionStatus.UNINSPECTED for r in res)
+    assert all("timeout" in r.reason for r in res)
+    # Late results are dropped; the worker takes new objects.
+    assert w.submit(4, bundles[0])
+    got = _collect(w, 1)
+    assert [r.object_id for r in got] == [4]
