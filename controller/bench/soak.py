@@ -17,8 +17,8 @@ the reset is accepted and the cell is back in WAIT (handled). The report:
   faults nobody injected (the cell's own; recorded, then reset like the others);
 * ``records``: objects seen by the cell, object rows written (must be equal),
   rows still in flight when the daemon stopped, records dropped;
-* ``rss_kib``: the daemon's resident memory at start (cell in WAIT) and at the end,
-  and the growth in percent.
+* ``rss_kib``: the daemon's resident memory at start (cell in WAIT), after a warm-up
+  (``WARM_UP_S`` or a quarter of the run) and at the end, and the growth in percent.
 
 Exit code 0 when every injected fault was handled, no other fault happened and the
 records are complete,
@@ -56,6 +56,7 @@ DETECT_S = 5.0
 RECOVER_S = 30.0
 POLL_S = 0.2
 STOP_S = 20.0
+WARM_UP_S = 60.0  # resident memory is also sampled this long after WAIT (caches filled)
 OBJECTS_PER_MINUTE = 120  # at 0.5 m/s and 150-300 mm gaps about 100 pass a minute
 
 
@@ -320,9 +321,13 @@ class Soak:
             if not _wait(lambda: self.state() == "WAIT", READY_S):
                 raise RuntimeError(f"the cell did not reach WAIT (state {self.state()!r})")
             rss0 = rss_kib(daemon.pid)
+            rss_warm = 0
+            t_warm = time.monotonic() + min(WARM_UP_S, seconds / 4.0)
             t_end = time.monotonic() + seconds
             next_fault = time.monotonic() + self.rng.expovariate(1.0 / a.fault_every_s)
             while time.monotonic() < t_end:
+                if not rss_warm and time.monotonic() >= t_warm:
+                    rss_warm = rss_kib(daemon.pid)
                 st = self.state()
                 if st in ("FAULT", "ESTOP"):
                     # Not injected: a fault of the cell itself; record it and recover.
@@ -341,9 +346,12 @@ class Soak:
                 code = -1
         finally:
             ns.close()
-        return self.report(final, rss0, rss1, code)
+        return self.report(final, (rss0, rss_warm or rss1, rss1), code)
 
-    def report(self, final: dict[str, Any], rss0: int, rss1: int, exit_code: int) -> dict[str, Any]:
+    def report(
+        self, final: dict[str, Any], rss: tuple[int, int, int], exit_code: int
+    ) -> dict[str, Any]:
+        rss0, rss_warm, rss1 = rss
         rows: dict[str, int] = {}
         with contextlib.closing(sqlite3.connect(self.db)) as con:
             rows = dict(con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status"))
@@ -379,8 +387,12 @@ class Soak:
             },
             "rss_kib": {
                 "start": rss0,
+                "after_warm_up": rss_warm,
                 "end": rss1,
                 "growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2) if rss0 else None,
+                "growth_after_warm_up_pct": round(100.0 * (rss1 - rss_warm) / rss_warm, 2)
+                if rss_warm
+                else None,
             },
             "daemon_exit_code": exit_code,
             "workdir": str(self.workdir),
