@@ -1,0 +1,19 @@
+"""Vision: calibration, stereo reconstruction, defect detection and 3D defect goals.
+
+Modules (all positions in mm; results in the object's belt frame B):
+
+* :mod:`~controller.vision.bundle` - capture bundles (``CaptureBundle``,
+  ``save_bundle``, ``load_bundle``, ``BundleError``).
+* :mod:`~controller.vision.calibration` - camera models and the calibration file,
+  chessboard calibration; :mod:`~controller.vision.calibrate_cli`.
+* :mod:`~controller.vision.stereo`, :mod:`~controller.vision.model3d`,
+  :mod:`~controller.vision.surface` - rectification and bounded SGBM, the closed
+  surface, star-shaped ray casting.
+* :mod:`~controller.vision.defects`, :mod:`~controller.vision.classifier` - candidate
+  regions, features, SVM / KNN model files pinned by SHA-256.
+* :mod:`~controller.vision.pipeline` - ``VisionSettings``, ``VisionPipeline``.
+* :mod:`~controller.vision.worker` - ``VisionWorker`` (the pipeline in a process).
+* :mod:`~controller.vision.training` - labelled data and scoring from the scene
+  renderer (offline tools only); :mod:`~controller.vision.train_cli`,
+  :mod:`~controller.vision.inspect_cli`.
+"""

@@ -61,6 +61,17 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 MASK_REF_HEIGHT_MM = 25.0
 # Measured points further than this from the closed surface are not trusted (mm).
 MAX_DEVIATION_MM = 3.0
+# The classifiers are trained on scenes richer in relief defects than production
+# (controller.vision.training.TRAINING_MIX: 2.0 defects per object, weights dark_spot
+# .25, greening .2, dent .25, bump .3) than the production mix of sim_hw.objects
+# (1.5 per object; .35, .2, .3, .15). Their probabilities are corrected for that prior
+# shift: p(c) * prior_production(c) / prior_training(c), renormalised.
+PRIOR_SHIFT: dict[str, float] = {
+    "dark_spot": 0.35 * 1.5 / (0.25 * 2.0),
+    "greening": 0.20 * 1.5 / (0.20 * 2.0),
+    "dent": 0.30 * 1.5 / (0.25 * 2.0),
+    "bump": 0.15 * 1.5 / (0.30 * 2.0),
+}
 # Classes seen mainly through shading: located by both lobes of the pattern.
 SHADING_CLASSES = frozenset({"bump"})
 
@@ -441,6 +452,9 @@ class VisionPipeline:
         feats = np.stack([c.features for c in cands])
         _, proba = predict(self.classifier, feats)
         classes = [str(c) for c in self.classifier.classes_]
+        shift = np.array([PRIOR_SHIFT.get(c, 1.0) for c in classes])
+        proba = proba * shift[None, :]
+        proba /= np.maximum(proba.sum(axis=1, keepdims=True), 1e-12)
         # Cluster candidates of the same defect (seen by both modules).
         n = len(cands)
         parent = list(range(n))

@@ -148,7 +148,9 @@ class VisionWorker:
     # --- process management ----------------------------------------------------------
 
     def _start(self) -> None:
-        self._inq = self._ctx.Queue(maxsize=self._max)
+        # Room for objects already given up on (timed out) that the child has not
+        # taken yet; the limit callers see is max_pending held objects.
+        self._inq = self._ctx.Queue(maxsize=4 * self._max)
         self._outq = self._ctx.Queue()
         self._proc = self._ctx.Process(
             target=_worker_main,
