@@ -56,6 +56,8 @@ ARRIVAL_TOLERANCE_MM = 0.05
 PRE_GOAL_MM = 10.0
 """The planner's goal lies this far back from the defect goal along the approach line;
 the last leg is straight along the treatment direction, which the tool follows anyway."""
+CORNER_EDGE_MM = 25.0
+"""A corner this close to the end of the X travel cannot be reached with a margin."""
 SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
 
 
@@ -188,6 +190,7 @@ class CellController:
             ax[2].park_mm + ax[2].offset_mm,
         )
         self.gen = TrajectoryGenerator(self.limits, self.period_s)
+        self.gen.safe_z_mm = cell.tool.clearance_z_mm
         self.tracker = ObjectTracker(self._tracking_settings(recipe), self._on_track)
         self.sequencer = CameraSequencer(
             self._sequencer_settings(recipe), self.period_s, self._captured, self._capture_skipped
@@ -693,6 +696,7 @@ class CellController:
     _homed = False
     _io_seen = False
     _retracting = False
+    _retreat: tuple[float, tuple[float, float, float]] | None = None
     _plan_prefix: list[tuple[float, float, float]] = []  # noqa: RUF012 - replaced, not mutated
 
     def _enter(self, prev: CellState, state: CellState) -> None:
@@ -722,6 +726,7 @@ class CellController:
             self._homed = False
             self.fault_text = ""
         if state is CellState.WAIT:
+            self._retreat = None
             clearance = self.cell.tool.clearance_z_mm
             if self.gen.frame is Frame.BELT and self.gen.position[2] < clearance - 1.0:
                 # Straight up first (from the retreat point), still moving with the
@@ -867,13 +872,14 @@ class CellController:
         self._plan_ticket += 1
         start_b, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
         prefix: list[tuple[float, float, float]] = []
-        if self.sm.state is CellState.NEXT and self.gen.frame is Frame.BELT:
+        if self.sm.state is CellState.NEXT and self._retreat is not None:
             # Where the tool will be: the retreat point it is backing out to, in the
             # new task's frame (a point p' of frame s0' is p' + (s0 - s0') in frame s0).
-            t = self.gen.target
-            shift = task.s0_mm - self.gen.frame_s0
+            s0_old, t = self._retreat
+            shift = task.s0_mm - s0_old
             start_b = [t[0] + shift, t[1], t[2]]
             prefix = [(start_b[0], start_b[1], start_b[2])]
+        self._retreat = None
         if self.sm.state is CellState.WAIT:
             # Parked in M, the tool drifts upstream in B while the plan is made.
             start_b[0] -= self.belt.v_mm_s * self.recipes[task.recipe].planning.timeout_s
@@ -941,6 +947,20 @@ class CellController:
         if self._corners and self.gen.finished:
             self._corners.pop(0)
             self._start_corner(task)
+        elif len(self._corners) > 1 and self._corner_out_of_travel(task):
+            # A corner the X travel cannot reach any more (the retreat point of an
+            # object leaving the window): go on to the next one, which is near the
+            # target object.
+            self._corners.pop(0)
+            self._start_corner(task)
+
+    def _corner_out_of_travel(self, task: DefectTask) -> bool:
+        c = self._corners[0]
+        x_m = c[0] + (self.belt.predicted() - task.s0_mm)
+        return (
+            x_m > self.limits.max_mm[0] - CORNER_EDGE_MM
+            or x_m < self.limits.min_mm[0] + CORNER_EDGE_MM
+        )
 
     # ------------------------------------------------------------------ process
 
@@ -1046,6 +1066,7 @@ class CellController:
         g, d = task.goal.goal_mm, task.goal.approach_dir
         retreat = (g[0] - d[0] * PRE_GOAL_MM, g[1] - d[1] * PRE_GOAL_MM, g[2] - d[2] * PRE_GOAL_MM)
         self.gen.set_target_belt(task.s0_mm, retreat)
+        self._retreat = (task.s0_mm, retreat)
 
     # ------------------------------------------------------------------ status
 

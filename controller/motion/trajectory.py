@@ -39,7 +39,7 @@ RETRY_ACCEL_SCALE = 1.05
 SNAP_MM = 1e-6
 SNAP_MM_S = 1e-5
 SNAP_MM_S2 = 1e-2
-EDGE_MARGIN_MM = 5.0
+EDGE_MARGIN_MM = 20.0
 """A belt-frame target is kept this far inside the X travel of the machine."""
 
 
@@ -99,6 +99,8 @@ class TrajectoryGenerator:
         self.minimum_duration: float | None = None
         self.phase_sync = True
         self.braking = False
+        self.safe_z_mm: float | None = None
+        """Height (M) above every object, where the tool waits when held at the edge."""
         self.finished = True
         self.clamped = False
         self.error = ""
@@ -344,12 +346,22 @@ class TrajectoryGenerator:
         vel = list(self.target_velocity)
         if self.frame is Frame.BELT:
             offset = belt.predicted() - self.frame_s0
-            lo = self.limits.min_mm[X] + EDGE_MARGIN_MM - offset
-            hi = self.limits.max_mm[X] - EDGE_MARGIN_MM - offset
+            # Keep the stopping distance at the present machine speed in hand too, so
+            # the tool can brake before the software limit instead of being clamped.
+            v = self.velocity[X]
+            stop = v * v / (2.0 * self.limits.acceleration[X])
+            lo = self.limits.min_mm[X] + EDGE_MARGIN_MM + (stop if v < 0 else 0.0) - offset
+            hi = self.limits.max_mm[X] - EDGE_MARGIN_MM - (stop if v > 0 else 0.0) - offset
+            held = False
             if target[X] < lo:
-                target[X], vel[X] = lo, -belt.v_mm_s
+                target[X], vel[X], held = lo, -belt.v_mm_s, True
             elif target[X] > hi:
-                target[X], vel[X] = hi, -belt.v_mm_s
+                target[X], vel[X], held = hi, -belt.v_mm_s, True
+            if held and self.safe_z_mm is not None:
+                # Waiting at the edge of the travel while the objects ride on: wait
+                # above them, never at the goal's height in their way.
+                target[2] = max(target[2], self.safe_z_mm)
+                vel[2] = 0.0
         return target, vel
 
     def step(self, belt: BeltEstimate) -> list[float]:
@@ -368,6 +380,10 @@ class TrajectoryGenerator:
             velocity_cap=self.velocity_cap,
             minimum_duration=self.minimum_duration,
         )
+        if target != self.target:
+            # Held at the edge of the X travel: X brakes on its own, not in step with
+            # the other axes (synchronised, it would overrun into the software limit).
+            inp.synchronization = Synchronization.No
         if self.braking:
             inp.control_interface = ControlInterface.Velocity
             inp.target_velocity = [0.0, 0.0, 0.0]
