@@ -733,14 +733,11 @@ class CellController:
                 # object just treated, so the way back to the park position passes
                 # above everything on the belt.
                 s0 = self.gen.frame_s0
-                t = self.gen.target
-                self.gen.set_target_belt(s0, (t[0], t[1], clearance))
+                tgt = self.gen.target
+                self.gen.set_target_belt(s0, (tgt[0], tgt[1], clearance))
                 self._retracting = True
             else:
                 self.gen.set_target_machine(self.park_m)
-        if state is CellState.NEXT:
-            # Hold position relative to the object just treated while choosing.
-            pass
 
     def _act(self, state: CellState) -> None:
         i = self._inp
