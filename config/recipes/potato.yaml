@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: svm
   model_file: config/models/potato_svm.skops
-  model_sha256: 3762393838e66273d857a4e20d28e0bdbdcc83297d194f921b05dea3bb9dc2e8
+  model_sha256: 782e71759eeb681f1fc5057950a53a35260536df1e248cd4ddbfa92174da3c6c
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 60.0
   timeout_s: 0.6
