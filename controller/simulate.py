@@ -693,42 +693,68 @@ def write_plots(run: LockstepRun, out: Path) -> list[str]:
     log = run.log
     n = log.n
     t = log.t_s[:n]
-    fig, ax = plt.subplots(figsize=(10, 4))
-    ax.plot(t, log.tool[:n, 0], label="tool x (M)", lw=0.8)
-    ax.plot(
-        t,
-        log.s_true[:n] - log.s_true[0] + run.cell.layout.window_start_x_mm,
-        label="belt travel + window start",
-        lw=0.6,
-        alpha=0.6,
-    )
-    ax.fill_between(
-        t, 0, 1, where=log.jet[:n], transform=ax.get_xaxis_transform(), alpha=0.2, label="jet on"
-    )
-    ax.fill_between(
-        t,
-        0,
-        1,
-        where=log.spindle[:n],
-        transform=ax.get_xaxis_transform(),
-        alpha=0.2,
-        color="red",
-        label="spindle on",
-    )
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("x (mm)")
-    ax.set_xlim(t[0], min(t[-1], t[0] + 6.0))
+    beam = run.cell.layout.light_barrier_height_mm
+    trues = [TrueObject(p.spec, -p.d_mm, beam) for p in run.plant.placed]
+    shifts = run._frame_shifts()
+    span = t <= t[0] + 8.0
+    fig, (ax, axz) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax.plot(t[span], log.tool[:n, 0][span], label="tool x (M, actual)", lw=0.9)
+    labelled = False
+    for key, tr in run.treatments.items():
+        pidx = run.oracle.matched.get(key[0])
+        if pidx is None or not tr.cmd_t or tr.cmd_t[0] > t[0] + 8.0:
+            continue
+        i0 = int(np.searchsorted(t, tr.cmd_t[0]))
+        i1 = int(np.searchsorted(t, tr.cmd_t[-1]))
+        obj = trues[pidx]
+        surf = np.asarray(tr.surface_b) - np.array([shifts.get(key[0], 0.0), 0.0, 0.0])
+        k, _ = match_true_defect(obj, surf, tr.radius_mm + 3.0)
+        if k < 0 or i1 <= i0:
+            continue
+        p = obj.spec.defects_in_b(beam)[k][1]
+        x_true = p[0] + obj.u_mm + log.s_true[i0:i1]
+        ax.plot(
+            t[i0:i1],
+            x_true,
+            color="tab:orange",
+            lw=2.0,
+            alpha=0.7,
+            label=None if labelled else "true defect x while treated",
+        )
+        labelled = True
+    for axis in (ax, axz):
+        axis.fill_between(
+            t[span],
+            0,
+            1,
+            where=log.jet[:n][span],
+            transform=axis.get_xaxis_transform(),
+            alpha=0.15,
+            label="jet on" if axis is ax else None,
+        )
+        axis.fill_between(
+            t[span],
+            0,
+            1,
+            where=log.spindle[:n][span],
+            transform=axis.get_xaxis_transform(),
+            alpha=0.15,
+            color="red",
+            label="spindle on" if axis is ax else None,
+        )
+    axz.plot(t[span], log.tool[:n, 2][span], color="tab:green", lw=0.9, label="tool z (M)")
+    ax.set_ylabel("x along the belt (mm)")
+    axz.set_ylabel("z (mm)")
+    axz.set_xlabel("time (s)")
     ax.legend(loc="upper right", fontsize=8)
-    ax.set_title("Tool vs belt (first 6 s)")
+    axz.legend(loc="upper right", fontsize=8)
+    ax.set_title("Tool following the belt: first 8 s")
     fig.tight_layout()
     fig.savefig(out / "tool_vs_belt.png", dpi=110)
     plt.close(fig)
     files.append("tool_vs_belt.png")
 
     errs = []
-    beam = run.cell.layout.light_barrier_height_mm
-    trues = [TrueObject(p.spec, -p.d_mm, beam) for p in run.plant.placed]
-    shifts = run._frame_shifts()
     for key, tr in run.treatments.items():
         pidx = run.oracle.matched.get(key[0])
         if pidx is None:
