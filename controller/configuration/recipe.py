@@ -258,16 +258,24 @@ def validate(recipe_path: str | Path, cell: CellConfig) -> list[ConfigIssue]:
     return []
 
 
+SHIPPED_ROOT = Path(__file__).resolve().parents[2]
+
+
 def model_path(recipe: Recipe, cell: CellConfig) -> Path:
-    """The recipe's classifier model file: relative paths are from the project root of
-    the recipe file (the folder holding its ``config/``), else from the cell's."""
+    """The recipe's classifier model file. A relative path is looked up from the
+    project root of the recipe file (the folder holding its ``config/``), then the
+    cell's, then the controller's own tree (the shipped models)."""
     p = Path(recipe.vision.model_file)
     if p.is_absolute():
         return p
+    candidates = []
     if recipe.source_file:
         from controller.configuration.cell import _project_root
 
-        cand = _project_root(Path(recipe.source_file)) / p
+        candidates.append(_project_root(Path(recipe.source_file)) / p)
+    candidates.append(cell.resolve(recipe.vision.model_file))
+    candidates.append(SHIPPED_ROOT / p)  # the models shipped with the controller
+    for cand in candidates:
         if cand.is_file():
             return cand
-    return cell.resolve(recipe.vision.model_file)
+    return candidates[0]
