@@ -270,6 +270,10 @@ class VisionPipeline:
                 )[: y1 - y0, : x1 - x0]
                 > 0
             )
+            if mask_c.shape != (y1 - y0, x1 - x0):  # odd window: the half-size mask is short
+                full = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+                full[: mask_c.shape[0], : mask_c.shape[1]] = mask_c
+                mask_c = full
             ys, xs = np.nonzero(mask_c)
             if ys.size < 200:
                 raise ValueError(f"module {rig.module}: no object in the LED view")
@@ -287,7 +291,15 @@ class VisionPipeline:
                 self.settings.max_object_height_mm,
                 pat,
             )
-            mask = mask_c[win[1] - y0 : win[3] - y0, win[0] - x0 : win[2] - x0]
+            # The object mask over the stereo window (which may reach past the LED
+            # window by the margin): outside the LED window nothing is object.
+            mask = np.zeros((win[3] - win[1], win[2] - win[0]), dtype=bool)
+            sy0, sx0 = max(win[1] - y0, 0), max(win[0] - x0, 0)
+            sy1 = min(win[3] - y0, mask_c.shape[0])
+            sx1 = min(win[2] - x0, mask_c.shape[1])
+            if sy1 > sy0 and sx1 > sx0:
+                dy, dx = sy0 - (win[1] - y0), sx0 - (win[0] - x0)
+                mask[dy : dy + sy1 - sy0, dx : dx + sx1 - sx0] = mask_c[sy0:sy1, sx0:sx1]
             mask = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
             p = res.points_b
             ok = mask & np.isfinite(p[..., 0]) & (p[..., 2] > 1.5)
