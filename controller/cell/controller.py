@@ -801,7 +801,8 @@ class CellController:
             self._step_motion(i)
             return
         if state is CellState.WAIT and self._retracting:
-            if self.gen.finished:
+            up = self.gen.position[2] >= self.cell.tool.clearance_z_mm - 0.5
+            if self.gen.finished or self.gen.held or up:
                 self._retracting = False
                 self.gen.set_target_machine(self.park_m)
         elif state in (CellState.WAIT, CellState.NEXT):

@@ -99,6 +99,8 @@ class TrajectoryGenerator:
         self.minimum_duration: float | None = None
         self.phase_sync = True
         self.braking = False
+        self.held = False
+        """The belt-frame target is out of the X travel: held at its edge this scan."""
         self.safe_z_mm: float | None = None
         """Height (M) above every object, where the tool waits when held at the edge."""
         self.finished = True
@@ -353,10 +355,12 @@ class TrajectoryGenerator:
             lo = self.limits.min_mm[X] + EDGE_MARGIN_MM + (stop if v < 0 else 0.0) - offset
             hi = self.limits.max_mm[X] - EDGE_MARGIN_MM - (stop if v > 0 else 0.0) - offset
             held = False
+            self.held = False
             if target[X] < lo:
                 target[X], vel[X], held = lo, -belt.v_mm_s, True
             elif target[X] > hi:
                 target[X], vel[X], held = hi, -belt.v_mm_s, True
+            self.held = held
             if held and self.safe_z_mm is not None:
                 # Waiting at the edge of the travel while the objects ride on: wait
                 # above them, never at the goal's height in their way.
