@@ -49,6 +49,6 @@ planning:
 
 scheduling:
   policy: edf
-  margin_s: 0.05
+  margin_s: 0.15
   window_entry_margin_mm: 0.0
   window_exit_margin_mm: 20.0
