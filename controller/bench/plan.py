@@ -99,8 +99,15 @@ class Tuber:
     def _deform(self, u: FloatArray) -> FloatArray:
         k = self.bumps
         ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
-        out: FloatArray = (1.0 + k[0] * ux * uy + k[1] * uy * uz + k[2] * ux * uz
-                           + k[3] * (ux * ux - uy * uy) + k[4] * uz * ux * ux + k[5] * uy)
+        out: FloatArray = (
+            1.0
+            + k[0] * ux * uy
+            + k[1] * uy * uz
+            + k[2] * ux * uz
+            + k[3] * (ux * ux - uy * uy)
+            + k[4] * uz * ux * ux
+            + k[5] * uy
+        )
         return out
 
     def _to_local(self, p: FloatArray) -> FloatArray:
@@ -178,8 +185,10 @@ def place_tubers(rng: np.random.Generator, n: int, x_range: tuple[float, float])
         r = t.footprint_radius_mm
         if abs(t.centre[1]) + r > 148.0:
             continue
-        if all(np.linalg.norm(t.centre[:2] - o.centre[:2]) > r + o.footprint_radius_mm + 5.0
-               for o in out):
+        if all(
+            np.linalg.norm(t.centre[:2] - o.centre[:2]) > r + o.footprint_radius_mm + 5.0
+            for o in out
+        ):
             out.append(t)
     return out
 
@@ -216,8 +225,9 @@ def mark_tubers(ws: Workspace, tubers: list[Tuber]) -> None:
         ws.mark_implicit(t.inside, lo, hi, name=f"object {i}")
 
 
-def surface_goal(rng: np.random.Generator, t: Tuber, l_offset_mm: float, far_flank: bool,
-                 min_z_mm: float) -> FloatArray:
+def surface_goal(
+    rng: np.random.Generator, t: Tuber, l_offset_mm: float, far_flank: bool, min_z_mm: float
+) -> FloatArray:
     """A goal l_offset along the outward normal from a random surface point of ``t``,
     at least ``min_z_mm`` above the belt (lower goals are inside the belt's clearance)."""
     for _ in range(20):
@@ -240,8 +250,9 @@ def surface_goal(rng: np.random.Generator, t: Tuber, l_offset_mm: float, far_fla
     return out
 
 
-def tuber_scene(rng: np.random.Generator, cell_mm: float, inflation_mm: float,
-                l_offset_mm: float, goals: int) -> Scene:
+def tuber_scene(
+    rng: np.random.Generator, cell_mm: float, inflation_mm: float, l_offset_mm: float, goals: int
+) -> Scene:
     t0 = time.perf_counter()
     ws = new_workspace(cell_mm, inflation_mm)
     tubers = place_tubers(rng, int(rng.integers(4, 8)), (70.0, 550.0))
@@ -258,8 +269,9 @@ def tuber_scene(rng: np.random.Generator, cell_mm: float, inflation_mm: float,
     return scene
 
 
-def trap_scene(rng: np.random.Generator, cell_mm: float, inflation_mm: float,
-               l_offset_mm: float) -> Scene:
+def trap_scene(
+    rng: np.random.Generator, cell_mm: float, inflation_mm: float, l_offset_mm: float
+) -> Scene:
     t0 = time.perf_counter()
     ws = new_workspace(cell_mm, inflation_mm)
     wall = 8.0
@@ -276,14 +288,20 @@ def trap_scene(rng: np.random.Generator, cell_mm: float, inflation_mm: float,
         ws.mark_box((x0, y1, 0), (x1 + wall, y1 + wall, height), name="cup")
         ws.mark_box((x0, y0, height - wall), (x1, y1, height), name="cup")
         z_goal = rng.uniform(15.0, height - wall - 10.0)
-        goal = np.array([x1 + wall + rng.uniform(12.0, 30.0), rng.uniform(y0 + 10, y1 - 10),
-                         z_goal])
+        goal = np.array(
+            [x1 + wall + rng.uniform(12.0, 30.0), rng.uniform(y0 + 10, y1 - 10), z_goal]
+        )
     elif style == "u":  # a U open towards the tool and at the top: over or round it
         ws.mark_box((x1, y0, 0), (x1 + wall, y1, height), name="U channel")
         ws.mark_box((x0, y0 - wall, 0), (x1 + wall, y0, height), name="U channel")
         ws.mark_box((x0, y1, 0), (x1 + wall, y1 + wall, height), name="U channel")
-        goal = np.array([x1 + wall + rng.uniform(12.0, 30.0), rng.uniform(y0 + 10, y1 - 10),
-                         rng.uniform(15.0, height - 15.0)])
+        goal = np.array(
+            [
+                x1 + wall + rng.uniform(12.0, 30.0),
+                rng.uniform(y0 + 10, y1 - 10),
+                rng.uniform(15.0, height - 15.0),
+            ]
+        )
     else:  # the goal in a closed box: no path
         gx, gy, gz = x0 + depth / 2, yc, height / 2
         ws.mark_box((x0, y0, 0), (x1, y1, wall), name="closed box")
@@ -323,8 +341,9 @@ def _clearance(scene: Scene, corners_mm: FloatArray) -> tuple[float, bool]:
     return (-best if inside else best), inside
 
 
-def _timed(fn: Callable[[], list[tuple[int, int, int]]]
-           ) -> tuple[list[tuple[int, int, int]] | None, float, float, str]:
+def _timed(
+    fn: Callable[[], list[tuple[int, int, int]]],
+) -> tuple[list[tuple[int, int, int]] | None, float, float, str]:
     """Run a planner: (path or None, wall ms, CPU ms of this thread, failure reason)."""
     t0, c0 = time.perf_counter(), time.thread_time()
     try:
@@ -355,17 +374,23 @@ def _percentiles(values: list[float]) -> dict[str, float | int | None]:
     if not values:
         return {"p50": None, "p99": None, "max": None, "n": 0}
     a = np.asarray(values)
-    return {"p50": round(float(np.percentile(a, 50)), 3),
-            "p99": round(float(np.percentile(a, 99)), 3),
-            "max": round(float(a.max()), 3), "n": len(values)}
+    return {
+        "p50": round(float(np.percentile(a, 50)), 3),
+        "p99": round(float(np.percentile(a, 99)), 3),
+        "max": round(float(a.max()), 3),
+        "n": len(values),
+    }
 
 
 def _ratios(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"mean": None, "max": None}
     a = np.asarray(values)
-    return {"mean": round(float(a.mean()), 6), "max": round(float(a.max()), 6),
-            "p50": round(float(np.percentile(a, 50)), 6)}
+    return {
+        "mean": round(float(a.mean()), 6),
+        "max": round(float(a.max()), 6),
+        "p50": round(float(np.percentile(a, 50)), 6),
+    }
 
 
 def _machine() -> dict[str, object]:
@@ -416,8 +441,12 @@ class Tally:
         }
 
 
-def _valid(occ: npt.NDArray[np.bool_], path: list[tuple[int, int, int]],
-           s: tuple[int, int, int], g: tuple[int, int, int]) -> bool:
+def _valid(
+    occ: npt.NDArray[np.bool_],
+    path: list[tuple[int, int, int]],
+    s: tuple[int, int, int],
+    g: tuple[int, int, int],
+) -> bool:
     if path[0] != s or path[-1] != g:
         return False
     a = np.asarray(path)
@@ -426,13 +455,23 @@ def _valid(occ: npt.NDArray[np.bool_], path: list[tuple[int, int, int]],
     return bool(np.all(np.abs(np.diff(a, axis=0)).max(axis=1) == 1)) if len(a) > 1 else True
 
 
-def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_offset_mm: float,
-              goals: int, reference: bool, tool_radius_mm: float = TOOL_RADIUS_MM
-              ) -> dict[str, object]:
+def run_bench(
+    scenes: int,
+    seed: int,
+    cell_mm: float,
+    inflation_mm: float,
+    l_offset_mm: float,
+    goals: int,
+    reference: bool,
+    tool_radius_mm: float = TOOL_RADIUS_MM,
+) -> dict[str, object]:
     """Build the scenes, run every planner on every approach, return the JSON-ready result."""
-    command = (f"controller bench plan --scenes {scenes} --seed {seed} --cell-mm {cell_mm:g} "
-               f"--inflation-mm {inflation_mm:g} --l-offset-mm {l_offset_mm:g} --goals {goals}"
-               + ("" if reference else " --no-reference") + " --json")
+    command = (
+        f"controller bench plan --scenes {scenes} --seed {seed} --cell-mm {cell_mm:g} "
+        f"--inflation-mm {inflation_mm:g} --l-offset-mm {l_offset_mm:g} --goals {goals}"
+        + ("" if reference else " --no-reference")
+        + " --json"
+    )
     rng = np.random.default_rng(seed)
     machine = _machine()
     started = time.perf_counter()
@@ -444,8 +483,10 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
 
     methods = ("complete", "greedy", "mcp")
     tallies = {kind: {m: Tally() for m in methods} for kind in ("tubers", "traps", "all")}
-    counts = {kind: {"approaches": 0, "solvable": 0, "unsolvable": 0, "goal_blocked": 0}
-              for kind in ("tubers", "traps", "all")}
+    counts = {
+        kind: {"approaches": 0, "solvable": 0, "unsolvable": 0, "goal_blocked": 0}
+        for kind in ("tubers", "traps", "all")
+    }
     blocked_reasons: dict[str, int] = {}
     corners: list[int] = []
     smooth_ms: list[float] = []
@@ -476,8 +517,9 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
                 ref = certified_crop(dijkstra_path, occ, s, g, REFERENCE_CROP_MARGIN)
                 reference_ms.append((time.perf_counter() - t0) * 1e3)
                 optimum = path_length(ref)
-            style = by_style.setdefault(ap.kind, {"approaches": 0, "greedy_solved": 0,
-                                                  "complete_solved": 0})
+            style = by_style.setdefault(
+                ap.kind, {"approaches": 0, "greedy_solved": 0, "complete_solved": 0}
+            )
             style["approaches"] += 1
             for method in methods:
                 path, ms, cpu, reason = _timed(partial(plan_path, occ, s, g, method))
@@ -515,12 +557,17 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
         "bench": "plan",
         "command": command,
         "settings": {
-            "scenes": scenes, "trap_scenes": max(1, scenes), "seed": seed, "cell_mm": cell_mm,
-            "inflation_mm": inflation_mm, "l_offset_mm": l_offset_mm, "goals_per_scene": goals,
+            "scenes": scenes,
+            "trap_scenes": max(1, scenes),
+            "seed": seed,
+            "cell_mm": cell_mm,
+            "inflation_mm": inflation_mm,
+            "l_offset_mm": l_offset_mm,
+            "goals_per_scene": goals,
             "window_mm": {"lo": list(WINDOW_LO_MM), "hi": list(WINDOW_HI_MM)},
             "grid_cells": list(all_scenes[0].workspace.shape),
-            "park_mm": list(PARK_MM), "reference": "plain Dijkstra on a certified crop"
-            if reference else "none",
+            "park_mm": list(PARK_MM),
+            "reference": "plain Dijkstra on a certified crop" if reference else "none",
         },
         "machine": machine,
         "counts": counts,
@@ -530,12 +577,14 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
     for kind in ("all", "tubers", "traps"):
         n_solvable = counts[kind]["solvable"]
         out[kind] = {m: tallies[kind][m].summary(n_solvable) for m in methods}
-    out["smoothing"] = {"corners": _percentiles([float(c) for c in corners]),
-                        "time_ms": _percentiles(smooth_ms)}
+    out["smoothing"] = {
+        "corners": _percentiles([float(c) for c in corners]),
+        "time_ms": _percentiles(smooth_ms),
+    }
     gaps = [c for c, _ in clearance]
     out["clearance_to_tubers_mm"] = {
         "what": "least distance from the smoothed corner path (exact start and goal) to the "
-                "true surface of any tuber, sampled every 0.5 mm; goals are l_offset away",
+        "true surface of any tuber, sampled every 0.5 mm; goals are l_offset away",
         "min": round(min(gaps), 3) if gaps else None,
         "p1": round(float(np.percentile(gaps, 1)), 3) if gaps else None,
         "p50": round(float(np.percentile(gaps, 50)), 3) if gaps else None,
@@ -553,19 +602,28 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
     solvable_all = counts["all"]["solvable"]
     out["targets"] = {
         "complete_success_on_solvable": {
-            "limit": 1.0, "value": complete.solved / solvable_all if solvable_all else None,
-            "met": complete.solved == solvable_all and complete.invalid == 0
-            and complete.wrong_on_unsolvable == 0},
+            "limit": 1.0,
+            "value": complete.solved / solvable_all if solvable_all else None,
+            "met": complete.solved == solvable_all
+            and complete.invalid == 0
+            and complete.wrong_on_unsolvable == 0,
+        },
         "complete_length_ratio_max": {
-            "limit": TARGET_LENGTH_RATIO, "value": worst,
-            "met": worst is not None and worst <= TARGET_LENGTH_RATIO},
-        "complete_p99_cpu_ms": {"limit": TARGET_P99_MS, "value": round(p99_cpu, 3),
-                                "met": p99_cpu < TARGET_P99_MS},
+            "limit": TARGET_LENGTH_RATIO,
+            "value": worst,
+            "met": worst is not None and worst <= TARGET_LENGTH_RATIO,
+        },
+        "complete_p99_cpu_ms": {
+            "limit": TARGET_P99_MS,
+            "value": round(p99_cpu, 3),
+            "met": p99_cpu < TARGET_P99_MS,
+        },
     }
     out["wall_clock_note"] = (
         f"wall-clock p99 {p99:.1f} ms at load average {machine['loadavg_before']} on "
         f"{machine['cpus']} CPUs; the target is judged on the planner thread's CPU time "
-        "(one core's worth of work), which a shared machine does not inflate as much")
+        "(one core's worth of work), which a shared machine does not inflate as much"
+    )
     out["elapsed_s"] = round(time.perf_counter() - started, 1)
     machine["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]
     return out
@@ -573,18 +631,37 @@ def run_bench(scenes: int, seed: int, cell_mm: float, inflation_mm: float, l_off
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``controller bench plan``."""
-    parser.add_argument("--scenes", type=int, default=DEFAULT_SCENES,
-                        help="tuber scenes (as many trap scenes are added)")
+    parser.add_argument(
+        "--scenes",
+        type=int,
+        default=DEFAULT_SCENES,
+        help="tuber scenes (as many trap scenes are added)",
+    )
     parser.add_argument("--seed", type=int, default=1, help="random seed")
     parser.add_argument("--cell-mm", type=float, default=DEFAULT_CELL_MM, help="voxel size, mm")
-    parser.add_argument("--inflation-mm", type=float, default=DEFAULT_INFLATION_MM,
-                        help="tool radius + safety margin, mm")
-    parser.add_argument("--l-offset-mm", type=float, default=DEFAULT_L_OFFSET_MM,
-                        help="goal offset from the surface, mm")
-    parser.add_argument("--goals", type=int, default=DEFAULT_GOALS,
-                        help="approaches per tuber scene (park -> goal -> goal ...)")
-    parser.add_argument("--no-reference", action="store_true",
-                        help="skip the slow reference Dijkstra (no length ratios)")
+    parser.add_argument(
+        "--inflation-mm",
+        type=float,
+        default=DEFAULT_INFLATION_MM,
+        help="tool radius + safety margin, mm",
+    )
+    parser.add_argument(
+        "--l-offset-mm",
+        type=float,
+        default=DEFAULT_L_OFFSET_MM,
+        help="goal offset from the surface, mm",
+    )
+    parser.add_argument(
+        "--goals",
+        type=int,
+        default=DEFAULT_GOALS,
+        help="approaches per tuber scene (park -> goal -> goal ...)",
+    )
+    parser.add_argument(
+        "--no-reference",
+        action="store_true",
+        help="skip the slow reference Dijkstra (no length ratios)",
+    )
     parser.add_argument("--cpu", type=int, default=None, help="pin the run to this CPU")
     parser.add_argument("--json", action="store_true", help="print JSON (always on)")
 
@@ -592,16 +669,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print JSON; 0 when the targets are met, 1 if not, 2 on bad input."""
     if args.scenes < 1 or args.goals < 1 or args.cell_mm <= 0 or args.inflation_mm < 0:
-        print("--scenes and --goals must be >= 1, --cell-mm > 0, --inflation-mm >= 0",
-              file=sys.stderr)
+        print(
+            "--scenes and --goals must be >= 1, --cell-mm > 0, --inflation-mm >= 0", file=sys.stderr
+        )
         return 2
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
-    result = run_bench(args.scenes, args.seed, args.cell_mm, args.inflation_mm,
-                       args.l_offset_mm, args.goals, not args.no_reference)
+    result = run_bench(
+        args.scenes,
+        args.seed,
+        args.cell_mm,
+        args.inflation_mm,
+        args.l_offset_mm,
+        args.goals,
+        not args.no_reference,
+    )
     print(json.dumps(result, indent=2))
     targets = result["targets"]
     assert isinstance(targets, dict)
-    judged = [t for name, t in targets.items()
-              if not (args.no_reference and name == "complete_length_ratio_max")]
+    judged = [
+        t
+        for name, t in targets.items()
+        if not (args.no_reference and name == "complete_length_ratio_max")
+    ]
     return 0 if all(t["met"] for t in judged) else 1

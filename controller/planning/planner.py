@@ -142,13 +142,27 @@ def run_plan_job(job: PlanJob) -> PlanResult | PlanFailure:
     """Run one job; never raises. For a worker process (e.g. a ProcessPoolExecutor)."""
     t0 = time.perf_counter()
     try:
-        result = plan_in_mm(job.workspace, job.start_mm, job.goal_mm, job.method, job.smooth,
-                            job.allow_touching, **dict(job.options))
+        result = plan_in_mm(
+            job.workspace,
+            job.start_mm,
+            job.goal_mm,
+            job.method,
+            job.smooth,
+            job.allow_touching,
+            **dict(job.options),
+        )
     except NoPathError as exc:
         return PlanFailure(job.method, exc.reason, "no_path", time.perf_counter() - t0, job.tag)
     except Exception as exc:  # a worker must report, not die: the cell records the reason
-        return PlanFailure(job.method, f"planner error: {exc!r}", "error",
-                           time.perf_counter() - t0, job.tag)
-    return PlanResult(result.method, result.corners_mm, result.cells,
-                      result.cell_path_length_mm, result.length_mm, result.planning_time_s,
-                      job.tag)
+        return PlanFailure(
+            job.method, f"planner error: {exc!r}", "error", time.perf_counter() - t0, job.tag
+        )
+    return PlanResult(
+        result.method,
+        result.corners_mm,
+        result.cells,
+        result.cell_path_length_mm,
+        result.length_mm,
+        result.planning_time_s,
+        job.tag,
+    )

@@ -18,7 +18,9 @@ from controller.planning.search import BoolGrid, Cell, NoPathError
 
 _STEPS: tuple[tuple[int, int, int, float], ...] = tuple(
     (dx, dy, dz, math.sqrt(dx * dx + dy * dy + dz * dz))
-    for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+    for dx in (-1, 0, 1)
+    for dy in (-1, 0, 1)
+    for dz in (-1, 0, 1)
     if (dx, dy, dz) != (0, 0, 0)
 )
 

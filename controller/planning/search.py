@@ -194,8 +194,13 @@ class _Padded:
         self.sy = nz + 2
         self.sx = (ny + 2) * (nz + 2)
         deltas = np.array(
-            [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
-             if (dx, dy, dz) != (0, 0, 0)],
+            [
+                (dx, dy, dz)
+                for dx in (-1, 0, 1)
+                for dy in (-1, 0, 1)
+                for dz in (-1, 0, 1)
+                if (dx, dy, dz) != (0, 0, 0)
+            ],
             dtype=np.int64,
         )
         self.deltas = deltas
@@ -230,9 +235,7 @@ class _Padded:
         return x, y, z
 
 
-def _octile_to(
-    pad: _Padded, idx: npt.NDArray[np.int64], goal: Cell
-) -> npt.NDArray[np.float64]:
+def _octile_to(pad: _Padded, idx: npt.NDArray[np.int64], goal: Cell) -> npt.NDArray[np.float64]:
     """Octile distance (cells) from each flat index to ``goal`` (an unpadded cell)."""
     x, y, z = pad.coords(idx)
     return _octile_xyz(x - (goal[0] + 1), y - (goal[1] + 1), z - (goal[2] + 1))
@@ -264,8 +267,9 @@ def _straight(a: Cell, b: Cell) -> list[Cell]:
 # --------------------------------------------------------------------------- complete
 
 
-def _free_boxes(pad: _Padded, target: tuple[int, int, int], lo: Sequence[int],
-                hi: Sequence[int]) -> npt.NDArray[np.bool_]:
+def _free_boxes(
+    pad: _Padded, target: tuple[int, int, int], lo: Sequence[int], hi: Sequence[int]
+) -> npt.NDArray[np.bool_]:
     """Flat mask of the padded grid: cells whose whole box to ``target`` is free.
 
     From such a cell the target is exactly ``octile`` away (a straight staircase inside
@@ -309,8 +313,10 @@ class _Front:
         self.target_pad = (target[0] + 1, target[1] + 1, target[2] + 1)
         # the shortcut is looked for around the start-goal box only (it is an optimisation)
         lo = [max(1, min(a, b) + 1 - _DIRECT_MARGIN) for a, b in zip(source, target, strict=True)]
-        hi = [min(n - 1, max(a, b) + 2 + _DIRECT_MARGIN)
-              for a, b, n in zip(source, target, pad.shape, strict=True)]
+        hi = [
+            min(n - 1, max(a, b) + 2 + _DIRECT_MARGIN)
+            for a, b, n in zip(source, target, pad.shape, strict=True)
+        ]
         self.direct = _free_boxes(pad, self.target_pad, lo, hi)
         self.src = pad.index(source)
         self.cost = pad.blank_costs.copy()
@@ -342,14 +348,16 @@ class _Front:
     def prune(self, best: float) -> float:
         """Drop dead entries; return (and keep) the smallest live f (inf when none is left)."""
         live = (self.cost[self.open_idx] >= self.open_ghf[:, 0]) & (
-            self.open_ghf[:, 2] < best - _EPS)
+            self.open_ghf[:, 2] < best - _EPS
+        )
         if not live.all():
             self.open_idx, self.open_ghf = self.open_idx[live], self.open_ghf[live]
         self.f_min = float(self.open_ghf[:, 2].min()) if self.open_idx.size else math.inf
         return self.f_min
 
-    def expand(self, stamp: npt.NDArray[np.int64]
-               ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    def expand(
+        self, stamp: npt.NDArray[np.int64]
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
         """Expand the open entries with f near the least and, among them, h near the least.
 
         Call right after :meth:`prune`. Returns the nodes whose cost improved and their
@@ -472,8 +480,10 @@ def _greedy(grid: BoolGrid, s: Cell, g: Cell, max_steps: int | None) -> list[Cel
     pad = _Padded(grid)
     free = pad.free.tobytes()
     visited = bytearray(pad.size)
-    moves = [(int(o), int(d[0]), int(d[1]), int(d[2])) for o, d in zip(pad.offsets, pad.deltas,
-                                                                        strict=True)]
+    moves = [
+        (int(o), int(d[0]), int(d[1]), int(d[2]))
+        for o, d in zip(pad.offsets, pad.deltas, strict=True)
+    ]
     gi = pad.index(g)
     cur = pad.index(s)
     cx, cy, cz = s
@@ -554,7 +564,7 @@ def certified_crop(
         whole = all(v == 0 for v in lo) and all(h == n for h, n in zip(hi, shape, strict=True))
         if whole:
             return solver(grid, s, g)
-        sub = grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        sub = grid[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
         s_loc = (s[0] - lo[0], s[1] - lo[1], s[2] - lo[2])
         g_loc = (g[0] - lo[0], g[1] - lo[1], g[2] - lo[2])
         try:
@@ -572,10 +582,13 @@ def _shell_bound(grid: BoolGrid, lo: list[int], hi: list[int], s: Cell, g: Cell)
     shape = grid.shape
     elo = [max(0, v - 1) for v in lo]
     ehi = [min(n, v + 1) for v, n in zip(hi, shape, strict=True)]
-    region = grid[elo[0]:ehi[0], elo[1]:ehi[1], elo[2]:ehi[2]]
+    region = grid[elo[0] : ehi[0], elo[1] : ehi[1], elo[2] : ehi[2]]
     outside = np.ones(region.shape, dtype=np.bool_)
-    outside[lo[0] - elo[0]:hi[0] - elo[0], lo[1] - elo[1]:hi[1] - elo[1],
-            lo[2] - elo[2]:hi[2] - elo[2]] = False
+    outside[
+        lo[0] - elo[0] : hi[0] - elo[0],
+        lo[1] - elo[1] : hi[1] - elo[1],
+        lo[2] - elo[2] : hi[2] - elo[2],
+    ] = False
     shell = np.argwhere(outside & ~region) + np.array(elo)
     if shell.size == 0:
         return math.inf

@@ -106,8 +106,7 @@ def _runs(pts: FloatArray) -> list[int]:
     return [0, *(np.nonzero(turn)[0] + 1).tolist(), len(pts) - 1]
 
 
-def shortcut(occupied: BoolGrid, points: npt.ArrayLike, allow_touching: bool = False
-             ) -> list[int]:
+def shortcut(occupied: BoolGrid, points: npt.ArrayLike, allow_touching: bool = False) -> list[int]:
     """Indices of the corners kept when shortcutting a polyline by line of sight.
 
     ``points`` (N, 3) in cell coordinates; the polyline itself is taken as safe (it is
@@ -152,8 +151,9 @@ def shortcut(occupied: BoolGrid, points: npt.ArrayLike, allow_touching: bool = F
     return [bends[k] for k in kept]
 
 
-def smooth_path(occupied: BoolGrid, cells: Sequence[Sequence[int]], allow_touching: bool = False
-                ) -> list[Cell]:
+def smooth_path(
+    occupied: BoolGrid, cells: Sequence[Sequence[int]], allow_touching: bool = False
+) -> list[Cell]:
     """Shortcut a 26-connected cell path to a few corner cells (first and last kept).
 
     Every straight segment between consecutive corners is either a straight run of the

@@ -36,8 +36,9 @@ class PlanningWorker:
 
     def __init__(self, processes: int = 1, start_method: str = "forkserver") -> None:
         context = multiprocessing.get_context(start_method)
-        self._pool = ProcessPoolExecutor(max_workers=processes, mp_context=context,
-                                         initializer=_warm_up)
+        self._pool = ProcessPoolExecutor(
+            max_workers=processes, mp_context=context, initializer=_warm_up
+        )
         self._jobs: dict[int, Future[PlanResult | PlanFailure]] = {}
         self._next = 0
 
@@ -62,8 +63,9 @@ class PlanningWorker:
                 continue
             exc = future.exception()
             if exc is not None:
-                done.append((ticket, PlanFailure("?", f"planning worker failed: {exc!r}",
-                                                 "error", 0.0)))
+                done.append(
+                    (ticket, PlanFailure("?", f"planning worker failed: {exc!r}", "error", 0.0))
+                )
             else:
                 done.append((ticket, future.result()))
         return done

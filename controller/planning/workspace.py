@@ -188,9 +188,11 @@ class Workspace:
         self.names: list[str] = ["free"]
 
     def __repr__(self) -> str:
-        return (f"Workspace(origin_mm={self.origin_mm.tolist()}, cell_mm={self.cell_mm}, "
-                f"shape={self.shape}, inflation_mm={self.inflation_mm}, "
-                f"occupied={int(self.occupied.sum())} cells)")
+        return (
+            f"Workspace(origin_mm={self.origin_mm.tolist()}, cell_mm={self.cell_mm}, "
+            f"shape={self.shape}, inflation_mm={self.inflation_mm}, "
+            f"occupied={int(self.occupied.sum())} cells)"
+        )
 
     # ------------------------------------------------------------------ construction
 
@@ -268,9 +270,9 @@ class Workspace:
         c = self.cell_of(np.asarray(point_mm, dtype=np.float64).reshape(3))
         return (int(c[0]), int(c[1]), int(c[2]))
 
-    def _index_box(self, lo_mm: FloatArray, hi_mm: FloatArray, pad_mm: float) -> tuple[
-        slice, slice, slice
-    ] | None:
+    def _index_box(
+        self, lo_mm: FloatArray, hi_mm: FloatArray, pad_mm: float
+    ) -> tuple[slice, slice, slice] | None:
         """Index slices of the cells whose centres may lie in [lo - pad, hi + pad]."""
         lo = np.ceil((lo_mm - pad_mm - self.origin_mm) / self.cell_mm - 1e-9).astype(int)
         hi = np.floor((hi_mm + pad_mm - self.origin_mm) / self.cell_mm + 1e-9).astype(int) + 1
@@ -278,15 +280,20 @@ class Workspace:
         hi = np.minimum(hi, np.array(self.shape))
         if np.any(hi <= lo):
             return None
-        return (slice(int(lo[0]), int(hi[0])), slice(int(lo[1]), int(hi[1])),
-                slice(int(lo[2]), int(hi[2])))
+        return (
+            slice(int(lo[0]), int(hi[0])),
+            slice(int(lo[1]), int(hi[1])),
+            slice(int(lo[2]), int(hi[2])),
+        )
 
     def _centres(
         self, box: tuple[slice, slice, slice]
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Centre coordinates (mm) of the cells in an index box, as broadcastable axes."""
-        axes = [self.origin_mm[a] + np.arange(box[a].start, box[a].stop) * self.cell_mm
-                for a in range(3)]
+        axes = [
+            self.origin_mm[a] + np.arange(box[a].start, box[a].stop) * self.cell_mm
+            for a in range(3)
+        ]
         return axes[0][:, None, None], axes[1][None, :, None], axes[2][None, None, :]
 
     def _register(self, name: str) -> int:
@@ -344,8 +351,9 @@ class Workspace:
         blocked = d2 <= self.inflation_mm**2
         self._apply(box, raw, blocked, code)
 
-    def mark_outside(self, lo_mm: npt.ArrayLike, hi_mm: npt.ArrayLike,
-                     name: str = "outside the tool's reach") -> None:
+    def mark_outside(
+        self, lo_mm: npt.ArrayLike, hi_mm: npt.ArrayLike, name: str = "outside the tool's reach"
+    ) -> None:
         """Block every cell whose centre lies outside the box ``[lo_mm, hi_mm]`` of B (mm).
 
         For the gantry's reach (see :func:`reach_in_belt_frame`). Not inflated: the
@@ -356,8 +364,11 @@ class Workspace:
         code = self._register(name)
         full = (slice(0, self.shape[0]), slice(0, self.shape[1]), slice(0, self.shape[2]))
         cx, cy, cz = self._centres(full)
-        out = ((cx < lo[0]) | (cx > hi[0])) | ((cy < lo[1]) | (cy > hi[1])) | (
-            (cz < lo[2]) | (cz > hi[2]))
+        out = (
+            ((cx < lo[0]) | (cx > hi[0]))
+            | ((cy < lo[1]) | (cy > hi[1]))
+            | ((cz < lo[2]) | (cz > hi[2]))
+        )
         out = np.broadcast_to(out, self.shape)
         self.limits |= out
         self._apply(full, None, out, code)
@@ -379,8 +390,11 @@ class Workspace:
         off = np.asarray(offset, dtype=np.int64)
         # the solid, padded by the inflation's reach, in its own index frame
         big = np.zeros(tuple(np.array(solid.shape) + 2 * reach), dtype=np.bool_)
-        big[reach:reach + solid.shape[0], reach:reach + solid.shape[1],
-            reach:reach + solid.shape[2]] = solid
+        big[
+            reach : reach + solid.shape[0],
+            reach : reach + solid.shape[1],
+            reach : reach + solid.shape[2],
+        ] = solid
         if self.inflation_mm > 0:
             d2 = cube_distance_sq(big, reach) * self.cell_mm**2
             blocked = d2 <= self.inflation_mm**2 + 1e-9
@@ -392,8 +406,11 @@ class Workspace:
         if np.any(hi <= lo):
             return
         src = tuple(slice(int(a - b), int(c - b)) for a, b, c in zip(lo, start, hi, strict=True))
-        box = (slice(int(lo[0]), int(hi[0])), slice(int(lo[1]), int(hi[1])),
-               slice(int(lo[2]), int(hi[2])))
+        box = (
+            slice(int(lo[0]), int(hi[0])),
+            slice(int(lo[1]), int(hi[1])),
+            slice(int(lo[2]), int(hi[2])),
+        )
         self._apply(box, big[src], blocked[src], code)
 
     def mark_implicit(
@@ -423,7 +440,8 @@ class Workspace:
         result = np.asarray(inside(pts), dtype=np.bool_).reshape(-1)
         if result.size != pts.shape[0]:
             raise ValueError(
-                f"inside test of {name!r} returned {result.size} values for {pts.shape[0]} points")
+                f"inside test of {name!r} returned {result.size} values for {pts.shape[0]} points"
+            )
         self.mark_solid(result.reshape(tuple(int(d) for d in dims)), i0, name)
 
     def mark_point_cloud(
@@ -458,11 +476,13 @@ class Workspace:
             nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
             if nrm.shape != pts.shape:
                 raise ValueError(
-                    f"point cloud {name!r}: {nrm.shape[0]} normals for {pts.shape[0]} points")
+                    f"point cloud {name!r}: {nrm.shape[0]} normals for {pts.shape[0]} points"
+                )
             solid, offset = self._closed(pts, nrm)
         else:
-            raise ValueError(f"point cloud {name!r}: fill = {fill!r}: expected 'columns' or "
-                             "'closed'")
+            raise ValueError(
+                f"point cloud {name!r}: fill = {fill!r}: expected 'columns' or 'closed'"
+            )
         self.mark_solid(solid, offset, name)
 
     def _columns(self, pts: FloatArray) -> tuple[BoolArray, IntArray]:
@@ -473,14 +493,12 @@ class Workspace:
         loc = ij - i0
         np.maximum.at(top, (loc[:, 0], loc[:, 1]), pts[:, 2])
         seen = np.isfinite(top)
-        footprint = ndimage.binary_fill_holes(ndimage.binary_closing(seen, np.ones((3, 3)))
-                                              | seen)
+        footprint = ndimage.binary_fill_holes(ndimage.binary_closing(seen, np.ones((3, 3))) | seen)
         # columns of the footprint without a sample: highest neighbour height, repeated
         missing = footprint & ~seen
         filled = top.copy()
         while missing.any():
-            grown = ndimage.grey_dilation(np.where(np.isfinite(filled), filled, -1e30),
-                                          size=(3, 3))
+            grown = ndimage.grey_dilation(np.where(np.isfinite(filled), filled, -1e30), size=(3, 3))
             take = missing & (grown > -1e29)
             if not take.any():
                 break
