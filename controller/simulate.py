@@ -51,7 +51,7 @@ from drivers.bus import TraceRecorder
 from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
-from sim_hw.oracle import OracleVision
+from sim_hw.oracle import OracleVision, exposure_near
 from sim_hw.plant import ExposureEvent, SimPlant
 from sim_hw.scoring import (
     CycleLog,
@@ -140,12 +140,7 @@ class PipelineVision:
         self._captures.append(rec)
 
     def _exposure(self, t_s: float) -> ExposureEvent | None:
-        best, best_dt = None, math.inf
-        for ev in reversed(self.plant.exposures[-8:]):
-            dt = abs((ev.t_ns - self.t0_ns) / 1e9 - t_s)
-            if dt < best_dt:
-                best, best_dt = ev, dt
-        return best if best_dt < 0.01 else None
+        return exposure_near(self.plant, self.t0_ns, t_s)
 
     def process(self, now_s: float) -> None:
         from controller.vision.bundle import BundleMeta

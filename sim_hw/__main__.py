@@ -12,7 +12,6 @@ serves fault injection (see :mod:`sim_hw.control`). SIGTERM/SIGINT stop it clean
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import signal
 import sys
 import threading
@@ -20,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.configuration.cell import BusConfig, BusInterface, NodeRole, load_cell
+from controller.configuration.cell import BusInterface, NodeRole, load_cell, with_bus
 from drivers.bus import BusOpenError, open_bus
 from sim_hw.control import ControlServer
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
@@ -55,15 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gap-mm", type=float, nargs=2, default=DEFAULT_GAP_MM, metavar=("MIN", "MAX"))
     args = p.parse_args(argv)
     cell = load_cell(args.cell)
-    if args.bus_interface or args.bus_channel:
-        bus_cfg = BusConfig(
-            BusInterface(args.bus_interface or cell.bus.interface),
-            args.bus_channel or cell.bus.channel,
-            cell.bus.bitrate,
-            cell.bus.fd,
-            cell.bus.options,
-        )
-        cell = dataclasses.replace(cell, bus=bus_cfg)
+    cell = with_bus(cell, args.bus_interface, args.bus_channel)
     axis_eds: dict[str, Path] = {}
     if args.third_party_eds:
         eds = third_party_eds_path(cell.base_dir)

@@ -71,12 +71,7 @@ class OracleVision:
         self._captures.append((rec, now_s))
 
     def _exposure_near(self, t_s: float) -> ExposureEvent | None:
-        best, best_dt = None, math.inf
-        for ev in reversed(self.plant.exposures[-8:]):
-            dt = abs((ev.t_ns - self.t0_ns) / 1e9 - t_s)
-            if dt < best_dt:
-                best, best_dt = ev, dt
-        return best if best_dt < 0.01 else None
+        return exposure_near(self.plant, self.t0_ns, t_s)
 
     def _inspect(self, rec: CaptureRecord) -> ObjectInspection:
         ev = self._exposure_near(rec.pattern.t_s)
@@ -215,3 +210,16 @@ def inspection_from_truth(
     # true frame x + (s_true_exposure - d) - back = controller frame x
     shift = float(truth["belt_travel_mm"]) - float(truth.get("d_mm", 0.0)) - back
     return insp, shift
+
+
+EXPOSURE_MATCH_S = 0.01
+
+
+def exposure_near(plant: SimPlant, t0_ns: int, t_s: float) -> ExposureEvent | None:
+    """The recent exposure nearest to ``t_s`` (s since ``t0_ns``), within 10 ms."""
+    best, best_dt = None, math.inf
+    for ev in reversed(plant.exposures[-8:]):
+        dt = abs((ev.t_ns - t0_ns) / 1e9 - t_s)
+        if dt < best_dt:
+            best, best_dt = ev, dt
+    return best if best_dt < EXPOSURE_MATCH_S else None

@@ -56,6 +56,8 @@ ARRIVAL_TOLERANCE_MM = 0.05
 PRE_GOAL_MM = 10.0
 """The planner's goal lies this far back from the defect goal along the approach line;
 the last leg is straight along the treatment direction, which the tool follows anyway."""
+RUNNING_STATES = frozenset({CellState.WAIT, CellState.APPROACH, CellState.PROCESS, CellState.NEXT})
+"""States in which the cell is producing (start-up and the safe states excluded)."""
 CORNER_EDGE_MM = 25.0
 """A corner this close to the end of the X travel cannot be reached with a margin."""
 SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
@@ -668,29 +670,10 @@ class CellController:
             if not self.fault_text:
                 self.fault_text = text
             self._emit("fault", text)
-        if (
-            inp.axes_fault
-            and not self.fault_text
-            and self.sm.state
-            in (
-                CellState.WAIT,
-                CellState.APPROACH,
-                CellState.PROCESS,
-                CellState.NEXT,
-            )
-        ):
+        running = self.sm.state in RUNNING_STATES
+        if inp.axes_fault and not self.fault_text and running:
             self.fault_text = "axis drive in fault"
-        if (
-            self.tracker.stuck
-            and not self.fault_text
-            and self.sm.state
-            in (
-                CellState.WAIT,
-                CellState.APPROACH,
-                CellState.PROCESS,
-                CellState.NEXT,
-            )
-        ):
+        if self.tracker.stuck and not self.fault_text and running:
             self.fault_text = "light barrier stuck: objects cannot be tracked"
 
     _homed = False

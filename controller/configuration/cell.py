@@ -307,3 +307,17 @@ def _project_root(cell_file: Path) -> Path:
         if cand.name == "config":
             return cand.parent
     return parent
+
+
+def with_bus(cell: CellConfig, interface: str | None, channel: str | None) -> CellConfig:
+    """The cell with its bus interface and/or channel replaced (command-line overrides)."""
+    import dataclasses
+
+    if not interface and not channel:
+        return cell
+    bus = dataclasses.replace(
+        cell.bus,
+        interface=BusInterface(interface) if interface else cell.bus.interface,
+        channel=channel or cell.bus.channel,
+    )
+    return dataclasses.replace(cell, bus=bus)

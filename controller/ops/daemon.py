@@ -20,7 +20,6 @@ are flushed and the process exits 0, within about 1 s. The systemd unit is in
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import signal
@@ -35,7 +34,7 @@ from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
 from controller.cell.planner_service import ProcessPlanService
 from controller.cell.records_bridge import RecordsBridge
 from controller.cell.statemachine import CellState
-from controller.configuration.cell import BusConfig, BusInterface, CellConfig, load_cell
+from controller.configuration.cell import BusInterface, CellConfig, load_cell, with_bus
 from controller.configuration.recipe import Recipe, check_against_cell, load_recipe
 from controller.configuration.schema import ConfigError
 from controller.ops.camera_link import FileCameraLink, NoVision
@@ -326,15 +325,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return EXIT_CONFIG
-    if args.bus_interface or args.bus_channel:
-        bus = BusConfig(
-            BusInterface(args.bus_interface or cell.bus.interface),
-            args.bus_channel or cell.bus.channel,
-            cell.bus.bitrate,
-            cell.bus.fd,
-            cell.bus.options,
-        )
-        cell = dataclasses.replace(cell, bus=bus)
+    cell = with_bus(cell, args.bus_interface, args.bus_channel)
     try:
         daemon = Daemon(cell, recipe, args)
     except BusOpenError as exc:
