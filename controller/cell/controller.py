@@ -486,6 +486,8 @@ class CellController:
             return "field bus fault still present: " + now
         if self.tracker.stuck:
             return "light barrier still blocked"
+        if not i.guard_closed:
+            return "guard door still open"
         return ""
 
     # ------------------------------------------------------------------ table
@@ -671,6 +673,10 @@ class CellController:
                 self.fault_text = text
             self._emit("fault", text)
         running = self.sm.state in RUNNING_STATES
+        if not inp.guard_closed and self._io_seen and not self.fault_text and running:
+            # An open guard door stops the cell like a fault: axes halt, jet and
+            # spindle off; a reset is refused until the door is closed again.
+            self.fault_text = "guard door open"
         if inp.axes_fault and not self.fault_text and running:
             self.fault_text = "axis drive in fault"
         if self.tracker.stuck and not self.fault_text and running:

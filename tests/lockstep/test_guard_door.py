@@ -1,0 +1,45 @@
+"""The guard door: opening it in production stops the cell; reset only once it is closed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from controller.cell.statemachine import CellState
+from controller.configuration.cell import load_cell
+from controller.configuration.recipe import load_recipe
+from controller.simulate import LockstepRun
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_open_guard_door_stops_the_cell_and_blocks_the_reset(tmp_path: Path) -> None:
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    lr = LockstepRun(cell, recipe, 3, 2, tmp_path, write_files=False)
+    seen: dict[str, object] = {}
+
+    def script() -> None:
+        c, plant = lr.ctrl, lr.plant
+        t = c.t_s
+        if "opened" not in seen and c.sm.state is CellState.WAIT and t > 1.5:
+            plant.open_guard(True)
+            seen["opened"] = t
+        elif "opened" in seen and "fault" not in seen and c.sm.state is CellState.FAULT:
+            seen["fault"] = c.fault_text
+            seen["outputs_safe"] = not plant.water_jet and not plant.spindle
+            seen["refused"] = c.request_reset()
+            plant.open_guard(False)
+        elif (
+            "fault" in seen and "accepted" not in seen and c.t_s > float(str(seen["opened"])) + 0.5
+        ):
+            seen["accepted"] = c.request_reset()
+        elif "accepted" in seen and c.sm.state is CellState.WAIT:
+            seen["resumed"] = True
+
+    lr.after_plant_step.append(script)
+    lr.run()
+    assert seen["fault"] == "guard door open"
+    assert seen["outputs_safe"] is True
+    assert seen["refused"] == "reset refused: guard door still open"
+    assert seen["accepted"] == ""
+    assert seen.get("resumed") is True
