@@ -21,6 +21,16 @@ def test_open_guard_door_stops_the_cell_and_blocks_the_reset(tmp_path: Path) -> 
     def script() -> None:
         c, plant = lr.ctrl, lr.plant
         t = c.t_s
+        inp = c._last_inputs
+        if (
+            "opened" in seen
+            and "seen_open" not in seen
+            and inp is not None
+            and not inp.guard_closed
+        ):
+            seen["seen_open"] = c.cycle
+        if "seen_open" in seen and "fault_cycle" not in seen and c.sm.state is CellState.FAULT:
+            seen["fault_cycle"] = c.cycle
         if "opened" not in seen and c.sm.state is CellState.WAIT and t > 1.5:
             plant.open_guard(True)
             seen["opened"] = t
@@ -39,6 +49,8 @@ def test_open_guard_door_stops_the_cell_and_blocks_the_reset(tmp_path: Path) -> 
     lr.after_plant_step.append(script)
     lr.run()
     assert seen["fault"] == "guard door open"
+    # The scan that reads the open door already writes the safe outputs.
+    assert seen["fault_cycle"] == seen["seen_open"]
     assert seen["outputs_safe"] is True
     assert seen["refused"] == "reset refused: guard door still open"
     assert seen["accepted"] == ""
