@@ -35,6 +35,7 @@ from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
 from controller.cell.planner_service import InlinePlanService
 from controller.cell.records_bridge import RecordsBridge
 from controller.cell.sequencer import CaptureRecord
+from controller.cell.statemachine import CellState
 from controller.configuration.cell import CellConfig, load_cell
 from controller.configuration.recipe import (
     Recipe,
@@ -69,6 +70,8 @@ PLANT_PRIORITY = 31
 BOOT_DELAY_NS = 100_000_000
 TAIL_MM = 150.0  # run on until the last object is this far past the window end
 MAX_SIM_S_PER_OBJECT = 6.0
+STUCK_STATES = frozenset({CellState.FAULT, CellState.ESTOP, CellState.STOPPED})
+STUCK_STOP_S = 3.0
 
 
 @dataclass
@@ -413,8 +416,12 @@ class LockstepRun:
             self.sched.step()
             ticks += 1
             travel = self.plant.belt_travel_mm
-            if travel >= end_travel or self._t_s(self.clock.now_ns()) > max_s:
+            t_now = self._t_s(self.clock.now_ns())
+            if travel >= end_travel or t_now > max_s:
                 break
+            sm = self.ctrl.sm
+            if sm.state in STUCK_STATES and t_now - sm.entered_t_s > STUCK_STOP_S:
+                break  # the belt has stopped in a fault: nothing more will happen
             if self.progress is not None and ticks % 250 == 0:
                 frac = min(1.0, travel / end_travel)
                 if frac - last_frac >= 0.01:

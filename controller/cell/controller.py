@@ -18,7 +18,6 @@ STOPPING, STOPPED, FAULT and ESTOP are the safe states.
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,6 +57,8 @@ PRE_GOAL_MM = 10.0
 the last leg is straight along the treatment direction, which the tool follows anyway."""
 RUNNING_STATES = frozenset({CellState.WAIT, CellState.APPROACH, CellState.PROCESS, CellState.NEXT})
 """States in which the cell is producing (start-up and the safe states excluded)."""
+TASK_SWEEP_SCANS = 64
+"""Finished tasks leave the task list when an object leaves, or every this many scans."""
 CORNER_EDGE_MM = 25.0
 """A corner this close to the end of the X travel cannot be reached with a margin."""
 SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
@@ -169,9 +170,6 @@ class CellController:
             "chatter": 0,
             "too_close": 0,
         }
-        self.nominal_tap: Callable[[float, DefectTask, tuple[float, float, float]], None] | None = (
-            None
-        )
 
         lay = cell.layout
         self.window = Window(
@@ -448,7 +446,10 @@ class CellController:
                 ignored=sum(t.status is TaskStatus.IGNORED for t in e.tasks),
             )
             del self.objects[oid]
-        self.tasks = [t for t in self.tasks if t.status in (TaskStatus.PENDING, TaskStatus.ACTIVE)]
+        if done or not self.cycle % TASK_SWEEP_SCANS:
+            self.tasks = [
+                t for t in self.tasks if t.status in (TaskStatus.PENDING, TaskStatus.ACTIVE)
+            ]
 
     def _miss(self, task: DefectTask, reason: str) -> None:
         task.status = TaskStatus.MISSED
@@ -757,6 +758,9 @@ class CellController:
             state not in (CellState.STOPPED, CellState.ESTOP) or abs(i.belt_v_mm_s) > 1.0
         )
 
+        # The belt drive gets its fault reset in start-up too (after a lost master
+        # heartbeat every drive is in FAULT, the belt's included).
+        out.belt_fault_reset = state is CellState.STARTUP and i.belt_fault
         if state is CellState.STARTUP:
             out.axes = AxisCommand.FAULT_RESET if i.axes_fault else AxisCommand.ENABLE
             out.water_jet = out.spindle = False
@@ -1035,10 +1039,6 @@ class CellController:
             elif tr.phase == 3 and self.gen.finished:
                 out.spindle = False
                 self._finish_treatment(tr)
-        if self.nominal_tap is not None and self._treat is not None:
-            self.nominal_tap(
-                self.t_s, task, (self.gen.target[0], self.gen.target[1], self.gen.target[2])
-            )
 
     def _finish_treatment(self, tr: _Treatment) -> None:
         task = tr.task
@@ -1072,10 +1072,3 @@ class CellController:
             "fault": self.fault_text,
             "pending_defects": sum(t.status is TaskStatus.PENDING for t in self.tasks),
         }
-
-    def _on_enter_process_hook(self) -> None:
-        return None
-
-
-def _norm(v: tuple[float, float, float]) -> float:
-    return math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)

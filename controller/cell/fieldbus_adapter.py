@@ -18,6 +18,7 @@ from drivers.canopen.image import BeltCommand, FieldCommand, FieldImage, Outputs
 
 NS_PER_S = 1e9
 TOOL_AXES = ("x", "y", "z")
+FAULT_STATES = frozenset({DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE})
 
 _REQUEST = {
     AxisCommand.ENABLE: DriveRequest.ENABLE,
@@ -40,14 +41,20 @@ class InputAdapter:
         if self.t0_ns is None:
             self.t0_ns = img.t_ns
         axes = img.axes
-        tool = tuple(
-            axes[n].position_mm + off for n, off in zip(TOOL_AXES, self.offsets, strict=True)
+        off = self.offsets
+        ax, ay, az = axes["x"], axes["y"], axes["z"]
+        tool = (ax.position_mm + off[0], ay.position_mm + off[1], az.position_mm + off[2])
+        faults = (
+            tuple(CellFault(f.device, f.node_id, f.code, f.value, f.text) for f in img.faults)
+            if img.faults
+            else ()
         )
-        faults = tuple(CellFault(f.device, f.node_id, f.code, f.value, f.text) for f in img.faults)
         belt = img.belt
-        drive_fault = any(
-            a.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE) for a in axes.values()
-        )
+        drive_fault = False
+        for a in axes.values():
+            if a.state in FAULT_STATES:
+                drive_fault = True
+                break
         return CellInputs(
             cycle=img.cycle,
             t_s=(img.t_ns - self.t0_ns) / NS_PER_S,
@@ -59,10 +66,11 @@ class InputAdapter:
             # answering is a field-bus fault (FAULT), not an e-stop.
             estop_ok=bool(img.io.inputs_raw >> self.estop_bit & 1),
             guard_closed=img.io.guard_closed,
-            tool_m=(tool[0], tool[1], tool[2]),
+            tool_m=tool,
             axes_enabled=img.all_axes_enabled,
             axes_fault=drive_fault,
             belt_enabled=belt.drive_operation_enabled,
+            belt_fault=belt.drive_state in FAULT_STATES,
             field_ok=img.bus.ok and not drive_fault,
             io_online=img.io.online and img.io.fresh,
             faults=faults,
@@ -82,6 +90,8 @@ class CommandBuilder:
         axes = {n: FieldAxisCommand(sp[i] - self.offsets[i], req) for i, n in enumerate(TOOL_AXES)}
         if out.axes is AxisCommand.QUICK_STOP:
             belt_req = DriveRequest.QUICK_STOP
+        elif out.belt_fault_reset:
+            belt_req = DriveRequest.FAULT_RESET
         elif out.belt_enable:
             belt_req = DriveRequest.ENABLE
         else:

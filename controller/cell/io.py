@@ -58,6 +58,7 @@ class CellInputs:
     belt_enabled: bool
     field_ok: bool
     io_online: bool = True
+    belt_fault: bool = False
     faults: tuple[CellFault, ...] = ()
     scheduler_faults: tuple[str, ...] = ()
 
@@ -71,6 +72,7 @@ class CellOutputs:
     axes: AxisCommand = AxisCommand.DISABLE
     belt_velocity_mm_s: float = 0.0
     belt_enable: bool = False
+    belt_fault_reset: bool = False
     camera_trigger: bool = False
     laser: bool = False
     led: bool = False

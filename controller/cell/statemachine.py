@@ -71,6 +71,10 @@ class StateMachine:
         self.table = tuple(table)
         self._on = on_transition
         self._operating = operating
+        # The transitions that apply in each state, in table order (built once).
+        self._by_state: dict[CellState, tuple[Transition, ...]] = {
+            st: tuple(tr for tr in self.table if self._applies(tr, st)) for st in CellState
+        }
         self.entered_t_s = 0.0
         self.entered_cycle = 0
         self.changed = True
@@ -83,8 +87,8 @@ class StateMachine:
     def step(self, cycle: int, t_s: float) -> CellState:
         """Take at most one transition; return the (possibly new) state."""
         self.changed = False
-        for tr in self.table:
-            if self._applies(tr, self.state) and tr.guard():
+        for tr in self._by_state[self.state]:
+            if tr.guard():
                 self._go(tr.target, tr.reason, cycle, t_s)
                 break
         return self.state

@@ -1,0 +1,58 @@
+"""A controller that stalls past the drives' heartbeat consumer time, then recovers.
+
+Every drive (the belt's included) stops by its own watchdog and goes to FAULT; after
+the reset the cell sends the fault reset to all of them, comes back to WAIT and
+treats again.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from controller.cell.statemachine import CellState
+from controller.configuration.cell import load_cell
+from controller.configuration.recipe import load_recipe
+from controller.runtime.scheduler import TaskContext
+from controller.simulate import LockstepRun
+
+ROOT = Path(__file__).resolve().parents[2]
+STALL_S = 0.3
+
+
+def test_drives_fault_on_a_stalled_controller_and_all_recover_after_reset(tmp_path: Path) -> None:
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    lr = LockstepRun(cell, recipe, 6, 3, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
+    seen: dict[str, float | str] = {}
+    scan = lr._scan_task
+
+    def stalling_scan(ctx: TaskContext) -> None:
+        t = lr.ctrl.t_s
+        if "stall_from" not in seen and lr.ctrl.sm.state is CellState.WAIT and t > 1.5:
+            seen["stall_from"] = t
+        start = seen.get("stall_from")
+        if isinstance(start, float) and start <= (ctx.now_ns - lr._t0_ns) / 1e9 < start + STALL_S:
+            return  # the controller sends nothing: no SYNC, no RPDO, no heartbeat
+        scan(ctx)
+
+    for runner in lr.sched._runners:  # replace the scan body
+        if runner.name == "scan":
+            runner.body = stalling_scan
+
+    def watch() -> None:
+        c = lr.ctrl
+        if "stall_from" in seen and "fault" not in seen and c.sm.state is CellState.FAULT:
+            seen["fault"] = c.fault_text
+            seen["belt_state"] = lr.plant.belt_drive.sm.state.value if lr.plant.belt_drive else ""
+        if "fault" in seen and "reset" not in seen and c.t_s > float(seen["stall_from"]) + 1.0:
+            seen["reset"] = c.request_reset()
+        if "reset" in seen and "back" not in seen and c.sm.state is CellState.WAIT:
+            seen["back"] = c.t_s
+
+    lr.after_plant_step.append(watch)
+    res = lr.run()
+    assert "heartbeat" in str(seen["fault"]) or "TPDO" in str(seen["fault"]), seen
+    assert seen["belt_state"] in ("fault", "fault_reaction_active"), seen
+    assert seen["reset"] == ""
+    assert "back" in seen, (seen, res.transitions[-6:])
+    assert res.report["defects"]["treated"] >= 1
