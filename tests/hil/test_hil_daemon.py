@@ -42,6 +42,8 @@ def relaxed_cell(tmp: Path) -> Path:
         ("watchdog_sensitivity", "50"),
         ("tpdo_missing_cycles", "50"),
         ("consumer_factor", "8.0"),
+        ("max_encoder_step_mm", "100.0"),
+        ("following_error_window_mm", "30.0"),
     ):
         text = re.sub(rf"(\n\s*{key}:)\s*[0-9.]+", rf"\1 {value}", text)
     text = text.replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
