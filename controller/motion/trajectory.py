@@ -145,15 +145,7 @@ class TrajectoryGenerator:
 
     def set_target_machine(self, target_m: Sequence[float], velocity_scale: float = 1.0) -> None:
         """A static target in M (parking)."""
-        self.braking = False
-        self.frame = Frame.MACHINE
-        self.target = list(target_m)
-        self.target_velocity = [0.0, 0.0, 0.0]
-        self.velocity_scale = velocity_scale
-        self.velocity_cap = None
-        self.minimum_duration = None
-        self.phase_sync = True
-        self.finished = False
+        self._set_target(Frame.MACHINE, self.frame_s0, target_m, (0.0, 0.0, 0.0), velocity_scale)
 
     def set_target_belt(
         self,
@@ -171,11 +163,33 @@ class TrajectoryGenerator:
         rate along a line; ``minimum_duration`` (s) makes Ruckig take at least that
         long, which turns a target a few scans ahead on a path into path following.
         """
+        self._set_target(
+            Frame.BELT,
+            s0_mm,
+            target_b,
+            target_velocity_b,
+            velocity_scale,
+            phase_sync,
+            velocity_cap,
+            minimum_duration,
+        )
+
+    def _set_target(
+        self,
+        frame: Frame,
+        s0_mm: float,
+        target: Sequence[float],
+        target_velocity: Sequence[float],
+        velocity_scale: float,
+        phase_sync: bool = True,
+        velocity_cap: tuple[float, float, float] | None = None,
+        minimum_duration: float | None = None,
+    ) -> None:
         self.braking = False
-        self.frame = Frame.BELT
+        self.frame = frame
         self.frame_s0 = s0_mm
-        self.target = list(target_b)
-        self.target_velocity = list(target_velocity_b)
+        self.target = list(target)
+        self.target_velocity = list(target_velocity)
         self.velocity_scale = velocity_scale
         self.velocity_cap = velocity_cap
         self.minimum_duration = minimum_duration
