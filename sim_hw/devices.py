@@ -24,6 +24,9 @@ EXPONENT_BASE: Final = 10.0
 BRAKE_MARGIN: Final = 0.7
 """Share of the acceleration limit the position loop plans to brake with."""
 DEFAULT_INTERPOLATION_S: Final = 0.002
+EXTRAPOLATED_SYNCS: Final = 10
+"""SYNCs a CSP drive bridges when they are late or missing: it goes on along the last
+setpoint step (as drives with setpoint extrapolation do), then holds."""
 INT8_SIGN: Final = 0x80
 INT8_RANGE: Final = 0x100
 _HALT: Final = int(o.Controlword.HALT)
@@ -191,6 +194,8 @@ class AxisDrive(Cia402Drive):
         self.ref_t0_ns = 0
         self.v_ff = 0.0
         self.reference = self.position
+        self.extrapolating = False
+        """The reference runs on past its last SYNC (late or missing SYNCs)."""
         self.limited = False
         self.live[(o.POSITION_DEMAND_VALUE, 0)] = lambda: round(self.reference)
         self.live[(o.FOLLOWING_ERROR_ACTUAL_VALUE, 0)] = lambda: round(
@@ -244,6 +249,7 @@ class AxisDrive(Cia402Drive):
     def _hold(self) -> None:
         self.ref_start = self.ref_end = self.reference = self.position
         self.v_ff = 0.0
+        self.extrapolating = False
 
     def on_sync(self, t_ns: int) -> None:
         if self.sm.state is not _ENABLED or self.mode != _CSP:
@@ -262,7 +268,12 @@ class AxisDrive(Cia402Drive):
         if self.limit_hi < clamped:
             clamped = self.limit_hi
         self.limited = clamped != target
-        self.ref_start = self.ref_end
+        if self.extrapolating:
+            # The SYNC came late: the new step starts where the reference went on to.
+            self.extrapolating = False
+            self.ref_start = self.reference
+        else:
+            self.ref_start = self.ref_end
         self.ref_end = float(clamped)
         self.ref_t0_ns = t_ns
         self.v_ff = (self.ref_end - self.ref_start) / self.interpolation_s
@@ -281,9 +292,17 @@ class AxisDrive(Cia402Drive):
         period = self.interpolation_s
         elapsed = (t_ns - self.ref_t0_ns) / NS_PER_S
         frac = elapsed / period
-        if frac >= 1.0:
+        if frac > 1.0 and frac <= 1.0 + EXTRAPOLATED_SYNCS:
+            # SYNC late or missing: go on along the last step.
+            r_end = self.ref_start + (self.ref_end - self.ref_start) * frac
+            v_ff = self.v_ff
+            self.extrapolating = True
+        elif frac > 1.0:
+            r_end = self.ref_start + (self.ref_end - self.ref_start) * (1.0 + EXTRAPOLATED_SYNCS)
+            v_ff = 0.0 if elapsed - dt_s >= period * (1.0 + EXTRAPOLATED_SYNCS) else self.v_ff
+        elif frac == 1.0:
             r_end = self.ref_end
-            v_ff = 0.0 if elapsed - dt_s >= period else self.v_ff
+            v_ff = self.v_ff
         else:
             r_end = self.ref_start + (self.ref_end - self.ref_start) * frac
             v_ff = self.v_ff
