@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 FloatArray = NDArray[np.float64]
 
@@ -128,13 +129,18 @@ def find_candidates(
     out: list[Candidate] = []
     taken = np.zeros(z.shape, bool)
     # Strongest seeds first, so that a faint seed inside a strong region is skipped.
-    order = sorted(
-        range(1, ns), key=lambda s_: -float(z[seeds == s_].max()) if sstats[s_, 4] else 0.0
-    )
+    peaks = np.zeros(ns)
+    if ns > 1:
+        peaks[1:] = ndimage.maximum(z, seeds, np.arange(1, ns))
+    order = sorted(range(1, ns), key=lambda s_: -float(peaks[s_]))
+    boxes = ndimage.find_objects(seeds)
     for k in order:
         if sstats[k, cv2.CC_STAT_AREA] < min_area_px:
             continue
-        sy, sx = np.nonzero(seeds == k)
+        box = boxes[k - 1]
+        assert box is not None
+        by, bx = np.nonzero(seeds[box] == k)
+        sy, sx = by + box[0].start, bx + box[1].start
         if taken[sy, sx].mean() > 0.5:
             continue
         j = int(np.bincount(labels[sy, sx]).argmax())
@@ -152,7 +158,8 @@ def find_candidates(
         if peak < FAINT_PEAK:
             # A faint seed would spread over the skin texture: keep it to a disc
             # around its peak (no relief defect is wider than ~15 mm).
-            iy, ix = np.unravel_index(int(np.argmax(np.where(seeds == k, z, 0.0))), z.shape)
+            top = int(np.argmax(z[sy, sx]))
+            iy, ix = int(sy[top]), int(sx[top])
             gy, gx = np.mgrid[y : y + h, x : x + w]
             sel &= ((gy - iy) ** 2 + (gx - ix) ** 2 <= max_radius_px**2).astype(np.uint8)
             sel = cv2.morphologyEx(sel, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) & comp

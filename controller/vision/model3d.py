@@ -124,7 +124,8 @@ def _bin(
     ri = np.clip(np.rint(row).astype(np.int64), 0, rows - 1)
     ci = np.rint(col).astype(np.int64) % cols
     key = ri * cols + ci
-    order = np.lexsort((n, key))
+    # Sorted by bin, then radius: one float key (radii are far below 1024 mm).
+    order = np.argsort(key * 1024.0 + np.minimum(n, 1023.0))
     ks = key[order]
     ns = n[order]
     starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])

@@ -61,6 +61,9 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 MASK_REF_HEIGHT_MM = 25.0
 # Measured points further than this from the closed surface are not trusted (mm).
 MAX_DEVIATION_MM = 3.0
+# Points within this radial distance of the closed surface are taken as agreeing with it
+# without casting their ray (mm; well inside MAX_DEVIATION_MM at any view angle seen).
+CLOSE_MM = 1.0
 # The classifiers are trained on scenes richer in relief defects than production
 # (controller.vision.training.TRAINING_MIX: 2.0 defects per object, weights dark_spot
 # .25, greening .2, dent .25, bump .3) than the production mix of sim_hw.objects
@@ -339,11 +342,8 @@ class VisionPipeline:
         step: int = 1,
     ) -> FloatArray:
         """B points where the window's rays (every ``step`` px) meet the plane at z."""
-        uu, vv = np.meshgrid(
-            np.arange(x0, x0 + w, step, dtype=np.float64),
-            np.arange(y0, y0 + h, step, dtype=np.float64),
-        )
-        origin, rays = rig.rays_rect_to_m(uu, vv)
+        origin = rig.origin_m
+        rays = rig.rays_window(x0, y0, x0 + w, y0 + h, step)
         t = (z - origin[2]) / np.minimum(rays[..., 2], -1e-6)
         p = origin + rays * t[..., None]
         p[..., 0] -= travel
@@ -390,10 +390,22 @@ class VisionPipeline:
         # elsewhere (holes, dark spots where the laser grid matched one period off) take
         # the closed surface's hit.
         inm = mask0.reshape(-1)
-        origin_m, rays = rig.rays_rect_to_m(uu.reshape(-1)[inm], vv.reshape(-1)[inm])
+        origin_m = rig.origin_m
+        rays = rig.rays_window(res.x0, res.y0, res.x0 + w, res.y0 + h).reshape(-1, 3)[inm]
         origin_b = origin_m - np.array([pat, 0.0, 0.0])
-        t_raw = np.linalg.norm(raw[inm] - origin_b, axis=1)
-        t_mod = model.raycast(origin_b, rays, t_hint=t_raw)
+        raw_in = raw[inm]
+        t_raw = np.linalg.norm(raw_in - origin_b, axis=1)
+        # Radial deviation first: a point this close to the surface agrees with it along
+        # its ray too (no ray cast needed); the others are cast against the surface.
+        fin = np.flatnonzero(np.isfinite(t_raw))
+        dev_in = np.full(t_raw.shape[0], np.nan)
+        if fin.size:
+            rm, rp = model.radius_at(raw_in[fin])
+            dev_in[fin] = rp - rm
+        close = np.abs(dev_in) < CLOSE_MM
+        t_mod = t_raw.copy()
+        far = ~close
+        t_mod[far] = model.raycast(origin_b, rays[far], t_hint=t_raw[far])
         agree = np.abs(t_raw - t_mod) < MAX_DEVIATION_MM
         sel = np.where(agree, t_raw, t_mod)
         pts = np.full((h * w, 3), np.nan)
@@ -401,9 +413,7 @@ class VisionPipeline:
         good = np.zeros(h * w, bool)
         good[np.flatnonzero(inm)[agree]] = True
         dev = np.full(h * w, np.nan)
-        if np.any(good):
-            rm, rp = model.radius_at(raw[good])
-            dev[good] = rp - rm
+        dev[inm] = np.where(agree, dev_in, np.nan)
         pts = pts.reshape(h, w, 3)
         on_obj = mask0 & np.isfinite(pts[..., 0]) & (pts[..., 2] > 0.5)
         belt = rig.belt_points_b(res.x0, res.y0, w, h, pat)

@@ -97,6 +97,11 @@ class StereoModuleRig:
         self.r_rect = np.asarray(r1 @ self.left.r, dtype=np.float64)
         self.t_rect = np.asarray(r1 @ self.left.t, dtype=np.float64)
         self.q = q
+        # Unit rays in M of every rectified-left pixel (they never change).
+        w, h = self.size
+        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        self.origin_m, self._rays = self.rays_rect_to_m(uu, vv)
+        self._bounds: dict[float, tuple[FloatArray, FloatArray]] = {}
         if self.baseline <= 0:
             raise ValueError(
                 f"module {module}: right camera is not at +x of the left one after "
@@ -113,6 +118,11 @@ class StereoModuleRig:
         dm /= np.linalg.norm(dm, axis=-1, keepdims=True)
         origin = -self.r_rect.T @ self.t_rect
         return origin, dm
+
+    def rays_window(self, x0: int, y0: int, x1: int, y1: int, step: int = 1) -> FloatArray:
+        """Unit rays in M (h, w, 3) of the rectified-left pixels of a window (a view of
+        the cached table; every ``step`` px). Their origin is ``origin_m``."""
+        return self._rays[y0:y1:step, x0:x1:step]
 
     def window(self, box: SearchBox, travel_mm: float) -> tuple[int, int, int, int]:
         """(x0, y0, x1, y1): rectified-left window covering the search box at belt
@@ -146,8 +156,12 @@ class StereoModuleRig:
         uu, vv = np.meshgrid(
             np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64)
         )
-        origin, rays = self.rays_rect_to_m(uu, vv)
-        lo, hi = self._disparity_bounds(origin, rays, z_max)
+        if z_max not in self._bounds:
+            if len(self._bounds) > 4:
+                self._bounds.clear()
+            self._bounds[z_max] = self._disparity_bounds(self.origin_m, self._rays, z_max)
+        lo_all, hi_all = self._bounds[z_max]
+        lo, hi = lo_all[y0:y1, x0:x1], hi_all[y0:y1, x0:x1]
         min_d = math.floor(float(lo.min()) - 2.0)
         num = int(math.ceil((float(hi.max()) + 2.0 - min_d) / 16.0) * 16)
         # SGBM leaves the first min_d + num columns without a full search: pad them.
@@ -197,10 +211,8 @@ class StereoModuleRig:
 
     def belt_points_b(self, x0: int, y0: int, w: int, h: int, travel_mm: float) -> FloatArray:
         """B points (h, w, 3) where the window's rays meet the belt plane z = 0."""
-        uu, vv = np.meshgrid(
-            np.arange(x0, x0 + w, dtype=np.float64), np.arange(y0, y0 + h, dtype=np.float64)
-        )
-        origin, rays = self.rays_rect_to_m(uu, vv)
+        origin = self.origin_m
+        rays = self.rays_window(x0, y0, x0 + w, y0 + h)
         t = -origin[2] / np.minimum(rays[..., 2], -1e-6)
         p = origin + rays * t[..., None]
         p[..., 0] -= travel_mm
