@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Final, Protocol
 
 import numpy as np
 
@@ -71,6 +71,21 @@ class InspectionSource(Protocol):
 class PlanService(Protocol):
     def submit(self, req: PlanRequest) -> bool: ...
     def poll(self) -> list[PlanResult]: ...
+
+
+MAX_LOST_SCANS_IN_TREATMENT: Final = 1
+"""Scans a treatment may lose in a row and still count (beyond, it is stopped)."""
+MOVING_STATES: Final = frozenset(
+    {
+        CellState.STARTUP,
+        CellState.WAIT,
+        CellState.APPROACH,
+        CellState.PROCESS,
+        CellState.NEXT,
+        CellState.STOPPING,
+    }
+)
+"""States in which the trajectory generator streams the setpoints."""
 
 
 @dataclass(frozen=True)
@@ -169,6 +184,7 @@ class CellController:
             "ignored": 0,
             "chatter": 0,
             "too_close": 0,
+            "lost_scans": 0,
         }
 
         lay = cell.layout
@@ -628,9 +644,18 @@ class CellController:
     def update(self, inp: CellInputs) -> CellOutputs:
         """One scan. Never raises for bad input; faults become state."""
         self._last_inputs = inp
+        lost = 0
+        if self.cycle:
+            # Scan slots that did not run (the scheduler skipped them): no SYNC and no
+            # setpoint went out, the drives held their last position.
+            lost = max(0, round((inp.t_s - self.t_s) / self.period_s) - 1)
         self.cycle = inp.cycle
         self.t_s = inp.t_s
         self._belt_estimate(inp)
+        if lost:
+            # This scan's encoder sample answers the SYNC before the gap.
+            self.belt.s_mm += self.belt.v_mm_s * lost * self.period_s
+            self._after_lost_scans(lost)
         self._collect_faults(inp)
         self.tracker.scan(inp.light_barrier, inp.belt_s_mm, inp.belt_counts, self.recipe.name)
         lights = self.sequencer.scan(inp.t_s, inp.belt_s_mm, inp.belt_counts, self.belt.v_mm_s)
@@ -653,6 +678,33 @@ class CellController:
     def _belt_estimate(self, inp: CellInputs) -> None:
         self.belt.s_mm = inp.belt_s_mm
         self.belt.v_mm_s = inp.belt_v_mm_s
+
+    def _after_lost_scans(self, lost: int) -> None:
+        """Continue after ``lost`` scans that did not run (no SYNC, no setpoint).
+
+        The trajectory goes on where it would be without the gap (in the object's
+        belt frame while tracking), so the drives see the motion they were following
+        continue rather than stop. A treatment that lost more than
+        :data:`MAX_LOST_SCANS_IN_TREATMENT` scans did not follow its object: it stops
+        (jet and spindle off, back to the goal point off the surface) and its defect
+        is recorded as missed, never finished blind.
+        """
+        self.counters["lost_scans"] += lost
+        self._emit("cycles_lost", f"{lost} scan(s) did not run", lost=lost)
+        tr = self._treat
+        if tr is not None and lost > MAX_LOST_SCANS_IN_TREATMENT:
+            task = tr.task
+            self.out.water_jet = False
+            self.out.spindle = False
+            self._treat = None
+            self._active = None
+            self._miss(task, f"cycles lost during treatment: {lost} scan(s) did not run")
+            self.gen.set_target_belt(task.s0_mm, task.goal.goal_mm)
+        elif tr is not None and tr.kind is Treatment.WATER_JET:
+            tr.step += lost  # the jet's path is indexed by scan
+        if self.sm.state in MOVING_STATES and (tr is None or tr.kind is not Treatment.WATER_JET):
+            for _ in range(lost):
+                self.gen.step(self.belt)
 
     def _belt_position_lost(self, why: str) -> None:
         """The encoder failed: where the objects now in the cell are is unknown, so

@@ -27,7 +27,15 @@ _OUTCOME = {
     "defect_missed": DefectOutcome.MISSED,
     "defect_ignored": DefectOutcome.IGNORED,
 }
-_LOGGED = {"fault", "transition", "chatter", "barrier_stuck", "barrier_released", "uninspected"}
+_LOGGED = {
+    "fault",
+    "transition",
+    "chatter",
+    "barrier_stuck",
+    "barrier_released",
+    "uninspected",
+    "cycles_lost",
+}
 
 
 class RecordsBridge:

@@ -233,6 +233,10 @@ class _Axis:
     demand_mm: float = 0.0
 
 
+LOST_CYCLE_GAP: Final = 1.5
+"""Time between two reads, in periods, beyond which cycles count as lost."""
+
+
 def _struct_for(eds: Eds, entries: tuple[tuple[int, int], ...], node: NodeConfig) -> struct.Struct:
     codes = "<"
     for index, sub in entries:
@@ -1065,6 +1069,12 @@ class CellMaster:
         Args:
             now_ns: the cycle's time (ns) on the controller's clock.
         """
+        if self.cycle and now_ns - self._now_ns > LOST_CYCLE_GAP * self.period_ns:
+            # Cycles were lost (no SYNC went out): the demands sent before the gap are
+            # not what the drives followed across it, so the following-error check
+            # waits until the setpoint pipeline has refilled, as after enabling.
+            for ax in self._axes.values():
+                ax.enabled_cycles = 0
         self._now_ns = now_ns
         self.cycle += 1
         cycle = self.cycle

@@ -1,0 +1,81 @@
+"""Lost cycles below the watchdog's sensitivity: the cell keeps running, safely.
+
+A scan slot that does not run sends no SYNC and no setpoint; the drives go on along
+their last setpoint step while the belt goes on. When the scan comes back, the
+setpoint must continue the motion where it would be (the drive follows it within the
+following-error window: no FAULT), and a treatment that lost its cycles is stopped
+and recorded as missed, never finished blind.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from controller.cell.statemachine import CellState
+from controller.configuration.cell import load_cell
+from controller.configuration.recipe import load_recipe
+from controller.runtime.scheduler import TaskContext
+from controller.simulate import LockstepRun
+
+ROOT = Path(__file__).resolve().parents[2]
+GAP_SLOTS = 4
+"""Consecutive scan slots lost per gap: 8 ms, 4 mm of belt travel at 500 mm/s."""
+MAX_GAPS = 12
+
+
+def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
+    tmp_path: Path,
+) -> None:
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    lr = LockstepRun(cell, recipe, 10, 5, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
+    state = {"skip": 0, "next_ok_t": 0.0, "gaps": 0, "in_process": 0, "in_approach": 0}
+    steps: list[tuple[float, tuple[float, ...]]] = []
+    last_t = [0.0]
+    scan = lr._scan_task
+
+    def lossy_scan(ctx: TaskContext) -> None:
+        c = lr.ctrl
+        if state["skip"] > 0:
+            state["skip"] -= 1
+            return  # a lost slot: no SYNC, no RPDO, no heartbeat
+        before = list(c.out.tool_setpoint_m)
+        t_before = last_t[0]
+        scan(ctx)
+        last_t[0] = c.t_s
+        if state["gaps"] and c.sm.state in (
+            CellState.APPROACH,
+            CellState.PROCESS,
+            CellState.WAIT,
+            CellState.NEXT,
+        ):
+            delta = tuple(abs(a - b) for a, b in zip(before, c.out.tool_setpoint_m, strict=True))
+            steps.append((c.t_s - t_before, delta))
+        moving_in_belt = c.sm.state in (CellState.APPROACH, CellState.PROCESS)
+        if moving_in_belt and state["gaps"] < MAX_GAPS and c.t_s >= state["next_ok_t"]:
+            key = "in_process" if c.sm.state is CellState.PROCESS else "in_approach"
+            state[key] += 1
+            state["gaps"] += 1
+            state["skip"] = GAP_SLOTS
+            state["next_ok_t"] = c.t_s + 0.4
+
+    for runner in lr.sched._runners:
+        if runner.name == "scan":
+            runner.body = lossy_scan
+
+    res = lr.run()
+    rep = res.report
+    assert state["in_process"] >= 2 and state["in_approach"] >= 2, state
+    assert "FAULT" not in " ".join(res.transitions), res.transitions
+    # The setpoint never jumps: per axis at most what its maximum velocity covers in
+    # the time since the last setpoint, the scan right after a gap included.
+    for i, name in enumerate(("x", "y", "z")):
+        vmax = cell.axes[name].max_velocity_mm_s
+        worst = max(d[i] - vmax * dt for dt, d in steps)
+        assert worst <= 0.05, (name, worst)
+    reasons = rep["defects"]["missed_reasons"]
+    lost = sum(n for r, n in reasons.items() if "cycles lost" in r)
+    assert lost >= 1, reasons
+    assert rep["defects"]["false_treatments"] == 0
+    assert rep["defects"]["removed"] >= 3
+    assert rep["tracking_error_mm"]["max"] <= 1.0
