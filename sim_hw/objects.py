@@ -19,8 +19,10 @@ controller never imports this module's data, it sees CAN frames and images.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -150,10 +152,22 @@ class TuberSpec:
         c, s = math.cos(t), math.sin(t)
         return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
+    # The spec is immutable, so the dense surface samplings below are computed once per
+    # object and kept (the plant, the oracle and the scoring all ask again); callers get
+    # copies. ``cached_property`` stores in the instance dict, which a frozen dataclass
+    # allows and which equality and hashing ignore.
+
+    @functools.cached_property
+    def _cache(self) -> dict[Any, Any]:
+        return {}
+
     def extent_body_in_b(self) -> tuple[FloatArray, FloatArray]:
         """(min, max) corners (mm) of the rotated body about its centre."""
-        pts = self.surface_body(_sphere_directions(2000)) @ self.rotation.T
-        return pts.min(axis=0), pts.max(axis=0)
+        cached = self._cache.get("extent")
+        if cached is None:
+            pts = self.surface_body(_sphere_directions(2000)) @ self.rotation.T
+            cached = self._cache["extent"] = (pts.min(axis=0), pts.max(axis=0))
+        return cached[0].copy(), cached[1].copy()
 
     def centre_b(self, beam_height_mm: float) -> FloatArray:
         """Centre of the tuber in its belt frame B.
@@ -162,9 +176,13 @@ class TuberSpec:
         across the belt at ``beam_height_mm`` above it: the frontmost surface point at
         that height is at x = 0.
         """
-        z_c = self.resting_height()
-        front = self.front_at_height(beam_height_mm - z_c)
-        return np.array([-front, self.y_mm, z_c])
+        key = ("centre", beam_height_mm)
+        cached = self._cache.get(key)
+        if cached is None:
+            z_c = self.resting_height()
+            front = self.front_at_height(beam_height_mm - z_c)
+            cached = self._cache[key] = np.array([-front, self.y_mm, z_c])
+        return np.array(cached)
 
     def resting_height(self) -> float:
         """Height (mm) of the centre above the belt when the lowest point touches it."""
@@ -190,15 +208,19 @@ class TuberSpec:
         self, beam_height_mm: float
     ) -> list[tuple[DefectSpec, FloatArray, FloatArray]]:
         """Each defect with its surface centre and outward normal in B (mm)."""
-        centre = self.centre_b(beam_height_mm)
-        rot = self.rotation
-        out = []
-        for dfc in self.defects:
-            d = np.asarray([dfc.direction])
-            p = self.surface_body(d)[0] @ rot.T + centre
-            n = self.normal_body(d)[0] @ rot.T
-            out.append((dfc, p, n))
-        return out
+        key = ("defects", beam_height_mm)
+        cached: list[tuple[DefectSpec, FloatArray, FloatArray]] | None = self._cache.get(key)
+        if cached is None:
+            centre = self.centre_b(beam_height_mm)
+            rot = self.rotation
+            cached = []
+            for dfc in self.defects:
+                d = np.asarray([dfc.direction])
+                p = self.surface_body(d)[0] @ rot.T + centre
+                n = self.normal_body(d)[0] @ rot.T
+                cached.append((dfc, p, n))
+            self._cache[key] = cached
+        return [(dfc, p.copy(), n.copy()) for dfc, p, n in cached]
 
     def inside_b(self, points_b: FloatArray, beam_height_mm: float) -> NDArray[np.bool_]:
         """True where points in B (N, 3, mm) are inside the tuber."""
@@ -207,13 +229,19 @@ class TuberSpec:
         return self.inside_body(body)
 
 
+@functools.lru_cache(maxsize=8)
 def _sphere_directions(n: int) -> FloatArray:
-    """``n`` unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    """``n`` unit vectors spread evenly over the sphere (Fibonacci lattice).
+
+    Cached and read-only: the same few sizes are asked for again and again.
+    """
     i = np.arange(n, dtype=np.float64) + 0.5
     z = 1.0 - 2.0 * i / n
     r = np.sqrt(1.0 - z * z)
     phi = math.pi * (1.0 + math.sqrt(5.0)) * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    dirs.flags.writeable = False
+    return dirs
 
 
 @dataclass(frozen=True)
