@@ -118,6 +118,11 @@ REQUIRED: Final = {
 NowFn = Callable[[], int]
 WaitFn = Callable[[float], None]
 
+_OPERATION_ENABLED: Final = DriveState.OPERATION_ENABLED
+_FAULT: Final = DriveState.FAULT
+_FAULT_REACTION_ACTIVE: Final = DriveState.FAULT_REACTION_ACTIVE
+_ENABLE: Final = DriveRequest.ENABLE
+
 
 class StartupError(RuntimeError):
     """Start-up failed; names the node, its id and the object concerned."""
@@ -196,6 +201,12 @@ class _Node:
     tpdo_data: bytes = b""
     tpdo_fresh: bool = False
     tpdo_missing: bool = False
+    tpdo_ok: bool = False
+    """A TPDO of the mapped length arrived for the last SYNC (set by :meth:`CellMaster.read`)."""
+    tpdo_size: int = 0
+    """Length of the mapped TPDO (bytes)."""
+    tpdo_limit: int = 0
+    """Cycles without the TPDO after which it is missing."""
 
     @property
     def name(self) -> str:
@@ -231,6 +242,10 @@ class _Axis:
     fault_seen: bool = False
     following_error_mm: float = 0.0
     demand_mm: float = 0.0
+    decoded_sw: int = -1
+    """The statusword ``state`` was decoded from (-1: none yet)."""
+    cw_memo: tuple[DriveState, DriveRequest, int, int] | None = None
+    """Last (state, request, previous controlword) -> controlword of the axis."""
 
 
 LOST_CYCLE_GAP: Final = 1.5
@@ -342,6 +357,12 @@ class CellMaster:
             self._by_id[n.node_id] = node
         self._check_eds()
         self._build_pdos()
+        self._node_list = list(self.nodes.values())
+        self._axis_list = list(self._axes.items())
+        for node in self._node_list:
+            if node.tpdo is not None:
+                node.tpdo_size = node.tpdo.codec.size
+                node.tpdo_limit = cell.master.tpdo_missing_cycles * node.tpdo.every
         self._faults: list[Fault] = []
         self._rx_frames = 0
         self._silent_cycles = 0
@@ -1107,16 +1128,27 @@ class CellMaster:
                 FaultKind.BUS_ERROR,
             )
         lost: list[str] = []
-        for node in self.nodes.values():
-            self._supervise(node, cycle, now_ns)
+        consumer_ns = self._consumer_ns
+        for node in self._node_list:
+            # _supervise() inlined for the common case (nothing lost, TPDO fresh).
+            last_hb = node.last_hb_ns
+            if last_hb >= 0 and not node.hb_lost and now_ns - last_hb > consumer_ns:
+                self._supervise(node, cycle, now_ns)
+            elif node.tpdo is not None:
+                if node.tpdo_fresh and len(node.tpdo_data) >= node.tpdo_size:
+                    node.tpdo_ok = True
+                    node.tpdo_seen_cycle = cycle
+                    node.tpdo_missing = False
+                else:
+                    self._supervise(node, cycle, now_ns)
             if node.hb_lost or node.tpdo_missing:
                 lost.append(node.name)
-        axes = {name: self._axis_image(ax, cycle) for name, ax in self._axes.items()}
+        axes = {name: self._axis_image(ax, cycle) for name, ax in self._axis_list}
         belt = self._belt_image(cycle)
         io = self._io_image()
         faults = tuple(self._faults)
         self._faults.clear()
-        for node in self.nodes.values():
+        for node in self._node_list:
             node.tpdo_fresh = False
         health = BusHealth(
             not lost and not self._error_frames_cycle and self._silent_cycles == 0,
@@ -1148,9 +1180,11 @@ class CellMaster:
             return
         if node.tpdo_fresh and len(node.tpdo_data) >= pdo.codec.size:
             # A frame shorter than the mapping (or a remote frame) is not the TPDO.
+            node.tpdo_ok = True
             node.tpdo_seen_cycle = cycle
             node.tpdo_missing = False
         else:
+            node.tpdo_ok = False
             missed = cycle - node.tpdo_seen_cycle
             if missed >= mc.tpdo_missing_cycles * pdo.every and not node.tpdo_missing:
                 node.tpdo_missing = True
@@ -1166,20 +1200,24 @@ class CellMaster:
     def _axis_image(self, ax: _Axis, cycle: int) -> AxisImage:
         node = ax.node
         cpm = ax.cfg.counts_per_mm
-        fresh = node.tpdo_fresh and len(node.tpdo_data) >= node.tpdo.codec.size  # type: ignore[union-attr]
+        fresh = node.tpdo_ok
         if fresh:
             sw, pos = node.tpdo.codec.unpack_from(node.tpdo_data)  # type: ignore[union-attr]
             ax.statusword = sw
-            ax.state = decode_statusword(sw)
+            if sw != ax.decoded_sw:
+                ax.state = decode_statusword(sw)
+                ax.decoded_sw = sw
             if ax.have_position:
-                gap = max(1, cycle - ax.prev_cycle)
+                gap = cycle - ax.prev_cycle
+                if gap < 1:
+                    gap = 1
                 ax.velocity_mm_s = (pos - ax.position) / cpm / (gap * self.period_ns / NS_PER_S)
             ax.position = pos
             ax.prev_cycle = cycle
             ax.have_position = True
         state = ax.state
-        enabled = state is DriveState.OPERATION_ENABLED
-        faulted = state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
+        enabled = state is _OPERATION_ENABLED
+        faulted = state is _FAULT or state is _FAULT_REACTION_ACTIVE
         if faulted and not ax.fault_seen:
             self._fault(
                 node.name,
@@ -1190,20 +1228,26 @@ class CellMaster:
                 FaultKind.DRIVE_FAULT,
             )
         ax.fault_seen = faulted
-        ax.enabled_cycles = (
-            ax.enabled_cycles + 1 if enabled and fresh else (ax.enabled_cycles if enabled else 0)
-        )
+        if enabled:
+            if fresh:
+                ax.enabled_cycles += 1
+        else:
+            ax.enabled_cycles = 0
         ring = ax.demand
-        demand = ring[(cycle - self.dead_cycles) % DEMAND_RING]
+        dead = self.dead_cycles
+        demand = ring[(cycle - dead) % DEMAND_RING]
         error_counts = 0.0
-        if enabled and ax.enabled_cycles > self.dead_cycles + 1 and fresh:
-            error_counts = float(demand - ax.position)
+        if enabled and ax.enabled_cycles > dead + 1 and fresh:
+            position = ax.position
+            error_counts = float(demand - position)
             # A TPDO one cycle early or late (bus or process jitter) is not an error:
             # take the smallest error against the neighbouring demands.
-            for k in (self.dead_cycles - 1, self.dead_cycles + 1):
-                alt = float(ring[(cycle - k) % DEMAND_RING] - ax.position)
-                if abs(alt) < abs(error_counts):
-                    error_counts = alt
+            alt = float(ring[(cycle - dead + 1) % DEMAND_RING] - position)
+            if abs(alt) < abs(error_counts):
+                error_counts = alt
+            alt = float(ring[(cycle - dead - 1) % DEMAND_RING] - position)
+            if abs(alt) < abs(error_counts):
+                error_counts = alt
             over = abs(error_counts) > ax.fe_window_counts
             if over and not ax.fe_active:
                 self._fault(
@@ -1237,16 +1281,13 @@ class CellMaster:
     def _belt_image(self, cycle: int) -> BeltImage:
         bcfg = self.cell.belt
         dnode = self._belt_node
-        if (
-            dnode.tpdo_fresh
-            and dnode.tpdo is not None
-            and len(dnode.tpdo_data) >= dnode.tpdo.codec.size
-        ):
+        if dnode.tpdo_ok:
+            assert dnode.tpdo is not None
             sw, vel = dnode.tpdo.codec.unpack_from(dnode.tpdo_data)
             self._belt_sw = sw
             self._belt_state = decode_statusword(sw)
             self._belt_velocity_mm_s = vel / bcfg.drive_counts_per_mm
-        faulted = self._belt_state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
+        faulted = self._belt_state is _FAULT or self._belt_state is _FAULT_REACTION_ACTIVE
         if faulted and not self._belt_fault_seen:
             self._fault(
                 dnode.name,
@@ -1258,11 +1299,7 @@ class CellMaster:
             )
         self._belt_fault_seen = faulted
         enode = self._enc_node
-        fresh = (
-            enode.tpdo_fresh
-            and enode.tpdo is not None
-            and len(enode.tpdo_data) >= enode.tpdo.codec.size
-        )
+        fresh = enode.tpdo_ok
         cpm = bcfg.encoder_counts_per_mm
         if fresh:
             assert enode.tpdo is not None
@@ -1278,7 +1315,9 @@ class CellMaster:
                 self._enc_unwrapped += delta
                 # Cycles between the SYNCs the two samples answer (a late or lost cycle
                 # of the controller spreads the same travel over more time).
-                gap = max(1.0, (self._sync_sent_ns - self._enc_sync_ns) / self.period_ns)
+                gap = (self._sync_sent_ns - self._enc_sync_ns) / self.period_ns
+                if gap < 1.0:
+                    gap = 1.0
                 step_mm = abs(delta) / cpm / gap
                 if step_mm > bcfg.max_encoder_step_mm:
                     self._fault(
@@ -1336,11 +1375,7 @@ class CellMaster:
 
     def _io_image(self) -> IoImage:
         node = self._io_node
-        fresh = (
-            node.tpdo_fresh
-            and node.tpdo is not None
-            and len(node.tpdo_data) >= node.tpdo.codec.size
-        )
+        fresh = node.tpdo_ok
         if fresh:
             assert node.tpdo is not None
             (self._inputs,) = node.tpdo.codec.unpack_from(node.tpdo_data)
@@ -1369,8 +1404,9 @@ class CellMaster:
         cycle = self.cycle
         self._sync_sent_ns = now_ns
         self._send_frame(self._sync, b"")
-        for name, ax in self._axes.items():
-            c = cmd.axes.get(name)
+        commands = cmd.axes
+        for name, ax in self._axis_list:
+            c = commands.get(name)
             if c is not None:
                 ax.command = c
             self._write_axis(ax, cycle)
@@ -1385,9 +1421,22 @@ class CellMaster:
 
     def _write_axis(self, ax: _Axis, cycle: int) -> None:
         c = ax.command
-        cw = next_controlword(ax.state, c.request, ax.controlword)
+        state = ax.state
+        request = c.request
+        # next_controlword() is a pure function: reuse its last answer for the same inputs.
+        memo = ax.cw_memo
+        if (
+            memo is not None
+            and memo[0] is state
+            and memo[1] is request
+            and memo[2] == ax.controlword
+        ):
+            cw = memo[3]
+        else:
+            cw = next_controlword(state, request, ax.controlword)
+            ax.cw_memo = (state, request, ax.controlword, cw)
         ax.controlword = cw
-        if ax.state is DriveState.OPERATION_ENABLED and c.request is DriveRequest.ENABLE:
+        if state is _OPERATION_ENABLED and request is _ENABLE:
             finite = math.isfinite(c.target_mm)
             # A setpoint that is not a number never reaches the drive: it holds.
             target = round(c.target_mm * ax.cfg.counts_per_mm) if finite else ax.position
