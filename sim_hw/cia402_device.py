@@ -35,6 +35,8 @@ _BASE_STATUSWORD = {
     for state, bits in STATUSWORD_OF_STATE.items()
 }
 """Statusword of each state with the remote and voltage-enabled bits (no extra bits)."""
+BASE_STATUSWORD_BY_NAME = {state._name_: bits for state, bits in _BASE_STATUSWORD.items()}
+"""The same by member name: a str key hashes in C, an enum member's hash is Python code."""
 
 
 class DriveStateMachine:
@@ -127,4 +129,4 @@ class DriveStateMachine:
 
     def statusword(self, extra: int = 0) -> int:
         """Statusword 0x6041: state bits, voltage enabled, remote, plus ``extra`` bits."""
-        return _BASE_STATUSWORD[self.state] | extra
+        return BASE_STATUSWORD_BY_NAME[self.state._name_] | extra

@@ -14,7 +14,7 @@ from typing import Final
 from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
-from sim_hw.cia402_device import DriveStateMachine
+from sim_hw.cia402_device import BASE_STATUSWORD_BY_NAME, DriveStateMachine
 from sim_hw.node import Send, SimNode, Value
 
 NS_PER_S: Final = 1_000_000_000
@@ -74,6 +74,8 @@ class DriveDynamics:
 class Cia402Drive(SimNode):
     """Common part of the simulated CiA 402 drives: state machine and objects."""
 
+    write_hooks = frozenset({_CONTROLWORD, _MODES_OF_OPERATION} | _PARAMETERS)
+
     def __init__(self, name: str, node_id: int, eds: Eds, send: Send) -> None:
         super().__init__(name, node_id, eds, send)
         self.sm = DriveStateMachine()
@@ -93,7 +95,8 @@ class Cia402Drive(SimNode):
         self.refresh_parameters()
 
     def statusword(self) -> int:
-        return self.sm.statusword(self.status_extra())
+        # DriveStateMachine.statusword() inlined (sampled for every TPDO).
+        return BASE_STATUSWORD_BY_NAME[self.sm.state._name_] | self.status_extra()
 
     def status_extra(self) -> int:
         return 0
@@ -406,6 +409,8 @@ class IoModule(SimNode):
         inputs_fn: the input byte now.
         outputs_fn: called with the new output byte whenever it changes.
     """
+
+    write_hooks = frozenset({o.DIGITAL_OUTPUTS_8})
 
     def __init__(
         self,

@@ -69,6 +69,8 @@ class _RxPdo:
     pending: bytes | None = None
     device_only: bool = False
     """Every mapped object is outside the communication area (plain store + on_write)."""
+    hooked: tuple[bool, ...] = ()
+    """Per entry: the device's :meth:`SimNode.on_write` wants to see writes of it."""
 
 
 @dataclass
@@ -88,6 +90,10 @@ class SimNode:
         eds: its object dictionary (defaults become the initial values).
         send: ``send(cob_id, data)`` puts a frame on the bus.
     """
+
+    write_hooks: frozenset[int] | None = None
+    """Indices whose writes :meth:`on_write` reacts to (None: any); PDO writes of other
+    objects are stored without calling it."""
 
     def __init__(self, name: str, node_id: int, eds: Eds, send: Send) -> None:
         self.name = name
@@ -116,6 +122,8 @@ class SimNode:
         self.on_routes_changed: Callable[[], None] = lambda: None
         """Called when the COB-IDs this node listens to change (the plant rebuilds routes)."""
         self._hb_period_ns = 0
+        self._reacts_to_sync = type(self).on_sync is not SimNode.on_sync
+        """The device overrides :meth:`on_sync` (else the call is skipped)."""
         self._load_defaults(comm_only=False)
 
     # --- dictionary -------------------------------------------------------------------
@@ -341,12 +349,14 @@ class SimNode:
                 if not cob & o.PDO_COB_ID_INVALID:
                     entries = self._mapping(o.RPDO_MAP_BASE + n)
                     codes = "<" + "".join(self._code(i, s) for i, s in entries)
+                    hooks = self.write_hooks
                     self._rpdos[cob & o.COB_ID_MASK_11BIT] = _RxPdo(
                         cob & o.COB_ID_MASK_11BIT,
                         self.get_int(comm, o.PDO_COMM_TRANSMISSION_TYPE),
                         struct.Struct(codes),
                         entries,
                         device_only=all(i >= COMM_AREA_END for i, _ in entries),
+                        hooked=tuple(hooks is None or i in hooks for i, _ in entries),
                     )
         self._sync_tpdos = [
             p for p in self._tpdos if _SYNC_EVERY <= p.transmission_type <= _SYNC_MAX
@@ -402,19 +412,27 @@ class SimNode:
         if len(data) < pdo.codec.size:
             self.emcy(o.EMCY_PDO_LENGTH, o.ERROR_REGISTER_COMMUNICATION)
             return
-        if pdo.transmission_type <= o.TRANSMISSION_SYNC_MAX:
-            pdo.pending = bytes(data[: pdo.codec.size])
+        size = pdo.codec.size
+        # Bytes of exactly the mapped length (the usual case) are kept as they are.
+        if type(data) is not bytes or len(data) != size:
+            data = bytes(data[:size])
+        if pdo.transmission_type <= _SYNC_MAX:
+            pdo.pending = data
         else:
-            self._apply(pdo, bytes(data[: pdo.codec.size]))
+            self._apply(pdo, data)
 
     def _apply(self, pdo: _RxPdo, data: bytes) -> None:
         if pdo.device_only:
-            # set_value without the communication-area checks (none of these is there).
+            # set_value without the communication-area checks (none of these is there),
+            # and on_write only for the objects the device reacts to.
             values = self.values
             on_write = self.on_write
-            for key, value in zip(pdo.entries, pdo.codec.unpack(data), strict=True):
+            for key, hooked, value in zip(
+                pdo.entries, pdo.hooked, pdo.codec.unpack(data), strict=True
+            ):
                 values[key] = value
-                on_write(key[0], key[1], value)
+                if hooked:
+                    on_write(key[0], key[1], value)
             return
         for (index, sub), value in zip(pdo.entries, pdo.codec.unpack(data), strict=True):
             self.set_value(index, sub, value)
@@ -450,7 +468,8 @@ class SimNode:
             if rp.pending is not None:
                 data, rp.pending = rp.pending, None
                 self._apply(rp, data)
-        self.on_sync(t_ns)
+        if self._reacts_to_sync:
+            self.on_sync(t_ns)
 
     def _send_tpdo(self, cob: int, data: bytes) -> None:
         if self.drop_tpdos > 0:

@@ -277,9 +277,8 @@ class SimPlant:
     def step(self, now_ns: int) -> None:
         """Lockstep: process the frames received so far at their times, advance to ``now_ns``."""
         bus = self.bus
-        if isinstance(bus, LockstepBus):
-            queue = bus.queue
-            handle_data = self.handle_data
+        if self._lockstep:
+            queue = bus.queue  # type: ignore[attr-defined]
             while queue:
                 t, cob, data, _, full = queue.popleft()
                 if t < self.t_ns:
@@ -289,7 +288,14 @@ class SimPlant:
                 if t > self.t_ns:
                     self.advance_to(t)
                 if full is None:
-                    handle_data(cob, data, t)
+                    # handle_data() inlined.
+                    self.frames_rx += 1
+                    if self._routes_dirty:
+                        self._rebuild_routes()
+                    handlers = self._routes.get(cob)
+                    if handlers is not None:
+                        for h in handlers:
+                            h(data, t)
                 else:
                     self.handle_frame(full, t)
         else:
@@ -311,8 +317,11 @@ class SimPlant:
             return
         axes = self._axis_list
         bd = self.belt_drive
+        belt_cpm = self.cell.belt.drive_counts_per_mm
         while self.t_ns < t_ns:
-            t_next = min(t_ns, self.t_ns + MAX_STEP_NS)
+            t_next = self.t_ns + MAX_STEP_NS
+            if t_next > t_ns:
+                t_next = t_ns
             dt = (t_next - self.t_ns) / NS_PER_S
             self.t_ns = t_next
             for axis in axes:
@@ -320,7 +329,7 @@ class SimPlant:
             if bd is not None:
                 v0 = bd.velocity
                 bd.advance(t_next, dt)
-                self.travel_mm += 0.5 * (v0 + bd.velocity) * dt / self.cell.belt.drive_counts_per_mm
+                self.travel_mm += 0.5 * (v0 + bd.velocity) * dt / belt_cpm
         if self._booted:
             t = self.t_ns
             for node in self._node_list:
@@ -358,11 +367,13 @@ class SimPlant:
 
     def tool_position_m(self) -> tuple[float, float, float]:
         """Actual tool position in the machine frame M (axis + offset, mm)."""
-        out = []
-        for name in ("x", "y", "z"):
-            cfg = self.cell.axes[name]
-            out.append(self.axis_position_mm(name) + cfg.offset_mm)
-        return (out[0], out[1], out[2])
+        axes, cfg = self.axes, self.cell.axes
+        x, y, z = cfg["x"], cfg["y"], cfg["z"]
+        return (
+            axes["x"].position / x.counts_per_mm + x.offset_mm,
+            axes["y"].position / y.counts_per_mm + y.offset_mm,
+            axes["z"].position / z.counts_per_mm + z.offset_mm,
+        )
 
     def object_shift_mm(self, index: int) -> float:
         """X shift from object ``index``'s belt frame B to M now (p_M = p_B + shift X)."""
