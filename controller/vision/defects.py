@@ -71,7 +71,6 @@ class Candidate:
     area_mm2: float
     view_cos: float
     features: FloatArray
-    shading_centroid_b: FloatArray | None = None
 
 
 def _norm_blur(
@@ -199,47 +198,8 @@ def find_candidates(
             module,
         )
         if cand is not None:
-            cand.shading_centroid_b = _dipole_centre(ys, xs, res, points_b, inner)
             out.append(cand)
     return out
-
-
-def _dipole_centre(
-    ys: NDArray[np.intp],
-    xs: NDArray[np.intp],
-    res: NDArray[np.float32],
-    points_b: NDArray[np.float32],
-    inner: NDArray[np.bool_],
-) -> FloatArray | None:
-    """Centre of a shading pattern: the midpoint of its bright and dark lobes (B, mm).
-
-    A bump lit from above is bright on its upper flank and dark on the lower one;
-    its centre lies between. Lobes are the brightness residuals beyond 1.5 x their
-    robust spread within a disc around the region (2.5 x its radius).
-    """
-    cy, cx = float(ys.mean()), float(xs.mean())
-    rad = 2.5 * math.sqrt(ys.size / math.pi) + 3.0
-    h, w = inner.shape
-    y0, y1 = max(int(cy - rad), 0), min(int(cy + rad) + 1, h)
-    x0, x1 = max(int(cx - rad), 0), min(int(cx + rad) + 1, w)
-    gy, gx = np.mgrid[y0:y1, x0:x1]
-    disc = ((gy - cy) ** 2 + (gx - cx) ** 2 <= rad * rad) & inner[y0:y1, x0:x1]
-    dl = res[y0:y1, x0:x1, 0]
-    pts = points_b[y0:y1, x0:x1].astype(np.float64)
-    ok = disc & np.isfinite(pts[..., 0])
-    if ok.sum() < 8:
-        return None
-    pts = np.where(ok[..., None], pts, 0.0)
-    t = 1.5 * max(_mad(dl[ok]), 0.02)
-    cents = []
-    for sign in (1.0, -1.0):
-        wgt = np.where(ok, np.maximum(sign * dl - t, 0.0), 0.0)
-        if float(wgt.sum()) <= 0.05:
-            continue
-        cents.append((pts * wgt[..., None]).sum(axis=(0, 1)) / float(wgt.sum()))
-    if not cents:
-        return None
-    return np.asarray(np.mean(cents, axis=0), dtype=np.float64)
 
 
 def residuals(

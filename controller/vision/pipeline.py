@@ -17,7 +17,9 @@ Per bundle:
 4. Dense B points per pixel (holes filled), the LED image re-registered with them,
    candidate regions and features (:mod:`controller.vision.defects`); SVM or KNN
    (:mod:`controller.vision.classifier`); the two modules' detections of one defect
-   merged; centroid (on the surface), normal and area in B.
+   merged; centroid (on the measured surface; for relief defects moved along the
+   normal by a share of their size, stereo smoothing them, and for bumps upstream, their
+   region being mostly the shaded downstream flank), normal and area in B.
 5. Goals for the classes whose treatment is not ``ignore``: milling plunges along
    ``-normal`` (goal = surface + l_offset * normal), the water jet points straight
    down (goal = surface + l_offset * Z).
@@ -75,8 +77,14 @@ PRIOR_SHIFT: dict[str, float] = {
     "dent": 0.30 * 1.5 / (0.25 * 2.0),
     "bump": 0.15 * 1.5 / (0.30 * 2.0),
 }
-# Classes seen mainly through shading: located by both lobes of the pattern.
-SHADING_CLASSES = frozenset({"bump"})
+# Relief defects: the true centre lies this share of the measured radius along the
+# outward normal from the measured surface (fitted on training-seed scenes: the
+# measured surface is 0.11 r above a dent's bottom, 0.14 r below a bump's top).
+RELIEF_OFFSET: dict[str, float] = {"dent": -0.11, "bump": 0.14}
+# Relief defects located by their shading: the true centre lies this share of the
+# measured radius upstream (-X along the surface) of the region's centroid (fitted on
+# training-seed scenes).
+UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.30}
 
 
 @dataclass(frozen=True)
@@ -458,14 +466,6 @@ class VisionPipeline:
         for cand in cands:
             ys, xs = cand.pixels
             cand.centroid_b = _onto_surface(cand.centroid_b, pts, model.centre_b, (ys, xs))
-            if cand.shading_centroid_b is not None:
-                # The lobes lie within a few radii of the region: search there only.
-                m = 24
-                y0, y1 = max(int(ys.min()) - m, 0), min(int(ys.max()) + m + 1, h)
-                x0, x1 = max(int(xs.min()) - m, 0), min(int(xs.max()) + m + 1, w)
-                cand.shading_centroid_b = _onto_surface(
-                    cand.shading_centroid_b, pts[y0:y1, x0:x1], model.centre_b, None
-                )
         return cands
 
     def _classify_and_merge(self, cands: list[Candidate], model: SurfaceModel) -> list[Detection]:
@@ -508,18 +508,26 @@ class VisionPipeline:
             cls = classes[k]
             if cls == NONE_CLASS:
                 continue
-            cents: list[FloatArray] = []
-            for i in members:
-                sc = cands[i].shading_centroid_b
-                cents.append(
-                    sc if cls in SHADING_CLASSES and sc is not None else cands[i].centroid_b
-                )
-            cen = (np.stack(cents) * wts[:, None]).sum(0) / wts.sum()
+            cents = np.stack([cands[i].centroid_b for i in members])
+            cen = (cents * wts[:, None]).sum(0) / wts.sum()
             best = members[int(np.argmax(wts))]
             area = cands[best].area_mm2
             if 2.0 * math.sqrt(area / math.pi) < min_d:
                 continue
             nrm = model.normal_at(cen[None, :])[0]
+            # Stereo smooths relief: the measured surface lies above a dent's bottom and
+            # below a bump's top, by a share of the defect's size.
+            r_meas = math.sqrt(area / math.pi)
+            off = RELIEF_OFFSET.get(cls, 0.0)
+            if off:
+                cen = cen + off * r_meas * nrm
+            # A bump's region is mostly its darker downstream flank (the raking LED
+            # lights from upstream, -X): its centre lies upstream along the surface.
+            up_shift = UPSTREAM_SHIFT.get(cls, 0.0)
+            tx = np.array([1.0, 0.0, 0.0]) - nrm[0] * nrm
+            ntx = float(np.linalg.norm(tx))
+            if up_shift and ntx > 0.2:
+                cen = cen - up_shift * r_meas * tx / ntx
             dets.append(
                 Detection(cls, float(pr[k]), cen, nrm, float(area), [cands[i] for i in members])
             )

@@ -97,6 +97,29 @@ def test_defects_located_and_goals(
     assert res.surface_mm is not None and len(res.surface_mm) > 1000
 
 
+@pytest.mark.parametrize("seed", [4, 8])
+def test_relief_defects_located_at_their_true_centre(
+    rig: CameraRig, pipe: VisionPipeline, seed: int
+) -> None:
+    # A large bump (seen by its shading only) and a large dent: the goal's surface
+    # point is the true centre - the bump's top, the dent's bottom - within a fraction
+    # of the defect's radius, although stereo smooths the relief and the bump's region
+    # is mostly its shaded downstream flank.
+    defects = (
+        DefectSpec("bump", _unit((0.3, -0.5, 0.8)), 6.0, 2.4),
+        DefectSpec("dent", _unit((0.1, 0.5, 0.8)), 5.5, -2.0),
+    )
+    bundle, gt = render_scene(_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
+    res = pipe.inspect(bundle)
+    assert res.status is InspectionStatus.OK
+    for d, bound in zip(gt.defects, (2.2, 1.5), strict=True):
+        dist = [math.dist(g.surface_mm, d.centre_b) for g in res.goals]
+        assert dist, f"{d.defect_class} not found"
+        g = res.goals[int(np.argmin(dist))]
+        assert g.defect_class == d.defect_class
+        assert min(dist) < bound
+
+
 def test_ignored_class_gets_no_goal(
     rig: CameraRig, spotted: tuple[CaptureBundle, GroundTruth]
 ) -> None:
