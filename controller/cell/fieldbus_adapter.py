@@ -19,6 +19,10 @@ from drivers.canopen.image import BeltCommand, FieldCommand, FieldImage, Outputs
 NS_PER_S = 1e9
 TOOL_AXES = ("x", "y", "z")
 FAULT_STATES = frozenset({DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE})
+_FAULT = DriveState.FAULT
+_FAULT_REACTION_ACTIVE = DriveState.FAULT_REACTION_ACTIVE
+_new_tuple = tuple.__new__
+"""Builds the command's named tuples without their Python-level ``__new__``."""
 
 _REQUEST = {
     AxisCommand.ENABLE: DriveRequest.ENABLE,
@@ -27,6 +31,8 @@ _REQUEST = {
     AxisCommand.DISABLE: DriveRequest.DISABLE,
     AxisCommand.FAULT_RESET: DriveRequest.FAULT_RESET,
 }
+_REQUEST_BY_NAME = {command._name_: request for command, request in _REQUEST.items()}
+""":data:`_REQUEST` by member name (a str key hashes in C, an enum member in Python)."""
 
 
 class InputAdapter:
@@ -50,32 +56,41 @@ class InputAdapter:
             else ()
         )
         belt = img.belt
+        io = img.io
         drive_fault = False
+        axes_enabled = True
         for a in axes.values():
-            if a.state in FAULT_STATES:
+            state = a.state
+            if state is _FAULT or state is _FAULT_REACTION_ACTIVE:
                 drive_fault = True
-                break
-        return CellInputs(
+            if not a.operation_enabled:
+                axes_enabled = False
+        belt_state = belt.drive_state
+        # CellInputs is a frozen dataclass: filling its __dict__ directly gives the same
+        # instance as its __init__ (one object.__setattr__ per field) at a tenth of the cost.
+        inputs = object.__new__(CellInputs)
+        inputs.__dict__.update(
             cycle=img.cycle,
             t_s=(img.t_ns - self.t0_ns) / NS_PER_S,
             belt_s_mm=belt.position_mm,
             belt_counts=belt.encoder_counts,
             belt_v_mm_s=belt.velocity_mm_s,
-            light_barrier=img.io.light_barrier,
+            light_barrier=io.light_barrier,
             # The e-stop chain as last reported by the I/O module: a module that stops
             # answering is a field-bus fault (FAULT), not an e-stop.
-            estop_ok=bool(img.io.inputs_raw >> self.estop_bit & 1),
-            guard_closed=img.io.guard_closed,
+            estop_ok=bool(io.inputs_raw >> self.estop_bit & 1),
+            guard_closed=io.guard_closed,
             tool_m=tool,
-            axes_enabled=img.all_axes_enabled,
+            axes_enabled=axes_enabled,
             axes_fault=drive_fault,
             belt_enabled=belt.drive_operation_enabled,
-            belt_fault=belt.drive_state in FAULT_STATES,
             field_ok=img.bus.ok and not drive_fault,
-            io_online=img.io.online and img.io.fresh,
+            io_online=io.online and io.fresh,
+            belt_fault=belt_state is _FAULT or belt_state is _FAULT_REACTION_ACTIVE,
             faults=faults,
             scheduler_faults=scheduler_faults,
         )
+        return inputs
 
 
 class CommandBuilder:
@@ -85,10 +100,16 @@ class CommandBuilder:
         self.offsets = tuple(cell.axes[n].offset_mm for n in TOOL_AXES)
 
     def __call__(self, out: CellOutputs) -> FieldCommand:
-        req = _REQUEST[out.axes]
+        command = out.axes
+        req = _REQUEST_BY_NAME[command._name_]
         sp = out.tool_setpoint_m
-        axes = {n: FieldAxisCommand(sp[i] - self.offsets[i], req) for i, n in enumerate(TOOL_AXES)}
-        if out.axes is AxisCommand.QUICK_STOP:
+        off = self.offsets
+        axes = {
+            "x": _new_tuple(FieldAxisCommand, (sp[0] - off[0], req)),
+            "y": _new_tuple(FieldAxisCommand, (sp[1] - off[1], req)),
+            "z": _new_tuple(FieldAxisCommand, (sp[2] - off[2], req)),
+        }
+        if command is AxisCommand.QUICK_STOP:
             belt_req = DriveRequest.QUICK_STOP
         elif out.belt_fault_reset:
             belt_req = DriveRequest.FAULT_RESET
@@ -96,14 +117,10 @@ class CommandBuilder:
             belt_req = DriveRequest.ENABLE
         else:
             belt_req = DriveRequest.DISABLE
-        return FieldCommand(
-            axes=axes,
-            belt=BeltCommand(out.belt_velocity_mm_s, belt_req),
-            outputs=Outputs(
-                camera_trigger=out.camera_trigger,
-                laser=out.laser,
-                led=out.led,
-                water_jet=out.water_jet,
-                spindle=out.spindle,
-            ),
+        outputs = _new_tuple(
+            Outputs, (out.camera_trigger, out.laser, out.led, out.water_jet, out.spindle)
+        )
+        return _new_tuple(
+            FieldCommand,
+            (axes, _new_tuple(BeltCommand, (out.belt_velocity_mm_s, belt_req)), outputs),
         )

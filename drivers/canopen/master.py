@@ -118,6 +118,8 @@ REQUIRED: Final = {
 NowFn = Callable[[], int]
 WaitFn = Callable[[float], None]
 
+_new_tuple = tuple.__new__
+"""Builds the cyclic image's named tuples without their Python-level ``__new__``."""
 _OPERATION_ENABLED: Final = DriveState.OPERATION_ENABLED
 _FAULT: Final = DriveState.FAULT
 _FAULT_REACTION_ACTIVE: Final = DriveState.FAULT_REACTION_ACTIVE
@@ -1150,14 +1152,17 @@ class CellMaster:
         self._faults.clear()
         for node in self._node_list:
             node.tpdo_fresh = False
-        health = BusHealth(
-            not lost and not self._error_frames_cycle and self._silent_cycles == 0,
-            n,
-            self._error_frames_total,
-            self._silent_cycles,
-            tuple(lost),
+        health = _new_tuple(
+            BusHealth,
+            (
+                not lost and not self._error_frames_cycle and self._silent_cycles == 0,
+                n,
+                self._error_frames_total,
+                self._silent_cycles,
+                tuple(lost),
+            ),
         )
-        return FieldImage(now_ns, cycle, axes, belt, io, health, faults)
+        return _new_tuple(FieldImage, (now_ns, cycle, axes, belt, io, health, faults))
 
     def _supervise(self, node: _Node, cycle: int, now_ns: int) -> None:
         mc = self.cell.master
@@ -1263,19 +1268,22 @@ class CellMaster:
         elif not enabled:
             ax.fe_active = False
         online = not (node.hb_lost or node.tpdo_missing)
-        return AxisImage(
-            ax.name,
-            node.node_id,
-            state,
-            enabled,
-            faulted,
-            ax.statusword,
-            ax.position / cpm,
-            ax.velocity_mm_s,
-            demand / cpm,
-            error_counts / cpm,
-            fresh,
-            online,
+        return _new_tuple(
+            AxisImage,
+            (
+                ax.name,
+                node.cfg.node_id,
+                state,
+                enabled,
+                faulted,
+                ax.statusword,
+                ax.position / cpm,
+                ax.velocity_mm_s,
+                demand / cpm,
+                error_counts / cpm,
+                fresh,
+                online,
+            ),
         )
 
     def _belt_image(self, cycle: int) -> BeltImage:
@@ -1361,16 +1369,19 @@ class CellMaster:
             velocity = (hist[i_new] - hist[i_old]) / cpm / (span_ns / NS_PER_S)
         origin = self._enc_origin if self._enc_origin is not None else self._enc_unwrapped
         online = not (enode.hb_lost or enode.tpdo_missing or dnode.hb_lost or dnode.tpdo_missing)
-        return BeltImage(
-            self._enc_unwrapped,
-            self._enc_raw,
-            (self._enc_unwrapped - origin) / cpm,
-            velocity,
-            fresh,
-            self._belt_state,
-            self._belt_state is DriveState.OPERATION_ENABLED,
-            self._belt_velocity_mm_s,
-            online,
+        return _new_tuple(
+            BeltImage,
+            (
+                self._enc_unwrapped,
+                self._enc_raw,
+                (self._enc_unwrapped - origin) / cpm,
+                velocity,
+                fresh,
+                self._belt_state,
+                self._belt_state is _OPERATION_ENABLED,
+                self._belt_velocity_mm_s,
+                online,
+            ),
         )
 
     def _io_image(self) -> IoImage:
@@ -1383,13 +1394,16 @@ class CellMaster:
         raw = self._inputs
         online = not (node.hb_lost or node.tpdo_missing)
         beam = bool(raw >> ins.light_barrier & 1)
-        return IoImage(
-            beam == ins.light_barrier_active_high,
-            bool(raw >> ins.estop_ok & 1) and online,
-            bool(raw >> ins.guard_closed & 1),
-            raw,
-            fresh,
-            online,
+        return _new_tuple(
+            IoImage,
+            (
+                beam == ins.light_barrier_active_high,
+                bool(raw >> ins.estop_ok & 1) and online,
+                bool(raw >> ins.guard_closed & 1),
+                raw,
+                fresh,
+                online,
+            ),
         )
 
     def write(self, cmd: FieldCommand, now_ns: int) -> None:
