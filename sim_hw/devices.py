@@ -99,6 +99,7 @@ class Cia402Drive(SimNode):
         return BASE_STATUSWORD_BY_NAME[self.sm.state._name_] | self.status_extra()
 
     def status_extra(self) -> int:
+        """Bits beside the state's (AxisDrive computes its whole statusword itself)."""
         return 0
 
     def on_write(self, index: int, sub: int, value: Value) -> None:
@@ -213,18 +214,20 @@ class AxisDrive(Cia402Drive):
         self.fe_window = float(FOLLOWING_ERROR_DEFAULT_COUNTS)
         self.refresh_parameters()
 
-    def status_extra(self) -> int:
-        extra = 0
+    def statusword(self) -> int:
+        # The state's bits and this drive's extra bits in one call (sampled for every TPDO).
+        state = self.sm.state
+        sw = BASE_STATUSWORD_BY_NAME[state._name_]
         error = abs(self.reference - self.position)
-        if self.sm.state is _ENABLED and self.mode == _CSP:
-            extra |= _SW_FOLLOWS
+        if state is _ENABLED and self.mode == _CSP:
+            sw |= _SW_FOLLOWS
             if error > self.fe_window:
-                extra |= _SW_FOLLOWING_ERROR
+                sw |= _SW_FOLLOWING_ERROR
         if self.limited:
-            extra |= _SW_LIMIT
+            sw |= _SW_LIMIT
         if abs(self.velocity) < 1.0 and error < 1.0:
-            extra |= _SW_TARGET_REACHED
-        return extra
+            sw |= _SW_TARGET_REACHED
+        return sw
 
     def refresh_parameters(self) -> None:
         super().refresh_parameters()

@@ -119,6 +119,9 @@ class SimNode:
         self._segment: bytes = b""
         self._segment_toggle = 0
         self._next_hb_ns = 0
+        self.tick_due_ns = 0
+        """:meth:`tick` has nothing to do before this time (ns): callers may skip it until
+        then. Anything that can make it act earlier sets it back to 0."""
         self.on_routes_changed: Callable[[], None] = lambda: None
         """Called when the COB-IDs this node listens to change (the plant rebuilds routes)."""
         self._hb_period_ns = 0
@@ -138,9 +141,11 @@ class SimNode:
             self.values[(info.index, info.sub)] = default
         self._config_changed()
         self._hb_period_ns = self.get_int(o.PRODUCER_HEARTBEAT_TIME) * NS_PER_MS
+        self.tick_due_ns = 0
 
     def _config_changed(self) -> None:
         self._pdo_dirty = True
+        self.tick_due_ns = 0
         self.on_routes_changed()
 
     def get(self, index: int, sub: int = 0) -> Value:
@@ -165,6 +170,7 @@ class SimNode:
                 self._config_changed()
             elif index == o.PRODUCER_HEARTBEAT_TIME:
                 self._hb_period_ns = int(value) * NS_PER_MS
+                self.tick_due_ns = 0
         self.on_write(index, sub, value)
 
     # --- device hooks -------------------------------------------------------------------
@@ -210,6 +216,7 @@ class SimNode:
         self._config_changed()
         self.send(o.HEARTBEAT_BASE + self.node_id, bytes([o.NmtState.BOOT_UP]))
         self._next_hb_ns = t_ns
+        self.tick_due_ns = 0
 
     def handle_nmt(self, data: bytes, t_ns: int) -> None:
         if len(data) < 2 or data[1] not in (0, self.node_id) or not self.powered:
@@ -372,6 +379,7 @@ class SimNode:
             if nid and ms:
                 self._consumers[nid] = _Consumer(nid, ms * NS_PER_MS)
         self._pdo_dirty = False
+        self.tick_due_ns = 0
 
     def _mapping(self, index: int) -> tuple[tuple[int, int], ...]:
         count = self.get_int(index, o.PDO_MAP_COUNT)
@@ -467,7 +475,17 @@ class SimNode:
         for rp in self._sync_rpdos:
             if rp.pending is not None:
                 data, rp.pending = rp.pending, None
-                self._apply(rp, data)
+                if rp.device_only:
+                    # _apply() inlined (the device-only case).
+                    values = self.values
+                    for key, hooked, value in zip(
+                        rp.entries, rp.hooked, rp.codec.unpack(data), strict=True
+                    ):
+                        values[key] = value
+                        if hooked:
+                            self.on_write(key[0], key[1], value)
+                else:
+                    self._apply(rp, data)
         if self._reacts_to_sync:
             self.on_sync(t_ns)
 
@@ -488,9 +506,14 @@ class SimNode:
             return
         c.last_ns = t_ns
         c.armed = True
+        self.tick_due_ns = 0
 
     def tick(self, t_ns: int) -> None:
         """Timers at ``t_ns``: heartbeat production and consumer supervision."""
+        self._tick(t_ns)
+        self.tick_due_ns = self._next_tick_ns()
+
+    def _tick(self, t_ns: int) -> None:
         if not self.powered:
             return
         period = self._hb_period_ns
@@ -513,3 +536,14 @@ class SimNode:
                     o.EMCY_HEARTBEAT_ERROR, o.ERROR_REGISTER_COMMUNICATION, bytes([c.node_id])
                 )
                 self.on_heartbeat_lost(c.node_id, t_ns)
+
+    def _next_tick_ns(self) -> int:
+        """The first time :meth:`tick` would act again, as things stand (0: any time)."""
+        if not self.powered or self._hb_period_ns <= 0 or self._pdo_dirty:
+            return 0
+        due = self._next_hb_ns
+        for c in self._consumers.values():
+            # A consumer times out at the first t with t - last_ns > time_ns.
+            if c.armed and c.last_ns + c.time_ns + 1 < due:
+                due = c.last_ns + c.time_ns + 1
+        return due

@@ -200,6 +200,8 @@ class SimPlant:
         self.barrier_stuck: bool | None = None
         self.barrier_chatter_ns = 0
         self.outputs = 0
+        self._jet_bit = cell.io.outputs.water_jet
+        self._spindle_bit = cell.io.outputs.spindle
         self.exposures: list[ExposureEvent] = []
         self.on_exposure: list[Callable[[ExposureEvent], None]] = []
         self.on_outputs_changed: list[Callable[[int, int], None]] = []
@@ -333,7 +335,8 @@ class SimPlant:
         if self._booted:
             t = self.t_ns
             for node in self._node_list:
-                node.tick(t)
+                if t >= node.tick_due_ns:  # else the node's tick() would do nothing
+                    node.tick(t)
 
     # --- physics accessors --------------------------------------------------------------------
 
@@ -480,11 +483,11 @@ class SimPlant:
 
     @property
     def water_jet(self) -> bool:
-        return self._bit(self.outputs, self.cell.io.outputs.water_jet)
+        return bool(self.outputs >> self._jet_bit & 1)
 
     @property
     def spindle(self) -> bool:
-        return self._bit(self.outputs, self.cell.io.outputs.spindle)
+        return bool(self.outputs >> self._spindle_bit & 1)
 
     @property
     def camera_trigger(self) -> bool:
