@@ -325,17 +325,24 @@ class LockstepRun:
 
     def _plant_task(self, ctx: TaskContext) -> None:
         p = self.plant
-        p.step(ctx.now_ns)
+        now_ns = ctx.now_ns
+        p.step(now_ns)
         self.log.append(
-            self._t_s(ctx.now_ns), p.belt_travel_mm, p.tool_position_m(), p.water_jet, p.spindle
+            (now_ns - self._t0_ns) / NS_PER_S,
+            p.travel_mm,
+            p.tool_position_m(),
+            p.water_jet,
+            p.spindle,
         )
-        for hook in self.after_plant_step:
-            hook()
+        if self.after_plant_step:
+            for hook in self.after_plant_step:
+                hook()
 
     def _scan_task(self, ctx: TaskContext) -> None:
         t0 = time.perf_counter()
         img = self.master.read(ctx.now_ns)
-        faults = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in self.sched.drain_faults())
+        drained = self.sched.drain_faults()
+        faults = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in drained) if drained else ()
         inp = self.adapter(img, faults)
         self.oracle.now_s = inp.t_s
         out = self.ctrl.update(inp)

@@ -541,6 +541,10 @@ class Scheduler:
 
     def drain_faults(self) -> list[SchedulerFault]:
         """Remove and return the queued faults, oldest first (thread-safe)."""
+        if not self._faults:
+            # Nothing queued (the usual case): no lock needed. A fault queued right now
+            # by another thread is returned by the next call, as if it came just after.
+            return []
         with self._fault_lock:
             out = list(self._faults)
             self._faults.clear()
