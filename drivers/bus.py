@@ -18,7 +18,7 @@ from typing import IO, Any, Final
 import can
 
 from controller.configuration.cell import BusConfig, BusInterface
-from drivers.lockstep import LockstepHub
+from drivers.lockstep import Frame, LockstepHub
 
 NS_PER_S: Final = 1_000_000_000
 NS_PER_US: Final = 1_000
@@ -151,6 +151,46 @@ class TraceRecorder:
             ident = self._ids[arbitration_id] = f"{arbitration_id:03X}#"
         lines = self._lines
         lines.append(self._prefix + ident + data.hex().upper() + (" R\n" if rx else " T\n"))
+        if len(lines) >= TRACE_BATCH_LINES:
+            self._spill()
+
+    def record_frames(self, frames: list[Frame], t_ns: int, rx: bool) -> None:
+        """:meth:`record` for a batch of lockstep hub frames seen at ``t_ns`` (ns)."""
+        if self._file is None:
+            return
+        if t_ns != self._last_t_ns:
+            self._set_time(t_ns)
+        prefix = self._prefix
+        ids = self._ids
+        lines = self._lines
+        end = " R\n" if rx else " T\n"
+        for _, arbitration_id, data, _, full in frames:
+            if full is not None:
+                self.record(full, t_ns, rx)
+                continue
+            self.frames += 1
+            ident = ids.get(arbitration_id)
+            if ident is None:
+                ident = ids[arbitration_id] = f"{arbitration_id:03X}#"
+            lines.append(prefix + ident + data.hex().upper() + end)
+        if len(lines) >= TRACE_BATCH_LINES:
+            self._spill()
+
+    def record_sent(self, sent: list[tuple[int, bytes]], t_ns: int) -> None:
+        """:meth:`record_data` for a batch of classical data frames sent at ``t_ns`` (ns)."""
+        if self._file is None:
+            return
+        if t_ns != self._last_t_ns:
+            self._set_time(t_ns)
+        prefix = self._prefix
+        ids = self._ids
+        lines = self._lines
+        self.frames += len(sent)
+        for arbitration_id, data in sent:
+            ident = ids.get(arbitration_id)
+            if ident is None:
+                ident = ids[arbitration_id] = f"{arbitration_id:03X}#"
+            lines.append(prefix + ident + data.hex().upper() + " T\n")
         if len(lines) >= TRACE_BATCH_LINES:
             self._spill()
 

@@ -402,6 +402,8 @@ class CellMaster:
         # frames as (id, data) without building a can.Message for each.
         self._fast_send: Callable[[int, bytes], None] | None = None
         self._fast_queue: deque[Frame] | None = None
+        self._traced_tx: list[tuple[int, bytes]] = []
+        """Frames :meth:`write` sent in lockstep, for the trace."""
         if isinstance(bus, LockstepBus):
             self._fast_send = bus.sender()
             self._fast_queue = bus.queue
@@ -539,12 +541,16 @@ class CellMaster:
         self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
 
     def _send_frame(self, msg: can.Message, data: bytes) -> None:
-        """Send the preallocated classical frame ``msg`` with ``data`` (its length)."""
+        """Send the preallocated classical frame ``msg`` with ``data`` (its length).
+
+        Only :meth:`write` calls it: in lockstep the frames it sends are traced together
+        at its end.
+        """
         fast = self._fast_send
         if fast is not None:
             fast(msg.arbitration_id, data)
             if self.trace is not None:
-                self.trace.record_data(msg.arbitration_id, data, self._now_ns, rx=False)
+                self._traced_tx.append((msg.arbitration_id, data))
             return
         msg.data[:] = data
         self._send(msg)
@@ -561,32 +567,32 @@ class CellMaster:
             return self._pump_bus()
         n = 0
         trace = self.trace
-        now = self._now_ns
         tpdo_nodes = self._tpdo_by_cob
         dispatch = self._dispatch
         nodes = self._dispatch_node
         while queue:
-            _, cob, data, _, full = queue.popleft()
-            n += 1
-            if full is not None:
-                self._receive(full)
-                continue
+            # Take what is queued (handlers send nothing, so nothing arrives meanwhile);
+            # the trace records the batch in one call.
+            frames = list(queue)
+            queue.clear()
+            n += len(frames)
             if trace is not None:
-                trace.record_data(cob, data, now, rx=True)
-            node = tpdo_nodes.get(cob)
-            if node is not None:
-                node.tpdo_data = data
-                node.tpdo_fresh = True
-                continue
-            handler = dispatch.get(cob)
-            if handler is not None:
-                handler(nodes[cob], data)
+                trace.record_frames(frames, self._now_ns, True)
+            for _, cob, data, _, full in frames:
+                if full is not None:
+                    self._dispatch_message(full)
+                    continue
+                node = tpdo_nodes.get(cob)
+                if node is not None:
+                    node.tpdo_data = data
+                    node.tpdo_fresh = True
+                    continue
+                handler = dispatch.get(cob)
+                if handler is not None:
+                    handler(nodes[cob], data)
         return n
 
-    def _receive(self, msg: can.Message) -> None:
-        """Trace and dispatch one received frame (the general path)."""
-        if self.trace is not None:
-            self.trace.record(msg, self._now_ns, rx=True)
+    def _dispatch_message(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             self._error_frames_cycle += 1
             self._error_frames_total += 1
@@ -1432,6 +1438,10 @@ class CellMaster:
         if now_ns - self._last_hb_tx_ns >= self.cell.master.heartbeat_ms * NS_PER_MS:
             self._last_hb_tx_ns = now_ns
             self._send_frame(self._hb, self._hb_data)
+        if self._traced_tx:
+            assert self.trace is not None
+            self.trace.record_sent(self._traced_tx, now_ns)
+            self._traced_tx.clear()
 
     def _write_axis(self, ax: _Axis, cycle: int) -> None:
         c = ax.command
