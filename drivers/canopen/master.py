@@ -24,12 +24,13 @@ arrives one cycle early or late does not count as an error).
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Generator, Mapping
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Final, TypeVar, cast
 
 import can
 
@@ -250,8 +251,29 @@ class _Axis:
     """Last (state, request, previous controlword) -> controlword of the axis."""
 
 
+@dataclass
+class _Reconfig:
+    """The re-configuration of one node that reset, one SDO exchange per cycle."""
+
+    node: _Node
+    steps: Generator[bytes, bytes | None, NodeReport]
+    request: bytes | None = None
+    """The next request, sent by the next :meth:`CellMaster.write`."""
+    sent_cycle: int = -1
+    """Cycle the outstanding request went out (-1: none outstanding)."""
+    warnings: list[str] = field(default_factory=list)
+
+
 LOST_CYCLE_GAP: Final = 1.5
 """Time between two reads, in periods, beyond which cycles count as lost."""
+
+
+log = logging.getLogger(__name__)
+
+_T = TypeVar("_T")
+SdoSteps = Generator[bytes, "bytes | None", _T]
+"""A sequence of SDO exchanges: yields each request, is sent its answer (None: timed
+out), returns its result. Run blocking at start-up, one exchange per cycle later."""
 
 
 def _struct_for(eds: Eds, entries: tuple[tuple[int, int], ...], node: NodeConfig) -> struct.Struct:
@@ -372,6 +394,9 @@ class CellMaster:
         self._error_frames_total = 0
         self._error_frames_cycle = 0
         self._operational = False
+        self._reconfig: dict[str, _Reconfig] = {}
+        self._nmt_start: list[int] = []
+        self._enc_resync = False
         self._last_hb_tx_ns = -(1 << 62)
         self._sync = can.Message(arbitration_id=o.SYNC_COB_ID, data=b"", is_extended_id=False)
         self._hb_data = bytes([o.NmtState.OPERATIONAL])
@@ -654,9 +679,90 @@ class CellMaster:
                     "unexpected boot-up: the node reset and lost its configuration",
                     FaultKind.NODE_RESET,
                 )
+                self._begin_reconfig(node)
         node.nmt_state = state
         if node.hb_lost:
             node.hb_lost = False
+
+    # --- re-configuration of a node that reset (while cyclic) ------------------------------
+
+    @property
+    def reconfiguring(self) -> tuple[str, ...]:
+        """Nodes being configured again after they reset (their TPDOs are missing)."""
+        return tuple(self._reconfig)
+
+    def _begin_reconfig(self, node: _Node) -> None:
+        """Configure ``node`` again as at start-up, one SDO exchange per cycle, then
+        start it (the boot-slave process of a CANopen manager). Nothing moves
+        meanwhile: the node's TPDOs are missing, so the cell is in FAULT."""
+        warnings: list[str] = []
+        rec = _Reconfig(node, self._configure_g(node, warnings), warnings=warnings)
+        self._reconfig[node.name] = rec
+        log.warning("node %s (%d) reset: configuring it again", node.name, node.node_id)
+        self._step_reconfig(rec, None, first=True)
+
+    def _step_reconfig(self, rec: _Reconfig, answer: bytes | None, first: bool = False) -> None:
+        node = rec.node
+        rec.sent_cycle = -1
+        try:
+            rec.request = next(rec.steps) if first else rec.steps.send(answer)
+        except StopIteration:
+            del self._reconfig[node.name]
+            self._restart_cyclic(node)
+            log.warning(
+                "node %s (%d) configured again%s",
+                node.name,
+                node.node_id,
+                f" ({'; '.join(rec.warnings)})" if rec.warnings else "",
+            )
+        except (StartupError, SdoError, EdsError) as exc:
+            del self._reconfig[node.name]
+            self._fault(
+                node.name,
+                node.node_id,
+                FAULT_CODE_NODE_RESET,
+                0.0,
+                f"configuring the node again after its reset failed: {exc}",
+                FaultKind.NODE_RESET,
+            )
+
+    def _advance_reconfig(self, cycle: int) -> None:
+        """Feed each outstanding answer (or its timeout) to its sequence (in read)."""
+        timeout = max(1, round(self.cell.master.sdo_timeout_s * NS_PER_S / self.period_ns))
+        for rec in list(self._reconfig.values()):
+            if rec.sent_cycle < 0:
+                continue
+            node = rec.node
+            if node.sdo_rx:
+                self._step_reconfig(rec, node.sdo_rx.pop(0))
+            elif cycle - rec.sent_cycle > timeout:
+                self._step_reconfig(rec, None)
+
+    def _send_reconfig(self, cycle: int) -> None:
+        """Send each sequence's next request (in write, after the cyclic frames)."""
+        for rec in self._reconfig.values():
+            if rec.request is not None and rec.sent_cycle < 0:
+                rec.node.sdo_rx.clear()
+                self._send_raw(o.SDO_RX_BASE + rec.node.node_id, rec.request)
+                self._sdo_count += 1
+                rec.request = None
+                rec.sent_cycle = cycle
+        while self._nmt_start:
+            self._send_raw(o.NMT_COB_ID, bytes([o.NmtCommand.START, self._nmt_start.pop(0)]))
+
+    def _restart_cyclic(self, node: _Node) -> None:
+        """The node is configured: start it and supervise it from scratch."""
+        self._nmt_start.append(node.node_id)
+        node.tpdo_seen_cycle = self.cycle
+        node.tpdo_fresh = False
+        for ax in self._axes.values():
+            if ax.node is node:
+                ax.have_position = False
+                ax.enabled_cycles = 0
+                ax.fault_seen = False
+                ax.command = AxisCommand(0.0, DriveRequest.DISABLE)
+        if node is self._enc_node:
+            self._enc_resync = True
 
     def _on_emcy(self, node: _Node, data: bytes) -> None:
         e = decode_emcy(node.node_id, data)
@@ -716,7 +822,9 @@ class CellMaster:
         self._wait_boot(now_ns_fn, wait_fn)
         reports = []
         for node in self.nodes.values():
-            reports.append(self._configure(node, now_ns_fn, wait_fn, warnings))
+            reports.append(
+                self._run_blocking(node, self._configure_g(node, warnings), now_ns_fn, wait_fn)
+            )
         for node in self.nodes.values():
             self._nmt(o.NmtCommand.START, node.node_id, now_ns_fn)
         deadline = now_ns_fn() + int(self.cell.master.boot_timeout_s * NS_PER_S)
@@ -794,8 +902,9 @@ class CellMaster:
             wait_fn(SDO_POLL_S)
 
     def _sdo_exchange(
-        self, node: _Node, request: bytes, index: int, sub: int, now_ns_fn: NowFn, wait_fn: WaitFn
-    ) -> bytes:
+        self, node: _Node, request: bytes, now_ns_fn: NowFn, wait_fn: WaitFn
+    ) -> bytes | None:
+        """Send one SDO request and wait for the answer (blocking); None on timeout."""
         node.sdo_rx.clear()
         self._now_ns = now_ns_fn()
         self._send_raw(o.SDO_RX_BASE + node.node_id, request)
@@ -807,13 +916,31 @@ class CellMaster:
             if node.sdo_rx:
                 return node.sdo_rx.pop(0)
             if self._now_ns > deadline:
-                raise StartupError(
-                    node.name,
-                    node.node_id,
-                    _obj(index, sub),
-                    f"no SDO response within {self.cell.master.sdo_timeout_s} s",
-                )
+                return None
             wait_fn(SDO_POLL_S)
+
+    def _run_blocking(
+        self, node: _Node, steps: SdoSteps[_T], now_ns_fn: NowFn, wait_fn: WaitFn
+    ) -> _T:
+        """Run a sequence of SDO exchanges to its end, blocking on each answer."""
+        try:
+            request = next(steps)
+            while True:
+                request = steps.send(self._sdo_exchange(node, request, now_ns_fn, wait_fn))
+        except StopIteration as done:
+            return cast("_T", done.value)
+
+    def _exchange_g(self, node: _Node, request: bytes, index: int, sub: int) -> SdoSteps[bytes]:
+        """One SDO exchange as a step of a sequence: yields the request, gets the answer."""
+        answer = yield request
+        if answer is None:
+            raise StartupError(
+                node.name,
+                node.node_id,
+                _obj(index, sub),
+                f"no SDO response within {self.cell.master.sdo_timeout_s} s",
+            )
+        return answer
 
     def sdo_read(self, name: str, index: int, sub: int, now_ns_fn: NowFn, wait_fn: WaitFn) -> bytes:
         """Upload ``index:sub`` from node ``name`` (blocking; start-up/service only).
@@ -822,8 +949,22 @@ class CellMaster:
             StartupError: timeout; SdoError: abort.
         """
         node = self.nodes[name]
+        return self._run_blocking(node, self._sdo_read_g(node, index, sub), now_ns_fn, wait_fn)
+
+    def sdo_write(
+        self, name: str, index: int, sub: int, value: int, now_ns_fn: NowFn, wait_fn: WaitFn
+    ) -> None:
+        """Download an integer to ``index:sub``, encoded by the node's EDS type (blocking).
+
+        Raises:
+            StartupError: object not in the EDS or timeout; SdoError: abort.
+        """
+        node = self.nodes[name]
+        self._run_blocking(node, self._sdo_write_g(node, index, sub, value), now_ns_fn, wait_fn)
+
+    def _sdo_read_g(self, node: _Node, index: int, sub: int) -> SdoSteps[bytes]:
         resp = parse_response(
-            self._sdo_exchange(node, upload_request(index, sub), index, sub, now_ns_fn, wait_fn)
+            (yield from self._exchange_g(node, upload_request(index, sub), index, sub))
         )
         if resp is None:
             raise SdoError(node.node_id, index, sub, 0, "malformed response")
@@ -837,9 +978,7 @@ class CellMaster:
         toggle = 0
         while True:
             seg = parse_response(
-                self._sdo_exchange(
-                    node, segment_upload_request(toggle), index, sub, now_ns_fn, wait_fn
-                )
+                (yield from self._exchange_g(node, segment_upload_request(toggle), index, sub))
             )
             if seg is None or seg.kind == "abort":
                 code = seg.abort_code if seg is not None else 0
@@ -849,15 +988,7 @@ class CellMaster:
             if seg.last:
                 return data
 
-    def sdo_write(
-        self, name: str, index: int, sub: int, value: int, now_ns_fn: NowFn, wait_fn: WaitFn
-    ) -> None:
-        """Download an integer to ``index:sub``, encoded by the node's EDS type (blocking).
-
-        Raises:
-            StartupError: object not in the EDS or timeout; SdoError: abort.
-        """
-        node = self.nodes[name]
+    def _sdo_write_g(self, node: _Node, index: int, sub: int, value: int) -> SdoSteps[None]:
         info = _require(node.eds, node.cfg, index, sub)
         code = info.struct_code
         if code is None:
@@ -866,53 +997,50 @@ class CellMaster:
             value -= 1 << info.bits
         data = struct.pack("<" + code, value)
         resp = parse_response(
-            self._sdo_exchange(
-                node, download_request(index, sub, data), index, sub, now_ns_fn, wait_fn
-            )
+            (yield from self._exchange_g(node, download_request(index, sub, data), index, sub))
         )
         if resp is None or resp.kind != "download":
             abort = resp.abort_code if resp is not None else 0
             raise SdoError(node.node_id, index, sub, abort, abort_text(abort))
 
-    def _read_u32(self, node: _Node, index: int, sub: int, now: NowFn, wait: WaitFn) -> int:
+    def _read_u32_g(self, node: _Node, index: int, sub: int) -> SdoSteps[int]:
         try:
-            data = self.sdo_read(node.name, index, sub, now, wait)
+            data = yield from self._sdo_read_g(node, index, sub)
         except SdoError as exc:
             raise StartupError(node.name, node.node_id, _obj(index, sub), str(exc)) from exc
         return int.from_bytes(data[:4].ljust(4, b"\0"), "little")
 
-    def _write(
+    def _write_g(
         self,
         node: _Node,
         index: int,
         sub: int,
         value: int,
-        now: NowFn,
-        wait: WaitFn,
         warnings: list[str] | None = None,
-    ) -> None:
+    ) -> SdoSteps[None]:
         """Write ``value``; with ``warnings`` given the object is optional (absent: skip)."""
         if warnings is not None and not node.eds.has(index, sub):
             return
         try:
-            self.sdo_write(node.name, index, sub, value, now, wait)
+            yield from self._sdo_write_g(node, index, sub, value)
         except SdoError as exc:
             if warnings is not None and exc.code in (o.SdoAbort.NO_OBJECT, o.SdoAbort.NO_SUBINDEX):
                 warnings.append(f"{node.name}: optional {_obj(index, sub)} absent in the device")
                 return
             raise StartupError(node.name, node.node_id, _obj(index, sub), str(exc)) from exc
 
-    def _configure(self, node: _Node, now: NowFn, wait: WaitFn, warnings: list[str]) -> NodeReport:
-        ident = [
-            self._read_u32(node, o.IDENTITY, s, now, wait) if node.eds.has(o.IDENTITY, s) else 0
-            for s in (
-                o.IDENTITY_VENDOR_ID,
-                o.IDENTITY_PRODUCT_CODE,
-                o.IDENTITY_REVISION,
-                o.IDENTITY_SERIAL,
-            )
-        ]
-        device_type = self._read_u32(node, o.DEVICE_TYPE, 0, now, wait)
+    def _configure_g(self, node: _Node, warnings: list[str]) -> SdoSteps[NodeReport]:
+        """The node's whole SDO configuration, as a sequence of exchanges."""
+        ident = []
+        for s in (
+            o.IDENTITY_VENDOR_ID,
+            o.IDENTITY_PRODUCT_CODE,
+            o.IDENTITY_REVISION,
+            o.IDENTITY_SERIAL,
+        ):
+            has = node.eds.has(o.IDENTITY, s)
+            ident.append((yield from self._read_u32_g(node, o.IDENTITY, s)) if has else 0)
+        device_type = yield from self._read_u32_g(node, o.DEVICE_TYPE, 0)
         expected = {
             NodeRole.AXIS: o.PROFILE_DRIVE,
             NodeRole.BELT_DRIVE: o.PROFILE_DRIVE,
@@ -924,7 +1052,7 @@ class CellMaster:
         cell = self.cell
         role = node.cfg.role
         if role is NodeRole.AXIS:
-            modes = self._read_u32(node, o.SUPPORTED_DRIVE_MODES, 0, now, wait)
+            modes = yield from self._read_u32_g(node, o.SUPPORTED_DRIVE_MODES, 0)
             self._check_mode(node, o.OperationMode.CYCLIC_SYNC_POSITION, modes)
         # PDOs: disable all, then map and enable the ones used.
         for base_comm, base_map in (
@@ -937,37 +1065,37 @@ class CellMaster:
                     continue
                 cob_default = node.eds.default_int(base_comm + n, o.PDO_COMM_COB_ID)
                 cob = cob_default & o.COB_ID_MASK_11BIT
-                self._write(
-                    node, base_comm + n, o.PDO_COMM_COB_ID, cob | o.PDO_COB_ID_INVALID, now, wait
+                yield from self._write_g(
+                    node, base_comm + n, o.PDO_COMM_COB_ID, cob | o.PDO_COB_ID_INVALID
                 )
                 if used is None or used.number != n:
                     continue
-                self._write(node, base_map + n, o.PDO_MAP_COUNT, 0, now, wait)
+                yield from self._write_g(node, base_map + n, o.PDO_MAP_COUNT, 0)
                 for k, (index, sub) in enumerate(used.entries, start=1):
                     info = _require(node.eds, node.cfg, index, sub)
-                    self._write(
-                        node, base_map + n, k, (index << 16) | (sub << 8) | info.bits, now, wait
+                    yield from self._write_g(
+                        node, base_map + n, k, (index << 16) | (sub << 8) | info.bits
                     )
-                self._write(node, base_map + n, o.PDO_MAP_COUNT, len(used.entries), now, wait)
-                self._write(
-                    node, base_comm + n, o.PDO_COMM_TRANSMISSION_TYPE, used.every, now, wait
+                yield from self._write_g(node, base_map + n, o.PDO_MAP_COUNT, len(used.entries))
+                yield from self._write_g(
+                    node, base_comm + n, o.PDO_COMM_TRANSMISSION_TYPE, used.every
                 )
                 if base_comm == o.TPDO_COMM_BASE:
-                    self._write(node, base_comm + n, o.PDO_COMM_EVENT_TIMER, 0, now, wait, warnings)
-                self._write(node, base_comm + n, o.PDO_COMM_COB_ID, used.cob_id, now, wait)
+                    yield from self._write_g(
+                        node, base_comm + n, o.PDO_COMM_EVENT_TIMER, 0, warnings
+                    )
+                yield from self._write_g(node, base_comm + n, o.PDO_COMM_COB_ID, used.cob_id)
         # SYNC and supervision.
-        self._write(node, o.COB_ID_SYNC, 0, o.SYNC_COB_ID, now, wait, warnings)
-        self._write(node, o.COMM_CYCLE_PERIOD, 0, cell.cycle.period_us, now, wait, warnings)
-        self._write(node, o.PRODUCER_HEARTBEAT_TIME, 0, cell.master.slave_heartbeat_ms, now, wait)
+        yield from self._write_g(node, o.COB_ID_SYNC, 0, o.SYNC_COB_ID, warnings)
+        yield from self._write_g(node, o.COMM_CYCLE_PERIOD, 0, cell.cycle.period_us, warnings)
+        yield from self._write_g(node, o.PRODUCER_HEARTBEAT_TIME, 0, cell.master.slave_heartbeat_ms)
         consumer_ms = round(cell.master.consumer_factor * cell.master.heartbeat_ms)
         if node.eds.has(o.CONSUMER_HEARTBEAT_TIME, 1):
-            self._write(
+            yield from self._write_g(
                 node,
                 o.CONSUMER_HEARTBEAT_TIME,
                 1,
                 (cell.master.node_id << o.CONSUMER_HEARTBEAT_NODE_SHIFT) | consumer_ms,
-                now,
-                wait,
             )
         elif role in (NodeRole.AXIS, NodeRole.BELT_DRIVE):
             warnings.append(f"{node.name}: no heartbeat consumer 0x1016: no drive-side watchdog")
@@ -975,97 +1103,81 @@ class CellMaster:
             acfg = next(a for a in cell.axes.values() if a.node == node.name)
             cpm = acfg.counts_per_mm
             mantissa, exponent = interpolation_period(cell.cycle.period_us)
-            self._write(
-                node, o.MODES_OF_OPERATION, 0, o.OperationMode.CYCLIC_SYNC_POSITION, now, wait
+            yield from self._write_g(
+                node, o.MODES_OF_OPERATION, 0, o.OperationMode.CYCLIC_SYNC_POSITION
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.INTERPOLATION_TIME_PERIOD,
                 o.INTERPOLATION_PERIOD_MANTISSA,
                 mantissa,
-                now,
-                wait,
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.INTERPOLATION_TIME_PERIOD,
                 o.INTERPOLATION_PERIOD_EXPONENT,
                 exponent,
-                now,
-                wait,
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.SOFTWARE_POSITION_LIMIT,
                 o.SOFTWARE_LIMIT_MIN,
                 round(acfg.min_mm * cpm),
-                now,
-                wait,
                 warnings,
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.SOFTWARE_POSITION_LIMIT,
                 o.SOFTWARE_LIMIT_MAX,
                 round(acfg.max_mm * cpm),
-                now,
-                wait,
                 warnings,
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.FOLLOWING_ERROR_WINDOW,
                 0,
                 round(acfg.following_error_window_mm * cpm),
-                now,
-                wait,
                 warnings,
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.QUICK_STOP_DECELERATION,
                 0,
                 round(acfg.quick_stop_deceleration_mm_s2 * cpm),
-                now,
-                wait,
                 warnings,
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.PROFILE_DECELERATION,
                 0,
                 round(acfg.max_acceleration_mm_s2 * cpm),
-                now,
-                wait,
                 warnings,
             )
-            self._write(
+            yield from self._write_g(
                 node,
                 o.QUICK_STOP_OPTION_CODE,
                 0,
                 o.QUICK_STOP_OPTION_RAMP_THEN_DISABLED,
-                now,
-                wait,
                 warnings,
             )
-            self._check_display(node, o.OperationMode.CYCLIC_SYNC_POSITION, now, wait)
+            yield from self._check_display_g(node, o.OperationMode.CYCLIC_SYNC_POSITION)
         elif role is NodeRole.BELT_DRIVE:
             dcpm = cell.belt.drive_counts_per_mm
-            self._write(node, o.MODES_OF_OPERATION, 0, o.OperationMode.PROFILE_VELOCITY, now, wait)
+            yield from self._write_g(
+                node, o.MODES_OF_OPERATION, 0, o.OperationMode.PROFILE_VELOCITY
+            )
             acc = round(cell.belt.acceleration_mm_s2 * dcpm)
-            self._write(node, o.PROFILE_ACCELERATION, 0, acc, now, wait, warnings)
-            self._write(node, o.PROFILE_DECELERATION, 0, acc, now, wait, warnings)
-            self._write(node, o.QUICK_STOP_DECELERATION, 0, 2 * acc, now, wait, warnings)
-            self._write(
+            yield from self._write_g(node, o.PROFILE_ACCELERATION, 0, acc, warnings)
+            yield from self._write_g(node, o.PROFILE_DECELERATION, 0, acc, warnings)
+            yield from self._write_g(node, o.QUICK_STOP_DECELERATION, 0, 2 * acc, warnings)
+            yield from self._write_g(
                 node,
                 o.QUICK_STOP_OPTION_CODE,
                 0,
                 o.QUICK_STOP_OPTION_RAMP_THEN_DISABLED,
-                now,
-                wait,
                 warnings,
             )
-            self._check_display(node, o.OperationMode.PROFILE_VELOCITY, now, wait)
+            yield from self._check_display_g(node, o.OperationMode.PROFILE_VELOCITY)
         return NodeReport(
             node.name,
             node.node_id,
@@ -1078,10 +1190,10 @@ class CellMaster:
             device_type,
         )
 
-    def _check_display(self, node: _Node, mode: o.OperationMode, now: NowFn, wait: WaitFn) -> None:
+    def _check_display_g(self, node: _Node, mode: o.OperationMode) -> SdoSteps[None]:
         if not node.eds.has(o.MODES_OF_OPERATION_DISPLAY):
             return
-        raw = self._read_u32(node, o.MODES_OF_OPERATION_DISPLAY, 0, now, wait) & 0xFF
+        raw = (yield from self._read_u32_g(node, o.MODES_OF_OPERATION_DISPLAY, 0)) & 0xFF
         if raw != mode:
             raise StartupError(
                 node.name,
@@ -1110,6 +1222,8 @@ class CellMaster:
         self._error_frames_cycle = 0
         n = self._pump()
         self._rx_frames = n
+        if self._reconfig:
+            self._advance_reconfig(cycle)
         mc = self.cell.master
         if n == 0:
             self._silent_cycles += 1
@@ -1149,7 +1263,7 @@ class CellMaster:
                     node.tpdo_missing = False
                 else:
                     self._supervise(node, cycle, now_ns)
-            if node.hb_lost or node.tpdo_missing:
+            if node.hb_lost or node.tpdo_missing or node.name in self._reconfig:
                 lost.append(node.name)
         axes = {name: self._axis_image(ax, cycle) for name, ax in self._axis_list}
         belt = self._belt_image(cycle)
@@ -1323,6 +1437,11 @@ class CellMaster:
                 self._enc_unwrapped = raw
                 self._enc_origin = raw
                 delta = 0
+            elif self._enc_resync:
+                # The encoder reset and counts from its default again: go on from
+                # here (the travel while it was down is unknown, and was a fault).
+                self._enc_resync = False
+                delta = 0
             else:
                 half = o.ENCODER_COUNT_MODULUS >> 1
                 delta = ((raw - self._enc_raw + half) % o.ENCODER_COUNT_MODULUS) - half
@@ -1442,6 +1561,8 @@ class CellMaster:
             assert self.trace is not None
             self.trace.record_sent(self._traced_tx, now_ns)
             self._traced_tx.clear()
+        if self._reconfig or self._nmt_start:
+            self._send_reconfig(cycle)
 
     def _write_axis(self, ax: _Axis, cycle: int) -> None:
         c = ax.command

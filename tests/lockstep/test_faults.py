@@ -586,13 +586,22 @@ def test_following_error_of_a_jammed_axis_faults(
     sc.records_complete()
 
 
-def test_node_reset_faults(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> None:
-    # It cannot recover (the node lost its configuration): few objects, short run.
-    sc = Scenario.make(cell, recipe, tmp_path, objects=3)
+def test_node_reset_faults_is_configured_again_and_the_cell_resumes(
+    cell: CellConfig, recipe: Recipe, tmp_path: Path
+) -> None:
+    """A drive that resets (power loss) comes back in PRE-OPERATIONAL with its default
+    configuration: FAULT at once; the master configures it again by SDO, one exchange
+    per cycle, and starts it; a reset is refused until then and accepted after."""
+    sc = Scenario.make(cell, recipe, tmp_path, objects=6)
     plant = sc.lr.plant
     ctrl = sc.lr.ctrl
+    master = sc.lr.master
+    seen: dict[str, object] = {}
     sc.at("reset_node", jet_on(sc), lambda: plant.power_cycle_node("axis_z"))
-    sc.after("try", 100, lambda: sc.replies.__setitem__("try", ctrl.request_reset()))
+    sc.after(
+        "try", 5, lambda: seen.__setitem__("early", (ctrl.request_reset(), master.reconfiguring))
+    )
+    sc.reset_when_accepted("reset", 5)
     sc.run()
     boot = o.HEARTBEAT_BASE + sc.node_id("axis_z")
     f = sc.first_frame(
@@ -602,7 +611,28 @@ def test_node_reset_faults(cell: CellConfig, recipe: Recipe, tmp_path: Path) -> 
     assert cycles <= 2
     record("node reset (boot-up)", cycles, sc, f.t_ns)
     assert any("unexpected boot-up" in t for t in sc.events("fault"))
-    print(sc.replies)
+    # While it is being configured, a reset is refused with the reason.
+    early, busy = seen["early"]  # type: ignore[misc]
+    assert busy == ("axis_z",)
+    assert "field bus fault still present" in str(early), early
+    # The SDO configuration went out again (PDO mapping of the drive included), then
+    # NMT start, and the drive answers SYNC with its TPDO again.
+    sdo_rx = o.SDO_RX_BASE + sc.node_id("axis_z")
+    t_boot = f.t_ns
+    sdo = [x for x in sc.frames if x.cob == sdo_rx and x.t_ns > t_boot]
+    assert len(sdo) >= 20
+    start = sc.first_frame(
+        lambda x: (
+            x.cob == o.NMT_COB_ID and x.data == bytes([o.NmtCommand.START, sc.node_id("axis_z")])
+        ),
+        t_boot,
+    )
+    assert start.t_ns > sdo[-1].t_ns
+    assert sc.replies["reset"] == ""
+    assert sc.step("reset").t_ns > start.t_ns
+    assert resumed_after_reset(sc.transitions())
+    assert treated_since(sc, sc.step("reset").t_ns) >= 1
+    sc.records_complete()
 
 
 # ---------------------------------------------------------------------- cycles
