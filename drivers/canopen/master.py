@@ -427,11 +427,24 @@ class CellMaster:
         # frames as (id, data) without building a can.Message for each.
         self._fast_send: Callable[[int, bytes], None] | None = None
         self._fast_queue: deque[Frame] | None = None
-        self._traced_tx: list[tuple[int, bytes]] = []
-        """Frames :meth:`write` sent in lockstep, for the trace."""
+        self._tx: list[tuple[int, bytes]] = []
+        """Lockstep: the frames of this :meth:`write`, sent (and traced) at its end."""
+        self._cyclic_msgs = {
+            m.arbitration_id: m
+            for m in (
+                self._sync,
+                self._hb,
+                self._belt_msg,
+                self._io_msg,
+                *(ax.msg for ax in self._axes.values()),
+            )
+        }
+        self._emit: Callable[[tuple[int, bytes]], None] = self._send_cyclic
+        """How :meth:`write` sends ``(cob, data)``: at once, or queued in lockstep."""
         if isinstance(bus, LockstepBus):
             self._fast_send = bus.sender()
             self._fast_queue = bus.queue
+            self._emit = self._tx.append
 
     # --- construction ---------------------------------------------------------------------
 
@@ -566,19 +579,13 @@ class CellMaster:
         self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
 
     def _send_frame(self, msg: can.Message, data: bytes) -> None:
-        """Send the preallocated classical frame ``msg`` with ``data`` (its length).
-
-        Only :meth:`write` calls it: in lockstep the frames it sends are traced together
-        at its end.
-        """
-        fast = self._fast_send
-        if fast is not None:
-            fast(msg.arbitration_id, data)
-            if self.trace is not None:
-                self._traced_tx.append((msg.arbitration_id, data))
-            return
+        """Send the preallocated classical frame ``msg`` with ``data`` (its length)."""
         msg.data[:] = data
         self._send(msg)
+
+    def _send_cyclic(self, frame: tuple[int, bytes]) -> None:
+        """:attr:`_emit` on a real bus: send ``(cob, data)`` in its preallocated frame."""
+        self._send_frame(self._cyclic_msgs[frame[0]], frame[1])
 
     def _fault(
         self, device: str, node_id: int, code: int, value: float, text: str, kind: FaultKind
@@ -1542,7 +1549,7 @@ class CellMaster:
         self._now_ns = now_ns
         cycle = self.cycle
         self._sync_sent_ns = now_ns
-        self._send_frame(self._sync, b"")
+        self._emit((o.SYNC_COB_ID, b""))
         commands = cmd.axes
         for name, ax in self._axis_list:
             c = commands.get(name)
@@ -1556,11 +1563,17 @@ class CellMaster:
             self._write_belt()
         if now_ns - self._last_hb_tx_ns >= self.cell.master.heartbeat_ms * NS_PER_MS:
             self._last_hb_tx_ns = now_ns
-            self._send_frame(self._hb, self._hb_data)
-        if self._traced_tx:
-            assert self.trace is not None
-            self.trace.record_sent(self._traced_tx, now_ns)
-            self._traced_tx.clear()
+            self._emit((self._hb.arbitration_id, self._hb_data))
+        tx = self._tx
+        if tx:
+            # Lockstep: send the cycle's frames in order, then trace them in one call.
+            fast = self._fast_send
+            assert fast is not None
+            for cob, data in tx:
+                fast(cob, data)
+            if self.trace is not None:
+                self.trace.record_sent(tx, now_ns)
+            tx.clear()
         if self._reconfig or self._nmt_start:
             self._send_reconfig(cycle)
 
@@ -1585,7 +1598,11 @@ class CellMaster:
             finite = math.isfinite(c.target_mm)
             # A setpoint that is not a number never reaches the drive: it holds.
             target = round(c.target_mm * ax.cfg.counts_per_mm) if finite else ax.position
-            clamped = min(max(target, ax.min_counts), ax.max_counts)
+            clamped = target  # min(max(target, min_counts), max_counts) written out
+            if clamped < ax.min_counts:
+                clamped = ax.min_counts
+            if clamped > ax.max_counts:
+                clamped = ax.max_counts
             if clamped != target or not finite:
                 if not ax.limit_active:
                     ax.limit_active = True
@@ -1606,7 +1623,7 @@ class CellMaster:
         else:
             target = ax.position
         ax.demand[cycle % DEMAND_RING] = target
-        self._send_frame(ax.msg, ax.node.rpdo.codec.pack(cw, target))  # type: ignore[union-attr]
+        self._emit((ax.msg.arbitration_id, ax.node.rpdo.codec.pack(cw, target)))  # type: ignore[union-attr]
 
     def _write_io(self, out: Outputs) -> None:
         b = self._out_bits
@@ -1617,7 +1634,7 @@ class CellMaster:
             | (b[3] if out.water_jet else 0)
             | (b[4] if out.spindle else 0)
         )
-        self._send_frame(self._io_msg, self._io_node.rpdo.codec.pack(value))  # type: ignore[union-attr]
+        self._emit((self._io_msg.arbitration_id, self._io_node.rpdo.codec.pack(value)))  # type: ignore[union-attr]
 
     def _write_belt(self) -> None:
         bcfg = self.cell.belt
@@ -1643,7 +1660,7 @@ class CellMaster:
         if c.request is not DriveRequest.ENABLE:
             limited = 0.0
         counts = round(limited * bcfg.drive_counts_per_mm)
-        self._send_frame(self._belt_msg, self._belt_node.rpdo.codec.pack(cw, counts))  # type: ignore[union-attr]
+        self._emit((self._belt_msg.arbitration_id, self._belt_node.rpdo.codec.pack(cw, counts)))  # type: ignore[union-attr]
 
     # --- helpers for the cell --------------------------------------------------------------
 
