@@ -52,9 +52,22 @@ class DriveStateMachine:
         self.fault_cause_active = False
         self.fault_code = 0
         self._last_cw = 0
+        self._steady: DriveState | None = None
+        """A state that the last controlword, sent again, leaves as it is."""
 
     def controlword(self, cw: int) -> None:
         """Apply a controlword 0x6040."""
+        # The transition is a function of (state, controlword, previous controlword) and,
+        # for a rising fault-reset edge, the fault cause. A controlword repeated (no edge)
+        # in a state it left unchanged before leaves it unchanged again: skip the rules.
+        if cw == self._last_cw and self.state is self._steady:
+            return
+        before = self.state
+        repeated = cw == self._last_cw
+        self._transition(cw)
+        self._steady = before if repeated and self.state is before else None
+
+    def _transition(self, cw: int) -> None:
         prev = self._last_cw
         self._last_cw = cw
         s = self.state
