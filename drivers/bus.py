@@ -150,7 +150,7 @@ class TraceRecorder:
         if ident is None:
             ident = self._ids[arbitration_id] = f"{arbitration_id:03X}#"
         lines = self._lines
-        lines.append(self._prefix + ident + data.hex().upper() + (" R\n" if rx else " T\n"))
+        lines.append(f"{self._prefix}{ident}{data.hex().upper()}{' R' if rx else ' T'}\n")
         if len(lines) >= TRACE_BATCH_LINES:
             self._spill()
 
@@ -172,7 +172,7 @@ class TraceRecorder:
             ident = ids.get(arbitration_id)
             if ident is None:
                 ident = ids[arbitration_id] = f"{arbitration_id:03X}#"
-            lines.append(prefix + ident + data.hex().upper() + end)
+            lines.append(f"{prefix}{ident}{data.hex().upper()}{end}")
         if len(lines) >= TRACE_BATCH_LINES:
             self._spill()
 
@@ -190,7 +190,7 @@ class TraceRecorder:
             ident = ids.get(arbitration_id)
             if ident is None:
                 ident = ids[arbitration_id] = f"{arbitration_id:03X}#"
-            lines.append(prefix + ident + data.hex().upper() + " T\n")
+            lines.append(f"{prefix}{ident}{data.hex().upper()} T\n")
         if len(lines) >= TRACE_BATCH_LINES:
             self._spill()
 

@@ -217,6 +217,24 @@ class LockstepBus(can.BusABC):
 
         return send
 
+    def batch_sender(self) -> Callable[[list[tuple[int, bytes]]], None]:
+        """Like :meth:`sender`, for a list of ``(arbitration_id, data)`` sent in order at
+        one instant (each receiver gets them in that order)."""
+        hub = self.hub
+        now = hub._now_ns
+        targets = self._targets
+        channel = self.channel_info
+
+        def send_all(frames: list[tuple[int, bytes]]) -> None:
+            hub.frames += len(frames)
+            t_ns = now()
+            batch = [(t_ns, cob, data, channel, None) for cob, data in frames]
+            for frame in batch:
+                for accept in targets:
+                    accept(frame)
+
+        return send_all
+
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The oldest queued frame, or None at once (lockstep never waits)."""
         if self.queue:

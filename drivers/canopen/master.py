@@ -426,6 +426,7 @@ class CellMaster:
         # In lockstep the master shares the process with the hub: it sends and reads
         # frames as (id, data) without building a can.Message for each.
         self._fast_send: Callable[[int, bytes], None] | None = None
+        self._fast_send_all: Callable[[list[tuple[int, bytes]]], None] | None = None
         self._fast_queue: deque[Frame] | None = None
         self._tx: list[tuple[int, bytes]] = []
         """Lockstep: the frames of this :meth:`write`, sent (and traced) at its end."""
@@ -443,6 +444,7 @@ class CellMaster:
         """How :meth:`write` sends ``(cob, data)``: at once, or queued in lockstep."""
         if isinstance(bus, LockstepBus):
             self._fast_send = bus.sender()
+            self._fast_send_all = bus.batch_sender()
             self._fast_queue = bus.queue
             self._emit = self._tx.append
 
@@ -1567,10 +1569,8 @@ class CellMaster:
         tx = self._tx
         if tx:
             # Lockstep: send the cycle's frames in order, then trace them in one call.
-            fast = self._fast_send
-            assert fast is not None
-            for cob, data in tx:
-                fast(cob, data)
+            assert self._fast_send_all is not None
+            self._fast_send_all(tx)
             if self.trace is not None:
                 self.trace.record_sent(tx, now_ns)
             tx.clear()
