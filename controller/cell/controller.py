@@ -691,6 +691,15 @@ class CellController:
         """
         self.counters["lost_scans"] += lost
         self._emit("cycles_lost", f"{lost} scan(s) did not run", lost=lost)
+        limit = self.cell.cycle.watchdog_sensitivity
+        if lost > limit and not self.fault_text and self.sm.state in RUNNING_STATES:
+            # Longer than the drives are required to bridge missing SYNCs: where they
+            # are now is not where the motion would be. A controlled stop (FAULT).
+            self.fault_text = (
+                f"{lost} scans lost in a row (more than watchdog_sensitivity = {limit})"
+            )
+            self._emit("fault", self.fault_text)
+            return
         tr = self._treat
         if tr is not None and lost > MAX_LOST_SCANS_IN_TREATMENT:
             task = tr.task

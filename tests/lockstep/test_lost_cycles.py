@@ -79,3 +79,45 @@ def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
     assert rep["defects"]["false_treatments"] == 0
     assert rep["defects"]["removed"] >= 3
     assert rep["tracking_error_mm"]["max"] <= 1.0
+
+
+def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
+    tmp_path: Path,
+) -> None:
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    lr = LockstepRun(cell, recipe, 8, 5, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
+    gap = cell.cycle.watchdog_sensitivity + 3
+    state: dict[str, object] = {"skip": 0}
+    scan = lr._scan_task
+
+    def lossy_scan(ctx: TaskContext) -> None:
+        c = lr.ctrl
+        skip = state["skip"]
+        assert isinstance(skip, int)
+        if skip > 0:
+            state["skip"] = skip - 1
+            return
+        scan(ctx)
+        if "gap_at" not in state and c.sm.state is CellState.PROCESS:
+            state["gap_at"] = c.t_s
+            state["skip"] = gap
+        if "gap_at" in state and "fault" not in state and c.sm.state is CellState.FAULT:
+            state["fault"] = (c.t_s, c.fault_text, c.out.water_jet, c.out.spindle)
+        fault = state.get("fault")
+        if isinstance(fault, tuple) and "reset" not in state and c.t_s > fault[0] + 0.5:
+            state["reset"] = c.request_reset()
+
+    for runner in lr.sched._runners:
+        if runner.name == "scan":
+            runner.body = lossy_scan
+    res = lr.run()
+    t_fault, text, jet, spindle = state["fault"]  # type: ignore[misc]
+    assert f"{gap} scans lost in a row" in text
+    assert any(e.kind == "fault" and "scans lost in a row" in e.text for e in lr.events)
+    # The scan right after the gap is the one that stops (jet and spindle off).
+    assert t_fault == state["gap_at"] + (gap + 1) * cell.cycle.period_us / 1e6
+    assert not jet and not spindle
+    assert state["reset"] == ""
+    assert "FAULT->STARTUP reset" in " ".join(t.split(" ", 1)[1] for t in res.transitions)
+    assert res.report["defects"]["treated"] >= 1
