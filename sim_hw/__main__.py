@@ -12,6 +12,7 @@ serves fault injection (see :mod:`sim_hw.control`). SIGTERM/SIGINT stop it clean
 from __future__ import annotations
 
 import argparse
+import gc
 import signal
 import sys
 import threading
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.configuration.cell import BusInterface, NodeRole, load_cell, with_bus
+from controller.runtime.rtsetup import set_fifo
 from drivers.bus import BusOpenError, open_bus
 from sim_hw.control import ControlServer
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
@@ -28,6 +30,10 @@ from sim_hw.runner import run_realtime
 
 THIRD_PARTY_EDS = Path("..") / "shared" / "data" / "eds" / "cia402_drive.eds"
 DEFAULT_GAP_MM = (40.0, 120.0)
+GC_GEN0_THRESHOLD = 700
+GC_GEN1_THRESHOLD = 10
+GC_GEN2_THRESHOLD = 1_000_000
+"""Garbage collection thresholds under ``--rt-priority`` (Python's defaults: 700, 10, 10)."""
 
 
 def third_party_eds_path(project_root: str | Path) -> Path:
@@ -48,6 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--control", help="Unix socket path for fault injection")
     p.add_argument("--encoder-initial-count", type=int, default=0)
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="run under SCHED_FIFO at priority N (1-99), like field devices that never stall;"
+        " below the controller's scan thread",
+    )
     p.add_argument(
         "--camera-dir", help="write one file per camera exposure here (ground truth, oracle mode)"
     )
@@ -74,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     except BusOpenError as exc:
         print(f"sim_hw: {exc}", file=sys.stderr)
         return 2
+    if args.rt_priority is not None:
+        step = set_fifo(args.rt_priority, "sim_hw")
+        print(f"sim_hw: {step.name}: {step.detail}", flush=True)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -96,6 +112,12 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}", flush=True
     )
+    if args.rt_priority is not None:
+        # No full collection in the loop: what exists now is never scanned again, and
+        # the oldest generation is collected only after a million younger ones.
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(GC_GEN0_THRESHOLD, GC_GEN1_THRESHOLD, GC_GEN2_THRESHOLD)
     try:
         run_realtime(plant, bus, control=control, stop=stop, duration_s=args.duration)
     finally:

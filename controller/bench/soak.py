@@ -55,6 +55,8 @@ READY_S = 30.0
 DETECT_S = 5.0
 RECOVER_S = 30.0
 POLL_S = 0.2
+SIM_RT_PRIORITY = 70
+"""sim_hw's SCHED_FIFO priority: below the daemon's scan thread (80 in config/cell.yaml)."""
 STOP_S = 20.0
 WARM_UP_S = 60.0  # resident memory is also sampled this long after WAIT (caches filled)
 OBJECTS_PER_MINUTE = 120  # at 0.5 m/s and 150-300 mm gaps about 100 pass a minute
@@ -223,6 +225,23 @@ class Soak:
             return False
         return reply.get("ok") is True
 
+    def stop_cell(self) -> bool:
+        """Stop the cell (belt and axes to rest) and wait for STOPPED."""
+        deadline = time.monotonic() + STOP_S
+        while time.monotonic() < deadline:
+            st = self.state()
+            if st == "STOPPED":
+                return True
+            if st in ("FAULT", "ESTOP"):
+                # Faulted: the belt ramps down on its own; wait for it to stand.
+                if abs(float(self.status().get("belt", {}).get("v_mm_s", 1.0))) < 1.0:
+                    return True
+            else:
+                with contextlib.suppress(ControlClientError):
+                    request(self.ctrl_sock, {"cmd": "stop"}, timeout_s=2.0)
+            time.sleep(POLL_S)
+        return False
+
     def recover(self) -> bool:
         """Ask for a reset until the cell is back in WAIT (refusals are expected while
         the cause persists or during start-up)."""
@@ -291,6 +310,10 @@ class Soak:
                     str(cam),
                     "--control",
                     str(self.sim_sock),
+                    # Field devices do not stall; a simulation that does (a loaded
+                    # machine) shows up as the cell's own faults.
+                    "--rt-priority",
+                    str(SIM_RT_PRIORITY),
                 ],
                 "sim_hw",
             )
@@ -315,6 +338,7 @@ class Soak:
                     "oracle",
                     "--camera-dir",
                     str(cam),
+                    *(["--trace", str(self.workdir / "trace.log")] if a.trace else []),
                 ],
                 "daemon",
             )
@@ -337,6 +361,9 @@ class Soak:
                     self.one_fault(self.rng.choice(FAULTS))
                     next_fault = time.monotonic() + self.rng.expovariate(1.0 / a.fault_every_s)
                 time.sleep(POLL_S)
+            # A controlled stop first: once the belt stands, no object can be triggered
+            # between the count below and the daemon's exit, so seen and rows compare.
+            self.stop_cell()
             final = self.status()
             rss1 = rss_kib(daemon.pid)
             daemon.send_signal(signal.SIGTERM)
@@ -409,6 +436,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--fault-every-s", type=float, default=15.0, help="mean time between injected faults"
     )
     parser.add_argument("--out", default="runs/soak", help="folder for logs and records")
+    parser.add_argument(
+        "--trace", action="store_true", help="the daemon records every CAN frame to OUT/trace.log"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

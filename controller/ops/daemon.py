@@ -143,6 +143,8 @@ class Daemon:
         for ev in events:
             if ev.kind in ("transition", "fault", "recipe_changed", "uninspected"):
                 log_event(log, logging.INFO, ev.kind, text=ev.text, object=ev.object_id)
+            elif ev.kind == "cycles_lost":
+                log_event(log, logging.WARNING, ev.kind, text=ev.text)
         self.bridge.feed(events)
         for pending in iter(self.commands.poll, None):
             pending.reply(self._command(pending.command))
@@ -204,6 +206,7 @@ class Daemon:
                 "lateness_max_us": scan.get("lateness_us", {}).get("max", 0.0),
                 "healthy": bool(stats.get("healthy", False)),
             },
+            "belt": {"v_mm_s": round(c.belt.v_mm_s, 1), "s_mm": round(c.belt.s_mm, 1)},
             "objects": {
                 "triggered": c.counters["objects"],
                 "uninspected": c.counters["uninspected"],
