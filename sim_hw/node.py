@@ -50,7 +50,7 @@ def _sampler(codec: struct.Struct, getters: tuple[Callable[[], Value], ...]) -> 
     return lambda: pack(*[g() for g in getters])
 
 
-@dataclass
+@dataclass(slots=True)
 class _TxPdo:
     cob_id: int
     transmission_type: int
@@ -60,7 +60,7 @@ class _TxPdo:
     sample: Callable[[], bytes] = bytes
 
 
-@dataclass
+@dataclass(slots=True)
 class _RxPdo:
     cob_id: int
     transmission_type: int
@@ -73,7 +73,7 @@ class _RxPdo:
     """Per entry: the device's :meth:`SimNode.on_write` wants to see writes of it."""
 
 
-@dataclass
+@dataclass(slots=True)
 class _Consumer:
     node_id: int
     time_ns: int

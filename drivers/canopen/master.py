@@ -178,7 +178,7 @@ class StartupReport:
     sdo_transfers: int
 
 
-@dataclass
+@dataclass(slots=True)
 class _Pdo:
     """A PDO channel the master configures: number 0-3, COB-ID, mapping, period."""
 
@@ -189,7 +189,7 @@ class _Pdo:
     every: int
 
 
-@dataclass
+@dataclass(slots=True)
 class _Node:
     cfg: NodeConfig
     eds: Eds
@@ -220,7 +220,7 @@ class _Node:
         return self.cfg.node_id
 
 
-@dataclass
+@dataclass(slots=True)
 class _Axis:
     name: str
     cfg: AxisConfig
@@ -1260,6 +1260,7 @@ class CellMaster:
             )
         lost: list[str] = []
         consumer_ns = self._consumer_ns
+        reconfig = self._reconfig
         for node in self._node_list:
             # _supervise() inlined for the common case (nothing lost, TPDO fresh).
             last_hb = node.last_hb_ns
@@ -1272,8 +1273,8 @@ class CellMaster:
                     node.tpdo_missing = False
                 else:
                     self._supervise(node, cycle, now_ns)
-            if node.hb_lost or node.tpdo_missing or node.name in self._reconfig:
-                lost.append(node.name)
+            if node.hb_lost or node.tpdo_missing or (reconfig and node.cfg.name in reconfig):
+                lost.append(node.cfg.name)
         axes = {name: self._axis_image(ax, cycle) for name, ax in self._axis_list}
         belt = self._belt_image(cycle)
         io = self._io_image()
