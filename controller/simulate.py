@@ -419,11 +419,12 @@ class LockstepRun:
         max_s = MAX_SIM_S_PER_OBJECT * max(1, len(self.specs)) + 10.0
         last_frac = -1.0
         ticks = 0
+        plant, clock, t0_ns = self.plant, self.clock, self._t0_ns
         while True:
             self.sched.step()
             ticks += 1
-            travel = self.plant.belt_travel_mm
-            t_now = self._t_s(self.clock.now_ns())
+            travel = plant.travel_mm
+            t_now = (clock.now_ns() - t0_ns) / NS_PER_S
             if travel >= end_travel or t_now > max_s:
                 break
             sm = self.ctrl.sm

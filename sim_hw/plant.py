@@ -427,7 +427,18 @@ class SimPlant:
 
     def _inputs(self) -> int:
         ins = self.cell.io.inputs
-        beam = self._barrier_reported() == ins.light_barrier_active_high
+        if self.barrier_stuck is None and self.barrier_chatter_ns <= 0:
+            # _barrier_reported() without injected faults: the true beam state, inlined.
+            s = self.travel_mm
+            k = bisect.bisect_right(self._d_sorted, s) - 1
+            if k < 0:
+                reported = False
+            else:
+                p = self.placed[k]
+                reported = s <= p.d_mm + p.beam_length_mm
+        else:
+            reported = self._barrier_reported()
+        beam = reported == ins.light_barrier_active_high
         return (
             (int(beam) << ins.light_barrier)
             | (int(self.estop_ok) << ins.estop_ok)
