@@ -78,13 +78,14 @@ PRIOR_SHIFT: dict[str, float] = {
     "bump": 0.15 * 1.5 / (0.30 * 2.0),
 }
 # Relief defects: the true centre lies this share of the measured radius along the
-# outward normal from the measured surface (fitted on training-seed scenes: the
-# measured surface is 0.11 r above a dent's bottom, 0.14 r below a bump's top).
-RELIEF_OFFSET: dict[str, float] = {"dent": -0.11, "bump": 0.14}
-# Relief defects located by their shading: the true centre lies this share of the
-# measured radius upstream (-X along the surface) of the region's centroid (fitted on
-# training-seed scenes).
-UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.30}
+# outward normal from the measured surface (fitted on 170 training-seed scenes: the
+# measured surface is 0.12 r above a dent's bottom and 0.12 r below a bump's top).
+RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.12}
+# Relief defects located partly by their shading under the raking LED (upstream, -X):
+# the true centre lies this share of the measured radius upstream along the surface
+# of the region's centroid (negative: downstream). A bump's region leans to its dark
+# downstream flank, a dent's to its dark upstream inner wall (same fit).
+UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.14, "dent": -0.10}
 
 
 @dataclass(frozen=True)
@@ -521,8 +522,8 @@ class VisionPipeline:
             off = RELIEF_OFFSET.get(cls, 0.0)
             if off:
                 cen = cen + off * r_meas * nrm
-            # A bump's region is mostly its darker downstream flank (the raking LED
-            # lights from upstream, -X): its centre lies upstream along the surface.
+            # The shaded flank of a relief defect pulls its region downstream (bump)
+            # or upstream (dent) of the centre.
             up_shift = UPSTREAM_SHIFT.get(cls, 0.0)
             tx = np.array([1.0, 0.0, 0.0]) - nrm[0] * nrm
             ntx = float(np.linalg.norm(tx))
