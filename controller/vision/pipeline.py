@@ -17,9 +17,10 @@ Per bundle:
 4. Dense B points per pixel (holes filled), the LED image re-registered with them,
    candidate regions and features (:mod:`controller.vision.defects`); SVM or KNN
    (:mod:`controller.vision.classifier`); the two modules' detections of one defect
-   merged; centroid (on the measured surface; for relief defects moved along the
-   normal by a share of their size, stereo smoothing them, and for bumps upstream, their
-   region being mostly the shaded downstream flank), normal and area in B.
+   merged; centroid (colour defects on the closed surface, relief defects on the
+   measured one, then moved along the normal by a share of their size - stereo smooths
+   them - and along X - their regions lean to the flank the raking LED shades),
+   normal and area in B.
 5. Goals for the classes whose treatment is not ``ignore``: milling plunges along
    ``-normal`` (goal = surface + l_offset * normal), the water jet points straight
    down (goal = surface + l_offset * Z).
@@ -86,6 +87,10 @@ RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.12}
 # of the region's centroid (negative: downstream). A bump's region leans to its dark
 # downstream flank, a dent's to its dark upstream inner wall (same fit).
 UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.14, "dent": -0.10}
+# Colour defects are put on the closed surface along their centroid's direction: the
+# laser dots are faint on dark and green skin, so their own measured points scatter
+# (mostly inwards) more than the surface fitted through all points.
+ON_CLOSED_SURFACE = frozenset({"dark_spot", "greening"})
 
 
 @dataclass(frozen=True)
@@ -515,6 +520,10 @@ class VisionPipeline:
             area = cands[best].area_mm2
             if 2.0 * math.sqrt(area / math.pi) < min_d:
                 continue
+            if cls in ON_CLOSED_SURFACE:
+                q = cen - model.centre_b
+                dq = q / max(float(np.linalg.norm(q)), 1e-9)
+                cen = model.centre_b + dq * float(model.surface.radius_at(dq[None, :])[0])
             nrm = model.normal_at(cen[None, :])[0]
             # Stereo smooths relief: the measured surface lies above a dent's bottom and
             # below a bump's top, by a share of the defect's size.
