@@ -55,6 +55,8 @@ READY_S = 30.0
 DETECT_S = 5.0
 RECOVER_S = 30.0
 POLL_S = 0.2
+RUNNING = ("WAIT", "APPROACH", "PROCESS", "NEXT")
+"""States in which a fault is injected (the cell producing)."""
 SIM_RT_PRIORITY = 70
 """sim_hw's SCHED_FIFO priority: below the daemon's scan thread (80 in config/cell.yaml)."""
 STOP_S = 20.0
@@ -82,7 +84,9 @@ FAULTS: tuple[FaultKind, ...] = (
     FaultKind("error_frames", "errorframes 3", None),
     FaultKind("encoder_jump", "encoder jump 2000", None),
     FaultKind("encoder_freeze", "encoder freeze", "encoder release", 1.0),
+    FaultKind("node_reset", "powercycle axis_z", None, 1.0),
 )
+FAULT_NAMES = tuple(f.name for f in FAULTS)
 
 
 @dataclass
@@ -225,6 +229,14 @@ class Soak:
             return False
         return reply.get("ok") is True
 
+    def next_fault_kind(self) -> FaultKind:
+        """A random fault of the list, or the ``--faults`` given, in turn."""
+        if self.args.faults:
+            names = self.args.faults.split(",")
+            name = names[self.tally.injected % len(names)]
+            return next(f for f in FAULTS if f.name == name)
+        return self.rng.choice(FAULTS)
+
     def stop_cell(self) -> bool:
         """Stop the cell (belt and axes to rest) and wait for STOPPED."""
         deadline = time.monotonic() + STOP_S
@@ -243,12 +255,12 @@ class Soak:
         return False
 
     def recover(self) -> bool:
-        """Ask for a reset until the cell is back in WAIT (refusals are expected while
+        """Ask for a reset until the cell produces again (refusals are expected while
         the cause persists or during start-up)."""
         deadline = time.monotonic() + RECOVER_S
         while time.monotonic() < deadline:
             st = self.state()
-            if st == "WAIT":
+            if st in RUNNING:  # back in production (WAIT may last less than a poll)
                 return True
             if st in ("FAULT", "ESTOP"):
                 self.reset()
@@ -343,7 +355,11 @@ class Soak:
                 "daemon",
             )
             if not _wait(lambda: self.state() == "WAIT", READY_S):
-                raise RuntimeError(f"the cell did not reach WAIT (state {self.state()!r})")
+                # A fault of the cell's own during start-up: recorded, reset once.
+                if self.state() in ("FAULT", "ESTOP"):
+                    self.spontaneous.append(str(self.last_status.get("faults", {}).get("active")))
+                if not self.recover():
+                    raise RuntimeError(f"the cell did not reach WAIT (state {self.state()!r})")
             rss0 = rss_kib(daemon.pid)
             rss_warm = 0
             t_warm = time.monotonic() + min(WARM_UP_S, seconds / 4.0)
@@ -357,8 +373,8 @@ class Soak:
                     # Not injected: a fault of the cell itself; record it and recover.
                     self.spontaneous.append(str(self.last_status.get("faults", {}).get("active")))
                     self.recover()
-                elif time.monotonic() >= next_fault and st == "WAIT":
-                    self.one_fault(self.rng.choice(FAULTS))
+                elif time.monotonic() >= next_fault and st in RUNNING:
+                    self.one_fault(self.next_fault_kind())
                     next_fault = time.monotonic() + self.rng.expovariate(1.0 / a.fault_every_s)
                 time.sleep(POLL_S)
             # A controlled stop first: once the belt stands, no object can be triggered
@@ -437,11 +453,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", default="runs/soak", help="folder for logs and records")
     parser.add_argument(
+        "--faults",
+        help="comma-separated faults to inject in turn (default: random among"
+        f" {','.join(FAULT_NAMES)})",
+    )
+    parser.add_argument(
         "--trace", action="store_true", help="the daemon records every CAN frame to OUT/trace.log"
     )
 
 
 def run(args: argparse.Namespace) -> int:
+    unknown = sorted(set((args.faults or "").split(",")) - set(FAULT_NAMES) - {""})
+    if unknown:
+        print(json.dumps({"error": f"--faults: unknown {unknown} (known: {list(FAULT_NAMES)})"}))
+        return 2
     why = _cannot_run()
     if why:
         print(json.dumps({"error": why}))
