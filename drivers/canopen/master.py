@@ -264,6 +264,9 @@ class _Reconfig:
     warnings: list[str] = field(default_factory=list)
 
 
+MAX_LATE_TPDO_CYCLES: Final = 4
+"""How many cycles late a TPDO may be and still be compared with its own demand."""
+_SW_FOLLOWING_ERROR: Final = int(o.Statusword.FOLLOWING_ERROR)
 LOST_CYCLE_GAP: Final = 1.5
 """Time between two reads, in periods, beyond which cycles count as lost."""
 
@@ -1336,8 +1339,13 @@ class CellMaster:
         node = ax.node
         cpm = ax.cfg.counts_per_mm
         fresh = node.tpdo_ok
+        late = 0
         if fresh:
             sw, pos = node.tpdo.codec.unpack_from(node.tpdo_data)  # type: ignore[union-attr]
+            if ax.have_position:
+                # Reads without a fresh TPDO before this one: it may answer any SYNC
+                # since the last one seen, so as many more demands are candidates.
+                late = min(cycle - ax.prev_cycle - 1, MAX_LATE_TPDO_CYCLES)
             ax.statusword = sw
             if sw != ax.decoded_sw:
                 ax.state = decode_statusword(sw)
@@ -1380,17 +1388,29 @@ class CellMaster:
             alt = float(ring[(cycle - dead + 1) % DEMAND_RING] - position)
             if abs(alt) < abs(error_counts):
                 error_counts = alt
-            alt = float(ring[(cycle - dead - 1) % DEMAND_RING] - position)
-            if abs(alt) < abs(error_counts):
-                error_counts = alt
+            for k in range(dead + 1, dead + 2 + late):
+                alt = float(ring[(cycle - k) % DEMAND_RING] - position)
+                if abs(alt) < abs(error_counts):
+                    error_counts = alt
             over = abs(error_counts) > ax.fe_window_counts
+            # The drive's own window (0x6065, set from the cell file) sees the
+            # instantaneous error, whatever the bus timing.
+            by_drive = not over and ax.statusword & _SW_FOLLOWING_ERROR != 0
+            over = over or by_drive
             if over and not ax.fe_active:
                 self._fault(
                     node.name,
                     node.node_id,
                     o.EMCY_FOLLOWING_ERROR,
-                    error_counts / cpm,
-                    f"following error {error_counts / cpm:.3f} mm beyond"
+                    # The drive says beyond its window; the master's estimate lags.
+                    math.copysign(ax.cfg.following_error_window_mm, error_counts)
+                    if by_drive
+                    else error_counts / cpm,
+                    f"following error beyond {ax.cfg.following_error_window_mm} mm reported by"
+                    f" the drive (statusword 0x{ax.statusword:04X}; demand - actual"
+                    f" {error_counts / cpm:.3f} mm)"
+                    if by_drive
+                    else f"following error {error_counts / cpm:.3f} mm beyond"
                     f" {ax.cfg.following_error_window_mm} mm",
                     FaultKind.FOLLOWING_ERROR,
                 )
