@@ -81,6 +81,18 @@ class _Consumer:
     armed: bool = False
 
 
+def _defined_in(cls: type, name: str) -> type:
+    return next(k for k in cls.__mro__ if name in k.__dict__)
+
+
+def _write_hooks(cls: type[SimNode]) -> frozenset[int] | None:
+    """``cls.write_hooks`` if it was declared with (or below) the ``on_write`` it describes;
+    None (every write is passed on) if a subclass overrides ``on_write`` without it."""
+    if issubclass(_defined_in(cls, "write_hooks"), _defined_in(cls, "on_write")):
+        return cls.write_hooks
+    return None
+
+
 class SimNode:
     """One simulated slave on the bus.
 
@@ -127,6 +139,7 @@ class SimNode:
         self._hb_period_ns = 0
         self._reacts_to_sync = type(self).on_sync is not SimNode.on_sync
         """The device overrides :meth:`on_sync` (else the call is skipped)."""
+        self._write_hooks = _write_hooks(type(self))
         self._load_defaults(comm_only=False)
 
     # --- dictionary -------------------------------------------------------------------
@@ -356,7 +369,7 @@ class SimNode:
                 if not cob & o.PDO_COB_ID_INVALID:
                     entries = self._mapping(o.RPDO_MAP_BASE + n)
                     codes = "<" + "".join(self._code(i, s) for i, s in entries)
-                    hooks = self.write_hooks
+                    hooks = self._write_hooks
                     self._rpdos[cob & o.COB_ID_MASK_11BIT] = _RxPdo(
                         cob & o.COB_ID_MASK_11BIT,
                         self.get_int(comm, o.PDO_COMM_TRANSMISSION_TYPE),
