@@ -291,16 +291,23 @@ def _describe(
     dl = res[ys, xs, 0].astype(np.float64)
     da = res[ys, xs, 1].astype(np.float64)
     db = res[ys, xs, 2].astype(np.float64)
-    # Shading dipole over the region grown by 2 px, along the image "up" direction.
-    grown = cv2.dilate(region.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    gy, gx = np.nonzero(grown & inner)
+    # Shading dipole over the region grown by 2 px, along the image "up" direction
+    # (in the region's box with a margin: the same as over the whole view).
+    hh, ww = region.shape
+    y0, y1 = max(int(ys.min()) - 3, 0), min(int(ys.max()) + 4, hh)
+    x0, x1 = max(int(xs.min()) - 3, 0), min(int(xs.max()) + 4, ww)
+    reg_c = region[y0:y1, x0:x1]
+    inner_c = inner[y0:y1, x0:x1]
+    grown = cv2.dilate(reg_c.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    gy, gx = np.nonzero(grown & inner_c)
+    gy, gx = gy + y0, gx + x0
     cy, cx = float(ys.mean()), float(xs.mean())
     proj = (gx - cx) * up_image[0] + (gy - cy) * up_image[1]
     dip = float(np.sum(res[gy, gx, 0] * proj) / max(float(np.sum(np.abs(proj))), 1.0))
     projx = gx - cx
     dipx = float(np.sum(res[gy, gx, 0] * projx) / max(float(np.sum(np.abs(projx))), 1.0))
-    ring = grown & ~region & inner
-    ring_dl = float(res[..., 0][ring].mean()) if np.any(ring) else 0.0
+    ring = grown & ~reg_c & inner_c
+    ring_dl = float(res[y0:y1, x0:x1, 0][ring].mean()) if np.any(ring) else 0.0
     dev = deviation_mm[ys, xs].astype(np.float64)
     dev = dev[np.isfinite(dev)]
     dev_mean = float(dev.mean()) if dev.size else 0.0

@@ -62,7 +62,7 @@ class SurfaceModel:
         their first hit; NaN where a ray misses. ``t_hint``: nearby guesses (NaN: none)."""
         o = np.broadcast_to(origin_b - self.centre_b, dirs.shape).copy()
         return self.surface.raycast(
-            o, np.ascontiguousarray(dirs), steps=32, t_hint=t_hint, march_unhinted=True
+            o, np.ascontiguousarray(dirs), steps=16, t_hint=t_hint, march_unhinted=True
         )
 
     def sample_points(self, observed_only: bool = False) -> FloatArray:
