@@ -51,7 +51,9 @@ def test_drives_fault_on_a_stalled_controller_and_all_recover_after_reset(tmp_pa
 
     lr.after_plant_step.append(watch)
     res = lr.run()
-    assert "heartbeat" in str(seen["fault"]) or "TPDO" in str(seen["fault"]), seen
+    # The scan after the stall sees the gap first (more scans lost than the drives
+    # bridge); meanwhile every drive's own watchdog has tripped.
+    assert "scans lost in a row" in str(seen["fault"]), seen
     assert seen["belt_state"] in ("fault", "fault_reaction_active"), seen
     assert seen["reset"] == ""
     assert "back" in seen, (seen, res.transitions[-6:])
