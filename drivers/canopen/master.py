@@ -119,6 +119,11 @@ REQUIRED: Final = {
 NowFn = Callable[[], int]
 WaitFn = Callable[[float], None]
 
+_ENC_MODULUS: Final = o.ENCODER_COUNT_MODULUS
+_ENC_MASK: Final = o.ENCODER_COUNT_MODULUS - 1
+_ENC_HALF: Final = o.ENCODER_COUNT_MODULUS >> 1
+_ENC_HISTORY: Final = BELT_VELOCITY_WINDOW + 1
+"""Length of the encoder history rings."""
 _new_tuple = tuple.__new__
 """Builds the cyclic image's named tuples without their Python-level ``__new__``."""
 _OPERATION_ENABLED: Final = DriveState.OPERATION_ENABLED
@@ -1345,7 +1350,9 @@ class CellMaster:
             if ax.have_position:
                 # Reads without a fresh TPDO before this one: it may answer any SYNC
                 # since the last one seen, so as many more demands are candidates.
-                late = min(cycle - ax.prev_cycle - 1, MAX_LATE_TPDO_CYCLES)
+                late = cycle - ax.prev_cycle - 1
+                if late > MAX_LATE_TPDO_CYCLES:
+                    late = MAX_LATE_TPDO_CYCLES
             ax.statusword = sw
             if sw != ax.decoded_sw:
                 ax.state = decode_statusword(sw)
@@ -1388,10 +1395,14 @@ class CellMaster:
             alt = float(ring[(cycle - dead + 1) % DEMAND_RING] - position)
             if abs(alt) < abs(error_counts):
                 error_counts = alt
-            for k in range(dead + 1, dead + 2 + late):
-                alt = float(ring[(cycle - k) % DEMAND_RING] - position)
-                if abs(alt) < abs(error_counts):
-                    error_counts = alt
+            alt = float(ring[(cycle - dead - 1) % DEMAND_RING] - position)
+            if abs(alt) < abs(error_counts):
+                error_counts = alt
+            if late > 0:
+                for k in range(dead + 2, dead + 2 + late):
+                    alt = float(ring[(cycle - k) % DEMAND_RING] - position)
+                    if abs(alt) < abs(error_counts):
+                        error_counts = alt
             over = abs(error_counts) > ax.fe_window_counts
             # The drive's own window (0x6065, set from the cell file) sees the
             # instantaneous error, whatever the bus timing.
@@ -1462,7 +1473,7 @@ class CellMaster:
         if fresh:
             assert enode.tpdo is not None
             (raw,) = enode.tpdo.codec.unpack_from(enode.tpdo_data)
-            raw &= o.ENCODER_COUNT_MODULUS - 1
+            raw &= _ENC_MASK
             if self._enc_origin is None:
                 self._enc_unwrapped = raw
                 self._enc_origin = raw
@@ -1473,8 +1484,7 @@ class CellMaster:
                 self._enc_resync = False
                 delta = 0
             else:
-                half = o.ENCODER_COUNT_MODULUS >> 1
-                delta = ((raw - self._enc_raw + half) % o.ENCODER_COUNT_MODULUS) - half
+                delta = ((raw - self._enc_raw + _ENC_HALF) % _ENC_MODULUS) - _ENC_HALF
                 self._enc_unwrapped += delta
                 # Cycles between the SYNCs the two samples answer (a late or lost cycle
                 # of the controller spreads the same travel over more time).
@@ -1510,17 +1520,23 @@ class CellMaster:
                     self._enc_frozen_active = False
             self._enc_raw = raw
             self._enc_cycle = cycle
-            self._enc_sync_ns = self._sync_sent_ns
-            self._enc_history[self._enc_samples % len(self._enc_history)] = self._enc_unwrapped
-            self._enc_history_cycle[self._enc_samples % len(self._enc_history)] = self._sync_sent_ns
+            sync_ns = self._enc_sync_ns = self._sync_sent_ns
+            slot = self._enc_samples % _ENC_HISTORY
+            self._enc_history[slot] = self._enc_unwrapped
+            self._enc_history_cycle[slot] = sync_ns
             self._enc_samples += 1
         velocity = 0.0
-        k = min(self._enc_samples - 1, BELT_VELOCITY_WINDOW)
+        samples = self._enc_samples
+        k = samples - 1  # min(samples - 1, BELT_VELOCITY_WINDOW) written out
+        if k > BELT_VELOCITY_WINDOW:
+            k = BELT_VELOCITY_WINDOW
         if k > 0:
             hist, when = self._enc_history, self._enc_history_cycle
-            i_new = (self._enc_samples - 1) % len(hist)
-            i_old = (self._enc_samples - 1 - k) % len(hist)
-            span_ns = max(self.period_ns, when[i_new] - when[i_old])
+            i_new = (samples - 1) % _ENC_HISTORY
+            i_old = (samples - 1 - k) % _ENC_HISTORY
+            span_ns = when[i_new] - when[i_old]  # at least one period
+            if span_ns < self.period_ns:
+                span_ns = self.period_ns
             velocity = (hist[i_new] - hist[i_old]) / cpm / (span_ns / NS_PER_S)
         origin = self._enc_origin if self._enc_origin is not None else self._enc_unwrapped
         online = not (enode.hb_lost or enode.tpdo_missing or dnode.hb_lost or dnode.tpdo_missing)
