@@ -17,6 +17,7 @@ import sqlite3
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +114,18 @@ class Daemon:
     def status(self) -> dict[str, Any]:
         return request(self.sock, {"cmd": "status"}, timeout_s=2.0)
 
+    def status_when(
+        self, cond: Callable[[dict[str, Any]], bool], timeout_s: float
+    ) -> dict[str, Any]:
+        """The first status for which ``cond`` holds (the status is published by the
+        cyclic task's housekeeping, so it follows a command a little later)."""
+        deadline = time.monotonic() + timeout_s
+        st = self.status()
+        while not cond(st) and time.monotonic() < deadline:
+            time.sleep(0.05)
+            st = self.status()
+        return st
+
 
 def sim_status(sim_sock: Path) -> dict[str, Any]:
     reply = send_command(sim_sock, "status")
@@ -186,8 +199,8 @@ def test_control_socket_good_and_malformed_requests(hil: HilNamespace, tmp_path:
     hil.start_sim()
     d = Daemon(hil, tmp_path)
     d.wait_event("running", 30.0)
-    st = d.status()
-    assert st["ok"] and st["state"] in ("STARTUP", "WAIT")
+    st = d.status_when(lambda s: bool(s.get("ok")), 5.0)
+    assert st["ok"] and st["state"] in ("STARTUP", "WAIT"), st
     for bad in (b"not json\n", b'{"cmd": "launch"}\n', b"[1,2]\n", b'{"cmd": 3}\n'):
         reply = json.loads(raw_exchange(d.sock, bad))
         assert reply["ok"] is False and reply["error"], (bad, reply)
@@ -206,7 +219,9 @@ def test_control_socket_good_and_malformed_requests(hil: HilNamespace, tmp_path:
     assert d.status()["recipe"] == "potato"
     reply = request(d.sock, {"cmd": "recipe_load", "name": "apple"})
     assert reply["ok"] is True, reply
-    assert d.status()["pending_recipe"] == "apple"
+    # Switched at the next object boundary: at once when no object is on the belt.
+    st = d.status_when(lambda s: "apple" in (s.get("pending_recipe"), s.get("recipe")), 5.0)
+    assert "apple" in (st["pending_recipe"], st["recipe"]), st
     # The cell was not disturbed by any of it.
     assert d.status()["state"] in ("STARTUP", "WAIT"), d.status()
 
