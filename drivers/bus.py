@@ -84,6 +84,10 @@ def open_bus(
         raise BusOpenError(f"{bus.interface} bus {bus.channel}: cannot open: {exc}") from exc
 
 
+_Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool]
+"""A lockstep batch in the trace: (time prefix, frames, received, hub frames or pairs)."""
+
+
 class TraceRecorder:
     """Writes frames to a canutils ``.log`` file (``(s.us) channel ID#DATA R|T``).
 
@@ -105,39 +109,40 @@ class TraceRecorder:
         self._last_t_ns = -1
         self._prefix = ""
         self._ids: dict[int, str] = {}
-        self._lines: list[str] = []
-        """Formatted lines not yet handed to the file (written in batches)."""
+        self._pending: list[str | _Batch] = []
+        """Lines not yet handed to the file, in order: formatted, or lockstep batches that
+        are formatted when the file is written (together, in one tight loop)."""
+        self._pending_lines = 0
 
     def _set_time(self, t_ns: int) -> None:
         self._last_t_ns = t_ns
         sec, usec = divmod((t_ns - self.start_ns) // NS_PER_US, 1_000_000)
         self._prefix = f"({sec}.{usec:06d}) {self.channel} "
 
+    def _ident(self, key: int, extended: bool = False) -> str:
+        ident = self._ids.get(key)
+        if ident is None:
+            arbitration_id = key & ~(1 << 31)
+            ident = f"{arbitration_id:08X}#" if extended else f"{arbitration_id:03X}#"
+            self._ids[key] = ident
+        return ident
+
+    def _message_line(self, prefix: str, msg: can.Message, rx: bool) -> str:
+        if msg.is_error_frame:
+            return f"{prefix}{CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#\n"
+        extended = bool(msg.is_extended_id)
+        ident = self._ident(msg.arbitration_id | (1 << 31 if extended else 0), extended)
+        data = "R" if msg.is_remote_frame else bytes(msg.data).hex().upper()
+        return f"{prefix}{ident}{data}{' R' if rx else ' T'}\n"
+
     def record(self, msg: can.Message, t_ns: int, rx: bool) -> None:
         """Append one frame seen at ``t_ns`` (ns), received (``rx``) or sent."""
         if self._file is None:
             return
-        if msg.is_error_frame:
-            if t_ns != self._last_t_ns:
-                self._set_time(t_ns)
-            self.frames += 1
-            self._append(f"{self._prefix}{CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#\n")
-            return
-        if not msg.is_extended_id and not msg.is_remote_frame:
-            self.record_data(msg.arbitration_id, bytes(msg.data), t_ns, rx)
-            return
         if t_ns != self._last_t_ns:
             self._set_time(t_ns)
         self.frames += 1
-        key = msg.arbitration_id | (1 << 31 if msg.is_extended_id else 0)
-        ident = self._ids.get(key)
-        if ident is None:
-            ident = (
-                f"{msg.arbitration_id:08X}#" if msg.is_extended_id else f"{msg.arbitration_id:03X}#"
-            )
-            self._ids[key] = ident
-        data = "R" if msg.is_remote_frame else msg.data.hex().upper()
-        self._append(self._prefix + ident + data + (" R\n" if rx else " T\n"))
+        self._append(self._message_line(self._prefix, msg, rx))
 
     def record_data(self, arbitration_id: int, data: bytes, t_ns: int, rx: bool) -> None:
         """Fast path of :meth:`record` for a classical data frame with an 11-bit id."""
@@ -146,63 +151,69 @@ class TraceRecorder:
         if t_ns != self._last_t_ns:
             self._set_time(t_ns)
         self.frames += 1
-        ident = self._ids.get(arbitration_id)
-        if ident is None:
-            ident = self._ids[arbitration_id] = f"{arbitration_id:03X}#"
-        lines = self._lines
-        lines.append(f"{self._prefix}{ident}{data.hex().upper()}{' R' if rx else ' T'}\n")
-        if len(lines) >= TRACE_BATCH_LINES:
-            self._spill()
+        ident = self._ids.get(arbitration_id) or self._ident(arbitration_id)
+        self._append(f"{self._prefix}{ident}{data.hex().upper()}{' R' if rx else ' T'}\n")
 
     def record_frames(self, frames: list[Frame], t_ns: int, rx: bool) -> None:
-        """:meth:`record` for a batch of lockstep hub frames seen at ``t_ns`` (ns)."""
+        """:meth:`record` for lockstep hub frames seen at ``t_ns`` (ns); ``frames`` is
+        kept (not copied) until the lines are written: the caller must not change it."""
         if self._file is None:
             return
         if t_ns != self._last_t_ns:
             self._set_time(t_ns)
-        prefix = self._prefix
-        ids = self._ids
-        lines = self._lines
-        end = " R\n" if rx else " T\n"
-        for _, arbitration_id, data, _, full in frames:
-            if full is not None:
-                self.record(full, t_ns, rx)
-                continue
-            self.frames += 1
-            ident = ids.get(arbitration_id)
-            if ident is None:
-                ident = ids[arbitration_id] = f"{arbitration_id:03X}#"
-            lines.append(f"{prefix}{ident}{data.hex().upper()}{end}")
-        if len(lines) >= TRACE_BATCH_LINES:
+        n = len(frames)
+        self.frames += n
+        self._pending.append((self._prefix, frames, rx, True))
+        self._pending_lines += n
+        if self._pending_lines >= TRACE_BATCH_LINES:
             self._spill()
 
     def record_sent(self, sent: list[tuple[int, bytes]], t_ns: int) -> None:
-        """:meth:`record_data` for a batch of classical data frames sent at ``t_ns`` (ns)."""
+        """:meth:`record_data` for classical data frames ``(id, data)`` sent at ``t_ns``."""
         if self._file is None:
             return
         if t_ns != self._last_t_ns:
             self._set_time(t_ns)
-        prefix = self._prefix
-        ids = self._ids
-        lines = self._lines
-        self.frames += len(sent)
-        for arbitration_id, data in sent:
-            ident = ids.get(arbitration_id)
-            if ident is None:
-                ident = ids[arbitration_id] = f"{arbitration_id:03X}#"
-            lines.append(f"{prefix}{ident}{data.hex().upper()} T\n")
-        if len(lines) >= TRACE_BATCH_LINES:
+        n = len(sent)
+        self.frames += n
+        self._pending.append((self._prefix, sent.copy(), False, False))
+        self._pending_lines += n
+        if self._pending_lines >= TRACE_BATCH_LINES:
             self._spill()
 
     def _append(self, line: str) -> None:
-        self._lines.append(line)
-        if len(self._lines) >= TRACE_BATCH_LINES:
+        self._pending.append(line)
+        self._pending_lines += 1
+        if self._pending_lines >= TRACE_BATCH_LINES:
             self._spill()
 
     def _spill(self) -> None:
-        if self._file is not None and self._lines:
-            self._file.write("".join(self._lines))
-        self._lines.clear()
+        if self._file is not None and self._pending:
+            self._file.write("".join(self._format_pending()))
+        self._pending.clear()
+        self._pending_lines = 0
+
+    def _format_pending(self) -> list[str]:
+        out: list[str] = []
+        ids = self._ids
+        for item in self._pending:
+            if isinstance(item, str):
+                out.append(item)
+                continue
+            prefix, batch, rx, hub_frames = item
+            end = " R\n" if rx else " T\n"
+            if hub_frames:
+                for _, arbitration_id, data, _, full in batch:  # type: ignore[misc]
+                    if full is not None:
+                        out.append(self._message_line(prefix, full, rx))
+                        continue
+                    ident = ids.get(arbitration_id) or self._ident(arbitration_id)
+                    out.append(f"{prefix}{ident}{data.hex().upper()}{end}")
+            else:
+                for arbitration_id, data in batch:  # type: ignore[misc]
+                    ident = ids.get(arbitration_id) or self._ident(arbitration_id)
+                    out.append(f"{prefix}{ident}{data.hex().upper()}{end}")
+        return out
 
     def flush(self) -> None:
         """Hand the pending lines to the file and flush it."""

@@ -40,9 +40,13 @@ def test_batch_sender_delivers_like_the_frame_sender() -> None:
 
 def test_trace_batches_write_the_lines_of_single_records(tmp_path: Path) -> None:
     error = can.Message(is_error_frame=True, arbitration_id=0, data=b"")
+    remote = can.Message(is_remote_frame=True, arbitration_id=0x123, is_extended_id=False)
+    extended = can.Message(arbitration_id=0x18FF50E5, data=b"\x01\x02", is_extended_id=True)
     rx: list[Frame] = [
         (0, 0x181, b"\x27\x06\x10\x00\x00\x00", "plant", None),
         (0, 0, b"", "plant", error),
+        (0, 0x123, b"", "plant", remote),
+        (0, 0x18FF50E5, b"\x01\x02", "plant", extended),
         (0, 0x70A, b"\x05", "plant", None),
     ]
     with TraceRecorder(tmp_path / "single.log") as single:
@@ -60,3 +64,5 @@ def test_trace_batches_write_the_lines_of_single_records(tmp_path: Path) -> None
             batch.record_sent(list(FRAMES), t)
     assert (tmp_path / "batch.log").read_bytes() == (tmp_path / "single.log").read_bytes()
     assert batch.frames == single.frames == 2 * (len(rx) + len(FRAMES))
+    text = (tmp_path / "batch.log").read_text()
+    assert "20000080#\n" in text and "123#R R\n" in text and "18FF50E5#0102 R\n" in text
