@@ -184,6 +184,12 @@ class SimPlant:
             self.nodes[n.name] = node
         self._node_list = list(self.nodes.values())
         self._axis_list = list(self.axes.values())
+        self._tool_axes = tuple(
+            (self.axes[n], cell.axes[n].counts_per_mm, cell.axes[n].offset_mm)
+            for n in ("x", "y", "z")
+            if n in self.axes
+        )
+        """(drive, counts per mm, offset mm) of the tool axes x, y, z."""
         if isinstance(bus, LockstepBus):
             fast = bus.sender()
             for node in self._node_list:
@@ -370,13 +376,8 @@ class SimPlant:
 
     def tool_position_m(self) -> tuple[float, float, float]:
         """Actual tool position in the machine frame M (axis + offset, mm)."""
-        axes, cfg = self.axes, self.cell.axes
-        x, y, z = cfg["x"], cfg["y"], cfg["z"]
-        return (
-            axes["x"].position / x.counts_per_mm + x.offset_mm,
-            axes["y"].position / y.counts_per_mm + y.offset_mm,
-            axes["z"].position / z.counts_per_mm + z.offset_mm,
-        )
+        (dx, cx, ox), (dy, cy, oy), (dz, cz, oz) = self._tool_axes
+        return (dx.position / cx + ox, dy.position / cy + oy, dz.position / cz + oz)
 
     def object_shift_mm(self, index: int) -> float:
         """X shift from object ``index``'s belt frame B to M now (p_M = p_B + shift X)."""
