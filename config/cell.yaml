@@ -92,6 +92,7 @@ layout:
   window_start_x_mm: 450.0
   window_end_x_mm: 1050.0
   belt_width_mm: 300.0
+  diverter_x_mm: 1150.0         # the reject gate (recipes choose what it diverts: sorting.divert)
 
 tool:
   radius_mm: 3.0
@@ -101,7 +102,7 @@ tool:
 io:
   node: io
   inputs: {light_barrier: 0, estop_ok: 1, guard_closed: 2, light_barrier_active_high: true}
-  outputs: {camera_trigger: 0, laser: 1, led: 2, water_jet: 3, spindle: 4}
+  outputs: {camera_trigger: 0, laser: 1, led: 2, water_jet: 3, spindle: 4, diverter: 5}
 
 cameras:
   calibration_file: config/calibration/sim_rig.yaml

@@ -214,6 +214,12 @@ class SimPlant:
         """Callbacks ``(t_ns, output_byte)`` on every change of the outputs."""
         self.jet_on_ns = 0
         """Total time the water jet was on (ns)."""
+        self._diverter_x = cell.layout.diverter_x_mm
+        self._diverter_bit = cell.io.outputs.diverter
+        self._next_at_diverter = 0
+        self.diverted: list[int] = []
+        """Indices of the objects the diverter pushed off (its gate was open as the
+        object's centre passed it): the truth for sorting."""
         self._jet_since: int | None = None
 
     # --- bus ------------------------------------------------------------------------------
@@ -343,6 +349,19 @@ class SimPlant:
             for node in self._node_list:
                 if t >= node.tick_due_ns:  # else the node's tick() would do nothing
                     node.tick(t)
+        if self._diverter_x is not None:
+            self._at_diverter(self._diverter_x)
+
+    def _at_diverter(self, x_mm: float) -> None:
+        """Objects whose centre reached the diverter: pushed off if its gate is open."""
+        placed = self.placed
+        k = self._next_at_diverter
+        while k < len(placed) and self.object_centre_m(k)[0] >= x_mm:
+            bit = self._diverter_bit
+            if bit is not None and self.outputs >> bit & 1:
+                self.diverted.append(k)
+            k += 1
+        self._next_at_diverter = k
 
     # --- physics accessors --------------------------------------------------------------------
 

@@ -38,7 +38,7 @@ from controller.cell.statemachine import (
 )
 from controller.cell.tracking import ObjectTracker, TrackedObject, TrackEvent, TrackingSettings
 from controller.configuration.cell import CellConfig
-from controller.configuration.recipe import Recipe
+from controller.configuration.recipe import DivertWhen, Recipe
 from controller.goals import InspectionStatus, ObjectInspection, Treatment
 from controller.motion.trajectory import AxisLimits, BeltEstimate, Frame, TrajectoryGenerator
 from controller.motion.treatment import (
@@ -73,6 +73,9 @@ class PlanService(Protocol):
     def poll(self) -> list[PlanResult]: ...
 
 
+DIVERTER_MARGIN_MM: Final = 10.0
+"""The diverter opens this far before an object's leading edge and closes this far
+after its trailing edge (belt travel)."""
 MAX_LOST_SCANS_IN_TREATMENT: Final = 1
 """Scans a treatment may lose in a row and still count (beyond, it is stopped)."""
 MOVING_STATES: Final = frozenset(
@@ -185,7 +188,10 @@ class CellController:
             "chatter": 0,
             "too_close": 0,
             "lost_scans": 0,
+            "diverted": 0,
         }
+        self._divert: deque[tuple[float, float, int]] = deque()
+        """(belt travel opening, belt travel closing, object id) of objects to divert."""
 
         lay = cell.layout
         self.window = Window(
@@ -446,6 +452,7 @@ class CellController:
             for t in e.tasks:
                 if t.status is TaskStatus.PENDING:
                     self._miss(t, "object left the window")
+            self._sort(e, s)
             self._emit(
                 "left_window",
                 e.inspection_reason,
@@ -466,6 +473,39 @@ class CellController:
             self.tasks = [
                 t for t in self.tasks if t.status in (TaskStatus.PENDING, TaskStatus.ACTIVE)
             ]
+
+    def _sort(self, e: ObjectEntry, s: float) -> None:
+        """Divert the object at the diverter if its recipe says so for its outcome."""
+        when = e.recipe.sorting.divert
+        x_div = self.cell.layout.diverter_x_mm
+        if not when or x_div is None:
+            return
+        why = []
+        if DivertWhen.UNINSPECTED in when and e.inspected is not InspectionStatus.OK:
+            why.append("uninspected")
+        if DivertWhen.MISSED in when and any(t.status is TaskStatus.MISSED for t in e.tasks):
+            why.append("defect missed")
+        if not why:
+            return
+        length = (
+            e.obj.length_mm if e.obj.length_mm is not None else e.recipe.product_size.length_mm[1]
+        )
+        # Belt travel at which the leading edge reaches the gate, less a margin; open
+        # until the trailing edge is past it.
+        s_open = s + (x_div - e.obj.x_machine(s)) - DIVERTER_MARGIN_MM
+        self._divert.append((s_open, s_open + length + 2.0 * DIVERTER_MARGIN_MM, e.obj.object_id))
+        e.obj.flags.add("diverted")
+        self.counters["diverted"] += 1
+        self._emit("diverted", ", ".join(why), e.obj.object_id)
+
+    def _drive_diverter(self, state: CellState) -> None:
+        q = self._divert
+        s = self.belt.s_mm
+        while q and q[0][1] < s:
+            q.popleft()
+        # Sorting goes on in FAULT (the belt runs down with objects on it), not in
+        # E-STOP (every output off).
+        self.out.diverter = state is not CellState.ESTOP and any(lo <= s <= hi for lo, hi, _ in q)
 
     def _miss(self, task: DefectTask, reason: str) -> None:
         task.status = TaskStatus.MISSED
@@ -671,6 +711,7 @@ class CellController:
         out.camera_trigger = lights.trigger
         out.laser = lights.laser
         out.led = lights.led
+        self._drive_diverter(state)
         self._start_requested = False
         self._reset_requested = False
         return out

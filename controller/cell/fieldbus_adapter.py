@@ -118,7 +118,8 @@ class CommandBuilder:
         else:
             belt_req = DriveRequest.DISABLE
         outputs = _new_tuple(
-            Outputs, (out.camera_trigger, out.laser, out.led, out.water_jet, out.spindle)
+            Outputs,
+            (out.camera_trigger, out.laser, out.led, out.water_jet, out.spindle, out.diverter),
         )
         return _new_tuple(
             FieldCommand,

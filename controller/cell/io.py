@@ -78,3 +78,4 @@ class CellOutputs:
     led: bool = False
     water_jet: bool = False
     spindle: bool = False
+    diverter: bool = False

@@ -138,6 +138,13 @@ class LayoutConfig:
     window_start_x_mm: float = field(default=450.0, metadata=rule(gt=0))
     window_end_x_mm: float = field(default=1050.0, metadata=rule(gt=0))
     belt_width_mm: float = field(default=300.0, metadata=rule(gt=0))
+    diverter_x_mm: float | None = field(
+        default=None,
+        metadata=rule(
+            gt=0,
+            doc="where the diverter (reject gate) pushes objects off the line; none if absent",
+        ),
+    )
 
     def __post_init__(self) -> None:
         if self.window_start_x_mm <= self.camera_x_mm:
@@ -151,6 +158,13 @@ class LayoutConfig:
                 "window_end_x_mm",
                 self.window_end_x_mm,
                 f"must be > window_start_x_mm = {self.window_start_x_mm}",
+            )
+        if self.diverter_x_mm is not None and self.diverter_x_mm <= self.window_end_x_mm:
+            raise RuleError(
+                "diverter_x_mm",
+                self.diverter_x_mm,
+                f"must be > window_end_x_mm = {self.window_end_x_mm} (objects are sorted"
+                " after treatment)",
             )
 
 
@@ -180,6 +194,7 @@ class IoOutputs:
     led: int = field(default=2, metadata=rule(ge=0, le=7))
     water_jet: int = field(default=3, metadata=rule(ge=0, le=7))
     spindle: int = field(default=4, metadata=rule(ge=0, le=7))
+    diverter: int | None = field(default=None, metadata=rule(ge=0, le=7))
 
 
 @dataclass(frozen=True)
@@ -288,8 +303,18 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
         problems.append(("io.inputs", in_bits, "bits must be distinct"))
     outs = cell.io.outputs
     out_bits = [outs.camera_trigger, outs.laser, outs.led, outs.water_jet, outs.spindle]
+    if outs.diverter is not None:
+        out_bits.append(outs.diverter)
     if len(set(out_bits)) != len(out_bits):
         problems.append(("io.outputs", out_bits, "bits must be distinct"))
+    if (cell.layout.diverter_x_mm is None) != (outs.diverter is None):
+        problems.append(
+            (
+                "io.outputs.diverter",
+                outs.diverter,
+                "a diverter needs both layout.diverter_x_mm and io.outputs.diverter",
+            )
+        )
     cross_check(name, problems)
     return _with_base(cell, str(base))
 

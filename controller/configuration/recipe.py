@@ -33,6 +33,20 @@ class SchedulingPolicy(enum.StrEnum):
     FIFO = "fifo"
 
 
+class DivertWhen(enum.StrEnum):
+    """Which finished objects the diverter pushes off the line."""
+
+    UNINSPECTED = "uninspected"
+    """No vision result (worker crashed or hung, camera or bundle broken, too close)."""
+    MISSED = "missed"
+    """At least one defect to treat was not treated."""
+
+
+@dataclass(frozen=True)
+class SortingSettings:
+    divert: tuple[DivertWhen, ...] = ()
+
+
 def _range(value: tuple[float, float]) -> str | None:
     lo, hi = value
     if lo <= 0:
@@ -151,6 +165,7 @@ class Recipe:
     treatment: TreatmentSettings
     planning: PlanningSettings = field(default_factory=PlanningSettings)
     scheduling: SchedulingSettings = field(default_factory=SchedulingSettings)
+    sorting: SortingSettings = field(default_factory=SortingSettings)
     source_file: str = field(default="", metadata=rule(doc="the file it came from", internal=True))
 
     def treatment_of(self, defect_class: str) -> Treatment:
@@ -206,6 +221,14 @@ def check_against_cell(recipe: Recipe, cell: CellConfig, display: str | None = N
     """Rules that need the machine; raise ConfigError (file = the recipe)."""
     name = display or recipe.source_file or recipe.name
     problems: list[tuple[str, Any, str]] = []
+    if recipe.sorting.divert and cell.layout.diverter_x_mm is None:
+        problems.append(
+            (
+                "sorting.divert",
+                [str(d) for d in recipe.sorting.divert],
+                "the cell has no diverter (layout.diverter_x_mm, io.outputs.diverter)",
+            )
+        )
     if recipe.belt.speed_mm_s > cell.belt.max_speed_mm_s:
         problems.append(
             (

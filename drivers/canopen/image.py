@@ -177,6 +177,7 @@ class Outputs(NamedTuple):
     led: bool = False
     water_jet: bool = False
     spindle: bool = False
+    diverter: bool = False
 
 
 class FieldCommand(NamedTuple):

@@ -563,6 +563,7 @@ class CellMaster:
             1 << out.led,
             1 << out.water_jet,
             1 << out.spindle,
+            1 << out.diverter if out.diverter is not None else 0,
         )
 
     # --- bus primitives -------------------------------------------------------------------
@@ -1670,6 +1671,7 @@ class CellMaster:
             | (b[2] if out.led else 0)
             | (b[3] if out.water_jet else 0)
             | (b[4] if out.spindle else 0)
+            | (b[5] if out.diverter else 0)
         )
         self._emit((self._io_msg.arbitration_id, self._io_node.rpdo.codec.pack(value)))  # type: ignore[union-attr]
 

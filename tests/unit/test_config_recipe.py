@@ -229,7 +229,7 @@ def test_unknown_keys_name_the_known_ones(tmp_path: Path) -> None:
     data["colour"] = "brown"
     assert messages_for(tmp_path, data) == [
         f"{SHOWN}: colour: unknown key (known keys at (top level): belt, cameras, defects,"
-        " name, planning, product, product_size, scheduling, treatment, vision)",
+        " name, planning, product, product_size, scheduling, sorting, treatment, vision)",
         f"{SHOWN}: belt.speeed_mm_s: unknown key (did you mean speed_mm_s? known keys at belt:"
         " ramp_mm_s2, speed_mm_s)",
     ]

@@ -1,0 +1,85 @@
+"""Sorting: the diverter pushes off the objects the recipe names, and only those.
+
+The recipe's ``sorting.divert`` lists the outcomes that send an object off the line
+at the diverter (``layout.diverter_x_mm``): ``uninspected`` (no vision result: a
+crashed or hung worker, a broken bundle, objects too close) and ``missed`` (a defect
+to treat was left). sim_hw's truth says which objects the gate actually pushed off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sqlite3
+from pathlib import Path
+
+from controller.configuration.cell import load_cell
+from controller.configuration.recipe import (
+    DivertWhen,
+    SortingSettings,
+    check_against_cell,
+    load_recipe,
+)
+from controller.configuration.schema import ConfigError
+from tests.lockstep.test_faults import FaultyVision, Scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _flags(sc: Scenario) -> dict[int, tuple[str, set[str]]]:
+    con = sqlite3.connect(sc.lr.out / "production.sqlite")
+    try:
+        rows = con.execute("SELECT object_id, status, flags FROM objects").fetchall()
+    finally:
+        con.close()
+    return {int(r[0]): (str(r[1]), set(str(r[2] or "").split(",")) - {""}) for r in rows}
+
+
+def test_the_diverter_pushes_off_uninspected_and_missed_objects_and_only_those(
+    tmp_path: Path,
+) -> None:
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    recipe = dataclasses.replace(
+        recipe, sorting=SortingSettings((DivertWhen.UNINSPECTED, DivertWhen.MISSED))
+    )
+    sc = Scenario.make(cell, recipe, tmp_path, objects=10, seed=7)
+    vision = FaultyVision(sc.lr.ctrl.inspections)
+    vision.crashed = {2}
+    vision.hung = {4}
+    sc.lr.ctrl.inspections = vision
+    sc.run()
+    ctrl = sc.lr.ctrl
+    flags = _flags(sc)
+    missed = {e.object_id for e in sc.lr.events if e.kind == "defect_missed"}
+    should = {oid for oid, (status, _) in flags.items() if status == "uninspected"} | missed
+    assert {2, 4} <= should
+    assert len(should) < len(flags)  # some objects pass
+    # The controller's decision is recorded, and is what the recipe asks for.
+    diverted = {oid for oid, (_, f) in flags.items() if "diverted" in f}
+    assert diverted == should
+    assert ctrl.counters["diverted"] == len(should)
+    # The gate really pushed exactly those off (sim_hw truth), none of the others.
+    matched = sc.lr.oracle.matched
+    truth = {oid for oid, idx in matched.items() if idx in set(sc.lr.plant.diverted)}
+    assert truth == should
+    sc.records_complete()
+
+
+def test_a_recipe_that_diverts_needs_a_cell_with_a_diverter() -> None:
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    bare = dataclasses.replace(
+        cell,
+        layout=dataclasses.replace(cell.layout, diverter_x_mm=None),
+        io=dataclasses.replace(
+            cell.io, outputs=dataclasses.replace(cell.io.outputs, diverter=None)
+        ),
+    )
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    recipe = dataclasses.replace(recipe, sorting=SortingSettings((DivertWhen.UNINSPECTED,)))
+    check_against_cell(recipe, cell)
+    try:
+        check_against_cell(recipe, bare)
+    except ConfigError as exc:
+        assert "sorting.divert" in str(exc) and "no diverter" in str(exc)
+    else:
+        raise AssertionError("a recipe that diverts was accepted by a cell without a diverter")
