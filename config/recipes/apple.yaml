@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: knn
   model_file: config/models/apple_knn.skops
-  model_sha256: d90d008d8969383c5a8740f9fcb55a7caa8cffba0615a5bbf3bd5c8eb8bea77c
+  model_sha256: ebf472317ba5f352900fc8b0d31023abb5f8736f897a53439e4545662fd340dc
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 90.0
   timeout_s: 0.6

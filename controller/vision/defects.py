@@ -6,7 +6,9 @@ B points (mm) and their radial deviation from the smooth closed surface (mm).
 
 Candidates: colour and brightness residuals against the surrounding skin (a
 normalized Gaussian estimate over the object that ignores outliers), in CIE Lab,
-scaled by their robust spread; pixels far off (hysteresis 4 / 2.5 sigma) form regions.
+scaled by their robust spread; pixels far off (hysteresis 4 / 2.5 sigma) form regions,
+strongest seed first. Two defects close together can share one seed: the part of a
+seed clear of the region it produced seeds again.
 
 Features (one row per region, :data:`FEATURE_NAMES`): mean dL, da, db against the
 skin; 10th and 90th percentile and spread of dL; shading dipoles along the image
@@ -58,6 +60,7 @@ RELIEF_SIGMA_PX = 3.0
 RELIEF_FLOOR = 0.01
 HALF_PEAK = 0.45
 FAINT_PEAK = 8.0
+REST_GAP_PX = 3
 
 
 @dataclass
@@ -131,15 +134,17 @@ def find_candidates(
     peaks = np.zeros(ns)
     if ns > 1:
         peaks[1:] = ndimage.maximum(z, seeds, np.arange(1, ns))
-    order = sorted(range(1, ns), key=lambda s_: -float(peaks[s_]))
     boxes = ndimage.find_objects(seeds)
-    for k in order:
-        if sstats[k, cv2.CC_STAT_AREA] < min_area_px:
-            continue
+    queue: list[tuple[float, NDArray[np.intp], NDArray[np.intp]]] = []
+    for k in range(1, ns):
         box = boxes[k - 1]
-        assert box is not None
+        if box is None or sstats[k, cv2.CC_STAT_AREA] < min_area_px:
+            continue
         by, bx = np.nonzero(seeds[box] == k)
-        sy, sx = by + box[0].start, bx + box[1].start
+        queue.append((float(peaks[k]), by + box[0].start, bx + box[1].start))
+    queue.sort(key=lambda q: -q[0])
+    while queue:
+        _peak, sy, sx = queue.pop(0)
         if taken[sy, sx].mean() > 0.5:
             continue
         j = int(np.bincount(labels[sy, sx]).argmax())
@@ -183,6 +188,11 @@ def find_candidates(
         taken[ys, xs] = True
         region = np.zeros(z.shape, bool)
         region[ys, xs] = True
+        # Two defects close together can share one seed: what is left of it clear of
+        # this region seeds again (strongest first, as before).
+        for rest in _seed_rest(sy, sx, ys, xs, z, min_area_px):
+            queue.append(rest)
+            queue.sort(key=lambda q: -q[0])
         cand = _describe(
             ys,
             xs,
@@ -199,6 +209,40 @@ def find_candidates(
         )
         if cand is not None:
             out.append(cand)
+    return out
+
+
+def _seed_rest(
+    sy: NDArray[np.intp],
+    xs_: NDArray[np.intp],
+    ry: NDArray[np.intp],
+    rx: NDArray[np.intp],
+    z: NDArray[np.float32],
+    min_area_px: int,
+) -> list[tuple[float, NDArray[np.intp], NDArray[np.intp]]]:
+    """Parts of a seed (pixels ``sy, xs_``) more than ``REST_GAP_PX`` from the convex
+    hull of the region found from it (pixels ``ry, rx``; so not the gaps inside one
+    defect) and at least twice ``min_area_px`` large, as new seeds (peak, ys, xs)."""
+    y0, y1 = int(sy.min()), int(sy.max()) + 1
+    x0, x1 = int(xs_.min()), int(xs_.max()) + 1
+    free = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    free[sy - y0, xs_ - x0] = 1
+    g = REST_GAP_PX
+    hull = cv2.convexHull(np.stack([rx - x0, ry - y0], axis=1).astype(np.int32))
+    near = np.zeros_like(free)
+    cv2.fillConvexPoly(near, hull, 1)
+    grown = np.asarray(cv2.dilate(near, np.ones((2 * g + 1, 2 * g + 1), np.uint8)), np.uint8)
+    free &= 1 - grown
+    if int(free.sum()) < 2 * min_area_px:
+        return []
+    n, lab, st, _ = cv2.connectedComponentsWithStats(free, connectivity=8)
+    out = []
+    for i in range(1, n):
+        if st[i, cv2.CC_STAT_AREA] < 2 * min_area_px:
+            continue
+        py, px = np.nonzero(lab == i)
+        py, px = py + y0, px + x0
+        out.append((float(z[py, px].max()), py, px))
     return out
 
 

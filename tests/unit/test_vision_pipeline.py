@@ -121,6 +121,33 @@ def test_relief_defects_located_at_their_true_centre(
         assert min(dist) < bound
 
 
+@pytest.mark.parametrize("seed", [2, 3])
+def test_neighbouring_defects_both_found(rig: CameraRig, pipe: VisionPipeline, seed: int) -> None:
+    # A dent 4.6 mm (edge to edge) from a large greening patch: their strong pixels
+    # touch, and both must still come out as defects of their own.
+    tuber = TuberSpec(
+        object_index=0,
+        semi_axes_mm=(38.8, 23.2, 18.8),
+        deform=(0.029, 0.026, -0.018, 0.71, -0.012),
+        yaw_deg=-16.3,
+        y_mm=-6.0,
+        gap_before_mm=44.0,
+        defects=(
+            DefectSpec("dent", (-0.4951, 0.5800, 0.6469), 5.4, -2.3),
+            DefectSpec("greening", (-0.4448, -0.2156, 0.8693), 6.6),
+        ),
+        texture_seed=1864631472,
+    )
+    bundle, gt = render_scene(tuber, 1, rig, np.random.default_rng(seed), velocity_mm_s=300.0)
+    res = pipe.inspect(bundle)
+    assert len(res.goals) == 2
+    for d in gt.defects:
+        dist = [math.dist(g.surface_mm, d.centre_b) for g in res.goals]
+        g = res.goals[int(np.argmin(dist))]
+        assert g.defect_class == d.defect_class
+        assert min(dist) < 2.5
+
+
 def test_ignored_class_gets_no_goal(
     rig: CameraRig, spotted: tuple[CaptureBundle, GroundTruth]
 ) -> None:
