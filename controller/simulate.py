@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
+import itertools
 import json
 import math
 import sys
@@ -618,12 +619,12 @@ class LockstepRun:
                     else {}
                 ),
             },
-            "plan_ms": _pcts(self.ctrl.plan_ms),
+            "plan_ms": _pcts(list(self.ctrl.plan_ms)),
             "belt_speed_mm_s": v,
             "startup_s": _r(startup_s),
             "startup_warnings": list(warnings),
             "state_transitions": len(self.ctrl.transitions),
-            "faults": [str(f) for f in self.ctrl.faults[:20]],
+            "faults": [str(f) for f in itertools.islice(self.ctrl.faults, 20)],
             "final_state": str(self.ctrl.sm.state),
             "sim_duration_s": _r(sim_s),
             "wall_s": _r(wall_s),

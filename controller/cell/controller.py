@@ -141,7 +141,11 @@ class CellController:
         on_capture: Callable[[CaptureRecord], None],
         dead_time_s: float | None = None,
         io_dead_time_s: float | None = None,
+        history: int | None = None,
     ) -> None:
+        """``history`` bounds the lists kept for reports (faults, transitions, plan
+        times): a daemon that runs for months keeps the last ones, a simulated run
+        (None) keeps them all."""
         self.cell = cell
         self.recipe = recipe
         self.recipes: dict[str, Recipe] = {recipe.name: recipe}
@@ -159,7 +163,8 @@ class CellController:
         self.objects: dict[int, ObjectEntry] = {}
         self.tasks: list[DefectTask] = []
         self._task_seq = 0
-        self.faults: list[CellFault] = []
+        self.faults: deque[CellFault] = deque(maxlen=history)
+        self.fault_count = 0
         self.fault_text = ""
         self.cycle = 0
         self.t_s = 0.0
@@ -178,7 +183,7 @@ class CellController:
         self._plan_ticket = 0
         self._plan_wait: tuple[int, DefectTask, float] | None = None
         self._corners: list[tuple[float, float, float]] = []
-        self.plan_ms: list[float] = []
+        self.plan_ms: deque[float] = deque(maxlen=history)
         self.counters: dict[str, int] = {
             "objects": 0,
             "uninspected": 0,
@@ -218,7 +223,7 @@ class CellController:
             self._sequencer_settings(recipe), self.period_s, self._captured, self._capture_skipped
         )
         self.sm = StateMachine(CellState.STARTUP, self._table(), self._on_transition)
-        self.transitions: list[TransitionLog] = []
+        self.transitions: deque[TransitionLog] = deque(maxlen=history)
 
     # ------------------------------------------------------------------ settings
 
@@ -766,6 +771,7 @@ class CellController:
     def _collect_faults(self, inp: CellInputs) -> None:
         for f in inp.faults:
             self.faults.append(f)
+            self.fault_count += 1
             if not self.fault_text and self.sm.state not in (CellState.STOPPED,):
                 self.fault_text = str(f)
             self._emit("fault", str(f), data_code=f.code)

@@ -56,6 +56,8 @@ log = logging.getLogger("controller.daemon")
 NS_PER_S = 1_000_000_000
 SCAN_PRIORITY = 31
 HOUSEKEEPING_PRIORITY = 5
+DAEMON_HISTORY = 1000
+"""Faults, transitions and plan times the running cell keeps (the records keep all)."""
 STOP_TIMEOUT_S = 0.9
 EXIT_CONFIG = 2
 EXIT_STARTUP = 1
@@ -86,7 +88,9 @@ class Daemon:
         else:
             self.link = NoVision()
         self.planner = ProcessPlanService()
-        self.ctrl = CellController(cell, recipe, self.link, self.planner, self.link.on_capture)
+        self.ctrl = CellController(
+            cell, recipe, self.link, self.planner, self.link.on_capture, history=DAEMON_HISTORY
+        )
         self.adapter = InputAdapter(cell)
         self.builder = CommandBuilder(cell)
         rt = cell.cycle.realtime
@@ -194,7 +198,7 @@ class Daemon:
             "pending_recipe": active["pending_recipe"],
             "current_object": active["active"][0] if active["active"] else None,
             "vision": self.args.vision if self.args.camera_dir else "none",
-            "faults": {"active": [c.fault_text] if c.fault_text else [], "total": len(c.faults)},
+            "faults": {"active": [c.fault_text] if c.fault_text else [], "total": c.fault_count},
             "cycle": {
                 "count": scan.get("cycles", 0),
                 "period_us": self.cell.cycle.period_us,
