@@ -514,8 +514,11 @@ class VisionPipeline:
             cls = classes[k]
             if cls == NONE_CLASS:
                 continue
+            # The centroid leans harder to the module that sees the defect squarely
+            # (weights view_cos^4): a grazing view's region is foreshortened, shifted.
+            cw = wts * wts
             cents = np.stack([cands[i].centroid_b for i in members])
-            cen = (cents * wts[:, None]).sum(0) / wts.sum()
+            cen = (cents * cw[:, None]).sum(0) / cw.sum()
             best = members[int(np.argmax(wts))]
             area = cands[best].area_mm2
             if 2.0 * math.sqrt(area / math.pi) < min_d:

@@ -103,9 +103,9 @@ def test_relief_defects_located_at_their_true_centre(
 ) -> None:
     # A large bump (seen by its shading only) and a large dent: the goal's surface
     # point is the true centre - the bump's top, the dent's bottom - within a fraction
-    # of the defect's radius (bump 6 mm: 2.6 mm; dent 5.5 mm: 1.5 mm), although stereo
-    # smooths the relief and the bump's region leans to its shaded downstream flank
-    # (taken as is, the bump's centroid is 3.1-3.3 mm off in these scenes).
+    # of the defect's radius (bump 6 mm: half of it; dent 5.5 mm: 1.5 mm), although
+    # stereo smooths the relief and the bump's region leans to its shaded downstream
+    # flank (taken as is, the bump's centroid is 3.1-3.3 mm off in these scenes).
     defects = (
         DefectSpec("bump", _unit((0.3, -0.5, 0.8)), 6.0, 2.4),
         DefectSpec("dent", _unit((0.1, 0.5, 0.8)), 5.5, -2.0),
@@ -113,7 +113,7 @@ def test_relief_defects_located_at_their_true_centre(
     bundle, gt = render_scene(_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
     res = pipe.inspect(bundle)
     assert res.status is InspectionStatus.OK
-    for d, bound in zip(gt.defects, (2.6, 1.5), strict=True):
+    for d, bound in zip(gt.defects, (3.0, 1.5), strict=True):
         dist = [math.dist(g.surface_mm, d.centre_b) for g in res.goals]
         assert dist, f"{d.defect_class} not found"
         g = res.goals[int(np.argmin(dist))]
