@@ -98,9 +98,9 @@ def voxel_plan(req: PlanRequest) -> PlanResult:
     lo[2] = -req.cell_mm
     ws = Workspace.from_bounds(lo, hi, req.cell_mm, req.inflate_mm)
     ws.mark_belt(0.0)
+    near_lo, near_hi = lo - req.inflate_mm, hi + req.inflate_mm
     for i, pts in enumerate(req.obstacles):
-        inside = np.all((pts >= lo - req.inflate_mm) & (pts <= hi + req.inflate_mm), axis=1)
-        if np.any(inside):
+        if _any_point_in_box(pts, near_lo, near_hi):
             ws.mark_point_cloud(pts, fill="columns", name=f"object{i}")
     try:
         res = plan_in_mm(ws, req.start_b, req.goal_b, method=req.method)
@@ -108,6 +108,17 @@ def voxel_plan(req: PlanRequest) -> PlanResult:
         return PlanResult(req.ticket, (), False, reason=exc.reason, method=req.method)
     corners = tuple((float(c[0]), float(c[1]), float(c[2])) for c in res.corners_mm[1:])
     return PlanResult(req.ticket, corners, True, method=req.method)
+
+
+def _any_point_in_box(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether any point (row of ``pts``, (N, 3)) lies in the box ``[lo, hi]``."""
+    inside = pts >= lo
+    inside &= pts <= hi
+    if inside.ndim != 2 or inside.shape[1] != 3:
+        return bool(np.any(np.all(inside, axis=1)))
+    rows = inside[:, 0] & inside[:, 1]
+    rows &= inside[:, 2]
+    return bool(rows.any())
 
 
 def run_plan(req: PlanRequest) -> PlanResult:

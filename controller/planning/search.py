@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -55,6 +56,11 @@ _BATCH_MIN = 128
 
 # Cells (beyond the start-goal box) within which the free-box shortcut is looked for.
 _DIRECT_MARGIN = 8
+
+# Work arrays of the A* are kept per thread for grids up to this many (padded) cells
+# and reused by the next search: a fresh array of a few megabytes costs more to map
+# in than the search spends writing it. Larger grids get arrays of their own.
+_SCRATCH_MAX_CELLS = 2_000_000
 
 
 class NoPathError(Exception):
@@ -208,15 +214,7 @@ class _Padded:
         self.weights: npt.NDArray[np.float64] = np.sqrt(np.abs(deltas).sum(axis=1)).astype(
             np.float64
         )
-        self._blank: npt.NDArray[np.float64] | None = None
-
-    @property
-    def blank_costs(self) -> npt.NDArray[np.float64]:
-        """Costs before a search: inf on free cells, -inf on blocked ones (so that no
-        candidate cost ever improves on a blocked cell)."""
-        if self._blank is None:
-            self._blank = np.where(self.free, np.inf, -np.inf)
-        return self._blank
+        self.blocked: npt.NDArray[np.bool_] = padded.ravel()
 
     def index(self, cell: Cell) -> int:
         return (cell[0] + 1) * self.sx + (cell[1] + 1) * self.sy + (cell[2] + 1)
@@ -233,6 +231,39 @@ class _Padded:
         x, rem = np.divmod(idx, self.sx)
         y, z = np.divmod(rem, self.sy)
         return x, y, z
+
+
+class _Scratch(threading.local):
+    """Per-thread work arrays, by name, reused from one search to the next.
+
+    A taken array holds whatever the previous search left in it: callers overwrite
+    all of it, or read only what they wrote.
+    """
+
+    def __init__(self) -> None:
+        self.floats: dict[str, npt.NDArray[np.float64]] = {}
+        self.ints: dict[str, npt.NDArray[np.int64]] = {}
+
+    def float64(self, name: str, size: int) -> npt.NDArray[np.float64]:
+        if size > _SCRATCH_MAX_CELLS:
+            return np.empty(size, dtype=np.float64)
+        a = self.floats.get(name)
+        if a is None or a.size < size:
+            a = self.floats[name] = np.empty(size, dtype=np.float64)
+        return a[:size]
+
+    def int64(self, name: str, size: int) -> npt.NDArray[np.int64]:
+        if size > _SCRATCH_MAX_CELLS:
+            return np.empty(size, dtype=np.int64)
+        a = self.ints.get(name)
+        if a is None or a.size < size:
+            a = self.ints[name] = np.empty(size, dtype=np.int64)
+        return a[:size]
+
+
+_SCRATCH = _Scratch()
+_BLANK_COST = np.array([np.inf, -np.inf])
+"""Cost before a search, by blocked (0 free, 1 blocked)."""
 
 
 def _octile_to(pad: _Padded, idx: npt.NDArray[np.int64], goal: Cell) -> npt.NDArray[np.float64]:
@@ -308,7 +339,7 @@ class _Front:
     # one numpy round costs about as much as expanding this many nodes in it
     ROUND_WORK = 150
 
-    def __init__(self, pad: _Padded, source: Cell, target: Cell) -> None:
+    def __init__(self, pad: _Padded, source: Cell, target: Cell, slot: str = "") -> None:
         self.pad, self.source, self.target = pad, source, target
         self.target_pad = (target[0] + 1, target[1] + 1, target[2] + 1)
         # the shortcut is looked for around the start-goal box only (it is an optimisation)
@@ -319,8 +350,13 @@ class _Front:
         ]
         self.direct = _free_boxes(pad, self.target_pad, lo, hi)
         self.src = pad.index(source)
-        self.cost = pad.blank_costs.copy()
-        self.parent = np.empty(pad.size, dtype=np.int64)
+        # costs before the search: inf on free cells, -inf on blocked ones (so that no
+        # candidate cost ever improves on a blocked cell)
+        cost = _SCRATCH.float64("cost" + slot, pad.size)
+        np.take(_BLANK_COST, pad.blocked.view(np.uint8), out=cost, mode="clip")
+        self.cost = cost
+        # read only where a search of this front wrote it
+        self.parent = _SCRATCH.int64("parent" + slot, pad.size)
         self.cost[self.src] = 0.0
         self.open_idx = np.zeros(0, dtype=np.int64)
         self.open_ghf = np.zeros((0, 3))
@@ -429,8 +465,8 @@ def _astar(grid: BoolGrid, s: Cell, g: Cell) -> list[Cell]:
     if s == g:
         return [s]
     pad = _Padded(grid)
-    fwd, bwd = _Front(pad, s, g), _Front(pad, g, s)
-    stamp = np.empty(pad.size, dtype=np.int64)
+    fwd, bwd = _Front(pad, s, g, "fwd"), _Front(pad, g, s, "bwd")
+    stamp = _SCRATCH.int64("stamp", pad.size)
     best, meet = math.inf, -1
     fwd.prune(best)
     bwd.prune(best)
