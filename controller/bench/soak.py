@@ -120,12 +120,26 @@ class Namespace:
                 self.close()
                 raise RuntimeError(f"network namespace not ready: {out.stderr.strip()}")
             time.sleep(0.02)
+        # SocketCAN where the kernel has vcan, else udp_multicast (it cannot leave
+        # this namespace: loopback only).
+        vcan = subprocess.run(
+            self.enter(["ip", "link", "add", "vcan0", "type", "vcan"]),
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if vcan.returncode == 0:
+            subprocess.run(self.enter(["ip", "link", "set", "vcan0", "up"]), check=True)
+            self.bus_args = ["--bus-interface", "socketcan", "--bus-channel", "vcan0"]
+        else:
+            self.bus_args = ["--bus-interface", "udp_multicast", "--bus-channel", GROUP]
         names = subprocess.run(
             self.enter([sys.executable, "-c", "import socket; print(socket.if_nameindex())"]),
             capture_output=True,
             text=True,
         ).stdout
-        if "'lo'" not in names or names.count(",") > 1:
+        allowed = 2 if vcan.returncode == 0 else 1
+        if "'lo'" not in names or names.count("(") > allowed:
             self.close()
             raise RuntimeError(f"namespace has more than loopback: {names.strip()}")
 
@@ -202,6 +216,7 @@ class Soak:
         self.tally = Tally()
         self.last_status: dict[str, Any] = {}
         self.spontaneous: list[str] = []
+        self.transport = "udp_multicast"
 
     def status(self) -> dict[str, Any]:
         try:
@@ -300,7 +315,7 @@ class Soak:
         cam.mkdir(exist_ok=True)
         objects = max(10, math.ceil(a.minutes * OBJECTS_PER_MINUTE))
         ns = Namespace(self.workdir, seconds + 300.0)
-        bus = ["--bus-interface", "udp_multicast", "--bus-channel", GROUP]
+        self.transport = ns.bus_args[1]
         cell = str(ROOT / a.cell)
         try:
             ns.spawn(
@@ -310,7 +325,7 @@ class Soak:
                     "sim_hw",
                     "--cell",
                     cell,
-                    *bus,
+                    *ns.bus_args,
                     "--objects",
                     str(objects),
                     "--seed",
@@ -341,7 +356,7 @@ class Soak:
                     cell,
                     "--recipe",
                     str(ROOT / a.recipe),
-                    *bus,
+                    *ns.bus_args,
                     "--socket",
                     str(self.ctrl_sock),
                     "--records",
@@ -406,7 +421,7 @@ class Soak:
         rep = {
             "minutes": self.args.minutes,
             "seed": self.args.seed,
-            "transport": "udp_multicast in a private network namespace",
+            "transport": f"{self.transport} in a private network namespace",
             "cycles": int(cyc.get("count", 0)),
             "lost_cycles": int(cyc.get("lost", 0)),
             "overruns": int(cyc.get("overruns", 0)),
