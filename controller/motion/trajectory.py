@@ -41,6 +41,8 @@ SNAP_MM_S = 1e-5
 SNAP_MM_S2 = 1e-2
 EDGE_MARGIN_MM = 20.0
 """A belt-frame target is kept this far inside the X travel of the machine."""
+_ZERO3 = (0.0, 0.0, 0.0)
+_OK = (Result.Working, Result.Finished)
 
 
 @dataclass(frozen=True)
@@ -214,7 +216,12 @@ class TrajectoryGenerator:
     ) -> None:
         lim = self.limits
         if start is None:
-            p, v = self.state_in(frame, s0)
+            # the last commanded state in ``frame`` (as :meth:`state_in`)
+            p = list(self.position)
+            v = list(self.velocity)
+            if frame is Frame.BELT:
+                p[X] -= self._last_pred - s0
+                v[X] -= self._last_vb
             a = list(self.acceleration)
         else:
             p, v, a = list(start[0]), list(start[1]), list(start[2])
@@ -231,30 +238,33 @@ class TrajectoryGenerator:
                 c = max(velocity_cap[i], 1.0)
                 vmax[i] = max(min(vmax[i], c), 1.0)
                 vmin[i] = min(max(vmin[i], -c), -1.0)
-        # The state may start outside the bounds (e.g. parked in M while tracking B).
         for i in range(AXES):
-            vmin[i] = min(vmin[i], v[i] - 1e-6)
-            vmax[i] = max(vmax[i], v[i] + 1e-6)
-        # An axis already at its target (within float noise) is put exactly there:
-        # Ruckig's position step fails on displacements of ~1e-8 mm with other axes
-        # moving.
-        for i in range(AXES):
-            if (
-                abs(target[i] - p[i]) < SNAP_MM
-                and abs(v[i] - target_velocity[i]) < SNAP_MM_S
-                and abs(a[i]) < SNAP_MM_S2
-            ):
-                p[i], v[i], a[i] = target[i], target_velocity[i], 0.0
+            vi = v[i]
+            # The state may start outside the bounds (e.g. parked in M while tracking
+            # B): min(vmin, vi - 1e-6) and max(vmax, vi + 1e-6).
+            lo = vi - 1e-6
+            if lo < vmin[i]:
+                vmin[i] = lo
+            hi = vi + 1e-6
+            if hi > vmax[i]:
+                vmax[i] = hi
+            # An axis already at its target (within float noise) is put exactly there:
+            # Ruckig's position step fails on displacements of ~1e-8 mm with other
+            # axes moving.
+            ti = target[i]
+            tvi = target_velocity[i]
+            if abs(ti - p[i]) < SNAP_MM and abs(vi - tvi) < SNAP_MM_S and abs(a[i]) < SNAP_MM_S2:
+                p[i], v[i], a[i] = ti, tvi, 0.0
         inp.current_position = p
         inp.current_velocity = v
         inp.current_acceleration = a
-        inp.target_position = list(target)
-        inp.target_velocity = list(target_velocity)
-        inp.target_acceleration = [0.0, 0.0, 0.0]
+        inp.target_position = target
+        inp.target_velocity = target_velocity
+        inp.target_acceleration = _ZERO3
         inp.max_velocity = vmax
         inp.min_velocity = vmin
-        inp.max_acceleration = list(lim.acceleration)
-        inp.max_jerk = list(lim.jerk)
+        inp.max_acceleration = lim.acceleration
+        inp.max_jerk = lim.jerk
         inp.synchronization = Synchronization.Phase if phase_sync else Synchronization.No
         inp.minimum_duration = minimum_duration
         inp.control_interface = ControlInterface.Position
@@ -306,11 +316,18 @@ class TrajectoryGenerator:
         Phase synchronization can fail when one axis barely moves; then time
         synchronization, then none, is tried. Returns the last result.
         """
-        res = Result.Error
-        first = inp.synchronization
+        # The input as filled first: the common case, one update.
+        try:
+            res = self._otg.update(inp, self._out)
+        except Exception as exc:  # RuckigError on invalid input; never raise here
+            self.error = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+            res = Result.Error
+        else:
+            if res in _OK:
+                self.error = ""
+                return res
         accel = list(inp.max_acceleration)
         for scale, sync in (
-            (1.0, first),
             (1.0, Synchronization.Time),
             (1.0, Synchronization.No),
             (RETRY_ACCEL_SCALE, Synchronization.Time),
@@ -322,7 +339,7 @@ class TrajectoryGenerator:
             except Exception as exc:  # RuckigError on invalid input; never raise here
                 self.error = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
                 continue
-            if res in (Result.Working, Result.Finished):
+            if res in _OK:
                 self.error = ""
                 return res
         return res
@@ -340,7 +357,8 @@ class TrajectoryGenerator:
         spiral): no Ruckig in between, so the path is followed exactly. The frame
         becomes that object's; the next Ruckig target starts from this state.
         """
-        offset = belt.predicted() - s0_mm
+        pred = belt.predicted()
+        offset = pred - s0_mm
         p = [position_b[0] + offset, position_b[1], position_b[2]]
         v = [velocity_b[0] + belt.v_mm_s, velocity_b[1], velocity_b[2]]
         a = [(v[i] - self.velocity[i]) / self.period_s for i in range(AXES)]
@@ -349,9 +367,11 @@ class TrajectoryGenerator:
         self.target = list(position_b)
         self.target_velocity = list(velocity_b)
         self.finished = False
-        return self._commit(p, v, a, belt)
+        return self._commit(p, v, a, belt, pred)
 
-    def _reachable_target(self, belt: BeltEstimate) -> tuple[list[float], list[float]]:
+    def _reachable_target(
+        self, belt: BeltEstimate, predicted: float
+    ) -> tuple[list[float], list[float]]:
         """The target, with its X kept inside the machine's X travel at this instant.
 
         A belt-frame goal upstream of the travel (not yet reachable) or downstream of it
@@ -361,7 +381,7 @@ class TrajectoryGenerator:
         target = list(self.target)
         vel = list(self.target_velocity)
         if self.frame is Frame.BELT:
-            offset = belt.predicted() - self.frame_s0
+            offset = predicted - self.frame_s0
             # Keep the stopping distance at the present machine speed in hand too, so
             # the tool can brake before the software limit instead of being clamped.
             v = self.velocity[X]
@@ -385,7 +405,8 @@ class TrajectoryGenerator:
     def step(self, belt: BeltEstimate) -> list[float]:
         """Advance one period; return the machine-frame setpoint (clamped to limits)."""
         inp = self._inp
-        target, target_velocity = self._reachable_target(belt)
+        pred = belt.predicted()
+        target, target_velocity = self._reachable_target(belt, pred)
         self._fill(
             inp,
             self.frame,
@@ -407,10 +428,11 @@ class TrajectoryGenerator:
             inp.target_velocity = [0.0, 0.0, 0.0]
             inp.synchronization = Synchronization.No
         res = self._update(inp)
-        if res in (Result.Working, Result.Finished):
-            p = list(self._out.new_position)
-            v = list(self._out.new_velocity)
-            a = list(self._out.new_acceleration)
+        out = self._out
+        if res in _OK:
+            p = out.new_position
+            v = out.new_velocity
+            a = out.new_acceleration
             self.finished = res == Result.Finished and target == self.target
         else:
             # No position trajectory this scan: come to rest relative to the frame with
@@ -434,12 +456,17 @@ class TrajectoryGenerator:
                 a = [0.0, 0.0, 0.0]
             self.finished = False
         if self.frame is Frame.BELT:
-            p[X] += belt.predicted() - self.frame_s0
+            p[X] += pred - self.frame_s0
             v[X] += belt.v_mm_s
-        return self._commit(p, v, a, belt)
+        return self._commit(p, v, a, belt, pred)
 
     def _commit(
-        self, p: list[float], v: list[float], a: list[float], belt: BeltEstimate
+        self,
+        p: list[float],
+        v: list[float],
+        a: list[float],
+        belt: BeltEstimate,
+        predicted: float | None = None,
     ) -> list[float]:
         self.clamped = False
         lim = self.limits
@@ -451,7 +478,7 @@ class TrajectoryGenerator:
                 p[i], v[i], a[i] = lim.max_mm[i], 0.0, 0.0
                 self.clamped = True
         self.position, self.velocity, self.acceleration = p, v, a
-        self._last_pred = belt.predicted()
+        self._last_pred = belt.predicted() if predicted is None else predicted
         self._last_vb = belt.v_mm_s
         return p
 
