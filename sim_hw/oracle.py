@@ -82,7 +82,7 @@ class OracleVision:
                 reason="camera gave no image",
                 source="oracle",
             )
-        truth = truth_in_view(self.plant, ev, self.camera_x_mm)
+        truth = _truth_in_view(self.plant, ev, self.camera_x_mm)
         if truth is None:
             return ObjectInspection(
                 rec.object_id,
@@ -119,6 +119,14 @@ def truth_in_view(plant: SimPlant, ev: ExposureEvent, camera_x_mm: float) -> dic
     point, outward normal, radius) and ``surface`` (sample points of the surface),
     all at the instant of the exposure.
     """
+    truth = _truth_in_view(plant, ev, camera_x_mm)
+    if truth is not None:
+        truth["surface_mm"] = truth["surface_mm"].tolist()
+    return truth
+
+
+def _truth_in_view(plant: SimPlant, ev: ExposureEvent, camera_x_mm: float) -> dict[str, Any] | None:
+    """:func:`truth_in_view` with the surface points as an (N, 3) array (same values)."""
     best, best_d = -1, math.inf
     for i, p in enumerate(plant.placed):
         d = abs((ev.belt_travel_mm - p.d_mm) - camera_x_mm)
@@ -153,7 +161,7 @@ def truth_in_view(plant: SimPlant, ev: ExposureEvent, camera_x_mm: float) -> dic
         "laser": ev.laser,
         "led": ev.led,
         "defects": defects,
-        "surface_mm": np.round(pts, 3).tolist(),
+        "surface_mm": np.round(pts, 3),
     }
 
 
@@ -193,7 +201,7 @@ def inspection_from_truth(
                 score=1.0,
             )
         )
-    pts = np.asarray(truth["surface_mm"], dtype=np.float64)
+    pts = np.array(truth["surface_mm"], dtype=np.float64)  # a copy: shifted below
     pts[:, 0] -= back
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     c = pts.mean(axis=0)
