@@ -310,12 +310,14 @@ class Workspace:
         code: int,
     ) -> None:
         owner = self.owner[box]
-        owner[blocked & ~self.occupied[box]] = code
+        occupied = self.occupied[box]
+        np.copyto(owner, code, where=blocked & ~occupied)
         if raw is not None:
             # the solid itself names the cell, even if another's clearance got it first
-            owner[raw & ~self.raw[box]] = code
-            self.raw[box] |= raw
-        self.occupied[box] |= blocked
+            solid = self.raw[box]
+            np.copyto(owner, code, where=raw & ~solid)
+            solid |= raw
+        occupied |= blocked
 
     # ------------------------------------------------------------------ marking
 
@@ -323,9 +325,27 @@ class Workspace:
         """Mark the belt: everything at or below ``z = top_mm`` (B, mm), inflated upwards."""
         code = self._register(name)
         z = self.origin_mm[2] + np.arange(self.shape[2]) * self.cell_mm
-        raw = np.broadcast_to(z <= top_mm, self.shape)
-        blocked = np.broadcast_to(z <= top_mm + self.inflation_mm, self.shape)
-        self._apply((slice(None), slice(None), slice(None)), raw, blocked, code)
+        raw = z <= top_mm
+        blocked = z <= top_mm + self.inflation_mm
+        grids = (self.owner, self.occupied, self.raw)
+        if not all(g.flags.c_contiguous for g in grids):
+            full = (slice(None), slice(None), slice(None))
+            self._apply(
+                full, np.broadcast_to(raw, self.shape), np.broadcast_to(blocked, self.shape), code
+            )
+            return
+        # As _apply, one z layer at a time (a layer is all raw, or all blocked, or not).
+        nz = self.shape[2]
+        owner, occupied, solid = (g.reshape(-1, nz) for g in grids)
+        for k in np.flatnonzero(raw | blocked).tolist():
+            if blocked[k]:
+                np.copyto(owner[:, k], code, where=~occupied[:, k])
+            if raw[k]:
+                # the solid itself names the cell, even if another's clearance got it first
+                np.copyto(owner[:, k], code, where=~solid[:, k])
+                solid[:, k] = True
+            if blocked[k]:
+                occupied[:, k] = True
 
     def mark_box(self, lo_mm: npt.ArrayLike, hi_mm: npt.ArrayLike, name: str = "box") -> None:
         """Mark an axis-aligned box ``[lo_mm, hi_mm]`` of B (mm) as an obstacle.
