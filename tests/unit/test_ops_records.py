@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import signal
 import sqlite3
 import subprocess
@@ -173,29 +174,34 @@ def test_newer_schema_is_refused(tmp_path: Path) -> None:
 # -- a full disk --------------------------------------------------------------------
 
 
-def fill_until_alarm(w: RecordWriter) -> tuple[set[int], int]:
+def fill_until_alarm(w: RecordWriter) -> tuple[set[int], int, int]:
     """Put objects with long reasons until the writer raises its alarm and the queue
-    refuses records; returns the ids put() accepted and how many it refused."""
+    refuses records; returns the ids put() accepted, how many it refused, and how
+    many of those it refused while the alarm was already up (on a slow machine the
+    queue can also overflow before the disk fills)."""
     accepted: set[int] = set()
     refused = 0
+    refused_in_alarm = 0
     i = 0
     end = time.monotonic() + 60.0
-    while not (w.alarm and refused > 0):
+    while not (w.alarm and refused_in_alarm > 0):
         assert time.monotonic() < end, "the size limit never filled the database"
         i += 1
+        alarm = w.alarm
         if w.put(obj(i, reason="x" * 2000)):
             accepted.add(i)
         else:
             refused += 1
+            refused_in_alarm += alarm
         if i % 20 == 0:
             time.sleep(0.005)
-    return accepted, refused
+    return accepted, refused, refused_in_alarm
 
 
 def test_disk_full_raises_an_alarm_buffers_and_recovers(tmp_path: Path) -> None:
     db = tmp_path / "p.sqlite"
     w = RecordWriter(db, queue_size=50, batch_max=8, retry_s=0.05, max_page_count=40)
-    accepted, refused = fill_until_alarm(w)
+    accepted, refused, refused_in_alarm = fill_until_alarm(w)
     st = w.stats()
     assert st.alarm
     assert "full" in st.last_error
@@ -213,7 +219,10 @@ def test_disk_full_raises_an_alarm_buffers_and_recovers(tmp_path: Path) -> None:
     assert st.written == len(accepted)
     cleared = w.take_events()
     assert [e.kind for e in cleared] == ["alarm_cleared"]
-    assert f"{refused} record(s) dropped during the outage" in cleared[0].text
+    # Counted from the alarm on: at least those refused with the alarm up, at most all.
+    counted = re.search(r"(\d+) record\(s\) dropped during the outage", cleared[0].text)
+    assert counted is not None, cleared[0].text
+    assert refused_in_alarm <= int(counted.group(1)) <= refused
     assert w.close()
     ids = {r[0] for r in rows(db, "SELECT object_id FROM objects")}
     assert ids == accepted
@@ -225,7 +234,7 @@ def test_disk_full_raises_an_alarm_buffers_and_recovers(tmp_path: Path) -> None:
 def test_close_while_the_disk_stays_full_gives_up_and_counts(tmp_path: Path) -> None:
     db = tmp_path / "p.sqlite"
     w = RecordWriter(db, queue_size=20, batch_max=4, retry_s=0.05, max_page_count=30)
-    accepted, refused = fill_until_alarm(w)
+    accepted, refused, _ = fill_until_alarm(w)
     before = w.stats()
     assert not w.close(30.0)
     st = w.stats()
