@@ -61,6 +61,10 @@ RELIEF_FLOOR = 0.01
 HALF_PEAK = 0.45
 FAINT_PEAK = 8.0
 REST_GAP_PX = 3
+# A seed's rest is another defect only where its contrast rises again, by this much
+# (sigma), above where it meets the region found first; a rest that falls off from
+# that region is its halo (or skin texture joined to it).
+REST_RISE = 1.0
 
 
 @dataclass
@@ -222,7 +226,8 @@ def _seed_rest(
 ) -> list[tuple[float, NDArray[np.intp], NDArray[np.intp]]]:
     """Parts of a seed (pixels ``sy, xs_``) more than ``REST_GAP_PX`` from the convex
     hull of the region found from it (pixels ``ry, rx``; so not the gaps inside one
-    defect) and at least twice ``min_area_px`` large, as new seeds (peak, ys, xs)."""
+    defect) and at least twice ``min_area_px`` large, as new seeds (peak, ys, xs); only
+    those whose contrast rises by ``REST_RISE`` above where they meet that region."""
     y0, y1 = int(sy.min()), int(sy.max()) + 1
     x0, x1 = int(xs_.min()), int(xs_.max()) + 1
     free = np.zeros((y1 - y0, x1 - x0), np.uint8)
@@ -235,14 +240,20 @@ def _seed_rest(
     free &= 1 - grown
     if int(free.sum()) < 2 * min_area_px:
         return []
+    contact = cv2.dilate(grown, np.ones((3, 3), np.uint8)) > 0
     n, lab, st, _ = cv2.connectedComponentsWithStats(free, connectivity=8)
     out = []
     for i in range(1, n):
         if st[i, cv2.CC_STAT_AREA] < 2 * min_area_px:
             continue
-        py, px = np.nonzero(lab == i)
-        py, px = py + y0, px + x0
-        out.append((float(z[py, px].max()), py, px))
+        ly, lx = np.nonzero(lab == i)
+        py, px = ly + y0, lx + x0
+        zr = z[py, px]
+        peak = float(zr.max())
+        touch = contact[ly, lx]
+        if np.any(touch) and peak < float(zr[touch].max()) + REST_RISE:
+            continue
+        out.append((peak, py, px))
     return out
 
 
