@@ -52,3 +52,6 @@ scheduling:
   margin_s: 0.15
   window_entry_margin_mm: 0.0
   window_exit_margin_mm: 20.0
+
+sorting:
+  divert: [uninspected]   # objects without a vision result go off the line at the diverter
