@@ -565,6 +565,9 @@ class LockstepRun:
             "objects": c["objects"],
             "objects_generated": len(self.specs),
             "objects_uninspected": c["uninspected"],
+            # Sorting: objects the cell decided to divert, and those sim_hw's gate
+            # really pushed off (truth).
+            "objects_diverted": {"decided": c["diverted"], "truth": len(self.plant.diverted)},
             "defects": {
                 "true": true_treatable,
                 "detected": detected,

@@ -83,3 +83,18 @@ def test_a_recipe_that_diverts_needs_a_cell_with_a_diverter() -> None:
         assert "sorting.divert" in str(exc) and "no diverter" in str(exc)
     else:
         raise AssertionError("a recipe that diverts was accepted by a cell without a diverter")
+
+
+def test_the_report_counts_decided_and_truly_diverted_objects(tmp_path: Path) -> None:
+    from controller.simulate import LockstepRun
+
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    assert DivertWhen.UNINSPECTED in recipe.sorting.divert  # the shipped recipe diverts
+    lr = LockstepRun(cell, recipe, 6, 7, tmp_path, gap_mm=(150.0, 350.0), write_files=False)
+    vision = FaultyVision(lr.ctrl.inspections)
+    vision.crashed = {1, 3}
+    lr.ctrl.inspections = vision
+    rep = lr.run().report
+    assert rep["objects_uninspected"] == 2
+    assert rep["objects_diverted"] == {"decided": 2, "truth": 2}
