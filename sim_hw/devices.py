@@ -20,6 +20,8 @@ from sim_hw.node import Send, SimNode, Value
 NS_PER_S: Final = 1_000_000_000
 DEFAULT_BANDWIDTH_HZ: Final = 40.0
 FOLLOWING_ERROR_DEFAULT_COUNTS: Final = 2000
+FOLLOWING_ERROR_DEFAULT_TIMEOUT_MS: Final = 10
+NS_PER_MS: Final = 1_000_000
 EXPONENT_BASE: Final = 10.0
 BRAKE_MARGIN: Final = 0.7
 """Share of the acceleration limit the position loop plans to brake with."""
@@ -212,6 +214,10 @@ class AxisDrive(Cia402Drive):
         self.limit_lo = -(1 << 31)
         self.limit_hi = (1 << 31) - 1
         self.fe_window = float(FOLLOWING_ERROR_DEFAULT_COUNTS)
+        self.fe_timeout_ns = FOLLOWING_ERROR_DEFAULT_TIMEOUT_MS * NS_PER_MS
+        self.fe_since_ns = -1
+        """Since when the error is outside the window (-1: inside)."""
+        self.t_ns = 0
         self.refresh_parameters()
 
     def statusword(self) -> int:
@@ -221,7 +227,9 @@ class AxisDrive(Cia402Drive):
         error = abs(self.reference - self.position)
         if state is _ENABLED and self.mode == _CSP:
             sw |= _SW_FOLLOWS
-            if error > self.fe_window:
+            # CiA 402: outside the window 0x6065 for longer than the time-out 0x6066.
+            since = self.fe_since_ns
+            if since >= 0 and self.t_ns - since >= self.fe_timeout_ns:
                 sw |= _SW_FOLLOWING_ERROR
         if self.limited:
             sw |= _SW_LIMIT
@@ -247,6 +255,7 @@ class AxisDrive(Cia402Drive):
         self.fe_window = float(
             self.get_int(o.FOLLOWING_ERROR_WINDOW) or FOLLOWING_ERROR_DEFAULT_COUNTS
         )
+        self.fe_timeout_ns = self.get_int(o.FOLLOWING_ERROR_TIMEOUT) * NS_PER_MS
 
     def on_state_change(self, before: DriveState, after: DriveState) -> None:
         if after is DriveState.OPERATION_ENABLED:
@@ -256,6 +265,7 @@ class AxisDrive(Cia402Drive):
         self.ref_start = self.ref_end = self.reference = self.position
         self.v_ff = 0.0
         self.extrapolating = False
+        self.fe_since_ns = -1
 
     def on_sync(self, t_ns: int) -> None:
         if self.sm.state is not _ENABLED or self.mode != _CSP:
@@ -344,6 +354,12 @@ class AxisDrive(Cia402Drive):
             v_new = hi
         self.position = position + 0.5 * (velocity + v_new) * dt_s
         self.velocity = v_new
+        self.t_ns = t_ns
+        if abs(r_end - self.position) > self.fe_window:
+            if self.fe_since_ns < 0:
+                self.fe_since_ns = t_ns
+        else:
+            self.fe_since_ns = -1
 
 
 class BeltDrive(Cia402Drive):
