@@ -136,7 +136,9 @@ class Daemon:
         faults = self.sched.drain_faults()
         text = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in faults) if faults else ()
         out = self.ctrl.update(self.adapter(img, text))
-        self.master.write(self.builder(out), ctx.now_ns)
+        # The time the SYNC really goes out (a late scan sends it late): the master
+        # measures the encoder's travel and the belt velocity between real SYNCs.
+        self.master.write(self.builder(out), time.monotonic_ns())
 
     def _housekeeping(self, ctx: TaskContext) -> None:
         now_s = (ctx.now_ns - self.t0_ns) / NS_PER_S
