@@ -4,6 +4,10 @@ Renders ``--objects`` seeded scenes (``sim_hw.scene``; the seed must not be one 
 shipped models were trained on, see ``config/models/*.json``), runs the pipeline on
 each bundle once per classifier, and scores against the renderer's ground truth:
 
+The scenes have the recipe's product size (``product_size``) and the pipeline its
+search box (``vision.max_object_height_mm``, length from the product size), as the
+running cell sets them (``controller.vision.training.settings_for``).
+
 * surface reconstruction error (mm; distance of points to the true surface): the
   triangulated stereo points, the closed surface where it was observed, and the whole
   closed surface including the filled-in unseen parts;
@@ -109,18 +113,21 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
 
     from controller.vision.calibration import Calibration
     from controller.vision.classifier import load_classifier
-    from controller.vision.pipeline import REPO_ROOT, VisionPipeline, default_settings
-    from controller.vision.training import match_detections, scenes
+    from controller.vision.pipeline import REPO_ROOT, VisionPipeline
+    from controller.vision.training import match_detections, recipe_named, scenes, settings_for
     from sim_hw.scene import CameraRig
 
     cv2.setNumThreads(1)
     calib_path = args.calib or REPO_ROOT / "config/calibration/sim_rig.yaml"
     calib = Calibration.load(calib_path)
     rig = CameraRig.default()
+    recipe = recipe_named(args.recipe)
     pipes = {}
     for kind in ("svm", "knn"):
-        st = default_settings(kind, args.recipe)
-        # Score every class: treat all (goals do not change the detections).
+        # The recipe's search box and sizes; every class treated (goals do not change
+        # the detections, and a defect-free object then has no goal only if it has no
+        # detection at all).
+        st = settings_for(recipe, kind, treat_all=True)
         clf = load_classifier(st.model_path(), st.model_sha256)
         pipes[kind] = VisionPipeline(calib, st, clf)
     raw_err: list[np.ndarray] = []
@@ -143,7 +150,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     defect_free_with_goals = {k: 0 for k in pipes}
     defect_free = 0
     t0 = time.perf_counter()
-    for _, bundle, gt in scenes(args.recipe, args.objects, args.seed, rig):
+    for _, bundle, gt in scenes(recipe.name, args.objects, args.seed, rig):
         if not gt.defects:
             defect_free += 1
         for k, pipe in pipes.items():
@@ -182,6 +189,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
         "objects": args.objects,
         "seed": args.seed,
         "recipe": args.recipe,
+        "product_height_mm": list(recipe.product_size.height_mm),
+        "max_object_height_mm": pipes["svm"].settings.max_object_height_mm,
         "calibration": str(calib_path),
         "defect_free_objects": defect_free,
         "surface": {

@@ -3,7 +3,10 @@
 Offline tools only (training, benchmark): they import ``sim_hw.scene`` for scenes and
 ground truth, which the running cell never does.
 
-* :func:`product_for` - the product range and defect mix of a recipe name.
+* :func:`recipe_named` - the recipe ``config/recipes/NAME.yaml``.
+* :func:`product_for` and :func:`settings_for` - the product size range and the
+  vision settings of a recipe, as the running cell takes them (so the scenes and the
+  search box of training and benchmark are those of the recipe).
 * :func:`render_dataset` - renders seeded objects (with :data:`TRAINING_MIX`, richer
   in relief defects than production), runs the pipeline without a classifier and
   labels each candidate region with the class of the true defect it lies on (or
@@ -21,9 +24,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.vision.classifier import NONE_CLASS
+from controller.configuration.recipe import Recipe, load_recipe
+from controller.vision.classifier import NONE_CLASS, pinned_sha256
 from controller.vision.defects import Candidate
-from controller.vision.pipeline import Analysis, VisionPipeline, VisionSettings
+from controller.vision.pipeline import (
+    DEFAULT_TREATMENTS,
+    REPO_ROOT,
+    Analysis,
+    VisionPipeline,
+    VisionSettings,
+)
 from sim_hw.objects import DefectMix, ProductRange, TuberSpec, generate_objects
 from sim_hw.scene import CameraRig, GroundTruth, render_scene
 
@@ -32,11 +42,57 @@ FloatArray = NDArray[np.float64]
 MATCH_SLACK_MM = 2.0
 
 
-def product_for(recipe: str) -> ProductRange:
-    """Size range of the product of a recipe (``potato`` or ``apple``)."""
-    if recipe.startswith("apple"):
-        return ProductRange(length_mm=(58.0, 80.0), width_mm=(58.0, 80.0), height_mm=(50.0, 70.0))
-    return ProductRange()
+# Room behind the longest object in the B search box (as the running cell sets it).
+SEARCH_LENGTH_MARGIN_MM = 20.0
+
+
+def recipe_named(recipe: str | Recipe) -> Recipe:
+    """The recipe ``config/recipes/<recipe>.yaml`` of the repository (a loaded
+    recipe is returned as it is)."""
+    if isinstance(recipe, Recipe):
+        return recipe
+    return load_recipe(REPO_ROOT / "config" / "recipes" / f"{recipe}.yaml")
+
+
+def product_for(recipe: str | Recipe) -> ProductRange:
+    """Size range of the product of a recipe (its ``product_size``)."""
+    ps = recipe_named(recipe).product_size
+    return ProductRange(ps.length_mm, ps.width_mm, ps.height_mm)
+
+
+def settings_for(
+    recipe: str | Recipe, classifier: str | None = None, treat_all: bool = False
+) -> VisionSettings:
+    """Vision settings of a recipe as the running cell builds them: classifier and
+    model, smallest defect, search box (height from ``vision``, length from the
+    product size), goal standoff, voxel and treatments. ``classifier`` picks the
+    shipped model ``config/models/<recipe>_<classifier>.skops`` (pinned by its
+    sidecar checksum) instead of the recipe's own; ``treat_all`` gives every class a
+    treatment (a benchmark then counts goals for every detection)."""
+    r = recipe_named(recipe)
+    v = r.vision
+    if classifier is None and v.model_file:
+        kind, model, sha = v.classifier.value, v.model_file, v.model_sha256
+    else:
+        classifier = classifier or v.classifier.value
+        kind, model = classifier, f"config/models/{r.name}_{classifier}.skops"
+        sha = pinned_sha256(REPO_ROOT / model)
+    treatments = (
+        dict(DEFAULT_TREATMENTS)
+        if treat_all
+        else {k: str(dc.treatment) for k, dc in r.defects.items()}
+    )
+    return VisionSettings(
+        classifier=kind,
+        model_file=model,
+        model_sha256=sha,
+        min_defect_diameter_mm=v.min_defect_diameter_mm,
+        max_object_height_mm=v.max_object_height_mm,
+        max_object_length_mm=r.product_size.length_mm[1] + SEARCH_LENGTH_MARGIN_MM,
+        l_offset_mm=r.treatment.l_offset_mm,
+        voxel_mm=r.planning.voxel_mm,
+        treatments=treatments,
+    )
 
 
 # Training sees relief defects (faint in the LED images) more often than production.
@@ -49,8 +105,8 @@ TRAINING_MIX = DefectMix(
 def scenes(
     recipe: str, n: int, seed: int, rig: CameraRig, mix: DefectMix | None = None
 ) -> Iterator[tuple[TuberSpec, object, GroundTruth]]:
-    """``n`` seeded (tuber, bundle, ground truth) triples for ``recipe`` (default
-    defect mix: the production one of ``sim_hw.objects``)."""
+    """``n`` seeded (tuber, bundle, ground truth) triples for ``recipe`` (its product
+    size; default defect mix: the production one of ``sim_hw.objects``)."""
     rng = np.random.default_rng(seed)
     objs = generate_objects(rng, n, product_for(recipe), mix or DefectMix(), (30.0, 60.0))
     for i, obj in enumerate(objs):
@@ -82,8 +138,9 @@ class Dataset:
 
 
 def render_dataset(recipe: str, n: int, seed: int, rig: CameraRig) -> Dataset:
-    """Candidate features and labels from ``n`` rendered objects."""
-    pipe = VisionPipeline(rig.calibration, VisionSettings(), None, load_model=False)
+    """Candidate features and labels from ``n`` rendered objects (the recipe's
+    product size and search box)."""
+    pipe = VisionPipeline(rig.calibration, settings_for(recipe), None, load_model=False)
     feats: list[FloatArray] = []
     labels: list[str] = []
     for _, bundle, gt in scenes(recipe, n, seed, rig, TRAINING_MIX):
