@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: knn
   model_file: config/models/apple_knn.skops
-  model_sha256: ebf472317ba5f352900fc8b0d31023abb5f8736f897a53439e4545662fd340dc
+  model_sha256: bd850c404bddb4d6a1ec680526c92d31928e823ec1e2f8f754224065d618deda
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 90.0
   timeout_s: 0.6

@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: svm
   model_file: config/models/potato_svm.skops
-  model_sha256: f7b6b25d1ca9e332cdff737723667ef22b20a25750b6747e00281c3fa1573c39
+  model_sha256: e3106d4b8af1f005673eb73daa9da113b7d740889256a2669f856141bc9385ba
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 60.0
   timeout_s: 0.6
