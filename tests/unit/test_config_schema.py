@@ -11,6 +11,8 @@ from controller.configuration.schema import MAX_FILE_BYTES, ConfigError, parse_y
 
 ROOT = Path(__file__).resolve().parents[2]
 POTATO = (ROOT / "config" / "recipes" / "potato.yaml").read_text()
+POTATO_LINES = POTATO.count("\n")
+"""Lines of the shipped potato recipe (text appended to it starts after them)."""
 SHOWN = "config/recipes/potato.yaml"
 
 
@@ -73,13 +75,14 @@ BROKEN: list[tuple[str, str, list[str]]] = [
     (
         "duplicate section",
         POTATO + "\nbelt:\n  speed_mm_s: 300\n",
-        ["belt: duplicate key (line 6, again at line 56)"],
+        [f"belt: duplicate key (line 6, again at line {POTATO_LINES + 2})"],
     ),
     (
         "two documents",
         POTATO + "---\nname: x\n",
         [
-            "not valid YAML at line 55, column 1: expected a single document in the stream,"
+            f"not valid YAML at line {POTATO_LINES + 1}, column 1: expected a single document"
+            " in the stream,"
             " but found another document"
         ],
     ),
