@@ -9,6 +9,7 @@ and recorded as missed, never finished blind.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from controller.cell.statemachine import CellState
@@ -23,12 +24,24 @@ GAP_SLOTS = 4
 MAX_GAPS = 12
 
 
+def _lockstep(tmp_path: Path, objects: int) -> LockstepRun:
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    return LockstepRun(cell, recipe, objects, 5, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
+
+
+def _replace_scan(lr: LockstepRun, body: Callable[[TaskContext], None]) -> None:
+    """Run ``body`` instead of the scan task (it calls the original when it wants)."""
+    for runner in lr.sched._runners:
+        if runner.name == "scan":
+            runner.body = body
+
+
 def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
     tmp_path: Path,
 ) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
-    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
-    lr = LockstepRun(cell, recipe, 10, 5, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
+    lr = _lockstep(tmp_path, 10)
+    cell = lr.cell
     state = {"skip": 0, "next_ok_t": 0.0, "gaps": 0, "in_process": 0, "in_approach": 0}
     steps: list[tuple[float, tuple[float, ...]]] = []
     last_t = [0.0]
@@ -59,9 +72,7 @@ def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
             state["skip"] = GAP_SLOTS
             state["next_ok_t"] = c.t_s + 0.4
 
-    for runner in lr.sched._runners:
-        if runner.name == "scan":
-            runner.body = lossy_scan
+    _replace_scan(lr, lossy_scan)
 
     res = lr.run()
     rep = res.report
@@ -84,9 +95,8 @@ def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
 def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
     tmp_path: Path,
 ) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
-    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
-    lr = LockstepRun(cell, recipe, 8, 5, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
+    lr = _lockstep(tmp_path, 8)
+    cell = lr.cell
     gap = cell.cycle.watchdog_sensitivity + 3
     state: dict[str, object] = {"skip": 0}
     scan = lr._scan_task
@@ -108,9 +118,7 @@ def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
         if isinstance(fault, tuple) and "reset" not in state and c.t_s > fault[0] + 0.5:
             state["reset"] = c.request_reset()
 
-    for runner in lr.sched._runners:
-        if runner.name == "scan":
-            runner.body = lossy_scan
+    _replace_scan(lr, lossy_scan)
     res = lr.run()
     t_fault, text, jet, spindle = state["fault"]  # type: ignore[misc]
     assert f"{gap} scans lost in a row" in text
