@@ -410,6 +410,8 @@ class LockstepRun:
         report_start = self.master.start_up(self.clock.now_ns, self._wait)
         startup_s = (self.clock.now_ns() - BOOT_DELAY_NS) / NS_PER_S
         self._t0_ns = self.clock.now_ns()
+        if self.trace is not None:
+            self.trace.tally_from(self._t0_ns)
         self.adapter.t0_ns = self._t0_ns
         self.oracle.t0_ns = self._t0_ns
         lay = self.cell.layout
@@ -641,116 +643,12 @@ class LockstepRun:
         return dict(self.oracle.shifts)
 
     def _bus_load(self) -> float | None:
-        """Worst-case bus load (%, with full bit stuffing) over the cyclic phase of the trace."""
+        """Worst-case bus load (%, with full bit stuffing) over the cyclic phase of the
+        trace, tallied by the trace recorder as it wrote the frames."""
         if self.trace is None:
             return None
-        path = self.out / "trace.log"
-        t_start = (self._t0_ns - 0) / NS_PER_S
-        tally = _bus_bits_regular(path.read_bytes(), t_start)
-        if tally is None:
-            tally = _bus_bits_lines(path, t_start)
-        bits, t_first, t_last = tally
-        if t_first is None or t_last is None or t_last <= t_first:
-            return None
-        return _r(100.0 * bits / ((t_last - t_first) * self.cell.bus.bitrate))
-
-
-BusTally = tuple[int, float | None, float | None]
-"""Worst-case bits of the frames at or after the start time, first and last frame time."""
-
-
-def _bus_bits_lines(path: Path, t_start: float) -> BusTally:
-    """The trace's bus tally, line by line (any canutils log)."""
-    from drivers.busload import frame_bits_worst
-
-    bits = 0
-    t_first = t_last = None
-    with open(path, encoding="ascii") as f:
-        for line in f:
-            ts_text, _, rest = line.partition(" ")
-            t = float(ts_text.strip("()"))
-            if t < t_start:
-                continue
-            frame = rest.split(" ")[1]
-            ident, _, data = frame.partition("#")
-            if data == "R":
-                data = ""
-            bits += frame_bits_worst(len(data) // 2, extended=len(ident) > 3)
-            t_first = t if t_first is None else t_first
-            t_last = t
-    return bits, t_first, t_last
-
-
-_TS_MAX_CHARS = 32
-_TS_CHARS = np.zeros(256, dtype=np.bool_)
-_TS_CHARS[np.frombuffer(b"0123456789.", dtype=np.uint8)] = True
-
-
-def _bus_bits_regular(raw: bytes, t_start: float) -> BusTally | None:
-    """The same tally as :func:`_bus_bits_lines`, vectorised, for a trace whose every
-    line reads ``(<digits.digits>) <iface> <ident>#<data> <dir>``; None for any other
-    trace (the caller then reads it line by line)."""
-    from drivers.busload import frame_bits_worst
-
-    buf = np.frombuffer(raw, dtype=np.uint8)
-    if buf.size == 0 or buf[-1] != ord("\n") or int(buf.max()) >= 128 or ord("\r") in raw:
-        return None
-    ends = np.flatnonzero(buf == ord("\n"))
-    n = ends.size
-    starts = np.empty(n, dtype=np.int64)
-    starts[0] = 0
-    starts[1:] = ends[:-1] + 1
-    spaces = np.flatnonzero(buf == ord(" "))
-    hashes = np.flatnonzero(buf == ord("#"))
-    if spaces.size != 3 * n or hashes.size != n:
-        return None
-    sp = spaces.reshape(n, 3)
-    # exactly three spaces and one '#' per line, the '#' inside the frame field
-    if not (
-        np.all(sp[:, 0] > starts)
-        and np.all(sp[:, 2] < ends)
-        and np.all(hashes > sp[:, 1])
-        and np.all(hashes < sp[:, 2])
-    ):
-        return None
-    if not (np.all(buf[starts] == ord("(")) and np.all(buf[sp[:, 0] - 1] == ord(")"))):
-        return None
-    ts_len = sp[:, 0] - starts - 2
-    width = int(ts_len.max())
-    if int(ts_len.min()) < 1 or width > _TS_MAX_CHARS:
-        return None
-    # the time stamps as fixed-width byte strings (zero padded), parsed once per change
-    inside = np.arange(width)[None, :] < ts_len[:, None]
-    chars = np.empty((n, width), dtype=np.uint8)
-    last = buf.size - 1
-    for j in range(width):
-        chars[:, j] = buf[np.minimum(starts + (1 + j), last)]
-    chars[~inside] = 0
-    stamps = chars.view(f"S{width}").ravel()
-    change = np.empty(n, dtype=np.bool_)
-    change[0] = True
-    np.not_equal(stamps[1:], stamps[:-1], out=change[1:])
-    if not np.all(_TS_CHARS[chars[change]] | ~inside[change]):
-        return None
-    try:
-        distinct = stamps[change].astype(np.float64)
-    except ValueError:
-        return None
-    times = distinct[np.cumsum(change) - 1]
-    keep = times >= t_start
-    if not keep.any():
-        return 0, None, None
-    ident_len = hashes - sp[:, 1] - 1
-    data_len = sp[:, 2] - hashes - 1
-    remote = (data_len == 1) & (buf[hashes + 1] == ord("R"))
-    dlc = np.where(remote, 0, data_len // 2)[keep]
-    ext = (ident_len > 3)[keep]
-    kinds, counts = np.unique(dlc * 2 + ext, return_counts=True)
-    bits = 0
-    for kind, count in zip(kinds.tolist(), counts.tolist(), strict=True):
-        bits += count * frame_bits_worst(kind // 2, extended=bool(kind % 2))
-    kept = times[keep]
-    return bits, float(kept[0]), float(kept[-1])
+        load = self.trace.tally().load_pct(self.cell.bus.bitrate)
+        return None if load is None else _r(load)
 
 
 def _as_treated(tr: TreatmentTrace) -> Any:

@@ -18,6 +18,7 @@ from typing import IO, Any, Final
 import can
 
 from controller.configuration.cell import BusConfig, BusInterface
+from drivers.busload import frame_bits_worst
 from drivers.lockstep import Frame, LockstepHub
 
 NS_PER_S: Final = 1_000_000_000
@@ -84,8 +85,36 @@ def open_bus(
         raise BusOpenError(f"{bus.interface} bus {bus.channel}: cannot open: {exc}") from exc
 
 
-_Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool]
-"""A lockstep batch in the trace: (time prefix, frames, received, hub frames or pairs)."""
+_Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool, bool]
+"""A lockstep batch in the trace: (time prefix, frames, received, hub frames or pairs,
+tallied)."""
+_EXT: Final = 16
+"""Tally slot offset of extended-identifier frames (slots 0..8 standard, 16..24 extended)."""
+
+
+class BusTally:
+    """Worst-case bits of the frames a :class:`TraceRecorder` wrote from a start time on,
+    and the time of the first and the last of them as the trace file gives it (s)."""
+
+    def __init__(self, bits: int, t_first_s: float | None, t_last_s: float | None) -> None:
+        self.bits = bits
+        self.t_first_s = t_first_s
+        self.t_last_s = t_last_s
+
+    def load_pct(self, bitrate: int) -> float | None:
+        """Bus load (%) at ``bitrate`` bit/s between the first and the last frame."""
+        if self.t_first_s is None or self.t_last_s is None or self.t_last_s <= self.t_first_s:
+            return None
+        return 100.0 * self.bits / ((self.t_last_s - self.t_first_s) * bitrate)
+
+
+def _slot(msg: can.Message) -> int:
+    """The tally slot of a frame: as its trace line reads (error frames are written with
+    an extended identifier and no data, remote frames without data)."""
+    if msg.is_error_frame:
+        return _EXT
+    dlc = 0 if msg.is_remote_frame else len(msg.data)
+    return dlc + _EXT if msg.is_extended_id else dlc
 
 
 class TraceRecorder:
@@ -113,9 +142,42 @@ class TraceRecorder:
         """Lines not yet handed to the file, in order: formatted, or lockstep batches that
         are formatted when the file is written (together, in one tight loop)."""
         self._pending_lines = 0
+        self._tally_from_ns: int | None = None
+        self._tally_now = False
+        self._slots = [0] * (2 * _EXT)
+        """Frames tallied per slot: data length (standard) or ``_EXT`` + length."""
+        self._tally_first_ns: int | None = None
+        self._tally_last_ns: int | None = None
+
+    def tally_from(self, t_ns: int) -> None:
+        """Tally the bus bits of every frame recorded at or after ``t_ns`` (see
+        :meth:`tally`); frames recorded before stay out of it."""
+        self._tally_from_ns = t_ns
+        self._tally_now = self._last_t_ns >= t_ns
+
+    def tally(self) -> BusTally:
+        """Worst-case bits (error frames as extended frames without data, remote frames
+        as frames without data) of the frames tallied since :meth:`tally_from`; what
+        :func:`drivers.busload.frame_bits_worst` gives for each line of the file."""
+        self._spill()
+        bits = 0
+        for slot, count in enumerate(self._slots):
+            if count:
+                bits += count * frame_bits_worst(slot % _EXT, extended=slot >= _EXT)
+        return BusTally(
+            bits, self._file_time(self._tally_first_ns), self._file_time(self._tally_last_ns)
+        )
+
+    def _file_time(self, t_ns: int | None) -> float | None:
+        if t_ns is None:
+            return None
+        sec, usec = divmod((t_ns - self.start_ns) // NS_PER_US, 1_000_000)
+        return float(f"{sec}.{usec:06d}")
 
     def _set_time(self, t_ns: int) -> None:
         self._last_t_ns = t_ns
+        if self._tally_from_ns is not None and t_ns >= self._tally_from_ns:
+            self._tally_now = True
         sec, usec = divmod((t_ns - self.start_ns) // NS_PER_US, 1_000_000)
         self._prefix = f"({sec}.{usec:06d}) {self.channel} "
 
@@ -142,7 +204,18 @@ class TraceRecorder:
         if t_ns != self._last_t_ns:
             self._set_time(t_ns)
         self.frames += 1
+        if self._tally_now:
+            self._tally_message(msg, t_ns)
         self._append(self._message_line(self._prefix, msg, rx))
+
+    def _tally_message(self, msg: can.Message, t_ns: int) -> None:
+        self._slots[_slot(msg)] += 1
+        self._tallied(t_ns)
+
+    def _tallied(self, t_ns: int) -> None:
+        if self._tally_first_ns is None:
+            self._tally_first_ns = t_ns
+        self._tally_last_ns = t_ns
 
     def record_data(self, arbitration_id: int, data: bytes, t_ns: int, rx: bool) -> None:
         """Fast path of :meth:`record` for a classical data frame with an 11-bit id."""
@@ -151,6 +224,9 @@ class TraceRecorder:
         if t_ns != self._last_t_ns:
             self._set_time(t_ns)
         self.frames += 1
+        if self._tally_now:
+            self._slots[len(data)] += 1
+            self._tallied(t_ns)
         ident = self._ids.get(arbitration_id) or self._ident(arbitration_id)
         self._append(f"{self._prefix}{ident}{data.hex().upper()}{' R' if rx else ' T'}\n")
 
@@ -163,7 +239,9 @@ class TraceRecorder:
             self._set_time(t_ns)
         n = len(frames)
         self.frames += n
-        self._pending.append((self._prefix, frames, rx, True))
+        if self._tally_now and n:
+            self._tallied(t_ns)
+        self._pending.append((self._prefix, frames, rx, True, self._tally_now))
         self._pending_lines += n
         if self._pending_lines >= TRACE_BATCH_LINES:
             self._spill()
@@ -176,7 +254,9 @@ class TraceRecorder:
             self._set_time(t_ns)
         n = len(sent)
         self.frames += n
-        self._pending.append((self._prefix, sent.copy(), False, False))
+        if self._tally_now and n:
+            self._tallied(t_ns)
+        self._pending.append((self._prefix, sent.copy(), False, False, self._tally_now))
         self._pending_lines += n
         if self._pending_lines >= TRACE_BATCH_LINES:
             self._spill()
@@ -196,21 +276,28 @@ class TraceRecorder:
     def _format_pending(self) -> list[str]:
         out: list[str] = []
         ids = self._ids
+        slots = self._slots
         for item in self._pending:
             if isinstance(item, str):
                 out.append(item)
                 continue
-            prefix, batch, rx, hub_frames = item
+            prefix, batch, rx, hub_frames, tallied = item
             end = " R\n" if rx else " T\n"
             if hub_frames:
                 for _, arbitration_id, data, _, full in batch:  # type: ignore[misc]
                     if full is not None:
+                        if tallied:
+                            slots[_slot(full)] += 1
                         out.append(self._message_line(prefix, full, rx))
                         continue
+                    if tallied:
+                        slots[len(data)] += 1
                     ident = ids.get(arbitration_id) or self._ident(arbitration_id)
                     out.append(f"{prefix}{ident}{data.hex().upper()}{end}")
             else:
                 for arbitration_id, data in batch:  # type: ignore[misc]
+                    if tallied:
+                        slots[len(data)] += 1
                     ident = ids.get(arbitration_id) or self._ident(arbitration_id)
                     out.append(f"{prefix}{ident}{data.hex().upper()}{end}")
         return out

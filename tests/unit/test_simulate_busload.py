@@ -1,50 +1,89 @@
-"""The lockstep report's bus load: the vectorised tally equals the line-by-line one."""
+"""The lockstep report's bus load: the trace recorder's tally equals the file's."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
-from controller.simulate import _bus_bits_lines, _bus_bits_regular
+from drivers.bus import TraceRecorder
+from drivers.busload import frame_bits_worst, trace_bits_worst
+
+NS_PER_S = 1_000_000_000
 
 
-def _trace(rng: np.random.Generator, lines: int) -> str:
-    out = []
-    t = 0.1
-    for _ in range(lines):
+def _record(rec: TraceRecorder, rng: np.random.Generator, calls: int, t_ns: int) -> int:
+    """Random traffic through every recording path, times from ``t_ns`` in 0-2 ms
+    steps; returns the last time."""
+    for _ in range(calls):
         if rng.random() < 0.3:
-            t += float(rng.choice([0.0005, 0.002, 0.000001]))
-        ident = f"{int(rng.integers(0, 0x7FF)):03X}"
-        if rng.random() < 0.05:
-            ident = f"{int(rng.integers(0, 1 << 29)):08X}"
+            t_ns += int(rng.choice([500_000, 2_000_000, 1_000]))
+        kind = rng.random()
         dlc = int(rng.integers(0, 9))
-        data = "R" if rng.random() < 0.05 else bytes(rng.integers(0, 256, dlc)).hex().upper()
-        out.append(f"({t:.6f}) can0 {ident}#{data} {'RT'[int(rng.integers(0, 2))]}\n")
-    return "".join(out)
-
-
-@pytest.mark.parametrize("t_start", [0.0, 0.1, 0.1005, 0.35, 1e9])
-def test_regular_trace_tally_matches_line_by_line(tmp_path: Path, t_start: float) -> None:
-    path = tmp_path / "trace.log"
-    path.write_text(_trace(np.random.default_rng(1), 3000), encoding="ascii")
-    fast = _bus_bits_regular(path.read_bytes(), t_start)
-    assert fast is not None
-    assert fast == _bus_bits_lines(path, t_start)
+        data = bytes(rng.integers(0, 256, dlc).astype(np.uint8))
+        ident = int(rng.integers(0, 0x7FF))
+        if kind < 0.15:
+            extended = bool(rng.random() < 0.5)
+            msg = can.Message(
+                arbitration_id=int(rng.integers(0, 1 << 29 if extended else 0x7FF)),
+                is_extended_id=extended,
+                is_remote_frame=bool(rng.random() < 0.3),
+                is_error_frame=bool(rng.random() < 0.2),
+                data=data,
+            )
+            rec.record(msg, t_ns, rx=bool(rng.random() < 0.5))
+        elif kind < 0.4:
+            rec.record_data(ident, data, t_ns, rx=bool(rng.random() < 0.5))
+        elif kind < 0.7:
+            sent = [(int(rng.integers(0, 0x7FF)), data) for _ in range(int(rng.integers(0, 5)))]
+            rec.record_sent(sent, t_ns)
+        else:
+            frames = []
+            for _ in range(int(rng.integers(0, 5))):
+                full = None
+                if rng.random() < 0.1:
+                    full = can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=data)
+                frames.append((t_ns, ident, data, 0, full))
+            rec.record_frames(frames, t_ns, rx=True)  # type: ignore[arg-type]
+    return t_ns
 
 
 @pytest.mark.parametrize(
-    "text",
-    [
-        "(0.100000) can0 701#00 R\n(0.200000) can0 080#\n",  # a line without direction
-        "(0.100000) can0 701#00 R\n\n",  # an empty line
-        "(0.100000) can0 701#00 R",  # no final newline
-        "(0.100000) can0 701#00 R\r\n",  # CRLF
-        "(0.1e0) can0 701#00 R\n",  # not plain digits
-        "0.100000 can0 701#00 R\n",  # no parentheses
-        "(0.100000) can0 70100 R\n(0.200000) can0 7#01#0 R\n",  # '#' misplaced
-    ],
+    ("before", "gap_ns", "late_ns"),
+    [(0, 0, 0), (400, 1_000, 0), (400, 2_000_000, 0), (400, 1_000, 500_000), (400, 1_000, 10**15)],
 )
-def test_irregular_traces_are_left_to_the_line_reader(text: str) -> None:
-    assert _bus_bits_regular(text.encode("ascii"), 0.0) is None
+def test_recorder_tally_matches_the_written_trace(
+    tmp_path: Path, before: int, gap_ns: int, late_ns: int
+) -> None:
+    """Frames recorded before ``tally_from`` or earlier than its time stay out of the
+    tally, as they do when the file is read from that time on."""
+    path = tmp_path / "trace.log"
+    rec = TraceRecorder(path)
+    rng = np.random.default_rng(1)
+    last_ns = _record(rec, rng, before, 100_000_000)
+    t_start_ns = last_ns + gap_ns + late_ns
+    rec.tally_from(t_start_ns)
+    _record(rec, rng, 3000, last_ns + gap_ns)
+    rec.close()
+    tally = rec.tally()
+    assert (tally.bits, tally.t_first_s, tally.t_last_s) == trace_bits_worst(
+        path, t_start_ns / NS_PER_S
+    )
+    if late_ns < 10**15:
+        assert tally.bits > 0
+    else:
+        assert tally.bits == 0 and tally.t_first_s is None
+
+
+def test_load_is_bits_over_the_span_at_the_bit_rate(tmp_path: Path) -> None:
+    rec = TraceRecorder(tmp_path / "trace.log")
+    rec.tally_from(0)
+    rec.record_data(0x181, bytes(8), 1_000_000, rx=True)
+    assert rec.tally().load_pct(1_000_000) is None  # one instant: no span
+    rec.record_sent([(0x201, bytes(8)), (0x080, b"")], 2_000_000)
+    rec.close()
+    bits = 2 * frame_bits_worst(8) + frame_bits_worst(0)
+    assert bits == 2 * 135 + 55
+    assert rec.tally().load_pct(1_000_000) == pytest.approx(100.0 * bits / (0.001 * 1_000_000))
