@@ -47,6 +47,7 @@ from controller.configuration.recipe import (
 from controller.configuration.schema import ConfigError
 from controller.goals import InspectionStatus, ObjectInspection, Treatment
 from controller.ops.records import RecordWriter
+from controller.runtime import rtsetup
 from controller.runtime.clock import VirtualClock
 from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec
 from drivers.bus import TraceRecorder
@@ -315,6 +316,7 @@ class LockstepRun:
         self._t0_ns = 0
         self._last_d = self.plant.placed[-1].d_mm if self.plant.placed else 0.0
         self._done = False
+        self._gc_controlled = False
 
     def _recipe_named(self, name: str) -> Recipe:
         return self.ctrl.recipes.get(name, self.recipe)
@@ -383,6 +385,8 @@ class LockstepRun:
     def _housekeeping(self, ctx: TaskContext) -> None:
         self.oracle.process(self._t_s(ctx.now_ns))
         self._drain_events()
+        if self._gc_controlled:
+            rtsetup.collect_garbage(0)
 
     def _drain_events(self) -> None:
         evs = list(self.ctrl.events)
@@ -405,6 +409,19 @@ class LockstepRun:
             self.plant.step(self.clock.now_ns())
 
     def run(self) -> RunResult:
+        """The production run, with the daemon's garbage-collection policy: start-up
+        objects frozen, automatic collection off, a young-generation collection in
+        each housekeeping cycle (:class:`controller.runtime.rtsetup.ProcessRt`)."""
+        gc_rt = rtsetup.ProcessRt()
+        gc_rt.apply(mlockall=False, gc_policy="freeze_disable", switch_interval_us=0)
+        self._gc_controlled = True
+        try:
+            return self._run()
+        finally:
+            self._gc_controlled = False
+            gc_rt.restore()
+
+    def _run(self) -> RunResult:
         wall0 = time.perf_counter()
         self.plant.step(0)
         report_start = self.master.start_up(self.clock.now_ns, self._wait)

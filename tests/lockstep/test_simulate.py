@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 from pathlib import Path
 
@@ -35,8 +36,11 @@ def run20(cell, recipe, tmp_path_factory):  # type: ignore[no-untyped-def]
     states: list[str] = []
     tool_outside: list[bool] = []
     plant = lr.plant
+    gc_before = (gc.isenabled(), gc.get_freeze_count())
+    gc_during: set[bool] = set()
 
     def watch() -> None:
+        gc_during.add(gc.isenabled())
         st = lr.ctrl.sm.state
         states.append(str(st))
         if st in (CellState.APPROACH, CellState.WAIT, CellState.NEXT):
@@ -45,7 +49,17 @@ def run20(cell, recipe, tmp_path_factory):  # type: ignore[no-untyped-def]
 
     lr.after_plant_step.append(watch)
     res = lr.run()
+    lr.gc_seen = (gc_before, gc_during, (gc.isenabled(), gc.get_freeze_count()))
     return lr, res, states, tool_outside
+
+
+def test_run_collects_garbage_as_the_daemon_and_restores_the_collector(run20) -> None:  # type: ignore[no-untyped-def]
+    """Automatic collection is off during the run (the daemon's policy: start-up
+    objects frozen, young collections in housekeeping) and as before afterwards."""
+    lr, _res, _states, _ = run20
+    before, during, after = lr.gc_seen
+    assert during == {False}
+    assert after == before
 
 
 def test_twenty_objects_are_tracked_treated_and_recorded(run20) -> None:  # type: ignore[no-untyped-def]
