@@ -262,8 +262,6 @@ class _Scratch(threading.local):
 
 
 _SCRATCH = _Scratch()
-_BLANK_COST = np.array([np.inf, -np.inf])
-"""Cost before a search, by blocked (0 free, 1 blocked)."""
 
 
 def _octile_to(pad: _Padded, idx: npt.NDArray[np.int64], goal: Cell) -> npt.NDArray[np.float64]:
@@ -353,7 +351,9 @@ class _Front:
         # costs before the search: inf on free cells, -inf on blocked ones (so that no
         # candidate cost ever improves on a blocked cell)
         cost = _SCRATCH.float64("cost" + slot, pad.size)
-        np.take(_BLANK_COST, pad.blocked.view(np.uint8), out=cost, mode="clip")
+        # (0.5 - blocked) * inf: +inf free, -inf blocked, in two cheap passes
+        np.subtract(0.5, pad.blocked.view(np.uint8), out=cost)
+        np.multiply(cost, np.inf, out=cost)
         self.cost = cost
         # read only where a search of this front wrote it
         self.parent = _SCRATCH.int64("parent" + slot, pad.size)
