@@ -71,6 +71,47 @@ class _RxPdo:
     """Every mapped object is outside the communication area (plain store + on_write)."""
     hooked: tuple[bool, ...] = ()
     """Per entry: the device's :meth:`SimNode.on_write` wants to see writes of it."""
+    store: Callable[[bytes], None] | None = None
+    """For a device-only RPDO: stores the unpacked values in mapping order, each followed
+    by ``on_write`` where hooked (see :func:`_storer`)."""
+
+
+def _storer(node: SimNode, pdo: _RxPdo) -> Callable[[bytes], None]:
+    """The store of a device-only RPDO's data, unrolled for the usual one or two entries."""
+    values = node.values
+    unpack = pdo.codec.unpack
+    pairs = tuple(zip(pdo.entries, pdo.hooked, strict=True))
+    if len(pairs) == 1:
+        ((k0, h0),) = pairs
+
+        def store1(data: bytes) -> None:
+            (v0,) = unpack(data)
+            values[k0] = v0
+            if h0:
+                node.on_write(k0[0], k0[1], v0)
+
+        return store1
+    if len(pairs) == 2:
+        (k0, h0), (k1, h1) = pairs
+
+        def store2(data: bytes) -> None:
+            v0, v1 = unpack(data)
+            values[k0] = v0
+            if h0:
+                node.on_write(k0[0], k0[1], v0)
+            values[k1] = v1
+            if h1:
+                node.on_write(k1[0], k1[1], v1)
+
+        return store2
+
+    def store(data: bytes) -> None:
+        for (key, hooked), value in zip(pairs, unpack(data), strict=True):
+            values[key] = value
+            if hooked:
+                node.on_write(key[0], key[1], value)
+
+    return store
 
 
 @dataclass(slots=True)
@@ -370,7 +411,7 @@ class SimNode:
                     entries = self._mapping(o.RPDO_MAP_BASE + n)
                     codes = "<" + "".join(self._code(i, s) for i, s in entries)
                     hooks = self._write_hooks
-                    self._rpdos[cob & o.COB_ID_MASK_11BIT] = _RxPdo(
+                    rp = _RxPdo(
                         cob & o.COB_ID_MASK_11BIT,
                         self.get_int(comm, o.PDO_COMM_TRANSMISSION_TYPE),
                         struct.Struct(codes),
@@ -378,6 +419,9 @@ class SimNode:
                         device_only=all(i >= COMM_AREA_END for i, _ in entries),
                         hooked=tuple(hooks is None or i in hooks for i, _ in entries),
                     )
+                    if rp.device_only:
+                        rp.store = _storer(self, rp)
+                    self._rpdos[rp.cob_id] = rp
         self._sync_tpdos = [
             p for p in self._tpdos if _SYNC_EVERY <= p.transmission_type <= _SYNC_MAX
         ]
@@ -443,17 +487,10 @@ class SimNode:
             self._apply(pdo, data)
 
     def _apply(self, pdo: _RxPdo, data: bytes) -> None:
-        if pdo.device_only:
+        if pdo.store is not None:
             # set_value without the communication-area checks (none of these is there),
             # and on_write only for the objects the device reacts to.
-            values = self.values
-            on_write = self.on_write
-            for key, hooked, value in zip(
-                pdo.entries, pdo.hooked, pdo.codec.unpack(data), strict=True
-            ):
-                values[key] = value
-                if hooked:
-                    on_write(key[0], key[1], value)
+            pdo.store(data)
             return
         for (index, sub), value in zip(pdo.entries, pdo.codec.unpack(data), strict=True):
             self.set_value(index, sub, value)
@@ -488,15 +525,8 @@ class SimNode:
         for rp in self._sync_rpdos:
             if rp.pending is not None:
                 data, rp.pending = rp.pending, None
-                if rp.device_only:
-                    # _apply() inlined (the device-only case).
-                    values = self.values
-                    for key, hooked, value in zip(
-                        rp.entries, rp.hooked, rp.codec.unpack(data), strict=True
-                    ):
-                        values[key] = value
-                        if hooked:
-                            self.on_write(key[0], key[1], value)
+                if rp.store is not None:
+                    rp.store(data)  # _apply() inlined (the device-only case)
                 else:
                     self._apply(rp, data)
         if self._reacts_to_sync:
