@@ -28,6 +28,8 @@ CAN_ERR_BUSERROR: Final = 0x00000080
 LOOPBACK: Final = "lo"
 TRACE_BATCH_LINES: Final = 2048
 """Trace lines formatted before they are written to the file together."""
+HEX_CACHE_MAX: Final = 4096
+"""Payload texts kept between batches (cleared beyond)."""
 
 
 class BusOpenError(RuntimeError):
@@ -138,6 +140,7 @@ class TraceRecorder:
         self._last_t_ns = -1
         self._prefix = ""
         self._ids: dict[int, str] = {}
+        self._hex: dict[bytes, str] = {}
         self._pending: list[str | _Batch] = []
         """Lines not yet handed to the file, in order: formatted, or lockstep batches that
         are formatted when the file is written (together, in one tight loop)."""
@@ -277,6 +280,11 @@ class TraceRecorder:
         out: list[str] = []
         ids = self._ids
         slots = self._slots
+        # Payloads repeat (SYNC, heartbeats, statuswords, outputs, axes at rest): their
+        # hex text is kept, up to a bound.
+        hexes = self._hex
+        if len(hexes) > HEX_CACHE_MAX:
+            hexes.clear()
         for item in self._pending:
             if isinstance(item, str):
                 out.append(item)
@@ -293,13 +301,19 @@ class TraceRecorder:
                     if tallied:
                         slots[len(data)] += 1
                     ident = ids.get(arbitration_id) or self._ident(arbitration_id)
-                    out.append(f"{prefix}{ident}{data.hex().upper()}{end}")
+                    text = hexes.get(data)
+                    if text is None:
+                        text = hexes[data] = data.hex().upper()
+                    out.append(f"{prefix}{ident}{text}{end}")
             else:
                 for arbitration_id, data in batch:  # type: ignore[misc]
                     if tallied:
                         slots[len(data)] += 1
                     ident = ids.get(arbitration_id) or self._ident(arbitration_id)
-                    out.append(f"{prefix}{ident}{data.hex().upper()}{end}")
+                    text = hexes.get(data)
+                    if text is None:
+                        text = hexes[data] = data.hex().upper()
+                    out.append(f"{prefix}{ident}{text}{end}")
         return out
 
     def flush(self) -> None:
