@@ -22,9 +22,9 @@ defect at ``p`` (its true belt frame) is therefore at ``p + (u + s_true) X`` in 
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,49 +32,75 @@ from numpy.typing import NDArray
 from sim_hw.objects import TuberSpec
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 
-@dataclass
 class CycleLog:
-    """Per-cycle truth, appended by the simulation driver (preallocated chunks)."""
+    """Per-cycle truth, appended by the simulation driver.
 
-    capacity: int = 1 << 16
-    n: int = 0
-    t_s: FloatArray = field(default_factory=lambda: np.zeros(0))
-    s_true: FloatArray = field(default_factory=lambda: np.zeros(0))
-    tool: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
-    jet: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    spindle: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    lateness_us: FloatArray = field(default_factory=lambda: np.zeros(0))
+    Rows go into growing ``array.array`` columns (an append costs a few tens of ns);
+    the numpy arrays :attr:`t_s`, :attr:`s_true`, :attr:`tool` (n x 3), :attr:`jet` and
+    :attr:`spindle` are built on first read after an append.
+    """
 
-    def __post_init__(self) -> None:
-        self._grow(self.capacity)
+    def __init__(self) -> None:
+        self._t = array("d")
+        self._s = array("d")
+        self._xyz = array("d")
+        self._jet = array("b")
+        self._spindle = array("b")
+        self._arrays: tuple[FloatArray, FloatArray, FloatArray, BoolArray, BoolArray] | None = None
 
-    def _grow(self, cap: int) -> None:
-        def g(a: NDArray[Any], shape: tuple[int, ...], dtype: type) -> NDArray[Any]:
-            b: NDArray[Any] = np.zeros(shape, dtype=dtype)
-            b[: self.n] = a[: self.n]
-            return b
-
-        self.t_s = g(self.t_s, (cap,), np.float64)
-        self.s_true = g(self.s_true, (cap,), np.float64)
-        self.tool = g(self.tool, (cap, 3), np.float64)
-        self.jet = g(self.jet, (cap,), bool)
-        self.spindle = g(self.spindle, (cap,), bool)
-        self.capacity = cap
+    @property
+    def n(self) -> int:
+        """Rows appended."""
+        return len(self._t)
 
     def append(
         self, t_s: float, s_true: float, tool: Sequence[float], jet: bool, spindle: bool
     ) -> None:
-        if self.n >= self.capacity:
-            self._grow(self.capacity * 2)
-        i = self.n
-        self.t_s[i] = t_s
-        self.s_true[i] = s_true
-        self.tool[i] = tool
-        self.jet[i] = jet
-        self.spindle[i] = spindle
-        self.n += 1
+        self._t.append(t_s)
+        self._s.append(s_true)
+        self._xyz.extend(tool)
+        self._jet.append(jet)
+        self._spindle.append(spindle)
+        self._arrays = None
+
+    def _built(self) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray, BoolArray]:
+        if self._arrays is None:
+            self._arrays = (
+                np.array(self._t, dtype=np.float64),
+                np.array(self._s, dtype=np.float64),
+                np.array(self._xyz, dtype=np.float64).reshape(-1, 3),
+                np.array(self._jet, dtype=np.bool_),
+                np.array(self._spindle, dtype=np.bool_),
+            )
+        return self._arrays
+
+    @property
+    def t_s(self) -> FloatArray:
+        """Time of each row (s)."""
+        return self._built()[0]
+
+    @property
+    def s_true(self) -> FloatArray:
+        """True belt travel (mm)."""
+        return self._built()[1]
+
+    @property
+    def tool(self) -> FloatArray:
+        """Actual tool position in the machine frame M (n x 3, mm)."""
+        return self._built()[2]
+
+    @property
+    def jet(self) -> BoolArray:
+        """Water jet on."""
+        return self._built()[3]
+
+    @property
+    def spindle(self) -> BoolArray:
+        """Spindle on."""
+        return self._built()[4]
 
 
 @dataclass(frozen=True)
