@@ -42,6 +42,7 @@ SNAP_MM_S2 = 1e-2
 EDGE_MARGIN_MM = 20.0
 """A belt-frame target is kept this far inside the X travel of the machine."""
 _ZERO3 = (0.0, 0.0, 0.0)
+_ZERO_LIST = [0.0, 0.0, 0.0]
 _OK = (Result.Working, Result.Finished)
 
 
@@ -406,6 +407,18 @@ class TrajectoryGenerator:
         """Advance one period; return the machine-frame setpoint (clamped to limits)."""
         inp = self._inp
         pred = belt.predicted()
+        if (
+            self.finished
+            and self.frame is Frame.MACHINE
+            and not self.braking
+            and self.position == self.target
+            and self.velocity == _ZERO_LIST
+            and self.acceleration == _ZERO_LIST
+            and self.target_velocity == _ZERO_LIST
+        ):
+            # At rest exactly on a still machine-frame target (parked): Ruckig would
+            # give this state back; it is not asked.
+            return self._commit(list(self.target), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], belt, pred)
         target, target_velocity = self._reachable_target(belt, pred)
         self._fill(
             inp,

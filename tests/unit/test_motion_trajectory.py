@@ -98,3 +98,27 @@ def test_water_jet_spiral_covers_the_disc_and_duration_estimate_is_close() -> No
     duration = len(pts) * PERIOD_S
     est = jet_duration_s(6.0, 2.0, 150.0)
     assert 0.6 * duration <= est <= 1.6 * duration
+
+
+def test_parked_tool_holds_the_target_exactly_and_moves_on_a_new_target() -> None:
+    """Parked on a machine-frame target, the setpoint stays exactly there at rest while
+    the belt runs on (no drift), and a new target starts a jerk-limited move at once."""
+    belt = BeltEstimate(0.0, 500.0, 0.004)
+    gen = TrajectoryGenerator(LIMITS, PERIOD_S)
+    gen.reset([600.0, 20.0, 150.0], belt)
+    park = [500.0, 0.0, 180.0]
+    gen.set_target_machine(park)
+    for k in range(1, 400):
+        belt.s_mm = 500.0 * k * PERIOD_S
+        gen.step(belt)
+        if gen.finished:
+            break
+    assert gen.finished
+    for k in range(400, 700):
+        belt.s_mm = 500.0 * k * PERIOD_S
+        assert gen.step(belt) == park
+        assert gen.velocity == [0.0, 0.0, 0.0] and gen.finished
+    gen.set_target_machine([520.0, 0.0, 180.0])
+    p = gen.step(belt)
+    assert not gen.finished
+    assert park[0] < p[0] < park[0] + 0.5 * LIMITS.jerk[0] * PERIOD_S**3  # jerk-limited start
