@@ -260,8 +260,21 @@ class _Scratch(threading.local):
             a = self.ints[name] = np.empty(size, dtype=np.int64)
         return a[:size]
 
+    def marks(self, name: str, size: int) -> npt.NDArray[np.int64]:
+        """An int64 array that holds zeros or marks of earlier searches only (see
+        :data:`_SEARCH_IDS`): zeros when new, never written by anything else."""
+        if size > _SCRATCH_MAX_CELLS:
+            return np.zeros(size, dtype=np.int64)
+        a = self.ints.get("marks:" + name)
+        if a is None or a.size < size:
+            a = self.ints["marks:" + name] = np.zeros(size, dtype=np.int64)
+        return a[:size]
+
 
 _SCRATCH = _Scratch()
+_SEARCH_IDS = itertools.count(1)
+"""Ids of front searches, increasing for the process: a cell's cost belongs to this
+search where its mark equals the search's id (no mark is ever reused)."""
 
 
 def _octile_to(pad: _Padded, idx: npt.NDArray[np.int64], goal: Cell) -> npt.NDArray[np.float64]:
@@ -348,16 +361,17 @@ class _Front:
         ]
         self.direct = _free_boxes(pad, self.target_pad, lo, hi)
         self.src = pad.index(source)
-        # costs before the search: inf on free cells, -inf on blocked ones (so that no
-        # candidate cost ever improves on a blocked cell)
-        cost = _SCRATCH.float64("cost" + slot, pad.size)
-        # (0.5 - blocked) * inf: +inf free, -inf blocked, in two cheap passes
-        np.subtract(0.5, pad.blocked.view(np.uint8), out=cost)
-        np.multiply(cost, np.inf, out=cost)
-        self.cost = cost
+        # Costs before the search are inf on free cells and -inf on blocked ones (so
+        # that no candidate cost ever improves on a blocked cell). They are written
+        # where the search first looks (see touch()), not over the whole grid: a cell's
+        # cost is this search's where its mark is this search's id.
+        self.cost = _SCRATCH.float64("cost" + slot, pad.size)
+        self.marks = _SCRATCH.marks("cost" + slot, pad.size)
+        self.search_id = next(_SEARCH_IDS)
         # read only where a search of this front wrote it
         self.parent = _SCRATCH.int64("parent" + slot, pad.size)
         self.cost[self.src] = 0.0
+        self.marks[self.src] = self.search_id
         self.open_idx = np.zeros(0, dtype=np.int64)
         self.open_ghf = np.zeros((0, 3))
         self.work = 0
@@ -365,6 +379,21 @@ class _Front:
         # best completion through a free box: (cost, node)
         self.done_cost, self.done_node = math.inf, -1
         self._push(np.array([self.src], dtype=np.int64), np.zeros(1))
+
+    def touch(self, idx: npt.NDArray[np.int64]) -> None:
+        """Give the cells ``idx`` their cost before the search unless this search has
+        written theirs already."""
+        fresh = idx[self.marks[idx] != self.search_id]
+        if fresh.size:
+            # (0.5 - blocked) * inf: +inf free, -inf blocked
+            self.cost[fresh] = (0.5 - self.pad.blocked[fresh]) * np.inf
+            self.marks[fresh] = self.search_id
+
+    def cost_at(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+        """This search's cost at the cells ``idx``."""
+        self.touch(idx)
+        out: npt.NDArray[np.float64] = self.cost[idx]
+        return out
 
     def _push(self, nodes: npt.NDArray[np.int64], costs: npt.NDArray[np.float64]) -> None:
         x, y, z = self.pad.coords(nodes)
@@ -422,6 +451,7 @@ class _Front:
         nb = (batch[:, None] + pad.offsets).ravel()
         cand = (batch_g[:, None] + pad.weights).ravel()
         src = np.repeat(batch, pad.offsets.size)
+        self.touch(nb)
         ok = cand < cost[nb] - _EPS
         nb, cand, src = nb[ok], cand[ok], src[ok]
         if nb.size:
@@ -479,7 +509,7 @@ def _astar(grid: BoolGrid, s: Cell, g: Cell) -> list[Cell]:
             break
         nodes, costs = front.expand(stamp)
         if nodes.size:
-            total = costs + other.cost[nodes]
+            total = costs + other.cost_at(nodes)
             k = int(np.argmin(total))
             if total[k] < best:
                 best, meet = float(total[k]), int(nodes[k])
