@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: knn
   model_file: config/models/apple_knn.skops
-  model_sha256: bd850c404bddb4d6a1ec680526c92d31928e823ec1e2f8f754224065d618deda
+  model_sha256: 44242b0123476db2106cbf7fd0435d95698e67730734695313872ffc70a1d799
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 90.0
   timeout_s: 0.6

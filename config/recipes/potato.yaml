@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: svm
   model_file: config/models/potato_svm.skops
-  model_sha256: e3106d4b8af1f005673eb73daa9da113b7d740889256a2669f856141bc9385ba
+  model_sha256: e7eb515f9b7eb73d3328edf7f3898e5c47466b293dfa2a86d93b3368e473e2ab
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 60.0
   timeout_s: 0.6

@@ -16,7 +16,9 @@ direction of +Z and along image x (about M's X: the raking LED lights from upstr
 a bump is bright on its upstream flank, a dent on its downstream one); equivalent
 diameter (mm) and area (mm^2); elongation; mean, min and max 3D deviation from the
 smooth surface (mm); the cosine between view ray and normal; the mean dL of the ring
-around the region.
+around the region; the mean relief slope; the largest and smallest relief of the laser
+dots (triangulated one by one) over the region grown by 2 px (mm), and how near a
+measured dot comes (1: a dot in it; ~0: none near, so no relief seen either way).
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ FEATURE_NAMES = (
     "view_cos",
     "ring_dL",
     "relief",
+    "dot_relief_max_mm",
+    "dot_relief_min_mm",
+    "dot_cover",
 )
 
 STRONG_SIGMA = 4.0
@@ -100,6 +105,9 @@ def find_candidates(
     module: int,
     min_area_px: int = 8,
     max_radius_px: float = 14.0,
+    relief_mm: NDArray[np.float32] | None = None,
+    relief_z: NDArray[np.float32] | None = None,
+    dot_cover: NDArray[np.float32] | None = None,
 ) -> list[Candidate]:
     """Candidate regions and their features in one registered view.
 
@@ -116,11 +124,21 @@ def find_candidates(
         module: module index (kept in the candidates).
         min_area_px: smallest strong core kept (px).
         max_radius_px: largest radius of a faint region around its seed's peak (px).
+        relief_mm, relief_z: (h, w) relief from the laser dots (mm, + outward, and in
+            robust spreads; see :mod:`controller.vision.dots`), zero where none; the
+            z adds to the image contrast, the mm give features.
+        dot_cover: (h, w) nearness of a measured dot (1 at a dot, falling off as its
+            relief does; zero where none).
     """
     inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     if inner.sum() < 50:
         return []
     res, z = residuals(led_bgr, inner)
+    if relief_mm is None or relief_z is None or dot_cover is None:
+        relief_mm = np.zeros(mask.shape, np.float32)
+        relief_z = relief_mm
+        dot_cover = relief_mm
+    z = np.sqrt(z * z + np.where(inner, relief_z, 0.0) ** 2).astype(np.float32)
     # Seeds away from the silhouette, where shading and the belt blur the colours.
     edge = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
     seed_ok = edge > RIM_PX
@@ -210,6 +228,8 @@ def find_candidates(
             region,
             inner,
             module,
+            relief_mm,
+            dot_cover,
         )
         if cand is not None:
             out.append(cand)
@@ -328,6 +348,8 @@ def _describe(
     region: NDArray[np.bool_],
     inner: NDArray[np.bool_],
     module: int,
+    relief_mm: NDArray[np.float32],
+    dot_cover: NDArray[np.float32],
 ) -> Candidate | None:
     pts = points_b[ys, xs].astype(np.float64)
     ok = np.isfinite(pts[:, 0])
@@ -361,6 +383,12 @@ def _describe(
     dip = float(np.sum(res[gy, gx, 0] * proj) / max(float(np.sum(np.abs(proj))), 1.0))
     projx = gx - cx
     dipx = float(np.sum(res[gy, gx, 0] * projx) / max(float(np.sum(np.abs(projx))), 1.0))
+    near = grown & inner_c
+    rel = relief_mm[y0:y1, x0:x1][near]
+    rel_max = float(rel.max()) if rel.size else 0.0
+    rel_min = float(rel.min()) if rel.size else 0.0
+    cover_px = dot_cover[y0:y1, x0:x1][near]
+    cover = float(cover_px.max()) if cover_px.size else 0.0
     ring = grown & ~reg_c & inner_c
     ring_dl = float(res[y0:y1, x0:x1, 0][ring].mean()) if np.any(ring) else 0.0
     dev = deviation_mm[ys, xs].astype(np.float64)
@@ -394,6 +422,9 @@ def _describe(
             vc,
             ring_dl,
             float(res[ys, xs, 3].mean()),
+            rel_max,
+            rel_min,
+            cover,
         ],
         dtype=np.float64,
     )

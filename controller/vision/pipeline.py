@@ -14,8 +14,12 @@ Per bundle:
    outside it are dropped (the belt's laser grid is ambiguous).
 3. Both modules' points merged in B; closed surface with the unseen parts filled
    and normals (:mod:`controller.vision.model3d`).
-4. Dense B points per pixel (holes filled), the LED image re-registered with them,
-   candidate regions and features (:mod:`controller.vision.defects`); SVM or KNN
+4. Dense B points per pixel (holes filled), the LED image re-registered with them;
+   the laser dots found to a fraction of a pixel in both rectified views and
+   triangulated one by one, each dot's height above a quadric through its neighbours
+   (relief, far finer than the SGBM field; :mod:`controller.vision.dots`); candidate
+   regions from the LED contrast and the dot relief, and their features
+   (:mod:`controller.vision.defects`); SVM or KNN
    (:mod:`controller.vision.classifier`); the two modules' detections of one defect
    merged; centroid (colour defects on the closed surface, relief defects on the
    measured one, then moved along the normal by a share of their size - stereo smooths
@@ -49,6 +53,13 @@ from controller.vision.bundle import BundleError, CaptureBundle
 from controller.vision.calibration import Calibration
 from controller.vision.classifier import NONE_CLASS, load_classifier, pinned_sha256, predict
 from controller.vision.defects import Candidate, find_candidates
+from controller.vision.dots import (
+    DotRelief,
+    detect_dots,
+    dot_relief,
+    match_dots,
+    relief_images,
+)
 from controller.vision.model3d import SurfaceModel, fit_surface
 from controller.vision.stereo import ModuleResult, SearchBox, StereoModuleRig
 
@@ -87,6 +98,11 @@ RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.12}
 # of the region's centroid (negative: downstream). A bump's region leans to its dark
 # downstream flank, a dent's to its dark upstream inner wall (same fit).
 UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.14, "dent": -0.10}
+# A detection made by one module alone needs at least this score (after the prior
+# shift). On development seeds 3 and 7 (120 objects, production mix) all 12 of the
+# SVM's false detections were single-view, 10 of them bumps scoring 0.62-0.64; of its
+# 85 true single-view detections 1 scored under 0.65.
+MIN_SINGLE_VIEW_SCORE = 0.65
 # Colour defects are put on the closed surface along their centroid's direction: the
 # laser dots are faint on dark and green skin, so their own measured points scatter
 # (mostly inwards) more than the surface fitted through all points.
@@ -180,6 +196,7 @@ class Analysis:
     candidates: list[Candidate]
     detections: list[Detection]
     timings_ms: dict[str, float]
+    dots: list[DotRelief] = field(default_factory=list)
 
 
 class VisionPipeline:
@@ -331,16 +348,19 @@ class VisionPipeline:
         tm["surface"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         candidates: list[Candidate] = []
+        dots: list[DotRelief] = []
         for rig, res, mask, level in zip(self.modules, results, masks, levels, strict=True):
             mod = self.calibration.modules[rig.module]
-            candidates += self._module_defects(
+            cands, dr = self._module_defects(
                 rig, res, mask, level, bundle.led[mod.left], model, pat, led
             )
+            candidates += cands
+            dots.append(dr)
         tm["defects"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         detections = self._classify_and_merge(candidates, model)
         tm["classify"] = (time.perf_counter() - t) * 1e3
-        return Analysis(model, points, results, candidates, detections, tm)
+        return Analysis(model, points, results, candidates, detections, tm, dots)
 
     # --- steps --------------------------------------------------------------------
 
@@ -386,7 +406,7 @@ class VisionPipeline:
         model: SurfaceModel,
         pat: float,
         led: float,
-    ) -> list[Candidate]:
+    ) -> tuple[list[Candidate], DotRelief]:
         h, w = res.disparity.shape
         disp = res.disparity
         valid = np.isfinite(disp) & mask0
@@ -455,6 +475,8 @@ class VisionPipeline:
         pr = rig.to_rect(np.stack([c, c + np.array([0.0, 0.0, 10.0])]))
         up = (pr[1, :2] / pr[1, 2]) - (pr[0, :2] / pr[0, 2])
         up = up / max(float(np.linalg.norm(up)), 1e-9)
+        dr = self._dot_relief(rig, res, mask0, model, pat)
+        relief_mm, relief_z, cover = relief_images(dr, (h, w))
         cands = find_candidates(
             reg,
             mask,
@@ -465,6 +487,9 @@ class VisionPipeline:
             view.reshape(h, w, 3).astype(np.float32),
             up,
             rig.module,
+            relief_mm=relief_mm,
+            relief_z=relief_z,
+            dot_cover=cover,
         )
         # Put each centroid back on the measured surface (the mean of a curved patch lies
         # inside it): keep its direction from the centre, take the measured radius of
@@ -472,7 +497,37 @@ class VisionPipeline:
         for cand in cands:
             ys, xs = cand.pixels
             cand.centroid_b = _onto_surface(cand.centroid_b, pts, model.centre_b, (ys, xs))
-        return cands
+        return cands, dr
+
+    def _dot_relief(
+        self,
+        rig: StereoModuleRig,
+        res: ModuleResult,
+        mask: NDArray[np.bool_],
+        model: SurfaceModel,
+        pat: float,
+    ) -> DotRelief:
+        """The window's laser dots triangulated one by one and their relief
+        (:mod:`controller.vision.dots`)."""
+        h, w = res.disparity.shape
+        lx, ly = detect_dots(res.rect_pattern)
+        iy = np.clip(np.rint(ly).astype(np.int64), 0, h - 1)
+        ix = np.clip(np.rint(lx).astype(np.int64), 0, w - 1)
+        on = mask[iy, ix]
+        lx, ly, iy, ix = lx[on], ly[on], iy[on], ix[on]
+        if res.rect_right.size == 0 or lx.size == 0:
+            none = np.zeros(0)
+            return dot_relief(none, none, none, np.zeros((0, 3)), model)
+        rx, ry = detect_dots(res.rect_right)
+        rx = rx + (res.right_x0 - res.x0)
+        disp = res.disparity
+        valid = np.isfinite(disp)
+        num = cv2.GaussianBlur(np.where(valid, disp, 0.0).astype(np.float32), (0, 0), 3.0)
+        den = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), 3.0)
+        prior = np.where(den > 0.1, num / np.maximum(den, 1e-6), np.nan)[iy, ix]
+        d = match_dots(lx, ly, rx, ry, prior)
+        pts = rig.rect_pixels_to_b(lx + res.x0, ly + res.y0, d, pat)
+        return dot_relief(lx, ly, d, pts, model)
 
     def _classify_and_merge(self, cands: list[Candidate], model: SurfaceModel) -> list[Detection]:
         if not cands or self.classifier is None:
@@ -513,6 +568,8 @@ class VisionPipeline:
             k = int(np.argmax(pr))
             cls = classes[k]
             if cls == NONE_CLASS:
+                continue
+            if len(members) == 1 and pr[k] < MIN_SINGLE_VIEW_SCORE:
                 continue
             # The centroid leans harder to the module that sees the defect squarely
             # (weights view_cos^4): a grazing view's region is foreshortened, shifted.

@@ -15,7 +15,7 @@ ray is dropped.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -53,6 +53,9 @@ class ModuleResult:
         disparity: (h, w) float32 disparity in px, NaN where invalid.
         points_b: (h, w, 3) float32 points in B (mm), NaN where invalid.
         rect_pattern: (h, w) rectified left pattern image window.
+        rect_right: rectified right pattern image over the rows of the window, from
+            column ``right_x0`` (it reaches left of the window by the disparity range).
+        right_x0: rectified column of ``rect_right[:, 0]``.
     """
 
     module: int
@@ -61,6 +64,8 @@ class ModuleResult:
     disparity: NDArray[np.float32]
     points_b: NDArray[np.float32]
     rect_pattern: NDArray[np.uint8]
+    rect_right: NDArray[np.uint8] = field(default_factory=lambda: np.zeros((0, 0), np.uint8))
+    right_x0: int = 0
 
 
 class StereoModuleRig:
@@ -196,6 +201,8 @@ class StereoModuleRig:
             disp.astype(np.float32),
             pm.astype(np.float32),
             np.ascontiguousarray(rl[:, pad:]),
+            np.asarray(rr, dtype=np.uint8),
+            xa,
         )
 
     def _disparity_bounds(
