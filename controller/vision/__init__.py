@@ -8,7 +8,8 @@ Modules (all positions in mm; results in the object's belt frame B):
   chessboard calibration; :mod:`~controller.vision.calibrate_cli`.
 * :mod:`~controller.vision.stereo`, :mod:`~controller.vision.model3d`,
   :mod:`~controller.vision.surface` - rectification and bounded SGBM, the closed
-  surface, star-shaped ray casting.
+  surface, star-shaped ray casting; :mod:`~controller.vision.dots` - the laser dots
+  triangulated one by one and their relief.
 * :mod:`~controller.vision.defects`, :mod:`~controller.vision.classifier` - candidate
   regions, features, SVM / KNN model files pinned by SHA-256.
 * :mod:`~controller.vision.pipeline` - ``VisionSettings``, ``VisionPipeline``.
