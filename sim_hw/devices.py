@@ -308,6 +308,21 @@ class AxisDrive(Cia402Drive):
         period = self.interpolation_s
         elapsed = (t_ns - self.ref_t0_ns) / NS_PER_S
         frac = elapsed / period
+        position = self.position
+        if (
+            frac <= 1.0
+            and self.velocity == 0.0
+            and self.v_ff == 0.0
+            and self.ref_start == position
+            and self.ref_end == position
+        ):
+            # At rest on a still reference (an axis parked, SYNCs on time): what the
+            # loop below gives, without computing it.
+            self.reference = position
+            self.velocity = 0.0
+            self.t_ns = t_ns
+            self.fe_since_ns = -1
+            return
         if frac > 1.0 and frac <= 1.0 + EXTRAPOLATED_SYNCS:
             # SYNC late or missing: go on along the last step.
             r_end = self.ref_start + (self.ref_end - self.ref_start) * frac
@@ -328,7 +343,6 @@ class AxisDrive(Cia402Drive):
         gain = TWO_PI * dyn.bandwidth_hz * dt_s
         if not gain < 1.0:
             gain = 1.0
-        position = self.position
         velocity = self.velocity
         error = r_end - position - v_ff * dt_s
         v_fb = gain * error / dt_s
