@@ -1284,7 +1284,9 @@ class CellMaster:
                     self._supervise(node, cycle, now_ns)
             if node.hb_lost or node.tpdo_missing or (reconfig and node.cfg.name in reconfig):
                 lost.append(node.cfg.name)
-        axes = {name: self._axis_image(ax, cycle) for name, ax in self._axis_list}
+        axes = {}
+        for name, ax in self._axis_list:
+            axes[name] = self._axis_image(ax, cycle)
         belt = self._belt_image(cycle)
         io = self._io_image()
         faults = tuple(self._faults)
