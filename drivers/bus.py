@@ -90,8 +90,9 @@ def open_bus(
 _Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool, bool]
 """A lockstep batch in the trace: (time prefix, frames, received, hub frames or pairs,
 tallied)."""
-_EXT: Final = 16
-"""Tally slot offset of extended-identifier frames (slots 0..8 standard, 16..24 extended)."""
+_EXT: Final = 65
+"""Tally slot offset of extended-identifier frames: slots 0..64 are standard frames by
+data length (up to CAN FD's 64 bytes), 65..129 extended ones."""
 
 
 class BusTally:

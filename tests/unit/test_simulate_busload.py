@@ -87,3 +87,18 @@ def test_load_is_bits_over_the_span_at_the_bit_rate(tmp_path: Path) -> None:
     bits = 2 * frame_bits_worst(8) + frame_bits_worst(0)
     assert bits == 2 * 135 + 55
     assert rec.tally().load_pct(1_000_000) == pytest.approx(100.0 * bits / (0.001 * 1_000_000))
+
+
+def test_long_payloads_are_tallied_by_their_length(tmp_path: Path) -> None:
+    """CAN FD payloads (up to 64 bytes) land in their own tally slot, as in the file."""
+    path = tmp_path / "trace.log"
+    rec = TraceRecorder(path)
+    rec.tally_from(0)
+    rec.record_data(0x181, bytes(64), 1_000_000, rx=True)
+    rec.record_sent([(0x201, bytes(12))], 2_000_000)
+    msg = can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, is_fd=True, data=bytes(48))
+    rec.record(msg, 3_000_000, rx=True)
+    rec.close()
+    tally = rec.tally()
+    assert tally.bits == frame_bits_worst(64) + frame_bits_worst(12) + frame_bits_worst(48, True)
+    assert (tally.bits, tally.t_first_s, tally.t_last_s) == trace_bits_worst(path)
