@@ -107,6 +107,16 @@ MIN_SINGLE_VIEW_SCORE = 0.65
 # laser dots are faint on dark and green skin, so their own measured points scatter
 # (mostly inwards) more than the surface fitted through all points.
 ON_CLOSED_SURFACE = frozenset({"dark_spot", "greening"})
+# ... and lifted this far along its normal: at the true centres of colour defects the
+# closed surface lies 0.2-0.26 mm inside the true one (development seeds 3, 5, 7:
+# dark spot mean -0.26 mm, greening -0.16 mm, median -0.21 mm for both).
+CLOSED_SURFACE_LIFT_MM = 0.2
+# A bump under the raking LED can come out of one view as two regions, its lit and
+# its shaded flank, each classified a bump; candidates of one module whose classes
+# (argmax) are both one of these are merged when their centroids are closer than
+# SAME_VIEW_MERGE_SHARE x the sum of their equivalent diameters.
+SAME_VIEW_MERGE = frozenset({"bump"})
+SAME_VIEW_MERGE_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -538,8 +548,10 @@ class VisionPipeline:
         shift = np.array([PRIOR_SHIFT.get(c, 1.0) for c in classes])
         proba = proba * shift[None, :]
         proba /= np.maximum(proba.sum(axis=1, keepdims=True), 1e-12)
-        # Cluster candidates of the same defect (seen by both modules).
+        # Cluster candidates of the same defect (seen by both modules, or a bump's two
+        # flanks in one view).
         n = len(cands)
+        top = [classes[int(k)] for k in np.argmax(proba, axis=1)]
         parent = list(range(n))
 
         def find(i: int) -> int:
@@ -550,11 +562,12 @@ class VisionPipeline:
 
         for i in range(n):
             for j in range(i + 1, n):
-                if cands[i].module == cands[j].module:
+                same_view = cands[i].module == cands[j].module
+                if same_view and not (top[i] in SAME_VIEW_MERGE and top[i] == top[j]):
                     continue
                 di = 2 * math.sqrt(cands[i].area_mm2 / math.pi)
                 dj = 2 * math.sqrt(cands[j].area_mm2 / math.pi)
-                lim = max(3.0, 0.35 * (di + dj))
+                lim = SAME_VIEW_MERGE_SHARE * (di + dj) if same_view else max(3.0, 0.35 * (di + dj))
                 if np.linalg.norm(cands[i].centroid_b - cands[j].centroid_b) < lim:
                     parent[find(i)] = find(j)
         groups: dict[int, list[int]] = {}
@@ -569,7 +582,8 @@ class VisionPipeline:
             cls = classes[k]
             if cls == NONE_CLASS:
                 continue
-            if len(members) == 1 and pr[k] < MIN_SINGLE_VIEW_SCORE:
+            single_view = len({cands[i].module for i in members}) == 1
+            if single_view and pr[k] < MIN_SINGLE_VIEW_SCORE:
                 continue
             # The centroid leans harder to the module that sees the defect squarely
             # (weights view_cos^4): a grazing view's region is foreshortened, shifted.
@@ -585,6 +599,8 @@ class VisionPipeline:
                 dq = q / max(float(np.linalg.norm(q)), 1e-9)
                 cen = model.centre_b + dq * float(model.surface.radius_at(dq[None, :])[0])
             nrm = model.normal_at(cen[None, :])[0]
+            if cls in ON_CLOSED_SURFACE:
+                cen = cen + CLOSED_SURFACE_LIFT_MM * nrm
             # Stereo smooths relief: the measured surface lies above a dent's bottom and
             # below a bump's top, by a share of the defect's size.
             r_meas = math.sqrt(area / math.pi)

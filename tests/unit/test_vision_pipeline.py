@@ -185,3 +185,48 @@ def test_settings_validation() -> None:
         VisionSettings(treatments={"dent": "laser"})
     with pytest.raises(ValueError, match="svm or knn"):
         VisionSettings(classifier="tree")
+
+
+class _ByFirstFeature:
+    """A stand-in classifier: feature 0 is the index of the class it is sure of."""
+
+    classes_ = np.array(["bump", "dark_spot", "dent", "greening", "none"])
+
+    def predict_proba(self, x: np.ndarray) -> np.ndarray:
+        p = np.full((x.shape[0], len(self.classes_)), 0.001)
+        p[np.arange(x.shape[0]), x[:, 0].astype(int)] = 1.0
+        return np.asarray(p / p.sum(axis=1, keepdims=True))
+
+
+def test_one_views_two_bump_regions_merge_other_classes_do_not(rig: CameraRig) -> None:
+    from controller.vision.defects import Candidate
+    from controller.vision.model3d import fit_surface
+
+    c = np.array([-40.0, 0.0, 20.0])
+    d = np.random.default_rng(3).normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    model = fit_surface(c + 20.0 * d[d[:, 2] > -0.2])
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+    # A bump's lit and shaded flanks, 4 mm apart, 5 mm across each, in module 0.
+    left, right = _unit((-0.1, 0.0, 1.0)), _unit((0.1, 0.0, 1.0))
+    area = math.pi * 2.5**2
+    nrm = np.array([0.0, 0.0, 1.0])
+
+    def cands(cls: int) -> list[Candidate]:
+        return [
+            Candidate(
+                0,
+                (np.zeros(1, np.intp),) * 2,
+                c + 20.0 * np.array(u),
+                nrm,
+                area,
+                0.9,
+                np.array([float(cls)]),
+            )
+            for u in (left, right)
+        ]
+
+    bumps = pipe._classify_and_merge(cands(0), model)
+    assert len(bumps) == 1 and bumps[0].defect_class == "bump"
+    assert abs(float(bumps[0].centroid_b[0]) - c[0]) < 0.5  # between the two flanks
+    assert len(pipe._classify_and_merge(cands(1), model)) == 2  # two dark spots stay two
