@@ -162,7 +162,8 @@ class TraceRecorder:
     def tally(self) -> BusTally:
         """Worst-case bits (error frames as extended frames without data, remote frames
         as frames without data) of the frames tallied since :meth:`tally_from`; what
-        :func:`drivers.busload.frame_bits_worst` gives for each line of the file."""
+        :func:`drivers.busload.frame_bits_worst` gives for each line of the file
+        (checked line by line in ``tests/unit/test_simulate_busload.py``)."""
         self._spill()
         bits = 0
         for slot, count in enumerate(self._slots):

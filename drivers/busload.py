@@ -11,7 +11,6 @@ bits the frame actually needs.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from pathlib import Path
 from typing import Final
 
 STUFFED_OVERHEAD_STD: Final = 34
@@ -97,27 +96,3 @@ def bus_load(bits_per_cycle: float, period_s: float, bitrate: int) -> float:
 def worst_bits(dlcs: Iterable[int]) -> int:
     """Sum of worst-case bits of standard frames with these data lengths."""
     return sum(frame_bits_worst(d) for d in dlcs)
-
-
-def trace_bits_worst(
-    path: str | Path, t_start_s: float = 0.0
-) -> tuple[int, float | None, float | None]:
-    """Worst-case bits of the frames of a canutils ``.log`` trace at or after
-    ``t_start_s`` (s, the file's time base), and the time of the first and the last of
-    them; error frames count as extended frames without data, remote frames as frames
-    without data."""
-    bits = 0
-    t_first = t_last = None
-    with open(path, encoding="ascii") as f:
-        for line in f:
-            ts_text, _, rest = line.partition(" ")
-            t = float(ts_text.strip("()"))
-            if t < t_start_s:
-                continue
-            ident, _, data = rest.split(" ")[1].partition("#")
-            if data == "R":
-                data = ""
-            bits += frame_bits_worst(len(data) // 2, extended=len(ident) > 3)
-            t_first = t if t_first is None else t_first
-            t_last = t
-    return bits, t_first, t_last

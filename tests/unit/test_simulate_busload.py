@@ -9,9 +9,33 @@ import numpy as np
 import pytest
 
 from drivers.bus import TraceRecorder
-from drivers.busload import frame_bits_worst, trace_bits_worst
+from drivers.busload import frame_bits_worst
 
 NS_PER_S = 1_000_000_000
+
+
+def trace_bits_worst(
+    path: str | Path, t_start_s: float = 0.0
+) -> tuple[int, float | None, float | None]:
+    """Reference: the worst-case bits of the frames of a canutils ``.log`` trace at or after
+    ``t_start_s`` (s, the file's time base), and the time of the first and the last of
+    them; error frames count as extended frames without data, remote frames as frames
+    without data."""
+    bits = 0
+    t_first = t_last = None
+    with open(path, encoding="ascii") as f:
+        for line in f:
+            ts_text, _, rest = line.partition(" ")
+            t = float(ts_text.strip("()"))
+            if t < t_start_s:
+                continue
+            ident, _, data = rest.split(" ")[1].partition("#")
+            if data == "R":
+                data = ""
+            bits += frame_bits_worst(len(data) // 2, extended=len(ident) > 3)
+            t_first = t if t_first is None else t_first
+            t_last = t
+    return bits, t_first, t_last
 
 
 def _record(rec: TraceRecorder, rng: np.random.Generator, calls: int, t_ns: int) -> int:
