@@ -16,6 +16,7 @@ from types import TracebackType
 from typing import IO, Any, Final
 
 import can
+from mypy_extensions import mypyc_attr
 
 from controller.configuration.cell import BusConfig, BusInterface
 from drivers.busload import frame_bits_worst
@@ -32,6 +33,7 @@ HEX_CACHE_MAX: Final = 4096
 """Payload texts kept between batches (cleared beyond)."""
 
 
+@mypyc_attr(native_class=False)  # compiled: an exception stays a Python class
 class BusOpenError(RuntimeError):
     """The bus cannot (or must not) be opened; the message names interface and cause."""
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Final
+from typing import ClassVar, Final
 
 from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
@@ -76,7 +76,9 @@ class DriveDynamics:
 class Cia402Drive(SimNode):
     """Common part of the simulated CiA 402 drives: state machine and objects."""
 
-    write_hooks = frozenset({_CONTROLWORD, _MODES_OF_OPERATION} | _PARAMETERS)
+    write_hooks: ClassVar[frozenset[int] | None] = frozenset(
+        {_CONTROLWORD, _MODES_OF_OPERATION} | _PARAMETERS
+    )
 
     def __init__(self, name: str, node_id: int, eds: Eds, send: Send) -> None:
         super().__init__(name, node_id, eds, send)
@@ -443,7 +445,7 @@ class IoModule(SimNode):
         outputs_fn: called with the new output byte whenever it changes.
     """
 
-    write_hooks = frozenset({o.DIGITAL_OUTPUTS_8})
+    write_hooks: ClassVar[frozenset[int] | None] = frozenset({o.DIGITAL_OUTPUTS_8})
 
     def __init__(
         self,

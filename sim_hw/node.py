@@ -14,7 +14,7 @@ import struct
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Final
+from typing import ClassVar, Final
 
 from drivers.canopen import objects as o
 from drivers.canopen.eds import STRUCT_BITS, VISIBLE_STRING, Eds
@@ -144,7 +144,7 @@ class SimNode:
         send: ``send(cob_id, data)`` puts a frame on the bus.
     """
 
-    write_hooks: frozenset[int] | None = None
+    write_hooks: ClassVar[frozenset[int] | None] = None
     """Indices whose writes :meth:`on_write` reacts to (None: any); PDO writes of other
     objects are stored without calling it."""
 
@@ -175,6 +175,8 @@ class SimNode:
         self.tick_due_ns = 0
         """:meth:`tick` has nothing to do before this time (ns): callers may skip it until
         then. Anything that can make it act earlier sets it back to 0."""
+        self.tick_every_step = False
+        """Keep :attr:`tick_due_ns` at 0, so callers tick every step (checks the skip)."""
         self.on_routes_changed: Callable[[], None] = lambda: None
         """Called when the COB-IDs this node listens to change (the plant rebuilds routes)."""
         self._hb_period_ns = 0
@@ -554,7 +556,7 @@ class SimNode:
     def tick(self, t_ns: int) -> None:
         """Timers at ``t_ns``: heartbeat production and consumer supervision."""
         self._tick(t_ns)
-        self.tick_due_ns = self._next_tick_ns()
+        self.tick_due_ns = 0 if self.tick_every_step else self._next_tick_ns()
 
     def _tick(self, t_ns: int) -> None:
         if not self.powered:

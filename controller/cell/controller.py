@@ -183,6 +183,12 @@ class CellController:
         self._plan_ticket = 0
         self._plan_wait: tuple[int, DefectTask, float] | None = None
         self._corners: list[tuple[float, float, float]] = []
+        self._last_inputs: CellInputs | None = None
+        self._homed = False
+        self._io_seen = False
+        self._retracting = False
+        self._retreat: tuple[float, tuple[float, float, float]] | None = None
+        self._plan_prefix: list[tuple[float, float, float]] = []
         self.plan_ms: deque[float] = deque(maxlen=history)
         self.counters: dict[str, int] = {
             "objects": 0,
@@ -633,8 +639,6 @@ class CellController:
 
     # ------------------------------------------------------------------ guards
 
-    _last_inputs: CellInputs | None = None
-
     @property
     def _inp(self) -> CellInputs:
         assert self._last_inputs is not None
@@ -790,12 +794,6 @@ class CellController:
             self.fault_text = "axis drive in fault"
         if self.tracker.stuck and not self.fault_text and running:
             self.fault_text = "light barrier stuck: objects cannot be tracked"
-
-    _homed = False
-    _io_seen = False
-    _retracting = False
-    _retreat: tuple[float, tuple[float, float, float]] | None = None
-    _plan_prefix: list[tuple[float, float, float]] = []  # noqa: RUF012 - replaced, not mutated
 
     def _enter(self, prev: CellState, state: CellState) -> None:
         out = self.out

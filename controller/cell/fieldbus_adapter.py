@@ -66,10 +66,7 @@ class InputAdapter:
             if not a.operation_enabled:
                 axes_enabled = False
         belt_state = belt.drive_state
-        # CellInputs is a frozen dataclass: filling its __dict__ directly gives the same
-        # instance as its __init__ (one object.__setattr__ per field) at a tenth of the cost.
-        inputs = object.__new__(CellInputs)
-        inputs.__dict__.update(
+        inputs = CellInputs(
             cycle=img.cycle,
             t_s=(img.t_ns - self.t0_ns) / NS_PER_S,
             belt_s_mm=belt.position_mm,

@@ -14,6 +14,8 @@ import enum
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from mypy_extensions import mypyc_attr
+
 
 class CellState(enum.StrEnum):
     STARTUP = "STARTUP"
@@ -33,6 +35,7 @@ OPERATING: frozenset[CellState] = frozenset(
 ANY_OPERATING = "ANY_OPERATING"
 
 
+@mypyc_attr(native_class=False)  # compiled: an exception stays a Python class
 class ImpossibleTransitionError(RuntimeError):
     def __init__(self, source: CellState, target: CellState) -> None:
         super().__init__(f"no transition {source} -> {target} in the cell's table")

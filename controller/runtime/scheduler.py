@@ -65,6 +65,8 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from mypy_extensions import mypyc_attr
+
 from controller.runtime import rtsetup
 from controller.runtime.clock import Clock, MonotonicClock, VirtualClock
 from controller.runtime.errors import ConfigError, SchedulerStateError
@@ -174,6 +176,7 @@ class TaskContext:
 TaskBody = Callable[[TaskContext], None]
 
 
+@mypyc_attr(native_class=False)  # compiled: checked by its user, not by its type
 @dataclass(frozen=True)
 class TaskSpec:
     """A cyclic task.
@@ -199,6 +202,15 @@ def _is_int(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
+def _need_int(name: str, value: object, minimum: int) -> None:
+    if not _is_int(value):
+        raise ConfigError(name, value, "must be an integer")
+    assert isinstance(value, int)
+    if value < minimum:
+        raise ConfigError(name, value, f"must be >= {minimum}")
+
+
+@mypyc_attr(native_class=False)  # compiled: checked by its user, not by its type
 @dataclass(frozen=True)
 class SchedulerConfig:
     """Scheduler settings, checked on construction.
@@ -251,13 +263,7 @@ class SchedulerConfig:
     max_faults: int = DEFAULT_MAX_FAULTS
 
     def __post_init__(self) -> None:
-        def need_int(name: str, value: object, minimum: int) -> None:
-            if not _is_int(value):
-                raise ConfigError(name, value, "must be an integer")
-            assert isinstance(value, int)
-            if value < minimum:
-                raise ConfigError(name, value, f"must be >= {minimum}")
-
+        need_int = _need_int
         need_int("base_tick_us", self.base_tick_us, 1)
         need_int("spin_us", self.spin_us, 0)
         need_int("watchdog_sensitivity", self.watchdog_sensitivity, 1)
@@ -301,15 +307,15 @@ class SchedulerConfig:
                 f"must be below spin_us = {self.spin_us}, so that the fast task takes the "
                 "interpreter lock back before its deadline",
             )
-        if self.timer_slack_ns is not None:
-            need_int("busy_switch_interval_us", self.busy_switch_interval_us, 1)
+        need_int("busy_switch_interval_us", self.busy_switch_interval_us, 1)
         if self.switch_interval_us > 0 and self.busy_switch_interval_us <= self.switch_interval_us:
             raise ConfigError(
                 "busy_switch_interval_us",
                 self.busy_switch_interval_us,
                 f"must be above switch_interval_us = {self.switch_interval_us}",
             )
-        need_int("timer_slack_ns", self.timer_slack_ns, 1)
+        if self.timer_slack_ns is not None:
+            need_int("timer_slack_ns", self.timer_slack_ns, 1)
         need_int("histogram_range_us", self.histogram_range_us, 1)
         need_int("max_faults", self.max_faults, 1)
 

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import Final, TypeVar, cast
 
 import can
+from mypy_extensions import mypyc_attr
 
 from controller.configuration.cell import AxisConfig, CellConfig, NodeConfig, NodeRole
 from drivers.bus import TraceRecorder
@@ -132,6 +133,7 @@ _FAULT_REACTION_ACTIVE: Final = DriveState.FAULT_REACTION_ACTIVE
 _ENABLE: Final = DriveRequest.ENABLE
 
 
+@mypyc_attr(native_class=False)  # compiled: an exception stays a Python class
 class StartupError(RuntimeError):
     """Start-up failed; names the node, its id and the object concerned."""
 

@@ -11,6 +11,8 @@ import struct
 from dataclasses import dataclass
 from typing import Final
 
+from mypy_extensions import mypyc_attr
+
 from drivers.canopen.objects import (
     SDO_ABORT,
     SDO_ABORT_TEXT,
@@ -40,6 +42,7 @@ _CCS_MASK: Final = 0xE0
 SDO_FRAME_LENGTH: Final = 8
 
 
+@mypyc_attr(native_class=False)  # compiled: an exception stays a Python class
 class SdoError(RuntimeError):
     """An SDO transfer failed (abort or timeout); names node, object and cause."""
 

@@ -16,7 +16,7 @@ from controller.ops.records import integrity_check
 from controller.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
-WALL_KEYS = ("wall_s", "realtime_factor", "plan_ms", "cycle")
+WALL_KEYS = ("wall_s", "realtime_factor", "plan_ms", "cycle", "compiled")
 
 
 @pytest.fixture(scope="module")
@@ -49,21 +49,21 @@ def run20(cell, recipe, tmp_path_factory):  # type: ignore[no-untyped-def]
 
     lr.after_plant_step.append(watch)
     res = lr.run()
-    lr.gc_seen = (gc_before, gc_during, (gc.isenabled(), gc.get_freeze_count()))
-    return lr, res, states, tool_outside
+    gc_seen = (gc_before, gc_during, (gc.isenabled(), gc.get_freeze_count()))
+    return lr, res, states, tool_outside, gc_seen
 
 
 def test_run_collects_garbage_as_the_daemon_and_restores_the_collector(run20) -> None:  # type: ignore[no-untyped-def]
     """Automatic collection is off during the run (the daemon's policy: start-up
     objects frozen, young collections in housekeeping) and as before afterwards."""
-    lr, _res, _states, _ = run20
-    before, during, after = lr.gc_seen
+    _lr, _res, _states, _, gc_seen = run20
+    before, during, after = gc_seen
     assert during == {False}
     assert after == before
 
 
 def test_twenty_objects_are_tracked_treated_and_recorded(run20) -> None:  # type: ignore[no-untyped-def]
-    lr, res, _states, _ = run20
+    lr, res, _states, _, _ = run20
     rep = res.report
     d = rep["defects"]
     assert rep["objects"] == 20
@@ -92,7 +92,7 @@ def test_twenty_objects_are_tracked_treated_and_recorded(run20) -> None:  # type
 
 
 def test_tracking_error_during_treatment_within_bounds(run20) -> None:  # type: ignore[no-untyped-def]
-    _lr, res, _s, _ = run20
+    _lr, res, _s, _, _ = run20
     te = res.report["tracking_error_mm"]
     assert te["samples"] > 500
     assert te["rms"] <= 0.3
@@ -100,13 +100,13 @@ def test_tracking_error_during_treatment_within_bounds(run20) -> None:  # type: 
 
 
 def test_approach_never_brings_the_tool_into_an_object(run20) -> None:  # type: ignore[no-untyped-def]
-    _lr, _res, states, outside = run20
+    _lr, _res, states, outside, _ = run20
     assert "APPROACH" in states and len(outside) > 1000
     assert all(outside)
 
 
 def test_outputs_written(run20) -> None:  # type: ignore[no-untyped-def]
-    lr, res, _s, _ = run20
+    lr, res, _s, _, _ = run20
     import can
 
     frames = list(can.LogReader(str(lr.out / "trace.log")))

@@ -128,3 +128,11 @@ def test_wrong_clock_or_order_is_a_state_error() -> None:
 def test_monotonic_clock_rejects_a_negative_spin() -> None:
     with pytest.raises(ConfigError, match=r"^spin_us = -5"):
         MonotonicClock(spin_us=-5)
+
+
+def test_timer_slack_none_leaves_the_kernel_default_and_zero_is_refused() -> None:
+    assert SchedulerConfig(timer_slack_ns=None).timer_slack_ns is None
+    with pytest.raises(ConfigError, match=r"^timer_slack_ns = 0: must be >= 1"):
+        SchedulerConfig(timer_slack_ns=0)
+    with pytest.raises(ConfigError, match=r"^busy_switch_interval_us = 0: must be >= 1"):
+        SchedulerConfig(busy_switch_interval_us=0, switch_interval_us=0)

@@ -25,7 +25,7 @@ def _run(cell: CellConfig, trace: Path, *, tick_always: bool) -> None:
     rig = LockstepRig(cell, trace_path=trace)
     if tick_always:
         for node in rig.plant.nodes.values():
-            node._next_tick_ns = lambda: 0  # type: ignore[method-assign]
+            node.tick_every_step = True
     rig.start_up()
     m = rig.master
     for i in range(1500):

@@ -69,8 +69,8 @@ def _record(rec: TraceRecorder, rng: np.random.Generator, calls: int, t_ns: int)
                 full = None
                 if rng.random() < 0.1:
                     full = can.Message(arbitration_id=0x1ABCDEF, is_extended_id=True, data=data)
-                frames.append((t_ns, ident, data, 0, full))
-            rec.record_frames(frames, t_ns, rx=True)  # type: ignore[arg-type]
+                frames.append((t_ns, ident, data, "sim", full))
+            rec.record_frames(frames, t_ns, rx=True)
     return t_ns
 
 
