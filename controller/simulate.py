@@ -7,7 +7,8 @@ plant (physics up to now, frames received so far), the cell's field-bus scan
 bus between them is the lockstep hub (python-can ``BusABC``), so the controller's
 real CANopen master and the plant's CANopen slaves exchange real frames. The same
 seed gives a byte-identical report (wall-clock figures aside: ``wall_s``,
-``plan_ms``, ``cycle.exec_us``, ``vision_latency_ms`` in pipeline mode) and trace.
+``plan_ms``, ``cycle.exec_us``, ``vision_latency_ms`` in pipeline mode) and trace,
+with the compiled modules (``compiled``: true, see :mod:`drivers.native`) or without.
 
 Outputs in ``--out``: ``report.json``, ``trace.log`` (canutils format,
 ``can.LogReader`` reads it), ``production.sqlite`` and PNG plots.
@@ -50,6 +51,7 @@ from controller.ops.records import RecordWriter
 from controller.runtime import rtsetup
 from controller.runtime.clock import VirtualClock
 from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec
+from drivers import native
 from drivers.bus import TraceRecorder
 from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
@@ -651,6 +653,7 @@ class LockstepRun:
             "sim_duration_s": _r(sim_s),
             "wall_s": _r(wall_s),
             "realtime_factor": _r(sim_s / wall_s) if wall_s > 0 else None,
+            "compiled": native.status().active,
             "records": self.bridge.records if self.bridge else 0,
         }
         return report

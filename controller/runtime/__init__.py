@@ -9,3 +9,7 @@
 * :mod:`controller.runtime.housekeeping` - ready-made slow tasks (``gc_task``).
 * :mod:`controller.runtime.errors` - ``ConfigError``, ``SchedulerStateError``.
 """
+
+from drivers import native as _native
+
+__path__ = _native.extend(__path__, __name__)  # the compiled build first, when fresh
