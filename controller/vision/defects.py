@@ -70,6 +70,12 @@ REST_GAP_PX = 3
 # (sigma), above where it meets the region found first; a rest that falls off from
 # that region is its halo (or skin texture joined to it).
 REST_RISE = 1.0
+# Under the raking LED (from upstream) a bump is bright on its upstream flank and dark
+# on its downstream one, so the brightness falls fastest along x across its top; its
+# region (by contrast) can hold one flank more than the other. The shading centroid:
+# the B points of the region grown by this much (px), weighted by the positive
+# brightness slope (the relief channel of :func:`residuals`).
+SHADING_GROW_PX = 1
 
 
 @dataclass
@@ -83,6 +89,8 @@ class Candidate:
     area_mm2: float
     view_cos: float
     features: FloatArray
+    shading_centroid_b: FloatArray | None = None
+    shading_pixels: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None
 
 
 def _norm_blur(
@@ -428,4 +436,37 @@ def _describe(
         ],
         dtype=np.float64,
     )
-    return Candidate(module, (ys, xs), centroid, nrm, area, vc, feats)
+    shade = shading_centroid(ys, xs, res[..., 3], points_b, inner)
+    cand = Candidate(module, (ys, xs), centroid, nrm, area, vc, feats)
+    if shade is not None:
+        cand.shading_centroid_b, cand.shading_pixels = shade
+    return cand
+
+
+def shading_centroid(
+    ys: NDArray[np.intp],
+    xs: NDArray[np.intp],
+    slope: NDArray[np.float32],
+    points_b: NDArray[np.float32],
+    inner: NDArray[np.bool_],
+    grow_px: int = SHADING_GROW_PX,
+) -> tuple[FloatArray, tuple[NDArray[np.intp], NDArray[np.intp]]] | None:
+    """Mean B point of the region (pixels ``ys, xs``) grown by ``grow_px``, weighted by
+    the positive brightness slope (fall of L along image x; see :func:`residuals`),
+    and the pixels that carry weight; None where no pixel does."""
+    hh, ww = slope.shape
+    g = grow_px
+    y0, y1 = max(int(ys.min()) - g, 0), min(int(ys.max()) + g + 1, hh)
+    x0, x1 = max(int(xs.min()) - g, 0), min(int(xs.max()) + g + 1, ww)
+    reg = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    reg[ys - y0, xs - x0] = 1
+    grown = cv2.dilate(reg, np.ones((2 * g + 1, 2 * g + 1), np.uint8)) > 0
+    pts = points_b[y0:y1, x0:x1]
+    s = slope[y0:y1, x0:x1]
+    sel = grown & inner[y0:y1, x0:x1] & np.isfinite(pts[..., 0]) & (s > 0)
+    py, px = np.nonzero(sel)
+    if py.size < 3:
+        return None
+    w = s[py, px].astype(np.float64)
+    p = (pts[py, px].astype(np.float64) * w[:, None]).sum(axis=0) / w.sum()
+    return np.asarray(p, dtype=np.float64), (py + y0, px + x0)

@@ -91,13 +91,15 @@ PRIOR_SHIFT: dict[str, float] = {
 }
 # Relief defects: the true centre lies this share of the measured radius along the
 # outward normal from the measured surface (fitted on 170 training-seed scenes: the
-# measured surface is 0.12 r above a dent's bottom and 0.12 r below a bump's top).
-RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.12}
+# measured surface is 0.12 r above a dent's bottom; a bump's top, located by its
+# shading - see SHADING_CENTROID -, 0.15 r below it: development seeds 3 and 7).
+RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.15}
 # Relief defects located partly by their shading under the raking LED (upstream, -X):
 # the true centre lies this share of the measured radius upstream along the surface
-# of the region's centroid (negative: downstream). A bump's region leans to its dark
-# downstream flank, a dent's to its dark upstream inner wall (same fit).
-UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.14, "dent": -0.10}
+# of the centroid (negative: downstream). A dent's region leans to its dark upstream
+# inner wall (same fit); a bump's shading centroid lies a little downstream of its
+# top (development seeds 3 and 7; its region's own centroid: 0.14 r).
+UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.10, "dent": -0.10}
 # A detection made by one module alone needs at least this score (after the prior
 # shift). On development seeds 3 and 7 (120 objects, production mix) all 12 of the
 # SVM's false detections were single-view, 10 of them bumps scoring 0.62-0.64; of its
@@ -117,6 +119,10 @@ CLOSED_SURFACE_LIFT_MM = 0.2
 # SAME_VIEW_MERGE_SHARE x the sum of their equivalent diameters.
 SAME_VIEW_MERGE = frozenset({"bump"})
 SAME_VIEW_MERGE_SHARE = 0.5
+# Bumps are located by their shading under the raking LED: the region grown a little,
+# weighted by the brightness slope along x (``defects.shading_centroid``), not by
+# the region's own centroid (which follows whichever flank stands out more).
+SHADING_CENTROID = frozenset({"bump"})
 
 
 @dataclass(frozen=True)
@@ -507,6 +513,10 @@ class VisionPipeline:
         for cand in cands:
             ys, xs = cand.pixels
             cand.centroid_b = _onto_surface(cand.centroid_b, pts, model.centre_b, (ys, xs))
+            if cand.shading_centroid_b is not None:
+                cand.shading_centroid_b = _onto_surface(
+                    cand.shading_centroid_b, pts, model.centre_b, cand.shading_pixels
+                )
         return cands, dr
 
     def _dot_relief(
@@ -588,7 +598,7 @@ class VisionPipeline:
             # The centroid leans harder to the module that sees the defect squarely
             # (weights view_cos^4): a grazing view's region is foreshortened, shifted.
             cw = wts * wts
-            cents = np.stack([cands[i].centroid_b for i in members])
+            cents = np.stack([_centroid_of(cands[i], cls) for i in members])
             cen = (cents * cw[:, None]).sum(0) / cw.sum()
             best = members[int(np.argmax(wts))]
             area = cands[best].area_mm2
@@ -654,6 +664,14 @@ class VisionPipeline:
             size_mm=_v3(hi_p - lo_p),
             surface_mm=tuple(map(tuple, pts.tolist())),
         )
+
+
+def _centroid_of(cand: Candidate, cls: str) -> FloatArray:
+    """A candidate's centroid for a detection of class ``cls``: the shading centroid
+    for the classes of ``SHADING_CENTROID`` (where the candidate has one)."""
+    if cls in SHADING_CENTROID and cand.shading_centroid_b is not None:
+        return cand.shading_centroid_b
+    return cand.centroid_b
 
 
 def _onto_surface(

@@ -121,6 +121,24 @@ def test_relief_defects_located_at_their_true_centre(
         assert min(dist) < bound
 
 
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_single_view_bump_located_by_its_shading(
+    rig: CameraRig, pipe: VisionPipeline, seed: int
+) -> None:
+    # A 6 mm bump on the flank that only module 1 sees: its region holds mostly one
+    # flank, so the region's own centroid (with the average shift along X) lands
+    # 2.3-3.7 mm from the top in these scenes; the shading centroid (the region grown
+    # by a pixel, weighted by the brightness slope along x) 0.6-1.5 mm.
+    defects = (DefectSpec("bump", _unit((-0.1, 0.8, 0.55)), 6.0, 2.4),)
+    bundle, gt = render_scene(_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
+    an = pipe.analyse(bundle)
+    bumps = [d for d in an.detections if d.defect_class == "bump"]
+    assert len(bumps) == 1
+    assert {c.module for c in bumps[0].candidates} == {1}
+    assert all(c.shading_centroid_b is not None for c in bumps[0].candidates)
+    assert math.dist(bumps[0].centroid_b, gt.defects[0].centre_b) < 2.0
+
+
 @pytest.mark.parametrize("seed", [2, 3])
 def test_neighbouring_defects_both_found(rig: CameraRig, pipe: VisionPipeline, seed: int) -> None:
     # A dent 4.6 mm (edge to edge) from a large greening patch: their strong pixels
