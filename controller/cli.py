@@ -35,6 +35,11 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("bench", "plan"), "controller.bench.plan", "complete planner vs the paper's greedy planner"),
     (("bench", "vision"), "controller.bench.vision", "vision accuracy and latency, SVM vs KNN"),
     (("bench", "soak"), "controller.bench.soak", "real-time soak with injected faults"),
+    (
+        ("bench", "lockstep"),
+        "controller.bench.lockstep",
+        "lockstep production run, compiled modules vs sources",
+    ),
     (("native", "build"), "controller.native_cli", "compile the cycle's modules (mypyc)"),
     (("native", "status"), "controller.native_cli", "whether the compiled modules are in use"),
 )

@@ -100,9 +100,15 @@ class NativeStatus:
 
 
 def native_dir() -> Path:
-    """Where the build is kept: ``$CELL_NATIVE_DIR`` or ``build/native`` beside the packages."""
+    """Where the build is kept: ``$CELL_NATIVE_DIR``; else ``build/native`` in a source
+    checkout (beside ``pyproject.toml``), or ``cell-native`` in the environment's prefix
+    for an installed copy (``pip install .``)."""
     env = os.environ.get(ENV_DIR, "")
-    return Path(env) if env else ROOT / "build" / "native"
+    if env:
+        return Path(env)
+    if (ROOT / "pyproject.toml").is_file():
+        return ROOT / "build" / "native"
+    return Path(sys.prefix) / "cell-native"
 
 
 def _module_file(name: str, root: Path) -> str | None:
@@ -288,8 +294,9 @@ import sys
 from setuptools import setup
 from mypyc.build import mypycify
 modules, out, temp, jobs = sys.argv[1].split(","), sys.argv[2], sys.argv[3], sys.argv[4]
-exts = mypycify(modules, opt_level="3", debug_level="0", group_name="{group}",
-                target_dir=temp + "/c", multi_file=True)
+# the packages' own mypy settings may not be at hand (an installed copy has no pyproject)
+exts = mypycify(["--ignore-missing-imports", *modules], opt_level="3", debug_level="0",
+                group_name="{group}", target_dir=temp + "/c", multi_file=True)
 setup(name="{group}", ext_modules=exts, script_args=[
     "-q", "build_ext", "--build-lib", out, "--build-temp", temp + "/o", "-j", jobs])
 """

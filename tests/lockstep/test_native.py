@@ -121,3 +121,25 @@ def test_the_compiled_cell_gives_the_trace_and_report_of_the_sources(tmp_path: P
         k: v for k, v in rep_pure.items() if k not in skip
     }
     assert rep["defects"]["true"] > 0
+
+
+@pytest.mark.skipif(
+    not native.status().active,
+    reason=f"compiled modules not in use: {native.status().reason} (CI builds and requires them)",
+)
+def test_bench_lockstep_alternates_compiled_and_sources_and_compares_traces() -> None:
+    args = ["--objects", "2", "--seed", "4", "--rounds", "1", "--json"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "controller.cli", "bench", "lockstep", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout)
+    assert [r["compiled"] for r in res["runs"]] == [True, False]
+    assert res["same_trace"] is True
+    assert res["compiled"]["median"] > 0 and res["sources"]["median"] > 0
+    assert res["ratio_median"] == round(res["compiled"]["median"] / res["sources"]["median"], 2)
