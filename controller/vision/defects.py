@@ -19,6 +19,10 @@ smooth surface (mm); the cosine between view ray and normal; the mean dL of the 
 around the region; the mean relief slope; the largest and smallest relief of the laser
 dots (triangulated one by one) over the region grown by 2 px (mm), and how near a
 measured dot comes (1: a dot in it; ~0: none near, so no relief seen either way).
+
+Each candidate also has a shading centroid (:func:`shading_centroid`): its region grown
+by a pixel, the B points weighted by the brightness slope along x, which peaks across a
+bump's top under the raking LED (the pipeline locates bumps by it).
 """
 
 from __future__ import annotations

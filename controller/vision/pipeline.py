@@ -22,9 +22,10 @@ Per bundle:
    (:mod:`controller.vision.defects`); SVM or KNN
    (:mod:`controller.vision.classifier`); the two modules' detections of one defect
    merged; centroid (colour defects on the closed surface, relief defects on the
-   measured one, then moved along the normal by a share of their size - stereo smooths
-   them - and along X - their regions lean to the flank the raking LED shades),
-   normal and area in B.
+   measured one - a bump's from its shading, the brightness slope under the raking
+   LED, not from its region - then moved along the normal by a share of their size -
+   stereo smooths them - and along X - their regions lean to the flank the raking LED
+   shades), normal and area in B.
 5. Goals for the classes whose treatment is not ``ignore``: milling plunges along
    ``-normal`` (goal = surface + l_offset * normal), the water jet points straight
    down (goal = surface + l_offset * Z).
