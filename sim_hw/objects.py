@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -76,6 +76,10 @@ class TuberSpec:
     gap_before_mm: float
     defects: tuple[DefectSpec, ...]
     texture_seed: int
+    _cache: dict[Any, Any] = field(
+        default_factory=dict, init=False, repr=False, compare=False, hash=False
+    )
+    """The dense surface samplings below, computed once per object (see there)."""
 
     # --- geometry in the body frame -------------------------------------------------
 
@@ -153,13 +157,10 @@ class TuberSpec:
         return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
     # The spec is immutable, so the dense surface samplings below are computed once per
-    # object and kept (the plant, the oracle and the scoring all ask again); callers get
-    # copies. ``cached_property`` stores in the instance dict, which a frozen dataclass
-    # allows and which equality and hashing ignore.
-
-    @functools.cached_property
-    def _cache(self) -> dict[Any, Any]:
-        return {}
+    # object and kept in ``_cache`` (the plant, the oracle and the scoring all ask
+    # again); callers get copies. The field is left out of equality and hashing. (A
+    # ``functools.cached_property`` would need an instance dict, which the compiled
+    # class of :mod:`drivers.native` has not: it recomputed on every call there.)
 
     def extent_body_in_b(self) -> tuple[FloatArray, FloatArray]:
         """(min, max) corners (mm) of the rotated body about its centre."""
