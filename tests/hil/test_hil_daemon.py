@@ -147,8 +147,11 @@ def test_five_objects_in_real_time_then_sigterm_stops_within_a_second(
     deadline = time.monotonic() + 30.0
     st: dict[str, Any] = {}
     while time.monotonic() < deadline:
+        # Until the cyclic task publishes its first status the reply is an error
+        # ("has not published a status yet"): on a loaded machine that can follow the
+        # "running" event.
         st = d.status()
-        if st["objects"]["triggered"] >= 5 and st["objects"]["in_flight"] == 0:
+        if st.get("ok") and st["objects"]["triggered"] >= 5 and st["objects"]["in_flight"] == 0:
             break
         time.sleep(0.2)
     log = [
@@ -157,6 +160,7 @@ def test_five_objects_in_real_time_then_sigterm_stops_within_a_second(
         if e.get("event") in ("transition", "fault", "uninspected")
     ]
     (tmp_path / "events.txt").write_text("\n".join(log))
+    assert st.get("ok"), st
     assert st["objects"]["triggered"] == 5, "\n".join(log[-20:])
     assert st["objects"]["in_flight"] == 0, "\n".join(log[-20:])
     assert st["state"] in ("WAIT", "APPROACH", "PROCESS", "NEXT"), st
