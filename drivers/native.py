@@ -187,10 +187,6 @@ def _ext_suffix() -> str:
     return importlib.machinery.EXTENSION_SUFFIXES[0]
 
 
-def _module_name(src: str) -> str:
-    return src.removesuffix(".py").replace("/", ".")
-
-
 def check(directory: Path, root: Path = ROOT) -> str:
     """Why the build in ``directory`` cannot be used for the sources in ``root``.
 
@@ -204,8 +200,8 @@ def check(directory: Path, root: Path = ROOT) -> str:
     try:
         man = json.loads(path.read_text())
         fmt = man["format"]
-        interp = man["interpreter"]
-        modules = list(man["modules"])
+        interp = dict(man["interpreter"])
+        modules = [str(m) for m in man["modules"]]
         sources = dict(man["sources"])
     except (OSError, ValueError, KeyError, TypeError) as err:
         return f"{path}: unreadable manifest ({err}); run `controller native build`"

@@ -74,6 +74,9 @@ def test_a_missing_broken_or_foreign_build_is_refused_with_the_reason(tmp_path: 
     man["interpreter"] = {"python": "2.7.18", "soabi": "x"}
     (build / native.MANIFEST).write_text(json.dumps(man))
     assert "another interpreter (2.7.18)" in native.check(build, root)
+    man["interpreter"] = 3
+    (build / native.MANIFEST).write_text(json.dumps(man))
+    assert "unreadable manifest" in native.check(build, root)
     (build / native.MANIFEST).write_text("{not json")
     assert "unreadable manifest" in native.check(build, root)
 
