@@ -111,6 +111,7 @@ def middlebury() -> dict[str, float]:
 def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     import cv2
 
+    from controller.runtime._libc import keep_heap
     from controller.vision.calibration import Calibration
     from controller.vision.classifier import load_classifier
     from controller.vision.pipeline import REPO_ROOT, VisionPipeline
@@ -118,6 +119,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     from sim_hw.scene import CameraRig
 
     cv2.setNumThreads(1)
+    keep_heap()  # as the vision worker does (controller.vision.worker)
     calib_path = args.calib or REPO_ROOT / "config/calibration/sim_rig.yaml"
     calib = Calibration.load(calib_path)
     rig = CameraRig.default()

@@ -67,3 +67,32 @@ def errno_text(err: int) -> str:
     import os
 
     return f"{errno.errorcode.get(err, str(err))} ({os.strerror(err)})"
+
+
+# <malloc.h> (glibc)
+M_TRIM_THRESHOLD = -1
+M_MMAP_THRESHOLD = -3
+KEEP_HEAP_MMAP_THRESHOLD = 32 * 1024 * 1024
+"""glibc's largest mmap threshold on 64-bit: blocks below it come from the heap."""
+KEEP_HEAP_TRIM_THRESHOLD = 256 * 1024 * 1024
+
+
+def keep_heap() -> bool:
+    """glibc: serve large blocks (images, point arrays) from the heap and keep freed
+    memory for reuse instead of handing it back to the kernel.
+
+    By default every block over 128 KiB is a fresh ``mmap`` whose pages the kernel must
+    fault in and zero, until glibc's adaptive threshold has risen past the sizes in use;
+    a process that allocates the same large arrays for every object pays that on its
+    first objects. Fixing the thresholds up front removes the warm-up; the price is a
+    resident size that stays at its peak. ``True`` when both settings were taken.
+    """
+    lib = libc()
+    if lib is None or not hasattr(lib, "mallopt"):
+        return False
+    fn = lib.mallopt
+    fn.argtypes = (ctypes.c_int, ctypes.c_int)
+    fn.restype = ctypes.c_int
+    a = fn(M_MMAP_THRESHOLD, KEEP_HEAP_MMAP_THRESHOLD)
+    b = fn(M_TRIM_THRESHOLD, KEEP_HEAP_TRIM_THRESHOLD)
+    return a == 1 and b == 1

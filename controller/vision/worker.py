@@ -50,6 +50,10 @@ def _worker_main(
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
 
+    from controller.runtime._libc import keep_heap
+
+    keep_heap()  # no page-fault warm-up on the first objects (see there)
+
     from controller.vision.bundle import load_bundle
     from controller.vision.calibration import Calibration
     from controller.vision.pipeline import VisionPipeline

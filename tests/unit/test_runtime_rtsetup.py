@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import sys
 
 import pytest
 
-from controller.runtime import rtsetup
+from controller.runtime import _libc, rtsetup
 
 STEP_NAMES = {"sched_fifo", "cpu_affinity", "timer_slack", "mlockall", "gc", "switch_interval"}
 
@@ -74,3 +75,41 @@ def test_cpu_list_argument_is_checked() -> None:
     assert parser.parse_args(["--cpus", "0,1"]).cpus == (0, 1)
     with pytest.raises(SystemExit):
         parser.parse_args(["--cpus", "a,b"])
+
+
+_KEEP_HEAP_PROBE = """
+import resource, sys
+import numpy as np
+from controller.runtime._libc import keep_heap
+if sys.argv[1] == "1" and not keep_heap():
+    print("unsupported")
+    raise SystemExit
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for mb in [1, 3, 2, 6, 4, 12, 8, 24, 16] * 3:  # MiB: a mix, as an object's images are
+    a = np.ones(mb * 1024 * 1024 // 8)
+    del a
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+"""
+
+
+@pytest.mark.skipif(_libc.libc() is None, reason="no C library to call")
+def test_keep_heap_spares_the_page_faults_of_fresh_large_blocks() -> None:
+    """A fresh process allocating and freeing a mix of large arrays: with the heap
+    kept, each block's pages are faulted in once, not again with every new mmap."""
+    import subprocess
+
+    def faults(keep: bool) -> str:
+        out = subprocess.run(
+            [sys.executable, "-c", _KEEP_HEAP_PROBE, "1" if keep else "0"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=120,
+            env={**os.environ, "CELL_NATIVE": "0"},
+        )
+        return out.stdout.strip().splitlines()[-1]
+
+    kept = faults(True)
+    if kept == "unsupported":
+        pytest.skip("this C library has no mallopt (not glibc)")
+    assert int(kept) < 0.8 * int(faults(False)), kept
