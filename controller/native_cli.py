@@ -1,7 +1,7 @@
 """``controller native build|status``: the compiled build of the cycle's modules.
 
 See :mod:`drivers.native`. ``build`` compiles with mypyc into ``build/native/`` (about
-a minute on two cores) and prints where; ``status`` prints whether this process would
+two minutes on two cores) and prints where; ``status`` prints whether this process would
 run the compiled modules, and why not.
 """
 
@@ -17,7 +17,7 @@ from drivers import native
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    if "build" in sys.argv[1:]:
+    if parser.prog.endswith(" build"):
         parser.add_argument(
             "--jobs", type=int, default=os.cpu_count() or 1, help="parallel compiler jobs"
         )

@@ -146,3 +146,24 @@ def test_bench_lockstep_alternates_compiled_and_sources_and_compares_traces() ->
     assert res["same_trace"] is True
     assert res["compiled"]["median"] > 0 and res["sources"]["median"] > 0
     assert res["ratio_median"] == round(res["compiled"]["median"] / res["sources"]["median"], 2)
+
+
+def test_native_build_takes_jobs_only_as_build_and_status_prints_why() -> None:
+    from controller.cli import _build_parser
+
+    parser, _ = _build_parser(["native", "build"])
+    assert parser.parse_args(["native", "build", "--jobs", "3"]).jobs == 3
+    parser, _ = _build_parser(["native", "status"])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["native", "status", "--jobs", "3"])
+    proc = subprocess.run(
+        [sys.executable, "-m", "controller.cli", "native", "status", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env={**os.environ, native.ENV_MODE: "0"},
+        check=True,
+    )
+    st = json.loads(proc.stdout)
+    assert st["active"] is False and "CELL_NATIVE=0" in st["reason"]
