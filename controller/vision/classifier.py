@@ -8,7 +8,7 @@ the hex digest that the recipe pins; :func:`load_classifier` refuses a file whos
 digest differs from the pinned one, and loads only the scikit-learn types it expects.
 
 Public API: :func:`file_sha256`, :func:`load_classifier`, :func:`save_classifier`,
-:func:`make_classifier`, :class:`ClassifierError`, :data:`NONE_CLASS`.
+:func:`make_classifier`, :func:`check_model`, :class:`ClassifierError`, :data:`NONE_CLASS`.
 """
 
 from __future__ import annotations
@@ -97,9 +97,38 @@ def load_classifier(path: str | Path, sha256: str) -> Any:
     if bad:
         raise ClassifierError(f"{p}: holds unexpected types {bad}; refusing to load")
     try:
-        return sio.load(p, trusted=untrusted)
+        model = sio.load(p, trusted=untrusted)
     except Exception as exc:
         raise ClassifierError(f"{p}: cannot load ({exc})") from exc
+    check_model(model, p)
+    return model
+
+
+def check_model(model: Any, path: str | Path) -> None:
+    """Refuse a model that cannot classify the pipeline's candidates: it must give
+    class probabilities, know the ``none`` class, and take exactly the features of
+    :data:`controller.vision.defects.FEATURE_NAMES` (a model trained on another
+    feature set would fail on every object, or worse, misread them).
+
+    Raises:
+        ClassifierError: naming the file and what does not fit.
+    """
+    from controller.vision.defects import FEATURE_NAMES
+
+    if not hasattr(model, "predict_proba") or not hasattr(model, "classes_"):
+        raise ClassifierError(f"{path}: not a fitted classifier with class probabilities")
+    classes = {str(c) for c in model.classes_}
+    if NONE_CLASS not in classes:
+        raise ClassifierError(
+            f"{path}: classes {sorted(classes)} lack {NONE_CLASS!r} (skin regions)"
+        )
+    n_in = getattr(model, "n_features_in_", None)
+    if n_in is not None and int(n_in) != len(FEATURE_NAMES):
+        raise ClassifierError(
+            f"{path}: trained on {int(n_in)} features, the pipeline gives "
+            f"{len(FEATURE_NAMES)} ({', '.join(FEATURE_NAMES)}); retrain it with "
+            "`controller vision train`"
+        )
 
 
 def pinned_sha256(path: str | Path) -> str:

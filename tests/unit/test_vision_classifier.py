@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from controller.vision.classifier import (
@@ -12,8 +13,11 @@ from controller.vision.classifier import (
     ClassifierError,
     file_sha256,
     load_classifier,
+    make_classifier,
     pinned_sha256,
+    save_classifier,
 )
+from controller.vision.defects import FEATURE_NAMES
 
 MODELS = Path(__file__).resolve().parents[2] / "config" / "models"
 
@@ -49,3 +53,33 @@ def test_no_pin_refused() -> None:
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ClassifierError, match="model file not found"):
         load_classifier(tmp_path / "none.skops", "ab")
+
+
+def _fitted(n_features: int, classes: tuple[str, ...]) -> object:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(60, n_features))
+    y = np.array([classes[i % len(classes)] for i in range(60)])
+    model = make_classifier("knn")
+    model.fit(x, y)
+    return model
+
+
+def test_model_of_another_feature_set_refused(tmp_path: Path) -> None:
+    path = tmp_path / "old.skops"
+    digest = save_classifier(_fitted(len(FEATURE_NAMES) - 4, (NONE_CLASS, "dent")), path)
+    with pytest.raises(ClassifierError, match=f"trained on {len(FEATURE_NAMES) - 4} features"):
+        load_classifier(path, digest)
+
+
+def test_model_without_skin_class_refused(tmp_path: Path) -> None:
+    path = tmp_path / "noskin.skops"
+    digest = save_classifier(_fitted(len(FEATURE_NAMES), ("dent", "bump")), path)
+    with pytest.raises(ClassifierError, match="lack 'none'"):
+        load_classifier(path, digest)
+
+
+def test_model_of_the_pipeline_features_loads(tmp_path: Path) -> None:
+    path = tmp_path / "ok.skops"
+    digest = save_classifier(_fitted(len(FEATURE_NAMES), (NONE_CLASS, "dent")), path)
+    model = load_classifier(path, digest)
+    assert int(model.n_features_in_) == len(FEATURE_NAMES)
