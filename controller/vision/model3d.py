@@ -92,31 +92,10 @@ def fit_surface(
     p = np.asarray(points_b, dtype=np.float64)
     if p.shape[0] < 200:
         raise ValueError(f"only {p.shape[0]} surface points")
-    lo = np.percentile(p, 0.5, axis=0)
-    hi = np.percentile(p, 99.5, axis=0)
+    lo, hi = np.percentile(p, [0.5, 99.5], axis=0)
     centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] / 2])
-    # Outliers: patches matched one laser-grid period off sit ~10 mm off the surface
-    # and can fill whole bins, so compare against a much smoother version first.
-    for sigma, limit in ((3.0, 4.0), (0.0, 4.0)):
-        radius, _, _ = _bin(p, centre, rows, cols)
-        ref_grid = _wrap_blur(radius, sigma) if sigma > 0 else radius
-        q = p - centre
-        n = np.linalg.norm(q, axis=1)
-        d = q / np.maximum(n, 1e-9)[:, None]
-        col, row = direction_to_grid(d, rows, cols)
-        ri = np.clip(np.rint(row).astype(np.int64), 0, rows - 1)
-        ci = np.rint(col).astype(np.int64) % cols
-        keep = np.abs(n - ref_grid[ri, ci]) < limit
-        if keep.sum() >= 200:
-            p = p[keep]
-    radius, observed, _counts = _bin(p, centre, rows, cols)
-    surface = RadialSurface(radius.astype(np.float32))
-    return SurfaceModel(centre, surface, surface.normals(), observed)
-
-
-def _bin(
-    p: FloatArray, centre: FloatArray, rows: int, cols: int
-) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float32]]:
+    # Each point's radius and grid node, once; all further steps work on the points
+    # sorted by bin, then radius (a subset of a sorted list stays sorted).
     q = p - centre
     n = np.linalg.norm(q, axis=1)
     d = q / np.maximum(n, 1e-9)[:, None]
@@ -124,10 +103,28 @@ def _bin(
     ri = np.clip(np.rint(row).astype(np.int64), 0, rows - 1)
     ci = np.rint(col).astype(np.int64) % cols
     key = ri * cols + ci
-    # Sorted by bin, then radius: one float key (radii are far below 1024 mm).
+    # One float sort key (radii are far below 1024 mm).
     order = np.argsort(key * 1024.0 + np.minimum(n, 1023.0))
-    ks = key[order]
-    ns = n[order]
+    ns, ks, ri, ci = n[order], key[order], ri[order], ci[order]
+    # Outliers: patches matched one laser-grid period off sit ~10 mm off the surface
+    # and can fill whole bins, so compare against a much smoother version first.
+    for sigma, limit in ((3.0, 4.0), (0.0, 4.0)):
+        radius, _, _ = _bin(ns, ks, centre, rows, cols)
+        ref_grid = _wrap_blur(radius, sigma) if sigma > 0 else radius
+        keep = np.abs(ns - ref_grid[ri, ci]) < limit
+        if keep.sum() >= 200:
+            ns, ks, ri, ci = ns[keep], ks[keep], ri[keep], ci[keep]
+    radius, observed, _counts = _bin(ns, ks, centre, rows, cols)
+    surface = RadialSurface(radius.astype(np.float32))
+    return SurfaceModel(centre, surface, surface.normals(), observed)
+
+
+def _bin(
+    ns: FloatArray, ks: NDArray[np.int64], centre: FloatArray, rows: int, cols: int
+) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float32]]:
+    """Radius grid (median per bin, gaps filled), observed bins and bin weights from
+    point radii ``ns`` and their bins ``ks`` (row * cols + col), sorted by bin, then
+    radius."""
     starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     ends = np.r_[starts[1:], ks.size]
     med = ns[(starts + ends - 1) // 2]
