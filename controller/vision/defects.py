@@ -304,25 +304,28 @@ def residuals(
         cv2.cvtColor(led_bgr.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab), dtype=np.float32
     )
     floors = np.array([0.06, 1.5, 1.5])
+    sigmas = (L_BACKGROUND_SIGMA_PX, BACKGROUND_SIGMA_PX, BACKGROUND_SIGMA_PX)
+    chans = [np.ascontiguousarray(lab[..., c]) for c in range(3)]
     weight = inner.astype(np.float32)
-    res = np.zeros_like(lab)
+    # The three colour channels, then the relief slope.
+    res = np.zeros((*inner.shape, 4), np.float32)
     z = np.zeros(inner.shape, np.float32)
     for _ in range(2):
-        bg = np.stack(
-            [
-                _norm_blur(
-                    lab[..., c], weight, L_BACKGROUND_SIGMA_PX if c == 0 else BACKGROUND_SIGMA_PX
-                )
-                for c in range(3)
-            ],
-            -1,
-        )
-        res = lab - bg
-        res[..., 0] = res[..., 0] / np.maximum(bg[..., 0], 5.0)
+        # The normalized blur of each channel (as _norm_blur), the weight's blur once
+        # per sigma.
+        den = {s: np.maximum(cv2.GaussianBlur(weight, (0, 0), s), 1e-4) for s in set(sigmas)}
+        bg = [
+            np.asarray(cv2.GaussianBlur(chans[c] * weight, (0, 0), sigmas[c]) / den[sigmas[c]])
+            for c in range(3)
+        ]
+        res[..., 0] = (chans[0] - bg[0]) / np.maximum(bg[0], 5.0)
+        res[..., 1] = chans[1] - bg[1]
+        res[..., 2] = chans[2] - bg[2]
         sel = weight > 0
-        scale = np.array([_mad(res[..., c][sel]) for c in range(3)])
-        scale = np.maximum(scale, floors)
-        z = np.sqrt(np.sum((res / scale) ** 2, axis=-1)).astype(np.float32)
+        scale = np.maximum(np.array([_mad(res[..., c][sel]) for c in range(3)]), floors)
+        # Root sum of squares in float64, summed in channel order.
+        q = [res[..., c] / scale[c] for c in range(3)]
+        z = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).astype(np.float32)
         weight = (inner & (z < WEAK_SIGMA)).astype(np.float32)
     # Relief under the raking light: a bright upstream and a dark downstream flank,
     # i.e. a brightness slope along image x (about M's X) at the defect's scale.
@@ -334,10 +337,10 @@ def residuals(
     slope[~inner_k] = 0.0
     s_scale = max(_mad(slope[inner_k]) if np.any(inner_k) else 0.0, RELIEF_FLOOR)
     z = np.sqrt(z * z + (slope / s_scale) ** 2).astype(np.float32)
-    res = np.concatenate([res, slope[..., None]], axis=-1)
+    res[..., 3] = slope
     zb = np.asarray(cv2.GaussianBlur(z, (0, 0), 0.8), dtype=np.float32)
     zb[~inner] = 0.0
-    return res.astype(np.float32), zb
+    return res, zb
 
 
 def _mad(v: NDArray[np.float32]) -> float:
