@@ -216,10 +216,21 @@ class StereoModuleRig:
         d1 = self.f * self.baseline / np.maximum(t1 * zr, 1.0)
         return d0, d1
 
-    def belt_points_b(self, x0: int, y0: int, w: int, h: int, travel_mm: float) -> FloatArray:
-        """B points (h, w, 3) where the window's rays meet the belt plane z = 0."""
+    def belt_points_b(
+        self,
+        x0: int,
+        y0: int,
+        w: int,
+        h: int,
+        travel_mm: float,
+        where: NDArray[np.bool_] | None = None,
+    ) -> FloatArray:
+        """B points (h, w, 3) where the window's rays meet the belt plane z = 0; with
+        ``where`` (h, w), those of its pixels only (N, 3)."""
         origin = self.origin_m
         rays = self.rays_window(x0, y0, x0 + w, y0 + h)
+        if where is not None:
+            rays = rays[where]
         t = -origin[2] / np.minimum(rays[..., 2], -1e-6)
         p = origin + rays * t[..., None]
         p[..., 0] -= travel_mm
