@@ -432,19 +432,18 @@ class VisionPipeline:
         num = cv2.GaussianBlur(d0, (0, 0), 1.2)
         den = cv2.GaussianBlur(wv, (0, 0), 1.2)
         dsm = np.where(den > 0.3, num / np.maximum(den, 1e-6), np.nan)
-        uu, vv = np.meshgrid(
-            np.arange(res.x0, res.x0 + w, dtype=np.float64),
-            np.arange(res.y0, res.y0 + h, dtype=np.float64),
+        # Per-pixel work on the mask's pixels only (row-major, as ``inm`` selects).
+        my, mx = np.nonzero(mask0)
+        raw_in = rig.rect_pixels_to_b(
+            (mx + res.x0).astype(np.float64), (my + res.y0).astype(np.float64), dsm[my, mx], pat
         )
-        raw = rig.rect_pixels_to_b(uu, vv, dsm, pat).reshape(-1, 3)
         # Keep measured points that agree with the closed surface along their own ray;
         # elsewhere (holes, dark spots where the laser grid matched one period off) take
         # the closed surface's hit.
         inm = mask0.reshape(-1)
         origin_m = rig.origin_m
-        rays = rig.rays_window(res.x0, res.y0, res.x0 + w, res.y0 + h).reshape(-1, 3)[inm]
+        rays = rig.rays_window(res.x0, res.y0, res.x0 + w, res.y0 + h)[my, mx]
         origin_b = origin_m - np.array([pat, 0.0, 0.0])
-        raw_in = raw[inm]
         t_raw = np.linalg.norm(raw_in - origin_b, axis=1)
         # Radial deviation first: a point this close to the surface agrees with it along
         # its ray too (no ray cast needed); the others are cast against the surface.
@@ -467,26 +466,31 @@ class VisionPipeline:
         dev[inm] = np.where(agree, dev_in, np.nan)
         pts = pts.reshape(h, w, 3)
         on_obj = mask0 & np.isfinite(pts[..., 0]) & (pts[..., 2] > 0.5)
-        belt = rig.belt_points_b(res.x0, res.y0, w, h, pat)
-        reg_pts = np.where(on_obj[..., None], pts, belt)
+        reg_pts = pts.copy()
+        off_obj = ~on_obj
+        reg_pts[off_obj] = rig.belt_points_b(res.x0, res.y0, w, h, pat, where=off_obj)
         reg = self._register(rig, led_img, reg_pts, led)
         mask = _object_mask(reg, level)[0] & on_obj
-        pts = np.where(mask[..., None], pts, np.nan)
+        pts[~mask] = np.nan
         dev_img = np.where(good & mask.reshape(-1), dev, np.nan).reshape(h, w).astype(np.float32)
-        # Normals, view directions and pixel footprints.
-        fm = pts.reshape(-1, 3)
+        # Normals, view directions and pixel footprints (NaN off the mask).
         okm = mask.reshape(-1)
-        normals = np.full((h * w, 3), np.nan)
-        if np.any(okm):
-            normals[okm] = model.normal_at(fm[okm])
-        cam_b = rig.left.centre_m - np.array([pat, 0.0, 0.0])
-        view = cam_b - fm
-        dist = np.linalg.norm(view, axis=1)
-        view /= np.maximum(dist, 1e-9)[:, None]
-        cosv = np.abs(np.sum(normals * view, axis=1))
-        # Footprint of a pixel: (range / f)^2 / cos(view, normal).
-        area = (dist / rig.f) ** 2 / np.maximum(cosv, 0.2)
-        area_img = np.where(okm, area, np.nan).reshape(h, w).astype(np.float32)
+        fm = pts.reshape(-1, 3)[okm]
+        normals = np.full((h * w, 3), np.nan, np.float32)
+        view = np.full((h * w, 3), np.nan, np.float32)
+        area = np.full(h * w, np.nan, np.float32)
+        if fm.shape[0]:
+            nrm_m = model.normal_at(fm)
+            cam_b = rig.left.centre_m - np.array([pat, 0.0, 0.0])
+            view_m = cam_b - fm
+            dist = np.linalg.norm(view_m, axis=1)
+            view_m /= np.maximum(dist, 1e-9)[:, None]
+            cosv = np.abs(np.sum(nrm_m * view_m, axis=1))
+            # Footprint of a pixel: (range / f)^2 / cos(view, normal).
+            area[okm] = (dist / rig.f) ** 2 / np.maximum(cosv, 0.2)
+            normals[okm] = nrm_m
+            view[okm] = view_m
+        area_img = area.reshape(h, w)
         # Image direction of +Z at the object's centre.
         c = model.centre_b + np.array([pat, 0.0, 0.0])
         pr = rig.to_rect(np.stack([c, c + np.array([0.0, 0.0, 10.0])]))
@@ -500,8 +504,8 @@ class VisionPipeline:
             pts.astype(np.float32),
             dev_img,
             area_img,
-            normals.reshape(h, w, 3).astype(np.float32),
-            view.reshape(h, w, 3).astype(np.float32),
+            normals.reshape(h, w, 3),
+            view.reshape(h, w, 3),
             up,
             rig.module,
             relief_mm=relief_mm,
