@@ -23,6 +23,8 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 _REMAP_COLS = 1024
+# Largest number of points a ray march evaluates at once.
+_MARCH_BLOCK = 1 << 13
 
 
 def grid_directions(rows: int, cols: int) -> FloatArray:
@@ -121,6 +123,14 @@ class RadialSurface:
         safe = np.maximum(n, 1e-9)
         return n - self.radius_at(p / safe[:, None])
 
+    def _inside_each(self, a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`inside_f` of two point sets (N, 3), in one evaluation when they are
+        small (up to ``_MARCH_BLOCK`` points together)."""
+        if a.shape[0] + b.shape[0] > _MARCH_BLOCK:
+            return self.inside_f(a), self.inside_f(b)
+        f = self.inside_f(np.concatenate([a, b]))
+        return f[: a.shape[0]], f[a.shape[0] :]
+
     def raycast(
         self,
         origins: FloatArray,
@@ -174,25 +184,32 @@ class RadialSurface:
         res = np.full(m, np.nan)
         dt = (t1 - t0) / steps
         prev_t = t0.copy()
-        active = np.arange(m)
         lo = np.full(m, np.nan)
         hi = np.full(m, np.nan)
         f_prev = self.inside_f(o + d * t0[:, None])
         inside0 = f_prev <= 0.0
         # A ray starting inside (should not happen for cameras): hit at t0.
         res[inside0] = t0[inside0]
-        active = active[~inside0]
-        for k in range(1, steps + 1):
-            if active.size == 0:
-                break
-            t = t0[active] + dt[active] * k
-            f = self.inside_f(o[active] + d[active] * t[:, None])
+        active = np.flatnonzero(~inside0)
+        # Steps k = 1..steps, several at a time for the rays still outside (up to
+        # _MARCH_BLOCK points per evaluation); a ray's first crossing ends its march.
+        k = 1
+        while k <= steps and active.size:
+            nk = min(steps + 1 - k, max(1, _MARCH_BLOCK // active.size))
+            ks = np.arange(k, k + nk, dtype=np.float64)
+            t = t0[active, None] + dt[active, None] * ks
+            pts = o[active, None, :] + d[active, None, :] * t[..., None]
+            f = self.inside_f(pts.reshape(-1, 3)).reshape(active.size, nk)
             crossed = f <= 0.0
-            idx = active[crossed]
-            lo[idx] = prev_t[idx]
-            hi[idx] = t[crossed]
-            prev_t[active] = t
-            active = active[~crossed]
+            hit = crossed.any(axis=1)
+            rows = np.flatnonzero(hit)
+            first = np.argmax(crossed[rows], axis=1)
+            idx = active[rows]
+            hi[idx] = t[rows, first]
+            lo[idx] = np.where(first > 0, t[rows, np.maximum(first - 1, 0)], prev_t[idx])
+            prev_t[active] = t[:, -1]
+            active = active[~hit]
+            k += nk
         found = np.flatnonzero(np.isfinite(hi))
         if found.size:
             a, bb = lo[found], hi[found]
@@ -212,8 +229,7 @@ class RadialSurface:
         """Secant search near ``t_hint``; returns indices that converged and their t."""
         ta = t_hint - 1.0
         tb = t_hint + 1.0
-        fa = self.inside_f(o + d * ta[:, None])
-        fb = self.inside_f(o + d * tb[:, None])
+        fa, fb = self._inside_each(o + d * ta[:, None], o + d * tb[:, None])
         for _ in range(6):
             den = fb - fa
             den = np.where(np.abs(den) < 1e-9, 1e-9, den)
@@ -225,8 +241,9 @@ class RadialSurface:
         ok = np.abs(fb) < 2e-3
         # Make sure it is the first crossing: just before the hit the ray is outside,
         # and a bit further back too (no thin sliver skipped).
-        f_back = self.inside_f(o + d * (tb - 0.3)[:, None])
-        f_back2 = self.inside_f(o + d * (tb - 3.0)[:, None])
+        f_back, f_back2 = self._inside_each(
+            o + d * (tb - 0.3)[:, None], o + d * (tb - 3.0)[:, None]
+        )
         ok &= (f_back > 0.0) & (f_back2 > 0.0)
         idx = np.flatnonzero(ok)
         return idx, tb[idx]
