@@ -380,9 +380,11 @@ def _describe(
     nrm = normals_b[ys, xs][ok].astype(np.float64).mean(axis=0)
     nrm /= max(float(np.linalg.norm(nrm)), 1e-9)
     vc = float(np.clip(np.sum(view_b[ys, xs][ok].mean(axis=0) * nrm), 0.0, 1.0))
-    dl = res[ys, xs, 0].astype(np.float64)
-    da = res[ys, xs, 1].astype(np.float64)
-    db = res[ys, xs, 2].astype(np.float64)
+    # The region's residuals, one channel per row (float32, as stored).
+    rv = np.ascontiguousarray(res[ys, xs].T)
+    dl = rv[0].astype(np.float64)
+    da = rv[1].astype(np.float64)
+    db = rv[2].astype(np.float64)
     # Shading dipole over the region grown by 2 px, along the image "up" direction
     # (in the region's box with a margin: the same as over the whole view).
     hh, ww = region.shape
@@ -409,8 +411,7 @@ def _describe(
     dev = deviation_mm[ys, xs].astype(np.float64)
     dev = dev[np.isfinite(dev)]
     dev_mean = float(dev.mean()) if dev.size else 0.0
-    dev_min = float(np.percentile(dev, 10)) if dev.size else 0.0
-    dev_max = float(np.percentile(dev, 90)) if dev.size else 0.0
+    dev_min, dev_max = (float(v) for v in np.percentile(dev, [10, 90])) if dev.size else (0.0, 0.0)
     if xs.size >= 3:
         cov = np.cov(np.stack([xs, ys]).astype(np.float64))
         ev = np.linalg.eigvalsh(cov)
@@ -418,13 +419,14 @@ def _describe(
     else:
         elong = 1.0
     diameter = 2.0 * math.sqrt(max(area, 0.0) / math.pi)
+    dl_p10, dl_p90 = np.percentile(dl, [10, 90])
     feats = np.array(
         [
             dl.mean(),
             da.mean(),
             db.mean(),
-            np.percentile(dl, 10),
-            np.percentile(dl, 90),
+            dl_p10,
+            dl_p90,
             dl.std(),
             dip,
             dipx,
@@ -436,7 +438,7 @@ def _describe(
             dev_max,
             vc,
             ring_dl,
-            float(res[ys, xs, 3].mean()),
+            float(rv[3].mean()),
             rel_max,
             rel_min,
             cover,
