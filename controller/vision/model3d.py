@@ -18,7 +18,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.vision.surface import RadialSurface, direction_to_grid, grid_directions
+from controller.vision.surface import (
+    RadialSurface,
+    direction_to_grid,
+    grid_directions,
+    row_norm,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -45,15 +50,15 @@ class SurfaceModel:
     def radius_at(self, points_b: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(model radius, point radius) along the directions of B points (N, 3)."""
         q = points_b - self.centre_b
-        n = np.linalg.norm(q, axis=1)
+        n = row_norm(q)
         d = q / np.maximum(n, 1e-9)[:, None]
         return self.surface.radius_at(d), n
 
     def normal_at(self, points_b: FloatArray) -> FloatArray:
         q = points_b - self.centre_b
-        d = q / np.maximum(np.linalg.norm(q, axis=1), 1e-9)[:, None]
+        d = q / np.maximum(row_norm(q), 1e-9)[:, None]
         nv = self.surface.sample(self.normals, d)
-        return np.asarray(nv / np.maximum(np.linalg.norm(nv, axis=1), 1e-9)[:, None])
+        return np.asarray(nv / np.maximum(row_norm(nv), 1e-9)[:, None])
 
     def raycast(
         self, origin_b: FloatArray, dirs: FloatArray, t_hint: FloatArray | None = None
@@ -97,7 +102,7 @@ def fit_surface(
     # Each point's radius and grid node, once; all further steps work on the points
     # sorted by bin, then radius (a subset of a sorted list stays sorted).
     q = p - centre
-    n = np.linalg.norm(q, axis=1)
+    n = row_norm(q)
     d = q / np.maximum(n, 1e-9)[:, None]
     col, row = direction_to_grid(d, rows, cols)
     ri = np.clip(np.rint(row).astype(np.int64), 0, rows - 1)

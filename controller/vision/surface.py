@@ -27,6 +27,19 @@ _REMAP_COLS = 1024
 _MARCH_BLOCK = 1 << 13
 
 
+def row_norm(v: FloatArray) -> FloatArray:
+    """Euclidean norms (N,) of the rows of ``v`` (N, 3): ``np.linalg.norm(v, axis=1)``,
+    the squares summed in the same order, without a reduction over the short axis."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    return np.sqrt(x * x + y * y + z * z)
+
+
+def row_dot(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Dot products (N,) of the rows of ``a`` and ``b`` (N, 3): ``np.sum(a * b, axis=1)``,
+    summed in the same order."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
 def grid_directions(rows: int, cols: int) -> FloatArray:
     """Unit directions (rows, cols, 3) of the grid nodes."""
     theta = np.linspace(0.0, math.pi, rows)
