@@ -63,6 +63,7 @@ from controller.vision.dots import (
 )
 from controller.vision.model3d import SurfaceModel, fit_surface
 from controller.vision.stereo import ModuleResult, SearchBox, StereoModuleRig
+from controller.vision.surface import row_dot, row_norm
 
 FloatArray = NDArray[np.float64]
 
@@ -444,7 +445,7 @@ class VisionPipeline:
         origin_m = rig.origin_m
         rays = rig.rays_window(res.x0, res.y0, res.x0 + w, res.y0 + h)[my, mx]
         origin_b = origin_m - np.array([pat, 0.0, 0.0])
-        t_raw = np.linalg.norm(raw_in - origin_b, axis=1)
+        t_raw = row_norm(raw_in - origin_b)
         # Radial deviation first: a point this close to the surface agrees with it along
         # its ray too (no ray cast needed); the others are cast against the surface.
         fin = np.flatnonzero(np.isfinite(t_raw))
@@ -483,9 +484,9 @@ class VisionPipeline:
             nrm_m = model.normal_at(fm)
             cam_b = rig.left.centre_m - np.array([pat, 0.0, 0.0])
             view_m = cam_b - fm
-            dist = np.linalg.norm(view_m, axis=1)
+            dist = row_norm(view_m)
             view_m /= np.maximum(dist, 1e-9)[:, None]
-            cosv = np.abs(np.sum(nrm_m * view_m, axis=1))
+            cosv = np.abs(row_dot(nrm_m, view_m))
             # Footprint of a pixel: (range / f)^2 / cos(view, normal).
             area[okm] = (dist / rig.f) ** 2 / np.maximum(cosv, 0.2)
             normals[okm] = nrm_m
@@ -698,7 +699,7 @@ def _onto_surface(
     d = q / nq
     rel = cand - centre
     along = rel @ d
-    perp = np.linalg.norm(rel - along[:, None] * d, axis=1)
+    perp = row_norm(rel - along[:, None] * d)
     near = (perp < cone_mm) & (along > 0)
     if near.sum() < 3:
         near = perp < 2.0 * cone_mm
