@@ -82,7 +82,14 @@ class CameraModel:
     def project_fast(self, points_m: FloatArray) -> FloatArray:
         """Same as :meth:`project` (k1, k2, p1, p2, k3 model), vectorised in numpy."""
         q = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-        qx, qy, qz = q[:, 0].copy(), q[:, 1].copy(), q[:, 2].copy()
+        u, v = self.project_xyz(q[:, 0], q[:, 1], q[:, 2])
+        return np.stack([u, v], axis=1)
+
+    def project_xyz(
+        self, qx: FloatArray, qy: FloatArray, qz: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Pixel coordinates (u, v) of M points given by their coordinate arrays (any
+        shape, float64); the arithmetic of :meth:`project_fast`."""
         r, t = self.r, self.t
         cx = r[0, 0] * qx + r[0, 1] * qy + r[0, 2] * qz + t[0]
         cy = r[1, 0] * qx + r[1, 1] * qy + r[1, 2] * qz + t[1]
@@ -100,7 +107,7 @@ class CameraModel:
         k = self.k
         u = k[0, 0] * xd + k[0, 1] * yd + k[0, 2]
         v = k[1, 1] * yd + k[1, 2]
-        return np.stack([u, v], axis=1)
+        return u, v
 
     def pixel_rays_m(self) -> FloatArray:
         """Unit ray directions in M of every pixel centre, shape (H, W, 3)."""
