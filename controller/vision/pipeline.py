@@ -406,12 +406,12 @@ class VisionPipeline:
     ) -> NDArray[np.uint8]:
         """The LED image resampled at the pixels of the rectified window whose B points
         are ``points_b`` (h, w, 3): undoes the belt travel between the exposures."""
-        h, w = points_b.shape[:2]
-        pm = points_b.reshape(-1, 3).copy()
-        pm[:, 0] += led
-        uv = rig.left.project_fast(pm).reshape(h, w, 2).astype(np.float32)
+        qy = np.ascontiguousarray(points_b[..., 1])
+        qz = np.ascontiguousarray(points_b[..., 2])
+        u, v = rig.left.project_xyz(points_b[..., 0] + led, qy, qz)
         return np.asarray(
-            cv2.remap(led_img, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR), dtype=np.uint8
+            cv2.remap(led_img, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR),
+            dtype=np.uint8,
         )
 
     def _module_defects(
