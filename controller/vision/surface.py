@@ -13,6 +13,7 @@ frame (origin at the centre, axes as the caller defines them), mm.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -41,12 +42,19 @@ def row_dot(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def grid_directions(rows: int, cols: int) -> FloatArray:
-    """Unit directions (rows, cols, 3) of the grid nodes."""
+    """Unit directions (rows, cols, 3) of the grid nodes (a fresh array)."""
+    return _grid_directions(rows, cols).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_directions(rows: int, cols: int) -> FloatArray:
     theta = np.linspace(0.0, math.pi, rows)
     phi = -math.pi + np.arange(cols) * (2.0 * math.pi / cols)
     th, ph = np.meshgrid(theta, phi, indexing="ij")
     st = np.sin(th)
-    return np.stack([np.cos(th), st * np.cos(ph), st * np.sin(ph)], axis=-1)
+    d = np.stack([np.cos(th), st * np.cos(ph), st * np.sin(ph)], axis=-1)
+    d.flags.writeable = False
+    return d
 
 
 def direction_to_grid(d: FloatArray, rows: int, cols: int) -> tuple[FloatArray, FloatArray]:
