@@ -158,9 +158,9 @@ class StereoModuleRig:
         is the union of the per-pixel intervals between the belt plane and ``z_max``.
         """
         x0, y0, x1, y1 = window
-        uu, vv = np.meshgrid(
-            np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64)
-        )
+        # Pixel coordinates as a row and a column (broadcast against the window).
+        uu = np.arange(x0, x1, dtype=np.float64)[None, :]
+        vv = np.arange(y0, y1, dtype=np.float64)[:, None]
         if z_max not in self._bounds:
             if len(self._bounds) > 4:
                 self._bounds.clear()
@@ -239,9 +239,14 @@ class StereoModuleRig:
     def rect_pixels_to_b(
         self, uu: FloatArray, vv: FloatArray, disp: FloatArray, travel_mm: float
     ) -> FloatArray:
-        """B points (..., 3) of rectified-left pixels with disparities ``disp``."""
+        """B points (..., 3) of rectified-left pixels with disparities ``disp`` (the three
+        arrays broadcast against each other)."""
         z = self.f * self.baseline / disp
-        pr = np.stack([(uu - self.cx) * z / self.f, (vv - self.cy) * z / self.f, z], axis=-1)
-        pm = (pr - self.t_rect) @ self.r_rect
+        t = self.t_rect
+        pr = np.empty((*np.broadcast_shapes(np.shape(uu), np.shape(vv), np.shape(z)), 3))
+        pr[..., 0] = (uu - self.cx) * z / self.f - t[0]
+        pr[..., 1] = (vv - self.cy) * z / self.f - t[1]
+        pr[..., 2] = z - t[2]
+        pm = pr @ self.r_rect
         pm[..., 0] -= travel_mm
         return np.asarray(pm, dtype=np.float64)
