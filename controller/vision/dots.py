@@ -124,12 +124,22 @@ def match_dots(
     rys, rxs = ry[order], rx[order]
     lo = np.searchsorted(rys, ly - ROW_TOL_PX)
     hi = np.searchsorted(rys, ly + ROW_TOL_PX)
-    for i in np.flatnonzero((hi > lo) & np.isfinite(prior)):
-        cand = rxs[lo[i] : hi[i]]
-        err = np.abs(lx[i] - prior[i] - cand)
-        k = int(np.argmin(err))
-        if err[k] < PRIOR_TOL_PX:
-            disp[i] = lx[i] - cand[k]
+    sel = np.flatnonzero((hi > lo) & np.isfinite(prior))
+    if sel.size == 0:
+        return disp
+    # Each left dot's candidates (its row's right dots) side by side, padded with inf
+    # errors; the first smallest error wins.
+    lo_s, cnt = lo[sel], hi[sel] - lo[sel]
+    slot = np.arange(int(cnt.max()))
+    idx = np.minimum(lo_s[:, None] + slot[None, :], rxs.size - 1)
+    cand = rxs[idx]
+    err = np.where(
+        slot[None, :] < cnt[:, None], np.abs((lx[sel] - prior[sel])[:, None] - cand), np.inf
+    )
+    k = np.argmin(err, axis=1)
+    rows = np.arange(sel.size)
+    ok = err[rows, k] < PRIOR_TOL_PX
+    disp[sel[ok]] = lx[sel[ok]] - cand[rows[ok], k[ok]]
     return disp
 
 
