@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -346,8 +347,36 @@ def residuals(
 def _mad(v: NDArray[np.float32]) -> float:
     if v.size == 0:
         return 1.0
-    med = float(np.median(v))
-    return float(1.4826 * np.median(np.abs(v - med)))
+    med = float(_median(v))
+    return float(1.4826 * _median(np.abs(v - med)))
+
+
+# _median selects from a bracket of the values: from a sample of every
+# _MEDIAN_STRIDE-th value, the ranks within _MEDIAN_SPAN of the sample's middle.
+_MEDIAN_STRIDE = 16
+_MEDIAN_SPAN = 64
+
+
+def _median(v: NDArray[np.float32]) -> np.floating[Any]:
+    """``np.median(v)`` of a 1-D array (a scalar of its dtype), by selection within a
+    bracket of the middle values (the same order statistics, averaged as np.median
+    does); falls back to np.median for small or non-finite arrays and when the
+    bracket misses."""
+    n = v.size
+    if n < 64 * _MEDIAN_STRIDE or not np.isfinite(v).all():
+        return np.median(v)
+    k_hi = n // 2
+    k_lo = k_hi - 1 if n % 2 == 0 else k_hi
+    sample = np.sort(v[::_MEDIAN_STRIDE])
+    j = sample.size // 2
+    lo = sample[max(j - _MEDIAN_SPAN, 0)]
+    hi = sample[min(j + _MEDIAN_SPAN, sample.size - 1)]
+    below = int(np.count_nonzero(v < lo))
+    mid = v[(v >= lo) & (v <= hi)]
+    if not (below <= k_lo and k_hi < below + mid.size):
+        return np.median(v)
+    part = np.partition(mid, [k_lo - below, k_hi - below])
+    return part[k_lo - below : k_hi - below + 1].mean()
 
 
 def _describe(
