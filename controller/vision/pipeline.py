@@ -326,15 +326,17 @@ class VisionPipeline:
                 full = np.zeros((y1 - y0, x1 - x0), dtype=bool)
                 full[: mask_c.shape[0], : mask_c.shape[1]] = mask_c
                 mask_c = full
-            ys, xs = np.nonzero(mask_c)
-            if ys.size < 200:
+            mask_u8 = mask_c.view(np.uint8)
+            if cv2.countNonZero(mask_u8) < 200:
                 raise ValueError(f"module {rig.module}: no object in the LED view")
+            # Bounding box of the mask's pixels (bx, by: first column and row; bw, bh).
+            bx, by, bw, bh = cv2.boundingRect(mask_u8)
             m = 10
             win = (
-                max(x0 + int(xs.min()) - m, 0),
-                max(y0 + int(ys.min()) - m, 0),
-                min(x0 + int(xs.max()) + m + 1, rig.size[0]),
-                min(y0 + int(ys.max()) + m + 1, rig.size[1]),
+                max(x0 + bx - m, 0),
+                max(y0 + by - m, 0),
+                min(x0 + bx + bw - 1 + m + 1, rig.size[0]),
+                min(y0 + by + bh - 1 + m + 1, rig.size[1]),
             )
             res = rig.compute(
                 bundle.pattern[mod.left],
