@@ -552,7 +552,8 @@ class VisionPipeline:
         valid = np.isfinite(disp)
         num = cv2.GaussianBlur(np.where(valid, disp, 0.0).astype(np.float32), (0, 0), 3.0)
         den = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), 3.0)
-        prior = np.where(den > 0.1, num / np.maximum(den, 1e-6), np.nan)[iy, ix]
+        num_d, den_d = num[iy, ix], den[iy, ix]
+        prior = np.where(den_d > 0.1, num_d / np.maximum(den_d, 1e-6), np.nan)
         d = match_dots(lx, ly, rx, ry, prior)
         pts = rig.rect_pixels_to_b(lx + res.x0, ly + res.y0, d, pat)
         return dot_relief(lx, ly, d, pts, model)
