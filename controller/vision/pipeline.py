@@ -665,13 +665,18 @@ class VisionPipeline:
             )
         pts = an.model.sample_points()
         lo_p, hi_p = pts.min(axis=0), pts.max(axis=0)
+        # One float array, as ObjectInspection documents (the cell adds a belt shift to
+        # it for the planner): ~8,000 point tuples would cost that conversion each
+        # time, and their allocation sets off the worker's full garbage collections.
+        surface = np.array(pts, dtype=np.float64, order="C")
+        surface.flags.writeable = False
         return ObjectInspection(
             object_id=oid,
             status=InspectionStatus.OK,
             goals=tuple(goals),
             centroid_mm=_v3(pts.mean(axis=0)),
             size_mm=_v3(hi_p - lo_p),
-            surface_mm=tuple(map(tuple, pts.tolist())),
+            surface_mm=surface,
         )
 
 
