@@ -116,6 +116,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     from controller.vision.classifier import load_classifier
     from controller.vision.pipeline import REPO_ROOT, VisionPipeline
     from controller.vision.training import match_detections, recipe_named, scenes, settings_for
+    from controller.vision.worker import freeze_startup_heap
     from sim_hw.scene import CameraRig
 
     cv2.setNumThreads(1)
@@ -132,6 +133,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
         st = settings_for(recipe, kind, treat_all=True)
         clf = load_classifier(st.model_path(), st.model_sha256)
         pipes[kind] = VisionPipeline(calib, st, clf)
+    freeze_startup_heap()  # as the vision worker does once its pipeline is built
     raw_err: list[np.ndarray] = []
     obs_err: list[np.ndarray] = []
     all_err: list[np.ndarray] = []

@@ -18,15 +18,20 @@ Guarantees: every submitted object comes back from :meth:`poll` exactly once, as
   ``kill_after_s`` on one object. Either way a new worker process is started, and the
   next objects are inspected normally.
 
+The worker process fixes glibc's heap thresholds (``keep_heap``) and freezes its
+start-up objects out of the garbage collector (:func:`freeze_startup_heap`) before the
+first object, so neither page faults nor full collections land on the objects.
+
 Public API: ``VisionWorker(calibration_path, settings, *, max_pending=8,
 timeout_s=0.5, kill_after_s=2.0, context="spawn", clock=time.monotonic)``,
 ``submit(object_id, bundle) -> bool``, ``poll() -> list[ObjectInspection]``,
-``close()``, ``pid``, ``restarts``.
+``close()``, ``pid``, ``restarts``; :func:`freeze_startup_heap`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import multiprocessing as mp
 import queue
 import time
@@ -40,6 +45,22 @@ from controller.vision.bundle import BundleError, CaptureBundle
 from controller.vision.pipeline import VisionSettings
 
 _STOP = "stop"
+
+
+def freeze_startup_heap() -> int:
+    """Collect once, then move every object alive now (the libraries, the loaded model)
+    to the garbage collector's permanent generation; returns how many were frozen.
+
+    A vision process holds ~120,000 tracked objects after start-up. Every full
+    collection that the per-object allocations set off would scan them all again
+    (40-140 ms of CPU each on the reference VM, on about one object in sixteen: that
+    set the latency p99); once frozen, a full collection scans only what was made
+    since (well under a millisecond). Call it after the pipeline is built, before the
+    first object.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def _worker_main(
@@ -64,6 +85,7 @@ def _worker_main(
     except Exception as exc:
         outq.put(("fatal", f"{type(exc).__name__}: {exc}"))
         return
+    freeze_startup_heap()
     outq.put(("ready", os.getpid()))
     while True:
         msg = inq.get()

@@ -32,7 +32,12 @@ def _wait(cond: Callable[[], bool]) -> None:
 
 def _collect(w: VisionWorker, n: int) -> list[ObjectInspection]:
     got: list[ObjectInspection] = []
-    _wait(lambda: bool(got.extend(w.poll())) or len(got) >= n)
+
+    def enough() -> bool:
+        got.extend(w.poll())
+        return len(got) >= n
+
+    _wait(enough)
     return got
 
 
@@ -119,3 +124,34 @@ def test_timeout_and_full_queue(worker: tuple[VisionWorker, _Clock], bundles: li
     assert w.submit(4, bundles[0])
     got = _collect(w, 1)
     assert [r.object_id for r in got] == [4]
+
+
+_FREEZE_PROBE = """
+import gc
+from controller.vision.worker import freeze_startup_heap
+startup = [[i] for i in range(100_000)]  # long-lived objects, as libraries and a model
+tracked = len(gc.get_objects())
+frozen = freeze_startup_heap()
+garbage = [[i] for i in range(1_000)]  # what the first object leaves
+print(tracked, frozen, len(gc.get_objects()))
+"""
+
+
+def test_freeze_startup_heap_leaves_full_collections_only_new_objects() -> None:
+    """After the freeze a full collection scans what was made since, not the
+    start-up objects (in a fresh process, as the worker calls it)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _FREEZE_PROBE],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+        env={**os.environ, "CELL_NATIVE": "0"},
+    )
+    tracked, frozen, scanned = map(int, out.stdout.split())
+    assert tracked > 100_000
+    assert frozen >= 100_000
+    assert scanned < 5_000
