@@ -242,6 +242,12 @@ class VisionPipeline:
             classifier = load_classifier(settings.model_path(), settings.model_sha256)
         self.classifier = classifier
         self.modules = [StereoModuleRig(calibration, m) for m in range(len(calibration.modules))]
+        # One-time costs paid here rather than by the first object (~80 ms on the
+        # reference VM): the disparity bounds of the search height, and OpenCV's
+        # tables for the Lab conversion of the LED images.
+        for rig in self.modules:
+            rig.prepare(settings.max_object_height_mm)
+        cv2.cvtColor(np.zeros((1, 1, 3), np.float32), cv2.COLOR_BGR2Lab)
         self.box = SearchBox(
             -(settings.max_object_length_mm + 5.0),
             5.0,

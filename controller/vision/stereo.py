@@ -161,11 +161,7 @@ class StereoModuleRig:
         # Pixel coordinates as a row and a column (broadcast against the window).
         uu = np.arange(x0, x1, dtype=np.float64)[None, :]
         vv = np.arange(y0, y1, dtype=np.float64)[:, None]
-        if z_max not in self._bounds:
-            if len(self._bounds) > 4:
-                self._bounds.clear()
-            self._bounds[z_max] = self._disparity_bounds(self.origin_m, self._rays, z_max)
-        lo_all, hi_all = self._bounds[z_max]
+        lo_all, hi_all = self.prepare(z_max)
         lo, hi = lo_all[y0:y1, x0:x1], hi_all[y0:y1, x0:x1]
         min_d = math.floor(float(lo.min()) - 2.0)
         num = int(math.ceil((float(hi.max()) + 2.0 - min_d) / 16.0) * 16)
@@ -204,6 +200,16 @@ class StereoModuleRig:
             np.asarray(rr, dtype=np.uint8),
             xa,
         )
+
+    def prepare(self, z_max: float) -> tuple[FloatArray, FloatArray]:
+        """The per-pixel disparity bounds between the belt plane and ``z_max`` over the
+        whole image (computed once per height, ~15 ms; call it at start-up so that
+        the first object does not pay it)."""
+        if z_max not in self._bounds:
+            if len(self._bounds) > 4:
+                self._bounds.clear()
+            self._bounds[z_max] = self._disparity_bounds(self.origin_m, self._rays, z_max)
+        return self._bounds[z_max]
 
     def _disparity_bounds(
         self, origin: FloatArray, rays: FloatArray, z_max: float
