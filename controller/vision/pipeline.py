@@ -341,8 +341,8 @@ class VisionPipeline:
             win = (
                 max(x0 + bx - m, 0),
                 max(y0 + by - m, 0),
-                min(x0 + bx + bw - 1 + m + 1, rig.size[0]),
-                min(y0 + by + bh - 1 + m + 1, rig.size[1]),
+                min(x0 + bx + bw + m, rig.size[0]),
+                min(y0 + by + bh + m, rig.size[1]),
             )
             res = rig.compute(
                 bundle.pattern[mod.left],
@@ -671,9 +671,9 @@ class VisionPipeline:
             )
         pts = an.model.sample_points()
         lo_p, hi_p = pts.min(axis=0), pts.max(axis=0)
-        # One float array, as ObjectInspection documents (the cell adds a belt shift to
-        # it for the planner): ~8,000 point tuples would cost that conversion each
-        # time, and their allocation sets off the worker's full garbage collections.
+        # One read-only float array, as ObjectInspection documents: the cell adds a belt
+        # shift to it for the planner, and it adds no objects for the worker's garbage
+        # collector to scan.
         surface = np.array(pts, dtype=np.float64, order="C")
         surface.flags.writeable = False
         return ObjectInspection(
