@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.configuration.recipe import Recipe, load_recipe
+from controller.vision.bundle import CaptureBundle
 from controller.vision.classifier import NONE_CLASS, pinned_sha256
 from controller.vision.defects import Candidate
 from controller.vision.pipeline import (
@@ -104,7 +105,7 @@ TRAINING_MIX = DefectMix(
 
 def scenes(
     recipe: str, n: int, seed: int, rig: CameraRig, mix: DefectMix | None = None
-) -> Iterator[tuple[TuberSpec, object, GroundTruth]]:
+) -> Iterator[tuple[TuberSpec, CaptureBundle, GroundTruth]]:
     """``n`` seeded (tuber, bundle, ground truth) triples for ``recipe`` (its product
     size; default defect mix: the production one of ``sim_hw.objects``)."""
     rng = np.random.default_rng(seed)
@@ -145,7 +146,7 @@ def render_dataset(recipe: str, n: int, seed: int, rig: CameraRig) -> Dataset:
     labels: list[str] = []
     for _, bundle, gt in scenes(recipe, n, seed, rig, TRAINING_MIX):
         try:
-            an = pipe.analyse(bundle)  # type: ignore[arg-type]
+            an = pipe.analyse(bundle)
         except ValueError:
             continue
         feats += [c.features for c in an.candidates]

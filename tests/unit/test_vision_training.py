@@ -45,11 +45,22 @@ def test_rendered_apples_have_the_recipe_height() -> None:
 
 def test_bench_runs_with_the_recipe_settings() -> None:
     args = argparse.Namespace(
-        objects=1, seed=2, recipe="apple", calib=None, skip_middlebury=True, json=True, out=None
+        objects=1,
+        seed=2,
+        recipe="apple",
+        calib=None,
+        skip_middlebury=True,
+        json=True,
+        out=None,
+        repeats=2,
     )
     res = run_bench(args)
     r = recipe_named("apple")
     assert res["max_object_height_mm"] == r.vision.max_object_height_mm
     assert res["product_height_mm"] == list(r.product_size.height_mm)
+    assert res["latency_repeats"] == 2
     for c in res["classifiers"].values():
         assert c["uninspected"] == 0
+        # The headline latency is each object's fastest run, never above its first.
+        assert 0.0 < c["latency_p99_ms"] <= c["latency_first_p99_ms"]
+        assert c["latency_spread_median"] >= 1.0
