@@ -191,62 +191,64 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
         timing[0] = False
         return got, cpu_ms, wall_ms
 
-    gc.callbacks.append(_count_gc)
     t0 = time.perf_counter()
-    source = scenes(recipe.name, args.objects, args.seed, rig)
-    while True:
-        # A chunk of scenes is rendered, then timed in ``repeats`` passes over it: the
-        # runs of one object lie seconds apart, so one slow spell of the machine does
-        # not slow them all.
-        chunk = [(b, g) for _, b, g in itertools.islice(source, BENCH_CHUNK)]
-        if not chunk:
-            break
-        runs: list[dict[str, list[float]]] = [{k: [] for k in pipes} for _ in chunk]
-        first: list[dict[str, Any]] = [{} for _ in chunk]
-        for _rep in range(repeats):
-            for i, (bundle, _gt) in enumerate(chunk):
-                for k in pipes:
-                    got, cpu_ms, wall_ms = _timed(k, bundle)
-                    runs[i][k].append(cpu_ms)
-                    if k not in first[i]:
-                        first[i][k] = got
-                        per[k]["lat"].append(wall_ms)
-                    elif got.goals != first[i][k].goals or got.status != first[i][k].status:
-                        raise RuntimeError(
-                            f"bench vision: object {got.object_id} ({k}): a repeated "
-                            "inspection gave other goals than the first"
-                        )
-        for i, (bundle, gt) in enumerate(chunk):
-            if not gt.defects:
-                defect_free += 1
-            for k, ins in first[i].items():
-                per[k]["cpu"].append(min(runs[i][k]))
-                per[k]["cpu_first"].append(runs[i][k][0])
-                per[k]["spread"].append(max(runs[i][k]) / max(min(runs[i][k]), 1e-9))
-                if ins.status != "ok":
-                    uninspected[k] += 1
-                if not gt.defects and ins.goals:
-                    defect_free_with_goals[k] += 1
-            # Scores need the intermediate data: analyse once more (not timed).
-            an = pipes["svm"].analyse(bundle)
-            raw_err.append(gt.surface_distance(an.points_b))
-            obs_err.append(gt.surface_distance(an.model.sample_points(True)))
-            all_err.append(gt.surface_distance(an.model.sample_points(False)))
-            for k, pipe in pipes.items():
-                an.detections = pipe._classify_and_merge(an.candidates, an.model)
-                m = match_detections(an, gt)
-                p = per[k]
-                p["true"] += m.true_total
-                p["det"] += m.detected
-                p["match"] += m.matched
-                p["correct"] += m.class_correct
-                p["cerr"] += m.centroid_errors_mm
-                for tc, row in m.confusion.items():
-                    for pc, n in row.items():
-                        p["conf"].setdefault(tc, {}).setdefault(pc, 0)
-                        p["conf"][tc][pc] += n
+    gc.callbacks.append(_count_gc)
+    try:
+        source = scenes(recipe.name, args.objects, args.seed, rig)
+        while True:
+            # A chunk of scenes is rendered, then timed in ``repeats`` passes over it: the
+            # runs of one object lie seconds apart, so one slow spell of the machine does
+            # not slow them all.
+            chunk = [(b, g) for _, b, g in itertools.islice(source, BENCH_CHUNK)]
+            if not chunk:
+                break
+            runs: list[dict[str, list[float]]] = [{k: [] for k in pipes} for _ in chunk]
+            first: list[dict[str, Any]] = [{} for _ in chunk]
+            for _rep in range(repeats):
+                for i, (bundle, _gt) in enumerate(chunk):
+                    for k in pipes:
+                        got, cpu_ms, wall_ms = _timed(k, bundle)
+                        runs[i][k].append(cpu_ms)
+                        if k not in first[i]:
+                            first[i][k] = got
+                            per[k]["lat"].append(wall_ms)
+                        elif got.goals != first[i][k].goals or got.status != first[i][k].status:
+                            raise RuntimeError(
+                                f"bench vision: object {got.object_id} ({k}): a repeated "
+                                "inspection gave other goals than the first"
+                            )
+            for i, (bundle, gt) in enumerate(chunk):
+                if not gt.defects:
+                    defect_free += 1
+                for k, ins in first[i].items():
+                    per[k]["cpu"].append(min(runs[i][k]))
+                    per[k]["cpu_first"].append(runs[i][k][0])
+                    per[k]["spread"].append(max(runs[i][k]) / max(min(runs[i][k]), 1e-9))
+                    if ins.status != "ok":
+                        uninspected[k] += 1
+                    if not gt.defects and ins.goals:
+                        defect_free_with_goals[k] += 1
+                # Scores need the intermediate data: analyse once more (not timed).
+                an = pipes["svm"].analyse(bundle)
+                raw_err.append(gt.surface_distance(an.points_b))
+                obs_err.append(gt.surface_distance(an.model.sample_points(True)))
+                all_err.append(gt.surface_distance(an.model.sample_points(False)))
+                for k, pipe in pipes.items():
+                    an.detections = pipe._classify_and_merge(an.candidates, an.model)
+                    m = match_detections(an, gt)
+                    p = per[k]
+                    p["true"] += m.true_total
+                    p["det"] += m.detected
+                    p["match"] += m.matched
+                    p["correct"] += m.class_correct
+                    p["cerr"] += m.centroid_errors_mm
+                    for tc, row in m.confusion.items():
+                        for pc, n in row.items():
+                            p["conf"].setdefault(tc, {}).setdefault(pc, 0)
+                            p["conf"][tc][pc] += n
+    finally:
+        gc.callbacks.remove(_count_gc)
     wall = time.perf_counter() - t0
-    gc.callbacks.remove(_count_gc)
     raw = np.concatenate(raw_err)
     obs = np.concatenate(obs_err)
     full = np.concatenate(all_err)
