@@ -128,7 +128,9 @@ def middlebury() -> dict[str, float]:
 def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     import cv2
 
+    from controller.goals import ObjectInspection
     from controller.runtime._libc import keep_heap
+    from controller.vision.bundle import CaptureBundle
     from controller.vision.calibration import Calibration
     from controller.vision.classifier import load_classifier
     from controller.vision.pipeline import REPO_ROOT, VisionPipeline
@@ -181,7 +183,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             gen = int(info["generation"])
             collections[gen] = collections.get(gen, 0) + 1
 
-    def _timed(k: str, bundle: Any) -> tuple[Any, float, float]:
+    def _timed(k: str, bundle: CaptureBundle) -> tuple[ObjectInspection, float, float]:
         timing[0] = True
         t = time.perf_counter()
         c = time.process_time()
@@ -203,7 +205,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             if not chunk:
                 break
             runs: list[dict[str, list[float]]] = [{k: [] for k in pipes} for _ in chunk]
-            first: list[dict[str, Any]] = [{} for _ in chunk]
+            first: list[dict[str, ObjectInspection]] = [{} for _ in chunk]
             for _rep in range(repeats):
                 for i, (bundle, _gt) in enumerate(chunk):
                     for k in pipes:
