@@ -1,9 +1,12 @@
 """Capture bundles: what one light-barrier trigger produced.
 
-A bundle is a folder with ``cam0_pattern.png``, ``cam0_led.png``, ... ``cam3_led.png``
-and ``meta.json``. Pattern images (laser grid on, LED off) are 8-bit grey; LED images
-(LED on, laser off) are 8-bit BGR. All are ``width x height`` of the calibration
-(752 x 582 for the paper's cameras).
+A bundle is a folder with ``cam0_pattern.png``, ``cam0_led.png``, ... ``cam3_led.png``,
+optionally ``cam0_relief.png`` ... ``cam3_relief.png``, and ``meta.json``. Pattern
+images (laser grid on, LEDs off) are 8-bit grey; LED images (the modules' LEDs and the
+raking LED on, laser off) and relief images (the modules' LEDs only: the raking LED
+off) are 8-bit BGR. All are ``width x height`` of the calibration (752 x 582 for the
+paper's cameras). The ratio of an LED image to its relief image is the raking LED's
+shading alone, the skin's colour cancelled (:mod:`controller.vision.defects`).
 
 ``meta.json``::
 
@@ -11,7 +14,10 @@ and ``meta.json``. Pattern images (laser grid on, LED off) are 8-bit grey; LED i
      "velocity_mm_s": 400.0,
      "pattern": {"counts": 2123, "t_s": 12.340},
      "led": {"counts": 2286, "t_s": 12.3604},
+     "relief": {"counts": 2449, "t_s": 12.3808},
      "camera_count": 4}
+
+``relief`` is there exactly when the relief images are.
 
 ``s0_counts`` is the encoder latched when the object's leading edge crossed the light
 barrier; the exposure counts give the belt travel since, so a point ``p`` of the
@@ -57,6 +63,24 @@ class BundleMeta:
     led_t_s: float
     velocity_mm_s: float
     camera_count: int = CAMERA_COUNT
+    relief_counts: int | None = None
+    relief_t_s: float | None = None
+
+    @property
+    def has_relief(self) -> bool:
+        """Whether the bundle holds the relief exposure (raking LED off)."""
+        return self.relief_counts is not None
+
+    @property
+    def relief_travel_mm(self) -> float:
+        """Belt travel (mm) from the light-barrier latch to the relief exposure.
+
+        Raises:
+            BundleError: the bundle has no relief exposure.
+        """
+        if self.relief_counts is None:
+            raise BundleError("meta.json: no relief exposure in this bundle")
+        return (self.relief_counts - self.s0_counts) / self.counts_per_mm
 
     @property
     def pattern_travel_mm(self) -> float:
@@ -69,7 +93,7 @@ class BundleMeta:
         return (self.led_counts - self.s0_counts) / self.counts_per_mm
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        doc: dict[str, Any] = {
             "object_id": self.object_id,
             "recipe": self.recipe,
             "counts_per_mm": self.counts_per_mm,
@@ -79,6 +103,9 @@ class BundleMeta:
             "led": {"counts": self.led_counts, "t_s": self.led_t_s},
             "camera_count": self.camera_count,
         }
+        if self.relief_counts is not None:
+            doc["relief"] = {"counts": self.relief_counts, "t_s": self.relief_t_s}
+        return doc
 
     @classmethod
     def from_json(cls, data: Any, source: str = META_FILE) -> BundleMeta:
@@ -122,6 +149,8 @@ class BundleMeta:
             led_t_s=get("led.t_s", float),
             velocity_mm_s=vel,
             camera_count=cams,
+            relief_counts=get("relief.counts", int) if "relief" in data else None,
+            relief_t_s=get("relief.t_s", float) if "relief" in data else None,
         )
         if meta.pattern_counts < meta.s0_counts:
             raise BundleError(
@@ -139,11 +168,14 @@ class CaptureBundle:
         meta: encoder counts and times (see :class:`BundleMeta`).
         pattern: per camera the grey laser-grid image (H, W) uint8.
         led: per camera the BGR LED image (H, W, 3) uint8.
+        relief: per camera the BGR relief image (H, W, 3) uint8 (raking LED off);
+            empty when the bundle has no relief exposure.
     """
 
     meta: BundleMeta
     pattern: tuple[NDArray[np.uint8], ...]
     led: tuple[NDArray[np.uint8], ...]
+    relief: tuple[NDArray[np.uint8], ...] = ()
 
     def validate(self, size: tuple[int, int] = IMAGE_SIZE) -> None:
         """Check image count, dtype and size.
@@ -157,9 +189,18 @@ class CaptureBundle:
                 f"bundle has {len(self.pattern)} pattern and {len(self.led)} LED images, "
                 f"meta says {n} cameras"
             )
+        want_relief = n if self.meta.has_relief else 0
+        if len(self.relief) != want_relief:
+            raise BundleError(
+                f"bundle has {len(self.relief)} relief images, meta says "
+                + (f"{n} cameras with a relief exposure" if want_relief else "no relief exposure")
+            )
         w, h = size
         for i in range(n):
-            for kind, img, ch in (("pattern", self.pattern[i], 1), ("led", self.led[i], 3)):
+            views = [("pattern", self.pattern[i], 1), ("led", self.led[i], 3)]
+            if want_relief:
+                views.append(("relief", self.relief[i], 3))
+            for kind, img, ch in views:
                 name = f"cam{i}_{kind}.png"
                 if img.dtype != np.uint8:
                     raise BundleError(f"{name}: dtype {img.dtype}, expected uint8")
@@ -173,7 +214,10 @@ def save_bundle(bundle: CaptureBundle, folder: str | Path) -> Path:
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     for i, (pat, led) in enumerate(zip(bundle.pattern, bundle.led, strict=True)):
-        for name, img in ((f"cam{i}_pattern.png", pat), (f"cam{i}_led.png", led)):
+        views = [(f"cam{i}_pattern.png", pat), (f"cam{i}_led.png", led)]
+        if bundle.relief:
+            views.append((f"cam{i}_relief.png", bundle.relief[i]))
+        for name, img in views:
             if not cv2.imwrite(str(d / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
                 raise BundleError(f"{d / name}: cannot write")
     (d / META_FILE).write_text(json.dumps(bundle.meta.to_json(), indent=2) + "\n")
@@ -200,11 +244,12 @@ def load_bundle(folder: str | Path, size: tuple[int, int] = IMAGE_SIZE) -> Captu
     meta = BundleMeta.from_json(data, str(meta_path))
     pats: list[NDArray[np.uint8]] = []
     leds: list[NDArray[np.uint8]] = []
+    reliefs: list[NDArray[np.uint8]] = []
+    kinds = [("pattern", cv2.IMREAD_GRAYSCALE, pats), ("led", cv2.IMREAD_COLOR, leds)]
+    if meta.has_relief:
+        kinds.append(("relief", cv2.IMREAD_COLOR, reliefs))
     for i in range(meta.camera_count):
-        for kind, flag, out in (
-            ("pattern", cv2.IMREAD_GRAYSCALE, pats),
-            ("led", cv2.IMREAD_COLOR, leds),
-        ):
+        for kind, flag, out in kinds:
             p = d / f"cam{i}_{kind}.png"
             if not p.is_file():
                 raise BundleError(f"{p}: missing (camera {i} {kind} image)")
@@ -212,7 +257,7 @@ def load_bundle(folder: str | Path, size: tuple[int, int] = IMAGE_SIZE) -> Captu
             if img is None:
                 raise BundleError(f"{p}: unreadable PNG")
             out.append(np.asarray(img, dtype=np.uint8))
-    bundle = CaptureBundle(meta, tuple(pats), tuple(leds))
+    bundle = CaptureBundle(meta, tuple(pats), tuple(leds), tuple(reliefs))
     try:
         bundle.validate(size)
     except BundleError as exc:
