@@ -102,7 +102,10 @@ tool:
 io:
   node: io
   inputs: {light_barrier: 0, estop_ok: 1, guard_closed: 2, light_barrier_active_high: true}
-  outputs: {camera_trigger: 0, laser: 1, led: 2, water_jet: 3, spindle: 4, diverter: 5}
+  # led: the camera modules' LEDs; raking_led: the raking LED bar upstream of them (on for
+  # the LED exposure, off for the relief exposure).
+  outputs:
+    {camera_trigger: 0, laser: 1, led: 2, water_jet: 3, spindle: 4, diverter: 5, raking_led: 6}
 
 cameras:
   calibration_file: config/calibration/sim_rig.yaml

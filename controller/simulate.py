@@ -157,16 +157,30 @@ class PipelineVision:
         self.now_s = now_s
         while self._captures:
             rec = self._captures[0]
-            if now_s < rec.led.t_s + 0.002:
+            if now_s < rec.relief.t_s + 0.002:
                 break
             self._captures.popleft()
-            pat, led = self._exposure(rec.pattern.t_s), self._exposure(rec.led.t_s)
+            pat = self._exposure(rec.pattern.t_s)
+            led = self._exposure(rec.led.t_s)
+            relief = self._exposure(rec.relief.t_s)
             truth = truth_in_view(self.plant, pat, self.cell.layout.camera_x_mm) if pat else None
-            if pat is None or led is None or truth is None:
+            missing = [
+                name
+                for name, ev in (("pattern", pat), ("LED", led), ("relief", relief))
+                if ev is None
+            ]
+            if missing:
                 insp = ObjectInspection(
-                    rec.object_id, InspectionStatus.UNINSPECTED, reason="camera gave no image"
+                    rec.object_id,
+                    InspectionStatus.UNINSPECTED,
+                    reason="camera gave no image (no " + ", ".join(missing) + " exposure)",
+                )
+            elif truth is None:
+                insp = ObjectInspection(
+                    rec.object_id, InspectionStatus.UNINSPECTED, reason="no object in view"
                 )
             else:
+                assert pat is not None and led is not None
                 idx = int(truth["object_index"])
                 self.matched[rec.object_id] = idx
                 placed = self.plant.placed[idx]
@@ -174,7 +188,7 @@ class PipelineVision:
                     rec.pattern.s_mm - rec.s0_mm
                 )
                 bundle: Any = render_capture(
-                    self.plant, self.rig, pat, led, idx, self.seed, rec.recipe
+                    self.plant, self.rig, pat, led, relief, idx, self.seed, rec.recipe
                 )
                 bundle = dataclasses.replace(
                     bundle,
@@ -189,6 +203,8 @@ class PipelineVision:
                         led_t_s=rec.led.t_s,
                         velocity_mm_s=rec.belt_velocity_mm_s,
                         camera_count=bundle.meta.camera_count,
+                        relief_counts=rec.relief.counts,
+                        relief_t_s=rec.relief.t_s,
                     ),
                 )
                 t0 = time.perf_counter()

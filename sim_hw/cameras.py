@@ -20,7 +20,11 @@ from sim_hw.plant import ExposureEvent, SimPlant
 
 
 class TruthCameraWriter:
-    """Hooks the plant's exposures and writes one JSON file per exposure."""
+    """Hooks the plant's exposures and writes one JSON file per exposure.
+
+    Keys: ``exposure_index``, ``t_ns``, ``encoder_count``, the lights at the exposure
+    (``laser``, ``led``: the modules' LEDs, ``raking``: the raking LED) and ``truth``.
+    """
 
     def __init__(self, plant: SimPlant, out_dir: str | Path, camera_x_mm: float) -> None:
         self.plant = plant
@@ -38,6 +42,7 @@ class TruthCameraWriter:
             "encoder_count": ev.encoder_count,
             "laser": ev.laser,
             "led": ev.led,
+            "raking": ev.raking,
             "truth": truth,
         }
         final = self.out / f"exp_{ev.index:06d}.json"
@@ -52,11 +57,14 @@ def render_capture(
     rig: object,
     pattern: ExposureEvent,
     led: ExposureEvent,
+    relief: ExposureEvent | None,
     object_index: int,
     seed: int,
     recipe: str,
 ) -> object:
-    """Render the bundle the four cameras took at these two exposures (lockstep).
+    """Render the bundle the four cameras took at these exposures (lockstep): the
+    laser grid, the LEDs with the raking LED, and (``relief``, if given) the LEDs
+    without it.
 
     The images show the object where it truly was at each exposure; the bundle's
     meta is left for the controller to fill with its own capture record (the
@@ -71,6 +79,9 @@ def render_capture(
     cpm = plant.cell.belt.encoder_counts_per_mm
     lead_pattern = pattern.belt_travel_mm - placed.d_mm
     lead_led = led.belt_travel_mm - placed.d_mm
+    relief_counts = (
+        None if relief is None else round((relief.belt_travel_mm - placed.d_mm) * cpm)
+    )
     bundle, _gt = render_bundle(
         placed.spec,
         object_index,
@@ -84,5 +95,6 @@ def render_capture(
         velocity_mm_s=max(plant.belt_velocity_mm_s, 1.0),
         pattern_t_s=pattern.t_ns / 1e9,
         recipe=recipe,
+        relief_counts=relief_counts,
     )
     return bundle

@@ -96,11 +96,11 @@ class OracleVision:
         return insp
 
     def process(self, now_s: float) -> None:
-        """Inspect captures whose LED exposure has happened."""
+        """Inspect captures whose last (relief) exposure has happened."""
         self.now_s = now_s
         while self._captures:
             rec, t_sub = self._captures[0]
-            if now_s < rec.led.t_s + 0.002:
+            if now_s < rec.relief.t_s + 0.002:
                 break
             self._captures.popleft()
             self._pending.append((t_sub + self.latency_s, self._inspect(rec)))
@@ -160,6 +160,7 @@ def _truth_in_view(plant: SimPlant, ev: ExposureEvent, camera_x_mm: float) -> di
         "belt_travel_mm": ev.belt_travel_mm,
         "laser": ev.laser,
         "led": ev.led,
+        "raking": ev.raking,
         "defects": defects,
         "surface_mm": np.round(pts, 3),
     }
@@ -221,12 +222,14 @@ def inspection_from_truth(
 
 
 EXPOSURE_MATCH_S = 0.01
+RECENT_EXPOSURES = 12
+"""Exposures :func:`exposure_near` looks back through: four objects' three each."""
 
 
 def exposure_near(plant: SimPlant, t0_ns: int, t_s: float) -> ExposureEvent | None:
     """The recent exposure nearest to ``t_s`` (s since ``t0_ns``), within 10 ms."""
     best, best_dt = None, math.inf
-    for ev in reversed(plant.exposures[-8:]):
+    for ev in reversed(plant.exposures[-RECENT_EXPOSURES:]):
         dt = abs((ev.t_ns - t0_ns) / 1e9 - t_s)
         if dt < best_dt:
             best, best_dt = ev, dt

@@ -61,7 +61,8 @@ class ExposureEvent:
         index: 0, 1, ... in order.
         t_ns: exposure start (trigger applied at SYNC + camera trigger delay), plant time.
         laser: laser projector output at that instant.
-        led: LED output at that instant.
+        led: the camera modules' LED output at that instant.
+        raking: the raking LED output at that instant.
         belt_travel_mm: true belt travel at the exposure.
         encoder_count: the 32-bit encoder count at the exposure.
     """
@@ -70,6 +71,7 @@ class ExposureEvent:
     t_ns: int
     laser: bool
     led: bool
+    raking: bool
     belt_travel_mm: float
     encoder_count: int
 
@@ -497,6 +499,7 @@ class SimPlant:
                 t + delay_ns,
                 self._bit(value, outs.laser),
                 self._bit(value, outs.led),
+                self._bit(value, outs.raking_led),
                 travel,
                 count,
             )
@@ -510,7 +513,13 @@ class SimPlant:
 
     @property
     def led(self) -> bool:
+        """The camera modules' LEDs."""
         return self._bit(self.outputs, self.cell.io.outputs.led)
+
+    @property
+    def raking_led(self) -> bool:
+        """The raking LED bar upstream of the camera modules."""
+        return self._bit(self.outputs, self.cell.io.outputs.raking_led)
 
     @property
     def water_jet(self) -> bool:

@@ -358,6 +358,7 @@ class CellController:
             rec.object_id,
             pattern_counts=rec.pattern.counts,
             led_counts=rec.led.counts,
+            relief_counts=rec.relief.counts,
         )
         self._on_capture(rec)
 
@@ -720,6 +721,7 @@ class CellController:
         out.camera_trigger = lights.trigger
         out.laser = lights.laser
         out.led = lights.led
+        out.raking_led = lights.raking
         self._drive_diverter(state)
         self._start_requested = False
         self._reset_requested = False

@@ -116,7 +116,15 @@ class CommandBuilder:
             belt_req = DriveRequest.DISABLE
         outputs = _new_tuple(
             Outputs,
-            (out.camera_trigger, out.laser, out.led, out.water_jet, out.spindle, out.diverter),
+            (
+                out.camera_trigger,
+                out.laser,
+                out.led,
+                out.raking_led,
+                out.water_jet,
+                out.spindle,
+                out.diverter,
+            ),
         )
         return _new_tuple(
             FieldCommand,

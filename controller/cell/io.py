@@ -76,6 +76,9 @@ class CellOutputs:
     camera_trigger: bool = False
     laser: bool = False
     led: bool = False
+    """The camera modules' LEDs."""
+    raking_led: bool = False
+    """The raking LED bar upstream of the modules (on for the LED exposure only)."""
     water_jet: bool = False
     spindle: bool = False
     diverter: bool = False

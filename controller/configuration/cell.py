@@ -187,21 +187,45 @@ class IoInputs:
 
 @dataclass(frozen=True)
 class IoOutputs:
-    """Bit numbers of the I/O module's digital outputs (0x6200 sub 1)."""
+    """Bit numbers of the I/O module's digital outputs (0x6200 sub 1).
 
+    ``led`` switches the camera modules' LEDs, ``raking_led`` the raking LED bar
+    upstream of them (on for the LED exposure, off for the relief exposure; see
+    :mod:`controller.cell.sequencer`). ``raking_led`` has no default: every cell
+    file must say where its raking LED is wired.
+    """
+
+    raking_led: int = field(
+        metadata=rule(ge=0, le=7, doc="the raking LED bar (separate from the modules' LEDs)")
+    )
     camera_trigger: int = field(default=0, metadata=rule(ge=0, le=7))
     laser: int = field(default=1, metadata=rule(ge=0, le=7))
-    led: int = field(default=2, metadata=rule(ge=0, le=7))
+    led: int = field(default=2, metadata=rule(ge=0, le=7, doc="the camera modules' LEDs"))
     water_jet: int = field(default=3, metadata=rule(ge=0, le=7))
     spindle: int = field(default=4, metadata=rule(ge=0, le=7))
     diverter: int | None = field(default=None, metadata=rule(ge=0, le=7))
+
+    def bits(self) -> list[tuple[str, int]]:
+        """``(field name, bit)`` of every output in use: trigger, laser, LEDs, raking
+        LED, jet, spindle and, if the cell has one, diverter."""
+        used = [
+            ("camera_trigger", self.camera_trigger),
+            ("laser", self.laser),
+            ("led", self.led),
+            ("raking_led", self.raking_led),
+            ("water_jet", self.water_jet),
+            ("spindle", self.spindle),
+        ]
+        if self.diverter is not None:
+            used.append(("diverter", self.diverter))
+        return used
 
 
 @dataclass(frozen=True)
 class IoConfig:
     node: str
+    outputs: IoOutputs
     inputs: IoInputs = field(default_factory=IoInputs)
-    outputs: IoOutputs = field(default_factory=IoOutputs)
 
 
 @dataclass(frozen=True)
@@ -302,11 +326,18 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
     if len(set(in_bits)) != len(in_bits):
         problems.append(("io.inputs", in_bits, "bits must be distinct"))
     outs = cell.io.outputs
-    out_bits = [outs.camera_trigger, outs.laser, outs.led, outs.water_jet, outs.spindle]
-    if outs.diverter is not None:
-        out_bits.append(outs.diverter)
-    if len(set(out_bits)) != len(out_bits):
-        problems.append(("io.outputs", out_bits, "bits must be distinct"))
+    owner: dict[int, str] = {}
+    for out_name, bit in outs.bits():
+        if bit in owner:
+            problems.append(
+                (
+                    f"io.outputs.{out_name}",
+                    bit,
+                    f"bit already used by io.outputs.{owner[bit]} (output bits must be distinct)",
+                )
+            )
+        else:
+            owner[bit] = out_name
     if (cell.layout.diverter_x_mm is None) != (outs.diverter is None):
         problems.append(
             (

@@ -247,12 +247,14 @@ def check_against_cell(recipe: Recipe, cell: CellConfig, display: str | None = N
                 "puts the first exposure upstream of the light barrier",
             )
         )
-    if first + travel >= cell.layout.window_start_x_mm:
+    # The relief exposure, the last of the three, is two frame intervals after the first.
+    if first + 2.0 * travel >= cell.layout.window_start_x_mm:
         problems.append(
             (
                 "cameras.frame_interval_s",
                 recipe.cameras.frame_interval_s,
-                "the LED exposure would fall inside the working window",
+                "the relief exposure (two frame intervals after the first) would fall inside"
+                " the working window",
             )
         )
     z_max = cell.axes["z"].max_mm + cell.axes["z"].offset_mm

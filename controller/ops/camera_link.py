@@ -1,15 +1,18 @@
 """Camera link of the daemon: exposures from the camera side, paired with captures.
 
 The cell's sequencer records a :class:`~controller.cell.sequencer.CaptureRecord`
-for every object it triggers (predicted encoder counts of both exposures); the
-camera side delivers one file per exposure into a folder (sim_hw's
-:mod:`sim_hw.cameras`, or a frame grabber writing the same layout). The link pairs
-them by encoder count (32-bit, wrap-safe), turns the pair into an inspection and
+for every object it triggers (predicted encoder counts of its three exposures:
+pattern, LED, relief); the camera side delivers one file per exposure into a folder
+(sim_hw's :mod:`sim_hw.cameras`, or a frame grabber writing the same layout). The
+link pairs the record's pattern exposure with the file of a laser-on exposure by
+encoder count (32-bit, wrap-safe; files with the laser off, the LED and relief
+exposures, are not used for matching), turns the pair into an inspection and
 queues it for the cyclic task, which only calls :meth:`poll` (never blocks).
 
 ``oracle`` mode turns the ground truth in the file into goals (only behind the
 explicit ``--vision oracle`` option, which the status names). An exposure that does
-not arrive within ``timeout_s`` of the LED exposure makes its object uninspected.
+not arrive within ``timeout_s`` of the record's last (relief) exposure makes its
+object uninspected.
 """
 
 from __future__ import annotations
@@ -117,7 +120,7 @@ class FileCameraLink:
             doc = self._match(rec)
             if doc is not None:
                 self._results.append(self._inspect(rec, doc))
-            elif now_s - rec.led.t_s > self.timeout_s:
+            elif now_s - rec.relief.t_s > self.timeout_s:
                 self.uninspected += 1
                 self._results.append(
                     ObjectInspection(

@@ -175,6 +175,7 @@ class Outputs(NamedTuple):
     camera_trigger: bool = False
     laser: bool = False
     led: bool = False
+    raking_led: bool = False
     water_jet: bool = False
     spindle: bool = False
     diverter: bool = False

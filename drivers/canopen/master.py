@@ -563,6 +563,7 @@ class CellMaster:
             1 << out.camera_trigger,
             1 << out.laser,
             1 << out.led,
+            1 << out.raking_led,
             1 << out.water_jet,
             1 << out.spindle,
             1 << out.diverter if out.diverter is not None else 0,
@@ -1673,9 +1674,10 @@ class CellMaster:
             (b[0] if out.camera_trigger else 0)
             | (b[1] if out.laser else 0)
             | (b[2] if out.led else 0)
-            | (b[3] if out.water_jet else 0)
-            | (b[4] if out.spindle else 0)
-            | (b[5] if out.diverter else 0)
+            | (b[3] if out.raking_led else 0)
+            | (b[4] if out.water_jet else 0)
+            | (b[5] if out.spindle else 0)
+            | (b[6] if out.diverter else 0)
         )
         self._emit((self._io_msg.arbitration_id, self._io_node.rpdo.codec.pack(value)))  # type: ignore[union-attr]
 

@@ -8,6 +8,7 @@ hits by a coarse march at 1/4 resolution, refined per pixel by a secant search).
   dot grid, with the projector's shadows (a shadow map per projector), Lambert
   falloff, the skin's red reflectance.
 * LED exposure (BGR): the LEDs (Lambert) plus ambient on the skin and belt albedo.
+* Relief exposure (BGR, optional): the same without the raking LED.
 * Skin texture (3D noise), colour defects (dark spot, greening, the bruise of a dent),
   3D defects (dents, bumps) from the tuber's own geometry, belt texture moving with
   the belt, optical blur and sensor noise.
@@ -308,26 +309,26 @@ def render_views(
     led_travel_mm: float,
     belt_s_pattern_mm: float,
     rng: np.random.Generator,
-) -> tuple[list[NDArray[np.uint8]], list[NDArray[np.uint8]]]:
-    """Pattern (grey) and LED (BGR) images of all cameras."""
-    pats: list[NDArray[np.uint8]] = []
-    leds: list[NDArray[np.uint8]] = []
-    belt_s_led = belt_s_pattern_mm + (led_travel_mm - pattern_travel_mm)
+    relief_travel_mm: float | None = None,
+) -> tuple[list[NDArray[np.uint8]], list[NDArray[np.uint8]], list[NDArray[np.uint8]]]:
+    """Pattern (grey), LED (BGR) and, with ``relief_travel_mm``, relief (BGR) images
+    of all cameras (the relief list is empty without it)."""
+    out_imgs: dict[str, list[NDArray[np.uint8]]] = {"pattern": [], "led": [], "relief": []}
+    exposures = [("pattern", pattern_travel_mm), ("led", led_travel_mm)]
+    if relief_travel_mm is not None:
+        exposures.append(("relief", relief_travel_mm))
     centre_pat = model.centre_b + np.array([pattern_travel_mm, 0.0, 0.0])
-    centre_led = model.centre_b + np.array([led_travel_mm, 0.0, 0.0])
     shadows = [_ShadowMap(model, pr, centre_pat) for pr in rig.projectors]
     for ci, _cam in enumerate(rig.cameras):
         rays = rig.rays(ci)
-        for kind, centre, belt_s in (
-            ("pattern", centre_pat, belt_s_pattern_mm),
-            ("led", centre_led, belt_s_led),
-        ):
+        for kind, travel in exposures:
+            centre = model.centre_b + np.array([travel, 0.0, 0.0])
+            belt_s = belt_s_pattern_mm + (travel - pattern_travel_mm)
             img = _render_one(model, rig, ci, rays, centre, belt_s, kind, shadows)
             blurred = cv2.GaussianBlur(img, (0, 0), PSF_SIGMA_PX)
             noisy = blurred + rng.normal(0.0, SENSOR_NOISE_DN, img.shape).astype(np.float32)
-            out = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
-            (pats if kind == "pattern" else leds).append(out)
-    return pats, leds
+            out_imgs[kind].append(np.clip(np.rint(noisy), 0, 255).astype(np.uint8))
+    return out_imgs["pattern"], out_imgs["led"], out_imgs["relief"]
 
 
 @dataclass
@@ -337,6 +338,7 @@ class _BeltCache:
     tu: NDArray[np.float32]
     tv: NDArray[np.float32]
     led_shade: NDArray[np.float32]
+    relief_shade: NDArray[np.float32]
     laser: list[NDArray[np.float32]]
     uv: list[FloatArray]
     dist: list[FloatArray]
@@ -358,10 +360,14 @@ def _belt_cache(rig: CameraRig, ci: int, rays: FloatArray) -> _BeltCache:
     normals = np.zeros_like(pb)
     normals[:, 2] = 1.0
     shade = np.full(pb.shape[0], rig.led_ambient)
+    relief_shade = shade.copy()
     for led in rig.leds:
         lvec = led.position_m - pb
         lvec /= np.linalg.norm(lvec, axis=1)[:, None]
-        shade += led.weight * np.maximum(lvec[:, 2], 0.0)
+        term = led.weight * np.maximum(lvec[:, 2], 0.0)
+        shade += term
+        if not led.raking:
+            relief_shade += term
     lasers, uvs, dists, coss = [], [], [], []
     for pr in rig.projectors:
         inten, puv, pdist = _dots(pr, pb)
@@ -375,6 +381,7 @@ def _belt_cache(rig: CameraRig, ci: int, rays: FloatArray) -> _BeltCache:
         (pb[:, 0] / BELT_TEXEL_MM).astype(np.float32).reshape(h, w),
         (pb[:, 1] / BELT_TEXEL_MM).astype(np.float32).reshape(h, w),
         shade.astype(np.float32).reshape(h, w),
+        relief_shade.astype(np.float32).reshape(h, w),
         lasers,
         uvs,
         dists,
@@ -443,10 +450,13 @@ def _render_one(
             win[hit] = (val * 255.0).astype(np.float32)
         return np.asarray(img, dtype=np.float32)
     tint = np.array([1.05, 1.0, 0.95], np.float32) * np.float32(1.25 * 255.0)
-    img3 = (belt_alb * bc.led_shade)[..., None] * tint[None, None, :]
+    belt_shade = bc.relief_shade if kind == "relief" else bc.led_shade
+    img3 = (belt_alb * belt_shade)[..., None] * tint[None, None, :]
     if hit.size and np.any(hit):
         shade = np.full(p_m.shape[0], rig.led_ambient)
         for led in rig.leds:
+            if led.raking and kind == "relief":
+                continue
             lvec = led.position_m - p_m
             lvec /= np.linalg.norm(lvec, axis=1)[:, None]
             shade += led.weight * np.maximum(np.sum(n_m * lvec, axis=1), 0.0)
@@ -469,6 +479,7 @@ def render_bundle(
     velocity_mm_s: float = 400.0,
     pattern_t_s: float = 0.0,
     recipe: str = "potato",
+    relief_counts: int | None = None,
 ) -> tuple[CaptureBundle, GroundTruth]:
     """Render one capture bundle and its ground truth.
 
@@ -485,6 +496,8 @@ def render_bundle(
         pattern_t_s: time stamp of the laser exposure (s).
         recipe: recipe name written into meta.json; ``apple...`` recipes get an
             apple's red skin, the others a potato's.
+        relief_counts: encoder at the relief exposure (raking LED off); None: the
+            bundle has no relief exposure.
 
     Returns:
         The bundle (images + meta) and the ground truth in B.
@@ -493,7 +506,15 @@ def render_bundle(
     pat_mm = (pattern_counts - s0_counts) / counts_per_mm
     led_mm = (led_counts - s0_counts) / counts_per_mm
     dt = (led_mm - pat_mm) / velocity_mm_s if velocity_mm_s > 0 else 1.0 / 49.0
-    pats, leds = render_views(model, rig, pat_mm, led_mm, pattern_counts / counts_per_mm, rng)
+    relief_mm = None if relief_counts is None else (relief_counts - s0_counts) / counts_per_mm
+    relief_t_s = None
+    if relief_mm is not None:
+        relief_t_s = pattern_t_s + (
+            (relief_mm - pat_mm) / velocity_mm_s if velocity_mm_s > 0 else 2.0 / 49.0
+        )
+    pats, leds, reliefs = render_views(
+        model, rig, pat_mm, led_mm, pattern_counts / counts_per_mm, rng, relief_mm
+    )
     meta = BundleMeta(
         object_id=object_id,
         recipe=recipe,
@@ -505,9 +526,11 @@ def render_bundle(
         led_t_s=pattern_t_s + dt,
         velocity_mm_s=velocity_mm_s,
         camera_count=len(rig.cameras),
+        relief_counts=relief_counts,
+        relief_t_s=relief_t_s,
     )
     gt = model.ground_truth(object_id, beam_height_mm, pat_mm, led_mm)
-    return CaptureBundle(meta, tuple(pats), tuple(leds)), gt
+    return CaptureBundle(meta, tuple(pats), tuple(leds), tuple(reliefs)), gt
 
 
 def render_scene(
@@ -520,16 +543,19 @@ def render_scene(
     x_cam_mm: float = 50.0,
     beam_height_mm: float = 10.0,
     recipe: str = "potato",
+    relief: bool = True,
 ) -> tuple[CaptureBundle, GroundTruth]:
     """Convenience: trigger the exposures when the tuber's centre is under the cameras.
 
     The laser exposure is at belt travel ``x_cam + half length`` after the latch
-    (rounded to counts), the LED exposure 1/49 s later at ``velocity_mm_s``.
+    (rounded to counts), the LED exposure 1/49 s later at ``velocity_mm_s``, and
+    (``relief``) the relief exposure 1/49 s after that.
     """
     a = tuber.semi_axes_mm[0]
     s0 = int(rng.integers(1000, 10**6))
     pat = s0 + round((x_cam_mm + a + rng.uniform(-5.0, 5.0)) * counts_per_mm)
-    led = pat + round(velocity_mm_s / 49.0 * counts_per_mm)
+    step = round(velocity_mm_s / 49.0 * counts_per_mm)
+    led = pat + step
     return render_bundle(
         tuber,
         object_id,
@@ -542,4 +568,5 @@ def render_scene(
         beam_height_mm=beam_height_mm,
         velocity_mm_s=velocity_mm_s,
         recipe=recipe,
+        relief_counts=led + step if relief else None,
     )

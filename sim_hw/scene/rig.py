@@ -73,10 +73,12 @@ class Projector:
 
 @dataclass(frozen=True)
 class Light:
-    """A point LED at ``position_m`` (mm) with a relative intensity."""
+    """A point LED at ``position_m`` (mm) with a relative intensity; ``raking``: the
+    raking LED bar (its own output: on in the LED exposure, off in the relief one)."""
 
     position_m: FloatArray
     weight: float
+    raking: bool = False
 
 
 @dataclass
@@ -87,7 +89,7 @@ class CameraRig:
         calibration: the cameras (the renderer's truth, and what the shipped
             ``config/calibration/sim_rig.yaml`` holds).
         projectors: one per module.
-        leds: LED lights of the LED exposure.
+        leds: LED lights of the LED exposure (the relief exposure: those not raking).
         led_ambient: ambient fraction in the LED exposure.
         pattern_ambient: ambient room light in the laser exposure (relative).
         laser_power: peak laser dot brightness (relative).
@@ -176,5 +178,5 @@ class CameraRig:
             leds.append(Light(centre + np.array([0.0, 0.0, 40.0]), 0.38))
         # A raking LED bar upstream, 40 degrees above the belt: relief (dents, bumps)
         # shows as bright and dark flanks along X.
-        leds.append(Light(np.array([target[0] - 480.0, 0.0, 400.0]), 0.45))
+        leds.append(Light(np.array([target[0] - 480.0, 0.0, 400.0]), 0.45, raking=True))
         return cls(calib, tuple(projectors), tuple(leds))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import itertools
 import json
 from pathlib import Path
 
@@ -113,6 +114,32 @@ def test_outputs_written(run20) -> None:  # type: ignore[no-untyped-def]
     assert len(frames) > 10_000
     assert any(f.arbitration_id == 0x080 for f in frames)  # SYNC
     assert 0 < res.report["bus_load_pct"] < 60.0
+
+
+def test_every_object_exposed_pattern_led_relief_with_the_right_lights(run20) -> None:  # type: ignore[no-untyped-def]
+    """The plant saw three exposures per captured object, one frame interval apart, with
+    laser / modules' LEDs / raking LED = (1, 0, 0), (0, 1, 1), (0, 1, 0), at the encoder
+    counts the controller predicted for them."""
+    lr, _res, _s, _, _ = run20
+    captured = [ev for ev in lr.events if ev.kind == "captured"]
+    assert len(captured) == 20
+    exposures = lr.plant.exposures
+    assert len(exposures) == 3 * len(captured)
+    period_s = lr.cell.cycle.period_us / 1e6
+    frame_s = lr.recipe.cameras.frame_interval_s
+    tolerance = 0.5 * lr.cell.belt.encoder_counts_per_mm  # 0.5 mm of belt
+    for k, cap in enumerate(captured):
+        triple = exposures[3 * k : 3 * k + 3]
+        assert [(e.laser, e.led, e.raking) for e in triple] == [
+            (True, False, False),
+            (False, True, True),
+            (False, True, False),
+        ]
+        for a, b in itertools.pairwise(triple):
+            assert abs((b.t_ns - a.t_ns) / 1e9 - frame_s) <= period_s / 2 + 1e-9
+        data = dict(cap.data)
+        for key, ev in zip(("pattern_counts", "led_counts", "relief_counts"), triple, strict=True):
+            assert abs(data[key] - ev.encoder_count) <= tolerance, (cap.object_id, key)
 
 
 def _strip(report: dict) -> dict:  # type: ignore[type-arg]

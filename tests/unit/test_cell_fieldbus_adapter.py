@@ -23,6 +23,7 @@ from drivers.canopen.image import (
     IoImage,
     Outputs,
 )
+from sim_hw.lockstep import LockstepRig
 
 
 @pytest.fixture(scope="module")
@@ -128,3 +129,40 @@ def test_command_equals_the_named_tuples_built_by_their_constructors(
     assert type(got) is FieldCommand
     assert type(got.belt) is BeltCommand and type(got.outputs) is Outputs
     assert all(type(a) is FieldAxisCommand for a in got.axes.values())
+
+
+@pytest.mark.parametrize(
+    ("led", "raking"), [(False, False), (True, False), (False, True), (True, True)]
+)
+def test_raking_led_is_its_own_output(cell: CellConfig, led: bool, raking: bool) -> None:
+    got = CommandBuilder(cell)(CellOutputs(laser=True, led=led, raking_led=raking))
+    assert got.outputs == Outputs(laser=True, led=led, raking_led=raking)
+    assert type(got.outputs) is Outputs
+
+
+def test_raking_led_bit_reaches_the_io_module(cell: CellConfig) -> None:
+    """CellOutputs -> CommandBuilder -> master -> RPDO -> the I/O module's output byte."""
+    rig = LockstepRig(cell)
+    rig.start_up()
+    build = CommandBuilder(cell)
+    outs = cell.io.outputs
+    seen: list[tuple[int, bool, bool]] = []
+    for out in (
+        CellOutputs(raking_led=True),
+        CellOutputs(led=True),
+        CellOutputs(led=True, raking_led=True),
+        CellOutputs(),
+    ):
+        for _ in range(3):  # the RPDO acts at the next SYNC
+            rig.master.read(rig.now_ns)
+            rig.master.write(build(out), rig.now_ns)
+            rig.advance_cycle()
+        seen.append((rig.plant.outputs, rig.plant.led, rig.plant.raking_led))
+    rig.close()
+    raking, led = 1 << outs.raking_led, 1 << outs.led
+    assert seen == [
+        (raking, False, True),
+        (led, True, False),
+        (led | raking, True, True),
+        (0, False, False),
+    ]

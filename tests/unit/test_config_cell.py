@@ -107,6 +107,23 @@ CASES: list[tuple[str, Any, list[str]]] = [
     ("ops.records_queue", 5, ["ops.records_queue = 5: must be >= 10"]),
     ("io.inputs.estop_ok", 0, ["io.inputs = [0, 0, 2]: bits must be distinct"]),
     ("io.outputs.spindle", 8, ["io.outputs.spindle = 8: must be <= 7"]),
+    ("io.outputs.raking_led", 8, ["io.outputs.raking_led = 8: must be <= 7"]),
+    (
+        "io.outputs.raking_led",
+        2,
+        [
+            "io.outputs.raking_led = 2: bit already used by io.outputs.led (output bits must"
+            " be distinct)"
+        ],
+    ),
+    (
+        "io.outputs.diverter",
+        6,
+        [
+            "io.outputs.diverter = 6: bit already used by io.outputs.raking_led (output bits"
+            " must be distinct)"
+        ],
+    ),
     ("belt.drive", "axis_x", ["belt.drive = axis_x: must name a node with role belt_drive"]),
 ]
 
@@ -120,6 +137,19 @@ def test_cell_rule(cell_file: Path, path: str, value: Any, expected: list[str]) 
         node = node[key]
     node[last] = value
     assert messages(cell_file, data) == [f"{SHOWN}: {e}" for e in expected]
+
+
+def test_raking_led_output_is_required_and_separate_from_the_leds(cell_file: Path) -> None:
+    cell = load_cell(cell_file)
+    outs = cell.io.outputs
+    assert outs.raking_led == 6
+    bits = [bit for _name, bit in outs.bits()]
+    assert len(set(bits)) == len(bits) == 7
+    data = cell_data(cell_file)
+    del data["io"]["outputs"]["raking_led"]
+    assert messages(cell_file, data) == [f"{SHOWN}: io.outputs.raking_led: missing required key"]
+    del data["io"]["outputs"]
+    assert messages(cell_file, data) == [f"{SHOWN}: io.outputs: missing required key"]
 
 
 def test_node_references(cell_file: Path) -> None:

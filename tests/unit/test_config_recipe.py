@@ -350,13 +350,17 @@ def test_first_exposure_upstream_of_the_barrier(tmp_path: Path, cell: CellConfig
     ]
 
 
-def test_led_exposure_inside_the_window(tmp_path: Path, cell: CellConfig) -> None:
+def test_relief_exposure_inside_the_window(tmp_path: Path, cell: CellConfig) -> None:
+    # First exposure at camera_x_mm = 50, window from 450: 500 mm/s x 0.5 s = 250 mm puts
+    # the LED exposure at 300 (outside) but the relief exposure at 550 (inside).
     data = potato()
-    set_path(data, "cameras.frame_interval_s", 0.9)  # 500 mm/s x 0.9 s = 450 mm
+    set_path(data, "cameras.frame_interval_s", 0.5)
     assert cell_messages(tmp_path, cell, data) == [
-        f"{SHOWN}: cameras.frame_interval_s = 0.9: the LED exposure would fall inside the"
-        " working window"
+        f"{SHOWN}: cameras.frame_interval_s = 0.5: the relief exposure (two frame intervals"
+        " after the first) would fall inside the working window"
     ]
+    set_path(data, "cameras.frame_interval_s", 0.39)  # relief at 50 + 390 = 440
+    assert cell_messages(tmp_path, cell, data) == []
 
 
 def test_tool_cannot_clear_a_tall_object(tmp_path: Path, cell: CellConfig) -> None:

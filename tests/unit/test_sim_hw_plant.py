@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,10 +11,11 @@ import pytest
 
 from controller.configuration.cell import CellConfig, NodeRole, load_cell
 from drivers.canopen import objects as o
-from drivers.canopen.image import AxisCommand, BeltCommand, FieldCommand
+from drivers.canopen.image import AxisCommand, BeltCommand, FieldCommand, Outputs
 from drivers.canopen.sdo import parse_response, upload_request
 from drivers.lockstep import LockstepHub
 from sim_hw.__main__ import third_party_eds_path
+from sim_hw.cameras import TruthCameraWriter
 from sim_hw.control import apply_command
 from sim_hw.lockstep import LockstepRig
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
@@ -109,3 +112,31 @@ def test_third_party_eds_drive_configured_and_driven(cell: CellConfig) -> None:
         del k
     assert rig.plant.axis_position_mm("x") == pytest.approx(cell.axes["x"].park_mm + 80.0, abs=0.01)
     rig.close()
+
+
+def test_exposures_record_the_lights_they_were_taken_with(cell: CellConfig, tmp_path: Path) -> None:
+    """Every combination of laser, modules' LEDs and raking LED shows in the exposure
+    event and in the camera file, so an exposure with the wrong lights is visible."""
+    rig = LockstepRig(cell)
+    rig.start_up()
+    writer = TruthCameraWriter(rig.plant, tmp_path, cell.layout.camera_x_mm)
+    combos = list(itertools.product((False, True), repeat=3))
+
+    def cycle(outputs: Outputs) -> None:
+        img = rig.master.read(rig.now_ns)
+        axes = {n: AxisCommand(a.position_mm) for n, a in img.axes.items()}
+        rig.master.write(FieldCommand(axes, BeltCommand(0.0), outputs), rig.now_ns)
+        rig.advance_cycle()
+
+    for laser, led, raking in combos:
+        lights = Outputs(laser=laser, led=led, raking_led=raking)
+        cycle(lights)  # lights first, the trigger one cycle later
+        cycle(lights._replace(camera_trigger=True))
+        cycle(lights)
+        cycle(Outputs())
+    rig.close()
+    events = rig.plant.exposures
+    assert [(e.laser, e.led, e.raking) for e in events] == combos
+    assert writer.written == len(combos)
+    docs = [json.loads(p.read_text()) for p in sorted(tmp_path.glob("exp_*.json"))]
+    assert [(d["laser"], d["led"], d["raking"]) for d in docs] == combos
