@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: knn
   model_file: config/models/apple_knn.skops
-  model_sha256: 44242b0123476db2106cbf7fd0435d95698e67730734695313872ffc70a1d799
+  model_sha256: 29942f141f81ade7f09e93a2fffa3ea0a72353e95d1edfebd8096e2c01327af0
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 90.0
   timeout_s: 0.6

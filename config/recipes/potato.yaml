@@ -16,7 +16,7 @@ product_size:
   min_spacing_mm: 30      # leading edges closer than this cannot both be imaged
 
 cameras:
-  frame_interval_s: 0.020408163   # 1/49 s between the laser and the LED frame
+  frame_interval_s: 0.020408163   # 1/49 s: laser -> LED -> relief frame
   trigger_offset_mm: 0.0          # first exposure when the leading edge is at camera_x_mm + this
   idle_laser: false
   idle_led: false
@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: svm
   model_file: config/models/potato_svm.skops
-  model_sha256: e7eb515f9b7eb73d3328edf7f3898e5c47466b293dfa2a86d93b3368e473e2ab
+  model_sha256: a4792a065c811586492a8c36f8d603eed703b91c5f3908508736f09ccd0644bb
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 60.0
   timeout_s: 0.6

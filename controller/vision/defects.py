@@ -18,7 +18,12 @@ diameter (mm) and area (mm^2); elongation; mean, min and max 3D deviation from t
 smooth surface (mm); the cosine between view ray and normal; the mean dL of the ring
 around the region; the mean relief slope; the largest and smallest relief of the laser
 dots (triangulated one by one) over the region grown by 2 px (mm), and how near a
-measured dot comes (1: a dot in it; ~0: none near, so no relief seen either way).
+measured dot comes (1: a dot in it; ~0: none near, so no relief seen either way); the
+largest bump response over the grown region and its scale (:func:`bump_response`: the
+LED image over the relief image, taken with the raking LED off, is the raking LED's
+shading with the skin's colour cancelled; its slope towards the light peaks across a
+bump's top). Peaks of the bump response away from every contrast region are candidate
+regions too.
 
 Each candidate also has a shading centroid (:func:`shading_centroid`): its region grown
 by a pixel, the B points weighted by the brightness slope along x, which peaks across a
@@ -59,6 +64,10 @@ FEATURE_NAMES = (
     "dot_relief_max_mm",
     "dot_relief_min_mm",
     "dot_cover",
+    "bump_z",
+    "bump_sigma_px",
+    "bump_lobe_weak",
+    "bump_lobe_strong",
 )
 
 STRONG_SIGMA = 4.0
@@ -81,6 +90,21 @@ REST_RISE = 1.0
 # the B points of the region grown by this much (px), weighted by the positive
 # brightness slope (the relief channel of :func:`residuals`).
 SHADING_GROW_PX = 1
+# The relief exposure: the LED image over the relief image (same LEDs without the raking
+# one) is the raking LED's shading alone, the skin's colour and mottling cancelled. Its
+# detail (the ratio less a normalized blur of BUMP_BACKGROUND_SIGMA_PX) is smoothed at
+# each of BUMP_SIGMAS_PX and differentiated along the image direction towards the
+# raking LED: a bump's lit flank faces it, so the derivative peaks across the bump's
+# top; in robust spreads of the object's pixels, the largest over the scales.
+BUMP_BACKGROUND_SIGMA_PX = 8.0
+BUMP_SIGMAS_PX = (1.5, 2.5, 4.0)
+# Peaks of that response above BUMP_SEED_SIGMA, deeper than BUMP_SEED_EDGE_PX inside the
+# silhouette (where the ratio also follows the object's own curvature) and clear of
+# every region found from the contrast by their scale's radius and BUMP_SEED_GAP_PX,
+# are candidate regions too: a disc of twice their scale.
+BUMP_SEED_SIGMA = 10.0
+BUMP_SEED_EDGE_PX = 12.0
+BUMP_SEED_GAP_PX = 3.0
 
 
 @dataclass
@@ -121,6 +145,8 @@ def find_candidates(
     relief_mm: NDArray[np.float32] | None = None,
     relief_z: NDArray[np.float32] | None = None,
     dot_cover: NDArray[np.float32] | None = None,
+    relief_bgr: NDArray[np.uint8] | None = None,
+    toward_light: FloatArray | None = None,
 ) -> list[Candidate]:
     """Candidate regions and their features in one registered view.
 
@@ -142,6 +168,9 @@ def find_candidates(
             z adds to the image contrast, the mm give features.
         dot_cover: (h, w) nearness of a measured dot (1 at a dot, falling off as its
             relief does; zero where none).
+        relief_bgr: (h, w, 3) registered relief image (raking LED off); without it
+            the bump response is zero and seeds no candidate.
+        toward_light: (2,) unit image direction towards the raking LED (upstream).
     """
     inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     if inner.sum() < 50:
@@ -152,6 +181,11 @@ def find_candidates(
         relief_z = relief_mm
         dot_cover = relief_mm
     z = np.sqrt(z * z + np.where(inner, relief_z, 0.0) ** 2).astype(np.float32)
+    if relief_bgr is not None:
+        toward = np.array([-1.0, 0.0]) if toward_light is None else toward_light
+        bump = bump_response(led_bgr, relief_bgr, inner, toward)
+    else:
+        bump = BumpResponse.none(mask.shape)
     # Seeds away from the silhouette, where shading and the belt blur the colours.
     edge = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 3)
     seed_ok = edge > RIM_PX
@@ -243,6 +277,216 @@ def find_candidates(
             module,
             relief_mm,
             dot_cover,
+            bump,
+        )
+        if cand is not None:
+            out.append(cand)
+    if relief_bgr is not None:
+        out += _bump_candidates(
+            bump,
+            np.asarray(edge, dtype=np.float32),
+            taken,
+            inner,
+            (res, points_b, deviation_mm, pixel_area_mm2, normals_b, view_b, up_image),
+            module,
+            relief_mm,
+            dot_cover,
+            min_area_px,
+        )
+    return out
+
+
+@dataclass
+class BumpResponse:
+    """The bump response of a view (see ``BUMP_*`` above).
+
+    Attributes:
+        z: (h, w) the largest positive response over the scales, in robust spreads
+            (zero where none is positive, and off the object).
+        sigma: (h, w) the scale (px) of that response (zero where none).
+        signed: per scale of ``BUMP_SIGMAS_PX``, the signed response (h, w).
+        toward: (2,) unit image direction towards the raking LED.
+    """
+
+    z: NDArray[np.float32]
+    sigma: NDArray[np.float32]
+    signed: tuple[NDArray[np.float32], ...]
+    toward: FloatArray
+
+    @classmethod
+    def none(cls, shape: tuple[int, ...]) -> BumpResponse:
+        zero = np.zeros(shape[:2], np.float32)
+        return cls(zero, zero, tuple(zero for _ in BUMP_SIGMAS_PX), np.array([-1.0, 0.0]))
+
+    def lobes(self, y: int, x: int) -> tuple[float, float]:
+        """The signed response one scale's diameter (2 sigma) on either side of (y, x)
+        along the light's direction, at the scale of (y, x), as shares of the response
+        there, the weaker (larger) first: a bump's top has a dark lobe on both sides (its
+        lit flank ends upstream, its shaded one downstream), the bright rim of a dent
+        only on one (the dent's middle)."""
+        peak = float(self.z[y, x])
+        sig = float(self.sigma[y, x])
+        if peak <= 0.0 or sig <= 0.0:
+            return 0.0, 0.0
+        img = self.signed[BUMP_SIGMAS_PX.index(sig)]
+        h, w = img.shape
+        vals = []
+        for sgn in (1.0, -1.0):
+            ly = min(max(round(y + sgn * 2.0 * sig * self.toward[1]), 0), h - 1)
+            lx = min(max(round(x + sgn * 2.0 * sig * self.toward[0]), 0), w - 1)
+            vals.append(float(img[ly, lx]) / peak)
+        return max(vals), min(vals)
+
+
+def bump_response(
+    led_bgr: NDArray[np.uint8],
+    relief_bgr: NDArray[np.uint8],
+    inner: NDArray[np.bool_],
+    toward_light: FloatArray,
+) -> BumpResponse:
+    """The bump response of a view (see ``BUMP_*`` above and :class:`BumpResponse`)."""
+    a = led_bgr.astype(np.float32).sum(axis=2)
+    b = relief_bgr.astype(np.float32).sum(axis=2)
+    w = inner.astype(np.float32)
+    ratio = np.where(inner, (a + 3.0) / (b + 3.0), 0.0).astype(np.float32)
+    detail = ratio - _polynomial_background(ratio, w, BUMP_BACKGROUND_SIGMA_PX)
+    best = np.zeros(inner.shape, np.float32)
+    best_s = np.zeros(inner.shape, np.float32)
+    signed: list[NDArray[np.float32]] = []
+    tx, ty = np.float32(toward_light[0]), np.float32(toward_light[1])
+    for sig in BUMP_SIGMAS_PX:
+        sm = _norm_blur(detail, w, sig)
+        grad = np.gradient(sm)
+        gy, gx = np.asarray(grad[0], np.float32), np.asarray(grad[1], np.float32)
+        d = (gx * tx + gy * ty) * np.float32(sig)
+        k = math.ceil(sig) + 1
+        ok = cv2.erode(inner.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > 0
+        if not np.any(ok):
+            signed.append(np.zeros(inner.shape, np.float32))
+            continue
+        scale = max(_mad(d[ok]), 1e-6)
+        zs = np.where(ok, d / np.float32(scale), 0.0).astype(np.float32)
+        signed.append(zs)
+        up = zs > best
+        best[up] = zs[up]
+        best_s[up] = np.float32(sig)
+    return BumpResponse(best, best_s, tuple(signed), np.asarray(toward_light, np.float64))
+
+
+def _polynomial_background(
+    val: NDArray[np.float32], weight: NDArray[np.float32], sigma: float, degree: int = 2
+) -> NDArray[np.float32]:
+    """``val`` smoothed by a weighted local polynomial fit of ``degree`` (Gaussian
+    window ``sigma``; normalized convolution of that order): unlike a normalized blur,
+    the object's own shading (a ramp, a bend) comes out nearly unchanged up to the
+    edge of the weight, where it is steepest. Fitted at half resolution (the fit is
+    smooth at ``sigma``) and brought back by linear interpolation.
+
+    Per pixel the fit is in coordinates about the pixel itself, so its value there is
+    the constant term; the normal equations' entries are the weight (and the weighted
+    values) correlated with the separable kernels ``G(dx) dx^a G(dy) dy^b``."""
+    full = val.shape
+    area = cv2.INTER_AREA
+    wv = np.asarray(cv2.resize(val * weight, None, fx=0.5, fy=0.5, interpolation=area), np.float32)
+    wt = np.asarray(cv2.resize(weight, None, fx=0.5, fy=0.5, interpolation=area), np.float32)
+    sig = sigma / 2.0
+    r = math.ceil(3.0 * sig)
+    d = np.arange(-r, r + 1, dtype=np.float64) / sig
+    g = np.exp(-0.5 * d * d)
+    kern = [np.asarray(g * d**a, np.float32) for a in range(2 * degree + 1)]
+    powers = [(i, k - i) for k in range(degree + 1) for i in range(k, -1, -1)]
+    n = len(powers)
+    cache: dict[tuple[int, int, int], NDArray[np.float32]] = {}
+
+    def corr(src: NDArray[np.float32], a: int, b: int, tag: int) -> NDArray[np.float32]:
+        if (a, b, tag) not in cache:
+            cache[(a, b, tag)] = np.asarray(
+                cv2.sepFilter2D(src, cv2.CV_32F, kern[a], kern[b], borderType=cv2.BORDER_CONSTANT)
+            )
+        return cache[(a, b, tag)]
+
+    # The normal equations, one plane per entry, solved by Gaussian elimination over all
+    # pixels at once (symmetric positive definite where there is weight).
+    m: list[list[NDArray[np.floating[Any]]]] = [
+        [corr(wt, i1 + i2, j1 + j2, 0) for i2, j2 in powers] for i1, j1 in powers
+    ]
+    eps = np.float32(1e-4 * float(g.sum()) ** 2)
+    for k in range(n):
+        m[k][k] = m[k][k] + eps
+    rhs: list[NDArray[np.floating[Any]]] = [corr(wv, i1, j1, 1) for i1, j1 in powers]
+    for k in range(n):
+        inv = np.float32(1.0) / m[k][k]
+        for row in range(k + 1, n):
+            f = m[row][k] * inv
+            for col in range(k, n):
+                m[row][col] = m[row][col] - f * m[k][col]
+            rhs[row] = rhs[row] - f * rhs[k]
+    coef: list[NDArray[np.floating[Any]]] = list(rhs)
+    for row in range(n - 1, -1, -1):
+        acc = rhs[row]
+        for col in range(row + 1, n):
+            acc = acc - m[row][col] * coef[col]
+        coef[row] = acc / m[row][row]
+    fit = np.where(m[0][0] > eps * 10, coef[0], 0.0).astype(np.float32)
+    up = np.asarray(cv2.resize(fit, (full[1], full[0]), interpolation=cv2.INTER_LINEAR))
+    return np.asarray(np.where(weight > 0, up, val), dtype=np.float32)
+
+
+def _bump_candidates(
+    bump: BumpResponse,
+    edge: NDArray[np.float32],
+    taken: NDArray[np.bool_],
+    inner: NDArray[np.bool_],
+    data: tuple[Any, ...],
+    module: int,
+    relief_mm: NDArray[np.float32],
+    dot_cover: NDArray[np.float32],
+    min_area_px: int,
+) -> list[Candidate]:
+    """Candidates seeded by the bump response's peaks (see ``BUMP_SEED_*``)."""
+    res, points_b, deviation_mm, pixel_area_mm2, normals_b, view_b, up_image = data
+    bump_z, bump_s = bump.z, bump.sigma
+    local_max = bump_z >= cv2.dilate(bump_z, np.ones((5, 5), np.uint8))
+    peaks = np.nonzero(local_max & (bump_z > BUMP_SEED_SIGMA) & (edge > BUMP_SEED_EDGE_PX))
+    if peaks[0].size == 0:
+        return []
+    order = np.argsort(-bump_z[peaks])
+    out: list[Candidate] = []
+    hh, ww = bump_z.shape
+    for i in order:
+        py, px = int(peaks[0][i]), int(peaks[1][i])
+        r = 2.0 * float(bump_s[py, px])
+        clear = cv2.distanceTransform((~taken).astype(np.uint8), cv2.DIST_L2, 3)
+        if clear[py, px] < r + BUMP_SEED_GAP_PX:
+            continue
+        ri = math.ceil(r)
+        y0, y1 = max(py - ri, 0), min(py + ri + 1, hh)
+        x0, x1 = max(px - ri, 0), min(px + ri + 1, ww)
+        gy, gx = np.mgrid[y0:y1, x0:x1]
+        disc = ((gy - py) ** 2 + (gx - px) ** 2 <= r * r) & inner[y0:y1, x0:x1]
+        ys, xs = np.nonzero(disc)
+        if ys.size < min_area_px:
+            continue
+        ys, xs = ys + y0, xs + x0
+        taken[ys, xs] = True
+        region = np.zeros(bump_z.shape, bool)
+        region[ys, xs] = True
+        cand = _describe(
+            ys,
+            xs,
+            res,
+            points_b,
+            deviation_mm,
+            pixel_area_mm2,
+            normals_b,
+            view_b,
+            up_image,
+            region,
+            inner,
+            module,
+            relief_mm,
+            dot_cover,
+            bump,
         )
         if cand is not None:
             out.append(cand)
@@ -394,6 +638,7 @@ def _describe(
     module: int,
     relief_mm: NDArray[np.float32],
     dot_cover: NDArray[np.float32],
+    bump: BumpResponse,
 ) -> Candidate | None:
     pts = points_b[ys, xs].astype(np.float64)
     ok = np.isfinite(pts[:, 0])
@@ -435,6 +680,12 @@ def _describe(
     rel_min = float(rel.min()) if rel.size else 0.0
     cover_px = dot_cover[y0:y1, x0:x1][near]
     cover = float(cover_px.max()) if cover_px.size else 0.0
+    bz = bump.z[y0:y1, x0:x1]
+    bz_near = np.where(near, bz, -1.0)
+    top = np.unravel_index(int(np.argmax(bz_near)), bz.shape)
+    bump_peak = max(float(bz_near[top]), 0.0)
+    bump_sig = float(bump.sigma[y0:y1, x0:x1][top]) if bump_peak > 0 else 0.0
+    lobe_weak, lobe_strong = bump.lobes(int(top[0]) + y0, int(top[1]) + x0)
     ring = grown & ~reg_c & inner_c
     ring_dl = float(res[y0:y1, x0:x1, 0][ring].mean()) if np.any(ring) else 0.0
     dev = deviation_mm[ys, xs].astype(np.float64)
@@ -471,6 +722,10 @@ def _describe(
             rel_max,
             rel_min,
             cover,
+            bump_peak,
+            bump_sig,
+            lobe_weak,
+            lobe_strong,
         ],
         dtype=np.float64,
     )

@@ -17,8 +17,10 @@ Per bundle:
 4. Dense B points per pixel (holes filled), the LED image re-registered with them;
    the laser dots found to a fraction of a pixel in both rectified views and
    triangulated one by one, each dot's height above a quadric through its neighbours
-   (relief, far finer than the SGBM field; :mod:`controller.vision.dots`); candidate
-   regions from the LED contrast and the dot relief, and their features
+   (relief, far finer than the SGBM field; :mod:`controller.vision.dots`); the relief
+   image (raking LED off) registered the same way, its ratio to the LED image the
+   raking LED's shading alone (the bump response); candidate regions from the LED
+   contrast, the dot relief and the bump response, and their features
    (:mod:`controller.vision.defects`); SVM or KNN
    (:mod:`controller.vision.classifier`); the two modules' detections of one defect
    merged; centroid (colour defects on the closed surface, relief defects on the
@@ -306,8 +308,14 @@ class VisionPipeline:
             raise BundleError(
                 f"bundle has {bundle.meta.camera_count} cameras, calibration {len(cams)}"
             )
+        if not bundle.meta.has_relief:
+            raise BundleError(
+                "bundle has no relief exposure (meta.json relief, cam*_relief.png): "
+                "the bump features need the LED images with and without the raking LED"
+            )
         pat = bundle.meta.pattern_travel_mm
         led = bundle.meta.led_travel_mm
+        relief = bundle.meta.relief_travel_mm
         results: list[ModuleResult] = []
         masks: list[NDArray[np.bool_]] = []
         levels: list[float] = []
@@ -378,7 +386,14 @@ class VisionPipeline:
         for rig, res, mask, level in zip(self.modules, results, masks, levels, strict=True):
             mod = self.calibration.modules[rig.module]
             cands, dr = self._module_defects(
-                rig, res, mask, level, bundle.led[mod.left], model, pat, led
+                rig,
+                res,
+                mask,
+                level,
+                (bundle.led[mod.left], bundle.relief[mod.left]),
+                model,
+                pat,
+                (led, relief),
             )
             candidates += cands
             dots.append(dr)
@@ -428,11 +443,15 @@ class VisionPipeline:
         res: ModuleResult,
         mask0: NDArray[np.bool_],
         level: float,
-        led_img: NDArray[np.uint8],
+        images: tuple[NDArray[np.uint8], NDArray[np.uint8]],
         model: SurfaceModel,
         pat: float,
-        led: float,
+        travel: tuple[float, float],
     ) -> tuple[list[Candidate], DotRelief]:
+        """Candidates of one module: ``images`` its left camera's LED and relief
+        images, ``travel`` the belt travel (mm) at those two exposures."""
+        led_img, relief_img = images
+        led, relief = travel
         h, w = res.disparity.shape
         disp = res.disparity
         valid = np.isfinite(disp) & mask0
@@ -479,6 +498,7 @@ class VisionPipeline:
         off_obj = ~on_obj
         reg_pts[off_obj] = rig.belt_points_b(res.x0, res.y0, w, h, pat, where=off_obj)
         reg = self._register(rig, led_img, reg_pts, led)
+        reg_relief = self._register(rig, relief_img, reg_pts, relief)
         mask = _object_mask(reg, level)[0] & on_obj
         pts[~mask] = np.nan
         dev_img = np.where(good & mask.reshape(-1), dev, np.nan).reshape(h, w).astype(np.float32)
@@ -505,6 +525,10 @@ class VisionPipeline:
         pr = rig.to_rect(np.stack([c, c + np.array([0.0, 0.0, 10.0])]))
         up = (pr[1, :2] / pr[1, 2]) - (pr[0, :2] / pr[0, 2])
         up = up / max(float(np.linalg.norm(up)), 1e-9)
+        # ... and of -X (towards the raking LED, upstream).
+        pr = rig.to_rect(np.stack([c, c - np.array([10.0, 0.0, 0.0])]))
+        toward = (pr[1, :2] / pr[1, 2]) - (pr[0, :2] / pr[0, 2])
+        toward = toward / max(float(np.linalg.norm(toward)), 1e-9)
         dr = self._dot_relief(rig, res, mask0, model, pat)
         relief_mm, relief_z, cover = relief_images(dr, (h, w))
         cands = find_candidates(
@@ -520,6 +544,8 @@ class VisionPipeline:
             relief_mm=relief_mm,
             relief_z=relief_z,
             dot_cover=cover,
+            relief_bgr=reg_relief,
+            toward_light=toward,
         )
         # Put each centroid back on the measured surface (the mean of a curved patch lies
         # inside it): keep its direction from the centre, take the measured radius of

@@ -4,6 +4,7 @@ is another defect."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from controller.vision.defects import STRONG_SIGMA, _seed_rest
 
@@ -34,3 +35,127 @@ def test_second_defect_in_the_same_seed_seeds_again() -> None:
     peak, ys, xs = rests[0]
     assert 8.0 < peak <= 9.0
     assert abs(float(xs.mean()) - 78.0) < 6.0 and abs(float(ys.mean()) - 40.0) < 3.0
+
+
+# --- the relief exposure's bump response ------------------------------------------------
+
+
+def _lit_object(
+    bump: bool, texture: float, size: int = 180, seed: int = 0, height_mm: float = 1.2
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """LED and relief images (BGR uint8) of a Lambertian ellipsoid cap seen from above,
+    2 px per mm, lit by an LED above (both exposures) and a raking LED from -x (the
+    LED exposure only), with an albedo mottling of relative strength ``texture`` and
+    optionally a bump (radius 4 mm, ``height_mm`` high; a dent if negative) at (110, 90)
+    px; and the object mask."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    gy, gx = np.mgrid[0:size, 0:size].astype(np.float64)
+    u, v = (gx - size / 2) / 2.0, (gy - size / 2) / 2.0  # mm
+    a, b, c = 40.0, 32.0, 25.0
+    q = 1.0 - (u / a) ** 2 - (v / b) ** 2
+    mask = q > 0.02
+    z = c * np.sqrt(np.clip(q, 0.0, None))
+    if bump:
+        z = z + height_mm * np.exp(-((gx - 110) ** 2 + (gy - 90) ** 2) / (2.0 * 8.0**2))
+    dzdy, dzdx = np.gradient(z, 0.5)
+    n = np.stack([-dzdx, -dzdy, np.ones_like(z)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    top = np.array([0.0, 0.0, 1.0])
+    rake = np.array([-0.77, 0.0, 0.64])
+    s_top = 0.12 + 0.38 * np.clip(n @ top, 0.0, None)
+    s_rake = 0.45 * np.clip(n @ rake, 0.0, None)
+    mott = cv2.GaussianBlur(rng.normal(size=(size, size)), (0, 0), 6.0)
+    albedo = 0.6 * (1.0 + texture * mott / mott.std())
+    noise = rng.normal(0.0, 1.5, (2, size, size))
+    led = np.clip(albedo * (s_top + s_rake) * 320.0 + noise[0], 0, 255)
+    rel = np.clip(albedo * s_top * 320.0 + noise[1], 0, 255)
+    led3 = np.repeat(np.where(mask, led, 8.0)[..., None], 3, -1).astype(np.uint8)
+    rel3 = np.repeat(np.where(mask, rel, 8.0)[..., None], 3, -1).astype(np.uint8)
+    return led3, rel3, mask
+
+
+def _far_from_bump(shape: tuple[int, int]) -> np.ndarray:
+    gy, gx = np.mgrid[0 : shape[0], 0 : shape[1]]
+    return (gx - 110) ** 2 + (gy - 90) ** 2 > 24**2
+
+
+def test_bump_response_finds_a_bump_and_not_the_skin() -> None:
+    import cv2
+
+    from controller.vision.defects import BUMP_SEED_SIGMA, bump_response
+
+    led, rel, mask = _lit_object(bump=True, texture=0.15)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    resp = bump_response(led, rel, inner, np.array([-1.0, 0.0]))
+    z, sig = resp.z, resp.sigma
+    near = ~_far_from_bump(z.shape)
+    assert float(z[near].max()) > BUMP_SEED_SIGMA
+    # The skin's mottling and the object's own shading up to its silhouette stay below.
+    assert float(z[~near].max()) < BUMP_SEED_SIGMA
+    top = np.unravel_index(int(np.argmax(np.where(near, z, 0.0))), z.shape)
+    assert abs(int(top[1]) - 110) <= 8 and abs(int(top[0]) - 90) <= 6
+    assert float(sig[top]) > 0.0
+
+
+def test_bump_response_cancels_the_skin_colour() -> None:
+    """The ratio of the two exposures removes the albedo: on a strongly mottled skin
+    the bump still stands out of the rest of the object, where the LED image alone
+    (over a flat image) does not tell it from the mottling."""
+    import cv2
+
+    from controller.vision.defects import bump_response
+
+    plain = _lit_object(bump=True, texture=0.0)
+    mottled = _lit_object(bump=True, texture=0.3)
+    inner = cv2.erode(plain[2].astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    toward = np.array([-1.0, 0.0])
+    z0 = bump_response(plain[0], plain[1], inner, toward).z
+    z1 = bump_response(mottled[0], mottled[1], inner, toward).z
+    near = ~_far_from_bump(z0.shape)
+    assert float(z1[near].max()) == pytest.approx(float(z0[near].max()), rel=0.2)
+    assert float(z1[near].max()) > 1.5 * float(z1[~near].max())
+    z2 = bump_response(mottled[0], np.full_like(mottled[1], 128), inner, toward).z
+    assert float(z2[near].max()) < 1.2 * float(z2[~near].max())
+
+
+def test_polynomial_background_keeps_a_bend_up_to_the_edge() -> None:
+    """A quadratic shading comes out of the local quadratic fit unchanged, up to two
+    pixels from the edge of the weight (the fit is made at half resolution); a
+    normalized blur bends it there."""
+    from controller.vision.defects import _norm_blur, _polynomial_background
+
+    gy, gx = np.mgrid[0:120, 0:160].astype(np.float32)
+    val = (1.0 + 0.004 * gx + 0.00005 * (gx - 60) ** 2 - 0.00003 * gy * gx).astype(np.float32)
+    weight = np.zeros_like(val)
+    weight[20:100, 30:140] = 1.0
+    fit = _polynomial_background(val, weight, 8.0)
+    inside = np.zeros_like(weight, dtype=bool)
+    inside[22:98, 32:138] = True
+    assert float(np.abs(fit - val)[inside].max()) < 3e-3
+    blur = _norm_blur(val, weight, 8.0)
+    assert float(np.abs(blur - val)[inside].max()) > 10 * float(np.abs(fit - val)[inside].max())
+
+
+def test_bump_lobes_tell_a_bump_from_a_dent_rim() -> None:
+    """Across a bump's top the response has a dark lobe on both sides along the light;
+    the strongest response near a dent is on its bright rim, with the dent's middle (a
+    deep negative lobe) on one side only."""
+    import cv2
+
+    from controller.vision.defects import bump_response
+
+    def strongest(height_mm: float) -> tuple[float, tuple[float, float]]:
+        led, rel, mask = _lit_object(bump=True, texture=0.15, height_mm=height_mm)
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        resp = bump_response(led, rel, inner, np.array([-1.0, 0.0]))
+        near = ~_far_from_bump(resp.z.shape)
+        y, x = np.unravel_index(int(np.argmax(np.where(near, resp.z, 0.0))), resp.z.shape)
+        return float(resp.z[y, x]), resp.lobes(int(y), int(x))
+
+    bump_z, (bump_weak, bump_strong) = strongest(1.2)
+    dent_z, (dent_weak, dent_strong) = strongest(-1.2)
+    assert bump_weak < 0.0 and bump_strong < 0.0
+    assert dent_weak > 0.0 and dent_strong < -0.5
+    assert dent_z < bump_z

@@ -187,13 +187,31 @@ def test_bad_bundle_is_uninspected(
     pipe: VisionPipeline, spotted: tuple[CaptureBundle, GroundTruth]
 ) -> None:
     bundle = spotted[0]
-    small = CaptureBundle(bundle.meta, tuple(p[:100] for p in bundle.pattern), bundle.led)
+    small = CaptureBundle(
+        bundle.meta, tuple(p[:100] for p in bundle.pattern), bundle.led, bundle.relief
+    )
     res = pipe.inspect(small)
     assert res.status is InspectionStatus.UNINSPECTED
     assert "cam0_pattern.png" in res.reason
-    empty = CaptureBundle(bundle.meta, tuple(np.zeros_like(p) for p in bundle.pattern), bundle.led)
+    empty = CaptureBundle(
+        bundle.meta, tuple(np.zeros_like(p) for p in bundle.pattern), bundle.led, bundle.relief
+    )
     res2 = pipe.inspect(empty)
     assert res2.status is InspectionStatus.UNINSPECTED
+
+
+def test_bundle_without_relief_exposure_is_uninspected(
+    pipe: VisionPipeline, spotted: tuple[CaptureBundle, GroundTruth]
+) -> None:
+    """A two-exposure bundle (a camera sequence without the relief exposure) cannot
+    give the bump features: the object is uninspected, and the reason says why."""
+    bundle = spotted[0]
+    two = CaptureBundle(
+        replace(bundle.meta, relief_counts=None, relief_t_s=None), bundle.pattern, bundle.led
+    )
+    res = pipe.inspect(two)
+    assert res.status is InspectionStatus.UNINSPECTED
+    assert "no relief exposure" in res.reason and "raking LED" in res.reason
 
 
 def test_settings_validation() -> None:
