@@ -197,6 +197,20 @@ def find_candidates(
     ).astype(np.uint8)
     _n, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
     ns, seeds, sstats, _ = cv2.connectedComponentsWithStats(strong, connectivity=8)
+    view = _View(
+        res,
+        points_b,
+        deviation_mm,
+        pixel_area_mm2,
+        normals_b,
+        view_b,
+        up_image,
+        inner,
+        module,
+        relief_mm,
+        dot_cover,
+        bump,
+    )
     out: list[Candidate] = []
     taken = np.zeros(z.shape, bool)
     # Strongest seeds first, so that a faint seed inside a strong region is skipped.
@@ -262,37 +276,11 @@ def find_candidates(
         for rest in _seed_rest(sy, sx, ys, xs, z, min_area_px):
             queue.append(rest)
             queue.sort(key=lambda q: -q[0])
-        cand = _describe(
-            ys,
-            xs,
-            res,
-            points_b,
-            deviation_mm,
-            pixel_area_mm2,
-            normals_b,
-            view_b,
-            up_image,
-            region,
-            inner,
-            module,
-            relief_mm,
-            dot_cover,
-            bump,
-        )
+        cand = _describe(ys, xs, region, view)
         if cand is not None:
             out.append(cand)
     if relief_bgr is not None:
-        out += _bump_candidates(
-            bump,
-            np.asarray(edge, dtype=np.float32),
-            taken,
-            inner,
-            (res, points_b, deviation_mm, pixel_area_mm2, normals_b, view_b, up_image),
-            module,
-            relief_mm,
-            dot_cover,
-            min_area_px,
-        )
+        out += _bump_candidates(view, np.asarray(edge, dtype=np.float32), taken, min_area_px)
     return out
 
 
@@ -433,19 +421,11 @@ def _polynomial_background(
 
 
 def _bump_candidates(
-    bump: BumpResponse,
-    edge: NDArray[np.float32],
-    taken: NDArray[np.bool_],
-    inner: NDArray[np.bool_],
-    data: tuple[Any, ...],
-    module: int,
-    relief_mm: NDArray[np.float32],
-    dot_cover: NDArray[np.float32],
-    min_area_px: int,
+    view: _View, edge: NDArray[np.float32], taken: NDArray[np.bool_], min_area_px: int
 ) -> list[Candidate]:
-    """Candidates seeded by the bump response's peaks (see ``BUMP_SEED_*``)."""
-    res, points_b, deviation_mm, pixel_area_mm2, normals_b, view_b, up_image = data
-    bump_z, bump_s = bump.z, bump.sigma
+    """Candidates seeded by the bump response's peaks (see ``BUMP_SEED_*``); marks
+    their pixels in ``taken``."""
+    bump_z, bump_s, inner = view.bump.z, view.bump.sigma, view.inner
     local_max = bump_z >= cv2.dilate(bump_z, np.ones((5, 5), np.uint8))
     peaks = np.nonzero(local_max & (bump_z > BUMP_SEED_SIGMA) & (edge > BUMP_SEED_EDGE_PX))
     if peaks[0].size == 0:
@@ -471,23 +451,7 @@ def _bump_candidates(
         taken[ys, xs] = True
         region = np.zeros(bump_z.shape, bool)
         region[ys, xs] = True
-        cand = _describe(
-            ys,
-            xs,
-            res,
-            points_b,
-            deviation_mm,
-            pixel_area_mm2,
-            normals_b,
-            view_b,
-            up_image,
-            region,
-            inner,
-            module,
-            relief_mm,
-            dot_cover,
-            bump,
-        )
+        cand = _describe(ys, xs, region, view)
         if cand is not None:
             out.append(cand)
     return out
@@ -623,23 +587,34 @@ def _median(v: NDArray[np.float32]) -> np.floating[Any]:
     return part[k_lo - below : k_hi - below + 1].mean()
 
 
+@dataclass(frozen=True)
+class _View:
+    """One registered view's per-pixel data, as :func:`find_candidates` takes it (see
+    its arguments), for describing its regions."""
+
+    res: NDArray[np.float32]
+    points_b: NDArray[np.float32]
+    deviation_mm: NDArray[np.float32]
+    pixel_area_mm2: NDArray[np.float32]
+    normals_b: NDArray[np.float32]
+    view_b: NDArray[np.float32]
+    up_image: FloatArray
+    inner: NDArray[np.bool_]
+    module: int
+    relief_mm: NDArray[np.float32]
+    dot_cover: NDArray[np.float32]
+    bump: BumpResponse
+
+
 def _describe(
-    ys: NDArray[np.intp],
-    xs: NDArray[np.intp],
-    res: NDArray[np.float32],
-    points_b: NDArray[np.float32],
-    deviation_mm: NDArray[np.float32],
-    pixel_area_mm2: NDArray[np.float32],
-    normals_b: NDArray[np.float32],
-    view_b: NDArray[np.float32],
-    up_image: FloatArray,
-    region: NDArray[np.bool_],
-    inner: NDArray[np.bool_],
-    module: int,
-    relief_mm: NDArray[np.float32],
-    dot_cover: NDArray[np.float32],
-    bump: BumpResponse,
+    ys: NDArray[np.intp], xs: NDArray[np.intp], region: NDArray[np.bool_], view: _View
 ) -> Candidate | None:
+    """The candidate of the region (pixels ``ys, xs``; ``region`` the same as a mask)
+    with its features, or None where too few of its pixels have a B point."""
+    res, points_b, deviation_mm = view.res, view.points_b, view.deviation_mm
+    pixel_area_mm2, normals_b, view_b = view.pixel_area_mm2, view.normals_b, view.view_b
+    up_image, inner, module = view.up_image, view.inner, view.module
+    relief_mm, dot_cover, bump = view.relief_mm, view.dot_cover, view.bump
     pts = points_b[ys, xs].astype(np.float64)
     ok = np.isfinite(pts[:, 0])
     if ok.sum() < 4:
