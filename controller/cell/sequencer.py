@@ -165,6 +165,11 @@ class CameraSequencer:
         ds = v_mm_s * lead
         return Exposure(s_mm + ds, counts + round(ds * st.counts_per_mm), t_s + lead)
 
+    def _lights_due(self, t_s: float, pulse_s: float) -> bool:
+        """Whether this scan (time ``t_s``) switches the lights for a pulse due at
+        ``pulse_s``: the next scan is the one nearest to it."""
+        return t_s + self.period_s + 1e-9 >= pulse_s - self.period_s / 2
+
     def scan(self, t_s: float, s_mm: float, counts: int, v_mm_s: float) -> LightOutputs:
         """One scan: belt travel ``s_mm`` / ``counts`` sampled for this scan, time ``t_s``."""
         out = self.out
@@ -217,7 +222,7 @@ class CameraSequencer:
         elif cap.phase is Phase.INTERVAL:
             out.trigger = False
             # The LEDs go on one scan before their pulse; the laser goes off with them.
-            if t_s + self.period_s + 1e-9 >= cap.led_time_s - self.period_s / 2:
+            if self._lights_due(t_s, cap.led_time_s):
                 out.laser, out.led, out.raking = False, True, True
                 cap.phase, cap.phase_cycles = Phase.LED_LIGHTS, 0
         elif cap.phase is Phase.LED_LIGHTS:
@@ -235,7 +240,7 @@ class CameraSequencer:
             out.trigger = False
             # The raking LED goes off one scan before the relief pulse; the modules'
             # LEDs stay on.
-            if t_s + self.period_s + 1e-9 >= cap.relief_time_s - self.period_s / 2:
+            if self._lights_due(t_s, cap.relief_time_s):
                 out.laser, out.led, out.raking = False, True, False
                 cap.phase, cap.phase_cycles = Phase.RELIEF_LIGHTS, 0
         elif cap.phase is Phase.RELIEF_LIGHTS:
