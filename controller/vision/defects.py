@@ -25,9 +25,11 @@ shading with the skin's colour cancelled; its slope towards the light peaks acro
 bump's top). Peaks of the bump response away from every contrast region are candidate
 regions too.
 
-Each candidate also has a shading centroid (:func:`shading_centroid`): its region grown
-by a pixel, the B points weighted by the brightness slope along x, which peaks across a
-bump's top under the raking LED (the pipeline locates bumps by it).
+Each candidate also has the B point where the bump response peaks over its grown region
+(the pipeline locates bumps there: the response is the shading's slope towards the
+light, which peaks at a bump's top) and a shading centroid (:func:`shading_centroid`):
+its region grown by a pixel, the B points weighted by the brightness slope along x of
+the LED image alone (the pipeline's fallback for a bump without a response peak).
 """
 
 from __future__ import annotations
@@ -120,6 +122,9 @@ class Candidate:
     features: FloatArray
     shading_centroid_b: FloatArray | None = None
     shading_pixels: tuple[NDArray[np.intp], NDArray[np.intp]] | None = None
+    # The B point of the bump response's largest value over the region grown by 2 px
+    # (None where the response is nowhere positive there or the point is not measured).
+    peak_b: FloatArray | None = None
 
 
 def _norm_blur(
@@ -708,6 +713,10 @@ def _describe(
     cand = Candidate(module, (ys, xs), centroid, nrm, area, vc, feats)
     if shade is not None:
         cand.shading_centroid_b, cand.shading_pixels = shade
+    if bump_peak > 0.0:
+        peak = points_b[int(top[0]) + y0, int(top[1]) + x0].astype(np.float64)
+        if np.isfinite(peak[0]):
+            cand.peak_b = peak
     return cand
 
 

@@ -95,15 +95,16 @@ PRIOR_SHIFT: dict[str, float] = {
 }
 # Relief defects: the true centre lies this share of the measured radius along the
 # outward normal from the measured surface (fitted on 170 training-seed scenes: the
-# measured surface is 0.12 r above a dent's bottom; a bump's top, located by its
-# shading - see SHADING_CENTROID -, 0.15 r below it: development seeds 3 and 7).
+# measured surface is 0.12 r above a dent's bottom; 0.15 r below a bump's top: on
+# development seeds 3 and 7 its point at the bump response's peak - see
+# PEAK_CENTROID - lies 0.56-0.72 mm inside the true top, mean radius ~4.5 mm).
 RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.15}
-# Relief defects located partly by their shading under the raking LED (upstream, -X):
-# the true centre lies this share of the measured radius upstream along the surface
-# of the centroid (negative: downstream). A dent's region leans to its dark upstream
-# inner wall (same fit); a bump's shading centroid lies a little downstream of its
-# top (development seeds 3 and 7; its region's own centroid: 0.14 r).
-UPSTREAM_SHIFT: dict[str, float] = {"bump": 0.10, "dent": -0.10}
+# Dents located partly by their shading under the raking LED (upstream, -X): the true
+# centre lies this share of the measured radius upstream along the surface of the
+# centroid (negative: downstream). A dent's region leans to its dark upstream inner
+# wall (same fit). A bump's response peak needs no such shift: it lies on the top,
+# the shading's slope towards the light being largest there.
+UPSTREAM_SHIFT: dict[str, float] = {"dent": -0.10}
 # A detection made by one module alone needs at least this score (after the prior
 # shift). On development seeds 3 and 7 (120 objects, production mix) all 12 of the
 # SVM's false detections were single-view, 10 of them bumps scoring 0.62-0.64; of its
@@ -123,10 +124,15 @@ CLOSED_SURFACE_LIFT_MM = 0.2
 # SAME_VIEW_MERGE_SHARE x the sum of their equivalent diameters.
 SAME_VIEW_MERGE = frozenset({"bump"})
 SAME_VIEW_MERGE_SHARE = 0.5
-# Bumps are located by their shading under the raking LED: the region grown a little,
-# weighted by the brightness slope along x (``defects.shading_centroid``), not by
-# the region's own centroid (which follows whichever flank stands out more).
-SHADING_CENTROID = frozenset({"bump"})
+# Bumps are located at the B point where their bump response peaks
+# (``Candidate.peak_b``), not by the region's own centroid, which follows whichever
+# flank stands out more. Without a peak (no positive response over the region): by the
+# shading centroid (``defects.shading_centroid``: the region grown a little, weighted by
+# the brightness slope along x of the LED image), then by the region's centroid. On
+# development seeds 3 and 7 (shipped SVM) the peak took the centroid error p90 of all
+# defects from 1.41 and 1.57 mm (shading centroid, shifted upstream 0.10 r) to 1.25
+# and 1.48 mm.
+PEAK_CENTROID = frozenset({"bump"})
 
 
 @dataclass(frozen=True)
@@ -713,10 +719,13 @@ class VisionPipeline:
 
 
 def _centroid_of(cand: Candidate, cls: str) -> FloatArray:
-    """A candidate's centroid for a detection of class ``cls``: the shading centroid
-    for the classes of ``SHADING_CENTROID`` (where the candidate has one)."""
-    if cls in SHADING_CENTROID and cand.shading_centroid_b is not None:
-        return cand.shading_centroid_b
+    """A candidate's centroid for a detection of class ``cls``: for the classes of
+    ``PEAK_CENTROID`` its response peak, else its shading centroid (where it has them)."""
+    if cls in PEAK_CENTROID:
+        if cand.peak_b is not None:
+            return cand.peak_b
+        if cand.shading_centroid_b is not None:
+            return cand.shading_centroid_b
     return cand.centroid_b
 
 

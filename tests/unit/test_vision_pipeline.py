@@ -105,7 +105,8 @@ def test_relief_defects_located_at_their_true_centre(
     # point is the true centre - the bump's top, the dent's bottom - within a fraction
     # of the defect's radius (bump 6 mm: half of it; dent 5.5 mm: 1.5 mm), although
     # stereo smooths the relief and the bump's region leans to its shaded downstream
-    # flank (taken as is, the bump's centroid is 3.1-3.3 mm off in these scenes).
+    # flank (taken as is, the bump's centroid is 3.1-3.3 mm off in these scenes; at its
+    # response peak 0.9-1.2 mm).
     defects = (
         DefectSpec("bump", _unit((0.3, -0.5, 0.8)), 6.0, 2.4),
         DefectSpec("dent", _unit((0.1, 0.5, 0.8)), 5.5, -2.0),
@@ -122,21 +123,22 @@ def test_relief_defects_located_at_their_true_centre(
 
 
 @pytest.mark.parametrize("seed", [4, 5, 6])
-def test_single_view_bump_located_by_its_shading(
+def test_single_view_bump_located_by_its_response_peak(
     rig: CameraRig, pipe: VisionPipeline, seed: int
 ) -> None:
     # A 6 mm bump on the flank that only module 1 sees: its region holds mostly one
-    # flank, so the region's own centroid (with the average shift along X) lands
-    # 2.3-3.7 mm from the top in these scenes; the shading centroid (the region grown
-    # by a pixel, weighted by the brightness slope along x) 0.6-1.5 mm.
+    # flank, so the region's own centroid lands 2.4-4.2 mm from the top in these
+    # scenes; the point where the bump response peaks (the shading's slope towards the
+    # raking LED, largest at the top), lifted by the relief offset, 1.3-1.9 mm.
     defects = (DefectSpec("bump", _unit((-0.1, 0.8, 0.55)), 6.0, 2.4),)
     bundle, gt = render_scene(_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
     an = pipe.analyse(bundle)
     bumps = [d for d in an.detections if d.defect_class == "bump"]
     assert len(bumps) == 1
     assert {c.module for c in bumps[0].candidates} == {1}
-    assert all(c.shading_centroid_b is not None for c in bumps[0].candidates)
-    assert math.dist(bumps[0].centroid_b, gt.defects[0].centre_b) < 2.0
+    assert all(c.peak_b is not None for c in bumps[0].candidates)
+    assert all(math.dist(c.centroid_b, gt.defects[0].centre_b) > 2.3 for c in bumps[0].candidates)
+    assert math.dist(bumps[0].centroid_b, gt.defects[0].centre_b) < 2.2
 
 
 @pytest.mark.parametrize("seed", [2, 3])
