@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: knn
   model_file: config/models/apple_knn.skops
-  model_sha256: 29942f141f81ade7f09e93a2fffa3ea0a72353e95d1edfebd8096e2c01327af0
+  model_sha256: aad7258b1ee90570dbd0317b41d886326b16ab80a4f13af494fa269a7c0809b2
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 90.0
   timeout_s: 0.6

@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: svm
   model_file: config/models/potato_svm.skops
-  model_sha256: a4792a065c811586492a8c36f8d603eed703b91c5f3908508736f09ccd0644bb
+  model_sha256: e72179db0cf48a508e5aa7aa7f033fdb09d29ba17b49598bbc1a5042cbca2fb4
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 60.0
   timeout_s: 0.6

@@ -100,6 +100,8 @@ SHADING_GROW_PX = 1
 # top; in robust spreads of the object's pixels, the largest over the scales.
 BUMP_BACKGROUND_SIGMA_PX = 8.0
 BUMP_SIGMAS_PX = (1.5, 2.5, 4.0)
+# Where a bump's lobes are read, in scales from its top (the first inside the view).
+LOBE_SHARES = (2.0, 1.5, 1.0)
 # Peaks of that response above BUMP_SEED_SIGMA, deeper than BUMP_SEED_EDGE_PX inside the
 # silhouette (where the ratio also follows the object's own curvature) and clear of
 # every region found from the contrast by their scale's radius and BUMP_SEED_GAP_PX,
@@ -299,35 +301,58 @@ class BumpResponse:
         sigma: (h, w) the scale (px) of that response (zero where none).
         signed: per scale of ``BUMP_SIGMAS_PX``, the signed response (h, w).
         toward: (2,) unit image direction towards the raking LED.
+        valid: per scale, where the response is defined (the object's pixels at least
+            the smoothing's reach from its edge).
     """
 
     z: NDArray[np.float32]
     sigma: NDArray[np.float32]
     signed: tuple[NDArray[np.float32], ...]
     toward: FloatArray
+    valid: tuple[NDArray[np.bool_], ...]
 
     @classmethod
     def none(cls, shape: tuple[int, ...]) -> BumpResponse:
         zero = np.zeros(shape[:2], np.float32)
-        return cls(zero, zero, tuple(zero for _ in BUMP_SIGMAS_PX), np.array([-1.0, 0.0]))
+        off = np.zeros(shape[:2], bool)
+        return cls(
+            zero,
+            zero,
+            tuple(zero for _ in BUMP_SIGMAS_PX),
+            np.array([-1.0, 0.0]),
+            tuple(off for _ in BUMP_SIGMAS_PX),
+        )
 
     def lobes(self, y: int, x: int) -> tuple[float, float]:
         """The signed response one scale's diameter (2 sigma) on either side of (y, x)
         along the light's direction, at the scale of (y, x), as shares of the response
         there, the weaker (larger) first: a bump's top has a dark lobe on both sides (its
         lit flank ends upstream, its shaded one downstream), the bright rim of a dent
-        only on one (the dent's middle)."""
+        only on one (the dent's middle).
+
+        Where 2 sigma falls outside the response's valid area (``valid``), 1.5 then 1
+        sigma is taken; a side with none of them valid takes the other side's value,
+        (0, 0) if neither has one. Near the silhouette a bump's far lobe is often not
+        seen, and read as 0 it made the bump look like the ratio's own trend at the rim
+        (of the training candidates with a response over 10 spreads and a lobe of 0,
+        215 were skin, 35 bumps)."""
         peak = float(self.z[y, x])
         sig = float(self.sigma[y, x])
         if peak <= 0.0 or sig <= 0.0:
             return 0.0, 0.0
-        img = self.signed[BUMP_SIGMAS_PX.index(sig)]
+        k = BUMP_SIGMAS_PX.index(sig)
+        img, ok = self.signed[k], self.valid[k]
         h, w = img.shape
-        vals = []
+        vals: list[float] = []
         for sgn in (1.0, -1.0):
-            ly = min(max(round(y + sgn * 2.0 * sig * self.toward[1]), 0), h - 1)
-            lx = min(max(round(x + sgn * 2.0 * sig * self.toward[0]), 0), w - 1)
-            vals.append(float(img[ly, lx]) / peak)
+            for share in LOBE_SHARES:
+                ly = round(y + sgn * share * sig * self.toward[1])
+                lx = round(x + sgn * share * sig * self.toward[0])
+                if 0 <= ly < h and 0 <= lx < w and ok[ly, lx]:
+                    vals.append(float(img[ly, lx]) / peak)
+                    break
+        if not vals:
+            return 0.0, 0.0
         return max(vals), min(vals)
 
 
@@ -346,6 +371,7 @@ def bump_response(
     best = np.zeros(inner.shape, np.float32)
     best_s = np.zeros(inner.shape, np.float32)
     signed: list[NDArray[np.float32]] = []
+    valid: list[NDArray[np.bool_]] = []
     tx, ty = np.float32(toward_light[0]), np.float32(toward_light[1])
     for sig in BUMP_SIGMAS_PX:
         sm = _norm_blur(detail, w, sig)
@@ -354,6 +380,7 @@ def bump_response(
         d = (gx * tx + gy * ty) * np.float32(sig)
         k = math.ceil(sig) + 1
         ok = cv2.erode(inner.astype(np.uint8), np.ones((2 * k + 1, 2 * k + 1), np.uint8)) > 0
+        valid.append(ok)
         if not np.any(ok):
             signed.append(np.zeros(inner.shape, np.float32))
             continue
@@ -363,7 +390,9 @@ def bump_response(
         up = zs > best
         best[up] = zs[up]
         best_s[up] = np.float32(sig)
-    return BumpResponse(best, best_s, tuple(signed), np.asarray(toward_light, np.float64))
+    return BumpResponse(
+        best, best_s, tuple(signed), np.asarray(toward_light, np.float64), tuple(valid)
+    )
 
 
 def _polynomial_background(

@@ -133,6 +133,13 @@ SAME_VIEW_MERGE_SHARE = 0.5
 # defects from 1.41 and 1.57 mm (shading centroid, shifted upstream 0.10 r) to 1.25
 # and 1.48 mm.
 PEAK_CENTROID = frozenset({"bump"})
+# A dent's downstream rim faces the raking LED and its bump response can look like a
+# bump's. A bump detection seen by a module that also sees a dent detection scoring at
+# least as high, closer to it than DENT_RIM_SHARE x the sum of their equivalent radii,
+# is that dent's rim and is dropped (SVM trained with the peak labels of
+# ``training.label_candidates``: 6 of its 13 false detections on development seed 3,
+# 2 of 7 on seed 7, no true defect lost on either).
+DENT_RIM_SHARE = 1.0
 
 
 @dataclass(frozen=True)
@@ -674,7 +681,7 @@ class VisionPipeline:
             dets.append(
                 Detection(cls, float(pr[k]), cen, nrm, float(area), [cands[i] for i in members])
             )
-        return dets
+        return [d for d in dets if not _dent_rim(d, dets)]
 
     def _result(self, oid: int, an: Analysis) -> ObjectInspection:
         goals: list[DefectGoal] = []
@@ -716,6 +723,24 @@ class VisionPipeline:
             size_mm=_v3(hi_p - lo_p),
             surface_mm=surface,
         )
+
+
+def _dent_rim(det: Detection, dets: list[Detection]) -> bool:
+    """Whether the bump detection ``det`` is the rim of one of the dent detections in
+    ``dets`` (see ``DENT_RIM_SHARE``)."""
+    if det.defect_class != "bump":
+        return False
+    r = math.sqrt(det.area_mm2 / math.pi)
+    mods = {c.module for c in det.candidates}
+    for other in dets:
+        if other.defect_class != "dent" or other.score < det.score:
+            continue
+        if not mods & {c.module for c in other.candidates}:
+            continue
+        reach = DENT_RIM_SHARE * (r + math.sqrt(other.area_mm2 / math.pi))
+        if float(np.linalg.norm(other.centroid_b - det.centroid_b)) < reach:
+            return True
+    return False
 
 
 def _centroid_of(cand: Candidate, cls: str) -> FloatArray:

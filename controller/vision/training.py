@@ -117,7 +117,10 @@ def scenes(
 
 
 def label_candidates(cands: list[Candidate], gt: GroundTruth) -> list[str]:
-    """Class of the true defect each candidate's centroid lies on, else ``none``."""
+    """Class of the true defect each candidate's centroid lies on; else ``bump`` where
+    its bump response peaks on a true bump (the pipeline locates a bump detection at
+    that peak, see ``pipeline.PEAK_CENTROID``: a region holding one flank of a bump,
+    its centroid off the bump, still finds the bump's top); else ``none``."""
     labels = []
     for c in cands:
         best = NONE_CLASS
@@ -126,6 +129,12 @@ def label_candidates(cands: list[Candidate], gt: GroundTruth) -> list[str]:
             dist = float(np.linalg.norm(c.centroid_b - np.asarray(d.centre_b)))
             if dist <= d.radius_mm + MATCH_SLACK_MM and dist < best_d:
                 best, best_d = d.defect_class, dist
+        if best == NONE_CLASS and c.peak_b is not None:
+            for d in gt.defects:
+                dist = float(np.linalg.norm(c.peak_b - np.asarray(d.centre_b)))
+                if d.defect_class == "bump" and dist <= d.radius_mm + MATCH_SLACK_MM:
+                    best = d.defect_class
+                    break
         labels.append(best)
     return labels
 

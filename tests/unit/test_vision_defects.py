@@ -159,3 +159,41 @@ def test_bump_lobes_tell_a_bump_from_a_dent_rim() -> None:
     assert bump_weak < 0.0 and bump_strong < 0.0
     assert dent_weak > 0.0 and dent_strong < -0.5
     assert dent_z < bump_z
+
+
+def test_bump_lobes_near_the_silhouette_read_what_is_seen() -> None:
+    """A lobe whose 2-sigma point falls off the response's valid area is read nearer
+    the top; a side with nothing valid takes the other side's value: near the
+    silhouette a bump's far lobe is unseen, and must not read as a missing lobe (0)."""
+    from controller.vision.defects import BumpResponse
+
+    h, w, sig = 40, 60, 2.5
+    z = np.zeros((h, w), np.float32)
+    z[20, 30] = 20.0
+    sigma = np.where(z > 0, np.float32(sig), np.float32(0.0)).astype(np.float32)
+    signed = np.zeros((h, w), np.float32)
+    signed[20, 30] = 20.0
+    signed[20, 25] = -8.0  # 2 sigma towards the light (-x)
+    signed[20, 35] = -6.0  # 2 sigma away from it
+    signed[20, 32] = -4.0  # 1 sigma away from it (2.5 px, rounded to even)
+    valid = np.ones((h, w), bool)
+    zeros = np.zeros((h, w), np.float32)
+
+    def lobes(valid_mask: np.ndarray) -> tuple[float, float]:
+        sigs = tuple(signed if s == sig else zeros for s in (1.5, 2.5, 4.0))
+        masks = tuple(valid_mask for _ in sigs)
+        resp = BumpResponse(z, sigma, sigs, np.array([-1.0, 0.0]), masks)
+        return resp.lobes(20, 30)
+
+    assert lobes(valid) == pytest.approx((-6.0 / 20.0, -8.0 / 20.0))
+    # The far side's 2 sigma and 1.5 sigma points off the view: its 1 sigma point.
+    edge = valid.copy()
+    edge[:, 34:] = False
+    assert lobes(edge) == pytest.approx((-4.0 / 20.0, -8.0 / 20.0))
+    # The far side unseen: both lobes are the near side's.
+    edge[:, 31:] = False
+    assert lobes(edge) == pytest.approx((-8.0 / 20.0, -8.0 / 20.0))
+    # Neither side seen.
+    none = np.zeros((h, w), bool)
+    none[20, 30] = True
+    assert lobes(none) == (0.0, 0.0)

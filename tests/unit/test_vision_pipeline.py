@@ -268,3 +268,87 @@ def test_one_views_two_bump_regions_merge_other_classes_do_not(rig: CameraRig) -
     assert len(bumps) == 1 and bumps[0].defect_class == "bump"
     assert abs(float(bumps[0].centroid_b[0]) - c[0]) < 0.5  # between the two flanks
     assert len(pipe._classify_and_merge(cands(1), model)) == 2  # two dark spots stay two
+
+
+def test_a_dent_rim_seen_as_a_bump_is_dropped(rig: CameraRig) -> None:
+    # A dent's downstream rim faces the raking LED and can come out as a bump: beside
+    # a dent detection of that module (closer than the sum of their radii) it is
+    # dropped; the same bump seen by the other module only, or further off, stays.
+    from controller.vision.defects import Candidate
+    from controller.vision.model3d import fit_surface
+
+    c = np.array([-40.0, 0.0, 20.0])
+    d = np.random.default_rng(3).normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    model = fit_surface(c + 20.0 * d[d[:, 2] > -0.2])
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+    area = math.pi * 2.5**2  # 5 mm across: a rim within 5 mm of the dent's centroid
+    nrm = np.array([0.0, 0.0, 1.0])
+
+    def cand(module: int, cls: int, x_mm: float) -> Candidate:
+        u = _unit((x_mm / 20.0, 0.0, 1.0))
+        return Candidate(
+            module,
+            (np.zeros(1, np.intp),) * 2,
+            c + 20.0 * np.array(u),
+            nrm,
+            area,
+            0.9,
+            np.array([float(cls)]),
+        )
+
+    dent, bump = 2, 0
+    dets = pipe._classify_and_merge([cand(0, dent, 0.0), cand(0, bump, 4.0)], model)
+    assert [x.defect_class for x in dets] == ["dent"]
+    dets = pipe._classify_and_merge([cand(0, dent, 0.0), cand(1, bump, 4.0)], model)
+    assert sorted(x.defect_class for x in dets) == ["bump", "dent"]
+    dets = pipe._classify_and_merge([cand(0, dent, 0.0), cand(0, bump, 7.0)], model)
+    assert sorted(x.defect_class for x in dets) == ["bump", "dent"]
+
+
+def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
+    # Training labels: a region holding one flank of a bump has its centroid off the
+    # bump, but the pipeline locates a bump detection at the response's peak, so where
+    # that lies on a true bump the region is a bump; elsewhere (or on another class)
+    # it stays what its centroid lies on.
+    from controller.vision.defects import Candidate
+    from controller.vision.training import label_candidates
+    from sim_hw.scene import GtDefect
+
+    up = (0.0, 0.0, 1.0)
+    gt = GroundTruth(
+        0,
+        _tuber(()),
+        30.0,
+        (0.0, 0.0, 0.0),
+        (
+            GtDefect("bump", (0.0, 0.0, 20.0), up, 4.0, 50.0),
+            GtDefect("dent", (30.0, 0.0, 20.0), up, 4.0, 50.0),
+        ),
+        0.0,
+        5.0,
+    )
+
+    def cand(
+        centroid: tuple[float, float, float], peak: tuple[float, float, float] | None
+    ) -> Candidate:
+        c = Candidate(
+            0,
+            (np.zeros(1, np.intp),) * 2,
+            np.array(centroid),
+            np.array(up),
+            20.0,
+            0.9,
+            np.zeros(1),
+        )
+        c.peak_b = None if peak is None else np.array(peak)
+        return c
+
+    cands = [
+        cand((8.0, 0.0, 20.0), (1.0, 0.0, 20.0)),  # flank region, peak on the bump
+        cand((8.0, 0.0, 20.0), (15.0, 0.0, 20.0)),  # peak off every defect
+        cand((8.0, 0.0, 20.0), None),  # no response peak
+        cand((22.0, 0.0, 20.0), (29.0, 0.0, 20.0)),  # peak on the dent: not relabelled
+        cand((29.0, 0.0, 20.0), (1.0, 0.0, 20.0)),  # centroid on the dent: a dent
+    ]
+    assert label_candidates(cands, gt) == ["bump", "none", "none", "none", "dent"]
