@@ -334,8 +334,8 @@ class BumpResponse:
         sigma is taken; a side with none of them valid takes the other side's value,
         (0, 0) if neither has one. Near the silhouette a bump's far lobe is often not
         seen, and read as 0 it made the bump look like the ratio's own trend at the rim
-        (of the training candidates with a response over 10 spreads and a lobe of 0,
-        215 were skin, 35 bumps)."""
+        (of the training candidates with a response over 10 spreads, 215 of the 274
+        skin ones and 35 of the 263 bumps had a lobe of 0)."""
         peak = float(self.z[y, x])
         sig = float(self.sigma[y, x])
         if peak <= 0.0 or sig <= 0.0:

@@ -136,9 +136,9 @@ PEAK_CENTROID = frozenset({"bump"})
 # A dent's downstream rim faces the raking LED and its bump response can look like a
 # bump's. A bump detection seen by a module that also sees a dent detection scoring at
 # least as high, closer to it than DENT_RIM_SHARE x the sum of their equivalent radii,
-# is that dent's rim and is dropped (SVM trained with the peak labels of
-# ``training.label_candidates``: 6 of its 13 false detections on development seed 3,
-# 2 of 7 on seed 7, no true defect lost on either).
+# is that dent's rim and is dropped (shipped SVM, trained with the peak labels of
+# ``training.label_candidates``: 7 of its 15 false detections on development seed 3,
+# 1 of 6 on seed 7, no true defect lost on either).
 DENT_RIM_SHARE = 1.0
 
 
