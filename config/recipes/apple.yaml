@@ -25,7 +25,7 @@ cameras:
 vision:
   classifier: knn
   model_file: config/models/apple_knn.skops
-  model_sha256: aad7258b1ee90570dbd0317b41d886326b16ab80a4f13af494fa269a7c0809b2
+  model_sha256: b3bea4576a4b5cdb6875a506c4ae91e68d191c9e9f176543e2d03a877948f874
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 90.0
   timeout_s: 0.6

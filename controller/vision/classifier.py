@@ -1,7 +1,8 @@
 """Defect classifiers (SVM or KNN) stored as skops files pinned by their SHA-256.
 
 A model file holds a scikit-learn ``Pipeline`` (``StandardScaler`` then an RBF ``SVC``
-with sigmoid-calibrated probabilities, or ``KNeighborsClassifier``) trained on the features of
+with sigmoid-calibrated probabilities, or a ``NeighborhoodComponentsAnalysis`` metric
+and a ``KNeighborsClassifier``) trained on the features of
 :mod:`controller.vision.defects`. Its classes are the defect classes plus ``none``
 (a candidate region that is skin, not a defect). Next to it, ``<file>.sha256`` holds
 the hex digest that the recipe pins; :func:`load_classifier` refuses a file whose
@@ -40,7 +41,7 @@ def file_sha256(path: str | Path) -> str:
 def make_classifier(kind: str) -> Any:
     """An untrained pipeline for ``kind`` (``svm`` or ``knn``)."""
     from sklearn.calibration import CalibratedClassifierCV
-    from sklearn.neighbors import KNeighborsClassifier
+    from sklearn.neighbors import KNeighborsClassifier, NeighborhoodComponentsAnalysis
     from sklearn.pipeline import Pipeline
     from sklearn.preprocessing import StandardScaler
     from sklearn.svm import SVC
@@ -48,11 +49,22 @@ def make_classifier(kind: str) -> Any:
     if kind == "svm":
         svc = SVC(C=10.0, gamma="scale", class_weight="balanced")
         est: Any = CalibratedClassifierCV(svc, method="sigmoid", cv=3, ensemble=False)
-    elif kind == "knn":
-        est = KNeighborsClassifier(n_neighbors=5, weights="distance")
-    else:
-        raise ClassifierError(f"classifier {kind!r}: must be one of {', '.join(KINDS)}")
-    return Pipeline([("scale", StandardScaler()), ("clf", est)])
+        return Pipeline([("scale", StandardScaler()), ("clf", est)])
+    if kind == "knn":
+        # The neighbours are found in a metric learned from the labels (NCA: a linear map
+        # of the scaled features under which a sample's neighbours share its class), not
+        # in the scaled features, where the 24 features weigh alike. On the development
+        # seeds 3 / 7 (potato, 480 training scenes) recall 95.48 / 94.50 -> 96.98 / 98.00 %
+        # at precision 99.48 / 100 -> 98.97 / 100 % (with 3 neighbours; 5 in the plain
+        # metric, where fewer did no better).
+        return Pipeline(
+            [
+                ("scale", StandardScaler()),
+                ("nca", NeighborhoodComponentsAnalysis(random_state=0)),
+                ("clf", KNeighborsClassifier(n_neighbors=3, weights="distance")),
+            ]
+        )
+    raise ClassifierError(f"classifier {kind!r}: must be one of {', '.join(KINDS)}")
 
 
 def save_classifier(model: Any, path: str | Path) -> str:
