@@ -79,9 +79,7 @@ def render_capture(
     cpm = plant.cell.belt.encoder_counts_per_mm
     lead_pattern = pattern.belt_travel_mm - placed.d_mm
     lead_led = led.belt_travel_mm - placed.d_mm
-    relief_counts = (
-        None if relief is None else round((relief.belt_travel_mm - placed.d_mm) * cpm)
-    )
+    relief_counts = None if relief is None else round((relief.belt_travel_mm - placed.d_mm) * cpm)
     bundle, _gt = render_bundle(
         placed.spec,
         object_index,
