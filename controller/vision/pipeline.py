@@ -129,9 +129,9 @@ SAME_VIEW_MERGE_SHARE = 0.5
 # flank stands out more. Without a peak (no positive response over the region): by the
 # shading centroid (``defects.shading_centroid``: the region grown a little, weighted by
 # the brightness slope along x of the LED image), then by the region's centroid. On
-# development seeds 3 and 7 (shipped SVM) the peak took the centroid error p90 of all
-# defects from 1.41 and 1.57 mm (shading centroid, shifted upstream 0.10 r) to 1.25
-# and 1.48 mm.
+# development seeds 3 and 7 (the SVM of commit 636deae) the peak took the centroid p90
+# of all defects from 1.41 and 1.57 mm (shading centroid, shifted upstream 0.10 r) to
+# 1.25 and 1.48 mm.
 PEAK_CENTROID = frozenset({"bump"})
 # A dent's downstream rim faces the raking LED and its bump response can look like a
 # bump's. A bump detection seen by a module that also sees a dent detection scoring at
