@@ -10,6 +10,8 @@ import pytest
 
 from controller.goals import InspectionStatus, Treatment
 from controller.vision.bundle import CaptureBundle
+from controller.vision.defects import Candidate
+from controller.vision.model3d import SurfaceModel, fit_surface
 from controller.vision.pipeline import VisionPipeline, VisionSettings, default_settings
 from sim_hw.objects import DefectMix, DefectSpec, ProductRange, TuberSpec, generate_objects
 from sim_hw.scene import CameraRig, GroundTruth, render_scene
@@ -236,33 +238,39 @@ class _ByFirstFeature:
         return np.asarray(p / p.sum(axis=1, keepdims=True))
 
 
-def test_one_views_two_bump_regions_merge_other_classes_do_not(rig: CameraRig) -> None:
-    from controller.vision.defects import Candidate
-    from controller.vision.model3d import fit_surface
+_CAP_CENTRE = np.array([-40.0, 0.0, 20.0])
 
-    c = np.array([-40.0, 0.0, 20.0])
+
+def _cap_model() -> SurfaceModel:
+    """The closed surface of a sphere of 20 mm radius about ``_CAP_CENTRE``."""
     d = np.random.default_rng(3).normal(size=(3000, 3))
     d /= np.linalg.norm(d, axis=1)[:, None]
-    model = fit_surface(c + 20.0 * d[d[:, 2] > -0.2])
+    return fit_surface(_CAP_CENTRE + 20.0 * d[d[:, 2] > -0.2])
+
+
+def _cap_candidate(module: int, cls: int, u: tuple[float, float, float]) -> Candidate:
+    """A 5 mm candidate of ``module`` on the cap along the unit direction ``u``, of the
+    class index ``cls`` for :class:`_ByFirstFeature`."""
+    return Candidate(
+        module,
+        (np.zeros(1, np.intp),) * 2,
+        _CAP_CENTRE + 20.0 * np.array(u),
+        np.array([0.0, 0.0, 1.0]),
+        math.pi * 2.5**2,
+        0.9,
+        np.array([float(cls)]),
+    )
+
+
+def test_one_views_two_bump_regions_merge_other_classes_do_not(rig: CameraRig) -> None:
+    c = _CAP_CENTRE
+    model = _cap_model()
     pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
     # A bump's lit and shaded flanks, 4 mm apart, 5 mm across each, in module 0.
     left, right = _unit((-0.1, 0.0, 1.0)), _unit((0.1, 0.0, 1.0))
-    area = math.pi * 2.5**2
-    nrm = np.array([0.0, 0.0, 1.0])
 
     def cands(cls: int) -> list[Candidate]:
-        return [
-            Candidate(
-                0,
-                (np.zeros(1, np.intp),) * 2,
-                c + 20.0 * np.array(u),
-                nrm,
-                area,
-                0.9,
-                np.array([float(cls)]),
-            )
-            for u in (left, right)
-        ]
+        return [_cap_candidate(0, cls, u) for u in (left, right)]
 
     bumps = pipe._classify_and_merge(cands(0), model)
     assert len(bumps) == 1 and bumps[0].defect_class == "bump"
@@ -272,30 +280,14 @@ def test_one_views_two_bump_regions_merge_other_classes_do_not(rig: CameraRig) -
 
 def test_a_dent_rim_seen_as_a_bump_is_dropped(rig: CameraRig) -> None:
     # A dent's downstream rim faces the raking LED and can come out as a bump: beside
-    # a dent detection of that module (closer than the sum of their radii) it is
-    # dropped; the same bump seen by the other module only, or further off, stays.
-    from controller.vision.defects import Candidate
-    from controller.vision.model3d import fit_surface
-
-    c = np.array([-40.0, 0.0, 20.0])
-    d = np.random.default_rng(3).normal(size=(3000, 3))
-    d /= np.linalg.norm(d, axis=1)[:, None]
-    model = fit_surface(c + 20.0 * d[d[:, 2] > -0.2])
+    # a dent detection of that module (closer than the sum of their radii, 5 mm for
+    # these 5 mm candidates) it is dropped; the same bump seen by the other module
+    # only, or further off, stays.
+    model = _cap_model()
     pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
-    area = math.pi * 2.5**2  # 5 mm across: a rim within 5 mm of the dent's centroid
-    nrm = np.array([0.0, 0.0, 1.0])
 
     def cand(module: int, cls: int, x_mm: float) -> Candidate:
-        u = _unit((x_mm / 20.0, 0.0, 1.0))
-        return Candidate(
-            module,
-            (np.zeros(1, np.intp),) * 2,
-            c + 20.0 * np.array(u),
-            nrm,
-            area,
-            0.9,
-            np.array([float(cls)]),
-        )
+        return _cap_candidate(module, cls, _unit((x_mm / 20.0, 0.0, 1.0)))
 
     dent, bump = 2, 0
     dets = pipe._classify_and_merge([cand(0, dent, 0.0), cand(0, bump, 4.0)], model)
@@ -311,7 +303,6 @@ def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
     # bump, but the pipeline locates a bump detection at the response's peak, so where
     # that lies on a true bump the region is a bump; elsewhere (or on another class)
     # it stays what its centroid lies on.
-    from controller.vision.defects import Candidate
     from controller.vision.training import label_candidates
     from sim_hw.scene import GtDefect
 
