@@ -13,10 +13,13 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-# (command words, module, one-line help)
-COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
+Command = tuple[tuple[str, ...], str, str]
+
+# (command words, module, one-line help): the product's own commands. The commands
+# that wire the controller to the simulated plant (simulate, the benches, training)
+# are added by :mod:`harness.cli`, which is what the ``controller`` script runs.
+COMMANDS: tuple[Command, ...] = (
     (("run",), "controller.ops.daemon", "run the cell controller daemon (real time)"),
-    (("simulate",), "controller.simulate", "a whole production run in lockstep with sim_hw"),
     (("recipe", "check"), "controller.configuration.check", "validate a recipe against a cell"),
     (
         ("rt", "report"),
@@ -29,29 +32,20 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
         "stereo calibration from chessboards",
     ),
     (("vision", "inspect"), "controller.vision.inspect_cli", "run the pipeline on a saved bundle"),
-    (("vision", "train"), "controller.vision.train_cli", "train the defect classifiers"),
-    (("bench", "cycle"), "controller.bench.cycle", "cyclic scheduler vs floor loop vs sleep loop"),
-    (("bench", "bus"), "controller.bench.bus", "bus load of the cell from a recorded trace"),
-    (("bench", "plan"), "controller.bench.plan", "complete planner vs the paper's greedy planner"),
-    (("bench", "vision"), "controller.bench.vision", "vision accuracy and latency, SVM vs KNN"),
-    (("bench", "soak"), "controller.bench.soak", "real-time soak with injected faults"),
-    (
-        ("bench", "lockstep"),
-        "controller.bench.lockstep",
-        "lockstep production run, compiled modules vs sources",
-    ),
     (("native", "build"), "controller.native_cli", "compile the cycle's modules (mypyc)"),
     (("native", "status"), "controller.native_cli", "whether the compiled modules are in use"),
 )
 
 
-def _build_parser(argv: Sequence[str]) -> tuple[argparse.ArgumentParser, str | None]:
+def _build_parser(
+    argv: Sequence[str], commands: Sequence[Command]
+) -> tuple[argparse.ArgumentParser, str | None]:
     parser = argparse.ArgumentParser(prog="controller", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     groups: dict[str, argparse._SubParsersAction[argparse.ArgumentParser]] = {}
     chosen: str | None = None
     words = [w for w in argv if not w.startswith("-")]
-    for names, module, help_text in COMMANDS:
+    for names, module, help_text in commands:
         if len(names) == 1:
             p = sub.add_parser(names[0], help=help_text)
         else:
@@ -67,10 +61,10 @@ def _build_parser(argv: Sequence[str]) -> tuple[argparse.ArgumentParser, str | N
     return parser, chosen
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, commands: Sequence[Command] = COMMANDS) -> int:
     """Parse ``argv`` (default: ``sys.argv[1:]``), run the chosen command, return its code."""
     args_list = list(sys.argv[1:] if argv is None else argv)
-    parser, chosen = _build_parser(args_list)
+    parser, chosen = _build_parser(args_list, commands)
     args = parser.parse_args(args_list)
     if chosen is None:
         parser.print_help()

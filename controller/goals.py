@@ -32,6 +32,28 @@ class InspectionStatus(enum.StrEnum):
     UNINSPECTED = "uninspected"
 
 
+DOWN: Vec3 = (0.0, 0.0, -1.0)
+"""The water jet's treatment direction: straight down (-Z)."""
+
+
+def goal_for(
+    surface: Vec3, normal: Vec3, treatment: Treatment, l_offset_mm: float
+) -> tuple[Vec3, Vec3]:
+    """The goal rule: the offset point and the approach direction of a defect.
+
+    The tool moves along ``approach`` during the treatment: straight down for the
+    water jet (and for a class that is ignored), ``-normal`` for a centripetal milling
+    plunge. The goal lies ``l_offset_mm`` back from the surface point along it.
+    """
+    d = (-normal[0], -normal[1], -normal[2]) if treatment is Treatment.MILL else DOWN
+    goal = (
+        surface[0] - l_offset_mm * d[0],
+        surface[1] - l_offset_mm * d[1],
+        surface[2] - l_offset_mm * d[2],
+    )
+    return goal, d
+
+
 @dataclass(frozen=True)
 class DefectGoal:
     """One defect to treat, in the object's belt frame B.

@@ -42,7 +42,7 @@ from typing import Final
 
 ROOT: Final = Path(__file__).resolve().parent.parent
 """The folder that holds the ``controller``, ``drivers`` and ``sim_hw`` packages."""
-PACKAGES: Final = ("controller", "drivers", "sim_hw")
+PACKAGES: Final = ("controller", "drivers", "harness", "sim_hw")
 GROUP: Final = "cellnative"
 """Name of the shared library of the compiled modules (``cellnative__mypyc``)."""
 MANIFEST: Final = "manifest.json"
@@ -62,7 +62,6 @@ MODULES: Final = (
     "controller/motion/treatment.py",
     "controller/runtime/scheduler.py",
     "controller/runtime/stats.py",
-    "controller/simulate.py",
     "drivers/bus.py",
     "drivers/busload.py",
     "drivers/canopen/cia402.py",
@@ -72,9 +71,10 @@ MODULES: Final = (
     "drivers/canopen/objects.py",
     "drivers/canopen/sdo.py",
     "drivers/lockstep.py",
+    "harness/lockstep.py",
+    "harness/simulate.py",
     "sim_hw/cia402_device.py",
     "sim_hw/devices.py",
-    "sim_hw/lockstep.py",
     "sim_hw/node.py",
     "sim_hw/objects.py",
     "sim_hw/plant.py",

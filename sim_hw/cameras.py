@@ -4,7 +4,7 @@ Each rising edge of the camera trigger output is an exposure. With ``--camera-di
 DIR`` sim_hw writes one file per exposure, ``DIR/exp_000123.json``, written to a
 temporary name and renamed, so a reader never sees half a file. In ``oracle`` mode
 the file holds the ground truth in front of the cameras at that instant (see
-:func:`sim_hw.oracle.truth_in_view`); the controller turns it into goals only when
+:func:`sim_hw.truth.truth_in_view`); the controller turns it into goals only when
 it runs with ``--vision oracle``. The files play the frame grabber's role: the
 controller pairs them with its own capture records in trigger order.
 """
@@ -15,8 +15,8 @@ import json
 import os
 from pathlib import Path
 
-from sim_hw.oracle import truth_in_view
 from sim_hw.plant import ExposureEvent, SimPlant
+from sim_hw.truth import truth_in_view
 
 
 class TruthCameraWriter:

@@ -166,7 +166,7 @@ class TuberSpec:
         """(min, max) corners (mm) of the rotated body about its centre."""
         cached = self._cache.get("extent")
         if cached is None:
-            pts = self.surface_body(_sphere_directions(2000)) @ self.rotation.T
+            pts = self.surface_body(sphere_directions(2000)) @ self.rotation.T
             cached = self._cache["extent"] = (pts.min(axis=0), pts.max(axis=0))
         return cached[0].copy(), cached[1].copy()
 
@@ -192,7 +192,7 @@ class TuberSpec:
 
     def front_at_height(self, z_rel_mm: float) -> float:
         """Largest x (mm, rotated body about its centre) of the slice at height z_rel."""
-        pts = self.surface_body(_sphere_directions(6000)) @ self.rotation.T
+        pts = self.surface_body(sphere_directions(6000)) @ self.rotation.T
         band = np.abs(pts[:, 2] - z_rel_mm) < 1.5
         if not np.any(band):
             return float(pts[:, 0].max())
@@ -200,7 +200,7 @@ class TuberSpec:
 
     def length_at_height(self, z_rel_mm: float) -> float:
         """Length (mm) along X of the slice at ``z_rel_mm`` above the centre."""
-        pts = self.surface_body(_sphere_directions(6000)) @ self.rotation.T
+        pts = self.surface_body(sphere_directions(6000)) @ self.rotation.T
         band = np.abs(pts[:, 2] - z_rel_mm) < 1.5
         sel = pts[band] if np.any(band) else pts
         return float(sel[:, 0].max() - sel[:, 0].min())
@@ -231,7 +231,7 @@ class TuberSpec:
 
 
 @functools.lru_cache(maxsize=8)
-def _sphere_directions(n: int) -> FloatArray:
+def sphere_directions(n: int) -> FloatArray:
     """``n`` unit vectors spread evenly over the sphere (Fibonacci lattice).
 
     Cached and read-only: the same few sizes are asked for again and again.

@@ -144,7 +144,7 @@ class FileCameraLink:
                 reason="no object in view",
                 source="oracle",
             )
-        from sim_hw.oracle import inspection_from_truth
+        from controller.vision.oracle import inspection_from_truth
 
         try:
             insp, _shift = inspection_from_truth(

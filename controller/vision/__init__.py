@@ -14,7 +14,10 @@ Modules (all positions in mm; results in the object's belt frame B):
   regions, features, SVM / KNN model files pinned by SHA-256.
 * :mod:`~controller.vision.pipeline` - ``VisionSettings``, ``VisionPipeline``.
 * :mod:`~controller.vision.worker` - ``VisionWorker`` (the pipeline in a process).
-* :mod:`~controller.vision.training` - labelled data and scoring from the scene
-  renderer (offline tools only); :mod:`~controller.vision.train_cli`,
-  :mod:`~controller.vision.inspect_cli`.
+* :mod:`~controller.vision.inspect_cli` - the pipeline on saved bundles.
+* :mod:`~controller.vision.oracle` - the ``--vision oracle`` stand-in (ground truth
+  documents as inspections).
+
+Training on rendered scenes wires vision to the simulated plant and so lives in the
+harness (:mod:`harness.training`, :mod:`harness.train_cli`).
 """

@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment
+from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment, goal_for
 from controller.vision.bundle import BundleError, CaptureBundle
 from controller.vision.calibration import Calibration
 from controller.vision.classifier import NONE_CLASS, load_classifier, pinned_sha256, predict
@@ -83,7 +83,7 @@ MAX_DEVIATION_MM = 3.0
 # without casting their ray (mm; well inside MAX_DEVIATION_MM at any view angle seen).
 CLOSE_MM = 1.0
 # The classifiers are trained on scenes richer in relief defects than production
-# (controller.vision.training.TRAINING_MIX: 2.0 defects per object, weights dark_spot
+# (harness.training.TRAINING_MIX: 2.0 defects per object, weights dark_spot
 # .25, greening .2, dent .25, bump .3) than the production mix of sim_hw.objects
 # (1.5 per object; .35, .2, .3, .15). Their probabilities are corrected for that prior
 # shift: p(c) * prior_production(c) / prior_training(c), renormalised.
@@ -690,19 +690,18 @@ class VisionPipeline:
             tr = Treatment(self.settings.treatments.get(det.defect_class, Treatment.IGNORE.value))
             if tr is Treatment.IGNORE:
                 continue
-            s = det.centroid_b
-            n = det.normal_b
-            approach = -n if tr is Treatment.MILL else np.array([0.0, 0.0, -1.0])
-            goal = s - lo * approach
+            s = _v3(det.centroid_b)
+            n = _v3(det.normal_b)
+            goal, approach = goal_for(s, n, tr, lo)
             goals.append(
                 DefectGoal(
                     defect_id=len(goals),
                     defect_class=det.defect_class,
                     treatment=tr,
-                    surface_mm=_v3(s),
-                    normal=_v3(n),
-                    goal_mm=_v3(goal),
-                    approach_dir=_v3(approach),
+                    surface_mm=s,
+                    normal=n,
+                    goal_mm=goal,
+                    approach_dir=approach,
                     radius_mm=float(math.sqrt(det.area_mm2 / math.pi)),
                     area_mm2=det.area_mm2,
                     score=det.score,

@@ -69,7 +69,7 @@ class Daemon:
             [
                 PYTHON,
                 "-m",
-                "controller.cli",
+                "harness.cli",
                 "run",
                 "--cell",
                 str(relaxed_cell(tmp)),

@@ -33,7 +33,7 @@ def test_short_soak_handles_every_injected_fault_and_keeps_every_record(
         [
             sys.executable,
             "-m",
-            "controller.cli",
+            "harness.cli",
             "bench",
             "soak",
             "--minutes",

@@ -30,9 +30,9 @@ from controller.cell.statemachine import CellState
 from controller.configuration.cell import CellConfig, NodeRole, load_cell
 from controller.configuration.recipe import Recipe, load_recipe
 from controller.goals import InspectionStatus, ObjectInspection
-from controller.simulate import LockstepRun
 from drivers.canopen import objects as o
 from drivers.canopen.master import CSP_DEAD_CYCLES
+from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
 HALT_BIT = 0x0100

@@ -7,7 +7,7 @@ from pathlib import Path
 from controller.cell.controller import CellController
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
-from controller.simulate import LockstepRun
+from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
 

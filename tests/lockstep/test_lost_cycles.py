@@ -16,7 +16,7 @@ from controller.cell.statemachine import CellState
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from controller.runtime.scheduler import TaskContext
-from controller.simulate import LockstepRun
+from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
 GAP_SLOTS = 4

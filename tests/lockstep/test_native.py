@@ -13,8 +13,8 @@ import pytest
 
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
-from controller.simulate import LockstepRun
 from drivers import native
+from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -133,7 +133,7 @@ def test_the_compiled_cell_gives_the_trace_and_report_of_the_sources(tmp_path: P
 def test_bench_lockstep_alternates_compiled_and_sources_and_compares_traces() -> None:
     args = ["--objects", "2", "--seed", "4", "--rounds", "1", "--json"]
     proc = subprocess.run(
-        [sys.executable, "-m", "controller.cli", "bench", "lockstep", *args],
+        [sys.executable, "-m", "harness.cli", "bench", "lockstep", *args],
         capture_output=True,
         text=True,
         timeout=600,
@@ -149,11 +149,11 @@ def test_bench_lockstep_alternates_compiled_and_sources_and_compares_traces() ->
 
 
 def test_native_build_takes_jobs_only_as_build_and_status_prints_why() -> None:
-    from controller.cli import _build_parser
+    from controller.cli import COMMANDS, _build_parser
 
-    parser, _ = _build_parser(["native", "build"])
+    parser, _ = _build_parser(["native", "build"], COMMANDS)
     assert parser.parse_args(["native", "build", "--jobs", "3"]).jobs == 3
-    parser, _ = _build_parser(["native", "status"])
+    parser, _ = _build_parser(["native", "status"], COMMANDS)
     with pytest.raises(SystemExit):
         parser.parse_args(["native", "status", "--jobs", "3"])
     proc = subprocess.run(

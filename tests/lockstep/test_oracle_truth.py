@@ -8,8 +8,10 @@ from pathlib import Path
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from controller.goals import InspectionStatus
-from controller.simulate import LockstepRun
-from sim_hw.oracle import OracleVision, exposure_near, inspection_from_truth, truth_in_view
+from controller.vision.oracle import inspection_from_truth
+from harness.oracle import OracleVision
+from harness.simulate import LockstepRun
+from sim_hw.truth import exposure_near, truth_in_view
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -16,7 +16,7 @@ import pytest
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from controller.goals import InspectionStatus, ObjectInspection
-from controller.simulate import LockstepRun
+from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from controller.ops.recipe_change import load_for_change
-from controller.simulate import LockstepRun
+from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -14,7 +14,7 @@ from controller.cell.statemachine import CellState
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from controller.ops.records import integrity_check
-from controller.simulate import LockstepRun
+from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
 WALL_KEYS = ("wall_s", "realtime_factor", "plan_ms", "cycle", "compiled")

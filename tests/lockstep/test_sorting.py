@@ -86,7 +86,7 @@ def test_a_recipe_that_diverts_needs_a_cell_with_a_diverter() -> None:
 
 
 def test_the_report_counts_decided_and_truly_diverted_objects(tmp_path: Path) -> None:
-    from controller.simulate import LockstepRun
+    from harness.simulate import LockstepRun
 
     cell = load_cell(ROOT / "config" / "cell.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")

@@ -23,7 +23,7 @@ from drivers.canopen.image import (
     IoImage,
     Outputs,
 )
-from sim_hw.lockstep import LockstepRig
+from harness.lockstep import LockstepRig
 
 
 @pytest.fixture(scope="module")

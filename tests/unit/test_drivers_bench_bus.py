@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from controller.bench.bus import configure, measure, record_lockstep
+from harness.bench.bus import configure, measure, record_lockstep
 
 ROOT = Path(__file__).resolve().parents[2]
 

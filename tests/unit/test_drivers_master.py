@@ -25,7 +25,7 @@ from drivers.canopen.image import (
     Outputs,
 )
 from drivers.canopen.master import CellMaster, StartupError
-from sim_hw.lockstep import LockstepRig
+from harness.lockstep import LockstepRig
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -90,7 +90,7 @@ def blob_case(rng: np.random.Generator) -> tuple[np.ndarray, Cell, Cell]:
     for _ in range(int(rng.integers(3, 10))):
         lo = [int(rng.integers(0, n)) for n in shape]
         size = [int(rng.integers(1, max(2, n // 2))) for n in shape]
-        occ[lo[0]:lo[0] + size[0], lo[1]:lo[1] + size[1], lo[2]:lo[2] + size[2]] = True
+        occ[lo[0] : lo[0] + size[0], lo[1] : lo[1] + size[1], lo[2] : lo[2] + size[2]] = True
     if rng.random() < 0.5:  # a wall across x with one hole
         x = shape[0] // 2
         occ[x, :, :] = True
@@ -211,9 +211,7 @@ def test_sealed_goal_raises(method: str) -> None:
         ((0, 0, 0), (1, 3, 1), ["goal", "(1, 3, 1)", "occupied"]),
     ],
 )
-def test_bad_start_or_goal_is_named(
-    method: str, start: Cell, goal: Cell, words: list[str]
-) -> None:
+def test_bad_start_or_goal_is_named(method: str, start: Cell, goal: Cell, words: list[str]) -> None:
     occ = np.zeros((4, 4, 4), dtype=bool)
     occ[2, 2, 2] = True
     occ[1, 3, 1] = True
@@ -334,5 +332,5 @@ def test_free_box_mask_matches_brute_force() -> None:
         inside = all(a <= c < b for a, c, b in zip(lo, v, hi, strict=True))
         a = [min(p, q) for p, q in zip(v, target, strict=True)]
         b = [max(p, q) + 1 for p, q in zip(v, target, strict=True)]
-        expected = inside and bool(free[a[0]:b[0], a[1]:b[1], a[2]:b[2]].all())
+        expected = inside and bool(free[a[0] : b[0], a[1] : b[1], a[2] : b[2]].all())
         assert mask[v] == expected, v

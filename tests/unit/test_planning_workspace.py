@@ -46,13 +46,15 @@ def test_frames() -> None:
 
 
 def test_machine_parts_sweep_upstream_through_the_belt_frame() -> None:
-    lo, hi = machine_box_in_belt_frame((300, -10, 0), (320, 10, 50), s0_mm=1000.0,
-                                       s_from_mm=1100.0, s_to_mm=1250.0)
+    lo, hi = machine_box_in_belt_frame(
+        (300, -10, 0), (320, 10, 50), s0_mm=1000.0, s_from_mm=1100.0, s_to_mm=1250.0
+    )
     # in B the part is at x - (s - s0): from 200..220 (s = 1100) to 50..70 (s = 1250)
     assert lo.tolist() == [50.0, -10.0, 0.0]
     assert hi.tolist() == [220.0, 10.0, 50.0]
-    lo, hi = reach_in_belt_frame((0, -150, 0), (600, 150, 200), s0_mm=0.0, s_from_mm=100.0,
-                                 s_to_mm=300.0)
+    lo, hi = reach_in_belt_frame(
+        (0, -150, 0), (600, 150, 200), s0_mm=0.0, s_from_mm=100.0, s_to_mm=300.0
+    )
     # positions reachable for the whole interval: x_B + travel in [0, 600] for travel 100..300
     assert lo.tolist() == [-100.0, -150.0, 0.0]
     assert hi.tolist() == [300.0, 150.0, 200.0]
@@ -71,7 +73,10 @@ def test_conversions_and_bounds() -> None:
     assert ws.cell_tuple((3.9, -146.1, 0.1)) == (0, 0, 0)
     assert ws.cell_tuple((4.0, -146.0, 4.0)) == (1, 1, 1)  # faces go to the upper cell
     assert ws.in_grid(np.array([[0, 0, 0], [150, 0, 0], [0, -1, 0]])).tolist() == [
-        True, False, False]
+        True,
+        False,
+        False,
+    ]
     with pytest.raises(ValueError, match="cell_mm"):
         Workspace.from_bounds((0, 0, 0), (1, 1, 1), cell_mm=0.0)
     with pytest.raises(ValueError, match="inflation_mm"):
@@ -141,8 +146,9 @@ def test_implicit_fill_crossing_the_grid_edge() -> None:
     assert (ws.raw == (d <= 10.0)).all()
 
 
-def ellipsoid_top_samples(centre: np.ndarray, axes: np.ndarray, n: int, seed: int
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def ellipsoid_top_samples(
+    centre: np.ndarray, axes: np.ndarray, n: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     u = rng.normal(size=(n, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)

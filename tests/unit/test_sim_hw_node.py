@@ -9,8 +9,8 @@ import pytest
 from controller.configuration.cell import CellConfig, load_cell
 from drivers.canopen.cia402 import DriveRequest
 from drivers.canopen.image import AxisCommand, BeltCommand, FieldCommand, Outputs
+from harness.lockstep import LockstepRig
 from sim_hw.devices import AxisDrive, BeltDrive, Encoder, IoModule
-from sim_hw.lockstep import LockstepRig
 from sim_hw.node import SimNode, Value, _write_hooks
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -14,10 +14,10 @@ from drivers.canopen import objects as o
 from drivers.canopen.image import AxisCommand, BeltCommand, FieldCommand, Outputs
 from drivers.canopen.sdo import parse_response, upload_request
 from drivers.lockstep import LockstepHub
+from harness.lockstep import LockstepRig
 from sim_hw.__main__ import third_party_eds_path
 from sim_hw.cameras import TruthCameraWriter
 from sim_hw.control import apply_command
-from sim_hw.lockstep import LockstepRig
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.plant import SimPlant, place_objects
 

@@ -22,9 +22,7 @@ PITCH_PX = 15.0
 SIGMA_PX = 2.4
 
 
-def _dot_image(
-    xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int], seed: int = 0
-) -> np.ndarray:
+def _dot_image(xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int], seed: int = 0) -> np.ndarray:
     """Grey image of Gaussian dots (saturating at their cores) plus sensor noise."""
     h, w = shape
     gy, gx = np.mgrid[0:h, 0:w].astype(np.float64)

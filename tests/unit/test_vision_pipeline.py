@@ -303,7 +303,7 @@ def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
     # bump, but the pipeline locates a bump detection at the response's peak, so where
     # that lies on a true bump the region is a bump; elsewhere (or on another class)
     # it stays what its centroid lies on.
-    from controller.vision.training import label_candidates
+    from harness.training import label_candidates
     from sim_hw.scene import GtDefect
 
     up = (0.0, 0.0, 1.0)

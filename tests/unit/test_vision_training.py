@@ -7,8 +7,8 @@ import argparse
 import numpy as np
 import pytest
 
-from controller.bench.vision import run_bench
-from controller.vision.training import product_for, recipe_named, scenes, settings_for
+from harness.bench.vision import run_bench
+from harness.training import product_for, recipe_named, scenes, settings_for
 from sim_hw.scene import CameraRig
 
 

@@ -55,10 +55,8 @@ from drivers import native
 from drivers.bus import TraceRecorder
 from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
-from sim_hw.objects import DefectMix, ProductRange, generate_objects
-from sim_hw.oracle import OracleVision, exposure_near
-from sim_hw.plant import ExposureEvent, SimPlant
-from sim_hw.scoring import (
+from harness.oracle import OracleVision
+from harness.scoring import (
     CycleLog,
     TrueObject,
     jet_removed,
@@ -66,6 +64,9 @@ from sim_hw.scoring import (
     mill_removed,
     tracking_errors,
 )
+from sim_hw.objects import DefectMix, ProductRange, generate_objects
+from sim_hw.plant import ExposureEvent, SimPlant
+from sim_hw.truth import exposure_near
 
 NS_PER_S = 1_000_000_000
 HOUSEKEEPING_PRIORITY = 5
@@ -152,7 +153,7 @@ class PipelineVision:
     def process(self, now_s: float) -> None:
         from controller.vision.bundle import BundleMeta
         from sim_hw.cameras import render_capture
-        from sim_hw.oracle import truth_in_view
+        from sim_hw.truth import truth_in_view
 
         self.now_s = now_s
         while self._captures:
@@ -688,7 +689,7 @@ class LockstepRun:
 
 
 def _as_treated(tr: TreatmentTrace) -> Any:
-    from sim_hw.scoring import Treated
+    from harness.scoring import Treated
 
     t = Treated(
         tr.object_id, tr.defect_id, tr.kind, tr.surface_b, tr.surface_b, tr.approach, tr.radius_mm

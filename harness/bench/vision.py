@@ -6,7 +6,7 @@ each bundle once per classifier, and scores against the renderer's ground truth:
 
 The scenes have the recipe's product size (``product_size``) and the pipeline its
 search box (``vision.max_object_height_mm``, length from the product size), as the
-running cell sets them (``controller.vision.training.settings_for``).
+running cell sets them (``harness.training.settings_for``).
 
 * surface reconstruction error (mm; distance of points to the true surface): the
   triangulated stereo points, the closed surface where it was observed, and the whole
@@ -134,8 +134,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     from controller.vision.calibration import Calibration
     from controller.vision.classifier import load_classifier
     from controller.vision.pipeline import REPO_ROOT, VisionPipeline
-    from controller.vision.training import match_detections, recipe_named, scenes, settings_for
     from controller.vision.worker import freeze_startup_heap
+    from harness.training import match_detections, recipe_named, scenes, settings_for
     from sim_hw.scene import CameraRig
 
     cv2.setNumThreads(1)

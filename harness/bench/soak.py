@@ -350,7 +350,7 @@ class Soak:
                 [
                     sys.executable,
                     "-m",
-                    "controller.cli",
+                    "harness.cli",
                     "run",
                     "--cell",
                     cell,

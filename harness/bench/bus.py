@@ -59,7 +59,7 @@ def record_lockstep(cell_path: str, trace: Path, seconds: float) -> float:
     from controller.configuration.cell import load_cell
     from drivers.canopen.cia402 import DriveRequest
     from drivers.canopen.image import AxisCommand, BeltCommand, FieldCommand, Outputs
-    from sim_hw.lockstep import LockstepRig
+    from harness.lockstep import LockstepRig
 
     cell = load_cell(cell_path)
     rig = LockstepRig(cell, trace_path=trace)

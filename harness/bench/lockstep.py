@@ -46,7 +46,7 @@ def _one(args: argparse.Namespace, compiled: bool, out: Path) -> dict[str, Any]:
     cmd = [
         sys.executable,
         "-m",
-        "controller.cli",
+        "harness.cli",
         "simulate",
         "--recipe",
         args.recipe,

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         y = [str(v) for v in data["labels"]]
         meta = json.loads(str(data["meta"]))
     else:
-        from controller.vision.training import render_dataset
+        from harness.training import render_dataset
         from sim_hw.scene import CameraRig
 
         ds = render_dataset(args.recipe, args.objects, args.seed, CameraRig.default())

@@ -1,0 +1,40 @@
+"""The ``controller`` command: the product's commands plus those of the harness.
+
+The harness adds what wires the controller to the simulated plant: ``simulate``
+(a production run in lockstep), the benchmarks and the training of the classifiers
+on rendered scenes. The product's commands are in :mod:`controller.cli`.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+from controller.cli import COMMANDS as PRODUCT_COMMANDS
+from controller.cli import Command
+from controller.cli import main as _main
+
+HARNESS_COMMANDS: tuple[Command, ...] = (
+    (("simulate",), "harness.simulate", "a whole production run in lockstep with sim_hw"),
+    (("vision", "train"), "harness.train_cli", "train the defect classifiers"),
+    (("bench", "cycle"), "harness.bench.cycle", "cyclic scheduler vs floor loop vs sleep loop"),
+    (("bench", "bus"), "harness.bench.bus", "bus load of the cell from a recorded trace"),
+    (("bench", "plan"), "harness.bench.plan", "complete planner vs the paper's greedy planner"),
+    (("bench", "vision"), "harness.bench.vision", "vision accuracy and latency, SVM vs KNN"),
+    (("bench", "soak"), "harness.bench.soak", "real-time soak with injected faults"),
+    (
+        ("bench", "lockstep"),
+        "harness.bench.lockstep",
+        "lockstep production run, compiled modules vs sources",
+    ),
+)
+COMMANDS: tuple[Command, ...] = PRODUCT_COMMANDS + HARNESS_COMMANDS
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` (default: ``sys.argv[1:]``), run the chosen command, return its code."""
+    return _main(argv, COMMANDS)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
