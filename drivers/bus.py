@@ -18,8 +18,8 @@ from typing import IO, Any, Final
 import can
 from mypy_extensions import mypyc_attr
 
-from controller.configuration.cell import BusConfig, BusInterface
 from drivers.busload import frame_bits_worst
+from drivers.config import BusInterface, BusSettings
 from drivers.lockstep import Frame, LockstepHub
 
 NS_PER_S: Final = 1_000_000_000
@@ -49,7 +49,7 @@ def in_private_netns() -> bool:
 
 
 def open_bus(
-    bus: BusConfig,
+    bus: BusSettings,
     *,
     receive_own_messages: bool = False,
     hub: LockstepHub | None = None,

@@ -113,8 +113,8 @@ class PipelineVision:
     def __init__(
         self, plant: SimPlant, recipe: Recipe, cell: CellConfig, seed: int, latency_s: float = 0.15
     ) -> None:
-        from controller.vision.calibration import Calibration
         from controller.vision.pipeline import VisionPipeline, VisionSettings
+        from drivers.cameras.model import Calibration
         from sim_hw.scene.rig import CameraRig
 
         calib_path = cell.resolve(cell.cameras.calibration_file)
@@ -151,7 +151,7 @@ class PipelineVision:
         return exposure_near(self.plant, self.t0_ns, t_s)
 
     def process(self, now_s: float) -> None:
-        from controller.vision.bundle import BundleMeta
+        from drivers.cameras.bundle import BundleMeta
         from sim_hw.cameras import render_capture
         from sim_hw.truth import truth_in_view
 

@@ -25,7 +25,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.configuration.recipe import Recipe, load_recipe
-from controller.vision.bundle import CaptureBundle
 from controller.vision.classifier import NONE_CLASS, pinned_sha256
 from controller.vision.defects import Candidate
 from controller.vision.pipeline import (
@@ -35,6 +34,7 @@ from controller.vision.pipeline import (
     VisionPipeline,
     VisionSettings,
 )
+from drivers.cameras.bundle import CaptureBundle
 from sim_hw.objects import DefectMix, ProductRange, TuberSpec, generate_objects
 from sim_hw.scene import CameraRig, GroundTruth, render_scene
 

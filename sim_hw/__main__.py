@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import signal
 import sys
 import threading
@@ -20,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.configuration.cell import BusInterface, NodeRole, load_cell, with_bus
-from controller.runtime.rtsetup import set_fifo
 from drivers.bus import BusOpenError, open_bus
+from drivers.config import BusInterface, NodeRole
 from sim_hw.control import ControlServer
+from sim_hw.machine import MachineFileError, load_machine, with_bus
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.plant import SimPlant
 from sim_hw.runner import run_realtime
@@ -34,6 +35,15 @@ GC_GEN0_THRESHOLD = 700
 GC_GEN1_THRESHOLD = 10
 GC_GEN2_THRESHOLD = 1_000_000
 """Garbage collection thresholds under ``--rt-priority`` (Python's defaults: 700, 10, 10)."""
+
+
+def set_fifo(priority: int) -> str:
+    """Put this thread under ``SCHED_FIFO`` at ``priority``; what happened, in words."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as err:
+        return f"not applied: {err}"
+    return f"SCHED_FIFO priority {priority}"
 
 
 def third_party_eds_path(project_root: str | Path) -> Path:
@@ -66,8 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--gap-mm", type=float, nargs=2, default=DEFAULT_GAP_MM, metavar=("MIN", "MAX"))
     args = p.parse_args(argv)
-    cell = load_cell(args.cell)
-    cell = with_bus(cell, args.bus_interface, args.bus_channel)
+    try:
+        cell = with_bus(load_machine(args.cell), args.bus_interface, args.bus_channel)
+    except (MachineFileError, ValueError) as exc:
+        print(f"sim_hw: {exc}", file=sys.stderr)
+        return 2
     axis_eds: dict[str, Path] = {}
     if args.third_party_eds:
         eds = third_party_eds_path(cell.base_dir)
@@ -88,8 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_hw: {exc}", file=sys.stderr)
         return 2
     if args.rt_priority is not None:
-        step = set_fifo(args.rt_priority, "sim_hw")
-        print(f"sim_hw: {step.name}: {step.detail}", flush=True)
+        print(f"sim_hw: sched_fifo: {set_fifo(args.rt_priority)}", flush=True)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:

@@ -69,7 +69,7 @@ def render_capture(
     The images show the object where it truly was at each exposure; the bundle's
     meta is left for the controller to fill with its own capture record (the
     encoder counts it latched and predicted), as a real frame grabber's images
-    carry no belt position. Returns the :class:`controller.vision.bundle.CaptureBundle`.
+    carry no belt position. Returns the :class:`drivers.cameras.bundle.CaptureBundle`.
     """
     import numpy as np
 

@@ -35,12 +35,13 @@ from typing import Final
 import can
 import numpy as np
 
-from controller.configuration.cell import CellConfig, NodeRole
 from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
+from drivers.config import NodeRole
 from drivers.lockstep import LockstepBus
 from sim_hw.devices import AxisDrive, BeltDrive, DriveDynamics, Encoder, IoModule
+from sim_hw.machine import PlantSettings
 from sim_hw.node import SimNode
 from sim_hw.objects import TuberSpec
 
@@ -132,7 +133,7 @@ class SimPlant:
 
     def __init__(
         self,
-        cell: CellConfig,
+        cell: PlantSettings,
         bus: can.BusABC,
         *,
         objects: Sequence[TuberSpec] = (),

@@ -7,27 +7,13 @@ An axis position converts to M by ``machine = axis + offset_mm``.
 
 from __future__ import annotations
 
-import enum
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from controller.configuration.schema import RuleError, cross_check, load, rule
-
-
-class BusInterface(enum.StrEnum):
-    SOCKETCAN = "socketcan"
-    VIRTUAL = "virtual"
-    UDP_MULTICAST = "udp_multicast"
-    LOCKSTEP = "lockstep"
-
-
-class NodeRole(enum.StrEnum):
-    AXIS = "axis"
-    BELT_DRIVE = "belt_drive"
-    ENCODER = "encoder"
-    IO = "io"
+from drivers.config import BusInterface, NodeRole
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 Modules (all positions in mm; results in the object's belt frame B):
 
-* :mod:`~controller.vision.bundle` - capture bundles (``CaptureBundle``,
+* :mod:`~drivers.cameras.bundle` - capture bundles (``CaptureBundle``,
   ``save_bundle``, ``load_bundle``, ``BundleError``).
 * :mod:`~controller.vision.calibration` - camera models and the calibration file,
   chessboard calibration; :mod:`~controller.vision.calibrate_cli`.

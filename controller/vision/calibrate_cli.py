@@ -37,15 +37,12 @@ import cv2
 import numpy as np
 
 from controller.vision.calibration import (
-    Calibration,
-    CalibrationError,
-    CameraModel,
-    StereoModule,
     board_on_belt_points,
     board_pose_in_machine,
     calibrate_stereo_pairs,
     list_pairs,
 )
+from drivers.cameras.model import Calibration, CalibrationError, CameraModel, StereoModule
 
 
 def _board(text: str) -> tuple[int, int]:

@@ -34,10 +34,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from controller.vision.bundle import BundleError, load_bundle
-    from controller.vision.calibration import Calibration, CalibrationError
     from controller.vision.classifier import ClassifierError
     from controller.vision.pipeline import VisionPipeline, default_settings
+    from drivers.cameras.bundle import BundleError, load_bundle
+    from drivers.cameras.model import Calibration, CalibrationError
 
     try:
         calib = Calibration.load(args.calib)

@@ -52,8 +52,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment, goal_for
-from controller.vision.bundle import BundleError, CaptureBundle
-from controller.vision.calibration import Calibration
 from controller.vision.classifier import NONE_CLASS, load_classifier, pinned_sha256, predict
 from controller.vision.defects import Candidate, find_candidates
 from controller.vision.dots import (
@@ -66,6 +64,8 @@ from controller.vision.dots import (
 from controller.vision.model3d import SurfaceModel, fit_surface
 from controller.vision.stereo import ModuleResult, SearchBox, StereoModuleRig
 from controller.vision.surface import row_dot, row_norm
+from drivers.cameras.bundle import BundleError, CaptureBundle
+from drivers.cameras.model import Calibration
 
 FloatArray = NDArray[np.float64]
 

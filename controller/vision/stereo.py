@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.vision.calibration import Calibration
+from drivers.cameras.model import Calibration
 
 FloatArray = NDArray[np.float64]
 

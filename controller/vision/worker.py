@@ -41,8 +41,8 @@ from pathlib import Path
 from typing import Any
 
 from controller.goals import InspectionStatus, ObjectInspection
-from controller.vision.bundle import BundleError, CaptureBundle
 from controller.vision.pipeline import VisionSettings
+from drivers.cameras.bundle import BundleError, CaptureBundle
 
 _STOP = "stop"
 
@@ -75,9 +75,9 @@ def _worker_main(
 
     keep_heap()  # no page-fault warm-up on the first objects (see there)
 
-    from controller.vision.bundle import load_bundle
-    from controller.vision.calibration import Calibration
     from controller.vision.pipeline import VisionPipeline
+    from drivers.cameras.bundle import load_bundle
+    from drivers.cameras.model import Calibration
 
     cv2.setNumThreads(1)
     try:

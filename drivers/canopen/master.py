@@ -35,7 +35,6 @@ from typing import Final, TypeVar, cast
 import can
 from mypy_extensions import mypyc_attr
 
-from controller.configuration.cell import AxisConfig, CellConfig, NodeConfig, NodeRole
 from drivers.bus import TraceRecorder
 from drivers.busload import LOAD_REFUSE, LOAD_WARN, frame_bits_worst
 from drivers.canopen import objects as o
@@ -63,6 +62,7 @@ from drivers.canopen.sdo import (
     segment_upload_request,
     upload_request,
 )
+from drivers.config import AxisSettings, FieldbusSettings, NodeRole, NodeSettings
 from drivers.lockstep import Frame, LockstepBus
 
 NS_PER_S: Final = 1_000_000_000
@@ -198,7 +198,7 @@ class _Pdo:
 
 @dataclass(slots=True)
 class _Node:
-    cfg: NodeConfig
+    cfg: NodeSettings
     eds: Eds
     last_hb_ns: int = -1
     nmt_state: int = -1
@@ -230,7 +230,7 @@ class _Node:
 @dataclass(slots=True)
 class _Axis:
     name: str
-    cfg: AxisConfig
+    cfg: AxisSettings
     node: _Node
     msg: can.Message
     min_counts: int
@@ -286,7 +286,9 @@ SdoSteps = Generator[bytes, "bytes | None", _T]
 out), returns its result. Run blocking at start-up, one exchange per cycle later."""
 
 
-def _struct_for(eds: Eds, entries: tuple[tuple[int, int], ...], node: NodeConfig) -> struct.Struct:
+def _struct_for(
+    eds: Eds, entries: tuple[tuple[int, int], ...], node: NodeSettings
+) -> struct.Struct:
     codes = "<"
     for index, sub in entries:
         info = _require(eds, node, index, sub)
@@ -303,7 +305,7 @@ def _obj(index: int, sub: int) -> str:
     return f"0x{index:04X}:{sub}"
 
 
-def _require(eds: Eds, node: NodeConfig, index: int, sub: int) -> ObjectInfo:
+def _require(eds: Eds, node: NodeSettings, index: int, sub: int) -> ObjectInfo:
     info = eds.info(index, sub)
     if info is None:
         raise StartupError(
@@ -323,7 +325,7 @@ def interpolation_period(period_us: int) -> tuple[int, int]:
     return mantissa, exponent
 
 
-def estimate_bus_load(cell: CellConfig) -> BusLoadEstimate:
+def estimate_bus_load(cell: FieldbusSettings) -> BusLoadEstimate:
     """Worst-case load of the configured cyclic traffic (SYNC, PDOs, heartbeats)."""
     period_us = cell.cycle.period_us
     dlc = {
@@ -366,7 +368,7 @@ class CellMaster:
 
     def __init__(
         self,
-        cell: CellConfig,
+        cell: FieldbusSettings,
         bus: can.BusABC,
         *,
         trace: TraceRecorder | None = None,

@@ -130,11 +130,11 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
 
     from controller.goals import ObjectInspection
     from controller.runtime._libc import keep_heap
-    from controller.vision.bundle import CaptureBundle
-    from controller.vision.calibration import Calibration
     from controller.vision.classifier import load_classifier
     from controller.vision.pipeline import REPO_ROOT, VisionPipeline
     from controller.vision.worker import freeze_startup_heap
+    from drivers.cameras.bundle import CaptureBundle
+    from drivers.cameras.model import Calibration
     from harness.training import match_detections, recipe_named, scenes, settings_for
     from sim_hw.scene import CameraRig
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.vision.calibration import CameraModel
+from drivers.cameras.model import CameraModel
 
 FloatArray = NDArray[np.float64]
 

@@ -17,9 +17,9 @@ The tuber's centre in M during an exposure is ``centre_b + travel * X`` with the
 from the bundle's encoder counts, so the renderer and the pipeline agree exactly on
 where the object was. Ground truth is returned apart from the bundle.
 
-Cost: the rays of all exposures are cast together, by the algorithm and arithmetic of
-``RadialSurface.raycast`` but without the evaluations whose outcome is known (see the
-notes on ray casting in :class:`TuberModel`); the skin albedo is computed only where
+Cost: the rays of all exposures are cast together (a coarse march and a secant
+refinement), without the evaluations whose outcome is known (see the notes on ray
+casting in :class:`TuberModel`); the skin albedo is computed only where
 a camera sees it; belt and grid lookups avoid OpenCV's slow border path and worker
 threads, and thin matrix products OpenBLAS's threads. Every value that reaches an
 image is computed as by the straightforward code (numpy's orders of summation, remap
@@ -39,9 +39,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.vision.bundle import BundleMeta, CaptureBundle
-from controller.vision.calibration import CameraModel
-from controller.vision.surface import RadialSurface, grid_directions
+from drivers.cameras.bundle import BundleMeta, CaptureBundle
+from drivers.cameras.model import CameraModel
 from sim_hw.objects import TuberSpec
 from sim_hw.scene.rig import CameraRig, Projector
 
@@ -79,7 +78,7 @@ DEFECT_REACH_MM = 20.0
 _T_SLACK_MM = 1e-3
 # Most points of one grid lookup (below OpenCV remap's limit, SHRT_MAX).
 _LOOKUP_WIDTH = 32704
-# Largest number of points a march evaluates at once (controller.vision.surface's).
+# Largest number of points a march evaluates at once.
 _MARCH_BLOCK = 1 << 13
 # Rows per BLAS call of a thin matrix product (below OpenBLAS's threading threshold).
 _ROW_BLOCK = 16384
@@ -176,9 +175,10 @@ class TuberModel:
         self.rot = tuber.rotation
         flat = _grid_directions_flat()
         radius = tuber.radius_body(flat).reshape(GRID_ROWS, GRID_COLS)
-        self.surface = RadialSurface(radius.astype(np.float32))
-        self.r_max = self.surface.r_max
-        self.normals = _grid_normals(self.surface.radius)
+        self.radius: NDArray[np.float32] = radius.astype(np.float32)
+        """Radius (mm) of the surface along each grid node's direction (rows, cols)."""
+        self.r_max = float(self.radius.max())
+        self.normals = _grid_normals(self.radius)
         self._texture, self.labels = self._draw_texture(flat)
         # The albedo is computed tile by tile where the cameras see the skin
         # (:meth:`albedo_at`); about half of it is never seen.
@@ -264,7 +264,7 @@ class TuberModel:
         the base colour shaded by the mottling and the grain, the colour defects
         blended in one after the other."""
         tex = self._texture
-        pts = _grid_directions_flat()[nodes] * self.surface.radius.reshape(-1)[nodes, None].astype(
+        pts = _grid_directions_flat()[nodes] * self.radius.reshape(-1)[nodes, None].astype(
             np.float64
         )
         mott = np.zeros(nodes.shape[0])
@@ -314,7 +314,7 @@ class TuberModel:
         row-major order: ``|dp/dtheta x dp/dphi|`` from central differences (one-sided
         at the first and last row, as np.gradient; wrapping in phi)."""
         dirs = _grid_directions_flat()
-        radius = self.surface.radius.reshape(-1)
+        radius = self.radius.reshape(-1)
 
         def point(i: NDArray[np.intp], j: NDArray[np.intp]) -> FloatArray:
             node = i * GRID_COLS + j % GRID_COLS
@@ -328,12 +328,13 @@ class TuberModel:
 
     # --- ray casting --------------------------------------------------------------
     #
-    # The algorithm of ``RadialSurface.raycast`` as ``cast`` used it (coarse march,
-    # secant search from the hints, march where the secant does not settle,
-    # bisection), with the same arithmetic wherever a value is used, so that the hits
-    # are those of that method. Rays are held as coordinate rows (3, N) rather than
-    # (N, 3) points (numpy is much faster on whole rows), each with its own origin, so
-    # that the rays of many views go through one call. What is saved is evaluations
+    # A star-shaped ray cast: a coarse march at 1/4 resolution, a secant search from
+    # its hints, a march where the secant does not settle, bisection. The renderer's
+    # own code (the vision has its own ray caster for its own surface model); the
+    # arithmetic of every value that is used is that of the straightforward method.
+    # Rays are held as coordinate rows (3, N) rather than (N, 3) points (numpy is
+    # much faster on whole rows), each with its own origin, so that the rays of many
+    # views go through one call. What is saved is evaluations
     # whose outcome is known beforehand:
     #
     # * a bounding ellipsoid (``_bound_axes``) holds the tabulated surface with a
@@ -359,7 +360,7 @@ class TuberModel:
         e = 1.0 / np.sqrt(
             (d[:, 0] / axes[0]) ** 2 + (d[:, 1] / axes[1]) ** 2 + (d[:, 2] / axes[2]) ** 2
         )
-        rho = float(np.max(self.surface.radius.reshape(-1).astype(np.float64) / e))
+        rho = float(np.max(self.radius.reshape(-1).astype(np.float64) / e))
         a_max, a_min = float(axes.max()), float(axes.min())
         kappa = 0.5 * (a_max / a_min - a_min / a_max)
         spread = math.pi / (GRID_ROWS - 1) + 2.0 * math.pi / GRID_COLS
@@ -367,9 +368,9 @@ class TuberModel:
         return np.asarray(axes * scale, dtype=np.float64)
 
     def _excess(self, px: FloatArray, py: FloatArray, pz: FloatArray) -> FloatArray:
-        """``RadialSurface.inside_f``: ``|p| - r(p / |p|)`` (mm, negative inside) of
-        body points given by their coordinates, with the same arithmetic (the bilinear
-        radius from OpenCV remap on float32 maps, see :func:`_lookup`)."""
+        """``|p| - r(p / |p|)`` (mm, negative inside) of body points given by their
+        coordinates (the bilinear radius from OpenCV remap on float32 maps, see
+        :func:`_lookup`)."""
         # np.einsum("ij,ij->i", p, p) sums the squares in this order.
         n = px * px
         tmp = pz * pz
@@ -379,7 +380,7 @@ class TuberModel:
         np.sqrt(n, out=n)
         safe = np.maximum(n, 1e-9)
         col, row = _grid_coords(px / safe, py / safe, pz / safe)
-        n -= _lookup(self.surface.radius, col, row)
+        n -= _lookup(self.radius, col, row)
         return n
 
     def _excess_at(
@@ -394,8 +395,8 @@ class TuberModel:
     def _raycast(
         self, o: FloatArray, d: FloatArray, steps: int, t_hint: FloatArray | None = None
     ) -> FloatArray:
-        """``RadialSurface.raycast`` of the rays with origins ``o`` and unit directions
-        ``d`` (3, N, body frame): distance to the first hit, NaN where the ray misses.
+        """The ray cast of the rays with origins ``o`` and unit directions ``d`` (3, N,
+        body frame): distance to the first hit, NaN where the ray misses.
         Without ``t_hint`` a march of ``steps`` steps; with it a secant search from
         the hints (NaN: not cast) and the march where that fails."""
         n_rays = d.shape[1]
@@ -451,7 +452,7 @@ class TuberModel:
         te0: FloatArray,
         te1: FloatArray,
     ) -> FloatArray:
-        """``RadialSurface._march``: the first of the points ``t0 + k dt`` (``k = 1 ..
+        """The march: the first of the points ``t0 + k dt`` (``k = 1 ..
         steps``, ``dt = (t1 - t0) / steps``) inside the tuber, refined by 12
         bisections; NaN where there is none. Only the steps within ``[te0, te1]``
         (the bounding ellipsoid) are evaluated: the others are outside."""
@@ -510,7 +511,7 @@ class TuberModel:
     def _secant(
         self, o: FloatArray, d: FloatArray, t_hint: FloatArray, te0: FloatArray, te1: FloatArray
     ) -> tuple[NDArray[np.bool_], FloatArray]:
-        """``RadialSurface._secant``: secant search near ``t_hint``; which rays
+        """The secant search near ``t_hint``; which rays
         converged on a first crossing, and their t."""
         ta = t_hint - 1.0
         tb = t_hint + 1.0
@@ -668,8 +669,8 @@ def _dot_rows(a: FloatArray, bx: FloatArray, by: FloatArray, bz: FloatArray) -> 
 
 
 def _grid_coords(dx: FloatArray, dy: FloatArray, dz: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``controller.vision.surface.direction_to_grid``: fractional (col, row) of the
-    render grid for unit directions given by their components."""
+    """Fractional (col, row) of the render grid for unit directions given by their
+    components."""
     theta = np.arccos(np.clip(dx, -1.0, 1.0))
     col = np.arctan2(dz, dy)
     col += math.pi
@@ -699,8 +700,7 @@ def _lookup(
 ) -> NDArray[np.float32]:
     """Bilinear samples (N[, ch]) of a (rows, cols[, ch]) float32 grid at fractional
     (col, row) (N,): cv2.remap, INTER_LINEAR, BORDER_WRAP, on the coordinates rounded
-    to float32 (for the render grids the numbers of
-    ``controller.vision.surface.sample_grid``).
+    to float32.
 
     remap computes each point on its own: the same number whatever the map's shape
     and the point's place in it. The maps are single rows (at most ``_LOOKUP_WIDTH``
@@ -729,8 +729,9 @@ def _lookup(
 
 
 def _grid_normals(radius: NDArray[np.float32]) -> NDArray[np.float32]:
-    """``RadialSurface(radius).normals()`` (outward unit normals at the grid nodes), the
-    same arithmetic on coordinate planes instead of (rows, cols, 3) vectors."""
+    """Outward unit normals at the grid nodes by finite differences (the ring's
+    neighbours across the poles), on coordinate planes instead of (rows, cols, 3)
+    vectors."""
     rows, cols = radius.shape
     d = _grid_directions_flat().reshape(rows, cols, 3)
     r64 = radius.astype(np.float64)
@@ -780,7 +781,13 @@ def _grid_normals(radius: NDArray[np.float32]) -> NDArray[np.float32]:
 @functools.lru_cache(maxsize=1)
 def _grid_directions_flat() -> FloatArray:
     """The render grid's unit directions (GRID_ROWS * GRID_COLS, 3), read only."""
-    d = grid_directions(GRID_ROWS, GRID_COLS).reshape(-1, 3)
+    # Polar angle from +X (the body's long axis) in GRID_ROWS steps from pole to
+    # pole, azimuth around it from -pi in GRID_COLS steps.
+    theta = np.linspace(0.0, math.pi, GRID_ROWS)
+    phi = -math.pi + np.arange(GRID_COLS) * (2.0 * math.pi / GRID_COLS)
+    th, ph = np.meshgrid(theta, phi, indexing="ij")
+    st = np.sin(th)
+    d = np.stack([np.cos(th), st * np.cos(ph), st * np.sin(ph)], axis=-1).reshape(-1, 3)
     d.flags.writeable = False
     return d
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.vision.calibration import Calibration, CameraModel, StereoModule
+from drivers.cameras.model import Calibration, CameraModel, StereoModule
 
 FloatArray = NDArray[np.float64]
 

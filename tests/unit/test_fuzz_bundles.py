@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controller.vision.bundle import (
+from drivers.cameras.bundle import (
     META_FILE,
     BundleError,
     BundleMeta,

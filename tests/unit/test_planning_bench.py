@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from controller.bench import plan as bench
+from harness.bench import plan as bench
 
 
 def test_bench_plan_small_run_prints_json(capsys: pytest.CaptureFixture[str]) -> None:

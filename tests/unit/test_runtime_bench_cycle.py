@@ -11,8 +11,8 @@ import json
 
 import pytest
 
-from controller.bench import cycle
 from controller.runtime.scheduler import TaskContext
+from harness.bench import cycle
 
 
 def test_body_sends_sync_and_rpdos_and_reads_the_answers_back() -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.vision.bundle import (
+from drivers.cameras.bundle import (
     BundleError,
     BundleMeta,
     CaptureBundle,

@@ -10,12 +10,8 @@ import numpy as np
 import pytest
 
 from controller.vision import calibrate_cli
-from controller.vision.calibration import (
-    Calibration,
-    CalibrationError,
-    board_on_belt_points,
-    board_pose_in_machine,
-)
+from controller.vision.calibration import board_on_belt_points, board_pose_in_machine
+from drivers.cameras.model import Calibration, CalibrationError
 from sim_hw.scene import CameraRig, render_board_view
 from sim_hw.scene.board import write_calibration_set
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from controller.goals import InspectionStatus, Treatment
-from controller.vision.bundle import CaptureBundle
 from controller.vision.defects import Candidate
 from controller.vision.model3d import SurfaceModel, fit_surface
 from controller.vision.pipeline import VisionPipeline, VisionSettings, default_settings
+from drivers.cameras.bundle import CaptureBundle
 from sim_hw.objects import DefectMix, DefectSpec, ProductRange, TuberSpec, generate_objects
 from sim_hw.scene import CameraRig, GroundTruth, render_scene
 

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from controller.goals import InspectionStatus, ObjectInspection
-from controller.vision.bundle import save_bundle
 from controller.vision.pipeline import default_settings
 from controller.vision.worker import VisionWorker
+from drivers.cameras.bundle import save_bundle
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.scene import CameraRig, render_scene
 

@@ -1,0 +1,1 @@
+"""Camera devices: the camera model and calibration file, the capture bundle."""

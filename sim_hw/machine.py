@@ -1,0 +1,305 @@
+"""The plant's own reading of the machine drawing (``config/cell.yaml``).
+
+Real field devices are set up from the machine's drawing, not from the controller's
+configuration: the drives know their node ids, the I/O module its wiring, the belt
+its encoder. sim_hw does the same. It reads the keys of the cell file that describe
+the plant (the bus, the nodes and their EDS files, the axes' scaling and offsets,
+the belt's scaling, the I/O wiring, where the light barrier, the cameras and the
+diverter are) with its own code, into its own objects, and ignores the rest (the
+controller checks the whole file strictly). A missing or malformed key is an error
+that names the file and the key.
+
+:class:`PlantSettings` is what :class:`~sim_hw.plant.SimPlant` needs; the objects
+:func:`load_machine` returns satisfy it, and so do the controller's typed cell
+objects, which the lockstep harness hands over as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import yaml
+
+from drivers.config import BusInterface, IoSettings, NodeRole, NodeSettings
+
+
+class MachineFileError(ValueError):
+    """The cell file lacks a key the plant needs, or holds a value of the wrong kind."""
+
+
+class PlantAxis(Protocol):
+    @property
+    def node(self) -> str: ...
+    @property
+    def counts_per_mm(self) -> float: ...
+    @property
+    def offset_mm(self) -> float: ...
+    @property
+    def max_velocity_mm_s(self) -> float: ...
+    @property
+    def max_acceleration_mm_s2(self) -> float: ...
+    @property
+    def park_mm(self) -> float: ...
+
+
+class PlantBelt(Protocol):
+    @property
+    def encoder_counts_per_mm(self) -> float: ...
+    @property
+    def drive_counts_per_mm(self) -> float: ...
+
+
+class PlantLayout(Protocol):
+    @property
+    def light_barrier_height_mm(self) -> float: ...
+    @property
+    def camera_x_mm(self) -> float: ...
+    @property
+    def diverter_x_mm(self) -> float | None: ...
+
+
+class PlantCameras(Protocol):
+    @property
+    def trigger_delay_us(self) -> int: ...
+
+
+class PlantSettings(Protocol):
+    """What the simulated plant needs of the machine."""
+
+    @property
+    def nodes(self) -> Sequence[NodeSettings]: ...
+    @property
+    def axes(self) -> Mapping[str, PlantAxis]: ...
+    @property
+    def belt(self) -> PlantBelt: ...
+    @property
+    def io(self) -> IoSettings: ...
+    @property
+    def layout(self) -> PlantLayout: ...
+    @property
+    def cameras(self) -> PlantCameras: ...
+
+    def resolve(self, relative: str) -> Path: ...
+
+
+@dataclass(frozen=True)
+class Bus:
+    interface: BusInterface
+    channel: str
+    bitrate: int = 1_000_000
+    fd: bool = False
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Node:
+    name: str
+    node_id: int
+    role: NodeRole
+    eds: str
+
+
+@dataclass(frozen=True)
+class Axis:
+    node: str
+    counts_per_mm: float
+    offset_mm: float = 0.0
+    max_velocity_mm_s: float = 1000.0
+    max_acceleration_mm_s2: float = 10_000.0
+    park_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class Belt:
+    encoder_counts_per_mm: float
+    drive_counts_per_mm: float
+
+
+@dataclass(frozen=True)
+class Layout:
+    light_barrier_height_mm: float = 10.0
+    camera_x_mm: float = 50.0
+    diverter_x_mm: float | None = None
+
+
+@dataclass(frozen=True)
+class Cameras:
+    trigger_delay_us: int = 200
+
+
+@dataclass(frozen=True)
+class Inputs:
+    light_barrier: int = 0
+    estop_ok: int = 1
+    guard_closed: int = 2
+    light_barrier_active_high: bool = True
+
+
+@dataclass(frozen=True)
+class Outputs:
+    raking_led: int
+    camera_trigger: int = 0
+    laser: int = 1
+    led: int = 2
+    water_jet: int = 3
+    spindle: int = 4
+    diverter: int | None = None
+
+
+@dataclass(frozen=True)
+class Io:
+    node: str
+    outputs: Outputs
+    inputs: Inputs = field(default_factory=Inputs)
+
+
+@dataclass(frozen=True)
+class Machine:
+    """The plant as the cell file draws it."""
+
+    bus: Bus
+    nodes: tuple[Node, ...]
+    axes: Mapping[str, Axis]
+    belt: Belt
+    io: Io
+    layout: Layout
+    cameras: Cameras
+    base_dir: str
+
+    def resolve(self, relative: str) -> Path:
+        p = Path(relative)
+        return p if p.is_absolute() else Path(self.base_dir) / p
+
+
+def project_root(cell_file: Path) -> Path:
+    """Relative paths in the cell file are relative to the folder holding ``config/``."""
+    parent = cell_file.resolve().parent
+    for cand in (parent, *parent.parents):
+        if cand.name == "config":
+            return cand.parent
+    return parent
+
+
+class _Reader:
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def section(self, doc: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
+        v = doc.get(key, {})
+        if not isinstance(v, Mapping):
+            raise MachineFileError(f"{self.name}: {where}{key} must be a mapping")
+        return v
+
+    def value(
+        self, doc: Mapping[str, Any], key: str, where: str, kind: type, default: Any = ...
+    ) -> Any:
+        if key not in doc:
+            if default is ...:
+                raise MachineFileError(f"{self.name}: {where}{key} is missing (the plant needs it)")
+            return default
+        v = doc[key]
+        if v is None and default is None:
+            return None
+        ok = isinstance(v, kind) and not (kind is not bool and isinstance(v, bool))
+        if kind is float and isinstance(v, int) and not isinstance(v, bool):
+            return float(v)
+        if not ok:
+            raise MachineFileError(f"{self.name}: {where}{key} = {v!r}: must be a {kind.__name__}")
+        return v
+
+    def fill(self, cls: type, doc: Mapping[str, Any], where: str) -> Any:
+        """An instance of the dataclass ``cls`` from the keys of ``doc`` it has."""
+        kinds = {"int": int, "float": float, "str": str, "bool": bool}
+        args: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            type_name = str(f.type).split(" |")[0]
+            kind = kinds.get(type_name)
+            if kind is None:
+                continue
+            default: Any = ...
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            args[f.name] = self.value(doc, f.name, where, kind, default)
+        return cls(**args)
+
+
+def load_machine(path: str | Path) -> Machine:
+    """Read the plant's part of a cell file; raise :class:`MachineFileError` naming the key."""
+    p = Path(path)
+    r = _Reader(str(path))
+    try:
+        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError) as exc:
+        raise MachineFileError(f"{path}: cannot read: {exc}") from exc
+    if not isinstance(doc, Mapping):
+        raise MachineFileError(f"{path}: must be a mapping")
+    bus_doc = r.section(doc, "bus", "")
+    try:
+        interface = BusInterface(r.value(bus_doc, "interface", "bus.", str))
+    except ValueError as exc:
+        raise MachineFileError(f"{path}: bus.interface: {exc}") from exc
+    opts = r.section(bus_doc, "options", "bus.")
+    bus = Bus(
+        interface,
+        r.value(bus_doc, "channel", "bus.", str),
+        r.value(bus_doc, "bitrate", "bus.", int, 1_000_000),
+        r.value(bus_doc, "fd", "bus.", bool, False),
+        dict(opts),
+    )
+    nodes_doc = doc.get("nodes")
+    if not isinstance(nodes_doc, list) or not nodes_doc:
+        raise MachineFileError(f"{path}: nodes must be a non-empty list")
+    nodes = []
+    for i, nd in enumerate(nodes_doc):
+        where = f"nodes[{i}]."
+        if not isinstance(nd, Mapping):
+            raise MachineFileError(f"{path}: nodes[{i}] must be a mapping")
+        try:
+            role = NodeRole(r.value(nd, "role", where, str))
+        except ValueError as exc:
+            raise MachineFileError(f"{path}: {where}role: {exc}") from exc
+        nodes.append(
+            Node(
+                r.value(nd, "name", where, str),
+                r.value(nd, "node_id", where, int),
+                role,
+                r.value(nd, "eds", where, str),
+            )
+        )
+    axes_doc = r.section(doc, "axes", "")
+    axes = {
+        str(name): r.fill(Axis, r.section(axes_doc, name, "axes."), f"axes.{name}.")
+        for name in axes_doc
+    }
+    io_doc = r.section(doc, "io", "")
+    io = Io(
+        r.value(io_doc, "node", "io.", str),
+        r.fill(Outputs, r.section(io_doc, "outputs", "io."), "io.outputs."),
+        r.fill(Inputs, r.section(io_doc, "inputs", "io."), "io.inputs."),
+    )
+    return Machine(
+        bus=bus,
+        nodes=tuple(nodes),
+        axes=axes,
+        belt=r.fill(Belt, r.section(doc, "belt", ""), "belt."),
+        io=io,
+        layout=r.fill(Layout, r.section(doc, "layout", ""), "layout."),
+        cameras=r.fill(Cameras, r.section(doc, "cameras", ""), "cameras."),
+        base_dir=str(project_root(p)),
+    )
+
+
+def with_bus(machine: Machine, interface: str | None, channel: str | None) -> Machine:
+    """The machine with its bus interface and/or channel replaced (command line)."""
+    if not interface and not channel:
+        return machine
+    bus = dataclasses.replace(
+        machine.bus,
+        interface=BusInterface(interface) if interface else machine.bus.interface,
+        channel=channel or machine.bus.channel,
+    )
+    return dataclasses.replace(machine, bus=bus)
