@@ -1,0 +1,47 @@
+"""Cameras: one interface (:mod:`drivers.cameras.interface`) and its backends.
+
+``aravis`` (:mod:`drivers.cameras.aravis`): GigE Vision / USB3 Vision through Aravis,
+imported only when used (it needs PyGObject and Aravis's introspection data).
+"""
+
+from drivers.cameras.interface import (
+    BackendUnavailableError,
+    Camera,
+    CameraConfigError,
+    CameraDisconnectedError,
+    CameraError,
+    CameraNotFoundError,
+    CameraSettings,
+    CameraStats,
+    CameraTimeoutError,
+    FailedFrame,
+    Frame,
+    FrameLostError,
+    FrameSource,
+    PixelFormat,
+    RawFrame,
+    TriggerMode,
+    TriggerRecord,
+    to_image,
+)
+
+__all__ = [
+    "BackendUnavailableError",
+    "Camera",
+    "CameraConfigError",
+    "CameraDisconnectedError",
+    "CameraError",
+    "CameraNotFoundError",
+    "CameraSettings",
+    "CameraStats",
+    "CameraTimeoutError",
+    "FailedFrame",
+    "Frame",
+    "FrameLostError",
+    "FrameSource",
+    "PixelFormat",
+    "RawFrame",
+    "TriggerMode",
+    "TriggerRecord",
+    "to_image",
+]
