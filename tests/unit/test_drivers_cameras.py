@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections import deque
 
 import cv2
@@ -256,3 +258,21 @@ def test_pixel_formats() -> None:
     with pytest.raises(ValueError, match="need 24"):
         to_image(b"\0" * 10, w, h, PixelFormat.MONO8)
     assert cv2.COLOR_BayerRGGB2BGR == cv2.COLOR_BayerBG2BGR  # OpenCV's naming is shifted
+
+
+def test_aravis_backend_is_imported_lazily_and_says_what_to_install() -> None:
+    code = (
+        "import sys\n"
+        "import drivers.cameras.aravis as arv\n"
+        "assert 'gi' not in sys.modules, 'gi imported at module load'\n"
+        "sys.modules['gi'] = None  # as if PyGObject were not installed\n"
+        "try:\n"
+        "    arv.AravisSource('127.0.0.1')\n"
+        "except arv.BackendUnavailableError as exc:\n"
+        "    print(exc)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert "camera aravis: the Aravis backend needs PyGObject" in out.stdout
+    assert "gir1.2-aravis-0.8" in out.stdout and "pip install -e '.[cameras]'" in out.stdout
