@@ -23,7 +23,7 @@ import pytest
 
 from tests.hil.conftest import PYTHON, ROOT, HilNamespace
 
-pytestmark = pytest.mark.hil
+pytestmark = [pytest.mark.hil, pytest.mark.timeout(90)]
 
 FAKE_CAMERA = "arv-fake-gv-camera-0.8"
 ADDRESS = "127.0.0.1"
