@@ -75,8 +75,46 @@ PLANT_PRIORITY = 31
 BOOT_DELAY_NS = 100_000_000
 TAIL_MM = 150.0  # run on until the last object is this far past the window end
 MAX_SIM_S_PER_OBJECT = 6.0
-STUCK_STATES = frozenset({CellState.FAULT, CellState.ESTOP, CellState.STOPPED})
+STUCK_STATES = frozenset({CellState.ABORTED})
 STUCK_STOP_S = 3.0
+
+
+class Operator:
+    """The person at the panel of a simulated run.
+
+    At the start of the shift, and whenever the cell is Stopped, it presses Reset and,
+    once the cell is Idle, Start: the cell never starts by itself. After an abort it
+    does nothing until :meth:`recover` (Clear; then Reset and Start again), and after
+    :meth:`stop` nothing at all. Deterministic: it acts on the state each scan sees.
+    """
+
+    def __init__(self, ctrl: Callable[[], CellController]) -> None:
+        self._ctrl = ctrl
+        self.produce = True
+
+    @property
+    def ctrl(self) -> CellController:
+        return self._ctrl()
+
+    def scan(self) -> None:
+        if not self.produce:
+            return
+        st = self.ctrl.sm.state
+        if st is CellState.STOPPED:
+            self.ctrl.request_reset()
+        elif st is CellState.IDLE:
+            self.ctrl.request_start()
+
+    def recover(self) -> str:
+        """Clear an abort; the cell then resets and starts again. The refusal, if any."""
+        refused = self.ctrl.request_clear()
+        if not refused:
+            self.produce = True
+        return refused
+
+    def stop(self) -> str:
+        self.produce = False
+        return self.ctrl.request_stop()
 
 
 @dataclass
@@ -292,6 +330,7 @@ class LockstepRun:
         self.link = CameraLink(self.oracle)
         self.planner = InlinePlanService()
         self.ctrl = CellController(cell, recipe, self.link, self.planner, self.link.on_capture)
+        self.operator = Operator(lambda: self.ctrl)
         self.adapter = InputAdapter(cell)
         self.builder = CommandBuilder(cell)
         self.log = CycleLog()
@@ -330,6 +369,8 @@ class LockstepRun:
                 self._housekeeping,
             )
         )
+        self.time_limit_s: float | None = None
+        """End the run after this much simulated time (default: from the objects)."""
         self.after_plant_step: list[Callable[[], None]] = []
         """Called after every plant step (tests watch the truth with these)."""
         self._t0_ns = 0
@@ -367,6 +408,7 @@ class LockstepRun:
         faults = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in drained) if drained else ()
         inp = self.adapter(img, faults)
         self.oracle.now_s = inp.t_s
+        self.operator.scan()
         out = self.ctrl.update(inp)
         self.master.write(self.builder(out), ctx.now_ns)
         self._probe(inp.t_s)
@@ -456,6 +498,8 @@ class LockstepRun:
             self._last_d + lay.window_end_x_mm + TAIL_MM + self.recipe.product_size.length_mm[1]
         )
         max_s = MAX_SIM_S_PER_OBJECT * max(1, len(self.specs)) + 10.0
+        if self.time_limit_s is not None:
+            max_s = self.time_limit_s
         last_frac = -1.0
         ticks = 0
         plant, clock, t0_ns = self.plant, self.clock, self._t0_ns

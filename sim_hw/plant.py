@@ -206,6 +206,8 @@ class SimPlant:
         self._d_sorted = [p.d_mm for p in self.placed]
         self.estop_ok = True
         self.guard_closed = True
+        self.wired_inputs = 0
+        """Other input bits set by hand (push buttons, a downstream-blocked signal)."""
         self.barrier_stuck: bool | None = None
         self.barrier_chatter_ns = 0
         self.outputs = 0
@@ -466,6 +468,7 @@ class SimPlant:
             (int(beam) << ins.light_barrier)
             | (int(self.estop_ok) << ins.estop_ok)
             | (int(self.guard_closed) << ins.guard_closed)
+            | self.wired_inputs
         )
 
     def _bit(self, value: int, bit: int) -> bool:
@@ -590,6 +593,16 @@ class SimPlant:
     def open_guard(self, opened: bool = True) -> None:
         """Open (or close) the guard door input."""
         self.guard_closed = not opened
+
+    def set_input(self, bit: int, on: bool) -> None:
+        """Set (or clear) input bit ``bit`` of the I/O module (0..7): a push button or
+        a signal from the line that the cell file wires there."""
+        if not 0 <= bit <= 7:
+            raise ValueError(f"input bit {bit} is not 0..7")
+        if on:
+            self.wired_inputs |= 1 << bit
+        else:
+            self.wired_inputs &= ~(1 << bit)
 
     def send_error_frames(self, count: int = 1) -> None:
         """Put ``count`` error frames on the bus now."""

@@ -8,12 +8,20 @@ state. Slow work (vision, planning, records) happens elsewhere; results arrive
 through sources it polls (``inspections.poll()``, ``planner.poll()``), and what it
 did leaves as :class:`CellEvent` records in ``events`` for the host to drain.
 
-States (see :mod:`controller.cell.statemachine`): STARTUP brings the drives to
-operation enabled and the belt to speed and takes the tool's absolute position;
-WAIT parks the tool at the upstream end of the window; APPROACH follows the planned
-corner points to the goal's offset point while tracking the belt; PROCESS runs the
-treatment relative to the object; NEXT picks the next defect or goes back to WAIT;
-STOPPING, STOPPED, FAULT and ESTOP are the safe states.
+States follow PackML (see :mod:`controller.cell.statemachine` and the state diagram
+in docs/operations.md). The cell starts STOPPED with the drives disabled and the belt
+still; nothing moves before a Start. Reset (STOPPED -> RESETTING -> IDLE) resets the
+drives' faults and leaves them disabled; Start (IDLE -> STARTING) brings the drives to
+operation enabled, the belt to the mode's speed, takes the tool's absolute position
+and parks it. Execute is WAIT (tool parked at the upstream end of the window),
+APPROACH (the planned corner points to the goal's offset point, tracking the belt),
+PROCESS (the treatment relative to the object) and NEXT (the next defect, or back to
+WAIT). Hold stops the belt and parks the tool (HOLDING -> HELD); Suspended is the
+starved or blocked line. Stop (STOPPING -> STOPPED) brakes the axes from their
+commanded motion and disables the drives. Abort (e-stop, guard door, any fault; ->
+ABORTING -> ABORTED) stops the same way (a quick stop on the e-stop) with every
+actuator in its safe state; Clear (CLEARING -> STOPPED) resets the drives' faults
+once the cause is gone. A reset never resumes production by itself.
 """
 
 from __future__ import annotations
@@ -30,11 +38,14 @@ from controller.cell.planner_service import PlanRequest, PlanResult
 from controller.cell.selection import DefectTask, TaskStatus, Window, select
 from controller.cell.sequencer import CameraSequencer, CaptureRecord, SequencerSettings
 from controller.cell.statemachine import (
-    ANY_OPERATING,
+    ABORTABLE,
+    EXECUTE,
+    STOPPABLE,
     CellState,
     StateMachine,
     Transition,
     TransitionLog,
+    UnitMode,
 )
 from controller.cell.tracking import ObjectTracker, TrackedObject, TrackEvent, TrackingSettings
 from controller.configuration.cell import CellConfig
@@ -50,13 +61,56 @@ from controller.motion.treatment import (
 
 STARTUP_TIMEOUT_S = 10.0
 FAULT_RESET_TIMEOUT_S = 0.1  # a drive still in FAULT this long after the reset: cause persists
+ABORT_TIMEOUT_S = 2.0
+"""ABORTING gives up waiting for the axes and the belt to come to rest after this long
+(a drive in FAULT stops on its own; the cell disables what it can)."""
+START_BUTTON_EDGE: Final = True
+OUTSIDE_LIMITS_SPEED_FRACTION: Final = 0.1
+"""An axis that starts outside its soft limits is brought in at this fraction of v_max."""
 BELT_AT_SPEED_FRACTION = 0.95
 ARRIVAL_TOLERANCE_MM = 0.05
 PRE_GOAL_MM = 10.0
 """The planner's goal lies this far back from the defect goal along the approach line;
 the last leg is straight along the treatment direction, which the tool follows anyway."""
-RUNNING_STATES = frozenset({CellState.WAIT, CellState.APPROACH, CellState.PROCESS, CellState.NEXT})
-"""States in which the cell is producing (start-up and the safe states excluded)."""
+RUNNING_STATES = frozenset(
+    {
+        CellState.STARTING,
+        *EXECUTE,
+        CellState.HOLDING,
+        CellState.HELD,
+        CellState.UNHOLDING,
+        CellState.SUSPENDING,
+        CellState.SUSPENDED,
+        CellState.UNSUSPENDING,
+    }
+)
+"""States with the drives enabled under the cell's motion (a fault here aborts)."""
+CAPTURING_STATES = frozenset(
+    {
+        CellState.STARTING,
+        *EXECUTE,
+        CellState.HOLDING,
+        CellState.HELD,
+        CellState.UNHOLDING,
+        CellState.SUSPENDING,
+        CellState.SUSPENDED,
+        CellState.UNSUSPENDING,
+    }
+)
+"""States in which a new object is captured and inspected (in Production): the
+cameras fire by belt position, so an object that crosses the barrier while the belt
+ramps down for a hold is inspected too, and treated after the unhold."""
+DRIVES_OFF_STATES = frozenset(
+    {
+        CellState.STOPPED,
+        CellState.RESETTING,
+        CellState.IDLE,
+        CellState.ABORTED,
+        CellState.CLEARING,
+    }
+)
+"""States with the drives disabled and the belt still (or coasting to rest)."""
+ABORT_STATES = frozenset({CellState.ABORTING, CellState.ABORTED, CellState.CLEARING})
 TASK_SWEEP_SCANS = 64
 """Finished tasks leave the task list when an object leaves, or every this many scans."""
 CORNER_EDGE_MM = 25.0
@@ -78,16 +132,7 @@ DIVERTER_MARGIN_MM: Final = 10.0
 after its trailing edge (belt travel)."""
 MAX_LOST_SCANS_IN_TREATMENT: Final = 1
 """Scans a treatment may lose in a row and still count (beyond, it is stopped)."""
-MOVING_STATES: Final = frozenset(
-    {
-        CellState.STARTUP,
-        CellState.WAIT,
-        CellState.APPROACH,
-        CellState.PROCESS,
-        CellState.NEXT,
-        CellState.STOPPING,
-    }
-)
+MOVING_STATES: Final = frozenset({*RUNNING_STATES, CellState.STOPPING})
 """States in which the trajectory generator streams the setpoints."""
 
 
@@ -172,12 +217,30 @@ class CellController:
         self._v_filter = 0.0
         self._prev_s: float | None = None
         self.out = CellOutputs()
-        self._start_requested = True
+        self.mode = UnitMode.PRODUCTION
+        self._start_requested = False
         self._stop_requested = False
         self._reset_requested = False
+        self._clear_requested = False
+        self._hold_requested = False
+        self._unhold_requested = False
+        self._abort_requested = ""
+        self._mode_requested: UnitMode | None = None
+        self._jog_target: tuple[float, float, float] | None = None
+        self._buttons = (False, False)
+        self._last_object_t = 0.0
+        self._suspend_cause = ""
+        self.fault_code = ""
+        self._estop_abort = False
+        self._sent: list[float] | None = None
+        self._lost_now = 0
+        self._half_count = tuple(0.5 / cell.axes[n].counts_per_mm for n in ("x", "y", "z"))
+        self._regained = False
+        self.setpoints_limited = 0
         self._pending_recipe: Recipe | None = None
         self._belt_cmd = 0.0
         self._startup_started_t = 0.0
+        """When the current timed state (STARTING, RESETTING, ABORTING, CLEARING) began."""
         self._active: DefectTask | None = None
         self._treat: _Treatment | None = None
         self._plan_ticket = 0
@@ -228,7 +291,7 @@ class CellController:
         self.sequencer = CameraSequencer(
             self._sequencer_settings(recipe), self.period_s, self._captured, self._capture_skipped
         )
-        self.sm = StateMachine(CellState.STARTUP, self._table(), self._on_transition)
+        self.sm = StateMachine(CellState.STOPPED, self._table(), self._on_transition)
         self.transitions: deque[TransitionLog] = deque(maxlen=history)
 
     # ------------------------------------------------------------------ settings
@@ -255,24 +318,104 @@ class CellController:
     # ------------------------------------------------------------------ commands
 
     def request_start(self) -> str:
-        if self.sm.state is not CellState.STOPPED:
-            return f"cannot start in state {self.sm.state}"
+        """Start production (IDLE -> STARTING); refused with the reason elsewhere."""
+        st = self.sm.state
+        if st is not CellState.IDLE:
+            hint = " (reset first)" if st is CellState.STOPPED else ""
+            return f"cannot start in state {st}{hint}"
+        cause = self._start_blocked()
+        if cause:
+            return f"start refused: {cause}"
         self._start_requested = True
         return ""
 
     def request_stop(self) -> str:
+        st = self.sm.state
+        if st not in STOPPABLE:
+            return "" if st in (CellState.STOPPED, CellState.STOPPING) else f"cannot stop in {st}"
         self._stop_requested = True
         return ""
 
     def request_reset(self) -> str:
-        """Clear a fault or e-stop; refused (with the reason) while its cause persists."""
+        """Reset (STOPPED -> RESETTING -> IDLE); refused (with the reason) while a cause
+        of the last abort persists."""
         st = self.sm.state
-        if st not in (CellState.FAULT, CellState.ESTOP):
+        if st in (CellState.ABORTED, CellState.ABORTING):
+            return f"cannot reset in state {st}: clear first"
+        if st is not CellState.STOPPED:
             return f"nothing to reset in state {st}"
         cause = self._fault_cause_now()
         if cause:
             return f"reset refused: {cause}"
         self._reset_requested = True
+        return ""
+
+    def request_clear(self) -> str:
+        """Clear an abort (ABORTED -> CLEARING -> STOPPED); refused while its cause persists."""
+        st = self.sm.state
+        if st not in (CellState.ABORTED, CellState.ABORTING):
+            return f"nothing to clear in state {st}"
+        cause = self._fault_cause_now()
+        if cause:
+            return f"clear refused: {cause}"
+        if st is CellState.ABORTING:
+            return "clear refused: still aborting (axes and belt coming to rest)"
+        self._clear_requested = True
+        return ""
+
+    def request_abort(self, reason: str = "abort command") -> str:
+        if self.sm.state not in ABORTABLE:
+            return ""
+        self._abort_requested = reason or "abort command"
+        return ""
+
+    def request_hold(self) -> str:
+        if self.sm.state not in EXECUTE:
+            return f"cannot hold in state {self.sm.state}"
+        self._hold_requested = True
+        return ""
+
+    def request_unhold(self) -> str:
+        if self.sm.state is not CellState.HELD:
+            return f"cannot unhold in state {self.sm.state}"
+        cause = self._start_blocked()
+        if cause:
+            return f"unhold refused: {cause}"
+        self._unhold_requested = True
+        return ""
+
+    def request_mode(self, mode: UnitMode) -> str:
+        """Change the unit mode; only while STOPPED or IDLE (nothing moves)."""
+        if self.sm.state not in (CellState.STOPPED, CellState.IDLE):
+            return f"cannot change the unit mode in state {self.sm.state} (stop first)"
+        self._mode_requested = mode
+        return ""
+
+    def request_jog(self, axis: str, target_mm: float) -> str:
+        """Maintenance: move one axis (axis coordinates, mm) at the jog speed limit."""
+        if self.mode is not UnitMode.MAINTENANCE:
+            return f"jog needs unit mode MAINTENANCE (now {self.mode})"
+        if self.sm.state not in EXECUTE:
+            return f"cannot jog in state {self.sm.state} (start first)"
+        names = ("x", "y", "z")
+        if axis not in names:
+            return f"unknown axis {axis!r}: one of {', '.join(names)}"
+        k = names.index(axis)
+        a = self.cell.axes[axis]
+        if not (a.min_mm <= target_mm <= a.max_mm):
+            return f"axis {axis}: {target_mm} mm is outside its limits [{a.min_mm}, {a.max_mm}]"
+        base = self._jog_target if self._jog_target is not None else tuple(self.gen.target)
+        tgt = list(base)
+        tgt[k] = target_mm + a.offset_mm
+        self._jog_target = (tgt[0], tgt[1], tgt[2])
+        return ""
+
+    def request_home(self) -> str:
+        """Maintenance: move to the park position at the jog speed (the drives' absolute
+        encoders are the reference)."""
+        if self.mode is not UnitMode.MAINTENANCE or self.sm.state not in EXECUTE:
+            return "home needs unit mode MAINTENANCE in Execute"
+        self._jog_target = self.park_m
         return ""
 
     def request_recipe(self, recipe: Recipe) -> None:
@@ -303,6 +446,7 @@ class CellController:
 
     def _on_track(self, ev: TrackEvent, obj: TrackedObject | None, s_mm: float, text: str) -> None:
         if ev is TrackEvent.TRIGGERED and obj is not None:
+            self._last_object_t = self.t_s
             self._apply_pending_recipe(obj.object_id)
             obj.recipe = self.recipe.name
             entry = ObjectEntry(obj, self.recipe)
@@ -322,7 +466,9 @@ class CellController:
                 self._uninspected(
                     entry, "too_close: leading edge within min_spacing_mm of the previous"
                 )
-            elif self.sm.state in (CellState.STOPPED, CellState.FAULT, CellState.ESTOP):
+            elif self.mode is not UnitMode.PRODUCTION:
+                self._uninspected(entry, f"unit mode {self.mode}")
+            elif self.sm.state not in CAPTURING_STATES:
                 self._uninspected(entry, f"cell in {self.sm.state}")
             else:
                 self.sequencer.add(obj.object_id, obj.s0_mm, obj.s0_counts, obj.recipe)
@@ -515,9 +661,12 @@ class CellController:
         s = self.belt.s_mm
         while q and q[0][1] < s:
             q.popleft()
-        # Sorting goes on in FAULT (the belt runs down with objects on it), not in
-        # E-STOP (every output off).
-        self.out.diverter = state is not CellState.ESTOP and any(lo <= s <= hi for lo, hi, _ in q)
+        if state in ABORT_STATES:
+            # Aborting (e-stop, guard door, faults): the recipe's safe state.
+            self.out.diverter = self.recipe.sorting.divert_on_abort
+            return
+        # Sorting goes on while stopping or holding (the belt runs down with objects).
+        self.out.diverter = any(lo <= s <= hi for lo, hi, _ in q)
 
     def _miss(self, task: DefectTask, reason: str) -> None:
         task.status = TaskStatus.MISSED
@@ -542,15 +691,25 @@ class CellController:
 
     # ------------------------------------------------------------------ faults
 
+    def _start_blocked(self) -> str:
+        """Why the cell may not start (or unhold) now; empty when it may."""
+        cause = self._fault_cause_now()
+        if cause:
+            return cause
+        i = self._last_inputs
+        if i is not None and (i.axes_fault or i.belt_fault):
+            return "a drive is in fault (stop, then reset)"
+        return ""
+
     def _fault_cause_now(self) -> str:
         i = self._last_inputs
         if i is None:
             return ""
-        if self.sm.state is CellState.ESTOP and not i.estop_ok:
+        if not i.estop_ok and self._io_seen:
             return "e-stop chain still open"
         if not i.field_ok and not i.axes_fault:
             # A drive in FAULT is not a reason to refuse: only the fault reset that
-            # STARTUP sends can tell whether its cause is gone (see _drive_fault_persists).
+            # CLEARING and RESETTING send can tell whether its cause is gone.
             now = "; ".join(str(f) for f in i.faults[:3]) or self.fault_text
             return "field bus fault still present: " + now
         if self.tracker.stuck:
@@ -563,54 +722,53 @@ class CellController:
 
     def _table(self) -> list[Transition]:
         return [
-            Transition(ANY_OPERATING, CellState.ESTOP, "e-stop chain open", self._estop_open),
+            Transition(ABORTABLE, CellState.ABORTING, "e-stop chain open", self._estop_open),
+            Transition(ABORTABLE, CellState.ABORTING, "fault", lambda: bool(self.fault_text)),
             Transition(
-                CellState.STOPPING,
-                CellState.ESTOP,
-                "e-stop chain open",
-                lambda: not self._inp.estop_ok,
+                ABORTABLE, CellState.ABORTING, "abort command", lambda: bool(self._abort_requested)
+            ),
+            Transition(
+                STOPPABLE, CellState.STOPPING, "stop requested", lambda: self._stop_requested
             ),
             Transition(
                 CellState.STOPPED,
-                CellState.ESTOP,
-                "e-stop chain open",
-                lambda: not self._inp.estop_ok,
+                CellState.RESETTING,
+                "reset requested",
+                lambda: self._reset_requested,
             ),
             Transition(
-                CellState.FAULT,
-                CellState.ESTOP,
-                "e-stop chain open",
-                lambda: not self._inp.estop_ok,
-            ),
-            Transition(ANY_OPERATING, CellState.FAULT, "fault", lambda: bool(self.fault_text)),
-            Transition(CellState.STOPPING, CellState.FAULT, "fault", lambda: bool(self.fault_text)),
-            Transition(
-                ANY_OPERATING, CellState.STOPPING, "stop requested", lambda: self._stop_requested
+                CellState.RESETTING,
+                CellState.ABORTING,
+                "drive fault persists after fault reset",
+                self._drive_fault_persists,
             ),
             Transition(
-                CellState.STARTUP,
+                CellState.RESETTING, CellState.IDLE, "drives ready, belt still", self._reset_done
+            ),
+            Transition(
+                CellState.IDLE, CellState.STARTING, "start requested", lambda: self._start_requested
+            ),
+            Transition(
+                CellState.STARTING,
                 CellState.WAIT,
                 "drives enabled, belt at speed",
                 self._startup_done,
             ),
             Transition(
-                CellState.STARTUP,
-                CellState.FAULT,
-                "drive fault persists after fault reset",
-                self._drive_fault_persists,
-            ),
-            Transition(
-                CellState.STARTUP,
-                CellState.FAULT,
+                CellState.STARTING,
+                CellState.ABORTING,
                 "start-up timed out",
                 lambda: self.t_s - self._startup_started_t > STARTUP_TIMEOUT_S,
             ),
+            Transition(EXECUTE, CellState.HOLDING, "hold requested", lambda: self._hold_requested),
             Transition(
                 CellState.WAIT,
                 CellState.APPROACH,
                 "defect chosen, path planned",
                 self._approach_ready,
             ),
+            Transition(CellState.WAIT, CellState.SUSPENDING, "downstream blocked", self._blocked),
+            Transition(CellState.WAIT, CellState.SUSPENDING, "starved: no object", self._starved),
             Transition(
                 CellState.APPROACH, CellState.PROCESS, "at the goal, tracking", self._arrived
             ),
@@ -626,16 +784,48 @@ class CellController:
             ),
             Transition(CellState.NEXT, CellState.WAIT, "nothing left in reach", self._nothing_next),
             Transition(
+                CellState.HOLDING, CellState.HELD, "tool at rest, belt still", self._stopped
+            ),
+            Transition(
+                CellState.HELD,
+                CellState.UNHOLDING,
+                "unhold requested",
+                lambda: self._unhold_requested,
+            ),
+            Transition(CellState.UNHOLDING, CellState.WAIT, "belt at speed", self._belt_at_speed),
+            Transition(CellState.SUSPENDING, CellState.SUSPENDED, "tool parked", self._suspended),
+            Transition(
+                CellState.SUSPENDED, CellState.UNSUSPENDING, "downstream free", self._unblocked
+            ),
+            Transition(CellState.SUSPENDED, CellState.UNSUSPENDING, "object arrived", self._fed),
+            Transition(
+                CellState.UNSUSPENDING, CellState.WAIT, "belt at speed", self._belt_at_speed
+            ),
+            Transition(
                 CellState.STOPPING, CellState.STOPPED, "axes at rest, belt stopped", self._stopped
             ),
             Transition(
-                CellState.STOPPED,
-                CellState.STARTUP,
-                "start requested",
-                lambda: self._start_requested,
+                CellState.ABORTING, CellState.ABORTED, "axes at rest, belt stopped", self._stopped
             ),
-            Transition(CellState.FAULT, CellState.STARTUP, "reset", lambda: self._reset_requested),
-            Transition(CellState.ESTOP, CellState.STARTUP, "reset", lambda: self._reset_requested),
+            Transition(
+                CellState.ABORTING,
+                CellState.ABORTED,
+                "stop timed out: drives left to their own stop",
+                lambda: self.t_s - self._startup_started_t > ABORT_TIMEOUT_S,
+            ),
+            Transition(
+                CellState.ABORTED,
+                CellState.CLEARING,
+                "clear requested",
+                lambda: self._clear_requested,
+            ),
+            Transition(
+                CellState.CLEARING,
+                CellState.ABORTED,
+                "drive fault persists after fault reset",
+                self._drive_fault_persists,
+            ),
+            Transition(CellState.CLEARING, CellState.STOPPED, "faults cleared", self._reset_done),
         ]
 
     # ------------------------------------------------------------------ guards
@@ -650,25 +840,81 @@ class CellController:
         # Before the I/O module has reported once, its inputs mean nothing.
         if i.io_online:
             self._io_seen = True
-        if self.sm.state is CellState.STARTUP and not self._io_seen:
+        if not self._io_seen:
             return False
         return not i.estop_ok
 
     def _drive_fault_persists(self) -> bool:
-        if self._inp.axes_fault and self.t_s - self._startup_started_t > FAULT_RESET_TIMEOUT_S:
-            self.fault_text = "axis drive still in fault after fault reset: its cause persists"
+        i = self._inp
+        if (i.axes_fault or i.belt_fault) and (
+            self.t_s - self._startup_started_t > FAULT_RESET_TIMEOUT_S
+        ):
+            self._set_fault(
+                "reset_failed", "drive still in fault after fault reset: its cause persists"
+            )
             return True
         return False
 
-    def _startup_done(self) -> bool:
+    def _reset_done(self) -> bool:
         i = self._inp
-        speed = self.recipe.belt.speed_mm_s
         return (
-            i.axes_enabled
-            and i.belt_enabled
-            and i.belt_v_mm_s >= BELT_AT_SPEED_FRACTION * speed
-            and self._homed
+            not i.axes_fault
+            and not i.belt_fault
+            and abs(i.belt_v_mm_s) < 1.0
+            and self.t_s - self._startup_started_t >= FAULT_RESET_TIMEOUT_S / 2
         )
+
+    def _mode_belt_speed(self) -> float:
+        if self.mode is UnitMode.MAINTENANCE:
+            return 0.0
+        if self.mode is UnitMode.MANUAL:
+            return min(self.cell.modes.cleaning_speed_mm_s, self.cell.belt.max_speed_mm_s)
+        return self.recipe.belt.speed_mm_s
+
+    def _target_belt_speed(self, state: CellState) -> float:
+        if state in (CellState.STARTING, *EXECUTE, CellState.UNHOLDING, CellState.UNSUSPENDING):
+            return self._mode_belt_speed()
+        if state in (CellState.SUSPENDING, CellState.SUSPENDED):
+            return 0.0 if self._suspend_cause == "blocked" else self._mode_belt_speed()
+        return 0.0
+
+    def _belt_at_speed(self) -> bool:
+        i = self._inp
+        speed = self._mode_belt_speed()
+        if speed <= 0.0:
+            return True
+        return i.belt_enabled and i.belt_v_mm_s >= BELT_AT_SPEED_FRACTION * speed
+
+    def _startup_done(self) -> bool:
+        return self._inp.axes_enabled and self._homed and self._belt_at_speed()
+
+    def _blocked(self) -> bool:
+        if self._inp.downstream_blocked and self.mode is UnitMode.PRODUCTION:
+            self._suspend_cause = "blocked"
+            return True
+        return False
+
+    def _starved(self) -> bool:
+        if (
+            self.mode is UnitMode.PRODUCTION
+            and not self.objects
+            and self.t_s - max(self._last_object_t, self.sm.entered_t_s)
+            > self.cell.modes.starved_after_s
+        ):
+            self._suspend_cause = "starved"
+            return True
+        return False
+
+    def _suspended(self) -> bool:
+        return self.gen.finished and (
+            self._suspend_cause != "blocked" or abs(self._inp.belt_v_mm_s) < 1.0
+        )
+
+    def _unblocked(self) -> bool:
+        return self._suspend_cause == "blocked" and not self._inp.downstream_blocked
+
+    def _fed(self) -> bool:
+        return self._suspend_cause == "starved" and bool(self.objects)
 
     def _approach_ready(self) -> bool:
         return bool(self._corners) and self._active is not None
@@ -694,6 +940,8 @@ class CellController:
     def update(self, inp: CellInputs) -> CellOutputs:
         """One scan. Never raises for bad input; faults become state."""
         self._last_inputs = inp
+        self._buttons_pressed(inp)
+        pending = self._requests()
         lost = 0
         if self.cycle:
             # Scan slots that did not run (the scheduler skipped them): no SYNC and no
@@ -718,14 +966,118 @@ class CellController:
             self._enter(prev, state)
         self._act(state)
         out = self.out
-        out.camera_trigger = lights.trigger
-        out.laser = lights.laser
-        out.led = lights.led
-        out.raking_led = lights.raking
+        self._limit_setpoint(state, inp)
+        if state in ABORT_STATES:
+            # Every actuator in its safe state: no trigger, laser and lights off.
+            out.camera_trigger = out.laser = out.led = out.raking_led = False
+        else:
+            out.camera_trigger = lights.trigger
+            out.laser = lights.laser
+            out.led = lights.led
+            out.raking_led = lights.raking
         self._drive_diverter(state)
-        self._start_requested = False
-        self._reset_requested = False
+        self._consume(pending)
+        if self._mode_requested is not None and state in (CellState.STOPPED, CellState.IDLE):
+            old, self.mode = self.mode, self._mode_requested
+            self._mode_requested = None
+            self._emit("mode_changed", f"{old} -> {self.mode}", mode=str(self.mode))
         return out
+
+    # ------------------------------------------------------------------ requests
+
+    def _requests(self) -> tuple[bool, bool, bool, bool, bool, bool, str]:
+        """The one-shot requests as this scan's step sees them."""
+        return (
+            self._start_requested,
+            self._stop_requested,
+            self._reset_requested,
+            self._clear_requested,
+            self._hold_requested,
+            self._unhold_requested,
+            self._abort_requested,
+        )
+
+    def _consume(self, seen: tuple[bool, bool, bool, bool, bool, bool, str]) -> None:
+        """Drop the requests this scan saw (taken or not applicable); a request made
+        after the scan began waits for the next one."""
+        start, stop, reset, clear, hold, unhold, abort = seen
+        if start:
+            self._start_requested = False
+        if stop:
+            self._stop_requested = False
+        if reset:
+            self._reset_requested = False
+        if clear:
+            self._clear_requested = False
+        if hold:
+            self._hold_requested = False
+        if unhold:
+            self._unhold_requested = False
+        if abort:
+            self._abort_requested = ""
+
+    def _buttons_pressed(self, inp: CellInputs) -> None:
+        """The I/O module's push buttons, on their rising edges: Start resets a stopped
+        cell, starts an idle one and unholds a held one; Stop stops."""
+        start_was, stop_was = self._buttons
+        self._buttons = (inp.start_button, inp.stop_button)
+        if inp.stop_button and not stop_was:
+            self._button("stop", self.request_stop())
+        if inp.start_button and not start_was:
+            st = self.sm.state
+            if st is CellState.STOPPED:
+                self._button("start (reset)", self.request_reset())
+            elif st is CellState.HELD:
+                self._button("start (unhold)", self.request_unhold())
+            else:
+                self._button("start", self.request_start())
+
+    def _button(self, name: str, refused: str) -> None:
+        self._emit("command", refused or "accepted", command=name, source="io", ok=not refused)
+
+    def _limit_setpoint(self, state: CellState, inp: CellInputs) -> None:
+        """The last guard on what goes to the drives: no axis setpoint steps further than
+        ``v_max`` covers since the last one sent (one period, more after lost scans),
+        and none leaves the soft limits (an axis outside them may only come back in).
+        Whatever the generator did; a limited setpoint becomes the generator's state
+        and is counted (``setpoints_limited``, a ``setpoint_limited`` event)."""
+        out = self.out
+        sp = out.tool_setpoint_m
+        if (out.axes is not AxisCommand.ENABLE and out.axes is not AxisCommand.HALT) or (
+            self._sent is None
+        ):
+            self._sent = list(sp)
+            return
+        lim = self.limits
+        prev = self._sent
+        limited = False
+        # The slots since the last setpoint sent: one, or more after lost scans.
+        dt = (self._lost_now + 1) * self.period_s
+        self._lost_now = 0
+        for k in range(3):
+            # Half a count of slack: the generator runs at the limit exactly, up to
+            # rounding; an RPDO carries whole counts.
+            step = lim.velocity[k] * dt + self._half_count[k]
+            lo = min(lim.min_mm[k], prev[k])
+            hi = max(lim.max_mm[k], prev[k])
+            v = min(max(sp[k], prev[k] - step, lo), prev[k] + step, hi)
+            if v != sp[k]:
+                limited = True
+                sp[k] = v
+        if limited:
+            self.setpoints_limited += 1
+            if self.setpoints_limited == 1 or not self.setpoints_limited % 1000:
+                self._emit(
+                    "setpoint_limited",
+                    f"setpoint held to the axis limits in {state}",
+                    count=self.setpoints_limited,
+                )
+            vel = [(sp[k] - prev[k]) / dt for k in range(3)]
+            self.gen.position = list(sp)
+            self.gen.velocity = vel
+            self.gen.acceleration = [0.0, 0.0, 0.0]
+            out.tool_velocity_m = vel
+        self._sent = list(sp)
 
     def _belt_estimate(self, inp: CellInputs) -> None:
         self.belt.s_mm = inp.belt_s_mm
@@ -734,10 +1086,11 @@ class CellController:
     def _after_lost_scans(self, lost: int) -> None:
         """Continue after ``lost`` scans that did not run (no SYNC, no setpoint).
 
-        The trajectory goes on where it would be without the gap (in the object's
-        belt frame while tracking), so the drives see the motion they were following
-        continue rather than stop. A treatment that lost more than
-        :data:`MAX_LOST_SCANS_IN_TREATMENT` scans did not follow its object: it stops
+        No SYNC went out; the drives extrapolated their last setpoint step, and the
+        trajectory re-plans from where they are now
+        (:meth:`TrajectoryGenerator.resume_after_gap`), so no setpoint steps further
+        than the axis's velocity limit covers since the last one sent. A treatment that
+        lost more than :data:`MAX_LOST_SCANS_IN_TREATMENT` scans did not follow its object: it stops
         (jet and spindle off, back to the goal point off the surface) and its defect
         is recorded as missed, never finished blind.
         """
@@ -747,10 +1100,10 @@ class CellController:
         if lost > limit and not self.fault_text and self.sm.state in RUNNING_STATES:
             # Longer than the drives are required to bridge missing SYNCs: where they
             # are now is not where the motion would be. A controlled stop (FAULT).
-            self.fault_text = (
-                f"{lost} scans lost in a row (more than watchdog_sensitivity = {limit})"
+            self._set_fault(
+                "scans_lost",
+                f"{lost} scans lost in a row (more than watchdog_sensitivity = {limit})",
             )
-            self._emit("fault", self.fault_text)
             return
         tr = self._treat
         if tr is not None and lost > MAX_LOST_SCANS_IN_TREATMENT:
@@ -764,8 +1117,8 @@ class CellController:
         elif tr is not None and tr.kind is Treatment.WATER_JET:
             tr.step += lost  # the jet's path is indexed by scan
         if self.sm.state in MOVING_STATES and (tr is None or tr.kind is not Treatment.WATER_JET):
-            for _ in range(lost):
-                self.gen.step(self.belt)
+            self.gen.resume_after_gap(lost, self.belt)
+        self._lost_now = lost
 
     def _belt_position_lost(self, why: str) -> None:
         """The encoder failed: where the objects now in the cell are is unknown, so
@@ -774,134 +1127,174 @@ class CellController:
             entry.obj.flags.add("position_lost")
             self._uninspected(entry, f"belt position lost: {why}")
 
+    def _set_fault(self, code: str, text: str, **data: Any) -> None:
+        """The abort cause (the first one wins): a stable code and its text, as an
+        event the log writes at warning and the records keep."""
+        if self.fault_text:
+            return
+        self.fault_text = text
+        self.fault_code = code
+        self._emit("fault", text, code=code, **data)
+
     def _collect_faults(self, inp: CellInputs) -> None:
+        # Faults the drives report while the cell resets them are what the reset is
+        # for: RESETTING and CLEARING judge them by whether they persist.
+        quiet = self.sm.state in (CellState.STOPPED, CellState.RESETTING, CellState.CLEARING)
         for f in inp.faults:
             self.faults.append(f)
             self.fault_count += 1
-            if not self.fault_text and self.sm.state not in (CellState.STOPPED,):
+            if not self.fault_text and not quiet:
                 self.fault_text = str(f)
-            self._emit("fault", str(f), data_code=f.code)
+                self.fault_code = "field_device"
+            self._emit("fault", str(f), code="field_device", data_code=f.code)
             if f.device == self.cell.belt.encoder:
                 self._belt_position_lost(str(f))
         for text in inp.scheduler_faults:
-            if not self.fault_text:
-                self.fault_text = text
-            self._emit("fault", text)
+            self._set_fault("scheduler", text)
         running = self.sm.state in RUNNING_STATES
-        if not inp.guard_closed and self._io_seen and not self.fault_text and running:
-            # An open guard door stops the cell like a fault: axes halt, jet and
-            # spindle off; a reset is refused until the door is closed again.
-            self.fault_text = "guard door open"
-        if inp.axes_fault and not self.fault_text and running:
-            self.fault_text = "axis drive in fault"
-        if self.tracker.stuck and not self.fault_text and running:
-            self.fault_text = "light barrier stuck: objects cannot be tracked"
+        if not running:
+            return
+        if not inp.guard_closed and self._io_seen:
+            # An open guard door stops the cell like a fault: axes brake, jet and
+            # spindle off; clearing is refused until the door is closed again.
+            self._set_fault("guard_open", "guard door open")
+        if inp.axes_fault:
+            self._set_fault("drive_fault", "axis drive in fault")
+        if self.tracker.stuck:
+            self._set_fault("barrier_stuck", "light barrier stuck: objects cannot be tracked")
 
     def _enter(self, prev: CellState, state: CellState) -> None:
         out = self.out
-        if state in (CellState.FAULT, CellState.ESTOP, CellState.STOPPING):
+        if state in (CellState.ABORTING, CellState.STOPPING, CellState.HOLDING):
             out.water_jet = False
             out.spindle = False
             if self._active is not None:
-                reason = (
-                    "fault"
-                    if state is CellState.FAULT
-                    else ("e-stop" if state is CellState.ESTOP else "stop")
-                )
+                reason = {
+                    CellState.ABORTING: "abort",
+                    CellState.STOPPING: "stop",
+                    CellState.HOLDING: "hold",
+                }[state]
                 self._miss(self._active, f"interrupted by {reason}")
             self._active = None
             self._treat = None
             self._corners = []
             self._plan_wait = None
+            self._retracting = False
+        if state in (CellState.ABORTING, CellState.STOPPING):
             for t in self.tasks:
                 if t.status is TaskStatus.PENDING:
                     self._miss(t, f"cell in {state}")
-        if state is CellState.STOPPING:
-            self._stop_requested = False
             self.gen.brake()
-        if state is CellState.STARTUP:
+        if state is CellState.ABORTING:
             self._startup_started_t = self.t_s
-            self._homed = False
+            # The e-stop's quick stop holds for the whole abort, even if the chain
+            # closes again before the axes are at rest.
+            self._estop_abort = not self._inp.estop_ok
+            if not self.fault_text:
+                cause = "e-stop chain open" if not self._inp.estop_ok else self._abort_requested
+                self._set_fault("estop" if not self._inp.estop_ok else "abort", cause)
+            self._emit("abort", self.fault_text, code=self.fault_code, estop=not self._inp.estop_ok)
+        if state in (CellState.RESETTING, CellState.CLEARING, CellState.STARTING):
+            self._startup_started_t = self.t_s
+        if state is CellState.CLEARING:
+            self._estop_abort = False
             self.fault_text = ""
+            self.fault_code = ""
+        if state is CellState.STARTING:
+            self._homed = False
+            self._jog_target = None
+        if state in (CellState.HOLDING, CellState.SUSPENDING):
+            self._park()
         if state is CellState.WAIT:
             self._retreat = None
-            clearance = self.cell.tool.clearance_z_mm
-            if self.gen.frame is Frame.BELT and self.gen.position[2] < clearance - 1.0:
-                # Straight up first (from the retreat point), still moving with the
-                # object just treated, so the way back to the park position passes
-                # above everything on the belt.
-                s0 = self.gen.frame_s0
-                tgt = self.gen.target
-                self.gen.set_target_belt(s0, (tgt[0], tgt[1], clearance))
-                self._retracting = True
-            else:
-                self.gen.set_target_machine(self.park_m)
+            if prev in (CellState.UNHOLDING, CellState.UNSUSPENDING):
+                self._last_object_t = self.t_s
+            self._park()
+
+    def _park(self) -> None:
+        clearance = self.cell.tool.clearance_z_mm
+        if self.gen.frame is Frame.BELT and self.gen.position[2] < clearance - 1.0:
+            # Straight up first (from the retreat point), still moving with the object
+            # just treated, so the way back to the park position passes above
+            # everything on the belt.
+            s0 = self.gen.frame_s0
+            tgt = self.gen.target
+            self.gen.set_target_belt(s0, (tgt[0], tgt[1], clearance))
+            self._retracting = True
+        else:
+            self.gen.set_target_machine(self.park_m)
 
     def _act(self, state: CellState) -> None:
         i = self._inp
         out = self.out
-        speed = self.recipe.belt.speed_mm_s
+        estop = state in ABORT_STATES and (self._estop_abort or not i.estop_ok)
         ramp = self.recipe.belt.ramp_mm_s2 * self.period_s
-        if state in (
-            CellState.STARTUP,
-            CellState.WAIT,
-            CellState.APPROACH,
-            CellState.PROCESS,
-            CellState.NEXT,
-        ):
-            target_speed = speed
-        elif state is CellState.ESTOP:
-            target_speed = 0.0
+        target_speed = self._target_belt_speed(state)
+        if estop:
             self._belt_cmd = 0.0
-        else:
-            target_speed = 0.0
-        if state in (CellState.FAULT, CellState.STOPPING, CellState.STOPPED):
+        if state in (CellState.ABORTING, CellState.STOPPING, CellState.ABORTED, *DRIVES_OFF_STATES):
             # Stopping: the belt's own limit, not the recipe's gentle production ramp.
             down = max(ramp, self.cell.belt.acceleration_mm_s2 * self.period_s)
         else:
             down = ramp
         self._belt_cmd += max(-down, min(ramp, target_speed - self._belt_cmd))
         out.belt_velocity_mm_s = self._belt_cmd
-        out.belt_enable = (
-            state not in (CellState.STOPPED, CellState.ESTOP) or abs(i.belt_v_mm_s) > 1.0
-        )
-
-        # The belt drive gets its fault reset in start-up too (after a lost master
-        # heartbeat every drive is in FAULT, the belt's included).
-        out.belt_fault_reset = state is CellState.STARTUP and i.belt_fault
-        if state is CellState.STARTUP:
-            out.axes = AxisCommand.FAULT_RESET if i.axes_fault else AxisCommand.ENABLE
+        moving = abs(i.belt_v_mm_s) > 1.0 or abs(self._belt_cmd) > 0.0
+        out.belt_enable = state not in DRIVES_OFF_STATES or moving
+        if estop:
+            out.belt_enable = False
+        resetting = state in (CellState.RESETTING, CellState.CLEARING)
+        out.belt_fault_reset = resetting and i.belt_fault
+        if state in DRIVES_OFF_STATES:
+            out.axes = (
+                AxisCommand.FAULT_RESET if resetting and i.axes_fault else AxisCommand.DISABLE
+            )
+            out.water_jet = out.spindle = False
+            self._hold_actual(i)
+            return
+        if state is CellState.ABORTING:
+            out.water_jet = out.spindle = False
+            if estop:
+                # The drives stop on their own quick-stop ramp (0x605A, 0x6085).
+                out.axes = AxisCommand.QUICK_STOP
+                self._hold_actual(i)
+                return
+            if not i.axes_enabled:
+                # Never (re-)enable a drive while aborting: what is not operation
+                # enabled is disabled.
+                out.axes = AxisCommand.DISABLE
+                self._hold_actual(i)
+                return
+            # Halt, with setpoints that brake from the commanded motion (not a jump to
+            # the stale actual position) within the limits.
+            out.axes = AxisCommand.HALT
+            self._step_motion(i)
+            return
+        out.axes = AxisCommand.ENABLE
+        if state is CellState.STARTING:
             out.water_jet = out.spindle = False
             if i.axes_enabled and not self._homed:
-                # Absolute encoders: take the actual position, then park.
+                # Absolute encoders: take the actual position, then park (slowly when
+                # an axis starts outside its soft limits).
                 self.gen.reset(i.tool_m, self.belt)
-                self.gen.set_target_machine(self.park_m)
+                self.gen.set_target_machine(self.park_m, self._start_speed_scale(i.tool_m))
                 self._homed = True
             if self._homed:
                 self._step_motion(i)
             else:
                 self._hold_actual(i)
             return
-        if state in (CellState.FAULT,):
-            out.axes = AxisCommand.HALT
-            out.water_jet = out.spindle = False
-            self._hold_actual(i)
-            return
-        if state is CellState.ESTOP:
-            out.axes = AxisCommand.QUICK_STOP
-            out.water_jet = out.spindle = False
-            self._hold_actual(i)
-            return
-        if state is CellState.STOPPED:
-            out.axes = AxisCommand.DISABLE
-            out.water_jet = out.spindle = False
-            self._hold_actual(i)
-            return
-        out.axes = AxisCommand.ENABLE
         if state is CellState.STOPPING:
             self._step_motion(i)
             return
-        if state is CellState.WAIT and self._retracting:
+        if state in EXECUTE and self.mode is not UnitMode.PRODUCTION:
+            out.water_jet = out.spindle = False
+            if self.mode is UnitMode.MAINTENANCE and self._jog_target is not None:
+                tgt, self._jog_target = self._jog_target, None
+                self.gen.set_target_machine(tgt, self.cell.modes.jog_speed_fraction)
+            self._step_motion(i)
+            return
+        if self._retracting and state in (CellState.WAIT, CellState.HOLDING, CellState.SUSPENDING):
             up = self.gen.position[2] >= self.cell.tool.clearance_z_mm - 0.5
             if self.gen.finished or self.gen.held or up:
                 self._retracting = False
@@ -913,6 +1306,11 @@ class CellController:
         elif state is CellState.PROCESS:
             self._process()
         self._step_motion(i)
+
+    def _start_speed_scale(self, tool_m: tuple[float, float, float]) -> float:
+        lim = self.limits
+        outside = any(not (lim.min_mm[k] <= tool_m[k] <= lim.max_mm[k]) for k in range(3))
+        return OUTSIDE_LIMITS_SPEED_FRACTION if outside else 1.0
 
     def _hold_actual(self, i: CellInputs) -> None:
         self.gen.reset(i.tool_m, self.belt)

@@ -40,7 +40,12 @@ class InputAdapter:
 
     def __init__(self, cell: CellConfig) -> None:
         self.offsets = tuple(cell.axes[n].offset_mm for n in TOOL_AXES)
-        self.estop_bit = cell.io.inputs.estop_ok
+        ins = cell.io.inputs
+        self.estop_bit = ins.estop_ok
+        # Optional inputs: bit -1 (never set) where the cell file wires none.
+        self.start_bit = -1 if ins.start_button is None else ins.start_button
+        self.stop_bit = -1 if ins.stop_button is None else ins.stop_button
+        self.blocked_bit = -1 if ins.downstream_blocked is None else ins.downstream_blocked
         self.t0_ns: int | None = None
 
     def __call__(self, img: FieldImage, scheduler_faults: tuple[str, ...] = ()) -> CellInputs:
@@ -66,6 +71,7 @@ class InputAdapter:
             if not a.operation_enabled:
                 axes_enabled = False
         belt_state = belt.drive_state
+        raw = io.inputs_raw
         inputs = CellInputs(
             cycle=img.cycle,
             t_s=(img.t_ns - self.t0_ns) / NS_PER_S,
@@ -75,7 +81,7 @@ class InputAdapter:
             light_barrier=io.light_barrier,
             # The e-stop chain as last reported by the I/O module: a module that stops
             # answering is a field-bus fault (FAULT), not an e-stop.
-            estop_ok=bool(io.inputs_raw >> self.estop_bit & 1),
+            estop_ok=bool(raw >> self.estop_bit & 1),
             guard_closed=io.guard_closed,
             tool_m=tool,
             axes_enabled=axes_enabled,
@@ -86,6 +92,9 @@ class InputAdapter:
             belt_fault=belt_state is _FAULT or belt_state is _FAULT_REACTION_ACTIVE,
             faults=faults,
             scheduler_faults=scheduler_faults,
+            start_button=self.start_bit >= 0 and bool(raw >> self.start_bit & 1),
+            stop_button=self.stop_bit >= 0 and bool(raw >> self.stop_bit & 1),
+            downstream_blocked=self.blocked_bit >= 0 and bool(raw >> self.blocked_bit & 1),
         )
         return inputs
 

@@ -61,6 +61,9 @@ class CellInputs:
     belt_fault: bool = False
     faults: tuple[CellFault, ...] = ()
     scheduler_faults: tuple[str, ...] = ()
+    start_button: bool = False
+    stop_button: bool = False
+    downstream_blocked: bool = False
 
 
 @dataclass

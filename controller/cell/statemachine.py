@@ -1,7 +1,8 @@
 """A table-driven state machine: states, guarded transitions, one ``step()``.
 
-Each transition is ``(source, target, reason, guard)``; ``source`` may be
-:data:`ANY_OPERATING` to apply from every state listed as operating. ``step()``
+Each transition is ``(source, target, reason, guard)``; ``source`` may be a set of
+states (:data:`STOPPABLE`, :data:`ABORTABLE`, ...) or :data:`ANY_OPERATING` to apply
+from every state listed as operating. ``step()``
 evaluates the transitions of the current state in table order and takes the first
 whose guard holds; every transition is logged with its reason. Requesting a
 transition that the table does not hold is a bug: :class:`ImpossibleTransitionError`
@@ -18,21 +19,76 @@ from mypy_extensions import mypyc_attr
 
 
 class CellState(enum.StrEnum):
-    STARTUP = "STARTUP"
+    """The cell's states: PackML's (ISA-TR88.00.02), with Execute split in four.
+
+    WAIT, APPROACH, PROCESS and NEXT are the sub-states of PackML's Execute (see
+    :data:`EXECUTE`); every other state is PackML's state of the same name.
+    """
+
+    STOPPED = "STOPPED"
+    RESETTING = "RESETTING"
+    IDLE = "IDLE"
+    STARTING = "STARTING"
     WAIT = "WAIT"
     APPROACH = "APPROACH"
     PROCESS = "PROCESS"
     NEXT = "NEXT"
+    HOLDING = "HOLDING"
+    HELD = "HELD"
+    UNHOLDING = "UNHOLDING"
+    SUSPENDING = "SUSPENDING"
+    SUSPENDED = "SUSPENDED"
+    UNSUSPENDING = "UNSUSPENDING"
     STOPPING = "STOPPING"
-    STOPPED = "STOPPED"
-    FAULT = "FAULT"
-    ESTOP = "ESTOP"
+    ABORTING = "ABORTING"
+    ABORTED = "ABORTED"
+    CLEARING = "CLEARING"
 
 
-OPERATING: frozenset[CellState] = frozenset(
-    {CellState.STARTUP, CellState.WAIT, CellState.APPROACH, CellState.PROCESS, CellState.NEXT}
+class UnitMode(enum.StrEnum):
+    """PackML unit modes: what Execute does."""
+
+    PRODUCTION = "PRODUCTION"
+    """Objects are inspected and their defects treated."""
+    MAINTENANCE = "MAINTENANCE"
+    """The belt stands still; one axis at a time is jogged at a reduced speed limit."""
+    MANUAL = "MANUAL"
+    """Cleaning: the belt runs at the cleaning speed, the tool parked, the jet off."""
+
+
+EXECUTE: frozenset[CellState] = frozenset(
+    {CellState.WAIT, CellState.APPROACH, CellState.PROCESS, CellState.NEXT}
 )
+"""PackML's Execute: the cell produces (waits for, approaches, treats defects)."""
+
+STOPPABLE: frozenset[CellState] = frozenset(
+    {
+        CellState.RESETTING,
+        CellState.IDLE,
+        CellState.STARTING,
+        *EXECUTE,
+        CellState.HOLDING,
+        CellState.HELD,
+        CellState.UNHOLDING,
+        CellState.SUSPENDING,
+        CellState.SUSPENDED,
+        CellState.UNSUSPENDING,
+    }
+)
+"""The states a Stop command leaves (for STOPPING)."""
+
+ABORTABLE: frozenset[CellState] = frozenset(
+    {*STOPPABLE, CellState.STOPPED, CellState.STOPPING, CellState.CLEARING}
+)
+"""The states an Abort (e-stop, fault) leaves: all but ABORTING and ABORTED."""
+
+OPERATING: frozenset[CellState] = frozenset({CellState.STARTING, *EXECUTE})
 ANY_OPERATING = "ANY_OPERATING"
+
+
+def packml_state(state: CellState) -> str:
+    """PackML's name of ``state`` (``Execute`` for the four sub-states)."""
+    return "Execute" if state in EXECUTE else state.value.capitalize()
 
 
 @mypyc_attr(native_class=False)  # compiled: an exception stays a Python class
@@ -45,7 +101,7 @@ class ImpossibleTransitionError(RuntimeError):
 
 @dataclass(frozen=True)
 class Transition:
-    source: CellState | str
+    source: CellState | frozenset[CellState] | str
     target: CellState
     reason: str
     guard: Callable[[], bool]
@@ -83,6 +139,8 @@ class StateMachine:
         self.changed = True
 
     def _applies(self, tr: Transition, state: CellState) -> bool:
+        if isinstance(tr.source, frozenset):
+            return state in tr.source and tr.target != state
         if tr.source == ANY_OPERATING:
             return state in self._operating and tr.target != state
         return tr.source == state

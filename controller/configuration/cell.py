@@ -169,6 +169,32 @@ class IoInputs:
     estop_ok: int = field(default=1, metadata=rule(ge=0, le=7))
     guard_closed: int = field(default=2, metadata=rule(ge=0, le=7))
     light_barrier_active_high: bool = True
+    start_button: int | None = field(
+        default=None,
+        metadata=rule(ge=0, le=7, doc="push button: Reset when Stopped, Start when Idle"),
+    )
+    stop_button: int | None = field(
+        default=None, metadata=rule(ge=0, le=7, doc="push button: Stop")
+    )
+    downstream_blocked: int | None = field(
+        default=None,
+        metadata=rule(
+            ge=0, le=7, doc="high while the line downstream takes no product (Suspended)"
+        ),
+    )
+
+    def bits(self) -> list[tuple[str, int]]:
+        """``(field name, bit)`` of every input in use."""
+        used = [
+            ("light_barrier", self.light_barrier),
+            ("estop_ok", self.estop_ok),
+            ("guard_closed", self.guard_closed),
+        ]
+        for name in ("start_button", "stop_button", "downstream_blocked"):
+            bit = getattr(self, name)
+            if bit is not None:
+                used.append((name, bit))
+        return used
 
 
 @dataclass(frozen=True)
@@ -221,6 +247,23 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class ModesConfig:
+    """The unit modes besides Production, and when the cell counts as starved."""
+
+    jog_speed_fraction: float = field(
+        default=0.1,
+        metadata=rule(gt=0, le=0.25, doc="Maintenance: axis speed limit as a fraction of v_max"),
+    )
+    cleaning_speed_mm_s: float = field(
+        default=100.0, metadata=rule(gt=0, le=600, doc="Manual (cleaning): belt speed")
+    )
+    starved_after_s: float = field(
+        default=30.0,
+        metadata=rule(gt=0, le=3600, doc="Execute -> Suspended after this long with no object"),
+    )
+
+
+@dataclass(frozen=True)
 class OpsConfig:
     """Operations: control socket, records, metrics."""
 
@@ -247,6 +290,7 @@ class CellConfig:
     tool: ToolConfig
     io: IoConfig
     cameras: CameraConfig
+    modes: ModesConfig = field(default_factory=ModesConfig)
     ops: OpsConfig = field(default_factory=OpsConfig)
     base_dir: str = field(
         default=".", metadata=rule(doc="directory relative paths resolve to", internal=True)
@@ -308,7 +352,7 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
     if roles.get(cell.io.node) != NodeRole.IO:
         problems.append(("io.node", cell.io.node, "must name a node with role io"))
     ins = cell.io.inputs
-    in_bits = [ins.light_barrier, ins.estop_ok, ins.guard_closed]
+    in_bits = [bit for _name, bit in ins.bits()]
     if len(set(in_bits)) != len(in_bits):
         problems.append(("io.inputs", in_bits, "bits must be distinct"))
     outs = cell.io.outputs

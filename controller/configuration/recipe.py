@@ -45,6 +45,13 @@ class DivertWhen(enum.StrEnum):
 @dataclass(frozen=True)
 class SortingSettings:
     divert: tuple[DivertWhen, ...] = ()
+    divert_on_abort: bool = field(
+        default=False,
+        metadata=rule(
+            doc="the diverter's safe state while the cell aborts (e-stop, guard door, faults):"
+            " false = closed, true = open (everything leaving the belt is rejected)"
+        ),
+    )
 
 
 def _range(value: tuple[float, float]) -> str | None:

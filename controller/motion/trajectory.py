@@ -141,6 +141,22 @@ class TrajectoryGenerator:
             v[X] -= self._last_vb
         return p, v
 
+    def resume_after_gap(self, lost: int, belt: BeltEstimate) -> None:
+        """Go on after ``lost`` scans that sent no SYNC and no setpoint, from where the
+        drives are: a CSP drive that misses SYNCs extrapolates its last setpoint step
+        (sim_hw's drives do for up to 10), so each axis is ``lost`` periods further along
+        at its last velocity (M); acceleration zero. The next step re-plans to the target
+        from that state within the limits (in a belt frame the conversion uses the belt
+        as it is now), so the setpoint that follows steps no further than the axis's
+        velocity covers since the last one sent."""
+        dt = lost * self.period_s
+        self.position = [self.position[k] + self.velocity[k] * dt for k in range(AXES)]
+        self.acceleration = [0.0, 0.0, 0.0]
+        self._last_pred = belt.predicted()
+        self._last_vb = belt.v_mm_s
+        if self.velocity != _ZERO_LIST:
+            self.finished = False
+
     def brake(self) -> None:
         """Come to rest in M as fast as the limits allow (a controlled stop)."""
         self.set_target_machine(self.position)
@@ -483,12 +499,21 @@ class TrajectoryGenerator:
     ) -> list[float]:
         self.clamped = False
         lim = self.limits
+        prev = self.position
         for i in range(AXES):
-            if p[i] < lim.min_mm[i]:
-                p[i], v[i], a[i] = lim.min_mm[i], 0.0, 0.0
+            # Inside the soft limits; an axis that is outside (at start-up) may only
+            # come back in, never jump to the limit.
+            lo = lim.min_mm[i]
+            hi = lim.max_mm[i]
+            if prev[i] < lo:
+                lo = prev[i]
+            elif prev[i] > hi:
+                hi = prev[i]
+            if p[i] < lo:
+                p[i], v[i], a[i] = lo, 0.0, 0.0
                 self.clamped = True
-            elif p[i] > lim.max_mm[i]:
-                p[i], v[i], a[i] = lim.max_mm[i], 0.0, 0.0
+            elif p[i] > hi:
+                p[i], v[i], a[i] = hi, 0.0, 0.0
                 self.clamped = True
         self.position, self.velocity, self.acceleration = p, v, a
         self._last_pred = belt.predicted() if predicted is None else predicted

@@ -51,7 +51,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("status", parents=[common], help="state, objects, faults, cycle statistics")
     sub.add_parser("start", parents=[common], help="start production")
     sub.add_parser("stop", parents=[common], help="controlled stop")
-    sub.add_parser("reset", parents=[common], help="reset a fault once its cause is gone")
+    sub.add_parser("reset", parents=[common], help="Stopped -> Idle (drives' faults reset)")
+    sub.add_parser("clear", parents=[common], help="Aborted -> Stopped once the cause is gone")
+    sub.add_parser("hold", parents=[common], help="hold production: belt stopped, tool parked")
+    sub.add_parser("unhold", parents=[common], help="resume from Held")
+    sub.add_parser("abort", parents=[common], help="abort: stop at once, every actuator safe")
+    mode = sub.add_parser("mode", parents=[common], help="unit mode (while Stopped or Idle)")
+    mode.add_argument("unit_mode", choices=("production", "maintenance", "manual"))
+    jog = sub.add_parser("jog", parents=[common], help="maintenance: move one axis (axis mm)")
+    jog.add_argument("axis", choices=("x", "y", "z"))
+    jog.add_argument("mm", type=float)
+    sub.add_parser("home", parents=[common], help="maintenance: to the park position, slowly")
     recipe = sub.add_parser("recipe", help="recipe commands")
     recipe_sub = recipe.add_subparsers(dest="recipe_command", metavar="SUBCOMMAND", required=True)
     load = recipe_sub.add_parser(
@@ -69,6 +79,10 @@ def payload_of(args: argparse.Namespace) -> dict[str, Any]:
         return {"cmd": "recipe_load", "name": args.name}
     if args.command == "bundles":
         return {"cmd": "bundles", "on": args.switch == "on"}
+    if args.command == "mode":
+        return {"cmd": "mode", "mode": args.unit_mode}
+    if args.command == "jog":
+        return {"cmd": "jog", "axis": args.axis, "mm": args.mm}
     return {"cmd": args.command}
 
 

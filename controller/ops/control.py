@@ -58,11 +58,21 @@ DIRECTORY_MODE = 0o750
 RECIPE_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 
 
+UNIT_MODES = ("production", "maintenance", "manual")
+
+
 class CommandName(enum.StrEnum):
     STATUS = "status"
     START = "start"
     STOP = "stop"
     RESET = "reset"
+    CLEAR = "clear"
+    HOLD = "hold"
+    UNHOLD = "unhold"
+    ABORT = "abort"
+    MODE = "mode"
+    JOG = "jog"
+    HOME = "home"
     RECIPE_LOAD = "recipe_load"
     BUNDLES = "bundles"
 
@@ -73,6 +83,13 @@ _FIELDS: dict[CommandName, dict[str, type]] = {
     CommandName.START: {},
     CommandName.STOP: {},
     CommandName.RESET: {},
+    CommandName.CLEAR: {},
+    CommandName.HOLD: {},
+    CommandName.UNHOLD: {},
+    CommandName.ABORT: {},
+    CommandName.MODE: {"mode": str},
+    CommandName.JOG: {"axis": str, "mm": float},
+    CommandName.HOME: {},
     CommandName.RECIPE_LOAD: {"name": str},
     CommandName.BUNDLES: {"on": bool},
 }
@@ -86,6 +103,8 @@ class Command:
         name: the command.
         recipe: recipe name for ``recipe_load`` (letters, digits, ``_ . -``; no path).
         on: the switch for ``bundles``.
+        mode: the unit mode for ``mode`` (``production``, ``maintenance``, ``manual``).
+        axis, mm: the axis and its target (axis coordinates, mm) for ``jog``.
         request_id: the client's ``id``, echoed in the reply.
     """
 
@@ -93,6 +112,9 @@ class Command:
     recipe: str | None = None
     on: bool | None = None
     request_id: str | int | None = None
+    mode: str | None = None
+    axis: str | None = None
+    mm: float | None = None
 
 
 class RequestError(ValueError):
@@ -134,8 +156,11 @@ def parse_request(line: bytes) -> Command:
             raise RequestError(f"unknown field {str(key)[:40]!r} for {name.value}", rid)
     for key, tp in fields.items():
         value = data.get(key)
-        if not isinstance(value, tp) or (tp is not bool and isinstance(value, bool)):
+        kinds: tuple[type, ...] = (int, float) if tp is float else (tp,)
+        if not isinstance(value, kinds) or (tp is not bool and isinstance(value, bool)):
             raise RequestError(f"{name.value} needs {key!r} ({tp.__name__})", rid)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise RequestError(f"{name.value} needs a finite {key!r}", rid)
     if name is CommandName.RECIPE_LOAD:
         recipe = data["name"]
         if not RECIPE_NAME_RE.match(recipe) or ".." in recipe:
@@ -145,6 +170,18 @@ def parse_request(line: bytes) -> Command:
         return Command(name, recipe=recipe, request_id=rid)
     if name is CommandName.BUNDLES:
         return Command(name, on=bool(data["on"]), request_id=rid)
+    if name is CommandName.MODE:
+        mode = str(data["mode"]).lower()
+        if mode not in UNIT_MODES:
+            raise RequestError(
+                f"unknown unit mode {mode[:20]!r} (one of {', '.join(UNIT_MODES)})", rid
+            )
+        return Command(name, mode=mode, request_id=rid)
+    if name is CommandName.JOG:
+        axis = str(data["axis"])
+        if axis not in ("x", "y", "z"):
+            raise RequestError(f"unknown axis {axis[:10]!r} (one of x, y, z)", rid)
+        return Command(name, axis=axis, mm=float(data["mm"]), request_id=rid)
     return Command(name, request_id=rid)
 
 

@@ -11,9 +11,13 @@ scheduler with two tasks:
   the camera link, control-socket commands, the status snapshot, the systemd
   watchdog (pinged only while the scheduler is healthy), garbage collection.
 
+The cell comes up STOPPED (drives disabled, belt still) and nothing moves until an
+operator's Reset and Start (``cellctl``, or the I/O module's push buttons).
+
 SIGTERM or SIGINT is a controlled stop: the cell goes to STOPPING (jet and spindle
-off, axes brake to rest), then STOPPED (drives disabled, belt stopped), the records
-are flushed and the process exits 0, within about 1 s. The systemd unit is in
+off, axes brake to rest), then STOPPED (drives disabled, belt stopped); the master
+disarms every node's heartbeat consumer and puts the nodes pre-operational, the
+records are flushed and the process exits 0, within about 1 s. The systemd unit is in
 ``docs/systemd/cell-controller.service``.
 """
 
@@ -33,7 +37,7 @@ from controller.cell.controller import CellController
 from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
 from controller.cell.planner_service import ProcessPlanService
 from controller.cell.records_bridge import RecordsBridge
-from controller.cell.statemachine import CellState
+from controller.cell.statemachine import CellState, UnitMode, packml_state
 from controller.configuration.cell import BusInterface, CellConfig, load_cell, with_bus
 from controller.configuration.recipe import Recipe, check_against_cell, load_recipe
 from controller.configuration.schema import ConfigError
@@ -59,6 +63,21 @@ HOUSEKEEPING_PRIORITY = 5
 DAEMON_HISTORY = 1000
 """Faults, transitions and plan times the running cell keeps (the records keep all)."""
 STOP_TIMEOUT_S = 0.9
+EVENT_LOG_LEVELS: dict[str, int] = {
+    "transition": logging.INFO,
+    "recipe_changed": logging.INFO,
+    "mode_changed": logging.INFO,
+    "command": logging.INFO,
+    "uninspected": logging.INFO,
+    "fault": logging.WARNING,
+    "cycles_lost": logging.WARNING,
+    "setpoint_limited": logging.WARNING,
+    "abort": logging.ERROR,
+}
+"""The level each cell event is logged at (others go to the records only): faults at
+warning and an abort at error, so ``journalctl -p warning`` shows every cause."""
+REST_STATES = frozenset({CellState.STOPPED, CellState.IDLE, CellState.ABORTED})
+"""States in which the drives are disabled and nothing moves."""
 EXIT_CONFIG = 2
 EXIT_STARTUP = 1
 
@@ -147,10 +166,14 @@ class Daemon:
         while self.ctrl.events:
             events.append(self.ctrl.events.popleft())
         for ev in events:
-            if ev.kind in ("transition", "fault", "recipe_changed", "uninspected"):
-                log_event(log, logging.INFO, ev.kind, text=ev.text, object=ev.object_id)
-            elif ev.kind == "cycles_lost":
-                log_event(log, logging.WARNING, ev.kind, text=ev.text)
+            level = EVENT_LOG_LEVELS.get(ev.kind)
+            if level is not None:
+                fields = dict(ev.data)
+                code = fields.get("code")
+                if code is not None:
+                    log_event(log, level, ev.kind, code=code, text=ev.text, object=ev.object_id)
+                else:
+                    log_event(log, level, ev.kind, text=ev.text, object=ev.object_id)
         self.bridge.feed(events)
         for pending in iter(self.commands.poll, None):
             pending.reply(self._command(pending.command))
@@ -161,12 +184,27 @@ class Daemon:
 
     def _command(self, cmd: Any) -> dict[str, Any]:
         name = cmd.name
+        c = self.ctrl
         if name is CommandName.START:
-            err = self.ctrl.request_start()
+            err = c.request_start()
         elif name is CommandName.STOP:
-            err = self.ctrl.request_stop()
+            err = c.request_stop()
         elif name is CommandName.RESET:
-            err = self.ctrl.request_reset()
+            err = c.request_reset()
+        elif name is CommandName.CLEAR:
+            err = c.request_clear()
+        elif name is CommandName.HOLD:
+            err = c.request_hold()
+        elif name is CommandName.UNHOLD:
+            err = c.request_unhold()
+        elif name is CommandName.ABORT:
+            err = c.request_abort("abort command (control socket)")
+        elif name is CommandName.MODE:
+            err = c.request_mode(UnitMode(str(cmd.mode).upper()))
+        elif name is CommandName.JOG:
+            err = c.request_jog(str(cmd.axis), float(cmd.mm or 0.0))
+        elif name is CommandName.HOME:
+            err = c.request_home()
         elif name is CommandName.BUNDLES:
             self.bundles = bool(cmd.on)
             err = ""
@@ -174,6 +212,7 @@ class Daemon:
             return self._recipe_load(str(cmd.recipe))
         else:
             err = f"unknown command {name}"
+        log_event(log, logging.INFO, "command", command=name.value, ok=not err, text=err)
         if err:
             return {"ok": False, "error": err}
         return {"ok": True, "state": str(self.ctrl.sm.state)}
@@ -196,11 +235,17 @@ class Daemon:
         active = c.snapshot()
         return {
             "state": active["state"],
+            "packml_state": packml_state(c.sm.state),
+            "unit_mode": str(c.mode),
             "recipe": active["recipe"],
             "pending_recipe": active["pending_recipe"],
             "current_object": active["active"][0] if active["active"] else None,
             "vision": self.args.vision if self.args.camera_dir else "none",
-            "faults": {"active": [c.fault_text] if c.fault_text else [], "total": c.fault_count},
+            "faults": {
+                "active": [c.fault_text] if c.fault_text else [],
+                "code": c.fault_code,
+                "total": c.fault_count,
+            },
             "cycle": {
                 "count": scan.get("cycles", 0),
                 "period_us": self.cell.cycle.period_us,
@@ -282,12 +327,16 @@ class Daemon:
         log_event(log, logging.INFO, "stopping", state=str(self.ctrl.sm.state))
         self.ctrl.request_stop()
         while time.monotonic() - t0 < STOP_TIMEOUT_S:
-            if self.ctrl.sm.state in (CellState.STOPPED, CellState.FAULT, CellState.ESTOP):
+            if self.ctrl.sm.state in REST_STATES:
                 break
             time.sleep(0.01)
         # A few more cycles so the DISABLE commands reach the drives.
         time.sleep(5 * self.cell.cycle.period_us / 1e6)
         self.sched.stop(1.0)
+        # The drives are disabled; disarm their heartbeat consumers and put the nodes
+        # pre-operational, so none goes to FAULT when this process ends.
+        for problem in self.master.shut_down(time.monotonic_ns, time.sleep):
+            log_event(log, logging.WARNING, "shutdown_warning", text=problem)
         self.control.stop(0.5)
         if self.metrics is not None:
             self.metrics.stop()

@@ -1729,6 +1729,37 @@ class CellMaster:
         """Readable text of an EMCY error code."""
         return emcy_text(code)
 
+    def shut_down(self, now_ns_fn: NowFn, wait_fn: WaitFn) -> tuple[str, ...]:
+        """Leave every node in a defined state after a controlled stop (blocking; the
+        cyclic task must have stopped, with the drives disabled).
+
+        Each node's heartbeat consumer is disarmed (0x1016:1 = 0), so it does not go to
+        FAULT when the master's heartbeat ends, then all nodes go pre-operational (no
+        PDOs: the drives keep their disabled state). The master keeps sending its
+        heartbeat while it works, so no consumer fires before it is disarmed. The next
+        start-up configures everything again. Returns what could not be done, per node
+        (a node that does not answer is left to its own watchdog).
+        """
+        problems: list[str] = []
+        self._operational = False
+        for node in self.nodes.values():
+            self._now_ns = now_ns_fn()
+            self._send_frame(self._hb, self._hb_data)
+            if not node.eds.has(o.CONSUMER_HEARTBEAT_TIME, 1):
+                continue
+            try:
+                self._run_blocking(
+                    node,
+                    self._sdo_write_g(node, o.CONSUMER_HEARTBEAT_TIME, 1, 0),
+                    now_ns_fn,
+                    wait_fn,
+                )
+            except (StartupError, SdoError) as exc:
+                problems.append(f"{node.name}: heartbeat consumer not disarmed: {exc}")
+        self._now_ns = now_ns_fn()
+        self._send_raw(o.NMT_COB_ID, bytes([o.NmtCommand.PRE_OPERATIONAL, 0]))
+        return tuple(problems)
+
 
 def axes_targets(image: FieldImage) -> Mapping[str, float]:
     """Actual axis positions of an image (mm, axis coordinates) by axis name."""

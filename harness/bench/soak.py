@@ -9,8 +9,8 @@ both through their Unix control sockets: sim_hw's fault injection line protocol
 what ``cellctl`` uses).
 
 Each fault is injected while the cell is working (WAIT or busy), must bring the cell
-to FAULT or ESTOP (detected), is then cleared at sim_hw, and the cell is reset until
-the reset is accepted and the cell is back in WAIT (handled). The report:
+to ABORTING / ABORTED (detected), is then cleared at sim_hw, and the cell is cleared,
+reset and started until it is back in WAIT (handled). The report:
 
 * ``cycles``, ``lost_cycles``, ``overruns`` of the daemon's fast task;
 * ``faults``: injected, detected, handled, per kind, the unhandled ones, and
@@ -56,6 +56,7 @@ DETECT_S = 5.0
 RECOVER_S = 30.0
 POLL_S = 0.2
 RUNNING = ("WAIT", "APPROACH", "PROCESS", "NEXT")
+ABORT_STATES = ("ABORTING", "ABORTED")
 """States in which a fault is injected (the cell producing)."""
 SIM_RT_PRIORITY = 70
 """sim_hw's SCHED_FIFO priority: below the daemon's scan thread (80 in config/cell.yaml)."""
@@ -237,9 +238,9 @@ class Soak:
         except OSError:
             return False
 
-    def reset(self) -> bool:
+    def command(self, name: str) -> bool:
         try:
-            reply = request(self.ctrl_sock, {"cmd": "reset"}, timeout_s=2.0)
+            reply = request(self.ctrl_sock, {"cmd": name}, timeout_s=2.0)
         except ControlClientError:
             return False
         return reply.get("ok") is True
@@ -259,8 +260,8 @@ class Soak:
             st = self.state()
             if st == "STOPPED":
                 return True
-            if st in ("FAULT", "ESTOP"):
-                # Faulted: the belt ramps down on its own; wait for it to stand.
+            if st in ABORT_STATES:
+                # Aborted: the belt ramps down on its own; wait for it to stand.
                 if abs(float(self.status().get("belt", {}).get("v_mm_s", 1.0))) < 1.0:
                     return True
             else:
@@ -270,15 +271,16 @@ class Soak:
         return False
 
     def recover(self) -> bool:
-        """Ask for a reset until the cell produces again (refusals are expected while
-        the cause persists or during start-up)."""
+        """As an operator: Clear an abort, Reset a stopped cell, Start an idle one, until
+        the cell produces again (refusals are expected while the cause persists)."""
         deadline = time.monotonic() + RECOVER_S
         while time.monotonic() < deadline:
             st = self.state()
             if st in RUNNING:  # back in production (WAIT may last less than a poll)
                 return True
-            if st in ("FAULT", "ESTOP"):
-                self.reset()
+            step = {"ABORTED": "clear", "STOPPED": "reset", "IDLE": "start"}.get(st)
+            if step is not None:
+                self.command(step)
             time.sleep(POLL_S)
         return False
 
@@ -289,7 +291,7 @@ class Soak:
         if not self.sim(fault.inject):
             t.unhandled.append(f"{fault.name}: injection refused")
             return
-        if not _wait(lambda: self.state() in ("FAULT", "ESTOP"), DETECT_S):
+        if not _wait(lambda: self.state() in ABORT_STATES, DETECT_S):
             t.unhandled.append(f"{fault.name}: not detected (state {self.state()})")
             if fault.clear:
                 self.sim(fault.clear)
@@ -369,12 +371,13 @@ class Soak:
                 ],
                 "daemon",
             )
-            if not _wait(lambda: self.state() == "WAIT", READY_S):
-                # A fault of the cell's own during start-up: recorded, reset once.
-                if self.state() in ("FAULT", "ESTOP"):
+            if not _wait(lambda: self.state() == "STOPPED", READY_S):
+                raise RuntimeError(f"the daemon did not come up STOPPED (state {self.state()!r})")
+            # Nothing moves until the operator resets and starts the cell.
+            if not self.recover():
+                if self.state() in ABORT_STATES:
                     self.spontaneous.append(str(self.last_status.get("faults", {}).get("active")))
-                if not self.recover():
-                    raise RuntimeError(f"the cell did not reach WAIT (state {self.state()!r})")
+                raise RuntimeError(f"the cell did not reach WAIT (state {self.state()!r})")
             rss0 = rss_kib(daemon.pid)
             rss_warm = 0
             t_warm = time.monotonic() + min(WARM_UP_S, seconds / 4.0)
@@ -384,7 +387,7 @@ class Soak:
                 if not rss_warm and time.monotonic() >= t_warm:
                     rss_warm = rss_kib(daemon.pid)
                 st = self.state()
-                if st in ("FAULT", "ESTOP"):
+                if st in ABORT_STATES:
                     # Not injected: a fault of the cell itself; record it and recover.
                     self.spontaneous.append(str(self.last_status.get("faults", {}).get("active")))
                     self.recover()

@@ -1,8 +1,10 @@
 """HIL: the daemon (`controller run`) and sim_hw as two processes in a private netns.
 
-A short production run of 5 objects in real time with oracle goals, the control
-socket (good and malformed requests), SIGTERM as a controlled stop with the drives
-disabled, and kill -9 at random moments with the records checked after each.
+Nothing moves until an operator resets and starts the cell; a short production run of
+5 objects in real time with oracle goals; the control socket (good and malformed
+requests); SIGTERM as a controlled stop with the drives disabled and no node left in
+FAULT, so a restart comes up clean; kill -9 at random moments with the records
+checked after each.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from sim_hw.control import send_command
 from tests.hil.conftest import PYTHON, ROOT, HilNamespace
 
 pytestmark = pytest.mark.hil
+EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
 
 
 def relaxed_cell(tmp: Path) -> Path:
@@ -114,6 +117,22 @@ class Daemon:
     def status(self) -> dict[str, Any]:
         return request(self.sock, {"cmd": "status"}, timeout_s=2.0)
 
+    def produce(self, timeout_s: float = 30.0) -> dict[str, Any]:
+        """As the operator at the panel: Clear, Reset, Start until the cell is in
+        Execute (the cell never starts by itself)."""
+        deadline = time.monotonic() + timeout_s
+        st: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            st = self.status()
+            state = st.get("state")
+            if state in EXECUTE:
+                return st
+            step = {"ABORTED": "clear", "STOPPED": "reset", "IDLE": "start"}.get(str(state))
+            if step is not None:
+                request(self.sock, {"cmd": step}, timeout_s=2.0)
+            time.sleep(0.1)
+        raise AssertionError(f"the cell did not reach Execute: {st}")
+
     def status_when(
         self, cond: Callable[[dict[str, Any]], bool], timeout_s: float
     ) -> dict[str, Any]:
@@ -154,6 +173,7 @@ def _five_objects(
     )
     d = Daemon(hil, tmp, "--vision", "oracle", "--camera-dir", str(cam))
     d.wait_event("running", 30.0)
+    d.produce()
     deadline = time.monotonic() + 30.0
     st: dict[str, Any] = {}
     while time.monotonic() < deadline:
@@ -242,7 +262,7 @@ def test_control_socket_good_and_malformed_requests(hil: HilNamespace, tmp_path:
     d = Daemon(hil, tmp_path)
     d.wait_event("running", 30.0)
     st = d.status_when(lambda s: bool(s.get("ok")), 5.0)
-    assert st["ok"] and st["state"] in ("STARTUP", "WAIT"), st
+    assert st["ok"] and st["state"] == "STOPPED", st
     for bad in (b"not json\n", b'{"cmd": "launch"}\n', b"[1,2]\n", b'{"cmd": 3}\n'):
         reply = json.loads(raw_exchange(d.sock, bad))
         assert reply["ok"] is False and reply["error"], (bad, reply)
@@ -265,7 +285,7 @@ def test_control_socket_good_and_malformed_requests(hil: HilNamespace, tmp_path:
     st = d.status_when(lambda s: "apple" in (s.get("pending_recipe"), s.get("recipe")), 5.0)
     assert "apple" in (st["pending_recipe"], st["recipe"]), st
     # The cell was not disturbed by any of it.
-    assert d.status()["state"] in ("STARTUP", "WAIT"), d.status()
+    assert d.status()["state"] == "STOPPED", d.status()
 
 
 def test_kill_9_at_random_moments_keeps_the_records_intact(
@@ -281,6 +301,7 @@ def test_kill_9_at_random_moments_keeps_the_records_intact(
     for run in range(3):
         d = Daemon(hil, tmp_path, "--vision", "oracle", "--camera-dir", str(cam), name=f"ctl{run}")
         d.wait_event("running", 30.0)
+        d.produce()
         time.sleep(rng.uniform(1.5, 3.5))
         hil.kill(d.proc, signal.SIGKILL)
         d.proc.wait(timeout=5.0)
@@ -302,3 +323,50 @@ def test_kill_9_at_random_moments_keeps_the_records_intact(
         time.sleep(0.4)
     assert sum(seen_in_flight) >= 0
     subprocess.run(["sync"], check=False)
+
+
+def _still(sim_sock: Path) -> dict[str, Any]:
+    """sim_hw's status, asserting nothing moves: belt and axes at rest, none enabled."""
+    st = sim_status(sim_sock)
+    assert abs(st["belt_velocity_mm_s"]) < 0.5, st
+    for name, a in st["axes"].items():
+        assert a["state"] != "operation_enabled", (name, a)
+        assert abs(a["velocity_mm_s"]) < 0.5, (name, a)
+    return st
+
+
+def test_nothing_moves_until_start_and_a_restart_after_sigterm_comes_up_clean(
+    hil: HilNamespace, tmp_path: Path
+) -> None:
+    _sim, sim_sock = hil.start_sim("--objects", "10", "--seed", "4", control=tmp_path / "sim.sock")
+    d = Daemon(hil, tmp_path, name="ctl1")
+    d.wait_event("running", 30.0)
+    travel0 = sim_status(sim_sock)["belt_travel_mm"]
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        _still(sim_sock)
+        assert d.status().get("state", "STOPPED") == "STOPPED"
+        time.sleep(0.5)
+    assert sim_status(sim_sock)["belt_travel_mm"] == travel0
+    d.produce()
+    st = d.status_when(lambda s: s.get("belt", {}).get("v_mm_s", 0.0) > 400.0, 10.0)
+    assert st["belt"]["v_mm_s"] > 400.0, st
+    hil.kill(d.proc, signal.SIGTERM)
+    assert d.proc.wait(timeout=5.0) == 0, hil.stderr("ctl1")
+    assert d.wait_event("stopped", 1.0)["state"] == "STOPPED"
+    # Past every heartbeat consumer time: no node went to FAULT when the master left.
+    time.sleep(1.0)
+    st = _still(sim_sock)
+    assert all(a["state"] != "fault" for a in st["axes"].values()), st
+    assert st["belt_drive"] != "fault", st
+    d2 = Daemon(hil, tmp_path, name="ctl2")
+    d2.wait_event("running", 30.0)
+    time.sleep(2.0)
+    _still(sim_sock)
+    assert d2.status()["state"] == "STOPPED"
+    assert not d2.events("fault"), d2.events("fault")
+    assert request(d2.sock, {"cmd": "reset"}, timeout_s=2.0)["ok"] is True
+    st = d2.status_when(lambda s: s.get("state") == "IDLE", 5.0)
+    assert st["state"] == "IDLE", st
+    time.sleep(1.0)
+    _still(sim_sock)

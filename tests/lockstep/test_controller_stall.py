@@ -1,8 +1,8 @@
 """A controller that stalls past the drives' heartbeat consumer time, then recovers.
 
-Every drive (the belt's included) stops by its own watchdog and goes to FAULT; after
-the reset the cell sends the fault reset to all of them, comes back to WAIT and
-treats again.
+Every drive (the belt's included) stops by its own watchdog and goes to FAULT; the
+cell aborts; after Clear the cell sends the fault reset to all of them, and after
+Reset and Start it comes back to WAIT and treats again.
 """
 
 from __future__ import annotations
@@ -41,11 +41,11 @@ def test_drives_fault_on_a_stalled_controller_and_all_recover_after_reset(tmp_pa
 
     def watch() -> None:
         c = lr.ctrl
-        if "stall_from" in seen and "fault" not in seen and c.sm.state is CellState.FAULT:
+        if "stall_from" in seen and "fault" not in seen and c.sm.state is CellState.ABORTING:
             seen["fault"] = c.fault_text
             seen["belt_state"] = lr.plant.belt_drive.sm.state.value if lr.plant.belt_drive else ""
-        if "fault" in seen and "reset" not in seen and c.t_s > float(seen["stall_from"]) + 1.0:
-            seen["reset"] = c.request_reset()
+        if "fault" in seen and "reset" not in seen and c.sm.state is CellState.ABORTED:
+            seen["reset"] = lr.operator.recover()
         if "reset" in seen and "back" not in seen and c.sm.state is CellState.WAIT:
             seen["back"] = c.t_s
 

@@ -37,6 +37,7 @@ from harness.simulate import LockstepRun
 ROOT = Path(__file__).resolve().parents[2]
 HALT_BIT = 0x0100
 QUICK_STOP_BIT = 0x0004  # low = quick stop (or voltage disabled)
+ENABLE_OPERATION_BIT = 0x0008  # low = no operation enabled (switched on at most)
 MASTER = "master"
 PLANT = "plant"
 
@@ -127,7 +128,8 @@ class Scenario:
         return self.at(name, when, act)
 
     def reset_when_accepted(self, name: str, every_cycles: int = 25) -> Scenario:
-        """Ask for a reset every ``every_cycles`` until it is accepted (replies kept)."""
+        """Ask the operator to recover (Clear, then Reset and Start) every
+        ``every_cycles`` until the clear is accepted (replies kept)."""
         period = self.period_ns
         prev = len(self.steps) - 1
         tries: list[str] = []
@@ -136,7 +138,7 @@ class Scenario:
             p = self.steps[prev]
             if p.t_ns < 0 or (self.lr.plant.t_ns - p.t_ns) % (every_cycles * period):
                 return False
-            reply = self.lr.ctrl.request_reset()
+            reply = self.lr.operator.recover()
             tries.append(reply)
             self.replies[name] = reply
             return reply == ""
@@ -185,12 +187,15 @@ class Scenario:
         of the cell and the record check means something."""
         ctrl = self.lr.ctrl
         last = self.steps[-1].t_ns if self.steps else 0
-        if ctrl.sm.state is not CellState.FAULT or self.lr.plant.t_ns - last < 50 * self.period_ns:
+        if (
+            ctrl.sm.state is not CellState.ABORTED
+            or self.lr.plant.t_ns - last < 50 * self.period_ns
+        ):
             return
         if not self.unrelated or self.unrelated[-1] != ctrl.fault_text:
             self.unrelated.append(ctrl.fault_text)
         if (self.lr.plant.t_ns // self.period_ns) % 25 == 0:
-            ctrl.request_reset()
+            self.lr.operator.recover()
 
     def run(self) -> None:
         self.res = self.lr.run()
@@ -238,7 +243,9 @@ class Scenario:
             if data is None:
                 return False
             cw = int.from_bytes(data[:2], "little")
-            stopped = not cw & QUICK_STOP_BIT
+            # Quick stop (bit 2 clear) or no operation enabled (bit 3 clear: disabled);
+            # halt too where no quick stop is required.
+            stopped = not cw & QUICK_STOP_BIT or not cw & ENABLE_OPERATION_BIT
             if not (stopped or (cw & HALT_BIT and not quick_stop)):
                 return False
         io = rpdo.get(o.RPDO_BASES[0] + self.io_id)
@@ -314,9 +321,15 @@ def treated_since(sc: Scenario, t_ns: int) -> int:
 
 
 def resumed_after_reset(transitions: list[str]) -> bool:
-    """The last reset was followed by a start-up that reached WAIT."""
-    k = max(i for i, t in enumerate(transitions) if t.endswith("->STARTUP reset"))
-    return transitions[k + 1 : k + 2] == ["STARTUP->WAIT drives enabled, belt at speed"]
+    """The last clear was followed by a reset and a start-up that reached WAIT."""
+    k = max(i for i, t in enumerate(transitions) if t == "ABORTED->CLEARING clear requested")
+    return transitions[k + 1 : k + 6] == [
+        "CLEARING->STOPPED faults cleared",
+        "STOPPED->RESETTING reset requested",
+        "RESETTING->IDLE drives ready, belt still",
+        "IDLE->STARTING start requested",
+        "STARTING->WAIT drives enabled, belt at speed",
+    ]
 
 
 IO_ACTUATION_CYCLES = 2
@@ -348,7 +361,7 @@ def test_estop_quick_stops_in_the_same_cycle_and_recovers(
     sc = Scenario.make(cell, recipe, tmp_path)
     plant = sc.lr.plant
     sc.at("open", jet_on(sc), lambda: plant.open_estop(True))
-    sc.after("refused", 100, lambda: sc.replies.__setitem__("open", sc.lr.ctrl.request_reset()))
+    sc.after("refused", 100, lambda: sc.replies.__setitem__("open", sc.lr.operator.recover()))
     sc.after("close", 10, lambda: plant.open_estop(False))
     sc.after("settle", 2, lambda: None)
     sc.reset_when_accepted("reset", 5)
@@ -364,7 +377,7 @@ def test_estop_quick_stops_in_the_same_cycle_and_recovers(
     record("estop", cycles, sc, f.t_ns)
     # No motion command until the reset.
     assert sc.safe_until(f.t_ns, sc.step("reset").t_ns, quick_stop=True)
-    assert sc.replies["open"] == "reset refused: e-stop chain still open"
+    assert sc.replies["open"] == "clear refused: e-stop chain still open"
     assert sc.replies["reset"] == ""
     assert treated_since(sc, sc.step("reset").t_ns) > 0
     sc.records_complete()
@@ -379,9 +392,8 @@ def test_drive_fault_halts_every_axis_and_resets_when_the_cause_is_gone(
 ) -> None:
     sc = Scenario.make(cell, recipe, tmp_path)
     plant = sc.lr.plant
-    ctrl = sc.lr.ctrl
     sc.at("trip", jet_on(sc), lambda: plant.trip_drive_fault("axis_y", 0x2310, persistent))
-    sc.after("try", 50, lambda: sc.replies.__setitem__("try", ctrl.request_reset()))
+    sc.reset_when_accepted("try", 25)
     if persistent:
         # The drive refuses the fault reset; the cell is back in FAULT with the reason.
         sc.after("clear", 200, lambda: plant.clear_drive_fault("axis_y"))
@@ -399,7 +411,7 @@ def test_drive_fault_halts_every_axis_and_resets_when_the_cause_is_gone(
     trans = [t.split(" ", 1)[1] for t in sc.res.transitions]
     resumed = sc.step("reset" if persistent else "try").t_ns
     if persistent:
-        assert "STARTUP->FAULT drive fault persists after fault reset" in trans
+        assert "CLEARING->ABORTED drive fault persists after fault reset" in trans
         assert sc.safe_until(f.t_ns, resumed)
     assert resumed_after_reset(trans)
     assert treated_since(sc, resumed) > 0
@@ -411,9 +423,8 @@ def test_silent_node_faults_after_the_tpdo_supervision_and_resets_once_back(
 ) -> None:
     sc = Scenario.make(cell, recipe, tmp_path)
     plant = sc.lr.plant
-    ctrl = sc.lr.ctrl
     sc.at("silence", jet_on(sc), lambda: plant.silence_node("axis_z", True))
-    sc.after("try", 100, lambda: sc.replies.__setitem__("try", ctrl.request_reset()))
+    sc.after("try", 100, lambda: sc.replies.__setitem__("try", sc.lr.operator.recover()))
     sc.after("back", 5, lambda: plant.silence_node("axis_z", False))
     sc.after("settle", 5, lambda: None)
     sc.reset_when_accepted("reset", 5)
@@ -425,7 +436,7 @@ def test_silent_node_faults_after_the_tpdo_supervision_and_resets_once_back(
     assert cycles <= 2
     record("node silent (TPDO missing)", cycles, sc, visible)
     assert sc.safe_until(visible, sc.step("reset").t_ns)
-    assert sc.replies["try"].startswith("reset refused: field bus fault still present")
+    assert sc.replies["try"].startswith("clear refused: field bus fault still present")
     assert "axis_z" in sc.replies["try"]
     assert any("TPDO 0x183 missing" in t for t in sc.events("fault"))
     assert resumed_after_reset(sc.transitions())
@@ -594,12 +605,13 @@ def test_node_reset_faults_is_configured_again_and_the_cell_resumes(
     per cycle, and starts it; a reset is refused until then and accepted after."""
     sc = Scenario.make(cell, recipe, tmp_path, objects=6)
     plant = sc.lr.plant
-    ctrl = sc.lr.ctrl
     master = sc.lr.master
     seen: dict[str, object] = {}
     sc.at("reset_node", jet_on(sc), lambda: plant.power_cycle_node("axis_z"))
     sc.after(
-        "try", 5, lambda: seen.__setitem__("early", (ctrl.request_reset(), master.reconfiguring))
+        "try",
+        5,
+        lambda: seen.__setitem__("early", (sc.lr.operator.recover(), master.reconfiguring)),
     )
     sc.reset_when_accepted("reset", 5)
     sc.run()
@@ -670,7 +682,7 @@ def test_lost_cycles_beyond_the_watchdog_stop_the_cell(
     record("lost cycles beyond the watchdog", cycles, sc, visible)
     assert any("overruns in a row" in t for t in sc.events("fault"))
     trans = sc.transitions()
-    assert any(t.endswith("->FAULT fault") for t in trans)
+    assert any(t.endswith("->ABORTING fault") for t in trans)
     assert resumed_after_reset(trans)
     assert sc.res.report["cycle"]["lost"] >= sens
     sc.records_complete()
@@ -725,7 +737,7 @@ def test_vision_crash_hang_and_unreachable_goal_keep_the_cell_running(
     assert rows[3] == ("uninspected", "no vision result before the object left the window")
     missed = [e for e in sc.lr.events if e.kind == "defect_missed" and e.object_id == 5]
     assert any(e.text == "goal outside the software limits" for e in missed)
-    assert not any(t.endswith("FAULT fault") for t in sc.transitions())
+    assert not any(t.endswith("ABORTING fault") for t in sc.transitions())
     assert treated_since(sc, 0) > 0
     sc.records_complete()
 
@@ -809,6 +821,6 @@ def test_objects_too_close_are_recorded_uninspected_and_the_cell_keeps_running(
     assert rows[flagged[0].object_id][0] == "uninspected"
     assert rows[flagged[0].object_id][1].startswith("too_close")
     assert sc.lr.ctrl.counters["too_close"] == 1
-    assert not any(t.endswith("FAULT fault") for t in sc.transitions())
+    assert not any(t.endswith("ABORTING fault") for t in sc.transitions())
     assert treated_since(sc, sc.step("release").t_ns) > 0
     sc.records_complete()

@@ -1,4 +1,4 @@
-"""The guard door: opening it in production stops the cell; reset only once it is closed."""
+"""The guard door: opening it in production aborts the cell; clear only once it is closed."""
 
 from __future__ import annotations
 
@@ -29,20 +29,18 @@ def test_open_guard_door_stops_the_cell_and_blocks_the_reset(tmp_path: Path) -> 
             and not inp.guard_closed
         ):
             seen["seen_open"] = c.cycle
-        if "seen_open" in seen and "fault_cycle" not in seen and c.sm.state is CellState.FAULT:
+        if "seen_open" in seen and "fault_cycle" not in seen and c.sm.state is CellState.ABORTING:
             seen["fault_cycle"] = c.cycle
         if "opened" not in seen and c.sm.state is CellState.WAIT and t > 1.5:
             plant.open_guard(True)
             seen["opened"] = t
-        elif "opened" in seen and "fault" not in seen and c.sm.state is CellState.FAULT:
+        elif "opened" in seen and "fault" not in seen and c.sm.state is CellState.ABORTING:
             seen["fault"] = c.fault_text
             seen["outputs_safe"] = not plant.water_jet and not plant.spindle
-            seen["refused"] = c.request_reset()
+            seen["refused"] = lr.operator.recover()
             plant.open_guard(False)
-        elif (
-            "fault" in seen and "accepted" not in seen and c.t_s > float(str(seen["opened"])) + 0.5
-        ):
-            seen["accepted"] = c.request_reset()
+        elif "fault" in seen and "accepted" not in seen and c.sm.state is CellState.ABORTED:
+            seen["accepted"] = lr.operator.recover()
         elif "accepted" in seen and c.sm.state is CellState.WAIT:
             seen["resumed"] = True
 
@@ -52,6 +50,6 @@ def test_open_guard_door_stops_the_cell_and_blocks_the_reset(tmp_path: Path) -> 
     # The scan that reads the open door already writes the safe outputs.
     assert seen["fault_cycle"] == seen["seen_open"]
     assert seen["outputs_safe"] is True
-    assert seen["refused"] == "reset refused: guard door still open"
+    assert seen["refused"] == "clear refused: guard door still open"
     assert seen["accepted"] == ""
     assert seen.get("resumed") is True

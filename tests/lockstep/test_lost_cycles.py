@@ -77,7 +77,7 @@ def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
     res = lr.run()
     rep = res.report
     assert state["in_process"] >= 2 and state["in_approach"] >= 2, state
-    assert "FAULT" not in " ".join(res.transitions), res.transitions
+    assert "ABORTING" not in " ".join(res.transitions), res.transitions
     # The setpoint never jumps: per axis at most what its maximum velocity covers in
     # the time since the last setpoint, the scan right after a gap included.
     for i, name in enumerate(("x", "y", "z")):
@@ -112,11 +112,11 @@ def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
         if "gap_at" not in state and c.sm.state is CellState.PROCESS:
             state["gap_at"] = c.t_s
             state["skip"] = gap
-        if "gap_at" in state and "fault" not in state and c.sm.state is CellState.FAULT:
+        if "gap_at" in state and "fault" not in state and c.sm.state is CellState.ABORTING:
             state["fault"] = (c.t_s, c.fault_text, c.out.water_jet, c.out.spindle)
         fault = state.get("fault")
-        if isinstance(fault, tuple) and "reset" not in state and c.t_s > fault[0] + 0.5:
-            state["reset"] = c.request_reset()
+        if isinstance(fault, tuple) and "reset" not in state and c.sm.state is CellState.ABORTED:
+            state["reset"] = lr.operator.recover()
 
     _replace_scan(lr, lossy_scan)
     res = lr.run()
@@ -127,5 +127,5 @@ def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
     assert t_fault == state["gap_at"] + (gap + 1) * cell.cycle.period_us / 1e6
     assert not jet and not spindle
     assert state["reset"] == ""
-    assert "FAULT->STARTUP reset" in " ".join(t.split(" ", 1)[1] for t in res.transitions)
+    assert "ABORTED->CLEARING clear requested" in [t.split(" ", 1)[1] for t in res.transitions]
     assert res.report["defects"]["treated"] >= 1

@@ -36,6 +36,11 @@ from controller.ops.snapshot import SnapshotBox
 ROOT = Path(__file__).resolve().parents[2]
 MY_GROUP = grp.getgrgid(os.getgid()).gr_name
 
+KNOWN = (
+    "(one of status, start, stop, reset, clear, hold, unhold, abort, mode, jog, home,"
+    " recipe_load, bundles)"
+)
+
 
 class FakeCell:
     """Polls the command queue like the cyclic task would and answers each command."""
@@ -158,11 +163,17 @@ def test_parse_good_requests(line: bytes, command: Command) -> None:
         ),
         (b"\xff\xfe", "malformed request: not UTF-8"),
         (b"[1, 2]", "malformed request: must be a JSON object"),
-        (b"{}", "missing cmd (one of status, start, stop, reset, recipe_load, bundles)"),
-        (b'{"cmd": 3}', "missing cmd (one of status, start, stop, reset, recipe_load, bundles)"),
+        (
+            b"{}",
+            "missing cmd " + KNOWN,
+        ),
+        (
+            b'{"cmd": 3}',
+            "missing cmd " + KNOWN,
+        ),
         (
             b'{"cmd": "explode"}',
-            "unknown command 'explode' (one of status, start, stop, reset, recipe_load, bundles)",
+            "unknown command 'explode' " + KNOWN,
         ),
         (b'{"cmd": "start", "now": true}', "unknown field 'now' for start"),
         (b'{"cmd": "recipe_load"}', "recipe_load needs 'name' (str)"),
