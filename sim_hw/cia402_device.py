@@ -4,6 +4,13 @@ controlword), as a pure class: :class:`DriveStateMachine`.
 Transitions follow CiA 402 (numbers in comments). Motion reactions (quick stop
 ramp, fault reaction) are the drive's business: it calls :meth:`quick_stop_done`
 and :meth:`fault_reaction_done` when its axis has stopped.
+
+Quick stop option code 0x605A (:attr:`DriveStateMachine.quick_stop_option`): the codes
+in :data:`QUICK_STOP_OPTIONS` are implemented. 1 and 2 (slow down ramp / quick stop ramp)
+end in SWITCH ON DISABLED (12, by itself once stopped); 5 and 6 (the same ramps) stay in
+QUICK STOP ACTIVE at standstill until disable voltage (12) or enable operation (16).
+0 (coast), 3, 4, 7 and 8 (current or voltage limit) are not simulated: a drive refuses
+them (SDO abort 0x06090030).
 """
 
 from __future__ import annotations
@@ -30,6 +37,26 @@ _VOLTAGE_STATES = frozenset(
 )
 
 
+QUICK_STOP_SLOW_DOWN_RAMP = 1
+QUICK_STOP_QUICK_STOP_RAMP = 2
+QUICK_STOP_SLOW_DOWN_RAMP_STAY = 5
+QUICK_STOP_QUICK_STOP_RAMP_STAY = 6
+QUICK_STOP_OPTIONS = frozenset(
+    {
+        QUICK_STOP_SLOW_DOWN_RAMP,
+        QUICK_STOP_QUICK_STOP_RAMP,
+        QUICK_STOP_SLOW_DOWN_RAMP_STAY,
+        QUICK_STOP_QUICK_STOP_RAMP_STAY,
+    }
+)
+"""Quick stop option codes 0x605A the simulated drives implement."""
+QUICK_STOP_STAYS = frozenset({QUICK_STOP_SLOW_DOWN_RAMP_STAY, QUICK_STOP_QUICK_STOP_RAMP_STAY})
+"""Codes that stay in QUICK STOP ACTIVE after the stop (CiA 402 codes 5-8)."""
+QUICK_STOP_ON_SLOW_DOWN_RAMP = frozenset(
+    {QUICK_STOP_SLOW_DOWN_RAMP, QUICK_STOP_SLOW_DOWN_RAMP_STAY}
+)
+"""Codes that stop on the slow down ramp (profile deceleration), not the quick stop ramp."""
+
 _BASE_STATUSWORD = {
     state: bits | _REMOTE | (_VOLTAGE_ENABLED if state in _VOLTAGE_STATES else 0)
     for state, bits in STATUSWORD_OF_STATE.items()
@@ -51,9 +78,18 @@ class DriveStateMachine:
         self.state = DriveState.SWITCH_ON_DISABLED
         self.fault_cause_active = False
         self.fault_code = 0
+        self.quick_stop_option = QUICK_STOP_QUICK_STOP_RAMP
+        """0x605A, one of :data:`QUICK_STOP_OPTIONS` (set it with :meth:`set_quick_stop_option`)."""
         self._last_cw = 0
         self._steady: DriveState | None = None
         """A state that the last controlword, sent again, leaves as it is."""
+
+    def set_quick_stop_option(self, code: int) -> None:
+        """Use quick stop option code ``code`` (one of :data:`QUICK_STOP_OPTIONS`)."""
+        if code not in QUICK_STOP_OPTIONS:
+            raise ValueError(f"quick stop option code {code} is not implemented")
+        self.quick_stop_option = code
+        self._steady = None
 
     def controlword(self, cw: int) -> None:
         """Apply a controlword 0x6040."""
@@ -94,7 +130,10 @@ class DriveStateMachine:
                 self.state = DriveState.SWITCH_ON_DISABLED  # 7, 10
             return
         if s is DriveState.QUICK_STOP_ACTIVE:
-            return  # completes on its own (quick stop option code 2)
+            # Codes 1, 2 complete on their own (12); 5, 6 wait for enable operation (16).
+            if switch_on and enable_op and self.quick_stop_option in QUICK_STOP_STAYS:
+                self.state = DriveState.OPERATION_ENABLED  # 16
+            return
         if not switch_on:  # shutdown
             if s in (
                 DriveState.SWITCH_ON_DISABLED,
@@ -127,8 +166,12 @@ class DriveStateMachine:
             self.state = DriveState.FAULT
 
     def quick_stop_done(self) -> None:
-        """The quick stop ramp has stopped the axis (12, option code 2)."""
-        if self.state is DriveState.QUICK_STOP_ACTIVE:
+        """The quick stop ramp has stopped the axis: 12 for option codes 1 and 2; codes 5
+        and 6 stay in QUICK STOP ACTIVE."""
+        if (
+            self.state is DriveState.QUICK_STOP_ACTIVE
+            and self.quick_stop_option not in QUICK_STOP_STAYS
+        ):
             self.state = DriveState.SWITCH_ON_DISABLED
 
     @property

@@ -14,7 +14,13 @@ from typing import ClassVar, Final
 from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
-from sim_hw.cia402_device import BASE_STATUSWORD_BY_NAME, DriveStateMachine
+from sim_hw.cia402_device import (
+    BASE_STATUSWORD_BY_NAME,
+    QUICK_STOP_ON_SLOW_DOWN_RAMP,
+    QUICK_STOP_OPTIONS,
+    QUICK_STOP_QUICK_STOP_RAMP,
+    DriveStateMachine,
+)
 from sim_hw.node import Send, SimNode, Value
 
 NS_PER_S: Final = 1_000_000_000
@@ -52,6 +58,7 @@ _PARAMETERS: Final = frozenset(
         o.SOFTWARE_POSITION_LIMIT,
         o.FOLLOWING_ERROR_WINDOW,
         o.QUICK_STOP_DECELERATION,
+        o.QUICK_STOP_OPTION_CODE,
         o.PROFILE_ACCELERATION,
         o.PROFILE_DECELERATION,
     }
@@ -120,8 +127,19 @@ class Cia402Drive(SimNode):
         elif index in _PARAMETERS:
             self.refresh_parameters()
 
+    def check_write(self, index: int, sub: int, value: int) -> int:
+        """Refuse a quick stop option code this drive does not implement (CiA 402: a
+        value the device does not support is refused with 0x06090030)."""
+        if index == o.QUICK_STOP_OPTION_CODE and value not in QUICK_STOP_OPTIONS:
+            return o.SdoAbort.VALUE_RANGE
+        return 0
+
     def refresh_parameters(self) -> None:
         """Re-read the parameters the motion uses every step from the dictionary."""
+        code = self.get_int(o.QUICK_STOP_OPTION_CODE)
+        self.sm.set_quick_stop_option(
+            code if code in QUICK_STOP_OPTIONS else QUICK_STOP_QUICK_STOP_RAMP
+        )
         self.qs_decel = float(max(1, self.get_int(o.QUICK_STOP_DECELERATION)))
         self.profile_accel = float(max(1, self.get_int(o.PROFILE_ACCELERATION)))
         self.profile_decel = float(max(1, self.get_int(o.PROFILE_DECELERATION)))
@@ -162,7 +180,8 @@ class Cia402Drive(SimNode):
         """Quick stop / fault reaction ramps; True if one is running."""
         s = self.sm.state
         if s is DriveState.QUICK_STOP_ACTIVE:
-            if self._stop_ramp(self.qs_decel, dt):
+            slow = self.sm.quick_stop_option in QUICK_STOP_ON_SLOW_DOWN_RAMP
+            if self._stop_ramp(self.profile_decel if slow else self.qs_decel, dt):
                 self.sm.quick_stop_done()
             return True
         if s is DriveState.FAULT_REACTION_ACTIVE:

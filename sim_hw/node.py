@@ -240,6 +240,10 @@ class SimNode:
     def on_heartbeat_lost(self, node_id: int, t_ns: int) -> None:
         """A consumed heartbeat exceeded its consumer time."""
 
+    def check_write(self, index: int, sub: int, value: int) -> int:
+        """SDO abort code refusing the download of ``value`` to a device object, else 0."""
+        return 0
+
     def on_reset(self) -> None:
         """NMT reset node: the application restarts."""
 
@@ -358,7 +362,9 @@ class SimNode:
         return struct.pack("<" + code, v)
 
     def _check_write(self, index: int, sub: int, value: int) -> int:
-        """SDO abort code for an invalid PDO mapping write, else 0."""
+        """SDO abort code for an invalid write (PDO mapping, device value), else 0."""
+        if index >= COMM_AREA_END:
+            return self.check_write(index, sub, value)
         is_map = o.RPDO_MAP_BASE <= index < o.RPDO_MAP_BASE + len(o.RPDO_BASES) or (
             o.TPDO_MAP_BASE <= index < o.TPDO_MAP_BASE + len(o.TPDO_BASES)
         )

@@ -1,0 +1,134 @@
+"""sim_hw's CiA 402 drive as a conformant device: quick stop option codes, a defined
+quick stop without a quick stop deceleration, the CiA 301 PDO mapping procedure and
+the error-reset EMCY."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import pytest
+
+from drivers.canopen import objects as o
+from drivers.canopen.cia402 import DriveState
+from drivers.canopen.eds import Eds
+from drivers.canopen.sdo import download_request, parse_response
+from sim_hw.devices import AxisDrive, DriveDynamics
+
+ROOT = Path(__file__).resolve().parents[2]
+SIM_AXIS_EDS = ROOT / "config/eds/sim_axis.eds"
+NODE_ID = 1
+DT_S = 0.001
+NS_PER_S = 1_000_000_000
+DYNAMICS = DriveDynamics(40.0, 1_875_000.0, 25_000_000.0)
+"""The x axis of the cell in counts (sim_hw.plant: 1.25 x the planner's limits)."""
+
+
+class Bus:
+    """What a node sends: (COB-ID, data) in order."""
+
+    def __init__(self) -> None:
+        self.frames: list[tuple[int, bytes]] = []
+
+    def __call__(self, cob: int, data: bytes) -> None:
+        self.frames.append((cob, bytes(data)))
+
+    def take(self) -> list[tuple[int, bytes]]:
+        out, self.frames = self.frames, []
+        return out
+
+
+def drive(eds: Path = SIM_AXIS_EDS) -> tuple[AxisDrive, Bus]:
+    bus = Bus()
+    d = AxisDrive("axis_x", NODE_ID, Eds(eds, NODE_ID), bus, DYNAMICS)
+    d.power_on(0)
+    bus.take()
+    return d, bus
+
+
+def sdo_write(d: AxisDrive, bus: Bus, index: int, sub: int, value: int) -> int:
+    """Download ``value`` (coded as the EDS says); returns the abort code (0: done)."""
+    info = d.eds.info(index, sub)
+    assert info is not None and info.struct_code is not None
+    bus.take()
+    d.handle_sdo(download_request(index, sub, struct.pack("<" + info.struct_code, value)))
+    (frame,) = [data for cob, data in bus.take() if cob == o.SDO_TX_BASE + NODE_ID]
+    resp = parse_response(frame)
+    assert resp is not None
+    return 0 if resp.kind == "download" else resp.abort_code
+
+
+def enable(d: AxisDrive) -> None:
+    for cw in (o.CW_SHUTDOWN, o.CW_SWITCH_ON, o.CW_ENABLE_OPERATION):
+        d.set_value(o.CONTROLWORD, 0, cw)
+    assert d.sm.state is DriveState.OPERATION_ENABLED
+
+
+def run(d: AxisDrive, seconds: float, t0_ns: int = 0) -> int:
+    t = t0_ns
+    for _ in range(round(seconds / DT_S)):
+        t += round(DT_S * NS_PER_S)
+        d.advance(t, DT_S)
+    return t
+
+
+def quick_stop_from(d: AxisDrive, velocity: float) -> None:
+    d.velocity = velocity
+    d.set_value(o.CONTROLWORD, 0, o.CW_QUICK_STOP)
+    assert d.sm.state is DriveState.QUICK_STOP_ACTIVE
+
+
+# --- 1. quick stop option code 0x605A ------------------------------------------------------
+
+
+@pytest.mark.parametrize("code", [0, 3, 4, 7, 8, 9, -1, 0x7FFF])
+def test_unimplemented_quick_stop_option_codes_are_refused(code: int) -> None:
+    d, bus = drive()
+    assert sdo_write(d, bus, o.QUICK_STOP_OPTION_CODE, 0, code) == o.SdoAbort.VALUE_RANGE
+    assert d.get_int(o.QUICK_STOP_OPTION_CODE) == 2  # unchanged
+
+
+@pytest.mark.parametrize("code", [5, 6])
+def test_quick_stop_option_5_and_6_stay_in_quick_stop_active(code: int) -> None:
+    d, bus = drive()
+    assert sdo_write(d, bus, o.QUICK_STOP_OPTION_CODE, 0, code) == 0
+    enable(d)
+    quick_stop_from(d, 50_000.0)
+    run(d, 0.5)
+    assert d.velocity == 0.0
+    assert d.sm.state is DriveState.QUICK_STOP_ACTIVE
+    assert d.statusword() & 0x6F == 0x07
+    # 16: enable operation leaves QUICK STOP ACTIVE for OPERATION ENABLED.
+    d.set_value(o.CONTROLWORD, 0, o.CW_ENABLE_OPERATION)
+    assert d.sm.state is DriveState.OPERATION_ENABLED
+    # 12: disable voltage ends it in SWITCH ON DISABLED.
+    quick_stop_from(d, 0.0)
+    d.set_value(o.CONTROLWORD, 0, o.CW_DISABLE_VOLTAGE)
+    assert d.sm.state is DriveState.SWITCH_ON_DISABLED
+
+
+@pytest.mark.parametrize("code", [1, 2])
+def test_quick_stop_option_1_and_2_end_switch_on_disabled(code: int) -> None:
+    d, bus = drive()
+    assert sdo_write(d, bus, o.QUICK_STOP_OPTION_CODE, 0, code) == 0
+    enable(d)
+    quick_stop_from(d, 50_000.0)
+    d.set_value(o.CONTROLWORD, 0, o.CW_ENABLE_OPERATION)
+    assert d.sm.state is DriveState.QUICK_STOP_ACTIVE  # no transition 16 for 1-4
+    run(d, 0.5)
+    assert d.velocity == 0.0 and d.sm.state is DriveState.SWITCH_ON_DISABLED
+
+
+def test_slow_down_ramp_codes_stop_on_the_profile_deceleration() -> None:
+    stops = {}
+    for code in (5, 6):
+        d, bus = drive()
+        assert sdo_write(d, bus, o.PROFILE_DECELERATION, 0, 100_000) == 0
+        assert sdo_write(d, bus, o.QUICK_STOP_DECELERATION, 0, 1_000_000) == 0
+        assert sdo_write(d, bus, o.QUICK_STOP_OPTION_CODE, 0, code) == 0
+        enable(d)
+        quick_stop_from(d, 50_000.0)
+        run(d, 0.1)
+        stops[code] = d.velocity
+    assert stops[6] == 0.0  # 0.05 s at 1e6 counts/s^2
+    assert stops[5] == pytest.approx(40_000.0, abs=200.0)  # 0.1 s at 1e5 counts/s^2
