@@ -52,6 +52,9 @@ _NUMBER: Final = (int, float)
 TWO_PI: Final = 2.0 * math.pi
 BRAKE_FACTOR: Final = 2.0 * BRAKE_MARGIN
 _PV: Final = int(o.OperationMode.PROFILE_VELOCITY)
+DEFAULT_STOP_DECELERATION: Final = 1_000_000.0
+"""counts/s^2: the stop ramps of a drive without dynamics of its own (the belt drive) when
+neither the ramp's object nor the max deceleration 0x60C6 is set."""
 _PARAMETERS: Final = frozenset(
     {
         o.INTERPOLATION_TIME_PERIOD,
@@ -59,6 +62,7 @@ _PARAMETERS: Final = frozenset(
         o.FOLLOWING_ERROR_WINDOW,
         o.QUICK_STOP_DECELERATION,
         o.QUICK_STOP_OPTION_CODE,
+        o.MAX_DECELERATION,
         o.PROFILE_ACCELERATION,
         o.PROFILE_DECELERATION,
     }
@@ -97,6 +101,9 @@ class Cia402Drive(SimNode):
         """counts/s."""
         self.halt = False
         self.qs_decel = 1.0
+        """Quick stop ramp (counts/s^2), never 0: see :meth:`stop_deceleration`."""
+        self.slow_down_decel = 1.0
+        """Slow down ramp of quick stop codes 1 and 5 (counts/s^2), never 0."""
         self.profile_accel = 1.0
         self.profile_decel = 1.0
         self.live[(o.STATUSWORD, 0)] = self.statusword
@@ -140,9 +147,25 @@ class Cia402Drive(SimNode):
         self.sm.set_quick_stop_option(
             code if code in QUICK_STOP_OPTIONS else QUICK_STOP_QUICK_STOP_RAMP
         )
-        self.qs_decel = float(max(1, self.get_int(o.QUICK_STOP_DECELERATION)))
+        self.qs_decel = self.stop_deceleration(o.QUICK_STOP_DECELERATION)
+        self.slow_down_decel = self.stop_deceleration(o.PROFILE_DECELERATION)
         self.profile_accel = float(max(1, self.get_int(o.PROFILE_ACCELERATION)))
         self.profile_decel = float(max(1, self.get_int(o.PROFILE_DECELERATION)))
+
+    def stop_deceleration(self, index: int) -> float:
+        """The deceleration of a stop ramp (counts/s^2) set by ``index`` (0x6085 or
+        0x6084). A ramp left at 0 (or absent from the EDS) would never stop the axis:
+        the max deceleration 0x60C6 is used then, and without it
+        :meth:`default_deceleration`, so every stop reaches standstill in bounded time."""
+        for key in (index, o.MAX_DECELERATION):
+            value = self.get_int(key)
+            if value > 0:
+                return float(value)
+        return self.default_deceleration()
+
+    def default_deceleration(self) -> float:
+        """The stop ramp when no object sets one (counts/s^2)."""
+        return DEFAULT_STOP_DECELERATION
 
     def on_state_change(self, before: DriveState, after: DriveState) -> None:
         """Hook for the motion part."""
@@ -181,7 +204,7 @@ class Cia402Drive(SimNode):
         s = self.sm.state
         if s is DriveState.QUICK_STOP_ACTIVE:
             slow = self.sm.quick_stop_option in QUICK_STOP_ON_SLOW_DOWN_RAMP
-            if self._stop_ramp(self.profile_decel if slow else self.qs_decel, dt):
+            if self._stop_ramp(self.slow_down_decel if slow else self.qs_decel, dt):
                 self.sm.quick_stop_done()
             return True
         if s is DriveState.FAULT_REACTION_ACTIVE:
@@ -257,6 +280,11 @@ class AxisDrive(Cia402Drive):
         if abs(self.velocity) < 1.0 and error < 1.0:
             sw |= _SW_TARGET_REACHED
         return sw
+
+    def default_deceleration(self) -> float:
+        """The motor's own limit: what it can brake with at most."""
+        dyn = getattr(self, "dyn", None)
+        return dyn.max_acceleration if dyn is not None else DEFAULT_STOP_DECELERATION
 
     def refresh_parameters(self) -> None:
         super().refresh_parameters()

@@ -13,6 +13,7 @@ from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
 from drivers.canopen.sdo import download_request, parse_response
+from sim_hw.__main__ import third_party_eds_path
 from sim_hw.devices import AxisDrive, DriveDynamics
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -132,3 +133,46 @@ def test_slow_down_ramp_codes_stop_on_the_profile_deceleration() -> None:
         stops[code] = d.velocity
     assert stops[6] == 0.0  # 0.05 s at 1e6 counts/s^2
     assert stops[5] == pytest.approx(40_000.0, abs=200.0)  # 0.1 s at 1e5 counts/s^2
+
+
+# --- 2. a quick stop without a quick stop deceleration ---------------------------------------
+
+
+def _eds_without_quick_stop_deceleration(tmp_path: Path) -> Path:
+    text = SIM_AXIS_EDS.read_text()
+    block = "ParameterName=Quick stop deceleration\nObjectType=0x7\nDataType=0x0007\n"
+    assert block + "AccessType=rw\nDefaultValue=1000000\n" in text
+    p = tmp_path / "no_6085_default.eds"
+    p.write_text(
+        text.replace(block + "AccessType=rw\nDefaultValue=1000000\n", block + "AccessType=rw\n")
+    )
+    return p
+
+
+def _stops_within(d: AxisDrive, seconds: float) -> None:
+    enable(d)
+    quick_stop_from(d, 20_000.0)  # 20 mm/s
+    run(d, seconds)
+    assert d.velocity == 0.0
+    assert d.sm.state is DriveState.SWITCH_ON_DISABLED
+
+
+def test_quick_stop_without_deceleration_uses_the_motor_limit(tmp_path: Path) -> None:
+    d, _ = drive(_eds_without_quick_stop_deceleration(tmp_path))
+    assert d.get_int(o.QUICK_STOP_DECELERATION) == 0
+    assert d.qs_decel == DYNAMICS.max_acceleration
+    _stops_within(d, 0.01)  # 20 mm/s at 25 m/s^2: 0.8 ms
+
+
+def test_quick_stop_deceleration_written_0_still_stops(tmp_path: Path) -> None:
+    d, bus = drive()
+    assert sdo_write(d, bus, o.QUICK_STOP_DECELERATION, 0, 0) == 0
+    _stops_within(d, 0.01)
+
+
+def test_third_party_eds_drive_quick_stops() -> None:
+    eds = third_party_eds_path(ROOT)
+    if not eds.is_file():
+        pytest.skip(f"{eds} absent (../shared not mounted)")
+    d, _ = drive(eds)
+    _stops_within(d, 0.3)
