@@ -370,6 +370,21 @@ class SimNode:
         )
         if not is_map:
             return 0
+        # CiA 301 PDO mapping procedure: make the PDO invalid (bit 31 of its COB-ID),
+        # write 0 to sub-index 0, write the entries, write their number to sub-index 0.
+        # A mapping write that changes a value while the PDO is valid, or an entry
+        # written while sub-index 0 is not 0, is refused with 0x06090030 (value range of
+        # parameter exceeded; lely-core's PDO service answers the same). Writing the
+        # value a sub-index already has changes nothing and is accepted.
+        if self.get_int(index, sub) == value and (index, sub) in self.values:
+            return 0
+        comm = index - (o.RPDO_MAP_BASE - o.RPDO_COMM_BASE)
+        if (comm, o.PDO_COMM_COB_ID) in self.values and not (
+            self.get_int(comm, o.PDO_COMM_COB_ID) & o.PDO_COB_ID_INVALID
+        ):
+            return o.SdoAbort.VALUE_RANGE
+        if sub != o.PDO_MAP_COUNT and self.get_int(index, o.PDO_MAP_COUNT) != 0:
+            return o.SdoAbort.VALUE_RANGE
         if sub == o.PDO_MAP_COUNT:
             total = 0
             for k in range(1, value + 1):

@@ -176,3 +176,60 @@ def test_third_party_eds_drive_quick_stops() -> None:
         pytest.skip(f"{eds} absent (../shared not mounted)")
     d, _ = drive(eds)
     _stops_within(d, 0.3)
+
+
+# --- 3. the CiA 301 PDO mapping procedure --------------------------------------------------
+
+RPDO1_COMM, RPDO1_MAP = o.RPDO_COMM_BASE, o.RPDO_MAP_BASE
+TPDO1_COMM, TPDO1_MAP = o.TPDO_COMM_BASE, o.TPDO_MAP_BASE
+CONTROLWORD_ENTRY = (o.CONTROLWORD << 16) | 16
+TARGET_ENTRY = (o.TARGET_POSITION << 16) | 32
+STATUSWORD_ENTRY = (o.STATUSWORD << 16) | 16
+
+
+@pytest.mark.parametrize(
+    ("comm", "mapping"),
+    [(RPDO1_COMM, RPDO1_MAP), (TPDO1_COMM, TPDO1_MAP)],
+    ids=["rpdo1", "tpdo1"],
+)
+def test_mapping_refused_while_the_pdo_is_valid(comm: int, mapping: int) -> None:
+    d, bus = drive()
+    cob = d.get_int(comm, o.PDO_COMM_COB_ID) & o.COB_ID_MASK_11BIT
+    assert sdo_write(d, bus, comm, o.PDO_COMM_COB_ID, cob) == 0  # valid
+    assert d.get_int(mapping, 0) != 0
+    before = d.get_int(mapping, 1)
+    assert sdo_write(d, bus, mapping, 1, TARGET_ENTRY) == o.SdoAbort.VALUE_RANGE
+    assert sdo_write(d, bus, mapping, 0, 0) == o.SdoAbort.VALUE_RANGE
+    assert d.get_int(mapping, 1) == before
+
+
+def test_mapping_entry_refused_while_sub0_is_not_0() -> None:
+    d, bus = drive()
+    cob = d.get_int(RPDO1_COMM, o.PDO_COMM_COB_ID) & o.COB_ID_MASK_11BIT
+    assert sdo_write(d, bus, RPDO1_COMM, o.PDO_COMM_COB_ID, cob | o.PDO_COB_ID_INVALID) == 0
+    assert d.get_int(RPDO1_MAP, 0) != 0
+    assert sdo_write(d, bus, RPDO1_MAP, 1, TARGET_ENTRY) == o.SdoAbort.VALUE_RANGE
+
+
+def test_mapping_procedure_of_cia301_is_accepted_and_used() -> None:
+    d, bus = drive()
+    cob = o.RPDO_BASES[0] + NODE_ID
+    steps = [
+        (RPDO1_COMM, o.PDO_COMM_COB_ID, cob | o.PDO_COB_ID_INVALID),
+        (RPDO1_MAP, 0, 0),
+        (RPDO1_MAP, 1, CONTROLWORD_ENTRY),
+        (RPDO1_MAP, 2, TARGET_ENTRY),
+        (RPDO1_MAP, 0, 2),
+        (RPDO1_COMM, o.PDO_COMM_TRANSMISSION_TYPE, 1),
+        (RPDO1_COMM, o.PDO_COMM_COB_ID, cob),
+    ]
+    for index, sub, value in steps:
+        assert sdo_write(d, bus, index, sub, value) == 0, (hex(index), sub)
+    # Writing a value a sub-index already has changes nothing: accepted while valid.
+    assert sdo_write(d, bus, RPDO1_MAP, 0, 2) == 0
+    assert d.rpdo_cob_ids() == [cob]
+    d.handle_nmt(bytes([o.NmtCommand.START, NODE_ID]), 0)
+    d.handle_rpdo(cob, struct.pack("<Hi", o.CW_SHUTDOWN, 1234))
+    d.handle_sync(0)
+    assert d.sm.state is DriveState.READY_TO_SWITCH_ON
+    assert d.get_int(o.TARGET_POSITION) == 1234
