@@ -128,6 +128,9 @@ class Cia402Drive(SimNode):
             sm.controlword(cw)
             self.halt = bool(cw & _HALT)
             if sm.state is not before:
+                if before is DriveState.FAULT:
+                    # CiA 301: the error is gone, say so (error code 0x0000, register 0).
+                    self.emcy(o.EMCY_ERROR_RESET, 0)
                 self.on_state_change(before, sm.state)
         elif index == _MODES_OF_OPERATION:
             self.mode = int(value)

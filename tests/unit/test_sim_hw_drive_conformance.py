@@ -233,3 +233,38 @@ def test_mapping_procedure_of_cia301_is_accepted_and_used() -> None:
     d.handle_sync(0)
     assert d.sm.state is DriveState.READY_TO_SWITCH_ON
     assert d.get_int(o.TARGET_POSITION) == 1234
+
+
+# --- 4. the error-reset EMCY -------------------------------------------------------------
+
+
+def emcys(bus: Bus) -> list[bytes]:
+    return [data for cob, data in bus.take() if cob == o.EMCY_BASE + NODE_ID]
+
+
+def test_fault_reset_sends_the_error_reset_emcy() -> None:
+    d, bus = drive()
+    enable(d)
+    d.trip(o.EMCY_OVERCURRENT_OUTPUT)
+    run(d, 0.01)
+    assert d.sm.state is DriveState.FAULT
+    (fault,) = emcys(bus)
+    assert fault[:3] == bytes([0x10, 0x23, 0x03])  # 0x2310, register generic + current
+    d.set_value(o.CONTROLWORD, 0, 0)
+    d.set_value(o.CONTROLWORD, 0, o.CW_FAULT_RESET)
+    assert d.sm.state is DriveState.SWITCH_ON_DISABLED
+    assert emcys(bus) == [bytes(8)]  # error code 0x0000, error register 0
+    assert d.get_int(o.ERROR_REGISTER) == 0
+    # No second one: the next controlwords change no fault.
+    d.set_value(o.CONTROLWORD, 0, 0)
+    d.set_value(o.CONTROLWORD, 0, o.CW_FAULT_RESET)
+    assert emcys(bus) == []
+
+
+def test_no_error_reset_emcy_while_the_fault_cause_persists() -> None:
+    d, bus = drive()
+    d.trip(o.EMCY_OVERCURRENT_OUTPUT, persistent=True)
+    run(d, 0.01)
+    emcys(bus)
+    d.set_value(o.CONTROLWORD, 0, o.CW_FAULT_RESET)
+    assert d.sm.state is DriveState.FAULT and emcys(bus) == []
