@@ -9,7 +9,7 @@ is the client.
 Commands (NODE is a node name of the cell file):
 
     status
-    trip NODE [CODE] [persistent]      drive fault with EMCY CODE (default 0x2310)
+    trip NODE [CODE] [persistent]      drive fault with EMCY CODE 0..0xFFFF (default 0x2310)
     clear NODE                         remove a persistent drive fault cause
     silence NODE on|off                heartbeat, TPDOs, SDO, EMCY of NODE stop / resume
     drop NODE COUNT                    drop NODE's next COUNT synchronous TPDOs
@@ -20,6 +20,10 @@ Commands (NODE is a node name of the cell file):
     guard open|close
     errorframes COUNT
     powercycle NODE
+
+Arguments are checked before anything changes: COUNT of drop 0..1e6, CYCLES 0..10000,
+errorframes COUNT 0..1000, encoder jump COUNTS within +-(2^32 - 1), HALF_PERIOD_MS
+0..60000 (0: off). A bad one is answered with an error naming it; the plant goes on.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ import socket
 from pathlib import Path
 from typing import Any, Final
 
+from drivers.canopen import objects as o
+from sim_hw.devices import Cia402Drive
 from sim_hw.plant import SimPlant
 
 MAX_LINE: Final = 4096
@@ -39,7 +45,22 @@ MAX_CLIENTS: Final = 8
 
 
 class CommandError(ValueError):
-    """A control command is malformed or names an unknown node."""
+    """A control command is malformed, names an unknown node or has an argument out of
+    range; the message names the argument."""
+
+
+MAX_EMCY_CODE: Final = 0xFFFF
+MAX_TPDO_COUNT: Final = 1_000_000
+MAX_DELAY_CYCLES: Final = 10_000
+MAX_ERROR_FRAMES: Final = 1_000
+MAX_ENCODER_JUMP: Final = (1 << 32) - 1
+MAX_CHATTER_HALF_PERIOD_MS: Final = 60_000.0
+
+
+def _arg(args: list[str], i: int, name: str) -> str:
+    if i >= len(args):
+        raise CommandError(f"missing argument {name}")
+    return args[i]
 
 
 def _node(plant: SimPlant, name: str) -> str:
@@ -48,61 +69,143 @@ def _node(plant: SimPlant, name: str) -> str:
     return name
 
 
-def _on_off(word: str) -> bool:
-    if word not in ("on", "off"):
-        raise CommandError(f"expected on|off, got {word!r}")
-    return word == "on"
+def _choice(word: str, name: str, choices: tuple[str, ...]) -> str:
+    if word not in choices:
+        raise CommandError(f"{name} {word!r}: expected {'|'.join(choices)}")
+    return word
+
+
+def _on_off(word: str, name: str = "STATE") -> bool:
+    return _choice(word, name, ("on", "off")) == "on"
+
+
+def _int(word: str, name: str, lo: int, hi: int) -> int:
+    """An integer argument (decimal, 0x..., 0o..., 0b...) within ``lo``..``hi``."""
+    try:
+        value = int(word, 0)
+    except ValueError:
+        raise CommandError(f"{name} {word!r} is not an integer") from None
+    if not lo <= value <= hi:
+        raise CommandError(f"{name} {word} out of range {lo}..{hi}")
+    return value
+
+
+def _float(word: str, name: str, lo: float, hi: float) -> float:
+    try:
+        value = float(word)
+    except ValueError:
+        raise CommandError(f"{name} {word!r} is not a number") from None
+    if not lo <= value <= hi:  # NaN fails too
+        raise CommandError(f"{name} {word} out of range {lo:g}..{hi:g}")
+    return value
+
+
+def _no_more(args: list[str], n: int) -> None:
+    if len(args) > n:
+        raise CommandError(f"unexpected argument {args[n]!r}")
 
 
 def apply_command(plant: SimPlant, line: str) -> dict[str, Any]:
-    """Execute one command line on ``plant``; returns the JSON-able reply."""
+    """Execute one command line on ``plant``; returns the JSON-able reply.
+
+    Never raises: a malformed command, an unknown node or an argument out of range (a
+    16-bit EMCY code, a count, a time) is answered ``{"ok": false, "error": ...}``
+    naming the argument, and nothing is changed.
+    """
     words = line.split()
     try:
         if not words:
             raise CommandError("empty command")
         cmd, args = words[0], words[1:]
         if cmd == "status":
+            _no_more(args, 0)
             return {"ok": True, "status": plant.status()}
         if cmd == "trip":
-            code = int(args[1], 0) if len(args) > 1 else 0x2310
-            plant.trip_drive_fault(_node(plant, args[0]), code, persistent="persistent" in args)
+            node = _node(plant, _arg(args, 0, "NODE"))
+            code = o.EMCY_OVERCURRENT_OUTPUT
+            rest = args[1:]
+            if rest and rest[0] != "persistent":
+                code = _int(rest[0], "CODE", 0, MAX_EMCY_CODE)
+                rest = rest[1:]
+            persistent = False
+            if rest:
+                _choice(rest[0], "FLAG", ("persistent",))
+                persistent = True
+            _no_more(rest, 1)
+            plant.trip_drive_fault(_drive(plant, node), code, persistent=persistent)
         elif cmd == "clear":
-            plant.clear_drive_fault(_node(plant, args[0]))
+            node = _drive(plant, _node(plant, _arg(args, 0, "NODE")))
+            _no_more(args, 1)
+            plant.clear_drive_fault(node)
         elif cmd == "silence":
-            plant.silence_node(_node(plant, args[0]), _on_off(args[1]) if len(args) > 1 else True)
+            node = _node(plant, _arg(args, 0, "NODE"))
+            silent = _on_off(args[1]) if len(args) > 1 else True
+            _no_more(args, 2)
+            plant.silence_node(node, silent)
         elif cmd == "drop":
-            plant.drop_tpdos(_node(plant, args[0]), int(args[1]))
+            node = _node(plant, _arg(args, 0, "NODE"))
+            count = _int(_arg(args, 1, "COUNT"), "COUNT", 0, MAX_TPDO_COUNT)
+            _no_more(args, 2)
+            plant.drop_tpdos(node, count)
         elif cmd == "delay":
-            plant.delay_tpdos(_node(plant, args[0]), int(args[1]))
+            node = _node(plant, _arg(args, 0, "NODE"))
+            cycles = _int(_arg(args, 1, "CYCLES"), "CYCLES", 0, MAX_DELAY_CYCLES)
+            _no_more(args, 2)
+            plant.delay_tpdos(node, cycles)
         elif cmd == "encoder":
-            if args[0] == "freeze":
-                plant.freeze_encoder(True)
-            elif args[0] == "release":
-                plant.freeze_encoder(False)
-            elif args[0] == "jump":
-                plant.jump_encoder(int(args[1]))
+            what = _choice(_arg(args, 0, "ACTION"), "encoder", ("freeze", "release", "jump"))
+            if what == "jump":
+                counts = _int(
+                    _arg(args, 1, "COUNTS"), "COUNTS", -MAX_ENCODER_JUMP, MAX_ENCODER_JUMP
+                )
+                _no_more(args, 2)
+                plant.jump_encoder(counts)
             else:
-                raise CommandError(f"encoder {args[0]!r}: expected freeze|release|jump")
+                _no_more(args, 1)
+                plant.freeze_encoder(what == "freeze")
         elif cmd == "barrier":
-            if args[0] == "stick":
-                plant.stick_light_barrier(None if args[1] == "real" else _on_off(args[1]))
-            elif args[0] == "chatter":
-                plant.chatter_light_barrier(float(args[1]))
+            what = _choice(_arg(args, 0, "ACTION"), "barrier", ("stick", "chatter"))
+            if what == "stick":
+                state = _choice(_arg(args, 1, "STATE"), "STATE", ("on", "off", "real"))
+                plant.stick_light_barrier(None if state == "real" else state == "on")
             else:
-                raise CommandError(f"barrier {args[0]!r}: expected stick|chatter")
-        elif cmd == "estop":
-            plant.open_estop(args[0] == "open")
-        elif cmd == "guard":
-            plant.open_guard(args[0] == "open")
+                half = _float(
+                    _arg(args, 1, "HALF_PERIOD_MS"),
+                    "HALF_PERIOD_MS",
+                    0.0,
+                    MAX_CHATTER_HALF_PERIOD_MS,
+                )
+                plant.chatter_light_barrier(half)
+            _no_more(args, 2)
+        elif cmd in ("estop", "guard"):
+            opened = _choice(_arg(args, 0, "STATE"), "STATE", ("open", "close")) == "open"
+            _no_more(args, 1)
+            if cmd == "estop":
+                plant.open_estop(opened)
+            else:
+                plant.open_guard(opened)
         elif cmd == "errorframes":
-            plant.send_error_frames(int(args[0]))
+            count = _int(_arg(args, 0, "COUNT"), "COUNT", 0, MAX_ERROR_FRAMES)
+            _no_more(args, 1)
+            plant.send_error_frames(count)
         elif cmd == "powercycle":
-            plant.power_cycle_node(_node(plant, args[0]))
+            node = _node(plant, _arg(args, 0, "NODE"))
+            _no_more(args, 1)
+            plant.power_cycle_node(node)
         else:
             raise CommandError(f"unknown command {cmd!r}")
-    except (CommandError, IndexError, ValueError) as exc:
+    except CommandError as exc:
         return {"ok": False, "error": f"{line.strip()!r}: {exc}"}
+    except Exception as exc:
+        # Whatever a command runs into, the plant must go on: answer it, never die.
+        return {"ok": False, "error": f"{line.strip()!r}: {type(exc).__name__}: {exc}"}
     return {"ok": True}
+
+
+def _drive(plant: SimPlant, node: str) -> str:
+    if not isinstance(plant.nodes[node], Cia402Drive):
+        raise CommandError(f"NODE {node!r} is not a drive")
+    return node
 
 
 class ControlServer:
@@ -143,7 +246,7 @@ class ControlServer:
             buf = self._buffers[sock] + data
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
-                reply = apply_command(self.plant, line.decode(errors="replace"))
+                reply = apply_command(self.plant, line.decode(errors="replace"))  # never raises
                 with contextlib.suppress(OSError):
                     sock.sendall(json.dumps(reply).encode() + b"\n")
             self._buffers[sock] = buf[-MAX_LINE:]
