@@ -2,11 +2,14 @@
 
     python -m sim_hw --cell config/cell.yaml \\
         [--bus-interface udp_multicast --bus-channel 239.74.163.2] \\
-        [--objects N --seed S] [--third-party-eds] [--control /tmp/sim.sock]
+        [--objects N --seed S] [--third-party-eds] [--control /tmp/sim.sock] \\
+        [--omit-node NAME ...]
 
 ``--third-party-eds`` makes every axis drive load ``../shared/data/eds/cia402_drive.eds``
 (relative to the project root) instead of ``config/eds/sim_axis.eds``. ``--control``
-serves fault injection (see :mod:`sim_hw.control`). SIGTERM/SIGINT stop it cleanly.
+serves fault injection (see :mod:`sim_hw.control`). ``--omit-node NAME`` (repeatable)
+leaves node NAME of the cell out, so another device (e.g. a third-party drive or its
+simulator) can take its place on the bus. SIGTERM/SIGINT stop it cleanly.
 """
 
 from __future__ import annotations
@@ -52,6 +55,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--third-party-eds", action="store_true")
     p.add_argument("--control", help="Unix socket path for fault injection")
+    p.add_argument(
+        "--omit-node",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="do not play node NAME of the cell (another device takes its place); repeatable",
+    )
     p.add_argument("--encoder-initial-count", type=int, default=0)
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument(
@@ -68,6 +78,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     cell = load_cell(args.cell)
     cell = with_bus(cell, args.bus_interface, args.bus_channel)
+    unknown = sorted(set(args.omit_node) - {n.name for n in cell.nodes})
+    if unknown:
+        print(
+            f"sim_hw: --omit-node {', '.join(unknown)}: not a node of {args.cell}"
+            f" (nodes: {', '.join(n.name for n in cell.nodes)})",
+            file=sys.stderr,
+        )
+        return 2
     axis_eds: dict[str, Path] = {}
     if args.third_party_eds:
         eds = third_party_eds_path(cell.base_dir)
@@ -103,14 +121,17 @@ def main(argv: list[str] | None = None) -> int:
         objects=objects,
         axis_eds=axis_eds,
         encoder_initial_count=args.encoder_initial_count,
+        omit_nodes=args.omit_node,
     )
     control = ControlServer(args.control, plant) if args.control else None
     if args.camera_dir:
         from sim_hw.cameras import TruthCameraWriter
 
         TruthCameraWriter(plant, args.camera_dir, cell.layout.camera_x_mm)
+    omitted = f" (omitted: {', '.join(sorted(plant.omitted))})" if plant.omitted else ""
     print(
-        f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}", flush=True
+        f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}{omitted}",
+        flush=True,
     )
     if args.rt_priority is not None:
         # No full collection in the loop: what exists now is never scanned again, and

@@ -27,7 +27,7 @@ from __future__ import annotations
 import bisect
 import contextlib
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
@@ -128,6 +128,13 @@ class SimPlant:
         encoder_initial_count: encoder count at belt travel 0 (to test the wrap).
         start_ns: plant time at construction.
         boot_delay_ns: devices power on (send boot-up) this long after start.
+        omit_nodes: node names of the cell the plant does not play (another device,
+            e.g. a third-party drive, answers for them on the bus). The physics that
+            depends on an omitted node stands still (an omitted belt drive: no belt
+            travel; an omitted axis: no position of it in :meth:`status`).
+
+    Raises:
+        ValueError: ``omit_nodes`` names a node the cell does not have.
     """
 
     def __init__(
@@ -140,7 +147,16 @@ class SimPlant:
         encoder_initial_count: int = 0,
         start_ns: int = 0,
         boot_delay_ns: int = 0,
+        omit_nodes: Collection[str] = (),
     ) -> None:
+        unknown = sorted(set(omit_nodes) - {n.name for n in cell.nodes})
+        if unknown:
+            raise ValueError(
+                f"cannot omit {', '.join(unknown)}: not a node of the cell"
+                f" (nodes: {', '.join(n.name for n in cell.nodes)})"
+            )
+        self.omitted = frozenset(omit_nodes)
+        """Node names the plant does not play."""
         self.cell = cell
         self.bus = bus
         self.t_ns = start_ns
@@ -159,6 +175,8 @@ class SimPlant:
         self.encoder: Encoder | None = None
         self.io: IoModule | None = None
         for n in cell.nodes:
+            if n.name in self.omitted:
+                continue
             eds = Eds(overrides.get(n.name, cell.resolve(n.eds)), n.node_id)
             node: SimNode
             if n.role is NodeRole.AXIS:
