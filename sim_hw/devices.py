@@ -90,6 +90,8 @@ class Cia402Drive(SimNode):
     write_hooks: ClassVar[frozenset[int] | None] = frozenset(
         {_CONTROLWORD, _MODES_OF_OPERATION} | _PARAMETERS
     )
+    supported_modes: ClassVar[int] = 0
+    """0x6502 bits of the modes the simulated drive implements."""
 
     def __init__(self, name: str, node_id: int, eds: Eds, send: Send) -> None:
         super().__init__(name, node_id, eds, send)
@@ -110,6 +112,10 @@ class Cia402Drive(SimNode):
         self.live[(o.MODES_OF_OPERATION_DISPLAY, 0)] = lambda: self.mode
         self.live[(o.POSITION_ACTUAL_VALUE, 0)] = lambda: round(self.position)
         self.live[(o.VELOCITY_ACTUAL_VALUE, 0)] = lambda: round(self.velocity)
+        # The EDS's supported drive modes; without a default there, the modes this
+        # simulation really has.
+        modes = self.eds.default_int(o.SUPPORTED_DRIVE_MODES, fallback=self.supported_modes)
+        self.live[(o.SUPPORTED_DRIVE_MODES, 0)] = lambda: modes
         self.refresh_parameters()
 
     def statusword(self) -> int:
@@ -230,6 +236,8 @@ class AxisDrive(Cia402Drive):
     of :class:`DriveDynamics`, so the following error is real.
     """
 
+    supported_modes: ClassVar[int] = 1 << o.SUPPORTED_MODE_BIT[o.OperationMode(_CSP)]
+
     def __init__(
         self,
         name: str,
@@ -253,9 +261,6 @@ class AxisDrive(Cia402Drive):
         self.live[(o.POSITION_DEMAND_VALUE, 0)] = lambda: round(self.reference)
         self.live[(o.FOLLOWING_ERROR_ACTUAL_VALUE, 0)] = lambda: round(
             self.reference - self.position
-        )
-        self.live[(o.SUPPORTED_DRIVE_MODES, 0)] = lambda: self.eds.default_int(
-            o.SUPPORTED_DRIVE_MODES
         )
         self.interpolation_s = DEFAULT_INTERPOLATION_S
         self.limit_lo = -(1 << 31)
@@ -430,6 +435,8 @@ class AxisDrive(Cia402Drive):
 
 class BeltDrive(Cia402Drive):
     """CiA 402 drive in profile velocity mode (3): ramps to target velocity 0x60FF."""
+
+    supported_modes: ClassVar[int] = 1 << o.SUPPORTED_MODE_BIT[o.OperationMode(_PV)]
 
     def status_extra(self) -> int:
         target = (

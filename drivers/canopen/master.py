@@ -77,6 +77,11 @@ BELT_VELOCITY_WINDOW: Final = 8
 BOOT_LISTEN_S: Final = 0.1
 """Listen this long for boot-up messages before resetting silent nodes' communication."""
 SDO_POLL_S: Final = 0.0005
+MODE_DISPLAY_TIMEOUT_S: Final = 0.5
+"""How long start-up waits for 0x6061 (modes of operation display) to show the mode
+written to 0x6060 (drives switch modes within a few cycles)."""
+INT8_SIGN: Final = 0x80
+INT8_RANGE: Final = 0x100
 FAULT_CODE_PDO_TIMEOUT: Final = 0x8250
 FAULT_CODE_BUS: Final = 0x8100
 FAULT_CODE_NODE_RESET: Final = 0x8140
@@ -299,6 +304,14 @@ def _struct_for(eds: Eds, entries: tuple[tuple[int, int], ...], node: NodeConfig
     return struct.Struct(codes)
 
 
+def _eds_drive_modes(eds: Eds) -> int | None:
+    """The default of 0x6502 (supported drive modes) in ``eds``; None if it has none."""
+    info = eds.info(o.SUPPORTED_DRIVE_MODES, 0)
+    if info is None or not isinstance(info.default, int):
+        return None
+    return int(info.default)
+
+
 def _obj(index: int, sub: int) -> str:
     return f"0x{index:04X}:{sub}"
 
@@ -360,8 +373,10 @@ class CellMaster:
             given to the master.
 
     Raises:
-        StartupError: an EDS lacks an object its role needs (e.g. no 0x607A or no CSP
-            bit in 0x6502 for an axis); the message names node and object.
+        StartupError: an EDS lacks an object its role needs (e.g. no 0x607A, or a
+            default of 0x6502 without the CSP bit for an axis); the message names node
+            and object. An EDS whose 0x6502 has no default is accepted: start-up asks
+            the device (SDO upload of 0x6502).
     """
 
     def __init__(
@@ -468,15 +483,16 @@ class CellMaster:
         for node in self.nodes.values():
             for index, sub in REQUIRED[node.cfg.role]:
                 _require(node.eds, node.cfg, index, sub)
+            modes = _eds_drive_modes(node.eds)
+            if modes is None:
+                continue  # no default in the EDS: start-up asks the device
             if node.cfg.role is NodeRole.AXIS:
-                self._check_mode(node, o.OperationMode.CYCLIC_SYNC_POSITION)
-            elif node.cfg.role is NodeRole.BELT_DRIVE and node.eds.has(o.SUPPORTED_DRIVE_MODES):
-                self._check_mode(node, o.OperationMode.PROFILE_VELOCITY)
+                self._check_mode(node, o.OperationMode.CYCLIC_SYNC_POSITION, modes, "EDS")
+            elif node.cfg.role is NodeRole.BELT_DRIVE:
+                self._check_mode(node, o.OperationMode.PROFILE_VELOCITY, modes, "EDS")
 
-    def _check_mode(self, node: _Node, mode: o.OperationMode, modes: int | None = None) -> None:
-        value = node.eds.default_int(o.SUPPORTED_DRIVE_MODES) if modes is None else modes
+    def _check_mode(self, node: _Node, mode: o.OperationMode, value: int, where: str) -> None:
         if not value >> o.SUPPORTED_MODE_BIT[mode] & 1:
-            where = "EDS" if modes is None else "device"
             raise StartupError(
                 node.name,
                 node.node_id,
@@ -1041,6 +1057,7 @@ class CellMaster:
     ) -> SdoSteps[None]:
         """Write ``value``; with ``warnings`` given the object is optional (absent: skip)."""
         if warnings is not None and not node.eds.has(index, sub):
+            self._skipped(node, index, sub, warnings)
             return
         try:
             yield from self._sdo_write_g(node, index, sub, value)
@@ -1049,6 +1066,15 @@ class CellMaster:
                 warnings.append(f"{node.name}: optional {_obj(index, sub)} absent in the device")
                 return
             raise StartupError(node.name, node.node_id, _obj(index, sub), str(exc)) from exc
+
+    def _skipped(self, node: _Node, index: int, sub: int, warnings: list[str]) -> None:
+        """Say that optional ``index:sub`` is not in the node's EDS and is left alone."""
+        text = (
+            f"{node.name} (id {node.node_id}): optional {_obj(index, sub)} not in the EDS"
+            f" {node.eds.path.name}: skipped"
+        )
+        warnings.append(text)
+        log.warning("%s", text)
 
     def _configure_g(self, node: _Node, warnings: list[str]) -> SdoSteps[NodeReport]:
         """The node's whole SDO configuration, as a sequence of exchanges."""
@@ -1060,6 +1086,8 @@ class CellMaster:
             o.IDENTITY_SERIAL,
         ):
             has = node.eds.has(o.IDENTITY, s)
+            if not has:
+                self._skipped(node, o.IDENTITY, s, warnings)
             ident.append((yield from self._read_u32_g(node, o.IDENTITY, s)) if has else 0)
         device_type = yield from self._read_u32_g(node, o.DEVICE_TYPE, 0)
         expected = {
@@ -1074,7 +1102,14 @@ class CellMaster:
         role = node.cfg.role
         if role is NodeRole.AXIS:
             modes = yield from self._read_u32_g(node, o.SUPPORTED_DRIVE_MODES, 0)
-            self._check_mode(node, o.OperationMode.CYCLIC_SYNC_POSITION, modes)
+            self._check_mode(node, o.OperationMode.CYCLIC_SYNC_POSITION, modes, "device")
+        elif (
+            role is NodeRole.BELT_DRIVE
+            and node.eds.has(o.SUPPORTED_DRIVE_MODES)
+            and _eds_drive_modes(node.eds) is None
+        ):
+            modes = yield from self._read_u32_g(node, o.SUPPORTED_DRIVE_MODES, 0)
+            self._check_mode(node, o.OperationMode.PROFILE_VELOCITY, modes, "device")
         # PDOs: disable all, then map and enable the ones used.
         for base_comm, base_map in (
             (o.RPDO_COMM_BASE, o.RPDO_MAP_BASE),
@@ -1212,16 +1247,28 @@ class CellMaster:
         )
 
     def _check_display_g(self, node: _Node, mode: o.OperationMode) -> SdoSteps[None]:
+        """Wait (bounded) until 0x6061 shows the mode written to 0x6060: a drive may take
+        a few cycles to switch."""
         if not node.eds.has(o.MODES_OF_OPERATION_DISPLAY):
             return
-        raw = (yield from self._read_u32_g(node, o.MODES_OF_OPERATION_DISPLAY, 0)) & 0xFF
-        if raw != mode:
-            raise StartupError(
-                node.name,
-                node.node_id,
-                _obj(o.MODES_OF_OPERATION_DISPLAY, 0),
-                f"modes of operation display is {raw}, expected {int(mode)} ({mode.name})",
-            )
+        start = self._now_ns
+        timeout_ns = int(MODE_DISPLAY_TIMEOUT_S * NS_PER_S)
+        reads = 0
+        while True:
+            raw = (yield from self._read_u32_g(node, o.MODES_OF_OPERATION_DISPLAY, 0)) & 0xFF
+            reads += 1
+            shown = raw - INT8_RANGE if raw >= INT8_SIGN else raw
+            if shown == mode:
+                return
+            if self._now_ns - start > timeout_ns:
+                raise StartupError(
+                    node.name,
+                    node.node_id,
+                    _obj(o.MODES_OF_OPERATION_DISPLAY, 0),
+                    f"modes of operation display 0x6061 is {shown}, not the {int(mode)}"
+                    f" ({mode.name}) written to 0x6060, after {MODE_DISPLAY_TIMEOUT_S} s"
+                    f" ({reads} reads)",
+                )
 
     # --- cyclic ---------------------------------------------------------------------------
 

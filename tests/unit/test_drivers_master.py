@@ -394,3 +394,75 @@ def test_master_on_python_can_virtual_bus(cell: CellConfig) -> None:
     finally:
         mbus.shutdown()
         pbus.shutdown()
+
+
+# --- start-up checks with vendor EDS files ----------------------------------------------------
+
+SUPPORTED_MODES_WITH_DEFAULT = (
+    "ParameterName=Supported drive modes\nObjectType=0x7\nDataType=0x0007\n"
+    "AccessType=ro\nDefaultValue=0x00000080\n"
+)
+SUPPORTED_MODES_WITHOUT_DEFAULT = (
+    "ParameterName=Supported drive modes\nObjectType=0x7\nDataType=0x0007\nAccessType=ro\n"
+)
+
+
+def test_eds_without_supported_modes_default_asks_the_device(
+    cell: CellConfig, tmp_path: Path
+) -> None:
+    eds = _eds_variant(tmp_path, (SUPPORTED_MODES_WITH_DEFAULT, SUPPORTED_MODES_WITHOUT_DEFAULT))
+    rig = LockstepRig(_with_axis_eds(cell, eds))
+    # sim_hw's drive with that EDS reports the modes it has (CSP) when asked.
+    assert rig.plant.axes["y"].get_int(o.SUPPORTED_DRIVE_MODES) == 0x80
+    rig.start_up()
+    images = run(rig, 300)
+    assert images[-1].all_axes_enabled
+    rig.close()
+
+
+def test_device_without_csp_fails_when_the_eds_has_no_default(
+    cell: CellConfig, tmp_path: Path
+) -> None:
+    eds = _eds_variant(tmp_path, (SUPPORTED_MODES_WITH_DEFAULT, SUPPORTED_MODES_WITHOUT_DEFAULT))
+    rig = LockstepRig(_with_axis_eds(cell, eds))
+    rig.plant.axes["y"].live[(o.SUPPORTED_DRIVE_MODES, 0)] = lambda: 0x04  # PV only
+    with pytest.raises(StartupError) as err:
+        rig.start_up()
+    assert err.value.node == "axis_y" and err.value.object == "0x6502:0"
+    assert "device does not support CYCLIC_SYNC_POSITION" in str(err.value)
+
+
+def test_start_up_waits_for_the_mode_display_to_follow(cell: CellConfig) -> None:
+    rig = LockstepRig(cell)
+    drive = rig.plant.axes["y"]
+    reads = [0]
+
+    def lagging_display() -> int:
+        # The drive shows the new mode only from the fourth read on.
+        reads[0] += 1
+        return drive.mode if reads[0] > 3 else 0
+
+    drive.live[(o.MODES_OF_OPERATION_DISPLAY, 0)] = lagging_display
+    rig.start_up()
+    assert reads[0] == 4
+    rig.close()
+
+
+def test_mode_display_that_never_follows_fails_naming_node_and_values(cell: CellConfig) -> None:
+    rig = LockstepRig(cell)
+    rig.plant.axes["z"].live[(o.MODES_OF_OPERATION_DISPLAY, 0)] = lambda: 0
+    with pytest.raises(StartupError) as err:
+        rig.start_up()
+    assert err.value.node == "axis_z" and err.value.object == "0x6061:0"
+    text = str(err.value)
+    assert "0x6061 is 0" in text and "8 (CYCLIC_SYNC_POSITION) written to 0x6060" in text
+    assert rig.now_ns < 3 * NS_PER_S  # bounded: 0.5 s of waiting, not forever
+
+
+def test_optional_objects_missing_from_the_eds_are_named(cell: CellConfig, tmp_path: Path) -> None:
+    eds = _eds_variant(tmp_path, ("[1006]", "[5FFE]"))
+    rig = LockstepRig(_with_axis_eds(cell, eds))
+    report = rig.start_up()
+    skipped = [w for w in report.warnings if "0x1006" in w]
+    assert skipped == [f"axis_y (id 2): optional 0x1006:0 not in the EDS {eds.name}: skipped"]
+    rig.close()
