@@ -6,11 +6,20 @@
 :class:`~drivers.lockstep.LockstepHub`). :class:`TraceRecorder` writes every frame
 in the canutils ``.log`` format that ``can.LogReader`` reads, with timestamps from
 the time it is given (virtual time in lockstep, so equal seeds give equal files).
+
+On ``udp_multicast`` every datagram sent to the group comes back to every socket of
+the host, the sender's own included (multicast loopback: the other processes on the
+same host receive through it, so it cannot be switched off). :func:`open_bus` drops
+those echoes of the bus's own frames (:class:`OwnEcho`), so a frame is seen once: as
+sent by its sender, as received by the others, as on a CAN bus (socketcan does not
+deliver a socket's own frames to it either).
 """
 
 from __future__ import annotations
 
+import logging
 import socket
+from collections import deque
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Final
@@ -31,6 +40,10 @@ TRACE_BATCH_LINES: Final = 2048
 """Trace lines formatted before they are written to the file together."""
 HEX_CACHE_MAX: Final = 4096
 """Payload texts kept between batches (cleared beyond)."""
+ECHO_PENDING_MAX: Final = 4096
+"""Sent datagrams remembered until their echo comes back (the oldest are forgotten)."""
+
+log = logging.getLogger(__name__)
 
 
 @mypyc_attr(native_class=False)  # compiled: an exception stays a Python class
@@ -48,6 +61,73 @@ def in_private_netns() -> bool:
     return network_interfaces() == [LOOPBACK]
 
 
+class OwnEcho:
+    """Recognises the echoes of the datagrams one udp_multicast bus sent.
+
+    Wraps the bus's socket (python-can's ``GeneralPurposeUdpMulticastBus``): every
+    datagram sent is remembered; a datagram received that equals one remembered is its
+    echo (loopback delivers them in the order sent, so the ones remembered before it
+    were lost and are forgotten with it) and is not handed to the bus.
+    """
+
+    def __init__(self, inner: Any, limit: int = ECHO_PENDING_MAX) -> None:
+        self.inner = inner
+        self.limit = limit
+        self.pending: deque[bytes] = deque()
+        self.dropped = 0
+        """Echoes dropped so far."""
+
+    def send(self, data: bytes, timeout: float | None = None) -> None:
+        self.inner.send(data, timeout)
+        self.pending.append(bytes(data))
+        if len(self.pending) > self.limit:
+            self.pending.popleft()
+
+    def is_echo(self, data: bytes) -> bool:
+        """True (and forgotten) if ``data`` is the echo of a datagram sent here."""
+        pending = self.pending
+        if not pending:
+            return False
+        if pending[0] == data:
+            pending.popleft()
+            return True
+        try:
+            k = pending.index(data)
+        except ValueError:
+            return False
+        for _ in range(k + 1):
+            pending.popleft()
+        return True
+
+    def recv(self, timeout: float | None = None) -> Any:
+        """The next datagram that is not an echo; None when this one was (python-can's
+        ``BusABC.recv`` then waits on for the time left)."""
+        result = self.inner.recv(timeout)
+        if result and self.is_echo(result[0]):
+            self.dropped += 1
+            return None
+        return result
+
+    def fileno(self) -> int:
+        return int(self.inner.fileno())
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()
+
+
+def _drop_own_echoes(bus: can.BusABC) -> can.BusABC:
+    inner = getattr(bus, "_multicast", None)
+    if inner is None or not callable(getattr(inner, "recv", None)):
+        log.warning(
+            "udp_multicast bus: python-can %s has no socket to wrap: the bus's own frames"
+            " come back to it as received",
+            can.__version__,
+        )
+        return bus
+    bus._multicast = OwnEcho(inner)  # type: ignore[attr-defined]
+    return bus
+
+
 def open_bus(
     bus: BusConfig,
     *,
@@ -58,7 +138,9 @@ def open_bus(
 
     Args:
         bus: interface, channel, bit rate, FD flag and extra python-can options.
-        receive_own_messages: deliver frames sent on this bus back to it.
+        receive_own_messages: deliver frames sent on this bus back to it (on
+            udp_multicast: keep the echoes python-can would deliver anyway; without it
+            they are dropped).
         hub: the lockstep hub (required for ``interface: lockstep``).
 
     Raises:
@@ -79,14 +161,19 @@ def open_bus(
                 " Run inside `unshare -n` with `ip link set lo up;"
                 " ip route add 239.0.0.0/8 dev lo`."
             )
-    kwargs: dict[str, Any] = {"receive_own_messages": receive_own_messages}
-    if bus.interface is BusInterface.SOCKETCAN or bus.interface is BusInterface.UDP_MULTICAST:
+    multicast = bus.interface is BusInterface.UDP_MULTICAST
+    # python-can's udp_multicast refuses receive_own_messages=True: it always delivers them.
+    kwargs: dict[str, Any] = {"receive_own_messages": receive_own_messages and not multicast}
+    if bus.interface is BusInterface.SOCKETCAN or multicast:
         kwargs["fd"] = bus.fd
     kwargs.update(options)
     try:
-        return can.Bus(interface=str(bus.interface), channel=bus.channel, **kwargs)
+        opened = can.Bus(interface=str(bus.interface), channel=bus.channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise BusOpenError(f"{bus.interface} bus {bus.channel}: cannot open: {exc}") from exc
+    if multicast and not receive_own_messages:
+        return _drop_own_echoes(opened)
+    return opened
 
 
 _Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool, bool]
