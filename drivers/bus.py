@@ -100,12 +100,14 @@ class OwnEcho:
         return True
 
     def recv(self, timeout: float | None = None) -> Any:
-        """The next datagram that is not an echo; None when this one was (python-can's
-        ``BusABC.recv`` then waits on for the time left)."""
+        """The next datagram that is not an echo. Echoes are skipped without waiting
+        again (a ``recv(0.0)`` must still return a frame queued behind an echo); None
+        when only echoes were there (python-can's ``BusABC.recv`` then waits on for
+        the time left, if any)."""
         result = self.inner.recv(timeout)
-        if result and self.is_echo(result[0]):
+        while result and self.is_echo(result[0]):
             self.dropped += 1
-            return None
+            result = self.inner.recv(0.0)
         return result
 
     def fileno(self) -> int:

@@ -67,3 +67,15 @@ def test_memory_is_bounded() -> None:
     for k in range(100):
         echo.send(bytes([k]))
     assert len(echo.pending) == 8
+
+
+def test_a_frame_queued_behind_echoes_comes_in_the_same_call() -> None:
+    # The master reads with recv(0.0) until None: an echo must not end its read.
+    sock = FakeSocket()
+    echo = OwnEcho(sock)
+    echo.send(b"sync")
+    echo.send(b"rpdo")
+    sock.queue.append(b"tpdo")
+    r = echo.recv(0.0)
+    assert r is not None and r[0] == b"tpdo"
+    assert echo.recv(0.0) is None and echo.dropped == 2
