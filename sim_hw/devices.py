@@ -14,7 +14,13 @@ from typing import ClassVar, Final
 from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
-from sim_hw.cia402_device import BASE_STATUSWORD_BY_NAME, DriveStateMachine
+from sim_hw.cia402_device import (
+    BASE_STATUSWORD_BY_NAME,
+    QUICK_STOP_ON_SLOW_DOWN_RAMP,
+    QUICK_STOP_OPTIONS,
+    QUICK_STOP_QUICK_STOP_RAMP,
+    DriveStateMachine,
+)
 from sim_hw.node import Send, SimNode, Value
 
 NS_PER_S: Final = 1_000_000_000
@@ -46,12 +52,17 @@ _NUMBER: Final = (int, float)
 TWO_PI: Final = 2.0 * math.pi
 BRAKE_FACTOR: Final = 2.0 * BRAKE_MARGIN
 _PV: Final = int(o.OperationMode.PROFILE_VELOCITY)
+DEFAULT_STOP_DECELERATION: Final = 1_000_000.0
+"""counts/s^2: the stop ramps of a drive without dynamics of its own (the belt drive) when
+neither the ramp's object nor the max deceleration 0x60C6 is set."""
 _PARAMETERS: Final = frozenset(
     {
         o.INTERPOLATION_TIME_PERIOD,
         o.SOFTWARE_POSITION_LIMIT,
         o.FOLLOWING_ERROR_WINDOW,
         o.QUICK_STOP_DECELERATION,
+        o.QUICK_STOP_OPTION_CODE,
+        o.MAX_DECELERATION,
         o.PROFILE_ACCELERATION,
         o.PROFILE_DECELERATION,
     }
@@ -79,6 +90,8 @@ class Cia402Drive(SimNode):
     write_hooks: ClassVar[frozenset[int] | None] = frozenset(
         {_CONTROLWORD, _MODES_OF_OPERATION} | _PARAMETERS
     )
+    supported_modes: ClassVar[int] = 0
+    """0x6502 bits of the modes the simulated drive implements."""
 
     def __init__(self, name: str, node_id: int, eds: Eds, send: Send) -> None:
         super().__init__(name, node_id, eds, send)
@@ -90,12 +103,19 @@ class Cia402Drive(SimNode):
         """counts/s."""
         self.halt = False
         self.qs_decel = 1.0
+        """Quick stop ramp (counts/s^2), never 0: see :meth:`stop_deceleration`."""
+        self.slow_down_decel = 1.0
+        """Slow down ramp of quick stop codes 1 and 5 (counts/s^2), never 0."""
         self.profile_accel = 1.0
         self.profile_decel = 1.0
         self.live[(o.STATUSWORD, 0)] = self.statusword
         self.live[(o.MODES_OF_OPERATION_DISPLAY, 0)] = lambda: self.mode
         self.live[(o.POSITION_ACTUAL_VALUE, 0)] = lambda: round(self.position)
         self.live[(o.VELOCITY_ACTUAL_VALUE, 0)] = lambda: round(self.velocity)
+        # The EDS's supported drive modes; without a default there, the modes this
+        # simulation really has.
+        modes = self.eds.default_int(o.SUPPORTED_DRIVE_MODES, fallback=self.supported_modes)
+        self.live[(o.SUPPORTED_DRIVE_MODES, 0)] = lambda: modes
         self.refresh_parameters()
 
     def statusword(self) -> int:
@@ -114,17 +134,47 @@ class Cia402Drive(SimNode):
             sm.controlword(cw)
             self.halt = bool(cw & _HALT)
             if sm.state is not before:
+                if before is DriveState.FAULT:
+                    # CiA 301: the error is gone, say so (error code 0x0000, register 0).
+                    self.emcy(o.EMCY_ERROR_RESET, 0)
                 self.on_state_change(before, sm.state)
         elif index == _MODES_OF_OPERATION:
             self.mode = int(value)
         elif index in _PARAMETERS:
             self.refresh_parameters()
 
+    def check_write(self, index: int, sub: int, value: int) -> int:
+        """Refuse a quick stop option code this drive does not implement (CiA 402: a
+        value the device does not support is refused with 0x06090030)."""
+        if index == o.QUICK_STOP_OPTION_CODE and value not in QUICK_STOP_OPTIONS:
+            return o.SdoAbort.VALUE_RANGE
+        return 0
+
     def refresh_parameters(self) -> None:
         """Re-read the parameters the motion uses every step from the dictionary."""
-        self.qs_decel = float(max(1, self.get_int(o.QUICK_STOP_DECELERATION)))
+        code = self.get_int(o.QUICK_STOP_OPTION_CODE)
+        self.sm.set_quick_stop_option(
+            code if code in QUICK_STOP_OPTIONS else QUICK_STOP_QUICK_STOP_RAMP
+        )
+        self.qs_decel = self.stop_deceleration(o.QUICK_STOP_DECELERATION)
+        self.slow_down_decel = self.stop_deceleration(o.PROFILE_DECELERATION)
         self.profile_accel = float(max(1, self.get_int(o.PROFILE_ACCELERATION)))
         self.profile_decel = float(max(1, self.get_int(o.PROFILE_DECELERATION)))
+
+    def stop_deceleration(self, index: int) -> float:
+        """The deceleration of a stop ramp (counts/s^2) set by ``index`` (0x6085 or
+        0x6084). A ramp left at 0 (or absent from the EDS) would never stop the axis:
+        the max deceleration 0x60C6 is used then, and without it
+        :meth:`default_deceleration`, so every stop reaches standstill in bounded time."""
+        for key in (index, o.MAX_DECELERATION):
+            value = self.get_int(key)
+            if value > 0:
+                return float(value)
+        return self.default_deceleration()
+
+    def default_deceleration(self) -> float:
+        """The stop ramp when no object sets one (counts/s^2)."""
+        return DEFAULT_STOP_DECELERATION
 
     def on_state_change(self, before: DriveState, after: DriveState) -> None:
         """Hook for the motion part."""
@@ -162,7 +212,8 @@ class Cia402Drive(SimNode):
         """Quick stop / fault reaction ramps; True if one is running."""
         s = self.sm.state
         if s is DriveState.QUICK_STOP_ACTIVE:
-            if self._stop_ramp(self.qs_decel, dt):
+            slow = self.sm.quick_stop_option in QUICK_STOP_ON_SLOW_DOWN_RAMP
+            if self._stop_ramp(self.slow_down_decel if slow else self.qs_decel, dt):
                 self.sm.quick_stop_done()
             return True
         if s is DriveState.FAULT_REACTION_ACTIVE:
@@ -184,6 +235,8 @@ class AxisDrive(Cia402Drive):
     difference, a P gain set by the bandwidth and the velocity and acceleration limits
     of :class:`DriveDynamics`, so the following error is real.
     """
+
+    supported_modes: ClassVar[int] = 1 << o.SUPPORTED_MODE_BIT[o.OperationMode(_CSP)]
 
     def __init__(
         self,
@@ -208,9 +261,6 @@ class AxisDrive(Cia402Drive):
         self.live[(o.POSITION_DEMAND_VALUE, 0)] = lambda: round(self.reference)
         self.live[(o.FOLLOWING_ERROR_ACTUAL_VALUE, 0)] = lambda: round(
             self.reference - self.position
-        )
-        self.live[(o.SUPPORTED_DRIVE_MODES, 0)] = lambda: self.eds.default_int(
-            o.SUPPORTED_DRIVE_MODES
         )
         self.interpolation_s = DEFAULT_INTERPOLATION_S
         self.limit_lo = -(1 << 31)
@@ -238,6 +288,11 @@ class AxisDrive(Cia402Drive):
         if abs(self.velocity) < 1.0 and error < 1.0:
             sw |= _SW_TARGET_REACHED
         return sw
+
+    def default_deceleration(self) -> float:
+        """The motor's own limit: what it can brake with at most."""
+        dyn = getattr(self, "dyn", None)
+        return dyn.max_acceleration if dyn is not None else DEFAULT_STOP_DECELERATION
 
     def refresh_parameters(self) -> None:
         super().refresh_parameters()
@@ -380,6 +435,8 @@ class AxisDrive(Cia402Drive):
 
 class BeltDrive(Cia402Drive):
     """CiA 402 drive in profile velocity mode (3): ramps to target velocity 0x60FF."""
+
+    supported_modes: ClassVar[int] = 1 << o.SUPPORTED_MODE_BIT[o.OperationMode(_PV)]
 
     def status_extra(self) -> int:
         target = (

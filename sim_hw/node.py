@@ -240,6 +240,10 @@ class SimNode:
     def on_heartbeat_lost(self, node_id: int, t_ns: int) -> None:
         """A consumed heartbeat exceeded its consumer time."""
 
+    def check_write(self, index: int, sub: int, value: int) -> int:
+        """SDO abort code refusing the download of ``value`` to a device object, else 0."""
+        return 0
+
     def on_reset(self) -> None:
         """NMT reset node: the application restarts."""
 
@@ -358,12 +362,29 @@ class SimNode:
         return struct.pack("<" + code, v)
 
     def _check_write(self, index: int, sub: int, value: int) -> int:
-        """SDO abort code for an invalid PDO mapping write, else 0."""
+        """SDO abort code for an invalid write (PDO mapping, device value), else 0."""
+        if index >= COMM_AREA_END:
+            return self.check_write(index, sub, value)
         is_map = o.RPDO_MAP_BASE <= index < o.RPDO_MAP_BASE + len(o.RPDO_BASES) or (
             o.TPDO_MAP_BASE <= index < o.TPDO_MAP_BASE + len(o.TPDO_BASES)
         )
         if not is_map:
             return 0
+        # CiA 301 PDO mapping procedure: make the PDO invalid (bit 31 of its COB-ID),
+        # write 0 to sub-index 0, write the entries, write their number to sub-index 0.
+        # A mapping write that changes a value while the PDO is valid, or an entry
+        # written while sub-index 0 is not 0, is refused with 0x06090030 (value range of
+        # parameter exceeded; lely-core's PDO service answers the same). Writing the
+        # value a sub-index already has changes nothing and is accepted.
+        if self.get_int(index, sub) == value and (index, sub) in self.values:
+            return 0
+        comm = index - (o.RPDO_MAP_BASE - o.RPDO_COMM_BASE)
+        if (comm, o.PDO_COMM_COB_ID) in self.values and not (
+            self.get_int(comm, o.PDO_COMM_COB_ID) & o.PDO_COB_ID_INVALID
+        ):
+            return o.SdoAbort.VALUE_RANGE
+        if sub != o.PDO_MAP_COUNT and self.get_int(index, o.PDO_MAP_COUNT) != 0:
+            return o.SdoAbort.VALUE_RANGE
         if sub == o.PDO_MAP_COUNT:
             total = 0
             for k in range(1, value + 1):
