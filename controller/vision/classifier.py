@@ -79,7 +79,138 @@ def save_classifier(model: Any, path: str | Path) -> str:
     return digest
 
 
-_TRUSTED_PREFIXES = ("sklearn.", "numpy.", "builtins.")
+# Every type the shipped classifiers are made of (all four files in config/models, read
+# from their skops schemas; ``skops.io.get_untrusted_types`` of them lists the two
+# ``sklearn.calibration`` internals, skops trusts the rest by default). A model file
+# that names any other type, or is assembled by any other skops loader (in particular
+# one that calls what it names, such as ``ConstructorFromReduceNode``), is refused
+# before skops constructs anything. No prefixes: each type is named.
+ALLOWED_MODEL_TYPES = frozenset(
+    {
+        "builtins.dict",
+        "builtins.list",
+        "builtins.str",
+        "builtins.tuple",
+        "numpy.float64",
+        "numpy.ndarray",
+        "numpy.random.mtrand.RandomState",
+        "sklearn.calibration.CalibratedClassifierCV",
+        "sklearn.calibration._CalibratedClassifier",
+        "sklearn.calibration._SigmoidCalibration",
+        "sklearn.neighbors._classification.KNeighborsClassifier",
+        "sklearn.neighbors._nca.NeighborhoodComponentsAnalysis",
+        "sklearn.pipeline.Pipeline",
+        "sklearn.preprocessing._data.StandardScaler",
+        "sklearn.svm._classes.SVC",
+    }
+)
+ALLOWED_MODEL_LOADERS = frozenset(
+    {
+        "DictNode",
+        "JsonNode",
+        "ListNode",
+        "NdArrayNode",
+        "ObjectNode",
+        "RandomStateNode",
+        "TupleNode",
+        "TypeNode",
+    }
+)
+MAX_SCHEMA_BYTES = 16 << 20
+"""A model's ``schema.json`` larger than this (16 MiB) is refused unread."""
+
+MODELS_DIR = Path(__file__).resolve().parents[2] / "config" / "models"
+"""The models folder: recipes may name model files only in here, unless the cell file
+allows others (``vision.allow_models_outside``)."""
+
+
+def resolve_model_path(model_file: str | Path) -> Path:
+    """The model file a recipe's ``vision.model_file`` names: an absolute path as is, a
+    relative one from the controller's project root (the folder holding ``config/``).
+
+    The one rule for every user: the vision pipeline, ``controller recipe check``, the
+    daemon's start-up and ``cellctl recipe load``.
+    """
+    p = Path(model_file)
+    return p if p.is_absolute() else MODELS_DIR.parents[1] / p
+
+
+def inside_models_dir(path: str | Path, models_dir: Path = MODELS_DIR) -> bool:
+    """Whether ``path`` (symbolic links and ``..`` resolved) lies in ``models_dir``."""
+    try:
+        return Path(path).resolve().is_relative_to(models_dir.resolve())
+    except (OSError, RuntimeError):  # a symbolic link loop
+        return False
+
+
+def model_types(path: str | Path) -> tuple[set[str], set[str]]:
+    """``(types, loaders)`` a skops file names, read from its schema without loading it.
+
+    Raises:
+        ClassifierError: the file is not a skops zip with a readable schema.
+    """
+    import json
+    import zipfile
+
+    p = Path(path)
+    try:
+        with zipfile.ZipFile(p) as z:
+            info = z.getinfo("schema.json")
+            if info.file_size > MAX_SCHEMA_BYTES:
+                raise ClassifierError(f"{p}: schema of {info.file_size} bytes; refusing to load")
+            with z.open(info) as f:
+                raw = f.read(MAX_SCHEMA_BYTES + 1)
+        if len(raw) > MAX_SCHEMA_BYTES:
+            raise ClassifierError(f"{p}: schema larger than {MAX_SCHEMA_BYTES} bytes")
+        schema = json.loads(raw)
+    except ClassifierError:
+        raise
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, RecursionError) as exc:
+        raise ClassifierError(f"{p}: not a skops model file ({exc})") from None
+    types: set[str] = set()
+    loaders: set[str] = set()
+    stack: list[Any] = [schema]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, dict):
+            if "__class__" in node or "__module__" in node or "__loader__" in node:
+                types.add(f"{node.get('__module__')}.{node.get('__class__')}")
+                loaders.add(str(node.get("__loader__")))
+            stack.extend(node.values())
+        elif isinstance(node, list):
+            stack.extend(node)
+    return types, loaders
+
+
+def audit_model_file(path: str | Path) -> list[str]:
+    """The types :func:`load_classifier` passes to skops as trusted (each one of
+    :data:`ALLOWED_MODEL_TYPES`), after refusing anything else the file names.
+
+    Raises:
+        ClassifierError: naming the file and the first untrusted type or loader.
+    """
+    import skops.io as sio
+
+    p = Path(path)
+    types, loaders = model_types(p)
+    bad = sorted(types - ALLOWED_MODEL_TYPES)
+    if bad:
+        raise ClassifierError(
+            f"{p}: holds the untrusted type {bad[0]}"
+            + (f" (and {len(bad) - 1} more)" if len(bad) > 1 else "")
+            + "; refusing to load"
+        )
+    bad = sorted(loaders - ALLOWED_MODEL_LOADERS)
+    if bad:
+        raise ClassifierError(f"{p}: uses the untrusted skops loader {bad[0]}; refusing to load")
+    try:
+        untrusted = sio.get_untrusted_types(file=p)
+    except Exception as exc:
+        raise ClassifierError(f"{p}: not a skops model file ({exc})") from None
+    bad = sorted(set(untrusted) - ALLOWED_MODEL_TYPES)
+    if bad:
+        raise ClassifierError(f"{p}: holds the untrusted type {bad[0]}; refusing to load")
+    return list(untrusted)
 
 
 def load_classifier(path: str | Path, sha256: str) -> Any:
@@ -87,7 +218,9 @@ def load_classifier(path: str | Path, sha256: str) -> Any:
 
     Raises:
         ClassifierError: the file is missing, no checksum is pinned, the checksum
-            differs, or the file holds types other than scikit-learn / numpy ones.
+            differs, the file names a type outside :data:`ALLOWED_MODEL_TYPES` (the
+            message names it; nothing of the file is constructed then), or it does not
+            hold a fitted classifier the pipeline can use (:func:`check_model`).
     """
     import skops.io as sio
 
@@ -101,15 +234,9 @@ def load_classifier(path: str | Path, sha256: str) -> Any:
         raise ClassifierError(
             f"{p}: sha256 {digest} differs from the pinned {sha256.strip()}; refusing to load"
         )
+    trusted = audit_model_file(p)
     try:
-        untrusted = sio.get_untrusted_types(file=p)
-    except Exception as exc:
-        raise ClassifierError(f"{p}: not a skops model file ({exc})") from exc
-    bad = [t for t in untrusted if not t.startswith(_TRUSTED_PREFIXES)]
-    if bad:
-        raise ClassifierError(f"{p}: holds unexpected types {bad}; refusing to load")
-    try:
-        model = sio.load(p, trusted=untrusted)
+        model = sio.load(p, trusted=trusted)
     except Exception as exc:
         raise ClassifierError(f"{p}: cannot load ({exc})") from exc
     check_model(model, p)
