@@ -111,6 +111,9 @@ cameras:
   calibration_file: config/calibration/sim_rig.yaml
   trigger_delay_us: 200
 
+vision:
+  allow_models_outside: false   # recipes' model files must lie in config/models
+
 ops:
   socket_path: /run/cell-controller/control.sock
   socket_group: ""

@@ -235,6 +235,16 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class VisionConfig:
+    """What the machine lets recipes choose for the vision side."""
+
+    allow_models_outside: bool = field(
+        default=False,
+        metadata=rule(doc="recipes may name model files outside the models folder (config/models)"),
+    )
+
+
+@dataclass(frozen=True)
 class OpsConfig:
     """Operations: control socket, records, metrics."""
 
@@ -262,6 +272,7 @@ class CellConfig:
     io: IoConfig
     cameras: CameraConfig
     ops: OpsConfig = field(default_factory=OpsConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
     base_dir: str = field(
         default=".", metadata=rule(doc="directory relative paths resolve to", internal=True)
     )

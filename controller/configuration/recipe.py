@@ -267,10 +267,41 @@ def check_against_cell(recipe: Recipe, cell: CellConfig, display: str | None = N
             )
         )
     if recipe.vision.model_file:
-        model = model_path(recipe, cell)
-        if not model.is_file():
-            problems.append(("vision.model_file", recipe.vision.model_file, "file not found"))
+        problems.extend(model_problems(recipe, cell))
     cross_check(name, problems)
+
+
+def model_problems(recipe: Recipe, cell: CellConfig) -> list[tuple[str, Any, str]]:
+    """The recipe's model file as the vision pipeline will load it: found where the
+    pipeline looks (:func:`model_path`), inside the models folder unless the cell
+    allows others (``vision.allow_models_outside``), matching its pinned sha256, and a
+    fitted classifier of trusted types only (:func:`controller.vision.classifier.
+    verify_model`). ``(path, value, rule)`` for each problem, empty when fine."""
+    from controller.vision.classifier import MODELS_DIR, ClassifierError, verify_model
+
+    v = recipe.vision
+    model = model_path(recipe, cell)
+    if not model.is_file():
+        return [("vision.model_file", v.model_file, "file not found")]
+    if not cell.vision.allow_models_outside and not inside_models_dir(model):
+        return [
+            (
+                "vision.model_file",
+                v.model_file,
+                f"must lie in the models folder {MODELS_DIR} (the cell's"
+                " vision.allow_models_outside is false)",
+            )
+        ]
+    if not v.model_sha256:
+        return []  # load_recipe already asks for the pin
+    try:
+        verify_model(model, v.model_sha256)
+    except ClassifierError as exc:
+        text = str(exc)
+        key = "vision.model_sha256" if "differs from the pinned" in text else "vision.model_file"
+        shown = v.model_sha256 if key == "vision.model_sha256" else v.model_file
+        return [(key, shown, text)]
+    return []
 
 
 def validate(recipe_path: str | Path, cell: CellConfig) -> list[ConfigIssue]:
@@ -283,24 +314,17 @@ def validate(recipe_path: str | Path, cell: CellConfig) -> list[ConfigIssue]:
     return []
 
 
-SHIPPED_ROOT = Path(__file__).resolve().parents[2]
-
-
 def model_path(recipe: Recipe, cell: CellConfig) -> Path:
-    """The recipe's classifier model file. A relative path is looked up from the
-    project root of the recipe file (the folder holding its ``config/``), then the
-    cell's, then the controller's own tree (the shipped models)."""
-    p = Path(recipe.vision.model_file)
-    if p.is_absolute():
-        return p
-    candidates = []
-    if recipe.source_file:
-        from controller.configuration.cell import _project_root
+    """The recipe's classifier model file, resolved exactly as the vision pipeline
+    resolves it (:func:`controller.vision.classifier.resolve_model_path`: a relative
+    path from the controller's project root). ``cell`` is kept for the callers."""
+    from controller.vision.classifier import resolve_model_path
 
-        candidates.append(_project_root(Path(recipe.source_file)) / p)
-    candidates.append(cell.resolve(recipe.vision.model_file))
-    candidates.append(SHIPPED_ROOT / p)  # the models shipped with the controller
-    for cand in candidates:
-        if cand.is_file():
-            return cand
-    return candidates[0]
+    return resolve_model_path(recipe.vision.model_file)
+
+
+def inside_models_dir(path: Path) -> bool:
+    """Whether ``path`` lies in the models folder (links and ``..`` resolved)."""
+    from controller.vision.classifier import inside_models_dir as inside
+
+    return inside(path)

@@ -243,6 +243,28 @@ def load_classifier(path: str | Path, sha256: str) -> Any:
     return model
 
 
+_VERIFIED: set[str] = set()
+"""Digests of model files :func:`verify_model` has loaded and found fit."""
+
+
+def verify_model(path: str | Path, sha256: str) -> None:
+    """Check a model file as :func:`load_classifier` loads it, without keeping the model.
+
+    A file whose content (its digest, computed each time) passed once is not loaded
+    again in this process, so checking many recipes stays cheap.
+
+    Raises:
+        ClassifierError: as :func:`load_classifier`.
+    """
+    p = Path(path)
+    if p.is_file() and sha256:
+        digest = file_sha256(p)
+        if digest == sha256.strip().lower() and digest in _VERIFIED:
+            return
+    load_classifier(p, sha256)
+    _VERIFIED.add(sha256.strip().lower())  # the content that was loaded matched the pin
+
+
 def check_model(model: Any, path: str | Path) -> None:
     """Refuse a model that cannot classify the pipeline's candidates: it must give
     class probabilities, know the ``none`` class, and take exactly the features of

@@ -54,7 +54,13 @@ from numpy.typing import NDArray
 from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment
 from controller.vision.bundle import BundleError, CaptureBundle
 from controller.vision.calibration import Calibration
-from controller.vision.classifier import NONE_CLASS, load_classifier, pinned_sha256, predict
+from controller.vision.classifier import (
+    NONE_CLASS,
+    load_classifier,
+    pinned_sha256,
+    predict,
+    resolve_model_path,
+)
 from controller.vision.defects import Candidate, find_candidates
 from controller.vision.dots import (
     DotRelief,
@@ -196,8 +202,7 @@ class VisionSettings:
                 )
 
     def model_path(self) -> Path:
-        p = Path(self.model_file)
-        return p if p.is_absolute() else REPO_ROOT / p
+        return resolve_model_path(self.model_file)
 
 
 def default_settings(classifier: str = "svm", recipe: str = "potato") -> VisionSettings:
