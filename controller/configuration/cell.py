@@ -254,6 +254,14 @@ class OpsConfig:
     records_queue: int = field(default=10_000, metadata=rule(ge=10))
     metrics_port: int = field(default=0, metadata=rule(ge=0, le=65535))
     bundle_dir: str = "/var/lib/cell-controller/bundles"
+    request_deadline_s: float = field(
+        default=2.0,
+        metadata=rule(
+            ge=0.1,
+            le=60.0,
+            doc="control socket: a request line must end this long after its first byte",
+        ),
+    )
 
 
 @dataclass(frozen=True)

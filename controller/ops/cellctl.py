@@ -9,7 +9,9 @@ Usage::
 
 The socket defaults to ``$CELL_CONTROLLER_SOCKET`` or
 ``/run/cell-controller/control.sock``. Exit codes: 0 ok, 1 the controller refused
-(the error is printed on stderr), 2 usage error, 3 no controller answered.
+(the error is printed on stderr), 2 usage error, 3 no controller answered, 4 the
+controller refused the connection: it serves as many clients as it takes ("refused:
+too many clients"; try again when one has finished).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import sys
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, TextIO
 
-from controller.ops.control import ControlClientError, request
+from controller.ops.control import TOO_MANY_CLIENTS, ControlClientError, request
 
 DEFAULT_SOCKET = "/run/cell-controller/control.sock"
 SOCKET_ENV = "CELL_CONTROLLER_SOCKET"
@@ -30,6 +32,7 @@ EXIT_OK = 0
 EXIT_REFUSED = 1
 EXIT_USAGE = 2
 EXIT_NO_DAEMON = 3
+EXIT_TOO_MANY_CLIENTS = 4
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -118,6 +121,16 @@ def main(
     except ControlClientError as exc:
         print(f"cellctl: {exc}", file=stderr)
         return EXIT_NO_DAEMON
+    if reply.get("ok") is False and reply.get("error") == TOO_MANY_CLIENTS and len(reply) == 2:
+        # The daemon is there but serves as many clients as it takes: not "no daemon".
+        if as_json:
+            print(json.dumps(reply, indent=2, sort_keys=True), file=stdout)
+        print(
+            f"cellctl: refused: too many clients on {args.socket} (the controller is"
+            " running; try again when another client has finished)",
+            file=stderr,
+        )
+        return EXIT_TOO_MANY_CLIENTS
     if as_json:
         print(json.dumps(reply, indent=2, sort_keys=True), file=stdout)
     ok = reply.get("ok") is True

@@ -11,10 +11,13 @@ no TCP port) and sends one JSON object per line; each gets one JSON reply line::
 
 A request may carry an ``"id"`` (string or integer) that the reply echoes. A
 request line longer than ``max_request_bytes`` (4 KiB) gets an error reply and the
-connection is closed; so is a client that stays silent (or never finishes its line)
-for ``idle_timeout_s``, one that does not read its replies, and any connection
-beyond ``max_clients``. Malformed JSON, unknown commands or fields get an error
-reply and the connection stays open.
+connection is closed; so does a line not finished ``request_deadline_s`` (2 s) after
+its first byte (an absolute deadline: trickling bytes does not extend it), a client
+that sends no request for ``idle_timeout_s`` (blank lines do not count), one that
+does not read its replies, and any connection beyond ``max_clients`` (the reply is
+:data:`TOO_MANY_CLIENTS`). Malformed JSON (including a key given twice: ``{"cmd":
+"status", "cmd": "stop"}`` is refused, not read as the last one), unknown commands
+or fields get an error reply and the connection stays open.
 
 Threads. :class:`ControlServer` runs a selector loop in its own thread and calls the
 ``handler`` there with a parsed :class:`Command`; the handler returns the reply
@@ -53,6 +56,10 @@ from controller.ops.snapshot import SnapshotBox
 log = logging.getLogger(__name__)
 
 MAX_REQUEST_BYTES = 4096
+REQUEST_DEADLINE_S = 2.0
+"""Seconds from the first byte of a request line to its newline before the client is closed."""
+TOO_MANY_CLIENTS = "too many connections"
+"""The ``error`` of the reply to a connection beyond ``max_clients`` (then closed)."""
 SOCKET_MODE = 0o660
 DIRECTORY_MODE = 0o750
 RECIPE_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
@@ -107,12 +114,32 @@ class ControlServerError(RuntimeError):
     """The socket cannot be created (path, group, permissions, another daemon)."""
 
 
+class _DuplicateKeyError(ValueError):
+    pass
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKeyError(key)
+        out[key] = value
+    return out
+
+
 def parse_request(line: bytes) -> Command:
-    """Parse one request line (without its newline); raise :class:`RequestError`."""
+    """Parse one request line (without its newline); raise :class:`RequestError`.
+
+    A key given twice in one object is an error (``json`` would keep the last one).
+    """
     try:
-        data = json.loads(line.decode("utf-8"))
+        data = json.loads(line.decode("utf-8"), object_pairs_hook=_no_duplicates)
     except UnicodeDecodeError:
         raise RequestError("malformed request: not UTF-8") from None
+    except _DuplicateKeyError as exc:
+        raise RequestError(
+            f"malformed request: key {str(exc)[:40]!r} given twice (each key once)"
+        ) from None
     except (json.JSONDecodeError, RecursionError) as exc:
         raise RequestError(f"malformed request: not JSON: {exc}") from None
     if not isinstance(data, dict):
@@ -293,6 +320,8 @@ class _Conn:
     outbuf: bytearray
     last_active_s: float
     close_after_write: bool = False
+    line_started_s: float | None = None
+    """When the first byte of the unfinished request line in ``inbuf`` arrived."""
 
 
 @dataclass(frozen=True)
@@ -318,7 +347,9 @@ class ControlServer:
             reply.
         max_request_bytes: longest request line accepted.
         max_clients: connections served at once; more are told so and closed.
-        idle_timeout_s: a connection silent this long is closed.
+        idle_timeout_s: a connection that sends no request this long is closed.
+        request_deadline_s: a request line not finished this long after its first
+            byte gets an error reply and the connection is closed.
         max_reply_backlog_bytes: unread reply bytes after which a client is dropped.
 
     :meth:`start` raises :class:`ControlServerError` when the socket cannot be made.
@@ -334,6 +365,7 @@ class ControlServer:
         max_clients: int = 8,
         idle_timeout_s: float = 30.0,
         max_reply_backlog_bytes: int = 1 << 20,
+        request_deadline_s: float = REQUEST_DEADLINE_S,
     ) -> None:
         self.path = Path(path)
         self.group = group
@@ -341,6 +373,7 @@ class ControlServer:
         self.max_request_bytes = max_request_bytes
         self.max_clients = max_clients
         self.idle_timeout_s = idle_timeout_s
+        self.request_deadline_s = request_deadline_s
         self.max_reply_backlog_bytes = max_reply_backlog_bytes
         self._listener: socket.socket | None = None
         self._inode: int | None = None
@@ -484,7 +517,9 @@ class ControlServer:
         assert self._sel is not None
         while not self._stop.is_set():
             try:
-                events = self._sel.select(timeout=min(0.5, self.idle_timeout_s / 2))
+                events = self._sel.select(
+                    timeout=min(0.5, self.idle_timeout_s / 2, self.request_deadline_s / 4)
+                )
             except OSError:
                 if self._stop.is_set():
                     return
@@ -524,7 +559,7 @@ class ControlServer:
                 self._errors += 1
                 self._dropped += 1
                 with contextlib.suppress(OSError):
-                    sock.send(encode_reply(error_reply("too many connections")))
+                    sock.send(encode_reply(error_reply(TOO_MANY_CLIENTS)))
                 sock.close()
                 continue
             conn = _Conn(sock, bytearray(), bytearray(), time.monotonic())
@@ -539,9 +574,11 @@ class ControlServer:
         if not data:
             self._close(conn)
             return
-        conn.last_active_s = time.monotonic()
         if conn.close_after_write:
             return  # ignore anything after a fatal error
+        now = time.monotonic()
+        if conn.line_started_s is None:
+            conn.line_started_s = now
         conn.inbuf += data
         while True:
             nl = conn.inbuf.find(b"\n")
@@ -549,11 +586,14 @@ class ControlServer:
                 break
             line = bytes(conn.inbuf[:nl])
             del conn.inbuf[: nl + 1]
+            # The rest of this read starts the next line (its deadline runs from now).
+            conn.line_started_s = now if conn.inbuf else None
             if len(line) > self.max_request_bytes:
                 self._fatal(conn, f"request too large (more than {self.max_request_bytes} bytes)")
                 return
             line = line.strip()
-            if line:
+            if line:  # a request; blank lines do not keep a connection alive
+                conn.last_active_s = now
                 self._queue_reply(conn, self._respond(line))
                 if conn.sock.fileno() < 0 or conn.close_after_write:
                     return
@@ -622,7 +662,17 @@ class ControlServer:
     def _expire_idle(self) -> None:
         now = time.monotonic()
         for conn in list(self._conns.values()):
-            if now - conn.last_active_s > self.idle_timeout_s:
+            started = conn.line_started_s
+            if conn.close_after_write:
+                if now - conn.last_active_s > self.idle_timeout_s:
+                    self._close(conn)  # its error reply could not be delivered
+            elif started is not None and now - started > self.request_deadline_s:
+                conn.last_active_s = now
+                self._fatal(
+                    conn,
+                    f"request not finished within {self.request_deadline_s:g} s of its first byte",
+                )
+            elif now - conn.last_active_s > self.idle_timeout_s:
                 self._dropped += 1
                 self._close(conn)
 
@@ -647,7 +697,9 @@ def request(path: str | Path, payload: Mapping[str, Any], timeout_s: float = 5.0
     """Send one request to the control socket at ``path``; return the reply.
 
     Raises :class:`ControlClientError` when nothing listens there, the daemon does
-    not answer within ``timeout_s`` seconds, or the reply is not a JSON object.
+    not answer within ``timeout_s`` seconds, or the reply is not a JSON object. A
+    daemon that refuses the connection (:data:`TOO_MANY_CLIENTS`) answers and closes
+    at once, maybe before the request is sent: its reply is still read and returned.
     """
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     sock.settimeout(timeout_s)
@@ -658,9 +710,11 @@ def request(path: str | Path, payload: Mapping[str, Any], timeout_s: float = 5.0
             raise ControlClientError(
                 f"no controller listening on {path}: {exc.strerror or exc}"
             ) from None
+        buf = bytearray()
         try:
-            sock.sendall(json.dumps(dict(payload)).encode() + b"\n")
-            buf = bytearray()
+            # Closed by the daemon (too many clients): what it said is still readable.
+            with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                sock.sendall(json.dumps(dict(payload)).encode() + b"\n")
             while b"\n" not in buf:
                 chunk = sock.recv(65536)
                 if not chunk:
@@ -669,7 +723,8 @@ def request(path: str | Path, payload: Mapping[str, Any], timeout_s: float = 5.0
         except TimeoutError:
             raise ControlClientError(f"{path}: no reply within {timeout_s} s") from None
         except OSError as exc:
-            raise ControlClientError(f"{path}: {exc}") from None
+            if b"\n" not in buf:
+                raise ControlClientError(f"{path}: {exc}") from None
     finally:
         sock.close()
     line = bytes(buf).split(b"\n", 1)[0]

@@ -118,7 +118,10 @@ class Daemon:
         self.snapshots = SnapshotBox()
         socket_path = args.socket or cell.ops.socket_path
         self.control = ControlServer(
-            socket_path, cell.ops.socket_group, CellHandler(self.commands, self.snapshots)
+            socket_path,
+            cell.ops.socket_group,
+            CellHandler(self.commands, self.snapshots),
+            request_deadline_s=cell.ops.request_deadline_s,
         )
         self.notifier = Notifier.from_env()
         self.pinger = WatchdogPinger(self.notifier, watchdog_interval_s())
