@@ -13,7 +13,44 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controller.configuration.schema import RuleError, cross_check, load, rule
+from controller.configuration.schema import (
+    RuleError,
+    cross_check,
+    load,
+    path_text,
+    rule,
+    safe_name,
+)
+
+# Physical bounds (docs/operations.md, "Bounds"): generous for a potato or apple line.
+MAX_MACHINE_MM = 10_000.0
+"""Positions and lengths along the machine (mm)."""
+MAX_SPEED_MM_S = 10_000.0
+MAX_ACCELERATION_MM_S2 = 1_000_000.0
+MAX_COUNTS_PER_MM = 1_000_000.0
+SOCKET_PATH_BYTES = 107
+"""The longest path a Unix socket can bind to (sun_path, 108 bytes with the NUL)."""
+
+
+def _channel(value: str) -> str | None:
+    if not value or len(value) > 64 or not all(c.isalnum() or c in "._:-/" for c in value):
+        return "must be 1-64 letters, digits, '.', '_', ':', '-' or '/'"
+    return None
+
+
+def _group(value: str) -> str | None:
+    if value == "":
+        return None
+    ok = len(value) <= 32 and value[0] != "-"
+    if not ok or not all(c.isalnum() or c in "._-" for c in value):
+        return "must be a group name of 1-32 letters, digits, '.', '_' or '-' (or empty)"
+    return None
+
+
+def _cpus(value: tuple[int, ...]) -> str | None:
+    if len(value) > 1024 or any(not 0 <= c < 1024 for c in value):
+        return "must be CPU numbers 0..1023"
+    return None
 
 
 class BusInterface(enum.StrEnum):
@@ -35,7 +72,7 @@ class BusConfig:
     """python-can bus: ``interface`` and ``channel`` plus extra keyword ``options``."""
 
     interface: BusInterface
-    channel: str
+    channel: str = field(metadata=rule(check=_channel))
     bitrate: int = field(default=1_000_000, metadata=rule(gt=0, le=8_000_000))
     fd: bool = False
     options: Mapping[str, Any] = field(default_factory=dict)
@@ -44,7 +81,7 @@ class BusConfig:
 @dataclass(frozen=True)
 class RealtimeConfig:
     fifo_priority: int = field(default=80, metadata=rule(ge=0, le=99))
-    cpu_affinity: tuple[int, ...] = ()
+    cpu_affinity: tuple[int, ...] = field(default=(), metadata=rule(check=_cpus))
     mlockall: bool = True
     spin_us: int = field(default=150, metadata=rule(ge=0, le=1000))
 
@@ -54,7 +91,7 @@ class CycleConfig:
     """The cyclic tasks: the fast field-bus scan and the slow housekeeping."""
 
     period_us: int = field(default=2000, metadata=rule(ge=250, le=100_000))
-    housekeeping_period_us: int = field(default=100_000, metadata=rule(gt=0))
+    housekeeping_period_us: int = field(default=100_000, metadata=rule(gt=0, le=10_000_000))
     watchdog_sensitivity: int = field(default=5, metadata=rule(ge=1, le=1000))
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
@@ -75,34 +112,38 @@ class MasterConfig:
     heartbeat_ms: int = field(default=50, metadata=rule(gt=0, le=65535))
     slave_heartbeat_ms: int = field(default=50, metadata=rule(gt=0, le=65535))
     consumer_factor: float = field(default=3.0, metadata=rule(ge=1.5, le=20.0))
-    boot_timeout_s: float = field(default=5.0, metadata=rule(gt=0))
-    sdo_timeout_s: float = field(default=0.3, metadata=rule(gt=0))
+    boot_timeout_s: float = field(default=5.0, metadata=rule(gt=0, le=600))
+    sdo_timeout_s: float = field(default=0.3, metadata=rule(gt=0, le=10))
     tpdo_missing_cycles: int = field(default=3, metadata=rule(ge=1, le=1000))
 
 
 @dataclass(frozen=True)
 class NodeConfig:
-    name: str
+    name: str = field(metadata=rule(check=safe_name))
     node_id: int = field(metadata=rule(ge=1, le=127))
     role: NodeRole
-    eds: str
+    eds: str = field(metadata=rule(check=path_text(empty=False)))
 
 
 @dataclass(frozen=True)
 class AxisConfig:
     """One linear (or tilt) axis driven by a CiA 402 drive in CSP."""
 
-    node: str
-    counts_per_mm: float = field(metadata=rule(gt=0))
-    min_mm: float
-    max_mm: float
-    offset_mm: float = 0.0
-    max_velocity_mm_s: float = field(default=1000.0, metadata=rule(gt=0))
-    max_acceleration_mm_s2: float = field(default=10_000.0, metadata=rule(gt=0))
-    max_jerk_mm_s3: float = field(default=500_000.0, metadata=rule(gt=0))
-    quick_stop_deceleration_mm_s2: float = field(default=20_000.0, metadata=rule(gt=0))
-    following_error_window_mm: float = field(default=2.0, metadata=rule(gt=0))
-    park_mm: float = 0.0
+    node: str = field(metadata=rule(check=safe_name))
+    counts_per_mm: float = field(metadata=rule(gt=0, le=MAX_COUNTS_PER_MM))
+    min_mm: float = field(metadata=rule(ge=-MAX_MACHINE_MM, le=MAX_MACHINE_MM))
+    max_mm: float = field(metadata=rule(ge=-MAX_MACHINE_MM, le=MAX_MACHINE_MM))
+    offset_mm: float = field(default=0.0, metadata=rule(ge=-MAX_MACHINE_MM, le=MAX_MACHINE_MM))
+    max_velocity_mm_s: float = field(default=1000.0, metadata=rule(gt=0, le=MAX_SPEED_MM_S))
+    max_acceleration_mm_s2: float = field(
+        default=10_000.0, metadata=rule(gt=0, le=MAX_ACCELERATION_MM_S2)
+    )
+    max_jerk_mm_s3: float = field(default=500_000.0, metadata=rule(gt=0, le=1e9))
+    quick_stop_deceleration_mm_s2: float = field(
+        default=20_000.0, metadata=rule(gt=0, le=MAX_ACCELERATION_MM_S2)
+    )
+    following_error_window_mm: float = field(default=2.0, metadata=rule(gt=0, le=100))
+    park_mm: float = field(default=0.0, metadata=rule(ge=-MAX_MACHINE_MM, le=MAX_MACHINE_MM))
 
     def __post_init__(self) -> None:
         if self.min_mm >= self.max_mm:
@@ -115,14 +156,14 @@ class AxisConfig:
 
 @dataclass(frozen=True)
 class BeltConfig:
-    drive: str
-    encoder: str
-    encoder_counts_per_mm: float = field(metadata=rule(gt=0))
-    drive_counts_per_mm: float = field(metadata=rule(gt=0))
-    max_speed_mm_s: float = field(default=600.0, metadata=rule(gt=0))
-    acceleration_mm_s2: float = field(default=1000.0, metadata=rule(gt=0))
-    max_encoder_step_mm: float = field(default=5.0, metadata=rule(gt=0))
-    frozen_cycles: int = field(default=25, metadata=rule(ge=2))
+    drive: str = field(metadata=rule(check=safe_name))
+    encoder: str = field(metadata=rule(check=safe_name))
+    encoder_counts_per_mm: float = field(metadata=rule(gt=0, le=MAX_COUNTS_PER_MM))
+    drive_counts_per_mm: float = field(metadata=rule(gt=0, le=MAX_COUNTS_PER_MM))
+    max_speed_mm_s: float = field(default=600.0, metadata=rule(gt=0, le=2000))
+    acceleration_mm_s2: float = field(default=1000.0, metadata=rule(gt=0, le=20_000))
+    max_encoder_step_mm: float = field(default=5.0, metadata=rule(gt=0, le=100))
+    frozen_cycles: int = field(default=25, metadata=rule(ge=2, le=100_000))
     drive_pdo_every_cycles: int = field(
         default=10,
         metadata=rule(ge=1, le=240, doc="belt drive RPDO/TPDO every n-th SYNC (bus load)"),
@@ -133,15 +174,16 @@ class BeltConfig:
 class LayoutConfig:
     """Where things are along the belt, machine frame M, mm."""
 
-    light_barrier_height_mm: float = field(default=10.0, metadata=rule(gt=0))
-    camera_x_mm: float = field(default=50.0, metadata=rule(gt=0))
-    window_start_x_mm: float = field(default=450.0, metadata=rule(gt=0))
-    window_end_x_mm: float = field(default=1050.0, metadata=rule(gt=0))
-    belt_width_mm: float = field(default=300.0, metadata=rule(gt=0))
+    light_barrier_height_mm: float = field(default=10.0, metadata=rule(gt=0, le=500))
+    camera_x_mm: float = field(default=50.0, metadata=rule(gt=0, le=MAX_MACHINE_MM))
+    window_start_x_mm: float = field(default=450.0, metadata=rule(gt=0, le=MAX_MACHINE_MM))
+    window_end_x_mm: float = field(default=1050.0, metadata=rule(gt=0, le=MAX_MACHINE_MM))
+    belt_width_mm: float = field(default=300.0, metadata=rule(gt=0, le=2000))
     diverter_x_mm: float | None = field(
         default=None,
         metadata=rule(
             gt=0,
+            le=MAX_MACHINE_MM,
             doc="where the diverter (reject gate) pushes objects off the line; none if absent",
         ),
     )
@@ -170,9 +212,9 @@ class LayoutConfig:
 
 @dataclass(frozen=True)
 class ToolConfig:
-    radius_mm: float = field(default=3.0, metadata=rule(gt=0))
-    safety_margin_mm: float = field(default=2.0, metadata=rule(ge=0))
-    clearance_z_mm: float = field(default=110.0, metadata=rule(gt=0))
+    radius_mm: float = field(default=3.0, metadata=rule(gt=0, le=50))
+    safety_margin_mm: float = field(default=2.0, metadata=rule(ge=0, le=100))
+    clearance_z_mm: float = field(default=110.0, metadata=rule(gt=0, le=2000))
 
 
 @dataclass(frozen=True)
@@ -223,14 +265,14 @@ class IoOutputs:
 
 @dataclass(frozen=True)
 class IoConfig:
-    node: str
+    node: str = field(metadata=rule(check=safe_name))
     outputs: IoOutputs
     inputs: IoInputs = field(default_factory=IoInputs)
 
 
 @dataclass(frozen=True)
 class CameraConfig:
-    calibration_file: str
+    calibration_file: str = field(metadata=rule(check=path_text(empty=False)))
     trigger_delay_us: int = field(default=200, metadata=rule(ge=0, le=100_000))
 
 
@@ -248,12 +290,20 @@ class VisionConfig:
 class OpsConfig:
     """Operations: control socket, records, metrics."""
 
-    socket_path: str = "/run/cell-controller/control.sock"
-    socket_group: str = ""
-    records_path: str = "/var/lib/cell-controller/production.sqlite"
-    records_queue: int = field(default=10_000, metadata=rule(ge=10))
+    socket_path: str = field(
+        default="/run/cell-controller/control.sock",
+        metadata=rule(check=path_text(SOCKET_PATH_BYTES, empty=False)),
+    )
+    socket_group: str = field(default="", metadata=rule(check=_group))
+    records_path: str = field(
+        default="/var/lib/cell-controller/production.sqlite",
+        metadata=rule(check=path_text(empty=False)),
+    )
+    records_queue: int = field(default=10_000, metadata=rule(ge=10, le=10_000_000))
     metrics_port: int = field(default=0, metadata=rule(ge=0, le=65535))
-    bundle_dir: str = "/var/lib/cell-controller/bundles"
+    bundle_dir: str = field(
+        default="/var/lib/cell-controller/bundles", metadata=rule(check=path_text(empty=False))
+    )
     request_deadline_s: float = field(
         default=2.0,
         metadata=rule(
@@ -268,7 +318,7 @@ class OpsConfig:
 class CellConfig:
     """The whole machine description (``config/cell.yaml``)."""
 
-    name: str
+    name: str = field(metadata=rule(check=safe_name))
     bus: BusConfig
     cycle: CycleConfig
     master: MasterConfig
@@ -323,6 +373,7 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
         eds = Path(n.eds)  # relative to the project root, never to the working directory
         if not (eds if eds.is_absolute() else base / eds).is_file():
             problems.append((f"nodes[{i}].eds", n.eds, "file not found"))
+    problems.extend(_option_problems(cell.bus.options))
     roles = {n.name: n.role for n in cell.nodes}
     for axis, a in cell.axes.items():
         if axis not in AXIS_NAMES_ALLOWED:
@@ -367,6 +418,35 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
         )
     cross_check(name, problems)
     return _with_base(cell, str(base))
+
+
+MAX_BUS_OPTIONS = 16
+
+
+def _option_problems(options: Mapping[str, Any]) -> list[tuple[str, Any, str]]:
+    """``bus.options`` go to python-can as keyword arguments: a few named scalars."""
+    problems: list[tuple[str, Any, str]] = []
+    if len(options) > MAX_BUS_OPTIONS:
+        problems.append(("bus.options", None, f"must hold at most {MAX_BUS_OPTIONS} options"))
+        return problems
+    for key, value in options.items():
+        if safe_name(key) is not None:
+            problems.append(("bus.options", key, "option names must be 1-64 letters, digits, '_'"))
+        elif isinstance(value, bool) or value is None:
+            continue
+        elif isinstance(value, (int, float)):
+            if not -1e9 <= value <= 1e9:  # also refuses nan
+                problems.append((f"bus.options.{key}", value, "must be within -1e9..1e9"))
+        elif isinstance(value, str):
+            if len(value) > 256 or not value.isprintable():
+                problems.append(
+                    (f"bus.options.{key}", value, "must be at most 256 printable characters")
+                )
+        else:
+            problems.append(
+                (f"bus.options.{key}", value, "must be a string, number, true/false or null")
+            )
+    return problems
 
 
 def _with_base(cell: CellConfig, base: str) -> CellConfig:

@@ -13,13 +13,23 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from controller.configuration.cell import CellConfig
-from controller.configuration.schema import ConfigError, ConfigIssue, cross_check, load, rule
+from controller.configuration.schema import (
+    NAME_RULE,
+    ConfigError,
+    ConfigIssue,
+    at_least,
+    cross_check,
+    load,
+    path_text,
+    rule,
+    safe_name,
+)
 from controller.goals import Treatment
 
 
@@ -47,19 +57,35 @@ class SortingSettings:
     divert: tuple[DivertWhen, ...] = ()
 
 
-def _range(value: tuple[float, float]) -> str | None:
-    lo, hi = value
-    if lo <= 0:
-        return "must be positive"
-    if lo > hi:
-        return "must be [min, max] with min <= max"
-    return None
+# Physical bounds (docs/operations.md, "Bounds"): what a potato or apple line can
+# mean, with room to spare; beyond them a value is a typo or an attack.
+MAX_PRODUCT_MM = 500.0
+MAX_BELT_SPEED_MM_S = 2000.0
+MAX_TIME_S = 10.0
+MAX_FEED_MM_S = 2000.0
+
+
+def _range_upto(limit: float) -> Callable[[tuple[float, float]], str | None]:
+    def check(value: tuple[float, float]) -> str | None:
+        lo, hi = value
+        if lo <= 0:
+            return "must be positive"
+        if lo > hi:
+            return "must be [min, max] with min <= max"
+        if hi > limit:
+            return f"must be <= {limit:g} (mm)"
+        return None
+
+    return check
+
+
+_range = _range_upto(MAX_PRODUCT_MM)
 
 
 @dataclass(frozen=True)
 class BeltSettings:
-    speed_mm_s: float = field(metadata=rule(gt=0))
-    ramp_mm_s2: float = field(default=500.0, metadata=rule(gt=0))
+    speed_mm_s: float = field(metadata=rule(gt=0, le=MAX_BELT_SPEED_MM_S))
+    ramp_mm_s2: float = field(default=500.0, metadata=rule(gt=0, le=20_000))
 
 
 @dataclass(frozen=True)
@@ -68,16 +94,16 @@ class ProductSettings:
 
     length_mm: tuple[float, float] = field(metadata=rule(check=_range))
     width_mm: tuple[float, float] = field(metadata=rule(check=_range))
-    height_mm: tuple[float, float] = field(metadata=rule(check=_range))
-    min_length_mm: float = field(default=20.0, metadata=rule(gt=0))
-    min_gap_mm: float = field(default=5.0, metadata=rule(gt=0))
-    min_spacing_mm: float = field(default=30.0, metadata=rule(ge=0))
+    height_mm: tuple[float, float] = field(metadata=rule(check=_range_upto(300.0)))
+    min_length_mm: float = field(default=20.0, metadata=rule(gt=0, le=MAX_PRODUCT_MM))
+    min_gap_mm: float = field(default=5.0, metadata=rule(gt=0, le=200))
+    min_spacing_mm: float = field(default=30.0, metadata=rule(ge=0, le=2 * MAX_PRODUCT_MM))
 
 
 @dataclass(frozen=True)
 class CameraSettings:
     frame_interval_s: float = field(default=1.0 / 49.0, metadata=rule(gt=0, le=1.0))
-    trigger_offset_mm: float = field(default=0.0)
+    trigger_offset_mm: float = field(default=0.0, metadata=rule(ge=-1000, le=1000))
     idle_laser: bool = False
     idle_led: bool = False
     trigger_pulse_cycles: int = field(default=1, metadata=rule(ge=1, le=100))
@@ -86,7 +112,7 @@ class CameraSettings:
 @dataclass(frozen=True)
 class VisionSettings:
     classifier: Classifier = Classifier.SVM
-    model_file: str = ""
+    model_file: str = field(default="", metadata=rule(check=path_text()))
     model_sha256: str = field(
         default="",
         metadata=rule(
@@ -97,9 +123,9 @@ class VisionSettings:
             )
         ),
     )
-    min_defect_diameter_mm: float = field(default=3.0, metadata=rule(gt=0))
-    max_object_height_mm: float = field(default=60.0, metadata=rule(gt=0))
-    timeout_s: float = field(default=0.6, metadata=rule(gt=0))
+    min_defect_diameter_mm: float = field(default=3.0, metadata=rule(gt=0, le=100))
+    max_object_height_mm: float = field(default=60.0, metadata=rule(gt=0, le=300))
+    timeout_s: float = field(default=0.6, metadata=rule(gt=0, le=MAX_TIME_S))
 
 
 @dataclass(frozen=True)
@@ -111,10 +137,10 @@ class DefectClass:
 class WaterJetSettings:
     """Water-jet cut: the jet (pointing down) spirals over the defect disc."""
 
-    standoff_mm: float = field(default=10.0, metadata=rule(gt=0))
-    feed_mm_s: float = field(default=150.0, metadata=rule(gt=0))
-    coverage_margin_mm: float = field(default=1.0, metadata=rule(ge=0))
-    pitch_mm: float = field(default=2.0, metadata=rule(gt=0))
+    standoff_mm: float = field(default=10.0, metadata=rule(gt=0, le=100))
+    feed_mm_s: float = field(default=150.0, metadata=rule(gt=0, le=MAX_FEED_MM_S))
+    coverage_margin_mm: float = field(default=1.0, metadata=rule(ge=0, le=20))
+    pitch_mm: float = field(default=2.0, metadata=rule(gt=0, le=20, check=at_least(0.1)))
 
 
 @dataclass(frozen=True)
@@ -122,41 +148,41 @@ class MillSettings:
     """Milling plunge along the approach direction to the depth, then retract."""
 
     depth_mm: float = field(default=3.0, metadata=rule(gt=0, le=20))
-    feed_mm_s: float = field(default=60.0, metadata=rule(gt=0))
-    dwell_s: float = field(default=0.03, metadata=rule(ge=0))
+    feed_mm_s: float = field(default=60.0, metadata=rule(gt=0, le=500))
+    dwell_s: float = field(default=0.03, metadata=rule(ge=0, le=5))
 
 
 @dataclass(frozen=True)
 class TreatmentSettings:
-    l_offset_mm: float = field(metadata=rule(gt=0))
-    tolerance_mm: float = field(default=1.0, metadata=rule(gt=0))
+    l_offset_mm: float = field(metadata=rule(gt=0, le=100))
+    tolerance_mm: float = field(default=1.0, metadata=rule(gt=0, le=20))
     water_jet: WaterJetSettings = field(default_factory=WaterJetSettings)
     mill: MillSettings = field(default_factory=MillSettings)
 
 
 @dataclass(frozen=True)
 class PlanningSettings:
-    voxel_mm: float = field(default=4.0, metadata=rule(gt=0, le=50))
+    voxel_mm: float = field(default=4.0, metadata=rule(gt=0, le=50, check=at_least(0.1)))
     method: str = field(
         default="complete", metadata=rule(choices=("complete", "greedy", "three_move"))
     )
-    timeout_s: float = field(default=0.1, metadata=rule(gt=0))
+    timeout_s: float = field(default=0.1, metadata=rule(gt=0, le=MAX_TIME_S))
 
 
 @dataclass(frozen=True)
 class SchedulingSettings:
     policy: SchedulingPolicy = SchedulingPolicy.EDF
-    margin_s: float = field(default=0.05, metadata=rule(ge=0))
-    window_entry_margin_mm: float = field(default=0.0)
-    window_exit_margin_mm: float = field(default=20.0, metadata=rule(ge=0))
+    margin_s: float = field(default=0.05, metadata=rule(ge=0, le=MAX_TIME_S))
+    window_entry_margin_mm: float = field(default=0.0, metadata=rule(ge=-1000, le=1000))
+    window_exit_margin_mm: float = field(default=20.0, metadata=rule(ge=0, le=1000))
 
 
 @dataclass(frozen=True)
 class Recipe:
     """A product recipe (``config/recipes/NAME.yaml``)."""
 
-    name: str = field(metadata=rule(check=lambda v: None if v.strip() else "must not be empty"))
-    product: str
+    name: str = field(metadata=rule(check=safe_name))
+    product: str = field(metadata=rule(check=safe_name))
     belt: BeltSettings
     product_size: ProductSettings
     cameras: CameraSettings
@@ -171,6 +197,9 @@ class Recipe:
     def treatment_of(self, defect_class: str) -> Treatment:
         dc = self.defects.get(defect_class)
         return dc.treatment if dc is not None else Treatment.IGNORE
+
+
+MAX_DEFECT_CLASSES = 32
 
 
 def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
@@ -191,6 +220,11 @@ def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
         )
     if not recipe.defects:
         problems.append(("defects", {}, "must name at least one defect class"))
+    for cls in recipe.defects:
+        if safe_name(cls) is not None:
+            problems.append(("defects", cls, f"defect class names {NAME_RULE}"))
+    if len(recipe.defects) > MAX_DEFECT_CLASSES:
+        problems.append(("defects", None, f"must name at most {MAX_DEFECT_CLASSES} defect classes"))
     size = recipe.product_size
     if size.min_length_mm >= size.length_mm[0]:
         problems.append(

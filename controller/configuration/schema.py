@@ -85,6 +85,40 @@ class RuleError(ValueError):
 MAX_FILE_BYTES = 1 << 20
 """Configuration files larger than this (1 MiB) are refused unread."""
 
+MAX_STRING_CHARS = 4096
+"""No string value of a configuration file may be longer (PATH_MAX); most have tighter rules."""
+
+NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
+NAME_RULE = "must be 1-64 letters, digits, '_', '.' or '-' (not starting with '.' or '-')"
+
+
+def safe_name(value: str) -> str | None:
+    """The rule of names (recipes, products, cells, nodes, defect classes): at most 64
+    characters of ``A-Z a-z 0-9 _ . -``, not starting with ``.`` or ``-``."""
+    if not value.strip():
+        return "must not be empty"
+    return None if NAME_RE.match(value) else NAME_RULE
+
+
+def path_text(max_chars: int = MAX_STRING_CHARS, empty: bool = True) -> Callable[[str], str | None]:
+    """The rule of a file path: printable, at most ``max_chars`` UTF-8 bytes."""
+
+    def check(value: str) -> str | None:
+        if not value:
+            return None if empty else "must not be empty"
+        if len(value.encode("utf-8")) > max_chars:
+            return f"must be a path of at most {max_chars} bytes"
+        if not value.isprintable() or value.strip() != value:
+            return "must be a path without control characters or surrounding blanks"
+        return None
+
+    return check
+
+
+def at_least(bound: float) -> Callable[[float], str | None]:
+    """A lower bound checked after the field's ``gt``/``ge`` (its message comes first)."""
+    return lambda value: None if value >= bound else f"must be >= {_fmt(bound)}"
+
 
 def rule(
     *,
@@ -230,6 +264,9 @@ class _Builder:
         if tp is str:
             if not isinstance(value, str):
                 self.fail(path, value, "must be a string")
+                return _INVALID
+            if len(value) > MAX_STRING_CHARS and meta.get("check") is None:
+                self.fail(path, value, f"must be at most {MAX_STRING_CHARS} characters")
                 return _INVALID
             return self.check_rules(value, path, meta)
         raise TypeError(f"configuration type {tp!r} at {path} is not supported")
