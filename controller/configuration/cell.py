@@ -304,6 +304,13 @@ class OpsConfig:
     bundle_dir: str = field(
         default="/var/lib/cell-controller/bundles", metadata=rule(check=path_text(empty=False))
     )
+    lock_path: str = field(
+        default="",
+        metadata=rule(
+            check=path_text(),
+            doc="the one-instance lock file; empty: controller.lock in the socket's folder",
+        ),
+    )
     request_deadline_s: float = field(
         default=2.0,
         metadata=rule(

@@ -422,6 +422,14 @@ class ControlServer:
         self._thread.start()
         log.info("control socket listening on %s", self.path)
 
+    def preflight(self) -> None:
+        """What :meth:`start` needs, checked without binding: the group exists, the
+        socket folder exists or can be made, and no controller listens on the path (a
+        stale socket is removed). Raise :class:`ControlServerError`."""
+        gid = self._group_id()
+        self._prepare_directory(gid)
+        self._remove_stale_socket()
+
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop serving, close every connection and remove the socket file."""
         self._stop.set()

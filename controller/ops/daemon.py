@@ -1,9 +1,14 @@
 """``controller run``: the cell controller daemon on the machine controller (real time).
 
-Start-up: load and validate the cell file and the recipe, open the production
-records (objects a previous run left in flight become ``interrupted``), open the
-bus, bring every node up (CANopen start-up by SDO), then start the cyclic
-scheduler with two tasks:
+Start-up: load and validate the cell file and the recipe (the classifier model is
+loaded, see :func:`~controller.configuration.recipe.check_against_cell`), take the
+one-instance lock (:class:`InstanceLock`: a second ``controller run`` exits 2 with
+"another controller holds LOCKFILE (pid N)" before it touches anything), check
+everything else that needs no bus (:func:`preflight`: the socket group and folder,
+the metrics port, the records database), open the production records (objects a
+previous run left in flight become ``interrupted``), and only then open the bus,
+bring every node up (CANopen start-up by SDO) and start the cyclic scheduler with
+two tasks:
 
 * ``scan`` (the cycle period, highest priority, its own real-time thread):
   ``master.read`` -> cell logic -> ``master.write``; nothing else.
@@ -20,9 +25,13 @@ are flushed and the process exits 0, within about 1 s. The systemd unit is in
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
+import fcntl
 import logging
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -38,12 +47,18 @@ from controller.configuration.cell import BusInterface, CellConfig, load_cell, w
 from controller.configuration.recipe import Recipe, check_against_cell, load_recipe
 from controller.configuration.schema import ConfigError
 from controller.ops.camera_link import FileCameraLink, NoVision
-from controller.ops.control import CellHandler, CommandName, CommandQueue, ControlServer
+from controller.ops.control import (
+    CellHandler,
+    CommandName,
+    CommandQueue,
+    ControlServer,
+    ControlServerError,
+)
 from controller.ops.logs import log_event, setup_logging
-from controller.ops.metrics import MetricsServer, start_metrics
+from controller.ops.metrics import LOCALHOST, MetricsServer, start_metrics
 from controller.ops.notify import Notifier, WatchdogPinger, watchdog_interval_s
 from controller.ops.recipe_change import load_for_change
-from controller.ops.records import EventRecord, RecordWriter
+from controller.ops.records import EventRecord, RecordsError, RecordWriter
 from controller.ops.snapshot import SnapshotBox
 from controller.runtime import rtsetup
 from controller.runtime.clock import MonotonicClock
@@ -61,6 +76,98 @@ DAEMON_HISTORY = 1000
 STOP_TIMEOUT_S = 0.9
 EXIT_CONFIG = 2
 EXIT_STARTUP = 1
+LOCK_NAME = "controller.lock"
+"""The lock file's name in the socket's folder when ``ops.lock_path`` is empty."""
+
+
+class StartupRefusedError(RuntimeError):
+    """A start-up check that needs no bus failed; the message says which (exit 2)."""
+
+
+class InstanceLock:
+    """An exclusive ``flock`` on a lock file, held for the life of the process.
+
+    The file holds the holder's pid (for the message of the next one); it is never
+    removed, the lock goes with the process (also on ``kill -9``).
+    """
+
+    def __init__(self, path: Path, fd: int) -> None:
+        self.path = path
+        self._fd: int | None = fd
+
+    @classmethod
+    def acquire(cls, path: str | Path) -> InstanceLock:
+        """Take the lock or raise :class:`StartupRefusedError` naming the holder's pid."""
+        p = Path(path)
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(p, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise StartupRefusedError(
+                f"{p}: cannot open the lock file: {exc.strerror or exc}"
+            ) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = ""
+            with contextlib.suppress(OSError, ValueError):
+                holder = os.pread(fd, 32, 0).decode().strip()
+            os.close(fd)
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                pid = f"pid {holder}" if holder.isdigit() else "pid unknown"
+                raise StartupRefusedError(f"another controller holds {p} ({pid})") from None
+            raise StartupRefusedError(f"{p}: cannot lock: {exc.strerror or exc}") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        return cls(p, fd)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def socket_path_of(cell: CellConfig, args: argparse.Namespace) -> Path:
+    return Path(args.socket or cell.ops.socket_path)
+
+
+def lock_path_of(cell: CellConfig, args: argparse.Namespace) -> Path:
+    """``ops.lock_path``, or ``controller.lock`` next to the control socket."""
+    if cell.ops.lock_path:
+        return Path(cell.ops.lock_path)
+    return socket_path_of(cell, args).parent / LOCK_NAME
+
+
+def preflight(cell: CellConfig, args: argparse.Namespace) -> None:
+    """Every start-up check that needs no bus; raise :class:`StartupRefusedError`.
+
+    The socket group exists, the socket folder exists or can be made and no
+    controller listens on the socket; the metrics port is free; the records
+    database can be opened (that is done by :class:`Daemon` itself, before the bus).
+    The recipe's model was loaded by the configuration check.
+    """
+    server = ControlServer(socket_path_of(cell, args), cell.ops.socket_group, _no_handler)
+    try:
+        server.preflight()
+    except ControlServerError as exc:
+        raise StartupRefusedError(str(exc)) from None
+    port = cell.ops.metrics_port
+    if port:
+        probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server does
+            probe.bind((LOCALHOST, port))
+        except OSError as exc:
+            raise StartupRefusedError(
+                f"ops.metrics_port = {port}: cannot listen on {LOCALHOST}:{port}:"
+                f" {exc.strerror or exc}"
+            ) from None
+        finally:
+            probe.close()
+
+
+def _no_handler(command: Any) -> dict[str, Any]:
+    return {"ok": False, "error": "not serving"}
 
 
 class Daemon:
@@ -73,12 +180,19 @@ class Daemon:
         self.stop_event = threading.Event()
         self.t0_ns = 0
         records_path = Path(args.records or cell.ops.records_path)
-        self.writer = RecordWriter(
-            records_path, recipe=recipe.name, queue_size=cell.ops.records_queue
-        )
+        try:
+            self.writer = RecordWriter(
+                records_path, recipe=recipe.name, queue_size=cell.ops.records_queue
+            )
+        except (RecordsError, OSError) as exc:  # before the bus is opened
+            raise StartupRefusedError(f"{exc}") from None
         self.interrupted = self.writer.mark_interrupted()
         self.bridge = RecordsBridge(self.writer.put)
-        self.bus = open_bus(cell.bus)
+        try:
+            self.bus = open_bus(cell.bus)
+        except BaseException:
+            self.writer.close(2.0)
+            raise
         self.trace = TraceRecorder(args.trace, start_ns=time.monotonic_ns()) if args.trace else None
         self.master = CellMaster(cell, self.bus, trace=self.trace)
         if args.vision == "oracle" and args.camera_dir:
@@ -338,8 +452,26 @@ def run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return EXIT_CONFIG
     cell = with_bus(cell, args.bus_interface, args.bus_channel)
+    # Nothing below touches the bus until every check that needs none has passed, and
+    # never while another controller runs (it would reset and configure its nodes).
     try:
+        lock = InstanceLock.acquire(lock_path_of(cell, args))
+    except StartupRefusedError as exc:
+        print(f"controller: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        return _run_locked(cell, recipe, args)
+    finally:
+        lock.release()
+
+
+def _run_locked(cell: CellConfig, recipe: Recipe, args: argparse.Namespace) -> int:
+    try:
+        preflight(cell, args)
         daemon = Daemon(cell, recipe, args)
+    except StartupRefusedError as exc:
+        print(f"controller: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     except BusOpenError as exc:
         print(f"controller: {exc}", file=sys.stderr)
         return EXIT_CONFIG
