@@ -422,12 +422,16 @@ class ControlServer:
         self._thread.start()
         log.info("control socket listening on %s", self.path)
 
+    def prepare_directory(self) -> None:
+        """The group exists and the socket folder exists or is made (mode 0750, the
+        group's). Raise :class:`ControlServerError`."""
+        self._prepare_directory(self._group_id())
+
     def preflight(self) -> None:
         """What :meth:`start` needs, checked without binding: the group exists, the
         socket folder exists or can be made, and no controller listens on the path (a
         stale socket is removed). Raise :class:`ControlServerError`."""
-        gid = self._group_id()
-        self._prepare_directory(gid)
+        self.prepare_directory()
         self._remove_stale_socket()
 
     def stop(self, timeout_s: float = 2.0) -> None:

@@ -100,7 +100,8 @@ class InstanceLock:
         """Take the lock or raise :class:`StartupRefusedError` naming the holder's pid."""
         p = Path(path)
         try:
-            p.parent.mkdir(parents=True, exist_ok=True)
+            if not p.parent.is_dir():
+                p.parent.mkdir(parents=True, mode=0o750)
             fd = os.open(p, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
         except OSError as exc:
             raise StartupRefusedError(
@@ -146,9 +147,8 @@ def preflight(cell: CellConfig, args: argparse.Namespace) -> None:
     database can be opened (that is done by :class:`Daemon` itself, before the bus).
     The recipe's model was loaded by the configuration check.
     """
-    server = ControlServer(socket_path_of(cell, args), cell.ops.socket_group, _no_handler)
     try:
-        server.preflight()
+        _control_probe(cell, args).preflight()
     except ControlServerError as exc:
         raise StartupRefusedError(str(exc)) from None
     port = cell.ops.metrics_port
@@ -168,6 +168,11 @@ def preflight(cell: CellConfig, args: argparse.Namespace) -> None:
 
 def _no_handler(command: Any) -> dict[str, Any]:
     return {"ok": False, "error": "not serving"}
+
+
+def _control_probe(cell: CellConfig, args: argparse.Namespace) -> ControlServer:
+    """A control server that is never started: for the checks of :func:`preflight`."""
+    return ControlServer(socket_path_of(cell, args), cell.ops.socket_group, _no_handler)
 
 
 class Daemon:
@@ -454,6 +459,12 @@ def run(args: argparse.Namespace) -> int:
     cell = with_bus(cell, args.bus_interface, args.bus_channel)
     # Nothing below touches the bus until every check that needs none has passed, and
     # never while another controller runs (it would reset and configure its nodes).
+    try:
+        # The socket folder first (with its mode and group), where the lock usually is.
+        _control_probe(cell, args).prepare_directory()
+    except ControlServerError as exc:
+        print(f"controller: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     try:
         lock = InstanceLock.acquire(lock_path_of(cell, args))
     except StartupRefusedError as exc:

@@ -9,6 +9,7 @@ import fcntl
 import os
 import shutil
 import socket
+import stat
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -138,6 +139,7 @@ def test_the_lock_is_released_and_taken_again(
     assert len(bus_calls) == 1
     lock = tmp_path / "run" / "controller.lock"
     assert lock.read_text() == f"{os.getpid()}\n"
+    assert stat.S_IMODE(lock.parent.stat().st_mode) == 0o750  # made as the socket folder
     with pytest.raises(BusTouchedError):
         daemon.run(args_for(tmp_path, cell))  # released at exit: no "another controller"
     assert len(bus_calls) == 2
