@@ -121,3 +121,5 @@ ops:
   records_queue: 10000
   metrics_port: 0
   bundle_dir: /var/lib/cell-controller/bundles
+  lock_path: ""             # one controller per machine; "": controller.lock next to the socket
+  request_deadline_s: 2.0   # a control request line must end this long after its first byte

@@ -189,8 +189,12 @@ def test_the_deadline_is_a_cell_file_option(tmp_path: Path) -> None:
     cfg.mkdir()
     text = (root / "config" / "cell.yaml").read_text()
     text = text.replace("eds: config/eds/", f"eds: {root}/config/eds/")
-    (cfg / "cell.yaml").write_text(text.replace("ops:\n", "ops:\n  request_deadline_s: 0.5\n"))
+    (cfg / "cell.yaml").write_text(
+        text.replace("request_deadline_s: 2.0", "request_deadline_s: 0.5")
+    )
     assert load_cell(cfg / "cell.yaml").ops.request_deadline_s == 0.5
-    (cfg / "cell.yaml").write_text(text.replace("ops:\n", "ops:\n  request_deadline_s: 1e300\n"))
+    (cfg / "cell.yaml").write_text(
+        text.replace("request_deadline_s: 2.0", "request_deadline_s: 1e300")
+    )
     with pytest.raises(ConfigError, match=r"ops\.request_deadline_s = 1e\+300: must be <= 60"):
         load_cell(cfg / "cell.yaml")

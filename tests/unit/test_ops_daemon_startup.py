@@ -115,7 +115,7 @@ def test_the_lock_path_is_a_cell_file_option(
     tmp_path: Path, bus_calls: list[Any], capsys: pytest.CaptureFixture[str]
 ) -> None:
     lock = tmp_path / "locks" / "cell.lock"
-    cell = project(tmp_path, {'  socket_group: ""\n': f'  socket_group: ""\n  lock_path: {lock}\n'})
+    cell = project(tmp_path, {'lock_path: ""': f"lock_path: {lock}"})
     lock.parent.mkdir()
     fd = os.open(lock, os.O_RDWR | os.O_CREAT)
     fcntl.flock(fd, fcntl.LOCK_EX)
@@ -163,7 +163,7 @@ def test_socket_folder_not_creatable(
 ) -> None:
     cell = project(
         tmp_path,
-        {'  socket_group: ""\n': f'  socket_group: ""\n  lock_path: {tmp_path / "x.lock"}\n'},
+        {'lock_path: ""': f"lock_path: {tmp_path / 'x.lock'}"},
     )
     blocker = tmp_path / "file"
     blocker.write_text("")
@@ -180,7 +180,7 @@ def test_another_controller_on_the_socket(
 ) -> None:
     cell = project(
         tmp_path,
-        {'  socket_group: ""\n': f'  socket_group: ""\n  lock_path: {tmp_path / "x.lock"}\n'},
+        {'lock_path: ""': f"lock_path: {tmp_path / 'x.lock'}"},
     )
     path = tmp_path / "run" / "control.sock"
     path.parent.mkdir()
