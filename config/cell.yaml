@@ -111,6 +111,9 @@ cameras:
   calibration_file: config/calibration/sim_rig.yaml
   trigger_delay_us: 200
 
+vision:
+  allow_models_outside: false   # recipes' model files must lie in config/models
+
 ops:
   socket_path: /run/cell-controller/control.sock
   socket_group: ""
@@ -118,3 +121,5 @@ ops:
   records_queue: 10000
   metrics_port: 0
   bundle_dir: /var/lib/cell-controller/bundles
+  lock_path: ""             # one controller per machine; "": controller.lock next to the socket
+  request_deadline_s: 2.0   # a control request line must end this long after its first byte

@@ -13,13 +13,23 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from controller.configuration.cell import CellConfig
-from controller.configuration.schema import ConfigError, ConfigIssue, cross_check, load, rule
+from controller.configuration.schema import (
+    NAME_RULE,
+    ConfigError,
+    ConfigIssue,
+    at_least,
+    cross_check,
+    load,
+    path_text,
+    rule,
+    safe_name,
+)
 from controller.goals import Treatment
 
 
@@ -54,19 +64,35 @@ class SortingSettings:
     )
 
 
-def _range(value: tuple[float, float]) -> str | None:
-    lo, hi = value
-    if lo <= 0:
-        return "must be positive"
-    if lo > hi:
-        return "must be [min, max] with min <= max"
-    return None
+# Physical bounds (docs/operations.md, "Bounds"): what a potato or apple line can
+# mean, with room to spare; beyond them a value is a typo or an attack.
+MAX_PRODUCT_MM = 500.0
+MAX_BELT_SPEED_MM_S = 2000.0
+MAX_TIME_S = 10.0
+MAX_FEED_MM_S = 2000.0
+
+
+def _range_upto(limit: float) -> Callable[[tuple[float, float]], str | None]:
+    def check(value: tuple[float, float]) -> str | None:
+        lo, hi = value
+        if lo <= 0:
+            return "must be positive"
+        if lo > hi:
+            return "must be [min, max] with min <= max"
+        if hi > limit:
+            return f"must be <= {limit:g} (mm)"
+        return None
+
+    return check
+
+
+_range = _range_upto(MAX_PRODUCT_MM)
 
 
 @dataclass(frozen=True)
 class BeltSettings:
-    speed_mm_s: float = field(metadata=rule(gt=0))
-    ramp_mm_s2: float = field(default=500.0, metadata=rule(gt=0))
+    speed_mm_s: float = field(metadata=rule(gt=0, le=MAX_BELT_SPEED_MM_S))
+    ramp_mm_s2: float = field(default=500.0, metadata=rule(gt=0, le=20_000))
 
 
 @dataclass(frozen=True)
@@ -75,16 +101,16 @@ class ProductSettings:
 
     length_mm: tuple[float, float] = field(metadata=rule(check=_range))
     width_mm: tuple[float, float] = field(metadata=rule(check=_range))
-    height_mm: tuple[float, float] = field(metadata=rule(check=_range))
-    min_length_mm: float = field(default=20.0, metadata=rule(gt=0))
-    min_gap_mm: float = field(default=5.0, metadata=rule(gt=0))
-    min_spacing_mm: float = field(default=30.0, metadata=rule(ge=0))
+    height_mm: tuple[float, float] = field(metadata=rule(check=_range_upto(300.0)))
+    min_length_mm: float = field(default=20.0, metadata=rule(gt=0, le=MAX_PRODUCT_MM))
+    min_gap_mm: float = field(default=5.0, metadata=rule(gt=0, le=200))
+    min_spacing_mm: float = field(default=30.0, metadata=rule(ge=0, le=2 * MAX_PRODUCT_MM))
 
 
 @dataclass(frozen=True)
 class CameraSettings:
     frame_interval_s: float = field(default=1.0 / 49.0, metadata=rule(gt=0, le=1.0))
-    trigger_offset_mm: float = field(default=0.0)
+    trigger_offset_mm: float = field(default=0.0, metadata=rule(ge=-1000, le=1000))
     idle_laser: bool = False
     idle_led: bool = False
     trigger_pulse_cycles: int = field(default=1, metadata=rule(ge=1, le=100))
@@ -93,7 +119,7 @@ class CameraSettings:
 @dataclass(frozen=True)
 class VisionSettings:
     classifier: Classifier = Classifier.SVM
-    model_file: str = ""
+    model_file: str = field(default="", metadata=rule(check=path_text()))
     model_sha256: str = field(
         default="",
         metadata=rule(
@@ -104,9 +130,9 @@ class VisionSettings:
             )
         ),
     )
-    min_defect_diameter_mm: float = field(default=3.0, metadata=rule(gt=0))
-    max_object_height_mm: float = field(default=60.0, metadata=rule(gt=0))
-    timeout_s: float = field(default=0.6, metadata=rule(gt=0))
+    min_defect_diameter_mm: float = field(default=3.0, metadata=rule(gt=0, le=100))
+    max_object_height_mm: float = field(default=60.0, metadata=rule(gt=0, le=300))
+    timeout_s: float = field(default=0.6, metadata=rule(gt=0, le=MAX_TIME_S))
 
 
 @dataclass(frozen=True)
@@ -118,10 +144,10 @@ class DefectClass:
 class WaterJetSettings:
     """Water-jet cut: the jet (pointing down) spirals over the defect disc."""
 
-    standoff_mm: float = field(default=10.0, metadata=rule(gt=0))
-    feed_mm_s: float = field(default=150.0, metadata=rule(gt=0))
-    coverage_margin_mm: float = field(default=1.0, metadata=rule(ge=0))
-    pitch_mm: float = field(default=2.0, metadata=rule(gt=0))
+    standoff_mm: float = field(default=10.0, metadata=rule(gt=0, le=100))
+    feed_mm_s: float = field(default=150.0, metadata=rule(gt=0, le=MAX_FEED_MM_S))
+    coverage_margin_mm: float = field(default=1.0, metadata=rule(ge=0, le=20))
+    pitch_mm: float = field(default=2.0, metadata=rule(gt=0, le=20, check=at_least(0.1)))
 
 
 @dataclass(frozen=True)
@@ -129,41 +155,41 @@ class MillSettings:
     """Milling plunge along the approach direction to the depth, then retract."""
 
     depth_mm: float = field(default=3.0, metadata=rule(gt=0, le=20))
-    feed_mm_s: float = field(default=60.0, metadata=rule(gt=0))
-    dwell_s: float = field(default=0.03, metadata=rule(ge=0))
+    feed_mm_s: float = field(default=60.0, metadata=rule(gt=0, le=500))
+    dwell_s: float = field(default=0.03, metadata=rule(ge=0, le=5))
 
 
 @dataclass(frozen=True)
 class TreatmentSettings:
-    l_offset_mm: float = field(metadata=rule(gt=0))
-    tolerance_mm: float = field(default=1.0, metadata=rule(gt=0))
+    l_offset_mm: float = field(metadata=rule(gt=0, le=100))
+    tolerance_mm: float = field(default=1.0, metadata=rule(gt=0, le=20))
     water_jet: WaterJetSettings = field(default_factory=WaterJetSettings)
     mill: MillSettings = field(default_factory=MillSettings)
 
 
 @dataclass(frozen=True)
 class PlanningSettings:
-    voxel_mm: float = field(default=4.0, metadata=rule(gt=0, le=50))
+    voxel_mm: float = field(default=4.0, metadata=rule(gt=0, le=50, check=at_least(0.1)))
     method: str = field(
         default="complete", metadata=rule(choices=("complete", "greedy", "three_move"))
     )
-    timeout_s: float = field(default=0.1, metadata=rule(gt=0))
+    timeout_s: float = field(default=0.1, metadata=rule(gt=0, le=MAX_TIME_S))
 
 
 @dataclass(frozen=True)
 class SchedulingSettings:
     policy: SchedulingPolicy = SchedulingPolicy.EDF
-    margin_s: float = field(default=0.05, metadata=rule(ge=0))
-    window_entry_margin_mm: float = field(default=0.0)
-    window_exit_margin_mm: float = field(default=20.0, metadata=rule(ge=0))
+    margin_s: float = field(default=0.05, metadata=rule(ge=0, le=MAX_TIME_S))
+    window_entry_margin_mm: float = field(default=0.0, metadata=rule(ge=-1000, le=1000))
+    window_exit_margin_mm: float = field(default=20.0, metadata=rule(ge=0, le=1000))
 
 
 @dataclass(frozen=True)
 class Recipe:
     """A product recipe (``config/recipes/NAME.yaml``)."""
 
-    name: str = field(metadata=rule(check=lambda v: None if v.strip() else "must not be empty"))
-    product: str
+    name: str = field(metadata=rule(check=safe_name))
+    product: str = field(metadata=rule(check=safe_name))
     belt: BeltSettings
     product_size: ProductSettings
     cameras: CameraSettings
@@ -178,6 +204,9 @@ class Recipe:
     def treatment_of(self, defect_class: str) -> Treatment:
         dc = self.defects.get(defect_class)
         return dc.treatment if dc is not None else Treatment.IGNORE
+
+
+MAX_DEFECT_CLASSES = 32
 
 
 def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
@@ -198,6 +227,11 @@ def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
         )
     if not recipe.defects:
         problems.append(("defects", {}, "must name at least one defect class"))
+    for cls in recipe.defects:
+        if safe_name(cls) is not None:
+            problems.append(("defects", cls, f"defect class names {NAME_RULE}"))
+    if len(recipe.defects) > MAX_DEFECT_CLASSES:
+        problems.append(("defects", None, f"must name at most {MAX_DEFECT_CLASSES} defect classes"))
     size = recipe.product_size
     if size.min_length_mm >= size.length_mm[0]:
         problems.append(
@@ -274,10 +308,41 @@ def check_against_cell(recipe: Recipe, cell: CellConfig, display: str | None = N
             )
         )
     if recipe.vision.model_file:
-        model = model_path(recipe, cell)
-        if not model.is_file():
-            problems.append(("vision.model_file", recipe.vision.model_file, "file not found"))
+        problems.extend(model_problems(recipe, cell))
     cross_check(name, problems)
+
+
+def model_problems(recipe: Recipe, cell: CellConfig) -> list[tuple[str, Any, str]]:
+    """The recipe's model file as the vision pipeline will load it: found where the
+    pipeline looks (:func:`model_path`), inside the models folder unless the cell
+    allows others (``vision.allow_models_outside``), matching its pinned sha256, and a
+    fitted classifier of trusted types only (:func:`controller.vision.classifier.
+    verify_model`). ``(path, value, rule)`` for each problem, empty when fine."""
+    from controller.vision.classifier import MODELS_DIR, ClassifierError, verify_model
+
+    v = recipe.vision
+    model = model_path(recipe, cell)
+    if not model.is_file():
+        return [("vision.model_file", v.model_file, "file not found")]
+    if not cell.vision.allow_models_outside and not inside_models_dir(model):
+        return [
+            (
+                "vision.model_file",
+                v.model_file,
+                f"must lie in the models folder {MODELS_DIR} (the cell's"
+                " vision.allow_models_outside is false)",
+            )
+        ]
+    if not v.model_sha256:
+        return []  # load_recipe already asks for the pin
+    try:
+        verify_model(model, v.model_sha256)
+    except ClassifierError as exc:
+        text = str(exc)
+        key = "vision.model_sha256" if "differs from the pinned" in text else "vision.model_file"
+        shown = v.model_sha256 if key == "vision.model_sha256" else v.model_file
+        return [(key, shown, text)]
+    return []
 
 
 def validate(recipe_path: str | Path, cell: CellConfig) -> list[ConfigIssue]:
@@ -290,24 +355,17 @@ def validate(recipe_path: str | Path, cell: CellConfig) -> list[ConfigIssue]:
     return []
 
 
-SHIPPED_ROOT = Path(__file__).resolve().parents[2]
-
-
 def model_path(recipe: Recipe, cell: CellConfig) -> Path:
-    """The recipe's classifier model file. A relative path is looked up from the
-    project root of the recipe file (the folder holding its ``config/``), then the
-    cell's, then the controller's own tree (the shipped models)."""
-    p = Path(recipe.vision.model_file)
-    if p.is_absolute():
-        return p
-    candidates = []
-    if recipe.source_file:
-        from controller.configuration.cell import _project_root
+    """The recipe's classifier model file, resolved exactly as the vision pipeline
+    resolves it (:func:`controller.vision.classifier.resolve_model_path`: a relative
+    path from the controller's project root). ``cell`` is kept for the callers."""
+    from controller.vision.classifier import resolve_model_path
 
-        candidates.append(_project_root(Path(recipe.source_file)) / p)
-    candidates.append(cell.resolve(recipe.vision.model_file))
-    candidates.append(SHIPPED_ROOT / p)  # the models shipped with the controller
-    for cand in candidates:
-        if cand.is_file():
-            return cand
-    return candidates[0]
+    return resolve_model_path(recipe.vision.model_file)
+
+
+def inside_models_dir(path: Path) -> bool:
+    """Whether ``path`` lies in the models folder (links and ``..`` resolved)."""
+    from controller.vision.classifier import inside_models_dir as inside
+
+    return inside(path)
