@@ -30,6 +30,7 @@ from __future__ import annotations
 from typing import Final
 
 from controller.ipc.errors import IpcError, LayoutMismatchError, RecordError
+from controller.ipc.latest import LatestReader, LatestWriter
 from controller.ipc.ring import RingReader, RingWriter
 
 RING_SLOTS: Final[dict[str, tuple[int, int]]] = {
@@ -37,13 +38,16 @@ RING_SLOTS: Final[dict[str, tuple[int, int]]] = {
     "recipes": (4, 16 * 1024),
     "events": (1024, 320),
     "captures": (64, 192),
-    "inspections": (32, 2432),
+    "inspections": (8, 2432),
 }
-"""Suggested (capacity, slot bytes) per ring; every record of the ring fits a slot."""
+"""Suggested (capacity, slot bytes) per ring; every record of the ring fits a slot.
+An inspection ring's capacity stays below its surface arena's slabs (16)."""
 
 __all__ = [
     "RING_SLOTS",
     "IpcError",
+    "LatestReader",
+    "LatestWriter",
     "LayoutMismatchError",
     "RecordError",
     "RingReader",
