@@ -29,8 +29,10 @@ from __future__ import annotations
 
 from typing import Final
 
+from controller.ipc.arena import SurfaceReader, SurfaceRef, SurfaceWriter
 from controller.ipc.errors import IpcError, LayoutMismatchError, RecordError
 from controller.ipc.latest import LatestReader, LatestWriter
+from controller.ipc.records import SCHEMA_VERSION
 from controller.ipc.ring import RingReader, RingWriter
 
 RING_SLOTS: Final[dict[str, tuple[int, int]]] = {
@@ -45,6 +47,7 @@ An inspection ring's capacity stays below its surface arena's slabs (16)."""
 
 __all__ = [
     "RING_SLOTS",
+    "SCHEMA_VERSION",
     "IpcError",
     "LatestReader",
     "LatestWriter",
@@ -52,4 +55,7 @@ __all__ = [
     "RecordError",
     "RingReader",
     "RingWriter",
+    "SurfaceReader",
+    "SurfaceRef",
+    "SurfaceWriter",
 ]
