@@ -52,6 +52,7 @@ class _LatestBase:
         self._block = block
         self.name = block.name
         self._buf = block.buf
+        self._raw = block.raw  # for struct calls (see ShmBlock.raw)
         self._words = block.words
         self.capacity: int = _CAPACITY.unpack_from(block.buf, 16)[0]
 
@@ -106,7 +107,7 @@ class LatestWriter(_LatestBase):
     def _end(self, length: int) -> None:
         buf = self._buf
         crc = zlib.crc32(buf[HEADER_BYTES : HEADER_BYTES + length])
-        _LEN_CRC.pack_into(buf, _OFF_LEN_CRC, length, crc)
+        _LEN_CRC.pack_into(self._raw, _OFF_LEN_CRC, length, crc)
         self._seq += 1
         self._words[_W_SEQ] = self._seq  # even: stable again
 
@@ -135,7 +136,7 @@ class LatestWriter(_LatestBase):
                 f" bytes > capacity {self.capacity}"
             )
         self._begin()
-        n = codec.pack_into(self._buf, HEADER_BYTES, record)
+        n = codec.pack_into(self._raw, HEADER_BYTES, record)
         self._end(n)
 
 
@@ -187,7 +188,7 @@ class LatestReader(_LatestBase):
             raise IpcError(
                 f"latest block {self.name!r}: buffer of {len(dst)} bytes < capacity {self.capacity}"
             )
-        words, buf = self._words, self._buf
+        words, buf, raw = self._words, self._buf, self._raw
         for _ in range(attempts):
             s1: int = words[_W_SEQ]
             if s1 == 0:
@@ -195,7 +196,7 @@ class LatestReader(_LatestBase):
             if s1 & 1:
                 self.retries += 1
                 continue
-            n, crc = _LEN_CRC.unpack_from(buf, _OFF_LEN_CRC)
+            n, crc = _LEN_CRC.unpack_from(raw, _OFF_LEN_CRC)
             if n > self.capacity:
                 self.retries += 1
                 continue

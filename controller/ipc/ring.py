@@ -87,6 +87,7 @@ _W_CORRUPT = 17  # byte 136
 _GEOMETRY = struct.Struct("=IIII")  # at byte 16: capacity, slot_size, slot_stride, flags
 _SLOT_HEAD = struct.Struct("=IIQ")  # crc, length, seq
 _LEN_SEQ = struct.Struct("=IQ")  # at slot byte 4
+_CRC = struct.Struct("=I")  # at slot byte 0
 
 WEAK_MEMORY_ORDER = platform.machine().lower() not in ("x86_64", "amd64", "i386", "i686")
 """True where stores can become visible out of order (checksummed slots by default)."""
@@ -109,6 +110,7 @@ class _RingBase:
         self._block = block
         self.name = block.name
         self._buf = block.buf
+        self._raw = block.raw  # for struct calls (see ShmBlock.raw)
         self._words = block.words
         capacity, slot_size, stride, flags = _GEOMETRY.unpack_from(block.buf, 16)
         self.capacity: int = capacity
@@ -243,23 +245,8 @@ class RingWriter(_RingBase):
         """The sequence number the next record will get."""
         return self._w + self._dropped
 
-    def _slot_or_drop(self) -> int:
-        """Byte offset of the next free slot, or -1 after counting a drop."""
-        r: int = self._words[_W_READ]
-        if self._w - r >= self.capacity:
-            self._dropped += 1
-            self._words[_W_DROPPED] = self._dropped
-            return -1
-        return HEADER_BYTES + (self._w & self._mask) * self._stride
-
-    def _publish(self, offset: int, length: int) -> None:
-        buf = self._buf
-        _LEN_SEQ.pack_into(buf, offset + 4, length, self._w + self._dropped)
-        if self.checksum:
-            crc = zlib.crc32(buf[offset + 4 : offset + SLOT_HEADER_BYTES + length])
-            struct.pack_into("=I", buf, offset, crc)
-        self._w += 1
-        self._words[_W_WRITE] = self._w  # publish: one aligned 8-byte store
+    # The three put methods repeat the same few lines instead of calling helpers:
+    # a Python call costs about as much as the rest of a small write.
 
     def put(self, payload: bytes | bytearray | memoryview) -> bool:
         """Copy ``payload`` (at most ``slot_size`` bytes) into the next slot.
@@ -271,12 +258,20 @@ class RingWriter(_RingBase):
         n = len(payload)
         if n > self.slot_size:
             raise RecordError(f"ring {self.name!r}: record of {n} bytes > slot of {self.slot_size}")
-        offset = self._slot_or_drop()
-        if offset < 0:
+        words, w = self._words, self._w
+        if w - words[_W_READ] >= self.capacity:
+            self._dropped += 1
+            words[_W_DROPPED] = self._dropped
             return False
+        buf, raw = self._buf, self._raw
+        offset = HEADER_BYTES + (w & self._mask) * self._stride
         start = offset + SLOT_HEADER_BYTES
-        self._buf[start : start + n] = payload
-        self._publish(offset, n)
+        buf[start : start + n] = payload
+        _LEN_SEQ.pack_into(raw, offset + 4, n, w + self._dropped)
+        if self.checksum:
+            _CRC.pack_into(raw, offset, zlib.crc32(buf[offset + 4 : start + n]))
+        self._w = w = w + 1
+        words[_W_WRITE] = w  # publish: one aligned 8-byte store, after the slot
         return True
 
     def put_struct(self, st: struct.Struct, *values: Any) -> bool:
@@ -286,15 +281,25 @@ class RingWriter(_RingBase):
             RecordError: ``st.size`` is larger than a slot.
             struct.error: the values do not fit ``st``.
         """
-        if st.size > self.slot_size:
-            raise RecordError(
-                f"ring {self.name!r}: struct of {st.size} bytes > slot of {self.slot_size}"
-            )
-        offset = self._slot_or_drop()
-        if offset < 0:
+        n = st.size
+        if n > self.slot_size:
+            raise RecordError(f"ring {self.name!r}: struct of {n} bytes > slot of {self.slot_size}")
+        words, w = self._words, self._w
+        if w - words[_W_READ] >= self.capacity:
+            self._dropped += 1
+            words[_W_DROPPED] = self._dropped
             return False
-        st.pack_into(self._buf, offset + SLOT_HEADER_BYTES, *values)
-        self._publish(offset, st.size)
+        raw = self._raw
+        offset = HEADER_BYTES + (w & self._mask) * self._stride
+        st.pack_into(raw, offset + SLOT_HEADER_BYTES, *values)
+        _LEN_SEQ.pack_into(raw, offset + 4, n, w + self._dropped)
+        if self.checksum:
+            buf = self._buf
+            _CRC.pack_into(
+                buf, offset, zlib.crc32(buf[offset + 4 : offset + SLOT_HEADER_BYTES + n])
+            )
+        self._w = w = w + 1
+        words[_W_WRITE] = w  # publish: one aligned 8-byte store, after the slot
         return True
 
     def put_record(self, codec: Codec, record: Any) -> bool:
@@ -308,11 +313,22 @@ class RingWriter(_RingBase):
                 f"ring {self.name!r}: {type(codec).__name__} records of {codec.size} bytes"
                 f" > slot of {self.slot_size}"
             )
-        offset = self._slot_or_drop()
-        if offset < 0:
+        words, w = self._words, self._w
+        if w - words[_W_READ] >= self.capacity:
+            self._dropped += 1
+            words[_W_DROPPED] = self._dropped
             return False
-        n = codec.pack_into(self._buf, offset + SLOT_HEADER_BYTES, record)
-        self._publish(offset, n)
+        raw = self._raw
+        offset = HEADER_BYTES + (w & self._mask) * self._stride
+        n = codec.pack_into(raw, offset + SLOT_HEADER_BYTES, record)
+        _LEN_SEQ.pack_into(raw, offset + 4, n, w + self._dropped)
+        if self.checksum:
+            buf = self._buf
+            _CRC.pack_into(
+                buf, offset, zlib.crc32(buf[offset + 4 : offset + SLOT_HEADER_BYTES + n])
+            )
+        self._w = w = w + 1
+        words[_W_WRITE] = w  # publish: one aligned 8-byte store, after the slot
         return True
 
 
@@ -360,11 +376,11 @@ class RingReader(_RingBase):
 
     def _next_slot(self) -> tuple[int, int]:
         """(slot offset, payload length) of the oldest unread record, or (-1, 0)."""
-        w: int = self._words[_W_WRITE]
-        if w == self._r:
+        r = self._r
+        if self._words[_W_WRITE] == r:
             return -1, 0
-        offset = HEADER_BYTES + (self._r & self._mask) * self._stride
-        crc, length, seq = _SLOT_HEAD.unpack_from(self._buf, offset)
+        offset = HEADER_BYTES + (r & self._mask) * self._stride
+        crc, length, seq = _SLOT_HEAD.unpack_from(self._raw, offset)
         good = length <= self.slot_size
         if good and self.checksum:
             good = zlib.crc32(self._buf[offset + 4 : offset + SLOT_HEADER_BYTES + length]) == crc
@@ -396,7 +412,8 @@ class RingReader(_RingBase):
             return None
         start = offset + SLOT_HEADER_BYTES
         data = bytes(self._buf[start : start + length])
-        self._advance()
+        self._r += 1
+        self._words[_W_READ] = self._r  # release the slot, after the copy
         return data
 
     def poll_into(self, dst: bytearray | memoryview) -> int:
@@ -413,7 +430,8 @@ class RingReader(_RingBase):
             raise IpcError(f"ring {self.name!r}: record of {length} bytes > buffer of {len(dst)}")
         start = offset + SLOT_HEADER_BYTES
         dst[:length] = self._buf[start : start + length]
-        self._advance()
+        self._r += 1
+        self._words[_W_READ] = self._r  # release the slot, after the copy
         return length
 
     def drain(self, limit: int) -> list[bytes]:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import _posixshmem
 import contextlib
+import mmap
 import struct
 from multiprocessing import resource_tracker, shared_memory
 
@@ -77,6 +78,10 @@ class ShmBlock:
             raise IpcError(f"shared block {shm.name!r} is closed")
         self.buf: memoryview = buf
         self.words: memoryview = buf[:header_bytes].cast("Q")
+        # struct.pack_into / unpack_from take half the time on the mmap itself as on
+        # a memoryview of it (CPython 3.11: 0.11 vs 0.23 us); slices use ``buf``.
+        raw = getattr(shm, "_mmap", None)
+        self.raw: mmap.mmap | memoryview = raw if isinstance(raw, mmap.mmap) else buf
         self._closed = False
 
     @classmethod
