@@ -35,6 +35,7 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("bench", "plan"), "controller.bench.plan", "complete planner vs the paper's greedy planner"),
     (("bench", "vision"), "controller.bench.vision", "vision accuracy and latency, SVM vs KNN"),
     (("bench", "soak"), "controller.bench.soak", "real-time soak with injected faults"),
+    (("bench", "ipc"), "controller.bench.ipc", "shared-memory rings and records, ns per call"),
     (
         ("bench", "lockstep"),
         "controller.bench.lockstep",
