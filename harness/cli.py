@@ -17,6 +17,11 @@ from controller.cli import main as _main
 HARNESS_COMMANDS: tuple[Command, ...] = (
     (("simulate",), "harness.simulate", "a whole production run in lockstep with sim_hw"),
     (("vision", "train"), "harness.train_cli", "train the defect classifiers"),
+    (
+        ("bench", "ipc"),
+        "harness.bench.ipc",
+        "shared-memory rings and records vs a multiprocessing.Queue",
+    ),
     (("bench", "cycle"), "harness.bench.cycle", "cyclic scheduler vs floor loop vs sleep loop"),
     (("bench", "bus"), "harness.bench.bus", "bus load of the cell from a recorded trace"),
     (("bench", "plan"), "harness.bench.plan", "complete planner vs the paper's greedy planner"),
