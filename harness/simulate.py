@@ -35,7 +35,6 @@ import numpy as np
 from controller.cell.controller import CellController, CellEvent
 from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
 from controller.cell.planner_service import InlinePlanService
-from controller.cell.records_bridge import RecordsBridge
 from controller.cell.sequencer import CaptureRecord
 from controller.cell.statemachine import CellState
 from controller.configuration.cell import CellConfig, load_cell
@@ -48,6 +47,7 @@ from controller.configuration.recipe import (
 from controller.configuration.schema import ConfigError
 from controller.goals import InspectionStatus, ObjectInspection, Treatment
 from controller.ops.records import RecordWriter
+from controller.ops.records_bridge import RecordsBridge
 from controller.runtime import rtsetup
 from controller.runtime.clock import VirtualClock
 from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec

@@ -127,6 +127,20 @@ class PlanService(Protocol):
     def poll(self) -> list[PlanResult]: ...
 
 
+FAULT_CODES: Final = (
+    "",
+    "estop",
+    "guard_open",
+    "drive_fault",
+    "field_device",
+    "scans_lost",
+    "scheduler",
+    "barrier_stuck",
+    "reset_failed",
+    "abort",
+)
+"""The stable codes of an abort's cause (the index is the status record's number;
+append-only); docs/operations.md lists what each means."""
 DIVERTER_MARGIN_MM: Final = 10.0
 """The diverter opens this far before an object's leading edge and closes this far
 after its trailing edge (belt travel)."""

@@ -46,7 +46,7 @@ from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Tre
 from controller.ipc.arena import SurfaceRef
 from controller.ipc.errors import RecordError
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 """The record schema of this module; rings and blocks carry it (bump on any layout change)."""
 
 TAG_STATUS: Final = 1
@@ -145,6 +145,8 @@ STATUS_COUNTERS: Final[tuple[str, ...]] = (
     "events_dropped",
     "captures_dropped",
     "commands",
+    "faults",
+    "setpoints_limited",
 )
 """The cell counters the status carries, in slot order (append-only; at most 16).
 Counters not named here are not carried."""
@@ -341,6 +343,12 @@ class CommandCode(enum.IntEnum):
     next object); the record itself travels on the recipe ring."""
     BUNDLES = 34
     """``arg``: 1 on, 0 off."""
+    JOG = 35
+    """Maintenance: ``arg`` the axis (0 x, 1 y, 2 z), ``value`` its target (axis mm)."""
+    HOME = 36
+    SHUTDOWN = 40
+    """The daemon ends: stop the cell, leave the drives and nodes in a defined state,
+    end the scan process."""
 
 
 @dataclass(frozen=True)
@@ -354,6 +362,7 @@ class CommandRecord:
         arg: the mode for SET_MODE, 1/0 for BUNDLES, else 0.
         recipe: recipe name for RECIPE (<= 32 bytes, never cut).
         recipe_generation: the recipe record's generation for RECIPE.
+        value: a number the command takes (JOG: the target, axis mm).
     """
 
     code: int
@@ -361,27 +370,37 @@ class CommandRecord:
     arg: int = 0
     recipe: str = ""
     recipe_generation: int = 0
+    value: float = 0.0
 
 
 class CommandCodec:
-    """:class:`CommandRecord` <-> 48 bytes."""
+    """:class:`CommandRecord` <-> 56 bytes."""
 
     tag = TAG_COMMAND
-    _st = struct.Struct(f"<BBHIII{RECIPE_NAME_BYTES}s")
+    _st = struct.Struct(f"<BBHIIId{RECIPE_NAME_BYTES}s")
     size = _st.size
 
     def pack_into(self, buf: Any, offset: int, r: CommandRecord) -> int:
         """Raises ValueError: a recipe name longer than 32 bytes."""
         name = _name(r.recipe, RECIPE_NAME_BYTES, "recipe name")
         self._st.pack_into(
-            buf, offset, TAG_COMMAND, 0, r.code, r.request_id, r.arg, r.recipe_generation, name
+            buf,
+            offset,
+            TAG_COMMAND,
+            0,
+            r.code,
+            r.request_id,
+            r.arg,
+            r.recipe_generation,
+            r.value,
+            name,
         )
         return self.size
 
     def unpack(self, buf: Any) -> CommandRecord:
         _check(buf, TAG_COMMAND, self._st, "command record")
-        _tag, _flags, code, rid, arg, gen, name = self._st.unpack_from(buf, 0)
-        return CommandRecord(code, rid, arg, _text(name), gen)
+        _tag, _flags, code, rid, arg, gen, value, name = self._st.unpack_from(buf, 0)
+        return CommandRecord(code, rid, arg, _text(name), gen, value)
 
 
 class ReplyResult(enum.IntEnum):
@@ -470,6 +489,10 @@ EVENT_KINDS: Final[tuple[str, ...]] = (
     "cycles_lost",
     "recipe_changed",
     "recipe_refused",
+    "abort",
+    "command",
+    "mode_changed",
+    "setpoint_limited",
 )
 """Event kind codes (the index; append-only). Code 0, ``other``: a kind not in the
 table travels as ``"kind: text"`` in the text and decodes back to ``kind``."""
@@ -498,6 +521,13 @@ EVENT_KEYS: Final[tuple[str, ...]] = (
     "defect_class",
     "treatment",
     "status",
+    "code",
+    "command",
+    "ok",
+    "source",
+    "mode",
+    "count",
+    "estop",
 )
 """Event data keys (the index; append-only; 0 = unused field). Numbers (int, float,
 bool) go to the numeric fields, strings to the string fields; a key not in the

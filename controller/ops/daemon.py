@@ -30,54 +30,59 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copyreg
+import dataclasses
 import errno
 import fcntl
 import logging
+import multiprocessing
 import os
 import signal
 import socket
 import sys
 import threading
 import time
+import types
+from collections import deque
+from dataclasses import dataclass
+from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
-from controller.cell.controller import CellController
-from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
-from controller.cell.planner_service import ProcessPlanService
-from controller.cell.records_bridge import RecordsBridge
-from controller.cell.statemachine import CellState, UnitMode, packml_state
+from controller.cell.controller import FAULT_CODES
+from controller.cell.sequencer import CaptureRecord, Exposure
+from controller.cell.statemachine import UnitMode
 from controller.configuration.cell import BusInterface, CellConfig, load_cell, with_bus
 from controller.configuration.recipe import Recipe, check_against_cell, load_recipe
 from controller.configuration.schema import ConfigError
-from controller.ops.camera_link import FileCameraLink, NoVision
+from controller.goals import ObjectInspection
+from controller.ipc import RING_SLOTS
+from controller.ipc import records as rec
+from controller.ipc.arena import SurfaceWriter
+from controller.ipc.latest import LatestReader, LatestWriter
+from controller.ipc.recipe import encode_recipe
+from controller.ipc.ring import RingReader, RingWriter
+from controller.ops.camera_link import FileCameraLink
 from controller.ops.control import (
     CellHandler,
     CommandName,
     CommandQueue,
     ControlServer,
     ControlServerError,
+    PendingCommand,
 )
 from controller.ops.logs import log_event, setup_logging
 from controller.ops.metrics import LOCALHOST, MetricsServer, start_metrics
 from controller.ops.notify import Notifier, WatchdogPinger, watchdog_interval_s
 from controller.ops.recipe_change import load_for_change
 from controller.ops.records import EventRecord, RecordsError, RecordWriter
+from controller.ops.records_bridge import RecordsBridge
+from controller.ops.scan_process import AXES, MODE_CODE, ScanSpec, scan_main
 from controller.ops.snapshot import SnapshotBox
-from controller.runtime import rtsetup
-from controller.runtime.clock import MonotonicClock
-from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec
-from drivers.bus import BusOpenError, TraceRecorder, open_bus
-from drivers.canopen.master import CellMaster, StartupError
 
 log = logging.getLogger("controller.daemon")
 
-NS_PER_S = 1_000_000_000
-SCAN_PRIORITY = 31
-HOUSEKEEPING_PRIORITY = 5
-DAEMON_HISTORY = 1000
-"""Faults, transitions and plan times the running cell keeps (the records keep all)."""
-STOP_TIMEOUT_S = 0.9
+NS_PER_S: Final = 1_000_000_000
 EVENT_LOG_LEVELS: dict[str, int] = {
     "transition": logging.INFO,
     "recipe_changed": logging.INFO,
@@ -91,12 +96,160 @@ EVENT_LOG_LEVELS: dict[str, int] = {
 }
 """The level each cell event is logged at (others go to the records only): faults at
 warning and an abort at error, so ``journalctl -p warning`` shows every cause."""
-REST_STATES = frozenset({CellState.STOPPED, CellState.IDLE, CellState.ABORTED})
-"""States in which the drives are disabled and nothing moves."""
-EXIT_CONFIG = 2
-EXIT_STARTUP = 1
-LOCK_NAME = "controller.lock"
+EXIT_CONFIG: Final = 2
+EXIT_STARTUP: Final = 1
+EXIT_SCAN_DIED: Final = 3
+LOCK_NAME: Final = "controller.lock"
 """The lock file's name in the socket's folder when ``ops.lock_path`` is empty."""
+OPS_PERIOD_S: Final = 0.02
+"""The operations loop's period: events, commands, the status, the watchdog."""
+EVENTS_PER_ROUND: Final = 512
+MAX_WAITING: Final = 256
+SCAN_START_S: Final = 20.0
+"""Beyond the nodes' boot time, how long the scan process may take to come up."""
+SCAN_STOP_S: Final = 3.0
+STATUS_STALE_NS: Final = 1_000_000_000
+"""A status older than this is not a healthy scan (no watchdog ping)."""
+COMMAND_CODES: Final[dict[CommandName, rec.CommandCode]] = {
+    CommandName.RESET: rec.CommandCode.RESET,
+    CommandName.START: rec.CommandCode.START,
+    CommandName.STOP: rec.CommandCode.STOP,
+    CommandName.HOLD: rec.CommandCode.HOLD,
+    CommandName.UNHOLD: rec.CommandCode.UNHOLD,
+    CommandName.ABORT: rec.CommandCode.ABORT,
+    CommandName.CLEAR: rec.CommandCode.CLEAR,
+    CommandName.MODE: rec.CommandCode.SET_MODE,
+    CommandName.JOG: rec.CommandCode.JOG,
+    CommandName.HOME: rec.CommandCode.HOME,
+}
+
+
+def _read_only(d: dict[Any, Any]) -> types.MappingProxyType[Any, Any]:
+    return types.MappingProxyType(d)
+
+
+def _pickle_mapping(m: types.MappingProxyType[Any, Any]) -> tuple[Any, tuple[dict[Any, Any]]]:
+    return _read_only, (dict(m),)
+
+
+# The configuration's mappings are read-only views; the scan process gets its own.
+copyreg.pickle(types.MappingProxyType, _pickle_mapping)
+
+
+class ScanStartError(RuntimeError):
+    """The scan process ended before it ran (its exit code: 1 start-up, 2 bus)."""
+
+    def __init__(self, code: int, text: str = "") -> None:
+        super().__init__(text or f"the scan process ended with exit code {code}")
+        self.code = code if code in (EXIT_STARTUP, EXIT_CONFIG) else EXIT_STARTUP
+
+
+@dataclass
+class Blocks:
+    """The shared-memory blocks between this process and the scan process; this
+    process creates them and unlinks them at the end."""
+
+    names: dict[str, str]
+    commands: RingWriter
+    recipes: RingWriter
+    events: RingReader
+    captures: RingReader
+    inspections: RingWriter
+    status: LatestReader
+    surface: SurfaceWriter
+    _status_writer: LatestWriter
+
+    @classmethod
+    def create(cls, prefix: str) -> Blocks:
+        schema = rec.SCHEMA_VERSION
+        names = {
+            n: f"{prefix}-{n}"
+            for n in ("commands", "recipes", "events", "captures", "inspections", "status")
+        }
+        names["surface"] = f"{prefix}-surface"
+
+        def ring(kind: str) -> tuple[int, int]:
+            return RING_SLOTS[kind]
+
+        commands = RingWriter.create(names["commands"], *ring("commands"), schema, replace=True)
+        recipes = RingWriter.create(names["recipes"], *ring("recipes"), schema, replace=True)
+        events = RingReader.create(names["events"], *ring("events"), schema, replace=True)
+        captures = RingReader.create(names["captures"], *ring("captures"), schema, replace=True)
+        inspections = RingWriter.create(
+            names["inspections"], *ring("inspections"), schema, replace=True
+        )
+        status_writer = LatestWriter.create(names["status"], rec.STATUS.size, schema, replace=True)
+        status = LatestReader.attach(names["status"], schema)
+        surface = SurfaceWriter.create(names["surface"], schema, replace=True)
+        return cls(
+            names, commands, recipes, events, captures, inspections, status, surface, status_writer
+        )
+
+    def close(self) -> None:
+        block: Any
+        for block in (
+            self.commands,
+            self.recipes,
+            self.events,
+            self.captures,
+            self.inspections,
+            self.status,
+            self.surface,
+        ):
+            with contextlib.suppress(Exception):
+                block.close()
+        for block in (
+            self.commands,
+            self.recipes,
+            self.events,
+            self.captures,
+            self.inspections,
+            self._status_writer,
+            self.surface,
+        ):
+            with contextlib.suppress(Exception):
+                block.unlink()
+        with contextlib.suppress(Exception):
+            self._status_writer.close()
+
+
+def _capture_record(c: rec.CaptureRequest) -> CaptureRecord:
+    def exp(e: rec.ExposureRecord) -> Exposure:
+        return Exposure(e.s_mm, e.counts, e.t_s)
+
+    return CaptureRecord(
+        c.object_id,
+        c.s0_mm,
+        c.s0_counts,
+        exp(c.pattern),
+        exp(c.led),
+        exp(c.relief),
+        c.belt_velocity_mm_s,
+        c.recipe,
+    )
+
+
+@dataclass(frozen=True)
+class _Event:
+    """A cell event made here (a refused recipe change), for the records bridge."""
+
+    kind: str
+    t_s: float
+    s_mm: float
+    object_id: int = 0
+    defect_id: int = -1
+    text: str = ""
+    data: tuple[tuple[str, Any], ...] = ()
+
+
+def _refused_event(name: str, errors: list[str], current: str) -> _Event:
+    return _Event(
+        "recipe_refused",
+        0.0,
+        0.0,
+        text="\n".join(errors),
+        data=(("current", current), ("recipe", name)),
+    )
 
 
 class StartupRefusedError(RuntimeError):
@@ -195,14 +348,19 @@ def _control_probe(cell: CellConfig, args: argparse.Namespace) -> ControlServer:
 
 
 class Daemon:
-    """The running controller: owns the bus, the scheduler and the ops parts."""
+    """The operations process: records, control socket, metrics, recipes, systemd,
+    the oracle camera link; it starts the scan process and supervises it.
+
+    It meets the scan only through the shared-memory blocks of :mod:`controller.ipc`
+    (see :mod:`controller.ops.scan_process`); nothing it does, however long, can hold
+    up a scan: they are two processes with two interpreter locks.
+    """
 
     def __init__(self, cell: CellConfig, recipe: Recipe, args: argparse.Namespace) -> None:
         self.cell = cell
         self.recipe = recipe
         self.args = args
         self.stop_event = threading.Event()
-        self.t0_ns = 0
         records_path = Path(args.records or cell.ops.records_path)
         try:
             self.writer = RecordWriter(
@@ -212,46 +370,15 @@ class Daemon:
             raise StartupRefusedError(f"{exc}") from None
         self.interrupted = self.writer.mark_interrupted()
         self.bridge = RecordsBridge(self.writer.put)
-        try:
-            self.bus = open_bus(cell.bus)
-        except BaseException:
-            self.writer.close(2.0)
-            raise
-        self.trace = TraceRecorder(args.trace, start_ns=time.monotonic_ns()) if args.trace else None
-        self.master = CellMaster(cell, self.bus, trace=self.trace)
-        if args.vision == "oracle" and args.camera_dir:
-            self.link: FileCameraLink | NoVision = FileCameraLink(
+        self.recipes: dict[str, Recipe] = {recipe.name: recipe}
+        self.vision = "oracle" if args.vision == "oracle" and args.camera_dir else "none"
+        if self.vision == "oracle":
+            self.link: FileCameraLink | None = FileCameraLink(
                 args.camera_dir, self._recipe_named, cell.belt.encoder_counts_per_mm
             )
         else:
-            self.link = NoVision()
-        self.planner = ProcessPlanService()
-        self.ctrl = CellController(
-            cell, recipe, self.link, self.planner, self.link.on_capture, history=DAEMON_HISTORY
-        )
-        self.adapter = InputAdapter(cell)
-        self.builder = CommandBuilder(cell)
-        rt = cell.cycle.realtime
-        self.sched = Scheduler(
-            SchedulerConfig(
-                base_tick_us=cell.cycle.period_us,
-                spin_us=rt.spin_us,
-                watchdog_sensitivity=cell.cycle.watchdog_sensitivity,
-                fifo_priority=rt.fifo_priority if rt.fifo_priority > 0 else None,
-                cpu_affinity=tuple(c for c in rt.cpu_affinity if c < (os.cpu_count() or 1)),
-                mlockall=rt.mlockall,
-            ),
-            MonotonicClock(rt.spin_us),
-        )
-        self.sched.add_task(TaskSpec("scan", cell.cycle.period_us, SCAN_PRIORITY, self._scan))
-        self.sched.add_task(
-            TaskSpec(
-                "housekeeping",
-                cell.cycle.housekeeping_period_us,
-                HOUSEKEEPING_PRIORITY,
-                self._housekeeping,
-            )
-        )
+            self.link = None
+        self.blocks = Blocks.create(f"cell{os.getpid()}")
         self.commands = CommandQueue()
         self.snapshots = SnapshotBox()
         socket_path = args.socket or cell.ops.socket_path
@@ -266,218 +393,329 @@ class Daemon:
         self.metrics: MetricsServer | None = None
         self.bundles = False
         self.started_mono = time.monotonic()
+        self.status: rec.StatusRecord | None = None
+        self._waiting: dict[int, PendingCommand] = {}
+        self._request_id = 0
+        self._generation = 0
+        self._loads: deque[tuple[PendingCommand, Recipe | None, list[str], str]] = deque()
+        self.scan: BaseProcess | None = None
+        self._closed = False
 
     def _recipe_named(self, name: str) -> Recipe:
-        return self.ctrl.recipes.get(name, self.ctrl.recipe)
+        return self.recipes.get(name, self.recipe)
 
-    # -- tasks ----------------------------------------------------------------------
+    # -- the scan process -----------------------------------------------------------
 
-    def _scan(self, ctx: TaskContext) -> None:
-        img = self.master.read(ctx.now_ns)
-        faults = self.sched.drain_faults()
-        text = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in faults) if faults else ()
-        out = self.ctrl.update(self.adapter(img, text))
-        # The time the SYNC really goes out (a late scan sends it late): the master
-        # measures the encoder's travel and the belt velocity between real SYNCs.
-        self.master.write(self.builder(out), time.monotonic_ns())
+    def start_scan(self) -> None:
+        """Start the scan process and wait for its first status (after the bus start-up);
+        raise :class:`ScanStartError` with its exit code if it ends first."""
+        spec = ScanSpec(
+            cell=self.cell,
+            recipe=self.recipe,
+            blocks=self.blocks.names,
+            vision=self.vision,
+            trace=self.args.trace,
+            log_format=self.args.log_format,
+            ops_pid=os.getpid(),
+        )
+        ctx = multiprocessing.get_context("spawn")
+        self.scan = ctx.Process(target=scan_main, args=(spec,), name="cell-scan")
+        self.scan.start()
+        deadline = time.monotonic() + self.cell.master.boot_timeout_s + SCAN_START_S
+        while time.monotonic() < deadline:
+            st = self._read_status()
+            if st is not None:
+                return
+            if not self.scan.is_alive():
+                self.scan.join(1.0)
+                raise ScanStartError(self.scan.exitcode or EXIT_STARTUP)
+            time.sleep(0.02)
+        raise ScanStartError(EXIT_STARTUP, "the scan process did not start in time")
 
-    def _housekeeping(self, ctx: TaskContext) -> None:
-        now_s = (ctx.now_ns - self.t0_ns) / NS_PER_S
-        self.link.process(now_s)
-        events = []
-        while self.ctrl.events:
-            events.append(self.ctrl.events.popleft())
-        for ev in events:
-            level = EVENT_LOG_LEVELS.get(ev.kind)
-            if level is not None:
-                fields = dict(ev.data)
-                code = fields.get("code")
-                if code is not None:
-                    log_event(log, level, ev.kind, code=code, text=ev.text, object=ev.object_id)
-                else:
-                    log_event(log, level, ev.kind, text=ev.text, object=ev.object_id)
-        self.bridge.feed(events)
+    def _read_status(self) -> rec.StatusRecord | None:
+        raw = self.blocks.status.read()
+        if raw is None:
+            return None
+        try:
+            st = rec.STATUS.unpack(raw)
+        except rec.RecordError:
+            return None
+        self.status = st
+        return st
+
+    # -- the loop -------------------------------------------------------------------
+
+    def step(self) -> None:
+        """One round: events and replies in, commands out, the oracle link, status."""
+        for payload in self.blocks.events.drain(EVENTS_PER_ROUND):
+            self._take(payload)
         for pending in iter(self.commands.poll, None):
-            pending.reply(self._command(pending.command))
+            self._command(pending)
+        while self._loads:
+            self._recipe_loaded(*self._loads.popleft())
+        st = self._read_status()
+        if self.link is not None and st is not None:
+            for payload in self.blocks.captures.drain(32):
+                try:
+                    cap = rec.CAPTURE.unpack(payload)
+                except rec.RecordError:
+                    continue
+                self.link.on_capture(_capture_record(cap))
+            # The scan's time now, from its last status.
+            now_s = st.t_s + (time.monotonic_ns() - st.published_ns) / NS_PER_S
+            self.link.process(now_s)
+            for insp in self.link.poll():
+                self._send_inspection(insp)
         self.snapshots.publish(self._snapshot())
-        # The watchdog follows the scheduler's health, not a timer thread of its own.
-        self.pinger.tick(time.monotonic(), self.sched.healthy())
-        rtsetup.collect_garbage(0)
+        fresh = st is not None and time.monotonic_ns() - st.published_ns < STATUS_STALE_NS
+        # The watchdog follows the scan process's health, not a timer of its own.
+        self.pinger.tick(time.monotonic(), fresh and st is not None and st.healthy)
 
-    def _command(self, cmd: Any) -> dict[str, Any]:
+    def _take(self, payload: bytes) -> None:
+        try:
+            item = rec.decode(payload)
+        except rec.RecordError as exc:
+            log_event(log, logging.ERROR, "event_record_refused", text=str(exc))
+            return
+        if isinstance(item, rec.CommandReply):
+            pending = self._waiting.pop(item.request_id, None)
+            if pending is None:
+                return
+            if item.result == rec.ReplyResult.OK:
+                pending.reply({"ok": True, "state": item.text})
+            else:
+                pending.reply({"ok": False, "error": item.text or "refused"})
+            return
+        ev = item
+        level = EVENT_LOG_LEVELS.get(ev.kind)
+        if level is not None:
+            code = dict(ev.data).get("code")
+            if code is not None:
+                log_event(log, level, ev.kind, code=code, text=ev.text, object=ev.object_id)
+            else:
+                log_event(log, level, ev.kind, text=ev.text, object=ev.object_id)
+        if ev.kind == "recipe_changed":
+            pass
+        self.bridge.feed((ev,))
+
+    def _send(self, pending: PendingCommand, record: rec.CommandRecord) -> None:
+        if not self.blocks.commands.put_record(rec.COMMAND, record):
+            pending.reply({"ok": False, "error": "the scan's command ring is full"})
+            return
+        self._waiting[record.request_id] = pending
+        if len(self._waiting) > MAX_WAITING:  # answered by a timeout long ago
+            self._waiting.pop(next(iter(self._waiting)))
+
+    def _command(self, pending: PendingCommand) -> None:
+        cmd = pending.command
         name = cmd.name
-        c = self.ctrl
-        if name is CommandName.START:
-            err = c.request_start()
-        elif name is CommandName.STOP:
-            err = c.request_stop()
-        elif name is CommandName.RESET:
-            err = c.request_reset()
-        elif name is CommandName.CLEAR:
-            err = c.request_clear()
-        elif name is CommandName.HOLD:
-            err = c.request_hold()
-        elif name is CommandName.UNHOLD:
-            err = c.request_unhold()
-        elif name is CommandName.ABORT:
-            err = c.request_abort("abort command (control socket)")
-        elif name is CommandName.MODE:
-            err = c.request_mode(UnitMode(str(cmd.mode).upper()))
-        elif name is CommandName.JOG:
-            err = c.request_jog(str(cmd.axis), float(cmd.mm or 0.0))
-        elif name is CommandName.HOME:
-            err = c.request_home()
-        elif name is CommandName.BUNDLES:
+        self._request_id += 1
+        rid = self._request_id
+        log_event(log, logging.INFO, "command", command=name.value)
+        if name is CommandName.BUNDLES:
             self.bundles = bool(cmd.on)
-            err = ""
-        elif name is CommandName.RECIPE_LOAD:
-            return self._recipe_load(str(cmd.recipe))
-        else:
-            err = f"unknown command {name}"
-        log_event(log, logging.INFO, "command", command=name.value, ok=not err, text=err)
-        if err:
-            return {"ok": False, "error": err}
-        return {"ok": True, "state": str(self.ctrl.sm.state)}
+            pending.reply({"ok": True, "bundles": self.bundles})
+            return
+        if name is CommandName.RECIPE_LOAD:
+            # Parsing and validating (a large file takes seconds) in a thread of this
+            # process: the loop goes on meanwhile, the scan never sees the YAML.
+            threading.Thread(
+                target=self._load_recipe, args=(pending, str(cmd.recipe)), daemon=True
+            ).start()
+            return
+        code = COMMAND_CODES.get(name)
+        if code is None:
+            pending.reply({"ok": False, "error": f"unknown command {name}"})
+            return
+        arg = 0
+        value = 0.0
+        if name is CommandName.MODE:
+            arg = int(MODE_CODE[UnitMode(str(cmd.mode).upper())])
+        elif name is CommandName.JOG:
+            arg = AXES.index(str(cmd.axis))
+            value = float(cmd.mm or 0.0)
+        self._send(pending, rec.CommandRecord(int(code), rid, arg, value=value))
 
-    def _recipe_load(self, name: str) -> dict[str, Any]:
+    def _load_recipe(self, pending: PendingCommand, name: str) -> None:
         recipe, errors = load_for_change(self.cell, name)
+        self._loads.append((pending, recipe, errors, name))
+
+    def _recipe_loaded(
+        self, pending: PendingCommand, recipe: Recipe | None, errors: list[str], name: str
+    ) -> None:
         if recipe is None:
-            self.ctrl.note_recipe_refused(name, errors)
+            self.bridge.feed((_refused_event(name, errors, self.recipe.name),))
             log_event(log, logging.WARNING, "recipe_refused", recipe=name, errors=len(errors))
-            return {"ok": False, "error": "recipe refused", "errors": errors}
-        self.ctrl.request_recipe(recipe)
+            pending.reply({"ok": False, "error": "recipe refused", "errors": errors})
+            return
+        self._generation += 1
+        try:
+            payload = encode_recipe(recipe, self._generation)
+        except (ValueError, TypeError) as exc:
+            pending.reply({"ok": False, "error": f"recipe {name}: {exc}"})
+            return
+        if not self.blocks.recipes.put(payload):
+            pending.reply({"ok": False, "error": "the scan's recipe ring is full"})
+            return
+        self.recipes[recipe.name] = recipe
+        self._request_id += 1
         log_event(log, logging.INFO, "recipe_accepted", recipe=name, applies="next object")
-        return {"ok": True, "recipe": name, "applies": "from the next object"}
+        inner = PendingCommand(pending.command)
+        self._send(
+            inner,
+            rec.CommandRecord(
+                int(rec.CommandCode.RECIPE),
+                self._request_id,
+                recipe=recipe.name,
+                recipe_generation=self._generation,
+            ),
+        )
+        pending.reply({"ok": True, "recipe": name, "applies": "from the next object"})
+
+    def _send_inspection(self, insp: ObjectInspection) -> None:
+        surface = None
+        if insp.surface_mm is not None and len(insp.surface_mm):
+            surface = self.blocks.surface.put(insp.surface_mm)
+        msg = rec.InspectionMessage(dataclasses.replace(insp, surface_mm=None), surface)
+        if not self.blocks.inspections.put_record(rec.INSPECTION, msg):
+            log_event(log, logging.WARNING, "inspection_dropped", object=insp.object_id)
 
     def _snapshot(self) -> dict[str, Any]:
-        c = self.ctrl
-        stats: Any = self.sched.stats()
-        scan: Any = stats.get("tasks", {}).get("scan", {})
+        st = self.status
         w = self.writer.stats()
-        active = c.snapshot()
+        if st is None:
+            return {}
+        c = st.counters
+        fault_code = FAULT_CODES[st.fault_code] if 0 <= st.fault_code < len(FAULT_CODES) else ""
         return {
-            "state": active["state"],
-            "packml_state": packml_state(c.sm.state),
-            "unit_mode": str(c.mode),
-            "recipe": active["recipe"],
-            "pending_recipe": active["pending_recipe"],
-            "current_object": active["active"][0] if active["active"] else None,
-            "vision": self.args.vision if self.args.camera_dir else "none",
+            "state": st.substate,
+            "packml_state": rec.PackMLState(st.state).name.capitalize(),
+            "unit_mode": rec.UnitMode(st.mode).name,
+            "recipe": st.recipe,
+            "pending_recipe": st.pending_recipe or None,
+            "current_object": st.active_object if st.active_object >= 0 else None,
+            "vision": self.vision,
             "faults": {
-                "active": [c.fault_text] if c.fault_text else [],
-                "code": c.fault_code,
-                "total": c.fault_count,
+                "active": [st.fault_text] if st.fault_text else [],
+                "code": fault_code,
+                "total": c.get("faults", 0),
             },
             "cycle": {
-                "count": scan.get("cycles", 0),
-                "period_us": self.cell.cycle.period_us,
-                "lost": scan.get("lost_cycles", 0),
-                "overruns": scan.get("overruns", 0),
-                "exec_mean_us": scan.get("exec_us", {}).get("mean", 0.0),
-                "exec_max_us": scan.get("exec_us", {}).get("max", 0.0),
-                "lateness_mean_us": scan.get("lateness_us", {}).get("mean", 0.0),
-                "lateness_max_us": scan.get("lateness_us", {}).get("max", 0.0),
-                "healthy": bool(stats.get("healthy", False)),
+                "count": st.cycle,
+                "period_us": st.period_us,
+                "lost": st.lost_cycles,
+                "overruns": st.overruns,
+                "exec_mean_us": st.exec_mean_us,
+                "exec_max_us": st.exec_max_us,
+                "lateness_mean_us": st.lateness_mean_us,
+                "lateness_p99_us": st.lateness_p99_us,
+                "lateness_max_us": st.lateness_max_us,
+                "healthy": st.healthy,
             },
-            "belt": {"v_mm_s": round(c.belt.v_mm_s, 1), "s_mm": round(c.belt.s_mm, 1)},
+            "belt": {"v_mm_s": round(st.belt_mm_s, 1), "s_mm": round(st.belt_s_mm, 1)},
             "objects": {
-                "triggered": c.counters["objects"],
-                "uninspected": c.counters["uninspected"],
-                "in_flight": len(c.objects),
+                "triggered": c.get("objects", 0),
+                "uninspected": c.get("uninspected", 0),
+                "in_flight": st.objects_in_cell,
                 "interrupted": self.interrupted,
             },
             "defects": {
-                "treated": c.counters["treated"],
-                "missed": c.counters["missed"],
-                "ignored": c.counters["ignored"],
+                "treated": c.get("treated", 0),
+                "missed": c.get("missed", 0),
+                "ignored": c.get("ignored", 0),
             },
             "queues": {
                 "records": w.pending,
-                "vision": self.link.depth,
+                "vision": self.link.depth if self.link is not None else 0,
                 "commands": self.commands.depth(),
             },
             "records": {"written": w.written, "dropped": w.dropped, "alarm": w.alarm},
+            "ipc": {
+                "events_dropped": c.get("events_dropped", 0),
+                "captures_dropped": c.get("captures_dropped", 0),
+                "commands_dropped": self.blocks.commands.dropped,
+            },
             "bundles": self.bundles,
+            "scan_pid": self.scan.pid if self.scan is not None else None,
             "uptime_s": time.monotonic() - self.started_mono,
         }
 
     # -- life cycle -----------------------------------------------------------------
 
     def run(self) -> int:
-        report = self.master.start_up(time.monotonic_ns, time.sleep)
-        log_event(
-            log,
-            logging.INFO,
-            "startup",
-            nodes=len(report.nodes),
-            sdo=report.sdo_transfers,
-            bus_load=f"{report.bus_load.load:.0%}",
-            seconds=f"{(report.finished_ns - report.started_ns) / NS_PER_S:.3f}",
-        )
-        for w in report.warnings:
-            log_event(log, logging.WARNING, "startup_warning", text=w)
-        self.t0_ns = time.monotonic_ns()
-        self.adapter.t0_ns = self.t0_ns
+        self.start_scan()
         self.control.start()
         if self.cell.ops.metrics_port:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
-        self.sched.start()
-        rt = self.sched.rt_report()
-        if rt is not None:
-            for step in rt.steps:
-                log_event(
-                    log,
-                    logging.INFO,
-                    "realtime",
-                    step=step.name,
-                    applied=step.applied,
-                    detail=step.detail,
-                )
         self.notifier.ready("cell controller running")
-        log_event(log, logging.INFO, "running", recipe=self.recipe.name)
+        log_event(log, logging.INFO, "ops_running", recipe=self.recipe.name)
         deadline = time.monotonic() + self.args.duration if self.args.duration else None
+        assert self.scan is not None
         while not self.stop_event.is_set():
             if deadline is not None and time.monotonic() >= deadline:
                 break
-            self.stop_event.wait(0.05)
+            self.step()
+            if not self.scan.is_alive():
+                return self._scan_died()
+            self.stop_event.wait(OPS_PERIOD_S)
         return self.shutdown()
 
+    def _scan_died(self) -> int:
+        """The scan process ended on its own: its drives stop on their heartbeat
+        watchdog; record it and end (systemd restarts the service, which comes up
+        STOPPED)."""
+        assert self.scan is not None
+        self.scan.join(1.0)
+        code = self.scan.exitcode
+        for payload in self.blocks.events.drain(1 << 16):
+            self._take(payload)
+        text = f"scan process ended unexpectedly (exit code {code})"
+        log_event(log, logging.ERROR, "scan_died", text=text)
+        self.writer.put(EventRecord(time.time(), "scan_died", text))
+        self.close()
+        return EXIT_SCAN_DIED
+
     def shutdown(self) -> int:
-        """Controlled stop: jet off, axes to rest, drives disabled, records flushed."""
+        """Controlled stop: the scan stops the cell, leaves its drives and nodes in a
+        defined state and ends; then the records are flushed."""
         t0 = time.monotonic()
         self.notifier.stopping("controlled stop")
-        log_event(log, logging.INFO, "stopping", state=str(self.ctrl.sm.state))
-        self.ctrl.request_stop()
-        while time.monotonic() - t0 < STOP_TIMEOUT_S:
-            if self.ctrl.sm.state in REST_STATES:
-                break
-            time.sleep(0.01)
-        # A few more cycles so the DISABLE commands reach the drives.
-        time.sleep(5 * self.cell.cycle.period_us / 1e6)
-        self.sched.stop(1.0)
-        # The drives are disabled; disarm their heartbeat consumers and put the nodes
-        # pre-operational, so none goes to FAULT when this process ends.
-        for problem in self.master.shut_down(time.monotonic_ns, time.sleep):
-            log_event(log, logging.WARNING, "shutdown_warning", text=problem)
+        st = self.status
+        log_event(log, logging.INFO, "stopping", state=st.substate if st else "")
+        self.blocks.commands.put_record(
+            rec.COMMAND, rec.CommandRecord(int(rec.CommandCode.SHUTDOWN), 0)
+        )
+        assert self.scan is not None
+        while self.scan.is_alive() and time.monotonic() - t0 < SCAN_STOP_S:
+            for payload in self.blocks.events.drain(EVENTS_PER_ROUND):
+                self._take(payload)
+            self.scan.join(0.02)
+        if self.scan.is_alive():
+            log_event(log, logging.ERROR, "scan_kill", text="the scan did not end; killed")
+            self.scan.kill()
+            self.scan.join(1.0)
+        for payload in self.blocks.events.drain(1 << 16):
+            self._take(payload)
+        st = self._read_status() or self.status
+        state = st.substate if st else ""
+        self.writer.put(EventRecord(time.time(), "info", f"stopped in state {state}"))
+        self.close()
+        log_event(log, logging.INFO, "stopped", state=state, seconds=f"{time.monotonic() - t0:.3f}")
+        return 0
+
+    def close(self) -> None:
+        """Stop serving, flush the records, remove the shared memory (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.scan is not None and self.scan.is_alive():
+            self.scan.kill()
+            self.scan.join(1.0)
         self.control.stop(0.5)
         if self.metrics is not None:
             self.metrics.stop()
-        self.planner.close()
-        self.bridge.feed(list(self.ctrl.events))
-        self.ctrl.events.clear()
-        self.writer.put(EventRecord(time.time(), "info", f"stopped in state {self.ctrl.sm.state}"))
         self.writer.close(2.0)
-        if self.trace is not None:
-            self.trace.close()
-        self.bus.shutdown()
-        log_event(
-            log,
-            logging.INFO,
-            "stopped",
-            state=str(self.ctrl.sm.state),
-            seconds=f"{time.monotonic() - t0:.3f}",
-        )
-        return 0
+        self.blocks.close()
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -532,12 +770,6 @@ def _run_locked(cell: CellConfig, recipe: Recipe, args: argparse.Namespace) -> i
     except StartupRefusedError as exc:
         print(f"controller: {exc}", file=sys.stderr)
         return EXIT_CONFIG
-    except BusOpenError as exc:
-        print(f"controller: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except StartupError as exc:
-        print(f"controller: start-up failed: {exc}", file=sys.stderr)
-        return EXIT_STARTUP
 
     def on_signal(signum: int, frame: object) -> None:
         daemon.stop_event.set()
@@ -546,8 +778,9 @@ def _run_locked(cell: CellConfig, recipe: Recipe, args: argparse.Namespace) -> i
     signal.signal(signal.SIGINT, on_signal)
     try:
         return daemon.run()
-    except StartupError as exc:
-        log_event(log, logging.ERROR, "startup_failed", text=str(exc))
-        daemon.writer.close(2.0)
-        daemon.bus.shutdown()
-        return EXIT_STARTUP
+    except ScanStartError as exc:
+        # The scan process printed why (the bus, a node's start-up) on stderr.
+        log_event(log, logging.ERROR, "startup_failed", text=str(exc), code=exc.code)
+        return exc.code
+    finally:
+        daemon.close()

@@ -10,6 +10,7 @@ checked after each.
 from __future__ import annotations
 
 import json
+import os
 import random
 import re
 import shutil
@@ -370,3 +371,62 @@ def test_nothing_moves_until_start_and_a_restart_after_sigterm_comes_up_clean(
     assert st["state"] == "IDLE", st
     time.sleep(1.0)
     _still(sim_sock)
+
+
+def _scan_pid(d: Daemon) -> int:
+    st = d.status_when(lambda s: bool(s.get("scan_pid")), 5.0)
+    pid = st.get("scan_pid")
+    assert isinstance(pid, int), st
+    return pid
+
+
+def test_killed_scan_process_is_recorded_and_the_drives_stop_on_their_watchdog(
+    hil: HilNamespace, tmp_path: Path
+) -> None:
+    _sim, sim_sock = hil.start_sim("--objects", "10", "--seed", "4", control=tmp_path / "sim.sock")
+    d = Daemon(hil, tmp_path)
+    d.wait_event("ops_running", 30.0)
+    d.produce()
+    scan = _scan_pid(d)
+    assert scan != d.proc.pid
+    os.kill(scan, signal.SIGKILL)
+    # The operations process sees it, records it and ends (systemd restarts it).
+    assert d.proc.wait(timeout=10.0) == 3, hil.stderr("controller")
+    died = d.wait_event("scan_died", 1.0)
+    assert "scan process ended unexpectedly" in died["text"]
+    con = sqlite3.connect(d.db)
+    kinds = [k for (k,) in con.execute("SELECT kind FROM events")]
+    con.close()
+    assert "scan_died" in kinds, kinds
+    # Nobody sends SYNC or heartbeats any more: the drives stop by their own watchdog.
+    time.sleep(1.0)
+    st = sim_status(sim_sock)
+    assert all(a["state"] != "operation_enabled" for a in st["axes"].values()), st
+    assert all(abs(a["velocity_mm_s"]) < 1.0 for a in st["axes"].values()), st
+
+
+def test_killed_operations_process_stops_the_cell_in_a_controlled_way(
+    hil: HilNamespace, tmp_path: Path
+) -> None:
+    _sim, sim_sock = hil.start_sim("--objects", "10", "--seed", "4", control=tmp_path / "sim.sock")
+    d = Daemon(hil, tmp_path)
+    d.wait_event("ops_running", 30.0)
+    d.produce()
+    scan = _scan_pid(d)
+    os.kill(d.proc.pid, signal.SIGKILL)
+    d.proc.wait(timeout=5.0)
+    # The scan process notices (parent-death signal), stops the cell, leaves the
+    # drives disabled and the nodes pre-operational, and ends.
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        try:
+            os.kill(scan, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError("the scan process did not end")
+    time.sleep(1.0)  # past every heartbeat consumer time
+    st = _still(sim_sock)
+    assert all(a["state"] != "fault" for a in st["axes"].values()), st
+    assert all(a["nmt"] == 0x7F for a in st["axes"].values()), st  # pre-operational

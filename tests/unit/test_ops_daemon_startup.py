@@ -29,14 +29,15 @@ class BusTouchedError(Exception):
 
 @pytest.fixture
 def bus_calls(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[Any]]:
-    """Replaces the bus: any attempt to open it is recorded and fails the start-up."""
+    """Replaces the scan process, which opens the bus: any attempt to start it is
+    recorded and fails the start-up."""
     calls: list[Any] = []
 
-    def open_bus(cfg: Any) -> Any:
-        calls.append(cfg)
+    def start_scan(self: daemon.Daemon) -> None:
+        calls.append(self.cell.bus)
         raise BusTouchedError("the bus was opened")
 
-    monkeypatch.setattr(daemon, "open_bus", open_bus)
+    monkeypatch.setattr(daemon.Daemon, "start_scan", start_scan)
     yield calls
 
 

@@ -1,9 +1,10 @@
 """Cell events -> production records (one row per object and per defect).
 
-The cell logic emits :class:`~controller.cell.controller.CellEvent` records; the
-host drains them outside the cyclic task (housekeeping) and hands them here, which
-turns them into :mod:`controller.ops.records` rows and puts them on the bounded
-writer queue (never blocking).
+The cell logic emits :class:`~controller.cell.controller.CellEvent` records; in the
+daemon they cross from the scan process on the event ring and arrive here as
+:class:`~controller.ipc.records.EventRecord` (the same fields); the lockstep harness
+hands the cell's own events. The bridge turns them into :mod:`controller.ops.records`
+rows and puts them on the bounded writer queue (never blocking).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 
-from controller.cell.controller import CellEvent
+from controller.ipc.records import EventLike
 from controller.ops.records import (
     DefectOutcome,
     DefectRecord,
@@ -35,6 +36,10 @@ _LOGGED = {
     "barrier_released",
     "uninspected",
     "cycles_lost",
+    "abort",
+    "command",
+    "mode_changed",
+    "setpoint_limited",
 }
 
 
@@ -59,7 +64,7 @@ class RecordsBridge:
         if not self._put(rec):
             self.rejected += 1
 
-    def feed(self, events: Iterable[CellEvent]) -> None:
+    def feed(self, events: Iterable[EventLike]) -> None:
         for ev in events:
             d = dict(ev.data)
             if ev.kind == "triggered":
