@@ -27,6 +27,7 @@ HARNESS_COMMANDS: tuple[Command, ...] = (
     (("bench", "plan"), "harness.bench.plan", "complete planner vs the paper's greedy planner"),
     (("bench", "vision"), "harness.bench.vision", "vision accuracy and latency, SVM vs KNN"),
     (("bench", "soak"), "harness.bench.soak", "real-time soak with injected faults"),
+    (("bench", "flood"), "harness.bench.flood", "the scan under floods of the operations side"),
     (
         ("bench", "lockstep"),
         "harness.bench.lockstep",

@@ -111,6 +111,14 @@ DRIVES_OFF_STATES = frozenset(
 )
 """States with the drives disabled and the belt still (or coasting to rest)."""
 ABORT_STATES = frozenset({CellState.ABORTING, CellState.ABORTED, CellState.CLEARING})
+AT_SPEED_STATES = frozenset(
+    {CellState.STARTING, *EXECUTE, CellState.UNHOLDING, CellState.UNSUSPENDING}
+)
+"""States in which the belt runs at the unit mode's speed."""
+BRAKING_STATES = frozenset(
+    {CellState.ABORTING, CellState.STOPPING, CellState.ABORTED, *DRIVES_OFF_STATES}
+)
+"""States in which the belt stops at its own deceleration limit (not the recipe's ramp)."""
 TASK_SWEEP_SCANS = 64
 """Finished tasks leave the task list when an object leaves, or every this many scans."""
 CORNER_EDGE_MM = 25.0
@@ -886,7 +894,7 @@ class CellController:
         return self.recipe.belt.speed_mm_s
 
     def _target_belt_speed(self, state: CellState) -> float:
-        if state in (CellState.STARTING, *EXECUTE, CellState.UNHOLDING, CellState.UNSUSPENDING):
+        if state in AT_SPEED_STATES:
             return self._mode_belt_speed()
         if state in (CellState.SUSPENDING, CellState.SUSPENDED):
             return 0.0 if self._suspend_cause == "blocked" else self._mode_belt_speed()
@@ -1246,7 +1254,7 @@ class CellController:
         target_speed = self._target_belt_speed(state)
         if estop:
             self._belt_cmd = 0.0
-        if state in (CellState.ABORTING, CellState.STOPPING, CellState.ABORTED, *DRIVES_OFF_STATES):
+        if state in BRAKING_STATES:
             # Stopping: the belt's own limit, not the recipe's gentle production ramp.
             down = max(ramp, self.cell.belt.acceleration_mm_s2 * self.period_s)
         else:

@@ -177,7 +177,7 @@ class ScanSide:
         self._captures: deque[CaptureRecord] = deque()
         self.planner = ProcessPlanService()
         self.ctrl = CellController(
-            cell, spec.recipe, self.source, self.planner, self._captures.append, history=HISTORY
+            cell, spec.recipe, self.source, self.planner, self.on_capture, history=HISTORY
         )
         self.adapter = InputAdapter(cell)
         self.builder = CommandBuilder(cell)
@@ -208,6 +208,10 @@ class ScanSide:
             )
         )
         self.t0_ns = 0
+
+    def on_capture(self, capture: CaptureRecord) -> None:
+        """The cell's capture callback (in the scan): queued for housekeeping."""
+        self._captures.append(capture)
 
     # -- tasks ----------------------------------------------------------------------
 

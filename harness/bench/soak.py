@@ -147,8 +147,10 @@ class Namespace:
     def enter(self, argv: Sequence[str]) -> list[str]:
         return ["nsenter", f"--net=/proc/{self.holder.pid}/ns/net", "--", *argv]
 
-    def spawn(self, argv: Sequence[str], name: str) -> subprocess.Popen[bytes]:
-        if shutil.which("chrt"):
+    def spawn(self, argv: Sequence[str], name: str, rt: bool = True) -> subprocess.Popen[bytes]:
+        """Start ``argv`` in the namespace (under SCHED_FIFO at ``RT_PRIORITY`` when
+        ``rt``), its output to ``NAME.log``."""
+        if rt and shutil.which("chrt"):
             argv = ["chrt", "-f", str(RT_PRIORITY), *argv]
         log = open(self.workdir / f"{name}.log", "wb")  # noqa: SIM115
         env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
