@@ -1154,6 +1154,7 @@ class CellController:
         event the log writes at warning and the records keep."""
         if self.fault_text:
             return
+        self.fault_count += 1
         self.fault_text = text
         self.fault_code = code
         self._emit("fault", text, code=code, **data)

@@ -35,6 +35,10 @@ EXIT_NO_DAEMON = 3
 EXIT_TOO_MANY_CLIENTS = 4
 
 
+DEFAULT_TIMEOUT_S = 5.0
+RECIPE_TIMEOUT_S = 40.0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``cellctl``."""
     common = argparse.ArgumentParser(add_help=False)
@@ -49,7 +53,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=os.environ.get(SOCKET_ENV, DEFAULT_SOCKET),
         help=f"control socket (default: ${SOCKET_ENV} or {DEFAULT_SOCKET})",
     )
-    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply")
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        help="seconds to wait for a reply (default 5; 40 for recipe load, which the daemon"
+        " parses and validates first)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     sub.add_parser("status", parents=[common], help="state, objects, faults, cycle statistics")
     sub.add_parser("start", parents=[common], help="start production")
@@ -131,7 +141,10 @@ def main(
         return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
     as_json = getattr(args, "json", False)
     try:
-        reply = request(args.socket, payload_of(args), timeout_s=args.timeout)
+        timeout = args.timeout
+        if timeout is None:
+            timeout = RECIPE_TIMEOUT_S if args.command == "recipe" else DEFAULT_TIMEOUT_S
+        reply = request(args.socket, payload_of(args), timeout_s=timeout)
     except ControlClientError as exc:
         print(f"cellctl: {exc}", file=stderr)
         return EXIT_NO_DAEMON

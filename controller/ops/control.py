@@ -308,6 +308,10 @@ class CommandQueue:
         return self._queue.qsize()
 
 
+RECIPE_LOAD_ANSWER_S = 30.0
+"""How long a taken ``recipe_load`` may take to be parsed, validated and answered."""
+
+
 class CellHandler:
     """The handler the daemon gives :class:`ControlServer`.
 
@@ -339,11 +343,16 @@ class CellHandler:
             return error_reply(
                 f"the cell did not take the command within {self.timeout_s} s; not executed"
             )
-        reply = pending.wait(self.timeout_s)
+        # Taken: a recipe load is parsed and validated before its answer (seconds
+        # for a large file), other commands are answered by the next scan.
+        answer_s = (
+            RECIPE_LOAD_ANSWER_S if command.name is CommandName.RECIPE_LOAD else self.timeout_s
+        )
+        reply = pending.wait(answer_s)
         if reply is not None:
             return reply
         return error_reply(
-            f"the cell took the command but did not answer within {2 * self.timeout_s} s"
+            f"the cell took the command but did not answer within {self.timeout_s + answer_s} s"
         )
 
 

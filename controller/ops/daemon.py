@@ -644,6 +644,7 @@ class Daemon:
 
     def run(self) -> int:
         self.start_scan()
+        self._leave_the_scan_core()
         self.control.start()
         if self.cell.ops.metrics_port:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
@@ -659,6 +660,21 @@ class Daemon:
                 return self._scan_died()
             self.stop_event.wait(OPS_PERIOD_S)
         return self.shutdown()
+
+    def _leave_the_scan_core(self) -> None:
+        """Keep this process (and the threads and processes it starts from now on)
+        off the CPUs the scan is pinned to, where other CPUs remain; the scan process,
+        started before, keeps them."""
+        scan_cpus = set(self.cell.cycle.realtime.cpu_affinity)
+        try:
+            allowed = os.sched_getaffinity(0)
+        except (AttributeError, OSError):
+            return
+        rest = allowed - scan_cpus
+        if scan_cpus & allowed and rest:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(0, rest)
+                log_event(log, logging.INFO, "ops_affinity", cpus=",".join(map(str, sorted(rest))))
 
     def _scan_died(self) -> int:
         """The scan process ended on its own: its drives stop on their heartbeat

@@ -193,7 +193,9 @@ class Flood:
         t0 = time.monotonic()
         load: subprocess.Popen[bytes] | None = None
         reply: dict[str, Any] = {}
-        module = [sys.executable, "-m", "harness.bench.flood_load"]
+        # The load comes from other machines on a real line: here it runs off the
+        # scan's CPU (as sim_hw does), so what the windows compare is the daemon.
+        module = [*_off_scan_core(), sys.executable, "-m", "harness.bench.flood_load"]
         if name == "socket":
             load = ns.spawn(
                 [*module, "socket", str(self.sock), str(SOCKET_RATE), str(seconds)], name, rt=False
@@ -212,7 +214,7 @@ class Flood:
             )
         elif name in ("big_recipe", "nested"):
             recipe = "flood_big" if name == "big_recipe" else "flood_nested"
-            reply = self.command({"cmd": "recipe_load", "name": recipe}, timeout_s=seconds)
+            reply = self.command({"cmd": "recipe_load", "name": recipe}, timeout_s=40.0)
         states: set[str] = set()
         while time.monotonic() - t0 < seconds:
             states.add(str(self.status().get("state", "")))
@@ -260,6 +262,7 @@ class Flood:
             objects = max(20, math.ceil(lifetime / 60.0 * 110))
             ns.spawn(
                 [
+                    *_off_scan_core(),
                     sys.executable,
                     "-m",
                     "sim_hw",
@@ -334,6 +337,14 @@ class Flood:
             "final_state": final.get("state"),
             "max_ping_gap_s": max(w.max_ping_gap_s for w in windows),
         }
+
+
+def _off_scan_core() -> list[str]:
+    """``taskset`` to the CPUs the shipped cell file leaves to others (all but CPU 1)."""
+    cpus = sorted(os.sched_getaffinity(0) - {1})
+    if not cpus or shutil.which("taskset") is None:
+        return []
+    return ["taskset", "-c", ",".join(map(str, cpus))]
 
 
 def _ops_pid(spawned: int) -> int:

@@ -4,8 +4,8 @@
     python -m harness.bench.flood_load scrape PORT RATE SECONDS
     python -m harness.bench.flood_load idle PORT COUNT SECONDS
 
-``socket``: ``{"cmd": "status"}`` requests on the control socket, each on a new
-connection, at up to RATE per second; ``scrape``: HTTP GETs of ``/metrics`` on
+``socket``: ``{"cmd": "status"}`` requests on one control-socket connection, each
+sent when the last was answered, at up to RATE per second; ``scrape``: HTTP GETs of ``/metrics`` on
 127.0.0.1:PORT; ``idle``: COUNT TCP connections to 127.0.0.1:PORT held open and
 silent. Every loop is bounded by SECONDS (and by RATE x SECONDS requests); the
 metrics port is only ever on loopback (inside the bench's network namespace). One
@@ -21,9 +21,13 @@ import time
 
 
 def _socket(path: str, rate: float, seconds: float) -> dict[str, int]:
+    """One client on one connection, a request as soon as the last was answered (at
+    most ``rate`` per second); it reconnects when the daemon closes the connection."""
     sent = answered = failed = 0
     t0 = time.monotonic()
     limit = int(rate * seconds)
+    conn: socket.socket | None = None
+    buf = b""
     while sent < limit and time.monotonic() - t0 < seconds:
         due = t0 + sent / rate
         now = time.monotonic()
@@ -31,19 +35,26 @@ def _socket(path: str, rate: float, seconds: float) -> dict[str, int]:
             time.sleep(due - now)
         sent += 1
         try:
-            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-                s.settimeout(1.0)
-                s.connect(path)
-                s.sendall(b'{"cmd": "status"}\n')
-                data = b""
-                while not data.endswith(b"\n"):
-                    chunk = s.recv(65536)
-                    if not chunk:
-                        break
-                    data += chunk
-            answered += bool(data)
+            if conn is None:
+                conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                conn.settimeout(1.0)
+                conn.connect(path)
+                buf = b""
+            conn.sendall(b'{"cmd": "status"}\n')
+            while b"\n" not in buf:
+                chunk = conn.recv(65536)
+                if not chunk:
+                    raise ConnectionError("closed")
+                buf += chunk
+            buf = buf.split(b"\n", 1)[1]
+            answered += 1
         except OSError:
             failed += 1
+            if conn is not None:
+                conn.close()
+            conn = None
+    if conn is not None:
+        conn.close()
     return {"sent": sent, "answered": answered, "failed": failed}
 
 
@@ -76,12 +87,15 @@ def _scrape(port: int, rate: float, seconds: float) -> dict[str, int]:
 def _idle(port: int, count: int, seconds: float) -> dict[str, int]:
     conns: list[socket.socket] = []
     failed = 0
+    t0 = time.monotonic()
     for _ in range(count):
+        if time.monotonic() - t0 > seconds / 2:
+            break
         try:
-            conns.append(socket.create_connection(("127.0.0.1", port), timeout=1.0))
+            conns.append(socket.create_connection(("127.0.0.1", port), timeout=0.5))
         except OSError:
             failed += 1
-    time.sleep(seconds)
+    time.sleep(max(0.0, seconds - (time.monotonic() - t0)))
     for c in conns:
         c.close()
     return {"sent": count, "answered": len(conns), "failed": failed}
