@@ -30,9 +30,8 @@ from mypy_extensions import mypyc_attr
 from drivers.busload import frame_bits_worst
 from drivers.config import BusInterface, BusSettings
 from drivers.lockstep import Frame, LockstepHub
+from drivers.units import NS_PER_US
 
-NS_PER_S: Final = 1_000_000_000
-NS_PER_US: Final = 1_000
 CAN_ERR_FLAG: Final = 0x20000000
 CAN_ERR_BUSERROR: Final = 0x00000080
 LOOPBACK: Final = "lo"

@@ -22,7 +22,7 @@ from typing import Any
 
 import can
 
-NS_PER_S = 1_000_000_000
+from drivers.units import NS_PER_S
 
 FrameCallback = Callable[[can.Message], None]
 Frame = tuple[int, int, bytes, str, "can.Message | None"]

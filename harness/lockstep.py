@@ -18,17 +18,14 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Final
 
 from controller.configuration.cell import BusConfig, BusInterface, CellConfig
 from drivers.bus import TraceRecorder, open_bus
 from drivers.canopen.master import CellMaster, StartupReport
 from drivers.lockstep import LockstepHub
+from drivers.units import NS_PER_S, NS_PER_US
 from sim_hw.objects import TuberSpec
 from sim_hw.plant import SimPlant
-
-NS_PER_S: Final = 1_000_000_000
-NS_PER_US: Final = 1_000
 
 
 class LockstepRig:

@@ -55,6 +55,7 @@ from drivers import native
 from drivers.bus import TraceRecorder
 from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
+from drivers.units import NS_PER_S
 from harness.oracle import OracleVision
 from harness.scoring import (
     CycleLog,
@@ -68,7 +69,6 @@ from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.plant import ExposureEvent, SimPlant
 from sim_hw.truth import exposure_near
 
-NS_PER_S = 1_000_000_000
 HOUSEKEEPING_PRIORITY = 5
 SCAN_PRIORITY = 30
 PLANT_PRIORITY = 31
@@ -223,8 +223,8 @@ class PipelineVision:
                 idx = int(truth["object_index"])
                 self.matched[rec.object_id] = idx
                 placed = self.plant.placed[idx]
-                self.shifts[rec.object_id] = (pat.belt_travel_mm - placed.d_mm) - (
-                    rec.pattern.s_mm - rec.s0_mm
+                self.shifts[rec.object_id] = (pat.belt_travel_mm - placed.d_mm) - rec.frame.travel(
+                    rec.pattern.s_mm
                 )
                 bundle: Any = render_capture(
                     self.plant, self.rig, pat, led, relief, idx, self.seed, rec.recipe
@@ -438,7 +438,7 @@ class LockstepRun:
             self.treatments[key] = trace
         pos = c.gen.position
         pred = c.belt.predicted()
-        cmd_b = (pos[0] - (pred - task.s0_mm), pos[1], pos[2])
+        cmd_b = task.frame.to_belt(pos, pred)
         surf = task.goal.surface_mm
         trace.cmd_t.append(t_s)
         trace.cmd_offset.append((cmd_b[0] - surf[0], cmd_b[1] - surf[1], cmd_b[2] - surf[2]))

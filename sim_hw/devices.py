@@ -14,6 +14,7 @@ from typing import ClassVar, Final
 from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
+from drivers.units import NS_PER_MS, NS_PER_S
 from sim_hw.cia402_device import (
     BASE_STATUSWORD_BY_NAME,
     QUICK_STOP_ON_SLOW_DOWN_RAMP,
@@ -23,11 +24,9 @@ from sim_hw.cia402_device import (
 )
 from sim_hw.node import Send, SimNode, Value
 
-NS_PER_S: Final = 1_000_000_000
 DEFAULT_BANDWIDTH_HZ: Final = 40.0
 FOLLOWING_ERROR_DEFAULT_COUNTS: Final = 2000
 FOLLOWING_ERROR_DEFAULT_TIMEOUT_MS: Final = 10
-NS_PER_MS: Final = 1_000_000
 EXPONENT_BASE: Final = 10.0
 BRAKE_MARGIN: Final = 0.7
 """Share of the acceleration limit the position loop plans to brake with."""

@@ -27,8 +27,8 @@ from drivers.canopen.sdo import (
     upload_response,
     upload_segment,
 )
+from drivers.units import NS_PER_MS
 
-NS_PER_MS: Final = 1_000_000
 COMM_AREA_END: Final = 0x2000
 """Objects below this index are the communication profile (reset by reset communication)."""
 Value = int | float | str | bytes

@@ -40,13 +40,12 @@ from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
 from drivers.config import NodeRole
 from drivers.lockstep import LockstepBus
+from drivers.units import NS_PER_S, NS_PER_US, counts_to_mm, mm_to_counts
 from sim_hw.devices import AxisDrive, BeltDrive, DriveDynamics, Encoder, IoModule
 from sim_hw.machine import PlantSettings
 from sim_hw.node import SimNode
 from sim_hw.objects import TuberSpec
 
-NS_PER_S: Final = 1_000_000_000
-NS_PER_US: Final = 1_000
 MAX_STEP_NS: Final = 2_000_000
 """Longest physics step (ns)."""
 DRIVE_MARGIN: Final = 1.25
@@ -397,11 +396,13 @@ class SimPlant:
     def belt_velocity_mm_s(self) -> float:
         """True belt velocity (mm/s)."""
         bd = self.belt_drive
-        return bd.velocity / self.cell.belt.drive_counts_per_mm if bd is not None else 0.0
+        return (
+            counts_to_mm(bd.velocity, self.cell.belt.drive_counts_per_mm) if bd is not None else 0.0
+        )
 
     def _true_count(self) -> int:
-        return self.encoder_initial_count + round(
-            self.travel_mm * self.cell.belt.encoder_counts_per_mm
+        return self.encoder_initial_count + mm_to_counts(
+            self.travel_mm, self.cell.belt.encoder_counts_per_mm
         )
 
     @property
@@ -411,7 +412,7 @@ class SimPlant:
 
     def axis_position_mm(self, axis: str) -> float:
         """Actual position of an axis (axis coordinates, mm)."""
-        return self.axes[axis].position / self.cell.axes[axis].counts_per_mm
+        return counts_to_mm(self.axes[axis].position, self.cell.axes[axis].counts_per_mm)
 
     def axis_state(self, axis: str) -> DriveState:
         return self.axes[axis].sm.state
@@ -508,8 +509,8 @@ class SimPlant:
         if self._bit(value, outs.camera_trigger) and not self._bit(before, outs.camera_trigger):
             delay_ns = self.cell.cameras.trigger_delay_us * NS_PER_US
             travel = self.travel_mm + self.belt_velocity_mm_s * delay_ns / NS_PER_S
-            count = self.encoder_initial_count + round(
-                travel * self.cell.belt.encoder_counts_per_mm
+            count = self.encoder_initial_count + mm_to_counts(
+                travel, self.cell.belt.encoder_counts_per_mm
             )
             if self.encoder is not None:
                 if self.encoder.frozen_at is not None:

@@ -12,11 +12,11 @@ from typing import Final
 
 import can
 
+from drivers.units import NS_PER_S
 from sim_hw.control import ControlServer
 from sim_hw.plant import SimPlant
 
 TICK_NS: Final = 1_000_000
-NS_PER_S: Final = 1_000_000_000
 MAX_FRAME_AGE_NS: Final = 1_000_000_000
 """Receive timestamps older than this are not trusted (clock steps)."""
 

@@ -50,6 +50,7 @@ from controller.cell.statemachine import (
 from controller.cell.tracking import ObjectTracker, TrackedObject, TrackEvent, TrackingSettings
 from controller.configuration.cell import CellConfig
 from controller.configuration.recipe import DivertWhen, Recipe
+from controller.frames import BeltFrame
 from controller.goals import InspectionStatus, ObjectInspection, Treatment
 from controller.motion.trajectory import AxisLimits, BeltEstimate, Frame, TrajectoryGenerator
 from controller.motion.treatment import (
@@ -58,6 +59,7 @@ from controller.motion.treatment import (
     mill_program,
     water_jet_program,
 )
+from drivers.units import counts_to_mm
 
 STARTUP_TIMEOUT_S = 10.0
 FAULT_RESET_TIMEOUT_S = 0.1  # a drive still in FAULT this long after the reset: cause persists
@@ -234,7 +236,9 @@ class CellController:
         self._estop_abort = False
         self._sent: list[float] | None = None
         self._lost_now = 0
-        self._half_count = tuple(0.5 / cell.axes[n].counts_per_mm for n in ("x", "y", "z"))
+        self._half_count = tuple(
+            counts_to_mm(0.5, cell.axes[n].counts_per_mm) for n in ("x", "y", "z")
+        )
         self._regained = False
         self.setpoints_limited = 0
         self._pending_recipe: Recipe | None = None
@@ -1373,7 +1377,7 @@ class CellController:
             # Where the tool will be: the retreat point it is backing out to, in the
             # new task's frame (a point p' of frame s0' is p' + (s0 - s0') in frame s0).
             s0_old, t = self._retreat
-            shift = task.s0_mm - s0_old
+            shift = task.frame.shift_from(BeltFrame(s0_old))
             start_b = [t[0] + shift, t[1], t[2]]
             prefix = [(start_b[0], start_b[1], start_b[2])]
         self._retreat = None
@@ -1406,7 +1410,7 @@ class CellController:
         for e in self.objects.values():
             if e.surface is None:
                 continue
-            shift = np.array([task.s0_mm - e.obj.s0_mm, 0.0, 0.0])
+            shift = np.array([task.frame.shift_from(e.obj.frame), 0.0, 0.0])
             obs.append(e.surface + shift)
         return tuple(obs)
 
@@ -1434,7 +1438,7 @@ class CellController:
         if task is None:
             return
         # Give up if the goal can no longer be treated inside the window.
-        x_goal = task.goal.goal_mm[0] + (self.belt.predicted() - task.s0_mm)
+        x_goal = task.frame.x_to_machine(task.goal.goal_mm[0], self.belt.predicted())
         left_s = (self.window.end_mm - x_goal) / max(self.belt.v_mm_s, 1e-6)
         if left_s < task.treat_s:
             self._corners = []
@@ -1453,7 +1457,7 @@ class CellController:
 
     def _corner_out_of_travel(self, task: DefectTask) -> bool:
         c = self._corners[0]
-        x_m = c[0] + (self.belt.predicted() - task.s0_mm)
+        x_m = task.frame.x_to_machine(c[0], self.belt.predicted())
         return (
             x_m > self.limits.max_mm[0] - CORNER_EDGE_MM
             or x_m < self.limits.min_mm[0] + CORNER_EDGE_MM
@@ -1496,7 +1500,7 @@ class CellController:
         task = tr.task
         g = task.goal.goal_mm
         out = self.out
-        x_goal = g[0] + (self.belt.predicted() - task.s0_mm)
+        x_goal = task.frame.x_to_machine(g[0], self.belt.predicted())
         if x_goal > self.cell.layout.window_end_x_mm:
             # The object is leaving the window: stop treating, hold relative to it.
             out.water_jet = False

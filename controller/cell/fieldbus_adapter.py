@@ -15,8 +15,8 @@ from controller.configuration.cell import CellConfig
 from drivers.canopen.cia402 import DriveRequest, DriveState
 from drivers.canopen.image import AxisCommand as FieldAxisCommand
 from drivers.canopen.image import BeltCommand, FieldCommand, FieldImage, Outputs
+from drivers.units import NS_PER_S
 
-NS_PER_S = 1e9
 TOOL_AXES = ("x", "y", "z")
 FAULT_STATES = frozenset({DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE})
 _FAULT = DriveState.FAULT

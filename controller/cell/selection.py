@@ -18,6 +18,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from controller.frames import BeltFrame
 from controller.goals import DefectGoal
 
 APPROACH_FACTOR = 1.25
@@ -49,6 +50,11 @@ class DefectTask:
     extra: dict[str, float] = field(default_factory=dict)
 
     @property
+    def frame(self) -> BeltFrame:
+        """The belt frame of the task's object."""
+        return BeltFrame(self.s0_mm)
+
+    @property
     def key(self) -> tuple[int, int]:
         return (self.object_id, self.goal.defect_id)
 
@@ -67,7 +73,7 @@ class Decision:
 
 def x_machine(task: DefectTask, s_mm: float) -> float:
     """Machine-frame X (mm) of the task's goal at belt travel ``s_mm``."""
-    return task.goal.goal_mm[0] + (s_mm - task.s0_mm)
+    return task.frame.x_to_machine(task.goal.goal_mm[0], s_mm)
 
 
 def select(

@@ -41,6 +41,9 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from controller.frames import BeltFrame
+from drivers.units import mm_to_counts
+
 
 class Phase(enum.Enum):
     PENDING = 0
@@ -80,6 +83,11 @@ class CaptureRecord:
     relief: Exposure
     belt_velocity_mm_s: float
     recipe: str
+
+    @property
+    def frame(self) -> BeltFrame:
+        """The belt frame of the captured object."""
+        return BeltFrame(self.s0_mm)
 
 
 @dataclass(frozen=True)
@@ -163,7 +171,7 @@ class CameraSequencer:
         st = cap.settings
         lead = st.dead_time_s + st.trigger_delay_s
         ds = v_mm_s * lead
-        return Exposure(s_mm + ds, counts + round(ds * st.counts_per_mm), t_s + lead)
+        return Exposure(s_mm + ds, counts + mm_to_counts(ds, st.counts_per_mm), t_s + lead)
 
     def _lights_due(self, t_s: float, pulse_s: float) -> bool:
         """Whether this scan (time ``t_s``) switches the lights for a pulse due at

@@ -26,6 +26,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from controller.frames import BeltFrame
+
 
 class TrackEvent(enum.StrEnum):
     TRIGGERED = "triggered"
@@ -46,9 +48,14 @@ class TrackedObject:
     flags: set[str] = field(default_factory=set)
     recipe: str = ""
 
+    @property
+    def frame(self) -> BeltFrame:
+        """This object's belt frame."""
+        return BeltFrame(self.s0_mm)
+
     def x_machine(self, s_mm: float, x_b: float = 0.0) -> float:
         """Machine-frame X (mm) of the point at ``x_b`` of this object's belt frame."""
-        return x_b + (s_mm - self.s0_mm)
+        return self.frame.x_to_machine(x_b, s_mm)
 
 
 class Latch(Protocol):

@@ -33,6 +33,8 @@ from ruckig import (
     Trajectory,
 )
 
+from controller.frames import BeltFrame
+
 AXES = 3
 X = 0
 RETRY_ACCEL_SCALE = 1.05
@@ -137,7 +139,7 @@ class TrajectoryGenerator:
         p = list(self.position)
         v = list(self.velocity)
         if frame is Frame.BELT:
-            p[X] -= self._last_pred - s0
+            p[X] = BeltFrame(s0).x_to_belt(p[X], self._last_pred)
             v[X] -= self._last_vb
         return p, v
 
@@ -237,7 +239,7 @@ class TrajectoryGenerator:
             p = list(self.position)
             v = list(self.velocity)
             if frame is Frame.BELT:
-                p[X] -= self._last_pred - s0
+                p[X] = BeltFrame(s0).x_to_belt(p[X], self._last_pred)
                 v[X] -= self._last_vb
             a = list(self.acceleration)
         else:
@@ -375,8 +377,7 @@ class TrajectoryGenerator:
         becomes that object's; the next Ruckig target starts from this state.
         """
         pred = belt.predicted()
-        offset = pred - s0_mm
-        p = [position_b[0] + offset, position_b[1], position_b[2]]
+        p = list(BeltFrame(s0_mm).to_machine(position_b, pred))
         v = [velocity_b[0] + belt.v_mm_s, velocity_b[1], velocity_b[2]]
         a = [(v[i] - self.velocity[i]) / self.period_s for i in range(AXES)]
         self.frame = Frame.BELT

@@ -49,6 +49,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
+from controller.frames import BeltFrame
 from controller.planning.search import Cell
 
 FloatArray = npt.NDArray[np.float64]
@@ -66,14 +67,14 @@ def belt_shift_mm(s0_mm: float, s0_other_mm: float) -> float:
 
     Both values are belt encoder readings in mm at the light-barrier latch.
     """
-    return float(s0_mm) - float(s0_other_mm)
+    return BeltFrame(float(s0_mm)).shift_from(BeltFrame(float(s0_other_mm)))
 
 
 def machine_to_belt(points_m_mm: npt.ArrayLike, s_mm: float, s0_mm: float) -> FloatArray:
     """Points given in the machine frame M at encoder reading ``s_mm`` -> belt frame B
     of the object latched at ``s0_mm``. Shape (..., 3), mm."""
     p = np.array(points_m_mm, dtype=np.float64)
-    p[..., 0] -= float(s_mm) - float(s0_mm)
+    p[..., 0] -= BeltFrame(float(s0_mm)).travel(float(s_mm))
     return p
 
 
@@ -81,7 +82,7 @@ def belt_to_machine(points_b_mm: npt.ArrayLike, s_mm: float, s0_mm: float) -> Fl
     """Points in the belt frame B (object latched at ``s0_mm``) -> machine frame M at
     encoder reading ``s_mm``. Shape (..., 3), mm."""
     p = np.array(points_b_mm, dtype=np.float64)
-    p[..., 0] += float(s_mm) - float(s0_mm)
+    p[..., 0] += BeltFrame(float(s0_mm)).travel(float(s_mm))
     return p
 
 
@@ -100,7 +101,8 @@ def machine_box_in_belt_frame(
     """
     lo = np.array(lo_m_mm, dtype=np.float64)
     hi = np.array(hi_m_mm, dtype=np.float64)
-    a, b = sorted((float(s_from_mm) - float(s0_mm), float(s_to_mm) - float(s0_mm)))
+    frame = BeltFrame(float(s0_mm))
+    a, b = sorted((frame.travel(float(s_from_mm)), frame.travel(float(s_to_mm))))
     lo[0] -= b
     hi[0] -= a
     return lo, hi
@@ -121,7 +123,8 @@ def reach_in_belt_frame(
     """
     lo = np.array(lo_m_mm, dtype=np.float64)
     hi = np.array(hi_m_mm, dtype=np.float64)
-    a, b = sorted((float(s_from_mm) - float(s0_mm), float(s_to_mm) - float(s0_mm)))
+    frame = BeltFrame(float(s0_mm))
+    a, b = sorted((frame.travel(float(s_from_mm)), frame.travel(float(s_to_mm))))
     lo[0] -= a
     hi[0] -= b
     return lo, hi

@@ -25,8 +25,6 @@ MCL_FUTURE = 2
 PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
 
-NS_PER_S = 1_000_000_000
-
 
 class Timespec(ctypes.Structure):
     """``struct timespec``: seconds and nanoseconds."""

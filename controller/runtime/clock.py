@@ -17,9 +17,8 @@ from typing import Protocol, runtime_checkable
 
 from controller.runtime import _libc
 from controller.runtime.errors import ConfigError
+from drivers.units import NS_PER_S, NS_PER_US
 
-NS_PER_US = 1_000
-NS_PER_S = 1_000_000_000
 DEFAULT_SPIN_US = 150
 """Default spin tail: sleep to ``deadline - 150 us``, then busy-wait (DOMAIN.md)."""
 

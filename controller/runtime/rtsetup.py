@@ -45,9 +45,8 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from controller.runtime import _libc
+from drivers.units import NS_PER_S
 
-NS_PER_US = 1_000
-NS_PER_S = 1_000_000_000
 US_PER_S = 1_000_000
 DEFAULT_FIFO_PRIORITY = 80
 FIFO_PRIORITY_MIN = 1

@@ -74,10 +74,8 @@ from controller.runtime.specs import SchedulerConfig as SchedulerConfig
 from controller.runtime.specs import TaskSpec as TaskSpec
 from controller.runtime.specs import check_task
 from controller.runtime.stats import TaskStats
+from drivers.units import NS_PER_MS, NS_PER_S, NS_PER_US
 
-NS_PER_US = 1_000
-NS_PER_MS = 1_000_000
-NS_PER_S = 1_000_000_000
 US_PER_S = 1_000_000
 
 SLOW_GUARD_US = 100

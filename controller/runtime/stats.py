@@ -35,7 +35,8 @@ from array import array
 
 import numpy as np
 
-NS_PER_US = 1_000
+from drivers.units import NS_PER_US
+
 DEFAULT_BIN_US = 1
 DEFAULT_RANGE_US = 20_000
 PERCENTILES: tuple[tuple[str, float], ...] = (("p50", 0.50), ("p99", 0.99), ("p99_9", 0.999))

@@ -32,14 +32,15 @@ def inspection_from_truth(
     the exposure and for the leading edge. Returns the inspection and the X shift
     from the true belt frame to the controller's (for scoring).
     """
-    back = rec.pattern.s_mm - rec.s0_mm
+    frame = rec.frame
+    back = frame.travel(rec.pattern.s_mm)
     goals = []
     for k, d in enumerate(truth["defects"]):
         radius = float(d["radius_mm"])
         if 2.0 * radius < recipe.vision.min_defect_diameter_mm:
             continue
         sm = d["surface_mm"]
-        surf = (float(sm[0]) - back, float(sm[1]), float(sm[2]))
+        surf = frame.to_belt((float(sm[0]), float(sm[1]), float(sm[2])), rec.pattern.s_mm)
         nv = d["normal"]
         nrm = (float(nv[0]), float(nv[1]), float(nv[2]))
         treatment = recipe.treatment_of(str(d["class"]))

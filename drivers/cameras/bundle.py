@@ -40,6 +40,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.units import counts_to_mm
+
 IMAGE_SIZE = (752, 582)  # width, height in px
 CAMERA_COUNT = 4
 META_FILE = "meta.json"
@@ -80,17 +82,17 @@ class BundleMeta:
         """
         if self.relief_counts is None:
             raise BundleError("meta.json: no relief exposure in this bundle")
-        return (self.relief_counts - self.s0_counts) / self.counts_per_mm
+        return counts_to_mm(self.relief_counts - self.s0_counts, self.counts_per_mm)
 
     @property
     def pattern_travel_mm(self) -> float:
         """Belt travel (mm) from the light-barrier latch to the pattern exposure."""
-        return (self.pattern_counts - self.s0_counts) / self.counts_per_mm
+        return counts_to_mm(self.pattern_counts - self.s0_counts, self.counts_per_mm)
 
     @property
     def led_travel_mm(self) -> float:
         """Belt travel (mm) from the light-barrier latch to the LED exposure."""
-        return (self.led_counts - self.s0_counts) / self.counts_per_mm
+        return counts_to_mm(self.led_counts - self.s0_counts, self.counts_per_mm)
 
     def to_json(self) -> dict[str, Any]:
         doc: dict[str, Any] = {

@@ -64,10 +64,8 @@ from drivers.canopen.sdo import (
 )
 from drivers.config import AxisSettings, FieldbusSettings, NodeRole, NodeSettings
 from drivers.lockstep import Frame, LockstepBus
+from drivers.units import NS_PER_MS, NS_PER_S, NS_PER_US, counts_to_mm, mm_to_counts
 
-NS_PER_S: Final = 1_000_000_000
-NS_PER_MS: Final = 1_000_000
-NS_PER_US: Final = 1_000
 US_PER_S: Final = 1_000_000
 CSP_DEAD_CYCLES: Final = 3
 """Cycles from writing a CSP setpoint to reading the position that reached it."""
@@ -538,8 +536,8 @@ class CellMaster:
                 acfg,
                 node,
                 msg,
-                min_counts=round(acfg.min_mm * cpm),
-                max_counts=round(acfg.max_mm * cpm),
+                min_counts=mm_to_counts(acfg.min_mm, cpm),
+                max_counts=mm_to_counts(acfg.max_mm, cpm),
                 fe_window_counts=acfg.following_error_window_mm * cpm,
             )
         self._belt_node = self.nodes[cell.belt.drive]
@@ -1180,35 +1178,35 @@ class CellMaster:
                 node,
                 o.SOFTWARE_POSITION_LIMIT,
                 o.SOFTWARE_LIMIT_MIN,
-                round(acfg.min_mm * cpm),
+                mm_to_counts(acfg.min_mm, cpm),
                 warnings,
             )
             yield from self._write_g(
                 node,
                 o.SOFTWARE_POSITION_LIMIT,
                 o.SOFTWARE_LIMIT_MAX,
-                round(acfg.max_mm * cpm),
+                mm_to_counts(acfg.max_mm, cpm),
                 warnings,
             )
             yield from self._write_g(
                 node,
                 o.FOLLOWING_ERROR_WINDOW,
                 0,
-                round(acfg.following_error_window_mm * cpm),
+                mm_to_counts(acfg.following_error_window_mm, cpm),
                 warnings,
             )
             yield from self._write_g(
                 node,
                 o.QUICK_STOP_DECELERATION,
                 0,
-                round(acfg.quick_stop_deceleration_mm_s2 * cpm),
+                mm_to_counts(acfg.quick_stop_deceleration_mm_s2, cpm),
                 warnings,
             )
             yield from self._write_g(
                 node,
                 o.PROFILE_DECELERATION,
                 0,
-                round(acfg.max_acceleration_mm_s2 * cpm),
+                mm_to_counts(acfg.max_acceleration_mm_s2, cpm),
                 warnings,
             )
             yield from self._write_g(
@@ -1224,7 +1222,7 @@ class CellMaster:
             yield from self._write_g(
                 node, o.MODES_OF_OPERATION, 0, o.OperationMode.PROFILE_VELOCITY
             )
-            acc = round(cell.belt.acceleration_mm_s2 * dcpm)
+            acc = mm_to_counts(cell.belt.acceleration_mm_s2, dcpm)
             yield from self._write_g(node, o.PROFILE_ACCELERATION, 0, acc, warnings)
             yield from self._write_g(node, o.PROFILE_DECELERATION, 0, acc, warnings)
             yield from self._write_g(node, o.QUICK_STOP_DECELERATION, 0, 2 * acc, warnings)
@@ -1416,7 +1414,9 @@ class CellMaster:
                 gap = cycle - ax.prev_cycle
                 if gap < 1:
                     gap = 1
-                ax.velocity_mm_s = (pos - ax.position) / cpm / (gap * self.period_ns / NS_PER_S)
+                ax.velocity_mm_s = counts_to_mm(pos - ax.position, cpm) / (
+                    gap * self.period_ns / NS_PER_S
+                )
             ax.position = pos
             ax.prev_cycle = cycle
             ax.have_position = True
@@ -1471,12 +1471,12 @@ class CellMaster:
                     # The drive says beyond its window; the master's estimate lags.
                     math.copysign(ax.cfg.following_error_window_mm, error_counts)
                     if by_drive
-                    else error_counts / cpm,
+                    else counts_to_mm(error_counts, cpm),
                     f"following error beyond {ax.cfg.following_error_window_mm} mm reported by"
                     f" the drive (statusword 0x{ax.statusword:04X}; demand - actual"
-                    f" {error_counts / cpm:.3f} mm)"
+                    f" {counts_to_mm(error_counts, cpm):.3f} mm)"
                     if by_drive
-                    else f"following error {error_counts / cpm:.3f} mm beyond"
+                    else f"following error {counts_to_mm(error_counts, cpm):.3f} mm beyond"
                     f" {ax.cfg.following_error_window_mm} mm",
                     FaultKind.FOLLOWING_ERROR,
                 )
@@ -1493,10 +1493,10 @@ class CellMaster:
                 enabled,
                 faulted,
                 ax.statusword,
-                ax.position / cpm,
+                counts_to_mm(ax.position, cpm),
                 ax.velocity_mm_s,
-                demand / cpm,
-                error_counts / cpm,
+                counts_to_mm(demand, cpm),
+                counts_to_mm(error_counts, cpm),
                 fresh,
                 online,
             ),
@@ -1510,7 +1510,7 @@ class CellMaster:
             sw, vel = dnode.tpdo.codec.unpack_from(dnode.tpdo_data)
             self._belt_sw = sw
             self._belt_state = decode_statusword(sw)
-            self._belt_velocity_mm_s = vel / bcfg.drive_counts_per_mm
+            self._belt_velocity_mm_s = counts_to_mm(vel, bcfg.drive_counts_per_mm)
         faulted = self._belt_state is _FAULT or self._belt_state is _FAULT_REACTION_ACTIVE
         if faulted and not self._belt_fault_seen:
             self._fault(
@@ -1546,7 +1546,7 @@ class CellMaster:
                 gap = (self._sync_sent_ns - self._enc_sync_ns) / self.period_ns
                 if gap < 1.0:
                     gap = 1.0
-                step_mm = abs(delta) / cpm / gap
+                step_mm = counts_to_mm(abs(delta), cpm) / gap
                 if step_mm > bcfg.max_encoder_step_mm:
                     self._fault(
                         enode.name,
@@ -1592,7 +1592,7 @@ class CellMaster:
             span_ns = when[i_new] - when[i_old]  # at least one period
             if span_ns < self.period_ns:
                 span_ns = self.period_ns
-            velocity = (hist[i_new] - hist[i_old]) / cpm / (span_ns / NS_PER_S)
+            velocity = counts_to_mm(hist[i_new] - hist[i_old], cpm) / (span_ns / NS_PER_S)
         origin = self._enc_origin if self._enc_origin is not None else self._enc_unwrapped
         online = not (enode.hb_lost or enode.tpdo_missing or dnode.hb_lost or dnode.tpdo_missing)
         return _new_tuple(
@@ -1600,7 +1600,7 @@ class CellMaster:
             (
                 self._enc_unwrapped,
                 self._enc_raw,
-                (self._enc_unwrapped - origin) / cpm,
+                counts_to_mm(self._enc_unwrapped - origin, cpm),
                 velocity,
                 fresh,
                 self._belt_state,
@@ -1689,7 +1689,7 @@ class CellMaster:
         if state is _OPERATION_ENABLED and request is _ENABLE:
             finite = math.isfinite(c.target_mm)
             # A setpoint that is not a number never reaches the drive: it holds.
-            target = round(c.target_mm * ax.cfg.counts_per_mm) if finite else ax.position
+            target = mm_to_counts(c.target_mm, ax.cfg.counts_per_mm) if finite else ax.position
             clamped = target  # min(max(target, min_counts), max_counts) written out
             if clamped < ax.min_counts:
                 clamped = ax.min_counts
@@ -1753,7 +1753,7 @@ class CellMaster:
             self._belt_limit_active = False
         if c.request is not DriveRequest.ENABLE:
             limited = 0.0
-        counts = round(limited * bcfg.drive_counts_per_mm)
+        counts = mm_to_counts(limited, bcfg.drive_counts_per_mm)
         self._emit((self._belt_msg.arbitration_id, self._belt_node.rpdo.codec.pack(cw, counts)))  # type: ignore[union-attr]
 
     # --- helpers for the cell --------------------------------------------------------------

@@ -63,10 +63,8 @@ from controller.runtime.scheduler import (
     TaskSpec,
 )
 from controller.runtime.stats import Histogram, TaskStats
+from drivers.units import NS_PER_MS, NS_PER_S, NS_PER_US
 
-NS_PER_US = 1_000
-NS_PER_MS = 1_000_000
-NS_PER_S = 1_000_000_000
 US_PER_S = 1_000_000
 
 DEFAULT_PERIOD_US = 2_000

@@ -25,11 +25,11 @@ from drivers.canopen.image import (
     Outputs,
 )
 from drivers.canopen.master import CellMaster, StartupError
+from drivers.units import NS_PER_S
 from harness.lockstep import LockstepRig
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 
 ROOT = Path(__file__).resolve().parents[2]
-NS_PER_S = 1_000_000_000
 BELT_MM_S = 300.0
 
 

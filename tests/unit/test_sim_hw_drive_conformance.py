@@ -13,6 +13,7 @@ from drivers.canopen import objects as o
 from drivers.canopen.cia402 import DriveState
 from drivers.canopen.eds import Eds
 from drivers.canopen.sdo import download_request, parse_response
+from drivers.units import NS_PER_S
 from sim_hw.__main__ import third_party_eds_path
 from sim_hw.devices import AxisDrive, DriveDynamics
 
@@ -20,7 +21,6 @@ ROOT = Path(__file__).resolve().parents[2]
 SIM_AXIS_EDS = ROOT / "config/eds/sim_axis.eds"
 NODE_ID = 1
 DT_S = 0.001
-NS_PER_S = 1_000_000_000
 DYNAMICS = DriveDynamics(40.0, 1_875_000.0, 25_000_000.0)
 """The x axis of the cell in counts (sim_hw.plant: 1.25 x the planner's limits)."""
 

@@ -11,11 +11,11 @@ from controller.configuration.cell import BusConfig, BusInterface, CellConfig, l
 from drivers.bus import open_bus
 from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
+from drivers.units import NS_PER_S
 from sim_hw.__main__ import main, third_party_eds_path
 from sim_hw.plant import SimPlant
 
 ROOT = Path(__file__).resolve().parents[2]
-NS_PER_S = 1_000_000_000
 
 
 @pytest.fixture(scope="module")

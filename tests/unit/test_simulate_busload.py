@@ -10,8 +10,7 @@ import pytest
 
 from drivers.bus import TraceRecorder
 from drivers.busload import frame_bits_worst
-
-NS_PER_S = 1_000_000_000
+from drivers.units import NS_PER_S
 
 
 def trace_bits_worst(
