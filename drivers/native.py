@@ -52,6 +52,7 @@ ENV_DIR: Final = "CELL_NATIVE_DIR"
 
 MODULES: Final = (
     "controller/cell/controller.py",
+    "controller/cell/events.py",
     "controller/cell/fieldbus_adapter.py",
     "controller/cell/io.py",
     "controller/cell/selection.py",

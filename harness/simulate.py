@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.cell.controller import CellController, CellEvent
+from controller.cell.controller import CellController
+from controller.cell.events import CellEvent, EventKind, MissReason
 from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
 from controller.cell.planner_service import InlinePlanService
 from controller.cell.records_bridge import RecordsBridge
@@ -77,6 +78,8 @@ TAIL_MM = 150.0  # run on until the last object is this far past the window end
 MAX_SIM_S_PER_OBJECT = 6.0
 STUCK_STATES = frozenset({CellState.ABORTED})
 STUCK_STOP_S = 3.0
+UNTREATABLE = frozenset({MissReason.INFEASIBLE, MissReason.LEFT_WINDOW, MissReason.OBJECT_LEFT})
+"""Misses that no tool could have avoided: not counted as feasible defects."""
 
 
 class Operator:
@@ -453,7 +456,7 @@ class LockstepRun:
         evs = list(self.ctrl.events)
         self.ctrl.events.clear()
         for ev in evs:
-            if ev.kind == "defect_treated":
+            if ev.kind == EventKind.DEFECT_TREATED:
                 tr = self.treatments.get((ev.object_id, ev.defect_id))
                 if tr is not None:
                     tr.t_end = ev.t_s
@@ -626,11 +629,11 @@ class LockstepRun:
         missed = 0
         infeasible = 0
         for ev in self.events:
-            if ev.kind == "defect_missed":
+            if ev.kind == EventKind.DEFECT_MISSED:
                 missed += 1
-                reason = ev.text.split(":")[0]
+                reason = str(ev.reason)
                 missed_reasons[reason] = missed_reasons.get(reason, 0) + 1
-                if reason.startswith(("infeasible", "left the window", "object left the window")):
+                if ev.reason in UNTREATABLE:
                     infeasible += 1
         feasible = max(true_treatable - infeasible, 0)
         all_err = np.concatenate(errors) if errors else np.zeros(0)

@@ -33,6 +33,13 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 
+from controller.cell.events import (
+    CellEvent,
+    EventKind,
+    MissReason,
+    Reason,
+    UninspectedReason,
+)
 from controller.cell.io import AxisCommand, CellFault, CellInputs, CellOutputs
 from controller.cell.planner_service import PlanRequest, PlanResult
 from controller.cell.selection import DefectTask, TaskStatus, Window, select
@@ -136,19 +143,6 @@ MAX_LOST_SCANS_IN_TREATMENT: Final = 1
 """Scans a treatment may lose in a row and still count (beyond, it is stopped)."""
 MOVING_STATES: Final = frozenset({*RUNNING_STATES, CellState.STOPPING})
 """States in which the trajectory generator streams the setpoints."""
-
-
-@dataclass(frozen=True)
-class CellEvent:
-    """Something the cell did or saw, for the log, the records and the report."""
-
-    kind: str
-    t_s: float
-    s_mm: float
-    object_id: int = 0
-    defect_id: int = -1
-    text: str = ""
-    data: tuple[tuple[str, Any], ...] = ()
 
 
 @dataclass
@@ -429,7 +423,7 @@ class CellController:
     def note_recipe_refused(self, name: str, errors: list[str]) -> None:
         """Record a refused recipe change; the running recipe stays."""
         self._emit(
-            "recipe_refused",
+            EventKind.RECIPE_REFUSED,
             "\n".join(errors),
             recipe=name,
             current=self.recipe.name,
@@ -437,16 +431,31 @@ class CellController:
 
     # ------------------------------------------------------------------ events
 
-    def _emit(self, kind: str, text: str = "", obj: int = 0, defect: int = -1, **data: Any) -> None:
+    def _emit(
+        self,
+        kind: EventKind,
+        text: str = "",
+        obj: int = 0,
+        defect: int = -1,
+        reason: Reason | None = None,
+        **data: Any,
+    ) -> None:
         self.events.append(
             CellEvent(
-                kind, self.t_s, self.belt.s_mm, obj, defect, text, tuple(sorted(data.items()))
+                kind,
+                self.t_s,
+                self.belt.s_mm,
+                obj,
+                defect,
+                text,
+                tuple(sorted(data.items())),
+                reason,
             )
         )
 
     def _on_transition(self, log: TransitionLog) -> None:
         self.transitions.append(log)
-        self._emit("transition", f"{log.source} -> {log.target}: {log.reason}")
+        self._emit(EventKind.TRANSITION, f"{log.source} -> {log.target}: {log.reason}")
 
     def _on_track(self, ev: TrackEvent, obj: TrackedObject | None, s_mm: float, text: str) -> None:
         if ev is TrackEvent.TRIGGERED and obj is not None:
@@ -457,7 +466,7 @@ class CellController:
             self.objects[obj.object_id] = entry
             self.counters["objects"] += 1
             self._emit(
-                "triggered",
+                EventKind.TRIGGERED,
                 text,
                 obj.object_id,
                 s0_mm=obj.s0_mm,
@@ -468,23 +477,27 @@ class CellController:
             if "too_close" in obj.flags:
                 self.counters["too_close"] += 1
                 self._uninspected(
-                    entry, "too_close: leading edge within min_spacing_mm of the previous"
+                    entry,
+                    UninspectedReason.TOO_CLOSE,
+                    "too_close: leading edge within min_spacing_mm of the previous",
                 )
             elif self.mode is not UnitMode.PRODUCTION:
-                self._uninspected(entry, f"unit mode {self.mode}")
+                self._uninspected(entry, UninspectedReason.NOT_PRODUCTION, f"unit mode {self.mode}")
             elif self.sm.state not in CAPTURING_STATES:
-                self._uninspected(entry, f"cell in {self.sm.state}")
+                self._uninspected(
+                    entry, UninspectedReason.NOT_CAPTURING, f"cell in {self.sm.state}"
+                )
             else:
                 self.sequencer.add(obj.object_id, obj.s0_mm, obj.s0_counts, obj.recipe)
         elif ev is TrackEvent.LENGTH and obj is not None:
-            self._emit("length", text, obj.object_id, length_mm=obj.length_mm or 0.0)
+            self._emit(EventKind.LENGTH, text, obj.object_id, length_mm=obj.length_mm or 0.0)
         elif ev is TrackEvent.CHATTER:
             self.counters["chatter"] += 1
-            self._emit("chatter", text)
+            self._emit(EventKind.CHATTER, text)
         elif ev is TrackEvent.STUCK:
-            self._emit("barrier_stuck", text)
+            self._emit(EventKind.BARRIER_STUCK, text)
         elif ev is TrackEvent.RELEASED:
-            self._emit("barrier_released", text)
+            self._emit(EventKind.BARRIER_RELEASED, text)
 
     def _apply_pending_recipe(self, first_object_id: int) -> None:
         r = self._pending_recipe
@@ -496,14 +509,14 @@ class CellController:
         self.recipes[r.name] = r
         self.tracker.set_settings(self._tracking_settings(r))
         self.sequencer.set_settings(self._sequencer_settings(r))
-        self._emit("recipe_changed", f"{old} -> {r.name}", first_object_id, recipe=r.name)
+        self._emit(EventKind.RECIPE_CHANGED, f"{old} -> {r.name}", first_object_id, recipe=r.name)
 
     def _captured(self, rec: CaptureRecord) -> None:
         entry = self.objects.get(rec.object_id)
         if entry is not None:
             entry.captured = True
         self._emit(
-            "captured",
+            EventKind.CAPTURED,
             "",
             rec.object_id,
             pattern_counts=rec.pattern.counts,
@@ -515,15 +528,15 @@ class CellController:
     def _capture_skipped(self, object_id: int, reason: str) -> None:
         entry = self.objects.get(object_id)
         if entry is not None:
-            self._uninspected(entry, reason)
+            self._uninspected(entry, UninspectedReason.TOO_CLOSE, reason)
 
-    def _uninspected(self, entry: ObjectEntry, reason: str) -> None:
+    def _uninspected(self, entry: ObjectEntry, code: UninspectedReason, reason: str) -> None:
         if entry.inspected is not None:
             return
         entry.inspected = InspectionStatus.UNINSPECTED
         entry.inspection_reason = reason
         self.counters["uninspected"] += 1
-        self._emit("uninspected", reason, entry.obj.object_id)
+        self._emit(EventKind.UNINSPECTED, reason, entry.obj.object_id, reason=code)
 
     # ------------------------------------------------------------------ goals
 
@@ -533,14 +546,16 @@ class CellController:
             if entry is None or entry.inspected is not None:
                 continue
             if insp.status is not InspectionStatus.OK:
-                self._uninspected(entry, insp.reason or "vision gave no result")
+                self._uninspected(
+                    entry, UninspectedReason.VISION, insp.reason or "vision gave no result"
+                )
                 continue
             entry.inspected = InspectionStatus.OK
             if insp.surface_mm is not None and len(insp.surface_mm):
                 entry.surface = insp.surface_mm
             rcp = entry.recipe
             self._emit(
-                "goals_received",
+                EventKind.GOALS_RECEIVED,
                 f"{len(insp.goals)} goals",
                 insp.object_id,
                 goals=len(insp.goals),
@@ -554,12 +569,13 @@ class CellController:
                     task.status = TaskStatus.IGNORED
                     task.reason = f"class {g.defect_class} is not treated by recipe {rcp.name}"
                     self.counters["ignored"] += 1
-                    self._emit_defect("defect_ignored", task)
+                    self._emit_defect(EventKind.DEFECT_IGNORED, task)
                 elif not self._within_limits(g.goal_mm, g.surface_mm, entry):
                     task.status = TaskStatus.MISSED
                     task.reason = "goal outside the software limits"
+                    task.miss = MissReason.OUTSIDE_LIMITS
                     self.counters["missed"] += 1
-                    self._emit_defect("defect_missed", task)
+                    self._emit_defect(EventKind.DEFECT_MISSED, task)
                 else:
                     task.treat_s = self._treat_duration(task, rcp, treatment)
                 entry.tasks.append(task)
@@ -598,7 +614,7 @@ class CellController:
             lead = e.obj.x_machine(s)
             if not e.in_window and lead >= lay.window_start_x_mm:
                 e.in_window = True
-                self._emit("entered_window", "", oid)
+                self._emit(EventKind.ENTERED_WINDOW, "", oid)
             length = (
                 e.obj.length_mm
                 if e.obj.length_mm is not None
@@ -610,13 +626,17 @@ class CellController:
         for oid in done:
             e = self.objects[oid]
             if e.inspected is None:
-                self._uninspected(e, "no vision result before the object left the window")
+                self._uninspected(
+                    e,
+                    UninspectedReason.NO_RESULT,
+                    "no vision result before the object left the window",
+                )
             for t in e.tasks:
                 if t.status is TaskStatus.PENDING:
-                    self._miss(t, "object left the window")
+                    self._miss(t, MissReason.OBJECT_LEFT, "object left the window")
             self._sort(e, s)
             self._emit(
-                "left_window",
+                EventKind.LEFT_WINDOW,
                 e.inspection_reason,
                 oid,
                 recipe=e.recipe.name,
@@ -658,7 +678,7 @@ class CellController:
         self._divert.append((s_open, s_open + length + 2.0 * DIVERTER_MARGIN_MM, e.obj.object_id))
         e.obj.flags.add("diverted")
         self.counters["diverted"] += 1
-        self._emit("diverted", ", ".join(why), e.obj.object_id)
+        self._emit(EventKind.DIVERTED, ", ".join(why), e.obj.object_id)
 
     def _drive_diverter(self, state: CellState) -> None:
         q = self._divert
@@ -672,13 +692,14 @@ class CellController:
         # Sorting goes on while stopping or holding (the belt runs down with objects).
         self.out.diverter = any(lo <= s <= hi for lo, hi, _ in q)
 
-    def _miss(self, task: DefectTask, reason: str) -> None:
+    def _miss(self, task: DefectTask, code: MissReason, reason: str) -> None:
         task.status = TaskStatus.MISSED
         task.reason = reason
+        task.miss = code
         self.counters["missed"] += 1
-        self._emit_defect("defect_missed", task)
+        self._emit_defect(EventKind.DEFECT_MISSED, task)
 
-    def _emit_defect(self, kind: str, task: DefectTask) -> None:
+    def _emit_defect(self, kind: EventKind, task: DefectTask) -> None:
         g = task.goal
         rcp = self.recipes.get(task.recipe, self.recipe)
         self._emit(
@@ -686,6 +707,7 @@ class CellController:
             task.reason,
             task.object_id,
             g.defect_id,
+            task.miss if kind is EventKind.DEFECT_MISSED else None,
             defect_class=g.defect_class,
             treatment=str(rcp.treatment_of(g.defect_class)),
             x_mm=g.surface_mm[0],
@@ -984,7 +1006,7 @@ class CellController:
         if self._mode_requested is not None and state in (CellState.STOPPED, CellState.IDLE):
             old, self.mode = self.mode, self._mode_requested
             self._mode_requested = None
-            self._emit("mode_changed", f"{old} -> {self.mode}", mode=str(self.mode))
+            self._emit(EventKind.MODE_CHANGED, f"{old} -> {self.mode}", mode=str(self.mode))
         return out
 
     # ------------------------------------------------------------------ requests
@@ -1037,7 +1059,9 @@ class CellController:
                 self._button("start", self.request_start())
 
     def _button(self, name: str, refused: str) -> None:
-        self._emit("command", refused or "accepted", command=name, source="io", ok=not refused)
+        self._emit(
+            EventKind.COMMAND, refused or "accepted", command=name, source="io", ok=not refused
+        )
 
     def _limit_setpoint(self, state: CellState, inp: CellInputs) -> None:
         """The last guard on what goes to the drives: no axis setpoint steps further than
@@ -1072,7 +1096,7 @@ class CellController:
             self.setpoints_limited += 1
             if self.setpoints_limited == 1 or not self.setpoints_limited % 1000:
                 self._emit(
-                    "setpoint_limited",
+                    EventKind.SETPOINT_LIMITED,
                     f"setpoint held to the axis limits in {state}",
                     count=self.setpoints_limited,
                 )
@@ -1099,7 +1123,7 @@ class CellController:
         is recorded as missed, never finished blind.
         """
         self.counters["lost_scans"] += lost
-        self._emit("cycles_lost", f"{lost} scan(s) did not run", lost=lost)
+        self._emit(EventKind.CYCLES_LOST, f"{lost} scan(s) did not run", lost=lost)
         limit = self.cell.cycle.watchdog_sensitivity
         if lost > limit and not self.fault_text and self.sm.state in RUNNING_STATES:
             # Longer than the drives are required to bridge missing SYNCs: where they
@@ -1116,7 +1140,11 @@ class CellController:
             self.out.spindle = False
             self._treat = None
             self._active = None
-            self._miss(task, f"cycles lost during treatment: {lost} scan(s) did not run")
+            self._miss(
+                task,
+                MissReason.CYCLES_LOST,
+                f"cycles lost during treatment: {lost} scan(s) did not run",
+            )
             self.gen.set_target_belt(task.s0_mm, task.goal.goal_mm)
         elif tr is not None and tr.kind is Treatment.WATER_JET:
             tr.step += lost  # the jet's path is indexed by scan
@@ -1129,7 +1157,7 @@ class CellController:
         none of them may be treated (their pending defects are missed on FAULT)."""
         for entry in self.objects.values():
             entry.obj.flags.add("position_lost")
-            self._uninspected(entry, f"belt position lost: {why}")
+            self._uninspected(entry, UninspectedReason.BELT_LOST, f"belt position lost: {why}")
 
     def _set_fault(self, code: str, text: str, **data: Any) -> None:
         """The abort cause (the first one wins): a stable code and its text, as an
@@ -1138,7 +1166,7 @@ class CellController:
             return
         self.fault_text = text
         self.fault_code = code
-        self._emit("fault", text, code=code, **data)
+        self._emit(EventKind.FAULT, text, code=code, **data)
 
     def _collect_faults(self, inp: CellInputs) -> None:
         # Faults the drives report while the cell resets them are what the reset is
@@ -1150,7 +1178,7 @@ class CellController:
             if not self.fault_text and not quiet:
                 self.fault_text = str(f)
                 self.fault_code = "field_device"
-            self._emit("fault", str(f), code="field_device", data_code=f.code)
+            self._emit(EventKind.FAULT, str(f), code="field_device", data_code=f.code)
             if f.device == self.cell.belt.encoder:
                 self._belt_position_lost(str(f))
         for text in inp.scheduler_faults:
@@ -1173,12 +1201,12 @@ class CellController:
             out.water_jet = False
             out.spindle = False
             if self._active is not None:
-                reason = {
-                    CellState.ABORTING: "abort",
-                    CellState.STOPPING: "stop",
-                    CellState.HOLDING: "hold",
+                reason, code = {
+                    CellState.ABORTING: ("abort", MissReason.INTERRUPTED_BY_ABORT),
+                    CellState.STOPPING: ("stop", MissReason.INTERRUPTED_BY_STOP),
+                    CellState.HOLDING: ("hold", MissReason.INTERRUPTED_BY_HOLD),
                 }[state]
-                self._miss(self._active, f"interrupted by {reason}")
+                self._miss(self._active, code, f"interrupted by {reason}")
             self._active = None
             self._treat = None
             self._corners = []
@@ -1187,7 +1215,7 @@ class CellController:
         if state in (CellState.ABORTING, CellState.STOPPING):
             for t in self.tasks:
                 if t.status is TaskStatus.PENDING:
-                    self._miss(t, f"cell in {state}")
+                    self._miss(t, MissReason.CELL_STOPPED, f"cell in {state}")
             self.gen.brake()
         if state is CellState.ABORTING:
             self._startup_started_t = self.t_s
@@ -1197,7 +1225,9 @@ class CellController:
             if not self.fault_text:
                 cause = "e-stop chain open" if not self._inp.estop_ok else self._abort_requested
                 self._set_fault("estop" if not self._inp.estop_ok else "abort", cause)
-            self._emit("abort", self.fault_text, code=self.fault_code, estop=not self._inp.estop_ok)
+            self._emit(
+                EventKind.ABORT, self.fault_text, code=self.fault_code, estop=not self._inp.estop_ok
+            )
         if state in (CellState.RESETTING, CellState.CLEARING, CellState.STARTING):
             self._startup_started_t = self.t_s
         if state is CellState.CLEARING:
@@ -1344,7 +1374,11 @@ class CellController:
             if self.t_s - t_sub > timeout:
                 self._plan_wait = None
                 self._active = None
-                self._miss(waiting, f"plan did not arrive within {timeout * 1000:.0f} ms")
+                self._miss(
+                    waiting,
+                    MissReason.PLAN_LATE,
+                    f"plan did not arrive within {timeout * 1000:.0f} ms",
+                )
             return
         if self._corners:
             return
@@ -1363,8 +1397,8 @@ class CellController:
             self._approach_time,
             rcp.scheduling.margin_s,
         )
-        for missed, reason in dec.missed:
-            self._miss(missed, reason)
+        for missed, code, reason in dec.missed:
+            self._miss(missed, code, reason)
         task = dec.chosen
         if task is None:
             return
@@ -1400,7 +1434,7 @@ class CellController:
         )
         if not self.planner.submit(req):
             self._active = None
-            self._miss(task, "planner queue full")
+            self._miss(task, MissReason.PLANNER_FULL, "planner queue full")
             return
         self._plan_wait = (self._plan_ticket, task, self.t_s)
         self._plan_prefix = prefix
@@ -1423,7 +1457,7 @@ class CellController:
             self._plan_wait = None
             if not res.ok or not res.corners:
                 self._active = None
-                self._miss(task, f"no path: {res.reason}")
+                self._miss(task, MissReason.NO_PATH, f"no path: {res.reason}")
                 continue
             self._corners = [*self._plan_prefix, *res.corners]
             self._start_corner(task)
@@ -1443,7 +1477,11 @@ class CellController:
         if left_s < task.treat_s:
             self._corners = []
             self._active = None
-            self._miss(task, "approach too slow: the window ends before the treatment would")
+            self._miss(
+                task,
+                MissReason.APPROACH_TOO_SLOW,
+                "approach too slow: the window ends before the treatment would",
+            )
             return
         if self._corners and self.gen.finished:
             self._corners.pop(0)
@@ -1487,7 +1525,7 @@ class CellController:
                 m.dwell_s,
             )
         self._treat = tr
-        self._emit("treatment_started", str(kind), task.object_id, task.goal.defect_id)
+        self._emit(EventKind.TREATMENT_STARTED, str(kind), task.object_id, task.goal.defect_id)
 
     def _process(self) -> None:
         tr = self._treat
@@ -1507,7 +1545,7 @@ class CellController:
             out.spindle = False
             self._treat = None
             self._active = None
-            self._miss(task, "window ended during treatment")
+            self._miss(task, MissReason.WINDOW_ENDED, "window ended during treatment")
             p, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
             self.gen.set_target_belt(task.s0_mm, (p[0], p[1], max(p[2], g[2])))
             return
@@ -1555,7 +1593,7 @@ class CellController:
         task.status = TaskStatus.TREATED
         self.counters["treated"] += 1
         task.reason = ""
-        self._emit_defect("defect_treated", task)
+        self._emit_defect(EventKind.DEFECT_TREATED, task)
         self._treat = None
         self._active = None
         # Back out along the approach line to where the planner can start from, and

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 
-from controller.cell.controller import CellEvent
+from controller.cell.events import CellEvent, EventKind
 from controller.ops.records import (
     DefectOutcome,
     DefectRecord,
@@ -22,20 +22,22 @@ from controller.ops.records import (
     Record,
 )
 
-_OUTCOME = {
-    "defect_treated": DefectOutcome.TREATED,
-    "defect_missed": DefectOutcome.MISSED,
-    "defect_ignored": DefectOutcome.IGNORED,
+_OUTCOME: dict[str, DefectOutcome] = {
+    EventKind.DEFECT_TREATED: DefectOutcome.TREATED,
+    EventKind.DEFECT_MISSED: DefectOutcome.MISSED,
+    EventKind.DEFECT_IGNORED: DefectOutcome.IGNORED,
 }
-_LOGGED = {
-    "fault",
-    "transition",
-    "chatter",
-    "barrier_stuck",
-    "barrier_released",
-    "uninspected",
-    "cycles_lost",
-}
+_LOGGED: frozenset[str] = frozenset(
+    {
+        EventKind.FAULT,
+        EventKind.TRANSITION,
+        EventKind.CHATTER,
+        EventKind.BARRIER_STUCK,
+        EventKind.BARRIER_RELEASED,
+        EventKind.UNINSPECTED,
+        EventKind.CYCLES_LOST,
+    }
+)
 
 
 class RecordsBridge:
@@ -62,7 +64,7 @@ class RecordsBridge:
     def feed(self, events: Iterable[CellEvent]) -> None:
         for ev in events:
             d = dict(ev.data)
-            if ev.kind == "triggered":
+            if ev.kind == EventKind.TRIGGERED:
                 now = self._wall()
                 self._triggered_at[ev.object_id] = now
                 self._send(
@@ -76,7 +78,7 @@ class RecordsBridge:
                         flags=tuple(f for f in str(d.get("flags", "")).split(",") if f),
                     )
                 )
-            elif ev.kind == "left_window":
+            elif ev.kind == EventKind.LEFT_WINDOW:
                 status = ObjectStatus.DONE if d.get("status") == "ok" else ObjectStatus.UNINSPECTED
                 length = float(d.get("length_mm", -1.0))
                 self._send(
@@ -111,12 +113,12 @@ class RecordsBridge:
                         time_s=ev.t_s,
                     )
                 )
-            elif ev.kind == "recipe_changed":
+            elif ev.kind == EventKind.RECIPE_CHANGED:
                 old, _, new = ev.text.partition(" -> ")
                 self._send(
                     RecipeChangeRecord(self._wall(), old, new, True, ev.object_id or None, ev.text)
                 )
-            elif ev.kind == "recipe_refused":
+            elif ev.kind == EventKind.RECIPE_REFUSED:
                 self._send(
                     RecipeChangeRecord(
                         self._wall(),
@@ -128,4 +130,4 @@ class RecordsBridge:
                     )
                 )
             elif ev.kind in _LOGGED:
-                self._send(EventRecord(self._wall(), ev.kind, ev.text))
+                self._send(EventRecord(self._wall(), str(ev.kind), ev.text))

@@ -18,6 +18,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from controller.cell.events import MissReason
 from controller.frames import BeltFrame
 from controller.goals import DefectGoal
 
@@ -46,6 +47,8 @@ class DefectTask:
     recipe: str
     status: TaskStatus = TaskStatus.PENDING
     reason: str = ""
+    miss: MissReason | None = None
+    """Why it was missed (``status`` MISSED); ``reason`` says it with the numbers."""
     treat_s: float = 0.0
     extra: dict[str, float] = field(default_factory=dict)
 
@@ -68,7 +71,7 @@ class Window:
 @dataclass(frozen=True)
 class Decision:
     chosen: DefectTask | None
-    missed: tuple[tuple[DefectTask, str], ...]
+    missed: tuple[tuple[DefectTask, MissReason, str], ...]
 
 
 def x_machine(task: DefectTask, s_mm: float) -> float:
@@ -91,7 +94,7 @@ def select(
     goal from where it is (s); the path may be longer (``APPROACH_FACTOR``).
     ``task.treat_s`` is the treatment time; ``v_mm_s`` the belt velocity.
     """
-    missed: list[tuple[DefectTask, str]] = []
+    missed: list[tuple[DefectTask, MissReason, str]] = []
     ready: list[tuple[float, int, DefectTask]] = []
     fifo_head: DefectTask | None = None
     v = max(v_mm_s, 1e-6)
@@ -102,16 +105,28 @@ def select(
         t_exit = (window.end_mm - x_now) / v
         t_enter = (window.start_mm - x_now) / v
         if t_exit <= 0:
-            missed.append((task, f"left the window before treatment (x = {x_now:.1f} mm)"))
+            missed.append(
+                (
+                    task,
+                    MissReason.LEFT_WINDOW,
+                    f"left the window before treatment (x = {x_now:.1f} mm)",
+                )
+            )
             continue
         t_app = approach_s(task)
         need = t_app * APPROACH_FACTOR + APPROACH_OVERHEAD_S + task.treat_s + margin_s
         if not math.isfinite(t_app):
-            missed.append((task, "no trajectory to the goal"))
+            missed.append((task, MissReason.NO_TRAJECTORY, "no trajectory to the goal"))
             continue
         if need > t_exit:
             left_ms = t_exit * 1000
-            missed.append((task, f"infeasible: needs {need * 1000:.0f} ms, {left_ms:.0f} ms left"))
+            missed.append(
+                (
+                    task,
+                    MissReason.INFEASIBLE,
+                    f"infeasible: needs {need * 1000:.0f} ms, {left_ms:.0f} ms left",
+                )
+            )
             continue
         # Ready: even a tool as fast as Ruckig says gets there after the goal entered.
         is_ready = t_app >= t_enter

@@ -85,7 +85,7 @@ def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
         worst = max(d[i] - vmax * dt for dt, d in steps)
         assert worst <= 0.05, (name, worst)
     reasons = rep["defects"]["missed_reasons"]
-    lost = sum(n for r, n in reasons.items() if "cycles lost" in r)
+    lost = reasons.get("cycles_lost", 0)
     assert lost >= 1, reasons
     assert rep["defects"]["false_treatments"] == 0
     assert rep["defects"]["removed"] >= 3
