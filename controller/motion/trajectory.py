@@ -399,7 +399,7 @@ class TrajectoryGenerator:
         target = list(self.target)
         vel = list(self.target_velocity)
         if self.frame is Frame.BELT:
-            offset = predicted - self.frame_s0
+            offset = BeltFrame(self.frame_s0).travel(predicted)
             # Keep the stopping distance at the present machine speed in hand too, so
             # the tool can brake before the software limit instead of being clamped.
             v = self.velocity[X]
@@ -486,7 +486,7 @@ class TrajectoryGenerator:
                 a = [0.0, 0.0, 0.0]
             self.finished = False
         if self.frame is Frame.BELT:
-            p[X] += pred - self.frame_s0
+            p[X] = BeltFrame(self.frame_s0).x_to_machine(p[X], pred)
             v[X] += belt.v_mm_s
         return self._commit(p, v, a, belt, pred)
 
