@@ -13,6 +13,7 @@ two apart except by the ``source`` field the report names.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +35,19 @@ class InspectionStatus(enum.StrEnum):
 
 DOWN: Vec3 = (0.0, 0.0, -1.0)
 """The water jet's treatment direction: straight down (-Z)."""
+
+
+def min_goal_offset_mm(cell_mm: float) -> float:
+    """The goal standoff a planner cell of ``cell_mm`` needs, exclusive: the paper's
+    ``l_offset > sqrt(3) * l_cell``. The goal lies in its cell's cube, whose diameter is
+    ``sqrt(3) * l_cell``; farther than that from the surface, no point of its cell
+    touches the object, so the goal cell is free of the object's own voxels."""
+    return math.sqrt(3.0) * cell_mm
+
+
+def goal_offset_ok(l_offset_mm: float, cell_mm: float) -> bool:
+    """Whether a goal standoff of ``l_offset_mm`` satisfies :func:`min_goal_offset_mm`."""
+    return l_offset_mm > min_goal_offset_mm(cell_mm)
 
 
 def goal_for(

@@ -160,18 +160,7 @@ class PipelineVision:
 
         calib_path = cell.resolve(cell.cameras.calibration_file)
         self.rig = CameraRig.from_calibration(calib_path)
-        v = recipe.vision
-        settings = VisionSettings(
-            classifier=v.classifier.value,
-            model_file=v.model_file,
-            model_sha256=v.model_sha256,
-            min_defect_diameter_mm=v.min_defect_diameter_mm,
-            max_object_height_mm=v.max_object_height_mm,
-            max_object_length_mm=recipe.product_size.length_mm[1] + 20.0,
-            l_offset_mm=recipe.treatment.l_offset_mm,
-            voxel_mm=recipe.planning.voxel_mm,
-            treatments={k: str(dc.treatment) for k, dc in recipe.defects.items()},
-        )
+        settings = VisionSettings.from_recipe(recipe)
         self.pipeline = VisionPipeline(Calibration.load(calib_path), settings)
         self.plant = plant
         self.cell = cell
@@ -669,6 +658,12 @@ class LockstepRun:
                 "removed_of_treated_pct": round(100.0 * removed / c["treated"], 3)
                 if c["treated"]
                 else None,
+            },
+            # Scans the generator had no Ruckig trajectory, and setpoints it clamped to
+            # the software limits (both 0 in a healthy run).
+            "motion": {
+                "trajectory_errors": c["trajectory_errors"],
+                "setpoints_clamped": c["setpoints_clamped"],
             },
             "tracking_error_mm": {
                 "samples": int(all_err.size),

@@ -43,10 +43,6 @@ FloatArray = NDArray[np.float64]
 MATCH_SLACK_MM = 2.0
 
 
-# Room behind the longest object in the B search box (as the running cell sets it).
-SEARCH_LENGTH_MARGIN_MM = 20.0
-
-
 def recipe_named(recipe: str | Recipe) -> Recipe:
     """The recipe ``config/recipes/<recipe>.yaml`` of the repository (a loaded
     recipe is returned as it is)."""
@@ -78,21 +74,12 @@ def settings_for(
         classifier = classifier or v.classifier.value
         kind, model = classifier, f"config/models/{r.name}_{classifier}.skops"
         sha = pinned_sha256(REPO_ROOT / model)
-    treatments = (
-        dict(DEFAULT_TREATMENTS)
-        if treat_all
-        else {k: str(dc.treatment) for k, dc in r.defects.items()}
-    )
-    return VisionSettings(
+    return VisionSettings.from_recipe(
+        r,
         classifier=kind,
         model_file=model,
         model_sha256=sha,
-        min_defect_diameter_mm=v.min_defect_diameter_mm,
-        max_object_height_mm=v.max_object_height_mm,
-        max_object_length_mm=r.product_size.length_mm[1] + SEARCH_LENGTH_MARGIN_MM,
-        l_offset_mm=r.treatment.l_offset_mm,
-        voxel_mm=r.planning.voxel_mm,
-        treatments=treatments,
+        treatments=dict(DEFAULT_TREATMENTS) if treat_all else None,
     )
 
 

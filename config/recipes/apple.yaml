@@ -39,7 +39,7 @@ defects:
 treatment:
   l_offset_mm: 12.0
   tolerance_mm: 1.0
-  water_jet: {standoff_mm: 12.0, feed_mm_s: 120.0, coverage_margin_mm: 1.0, pitch_mm: 2.0}
+  water_jet: {feed_mm_s: 120.0, coverage_margin_mm: 1.0, pitch_mm: 2.0}
   mill: {depth_mm: 2.0, feed_mm_s: 50.0, dwell_s: 0.03}
 
 planning:

@@ -39,7 +39,7 @@ defects:
 treatment:
   l_offset_mm: 10.0       # > sqrt(3) x planning.voxel_mm
   tolerance_mm: 1.0
-  water_jet: {standoff_mm: 10.0, feed_mm_s: 300.0, coverage_margin_mm: 1.0, pitch_mm: 2.5}
+  water_jet: {feed_mm_s: 300.0, coverage_margin_mm: 1.0, pitch_mm: 2.5}
   mill: {depth_mm: 3.0, feed_mm_s: 60.0, dwell_s: 0.03}
 
 planning:

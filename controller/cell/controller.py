@@ -261,6 +261,8 @@ class CellController:
             "too_close": 0,
             "lost_scans": 0,
             "diverted": 0,
+            "trajectory_errors": 0,
+            "setpoints_clamped": 0,
         }
         self._divert: deque[tuple[float, float, int]] = deque()
         """(belt travel opening, belt travel closing, object id) of objects to divert."""
@@ -562,7 +564,7 @@ class CellController:
                 latency_ms=insp.latency_ms,
             )
             for g in insp.goals:
-                treatment = rcp.treatment_of(g.defect_class)
+                treatment = g.treatment
                 self._task_seq += 1
                 task = DefectTask(insp.object_id, entry.obj.s0_mm, g, self._task_seq, rcp.name)
                 if treatment is Treatment.IGNORE:
@@ -701,7 +703,6 @@ class CellController:
 
     def _emit_defect(self, kind: EventKind, task: DefectTask) -> None:
         g = task.goal
-        rcp = self.recipes.get(task.recipe, self.recipe)
         self._emit(
             kind,
             task.reason,
@@ -709,7 +710,7 @@ class CellController:
             g.defect_id,
             task.miss if kind is EventKind.DEFECT_MISSED else None,
             defect_class=g.defect_class,
-            treatment=str(rcp.treatment_of(g.defect_class)),
+            treatment=str(g.treatment),
             x_mm=g.surface_mm[0],
             y_mm=g.surface_mm[1],
             z_mm=g.surface_mm[2],
@@ -1358,9 +1359,26 @@ class CellController:
             p = self.gen.set_state_belt(tr.task.s0_mm, tr.point, tr.point_velocity, self.belt)
             tr.point = None
         else:
+            errors = self.gen.errors
             p = self.gen.step(self.belt)
+            if self.gen.errors != errors:
+                self._trajectory_error()
+        if self.gen.clamped:
+            self.counters["setpoints_clamped"] += 1
         self.out.tool_setpoint_m = p
         self.out.tool_velocity_m = list(self.gen.velocity)
+
+    def _trajectory_error(self) -> None:
+        """Ruckig gave no position trajectory this scan (the generator came to rest
+        relative to its frame instead): counted, and reported the first time and
+        every thousandth."""
+        n = self.counters["trajectory_errors"] = self.counters["trajectory_errors"] + 1
+        if n == 1 or not n % 1000:
+            self._emit(
+                EventKind.TRAJECTORY_ERROR,
+                self.gen.error or "no trajectory to the target",
+                count=n,
+            )
 
     # ------------------------------------------------------------------ approach
 
@@ -1505,7 +1523,7 @@ class CellController:
 
     def _enter_process(self, task: DefectTask) -> None:
         rcp = self.recipes[task.recipe]
-        kind = rcp.treatment_of(task.goal.defect_class)
+        kind = task.goal.treatment
         tr = _Treatment(task, kind)
         if kind is Treatment.WATER_JET:
             wj = rcp.treatment.water_jet

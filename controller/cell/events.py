@@ -37,6 +37,7 @@ class EventKind(enum.StrEnum):
     DIVERTED = "diverted"
     CYCLES_LOST = "cycles_lost"
     SETPOINT_LIMITED = "setpoint_limited"
+    TRAJECTORY_ERROR = "trajectory_error"
     RECIPE_CHANGED = "recipe_changed"
     RECIPE_REFUSED = "recipe_refused"
     MODE_CHANGED = "mode_changed"

@@ -44,8 +44,6 @@ class PlanRequest:
     obstacles: tuple[np.ndarray, ...] = field(default=(), compare=False)
     cell_mm: float = 4.0
     inflate_mm: float = 5.0
-    bounds_min: Vec3 = (-400.0, -150.0, 0.0)
-    bounds_max: Vec3 = (300.0, 150.0, 200.0)
     final_b: Vec3 | None = None
     """The goal itself when ``goal_b`` is a point before it on the approach line: the
     last leg runs straight along the treatment direction (the tool's own line)."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from controller.cell.events import MissReason
 from controller.frames import BeltFrame
@@ -50,7 +50,6 @@ class DefectTask:
     miss: MissReason | None = None
     """Why it was missed (``status`` MISSED); ``reason`` says it with the numbers."""
     treat_s: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
 
     @property
     def frame(self) -> BeltFrame:

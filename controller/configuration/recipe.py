@@ -12,7 +12,6 @@ sequence fitting between the light barrier and the window).
 from __future__ import annotations
 
 import enum
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +29,7 @@ from controller.configuration.schema import (
     rule,
     safe_name,
 )
-from controller.goals import Treatment
+from controller.goals import Treatment, goal_offset_ok, min_goal_offset_mm
 
 
 class Classifier(enum.StrEnum):
@@ -144,7 +143,6 @@ class DefectClass:
 class WaterJetSettings:
     """Water-jet cut: the jet (pointing down) spirals over the defect disc."""
 
-    standoff_mm: float = field(default=10.0, metadata=rule(gt=0, le=100))
     feed_mm_s: float = field(default=150.0, metadata=rule(gt=0, le=MAX_FEED_MM_S))
     coverage_margin_mm: float = field(default=1.0, metadata=rule(ge=0, le=20))
     pitch_mm: float = field(default=2.0, metadata=rule(gt=0, le=20, check=at_least(0.1)))
@@ -215,8 +213,8 @@ def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
     name = display or str(path)
     recipe = load(Recipe, p, name)
     problems: list[tuple[str, Any, str]] = []
-    limit = math.sqrt(3.0) * recipe.planning.voxel_mm
-    if not recipe.treatment.l_offset_mm > limit:
+    limit = min_goal_offset_mm(recipe.planning.voxel_mm)
+    if not goal_offset_ok(recipe.treatment.l_offset_mm, recipe.planning.voxel_mm):
         problems.append(
             (
                 "treatment.l_offset_mm",

@@ -110,8 +110,11 @@ class TrajectoryGenerator:
         """Height (M) above every object, where the tool waits when held at the edge."""
         self.finished = True
         self.clamped = False
+        """This scan's setpoint was clamped to the software limits."""
         self.error = ""
+        """The last Ruckig error text (empty after a scan without one)."""
         self.errors = 0
+        """Scans without a position trajectory (Ruckig failed; brought to rest instead)."""
         self._last_pred = 0.0
         self._last_vb = 0.0
 

@@ -11,10 +11,9 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from controller.goals import goal_offset_ok, min_goal_offset_mm
 from controller.planning.search import Cell, NoPathError
 from controller.planning.workspace import Workspace
-
-SQRT3 = math.sqrt(3.0)
 
 
 class GoalUnreachableError(NoPathError):
@@ -41,8 +40,8 @@ def check_offset_condition(l_offset_mm: float, cell_mm: float) -> None:
         raise ValueError(f"cell size {cell_mm} mm: must be a finite number > 0")
     if not math.isfinite(l_offset_mm):
         raise ValueError(f"goal offset {l_offset_mm} mm: must be a finite number")
-    limit = SQRT3 * cell_mm
-    if not l_offset_mm > limit:
+    limit = min_goal_offset_mm(cell_mm)
+    if not goal_offset_ok(l_offset_mm, cell_mm):
         raise ValueError(
             f"goal offset l_offset = {l_offset_mm:g} mm must exceed sqrt(3) * cell size = "
             f"sqrt(3) * {cell_mm:g} mm = {limit:.3f} mm, or the goal cell may touch the "
@@ -65,7 +64,7 @@ def check_goal_clearance(l_offset_mm: float, cell_mm: float, inflation_mm: float
     11.9 mm, yet ``controller bench plan`` found every such goal free).
     """
     check_offset_condition(l_offset_mm, cell_mm)
-    limit = inflation_mm + SQRT3 * cell_mm
+    limit = inflation_mm + min_goal_offset_mm(cell_mm)
     if not l_offset_mm > limit:
         raise ValueError(
             f"goal offset l_offset = {l_offset_mm:g} mm must exceed tool clearance + a cell "

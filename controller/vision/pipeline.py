@@ -45,13 +45,25 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment, goal_for
+from controller.goals import (
+    DefectGoal,
+    InspectionStatus,
+    ObjectInspection,
+    Treatment,
+    goal_for,
+    goal_offset_ok,
+    min_goal_offset_mm,
+)
+
+if TYPE_CHECKING:
+    from controller.configuration.recipe import Recipe
+
 from controller.vision.classifier import (
     NONE_CLASS,
     load_classifier,
@@ -74,6 +86,9 @@ from drivers.cameras.bundle import BundleError, CaptureBundle
 from drivers.cameras.model import Calibration
 
 FloatArray = NDArray[np.float64]
+
+SEARCH_LENGTH_MARGIN_MM = 20.0
+"""Room (mm) behind the longest object of the recipe in the B region searched."""
 
 DEFAULT_TREATMENTS: dict[str, str] = {
     "dark_spot": "water_jet",
@@ -190,10 +205,10 @@ class VisionSettings:
         ):
             if not (val > 0 and math.isfinite(val)):
                 raise ValueError(f"vision.{name} = {val}: must be > 0")
-        if not self.l_offset_mm > math.sqrt(3.0) * self.voxel_mm:
+        if not goal_offset_ok(self.l_offset_mm, self.voxel_mm):
             raise ValueError(
                 f"vision.l_offset_mm = {self.l_offset_mm}: must be > sqrt(3) x voxel_mm "
-                f"= {math.sqrt(3.0) * self.voxel_mm:.2f}"
+                f"= {min_goal_offset_mm(self.voxel_mm):.2f}"
             )
         for cls, tr in self.treatments.items():
             if tr not in {t.value for t in Treatment}:
@@ -203,6 +218,42 @@ class VisionSettings:
 
     def model_path(self) -> Path:
         return resolve_model_path(self.model_file)
+
+    def treatment_of(self, defect_class: str) -> Treatment:
+        """What the tool does to ``defect_class``; a class not named is ignored."""
+        return Treatment(self.treatments.get(defect_class, Treatment.IGNORE.value))
+
+    @classmethod
+    def from_recipe(
+        cls,
+        recipe: Recipe,
+        *,
+        classifier: str | None = None,
+        model_file: str | None = None,
+        model_sha256: str | None = None,
+        treatments: Mapping[str, str] | None = None,
+    ) -> VisionSettings:
+        """The vision settings of a recipe, the one mapping from a recipe to them:
+        classifier and model, smallest defect, search box (height from ``vision``,
+        length the longest product plus :data:`SEARCH_LENGTH_MARGIN_MM`), goal
+        standoff, voxel and the treatment of each class. The keywords replace the
+        recipe's classifier, model or treatments (benchmarks, training)."""
+        v = recipe.vision
+        return cls(
+            classifier=v.classifier.value if classifier is None else classifier,
+            model_file=v.model_file if model_file is None else model_file,
+            model_sha256=v.model_sha256 if model_sha256 is None else model_sha256,
+            min_defect_diameter_mm=v.min_defect_diameter_mm,
+            max_object_height_mm=v.max_object_height_mm,
+            max_object_length_mm=recipe.product_size.length_mm[1] + SEARCH_LENGTH_MARGIN_MM,
+            l_offset_mm=recipe.treatment.l_offset_mm,
+            voxel_mm=recipe.planning.voxel_mm,
+            treatments=(
+                {k: str(dc.treatment) for k, dc in recipe.defects.items()}
+                if treatments is None
+                else treatments
+            ),
+        )
 
 
 def default_settings(classifier: str = "svm", recipe: str = "potato") -> VisionSettings:
@@ -692,7 +743,7 @@ class VisionPipeline:
         goals: list[DefectGoal] = []
         lo = self.settings.l_offset_mm
         for det in an.detections:
-            tr = Treatment(self.settings.treatments.get(det.defect_class, Treatment.IGNORE.value))
+            tr = self.settings.treatment_of(det.defect_class)
             if tr is Treatment.IGNORE:
                 continue
             s = _v3(det.centroid_b)

@@ -24,8 +24,10 @@ first object, so neither page faults nor full collections land on the objects.
 
 Public API: ``VisionWorker(calibration_path, settings, *, max_pending=8,
 timeout_s=0.5, kill_after_s=2.0, context="spawn", clock=time.monotonic)``,
+``VisionWorker.for_recipe(calibration_path, recipe, **options)`` (the recipe's vision
+settings, its ``vision.timeout_s`` as the per-object timeout),
 ``submit(object_id, bundle) -> bool``, ``poll() -> list[ObjectInspection]``,
-``close()``, ``pid``, ``restarts``; :func:`freeze_startup_heap`.
+``close()``, ``pid``, ``restarts``, ``timeout_s``; :func:`freeze_startup_heap`.
 """
 
 from __future__ import annotations
@@ -38,11 +40,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from controller.goals import InspectionStatus, ObjectInspection
 from controller.vision.pipeline import VisionSettings
 from drivers.cameras.bundle import BundleError, CaptureBundle
+
+if TYPE_CHECKING:
+    from controller.configuration.recipe import Recipe
 
 _STOP = "stop"
 
@@ -201,6 +206,21 @@ class VisionWorker:
                 q.close()
         self.restarts += 1
         self._start()
+
+    @classmethod
+    def for_recipe(
+        cls, calibration_path: str | Path, recipe: Recipe, **options: Any
+    ) -> VisionWorker:
+        """A worker with the recipe's vision settings (:meth:`VisionSettings.from_recipe`)
+        and its ``vision.timeout_s`` as the per-object timeout; ``options`` as for the
+        constructor (``timeout_s`` among them overrides the recipe's)."""
+        options.setdefault("timeout_s", recipe.vision.timeout_s)
+        return cls(calibration_path, VisionSettings.from_recipe(recipe), **options)
+
+    @property
+    def timeout_s(self) -> float:
+        """The per-object deadline (s) after which an object is reported uninspected."""
+        return self._timeout
 
     @property
     def pid(self) -> int | None:

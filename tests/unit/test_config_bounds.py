@@ -141,11 +141,6 @@ RECIPE_CASES: list[tuple[str, Any, str]] = [
     ("treatment.l_offset_mm", 1e300, "treatment.l_offset_mm = 1e+300: must be <= 100"),
     ("treatment.tolerance_mm", 1e300, "treatment.tolerance_mm = 1e+300: must be <= 20"),
     (
-        "treatment.water_jet.standoff_mm",
-        1e300,
-        "treatment.water_jet.standoff_mm = 1e+300: must be <= 100",
-    ),
-    (
         "scheduling.window_entry_margin_mm",
         1e300,
         "scheduling.window_entry_margin_mm = 1e+300: must be <= 1000",

@@ -153,7 +153,6 @@ FIELD_RULES: list[tuple[str, Any, str]] = [
     ("defects", ["dent"], "defects = ['dent']: must be a mapping"),
     ("treatment.l_offset_mm", 0, "treatment.l_offset_mm = 0: must be > 0"),
     ("treatment.tolerance_mm", 0, "treatment.tolerance_mm = 0: must be > 0"),
-    ("treatment.water_jet.standoff_mm", 0, "treatment.water_jet.standoff_mm = 0: must be > 0"),
     ("treatment.water_jet.feed_mm_s", -1, "treatment.water_jet.feed_mm_s = -1: must be > 0"),
     (
         "treatment.water_jet.coverage_margin_mm",

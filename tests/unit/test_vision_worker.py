@@ -155,3 +155,21 @@ def test_freeze_startup_heap_leaves_full_collections_only_new_objects() -> None:
     assert tracked > 100_000
     assert frozen >= 100_000
     assert scanned < 5_000
+
+
+def test_for_recipe_takes_the_recipes_vision_settings_and_timeout() -> None:
+    from controller.configuration.recipe import load_recipe
+    from controller.vision.pipeline import VisionSettings
+
+    recipe = load_recipe(CALIB.parents[1] / "recipes" / "potato.yaml")
+    w = VisionWorker.for_recipe(CALIB, recipe, max_pending=1)
+    try:
+        assert w.timeout_s == recipe.vision.timeout_s
+    finally:
+        w.close()
+    st = VisionSettings.from_recipe(recipe)
+    assert st.max_object_length_mm == recipe.product_size.length_mm[1] + 20.0
+    assert st.l_offset_mm == recipe.treatment.l_offset_mm
+    assert {c: st.treatment_of(c) for c in recipe.defects} == {
+        c: recipe.treatment_of(c) for c in recipe.defects
+    }
