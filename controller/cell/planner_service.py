@@ -11,7 +11,6 @@ motion layer follows as a chain of Ruckig targets.
 * :class:`ProcessPlanService` runs the planner in a worker process (the daemon): the
   cyclic task only puts requests into a queue and polls results, and no planner
   code can hold the interpreter lock the cyclic thread needs.
-* :class:`ThreadPlanService` runs it in a thread of the same process (tests, tools).
 
 Methods: ``three_move`` (up to the clearance plane, across, down: no workspace
 needed), and the voxel planners of :mod:`controller.planning` (``complete``, the
@@ -23,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import math
 import queue
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -156,47 +154,6 @@ class InlinePlanService:
 
     def close(self) -> None:
         return None
-
-
-class ThreadPlanService:
-    """Plans in a worker thread; submit and poll never block."""
-
-    def __init__(
-        self, planner: Callable[[PlanRequest], PlanResult] = run_plan, depth: int = 8
-    ) -> None:
-        self._planner = planner
-        warm_up(planner)
-        self._in: queue.Queue[PlanRequest | None] = queue.Queue(maxsize=depth)
-        self._out: queue.Queue[PlanResult] = queue.Queue()
-        self._thread = threading.Thread(target=self._run, name="planner", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while True:
-            req = self._in.get()
-            if req is None:
-                return
-            self._out.put(self._planner(req))
-
-    def submit(self, req: PlanRequest) -> bool:
-        try:
-            self._in.put_nowait(req)
-        except queue.Full:
-            return False
-        return True
-
-    def poll(self) -> list[PlanResult]:
-        out: list[PlanResult] = []
-        while True:
-            try:
-                out.append(self._out.get_nowait())
-            except queue.Empty:
-                return out
-
-    def close(self) -> None:
-        with contextlib.suppress(queue.Full):
-            self._in.put_nowait(None)
-        self._thread.join(timeout=1.0)
 
 
 def _plan_worker(requests: Any, results: Any) -> None:

@@ -6,8 +6,7 @@
 * :mod:`.search`: :func:`plan_path` with the complete planner (default), the paper's
   greedy planner and a scikit-image Dijkstra; :class:`NoPathError`.
 * :mod:`.smoothing`: line-of-sight shortcutting of a cell path to corners.
-* :mod:`.planner`: :func:`plan_in_mm` and the picklable job for a planning worker.
-* :mod:`.worker`: :class:`PlanningWorker`, a process to submit jobs to and poll.
+* :mod:`.planner`: :func:`plan_in_mm`, corners in mm.
 * :mod:`.reference`: slow, plain searches the planners are checked against.
 """
 
@@ -18,11 +17,8 @@ from controller.planning.goals import (
     goal_cell,
 )
 from controller.planning.planner import (
-    PlanFailure,
-    PlanJob,
     PlanResult,
     plan_in_mm,
-    run_plan_job,
     sample_polyline,
 )
 from controller.planning.search import (
@@ -34,7 +30,6 @@ from controller.planning.search import (
     plan_path,
 )
 from controller.planning.smoothing import line_of_sight, segment_cells, smooth_path
-from controller.planning.worker import PlanningWorker
 from controller.planning.workspace import (
     Workspace,
     belt_shift_mm,
@@ -49,10 +44,7 @@ __all__ = [
     "Cell",
     "GoalUnreachableError",
     "NoPathError",
-    "PlanFailure",
-    "PlanJob",
     "PlanResult",
-    "PlanningWorker",
     "Workspace",
     "belt_shift_mm",
     "belt_to_machine",
@@ -67,7 +59,6 @@ __all__ = [
     "plan_in_mm",
     "plan_path",
     "reach_in_belt_frame",
-    "run_plan_job",
     "sample_polyline",
     "segment_cells",
     "smooth_path",

@@ -1,15 +1,15 @@
 """Planning in millimetres for the cell: workspace + start/goal points -> corner points.
 
-:func:`plan_in_mm` raises on failure; :func:`run_plan_job` never raises and is what a
-planning worker process runs (its argument and result pickle), so that the cyclic
-task only submits jobs and polls for results.
+:func:`plan_in_mm` raises on failure. The cell runs it through
+:mod:`controller.cell.planner_service` (in a worker process in the daemon), so that the
+cyclic task only submits requests and polls for results.
 """
 
 from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -29,7 +29,7 @@ class PlanResult:
     cells. ``cells``: the 26-connected cell path found by the search. Lengths in mm:
     ``cell_path_length_mm`` between cell centres, ``length_mm`` along the corners.
     ``planning_time_s``: wall time of search and smoothing (not of building the
-    workspace). ``tag`` is passed through from the job.
+    workspace). ``tag``: a label of the caller's, passed through.
     """
 
     method: str
@@ -38,33 +38,6 @@ class PlanResult:
     cell_path_length_mm: float
     length_mm: float
     planning_time_s: float
-    tag: object = None
-
-
-@dataclass(frozen=True)
-class PlanFailure:
-    """No plan. ``reason`` is the text to record with the missed defect; ``kind`` is
-    ``"no_path"`` (start/goal blocked or no free path) or ``"error"`` (a bug or bad input).
-    """
-
-    method: str
-    reason: str
-    kind: str
-    planning_time_s: float
-    tag: object = None
-
-
-@dataclass(frozen=True)
-class PlanJob:
-    """Everything a planning worker needs: picklable, no references into the cell."""
-
-    workspace: Workspace
-    start_mm: tuple[float, float, float]
-    goal_mm: tuple[float, float, float]
-    method: str = "complete"
-    options: dict[str, object] = field(default_factory=dict)
-    smooth: bool = True
-    allow_touching: bool = False
     tag: object = None
 
 
@@ -136,33 +109,3 @@ def sample_polyline(corners_mm: npt.ArrayLike, step_mm: float = 0.5) -> npt.NDAr
         t = np.arange(1, n + 1)[:, None] / n
         out.append(a + t * (b - a))
     return np.vstack(out)
-
-
-def run_plan_job(job: PlanJob) -> PlanResult | PlanFailure:
-    """Run one job; never raises. For a worker process (e.g. a ProcessPoolExecutor)."""
-    t0 = time.perf_counter()
-    try:
-        result = plan_in_mm(
-            job.workspace,
-            job.start_mm,
-            job.goal_mm,
-            job.method,
-            job.smooth,
-            job.allow_touching,
-            **dict(job.options),
-        )
-    except NoPathError as exc:
-        return PlanFailure(job.method, exc.reason, "no_path", time.perf_counter() - t0, job.tag)
-    except Exception as exc:  # a worker must report, not die: the cell records the reason
-        return PlanFailure(
-            job.method, f"planner error: {exc!r}", "error", time.perf_counter() - t0, job.tag
-        )
-    return PlanResult(
-        result.method,
-        result.corners_mm,
-        result.cells,
-        result.cell_path_length_mm,
-        result.length_mm,
-        result.planning_time_s,
-        job.tag,
-    )

@@ -1,23 +1,19 @@
-"""plan_in_mm and the worker job: corners in the belt frame, failures as data."""
+"""plan_in_mm: corners in the belt frame."""
 
 from __future__ import annotations
 
 import itertools
-import pickle
 
 import numpy as np
 import pytest
 
 from controller.planning import (
     NoPathError,
-    PlanFailure,
-    PlanJob,
     PlanResult,
     Workspace,
     line_of_sight,
     plan_in_mm,
     plan_path,
-    run_plan_job,
     sample_polyline,
 )
 from controller.planning.search import path_length
@@ -90,21 +86,6 @@ def test_start_and_goal_failures_name_the_point() -> None:
         plan_in_mm(ws, START, (100.0, 0.0, 3.0))
 
 
-def test_plan_job_returns_failures_as_data_and_pickles() -> None:
-    ws = scene()
-    job = PlanJob(ws, START, GOAL, tag=("object 3", "defect 1"))
-    job2 = pickle.loads(pickle.dumps(job))
-    res = run_plan_job(job2)
-    assert isinstance(res, PlanResult) and res.tag == ("object 3", "defect 1")
-    assert pickle.loads(pickle.dumps(res)).cells == res.cells
-    bad = run_plan_job(PlanJob(ws, START, (150.0, 0.0, 25.0), tag=7))
-    assert isinstance(bad, PlanFailure) and bad.kind == "no_path" and bad.tag == 7
-    assert "inside object 3" in bad.reason
-    err = run_plan_job(PlanJob(ws, START, GOAL, method="nonsense"))
-    assert isinstance(err, PlanFailure) and err.kind == "error"
-    assert "unknown planning method" in err.reason
-
-
 def test_sample_polyline() -> None:
     corners = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [10.0, 3.0, 4.0]])
     pts = sample_polyline(corners, step_mm=1.0)
@@ -123,27 +104,3 @@ def test_planned_corners_stay_out_of_the_true_object() -> None:
     rho = np.sqrt((((pts - centre) / axes) ** 2).sum(axis=1))
     assert rho.min() > 1.0  # never inside the ellipsoid
     assert pts[:, 2].min() > 0.0  # nor in the belt
-
-
-def test_planning_worker_runs_jobs_in_another_process() -> None:
-    import time
-
-    from controller.planning.worker import PlanningWorker
-
-    ws = scene()
-    worker = PlanningWorker()
-    try:
-        good = worker.submit(PlanJob(ws, START, GOAL, tag="a"))
-        bad = worker.submit(PlanJob(ws, START, (150.0, 0.0, 25.0), tag="b"))
-        outcomes: dict[int, PlanResult | PlanFailure] = {}
-        deadline = time.monotonic() + 60.0
-        while len(outcomes) < 2 and time.monotonic() < deadline:
-            outcomes.update(worker.poll())  # never blocks
-            time.sleep(0.01)
-        assert worker.pending == 0
-        result, failure = outcomes[good], outcomes[bad]
-        assert isinstance(result, PlanResult) and result.tag == "a"
-        assert result.cells == plan_in_mm(ws, START, GOAL).cells
-        assert isinstance(failure, PlanFailure) and "inside object 3" in failure.reason
-    finally:
-        worker.close()
