@@ -42,6 +42,8 @@ class OracleVision:
         self.t0_ns = 0
         self.matched: dict[int, int] = {}  # controller object id -> plant object index
         self.shifts: dict[int, float] = {}  # controller belt frame x - true belt frame x, mm
+        self.observers: list[Callable[[CaptureRecord, ObjectInspection], None]] = []
+        """Called with each capture and the inspection made of it (tests compare)."""
 
     def submit(self, rec: CaptureRecord, now_s: float) -> None:
         self._captures.append((rec, now_s))
@@ -79,7 +81,10 @@ class OracleVision:
             if now_s < rec.relief.t_s + 0.002:
                 break
             self._captures.popleft()
-            self._pending.append((t_sub + self.latency_s, self._inspect(rec)))
+            insp = self._inspect(rec)
+            for observe in self.observers:
+                observe(rec, insp)
+            self._pending.append((t_sub + self.latency_s, insp))
 
     def poll(self) -> list[ObjectInspection]:
         out = []

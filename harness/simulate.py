@@ -375,7 +375,8 @@ class LockstepRun:
 
     # ------------------------------------------------------------------ tasks
 
-    def _t_s(self, now_ns: int) -> float:
+    def time_s(self, now_ns: int) -> float:
+        """Seconds of the run at virtual time ``now_ns`` (0 at the start of production)."""
         return (now_ns - self._t0_ns) / NS_PER_S
 
     def _plant_task(self, ctx: TaskContext) -> None:
@@ -408,15 +409,14 @@ class LockstepRun:
 
     def _probe(self, t_s: float) -> None:
         c = self.ctrl
-        tr = c._treat
-        if tr is None:
+        task = c.active_treatment
+        if task is None:
             return
-        task = tr.task
         key = task.key
         trace = self.treatments.get(key)
         if trace is None:
             g = task.goal
-            kind = "water_jet" if tr.kind is Treatment.WATER_JET else "mill"
+            kind = "water_jet" if g.treatment is Treatment.WATER_JET else "mill"
             trace = TreatmentTrace(
                 task.object_id,
                 g.defect_id,
@@ -436,7 +436,7 @@ class LockstepRun:
         trace.cmd_offset.append((cmd_b[0] - surf[0], cmd_b[1] - surf[1], cmd_b[2] - surf[2]))
 
     def _housekeeping(self, ctx: TaskContext) -> None:
-        self.oracle.process(self._t_s(ctx.now_ns))
+        self.oracle.process(self.time_s(ctx.now_ns))
         self._drain_events()
         if self._gc_controlled:
             rtsetup.collect_garbage(0)
@@ -455,7 +455,8 @@ class LockstepRun:
 
     # ------------------------------------------------------------------ run
 
-    def _wait(self, seconds: float) -> None:
+    def wait(self, seconds: float) -> None:
+        """Let the plant run on for ``seconds`` of virtual time, the scheduler still."""
         steps = max(1, math.ceil(seconds * NS_PER_S / self.period_ns))
         for _ in range(steps):
             self.clock.advance(self.period_ns)
@@ -477,7 +478,7 @@ class LockstepRun:
     def _run(self) -> RunResult:
         wall0 = time.perf_counter()
         self.plant.step(0)
-        report_start = self.master.start_up(self.clock.now_ns, self._wait)
+        report_start = self.master.start_up(self.clock.now_ns, self.wait)
         startup_s = (self.clock.now_ns() - BOOT_DELAY_NS) / NS_PER_S
         self._t0_ns = self.clock.now_ns()
         if self.trace is not None:
@@ -513,7 +514,7 @@ class LockstepRun:
         self._drain_events()
         if self.progress is not None:
             self.progress(1.0)
-        sim_s = self._t_s(self.clock.now_ns())
+        sim_s = self.time_s(self.clock.now_ns())
         if self.trace is not None:
             self.trace.close()
         if self.writer is not None:

@@ -317,6 +317,19 @@ class CellController:
 
     # ------------------------------------------------------------------ commands
 
+    # ------------------------------------------------------------------ what it sees
+
+    @property
+    def last_inputs(self) -> CellInputs | None:
+        """The inputs of the last :meth:`update` (None before the first)."""
+        return self._last_inputs
+
+    @property
+    def active_treatment(self) -> DefectTask | None:
+        """The defect being treated now (its goal says how), None between treatments."""
+        tr = self._treat
+        return tr.task if tr is not None else None
+
     def request_start(self) -> str:
         """Start production (IDLE -> STARTING); refused with the reason elsewhere."""
         st = self.sm.state

@@ -322,6 +322,20 @@ class Scheduler:
         # Stable sort: equal priorities keep the order they were added in.
         self._ordered = sorted(self._runners, key=lambda r: -r.priority)
 
+    def replace_body(self, name: str, body: TaskBody) -> TaskBody:
+        """Run ``body`` as task ``name`` from its next release on; returns the body it
+        replaces (a wrapper may call it). For test rigs and fault injection.
+
+        Raises:
+            KeyError: no such task.
+        """
+        for r in self._runners:
+            if r.name == name:
+                old = r.body
+                r.body = body
+                return old
+        raise KeyError(name)
+
     @property
     def tasks(self) -> tuple[TaskSpec, ...]:
         """The tasks in the order they were added."""

@@ -24,20 +24,17 @@ def test_drives_fault_on_a_stalled_controller_and_all_recover_after_reset(tmp_pa
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     lr = LockstepRun(cell, recipe, 6, 3, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
     seen: dict[str, float | str] = {}
-    scan = lr._scan_task
 
     def stalling_scan(ctx: TaskContext) -> None:
         t = lr.ctrl.t_s
         if "stall_from" not in seen and lr.ctrl.sm.state is CellState.WAIT and t > 1.5:
             seen["stall_from"] = t
         start = seen.get("stall_from")
-        if isinstance(start, float) and start <= (ctx.now_ns - lr._t0_ns) / 1e9 < start + STALL_S:
+        if isinstance(start, float) and start <= lr.time_s(ctx.now_ns) < start + STALL_S:
             return  # the controller sends nothing: no SYNC, no RPDO, no heartbeat
         scan(ctx)
 
-    for runner in lr.sched._runners:  # replace the scan body
-        if runner.name == "scan":
-            runner.body = stalling_scan
+    scan = lr.sched.replace_body("scan", stalling_scan)
 
     def watch() -> None:
         c = lr.ctrl

@@ -312,7 +312,7 @@ def state_is(sc: Scenario, state: CellState) -> Callable[[], bool]:
 
 
 def t_s_of(sc: Scenario, t_ns: int) -> float:
-    return (t_ns - sc.lr._t0_ns) / 1e9
+    return sc.lr.time_s(t_ns)
 
 
 def treated_since(sc: Scenario, t_ns: int) -> int:
@@ -657,8 +657,6 @@ def test_lost_cycles_beyond_the_watchdog_stop_the_cell(
     overruns in a row are a fault: FAULT (axes halt, belt ramps down), then reset."""
     sc = Scenario.make(cell, recipe, tmp_path)
     lr = sc.lr
-    runner = next(r for r in lr.sched._runners if r.name == "scan")
-    body = runner.body
     stall = {"left": 0}
     overrun_ends: list[int] = []
 
@@ -669,7 +667,7 @@ def test_lost_cycles_beyond_the_watchdog_stop_the_cell(
             lr.clock.advance(sc.period_ns + sc.period_ns // 2)  # this scan takes 1.5 periods
             overrun_ends.append(lr.clock.now_ns())
 
-    runner.body = slow_scan
+    body = lr.sched.replace_body("scan", slow_scan)
     sens = cell.cycle.watchdog_sensitivity
     sc.at("stall", jet_on(sc), lambda: stall.__setitem__("left", sens + 2))
     sc.after("settle", 100, lambda: None)

@@ -21,7 +21,7 @@ def test_open_guard_door_stops_the_cell_and_blocks_the_reset(tmp_path: Path) -> 
     def script() -> None:
         c, plant = lr.ctrl, lr.plant
         t = c.t_s
-        inp = c._last_inputs
+        inp = c.last_inputs
         if (
             "opened" in seen
             and "seen_open" not in seen

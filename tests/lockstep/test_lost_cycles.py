@@ -30,11 +30,12 @@ def _lockstep(tmp_path: Path, objects: int) -> LockstepRun:
     return LockstepRun(cell, recipe, objects, 5, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
 
 
-def _replace_scan(lr: LockstepRun, body: Callable[[TaskContext], None]) -> None:
-    """Run ``body`` instead of the scan task (it calls the original when it wants)."""
-    for runner in lr.sched._runners:
-        if runner.name == "scan":
-            runner.body = body
+def _replace_scan(
+    lr: LockstepRun, body: Callable[[TaskContext], None]
+) -> Callable[[TaskContext], None]:
+    """Run ``body`` instead of the scan task; returns the original (``body`` calls it
+    when it wants)."""
+    return lr.sched.replace_body("scan", body)
 
 
 def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
@@ -45,7 +46,6 @@ def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
     state = {"skip": 0, "next_ok_t": 0.0, "gaps": 0, "in_process": 0, "in_approach": 0}
     steps: list[tuple[float, tuple[float, ...]]] = []
     last_t = [0.0]
-    scan = lr._scan_task
 
     def lossy_scan(ctx: TaskContext) -> None:
         c = lr.ctrl
@@ -72,7 +72,7 @@ def test_lost_scan_slots_neither_fault_the_cell_nor_finish_a_treatment_blind(
             state["skip"] = GAP_SLOTS
             state["next_ok_t"] = c.t_s + 0.4
 
-    _replace_scan(lr, lossy_scan)
+    scan = _replace_scan(lr, lossy_scan)
 
     res = lr.run()
     rep = res.report
@@ -99,7 +99,6 @@ def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
     cell = lr.cell
     gap = cell.cycle.watchdog_sensitivity + 3
     state: dict[str, object] = {"skip": 0}
-    scan = lr._scan_task
 
     def lossy_scan(ctx: TaskContext) -> None:
         c = lr.ctrl
@@ -118,7 +117,7 @@ def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
         if isinstance(fault, tuple) and "reset" not in state and c.sm.state is CellState.ABORTED:
             state["reset"] = lr.operator.recover()
 
-    _replace_scan(lr, lossy_scan)
+    scan = _replace_scan(lr, lossy_scan)
     res = lr.run()
     t_fault, text, jet, spindle = state["fault"]  # type: ignore[misc]
     assert f"{gap} scans lost in a row" in text

@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from controller.cell.sequencer import CaptureRecord
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
-from controller.goals import InspectionStatus
+from controller.goals import InspectionStatus, ObjectInspection
 from controller.vision.oracle import inspection_from_truth
 from harness.oracle import OracleVision
 from harness.simulate import LockstepRun
@@ -23,10 +24,8 @@ def test_inspections_match_the_json_truth_path(tmp_path: Path) -> None:
     oracle = lr.oracle
     assert isinstance(oracle, OracleVision)
     compared = 0
-    inspect = oracle._inspect
 
-    def both(rec):  # type: ignore[no-untyped-def]
-        insp = inspect(rec)
+    def both(rec: CaptureRecord, insp: ObjectInspection) -> None:
         ev = exposure_near(oracle.plant, oracle.t0_ns, rec.pattern.t_s)
         truth = truth_in_view(oracle.plant, ev, oracle.camera_x_mm) if ev is not None else None
         if truth is not None:
@@ -42,8 +41,7 @@ def test_inspections_match_the_json_truth_path(tmp_path: Path) -> None:
             assert insp.surface_mm is not None and ref.surface_mm is not None
             assert insp.surface_mm.tobytes() == ref.surface_mm.tobytes()
             compared += 1
-        return insp
 
-    oracle._inspect = both  # type: ignore[method-assign]
+    oracle.observers.append(both)
     lr.run()
     assert compared == 4

@@ -184,9 +184,9 @@ def test_stop_disables_the_drives_and_shut_down_leaves_no_node_in_fault(
     # The daemon's exit: consumers disarmed, nodes pre-operational; a second later no
     # node has faulted on the master's silence.
     t_stop = r.lr.clock.now_ns()
-    problems = r.lr.master.shut_down(r.lr.clock.now_ns, r.lr._wait)
+    problems = r.lr.master.shut_down(r.lr.clock.now_ns, r.lr.wait)
     assert problems == ()
-    r.lr._wait(1.0)
+    r.lr.wait(1.0)
     emcy = [(c, d) for t, c, d in r.frames if t > t_stop and o.EMCY_BASE < c <= o.EMCY_BASE + 127]
     assert not [e for e in emcy if int.from_bytes(e[1][:2], "little") == HEARTBEAT_LOST], emcy
     for node in r.lr.plant.nodes.values():
@@ -203,7 +203,7 @@ def test_without_the_shut_down_every_node_faults_on_the_lost_heartbeat(
     r.at(lambda: r.state is CellState.WAIT and r.ctrl.t_s > 2.0, lambda: r.lr.operator.stop())
     r.run()
     t_stop = r.lr.clock.now_ns()
-    r.lr._wait(1.0)
+    r.lr.wait(1.0)
     codes = [
         int.from_bytes(d[:2], "little")
         for t, c, d in r.frames

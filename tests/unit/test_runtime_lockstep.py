@@ -286,3 +286,22 @@ def test_stats_snapshot_is_json_ready_with_documented_keys() -> None:
         assert task["lateness_us"][key] == 0.0
     assert stats["rt"] is None
     assert stats["ticks"] == 100
+
+
+def test_replace_body_runs_the_new_body_and_hands_back_the_old_one() -> None:
+    sched, _clock = lockstep(base_tick_us=1000)
+    log: list[Event] = []
+    first = recorder(log, "first")
+    sched.add_task(TaskSpec("scan", 1000, 10, first))
+    sched.run_ticks(2)
+
+    def wrapped(ctx: TaskContext) -> None:
+        old(ctx)
+        log.append((ctx.cycle, "wrapped", ctx.now_ns))
+
+    old = sched.replace_body("scan", wrapped)
+    assert old is first
+    sched.run_ticks(1)
+    assert [name for _, name, _ in log] == ["first", "first", "first", "wrapped"]
+    with pytest.raises(KeyError):
+        sched.replace_body("nope", wrapped)
