@@ -51,14 +51,18 @@ ENV_MODE: Final = "CELL_NATIVE"
 ENV_DIR: Final = "CELL_NATIVE_DIR"
 
 MODULES: Final = (
+    "controller/cell/approach.py",
     "controller/cell/controller.py",
     "controller/cell/events.py",
     "controller/cell/fieldbus_adapter.py",
+    "controller/cell/intake.py",
     "controller/cell/io.py",
     "controller/cell/selection.py",
     "controller/cell/sequencer.py",
+    "controller/cell/sorting.py",
     "controller/cell/statemachine.py",
     "controller/cell/tracking.py",
+    "controller/cell/treating.py",
     "controller/frames.py",
     "controller/motion/trajectory.py",
     "controller/motion/treatment.py",

@@ -8,6 +8,14 @@ state. Slow work (vision, planning, records) happens elsewhere; results arrive
 through sources it polls (``inspections.poll()``, ``planner.poll()``), and what it
 did leaves as :class:`CellEvent` records in ``events`` for the host to drain.
 
+:class:`CellController` is the facade and the state machine: the commands, the
+transition table and its guards, the scan, faults and the belt and axes in each state.
+The parts with a job of their own are in their own modules: the objects on the belt,
+their inspections and defect tasks (:mod:`controller.cell.intake`), choosing, planning
+and following an approach (:mod:`controller.cell.approach`), the treatment programs
+(:mod:`controller.cell.treating`), the diverter (:mod:`controller.cell.sorting`), and
+the events and counters (:mod:`controller.cell.events`).
+
 States follow PackML (see :mod:`controller.cell.statemachine` and the state diagram
 in docs/operations.md). The cell starts STOPPED with the drives disabled and the belt
 still; nothing moves before a Start. Reset (STOPPED -> RESETTING -> IDLE) resets the
@@ -28,21 +36,20 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any, Final, Protocol
 
-import numpy as np
-
+from controller.cell.approach import Approach, PlanService, retreat_point
 from controller.cell.events import (
     CellEvent,
+    CellLog,
     EventKind,
     MissReason,
     Reason,
     UninspectedReason,
 )
+from controller.cell.intake import Intake, ObjectEntry
 from controller.cell.io import AxisCommand, CellFault, CellInputs, CellOutputs
-from controller.cell.planner_service import PlanRequest, PlanResult
-from controller.cell.selection import DefectTask, TaskStatus, Window, select
+from controller.cell.selection import DefectTask, TaskStatus, Window
 from controller.cell.sequencer import CameraSequencer, CaptureRecord, SequencerSettings
 from controller.cell.statemachine import (
     ABORTABLE,
@@ -55,17 +62,15 @@ from controller.cell.statemachine import (
     UnitMode,
 )
 from controller.cell.tracking import ObjectTracker, TrackedObject, TrackEvent, TrackingSettings
-from controller.configuration.cell import CellConfig
-from controller.configuration.recipe import DivertWhen, Recipe
-from controller.frames import BeltFrame
-from controller.goals import InspectionStatus, ObjectInspection, Treatment
-from controller.motion.trajectory import AxisLimits, BeltEstimate, Frame, TrajectoryGenerator
-from controller.motion.treatment import (
-    jet_duration_s,
-    mill_duration_s,
-    mill_program,
-    water_jet_program,
+from controller.cell.treating import (
+    ActiveTreatment,
+    advance_treatment,
+    start_treatment,
 )
+from controller.configuration.cell import CellConfig
+from controller.configuration.recipe import Recipe
+from controller.goals import ObjectInspection, Treatment
+from controller.motion.trajectory import AxisLimits, BeltEstimate, Frame, TrajectoryGenerator
 from drivers.units import counts_to_mm
 
 STARTUP_TIMEOUT_S = 10.0
@@ -78,9 +83,6 @@ OUTSIDE_LIMITS_SPEED_FRACTION: Final = 0.1
 """An axis that starts outside its soft limits is brought in at this fraction of v_max."""
 BELT_AT_SPEED_FRACTION = 0.95
 ARRIVAL_TOLERANCE_MM = 0.05
-PRE_GOAL_MM = 10.0
-"""The planner's goal lies this far back from the defect goal along the approach line;
-the last leg is straight along the treatment direction, which the tool follows anyway."""
 RUNNING_STATES = frozenset(
     {
         CellState.STARTING,
@@ -122,52 +124,16 @@ DRIVES_OFF_STATES = frozenset(
 ABORT_STATES = frozenset({CellState.ABORTING, CellState.ABORTED, CellState.CLEARING})
 TASK_SWEEP_SCANS = 64
 """Finished tasks leave the task list when an object leaves, or every this many scans."""
-CORNER_EDGE_MM = 25.0
-"""A corner this close to the end of the X travel cannot be reached with a margin."""
-SELECT_EVERY_SCANS = 4  # in WAIT, look for work every 4th scan (Ruckig per candidate)
 
 
 class InspectionSource(Protocol):
     def poll(self) -> list[ObjectInspection]: ...
 
 
-class PlanService(Protocol):
-    def submit(self, req: PlanRequest) -> bool: ...
-    def poll(self) -> list[PlanResult]: ...
-
-
-DIVERTER_MARGIN_MM: Final = 10.0
-"""The diverter opens this far before an object's leading edge and closes this far
-after its trailing edge (belt travel)."""
 MAX_LOST_SCANS_IN_TREATMENT: Final = 1
 """Scans a treatment may lose in a row and still count (beyond, it is stopped)."""
 MOVING_STATES: Final = frozenset({*RUNNING_STATES, CellState.STOPPING})
 """States in which the trajectory generator streams the setpoints."""
-
-
-@dataclass
-class ObjectEntry:
-    obj: TrackedObject
-    recipe: Recipe
-    inspected: InspectionStatus | None = None
-    inspection_reason: str = ""
-    tasks: list[DefectTask] = field(default_factory=list)
-    surface: np.ndarray | None = None
-    in_window: bool = False
-    left: bool = False
-    captured: bool = False
-
-
-@dataclass
-class _Treatment:
-    task: DefectTask
-    kind: Treatment
-    step: int = 0
-    phase: int = 0
-    dwell_left_s: float = 0.0
-    program: Any = None
-    point: tuple[float, float, float] | None = None
-    point_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class CellController:
@@ -200,16 +166,15 @@ class CellController:
         self.inspections = inspections
         self.planner = planner
         self._on_capture = on_capture
-        self.events: deque[CellEvent] = deque()
-        self.objects: dict[int, ObjectEntry] = {}
-        self.tasks: list[DefectTask] = []
-        self._task_seq = 0
         self.faults: deque[CellFault] = deque(maxlen=history)
         self.fault_count = 0
         self.fault_text = ""
         self.cycle = 0
-        self.t_s = 0.0
         self.belt = BeltEstimate(dead_time_s=self.dead_time_s)
+        self.log = CellLog(self.belt)
+        self.events: deque[CellEvent] = self.log.events
+        """What the cell did, for the host to drain (log, records, report)."""
+        self.counters: dict[str, int] = self.log.counters
         self._v_filter = 0.0
         self._prev_s: float | None = None
         self.out = CellOutputs()
@@ -239,33 +204,11 @@ class CellController:
         self._belt_cmd = 0.0
         self._startup_started_t = 0.0
         """When the current timed state (STARTING, RESETTING, ABORTING, CLEARING) began."""
-        self._active: DefectTask | None = None
-        self._treat: _Treatment | None = None
-        self._plan_ticket = 0
-        self._plan_wait: tuple[int, DefectTask, float] | None = None
-        self._corners: list[tuple[float, float, float]] = []
+        self._treat: ActiveTreatment | None = None
         self._last_inputs: CellInputs | None = None
         self._homed = False
         self._io_seen = False
         self._retracting = False
-        self._retreat: tuple[float, tuple[float, float, float]] | None = None
-        self._plan_prefix: list[tuple[float, float, float]] = []
-        self.plan_ms: deque[float] = deque(maxlen=history)
-        self.counters: dict[str, int] = {
-            "objects": 0,
-            "uninspected": 0,
-            "treated": 0,
-            "missed": 0,
-            "ignored": 0,
-            "chatter": 0,
-            "too_close": 0,
-            "lost_scans": 0,
-            "diverted": 0,
-            "trajectory_errors": 0,
-            "setpoints_clamped": 0,
-        }
-        self._divert: deque[tuple[float, float, int]] = deque()
-        """(belt travel opening, belt travel closing, object id) of objects to divert."""
 
         lay = cell.layout
         self.window = Window(
@@ -287,6 +230,10 @@ class CellController:
         )
         self.gen = TrajectoryGenerator(self.limits, self.period_s)
         self.gen.safe_z_mm = cell.tool.clearance_z_mm
+        self.intake = Intake(cell, self.limits, self.log)
+        self.approach = Approach(
+            cell, self.gen, self.belt, planner, self.window, self.limits, self.intake.miss, history
+        )
         self.tracker = ObjectTracker(self._tracking_settings(recipe), self._on_track)
         self.sequencer = CameraSequencer(
             self._sequencer_settings(recipe), self.period_s, self._captured, self._capture_skipped
@@ -323,6 +270,30 @@ class CellController:
     def last_inputs(self) -> CellInputs | None:
         """The inputs of the last :meth:`update` (None before the first)."""
         return self._last_inputs
+
+    @property
+    def t_s(self) -> float:
+        """The time of the last scan (s)."""
+        return self.log.t_s
+
+    @t_s.setter
+    def t_s(self, value: float) -> None:
+        self.log.t_s = value
+
+    @property
+    def objects(self) -> dict[int, ObjectEntry]:
+        """The objects in the cell, by object id."""
+        return self.intake.objects
+
+    @property
+    def tasks(self) -> list[DefectTask]:
+        """The defect tasks still to do."""
+        return self.intake.tasks
+
+    @property
+    def plan_ms(self) -> deque[float]:
+        """Planning times (ms) of the plans that came back, for the reports."""
+        return self.approach.plan_ms
 
     @property
     def active_treatment(self) -> DefectTask | None:
@@ -455,18 +426,7 @@ class CellController:
         reason: Reason | None = None,
         **data: Any,
     ) -> None:
-        self.events.append(
-            CellEvent(
-                kind,
-                self.t_s,
-                self.belt.s_mm,
-                obj,
-                defect,
-                text,
-                tuple(sorted(data.items())),
-                reason,
-            )
-        )
+        self.log.emit(kind, text, obj, defect, reason, **data)
 
     def _on_transition(self, log: TransitionLog) -> None:
         self.transitions.append(log)
@@ -477,8 +437,7 @@ class CellController:
             self._last_object_t = self.t_s
             self._apply_pending_recipe(obj.object_id)
             obj.recipe = self.recipe.name
-            entry = ObjectEntry(obj, self.recipe)
-            self.objects[obj.object_id] = entry
+            entry = self.intake.add(obj, self.recipe)
             self.counters["objects"] += 1
             self._emit(
                 EventKind.TRIGGERED,
@@ -491,15 +450,17 @@ class CellController:
             )
             if "too_close" in obj.flags:
                 self.counters["too_close"] += 1
-                self._uninspected(
+                self.intake.uninspected(
                     entry,
                     UninspectedReason.TOO_CLOSE,
                     "too_close: leading edge within min_spacing_mm of the previous",
                 )
             elif self.mode is not UnitMode.PRODUCTION:
-                self._uninspected(entry, UninspectedReason.NOT_PRODUCTION, f"unit mode {self.mode}")
+                self.intake.uninspected(
+                    entry, UninspectedReason.NOT_PRODUCTION, f"unit mode {self.mode}"
+                )
             elif self.sm.state not in CAPTURING_STATES:
-                self._uninspected(
+                self.intake.uninspected(
                     entry, UninspectedReason.NOT_CAPTURING, f"cell in {self.sm.state}"
                 )
             else:
@@ -543,191 +504,16 @@ class CellController:
     def _capture_skipped(self, object_id: int, reason: str) -> None:
         entry = self.objects.get(object_id)
         if entry is not None:
-            self._uninspected(entry, UninspectedReason.TOO_CLOSE, reason)
-
-    def _uninspected(self, entry: ObjectEntry, code: UninspectedReason, reason: str) -> None:
-        if entry.inspected is not None:
-            return
-        entry.inspected = InspectionStatus.UNINSPECTED
-        entry.inspection_reason = reason
-        self.counters["uninspected"] += 1
-        self._emit(EventKind.UNINSPECTED, reason, entry.obj.object_id, reason=code)
-
-    # ------------------------------------------------------------------ goals
-
-    def _take_inspections(self) -> None:
-        for insp in self.inspections.poll():
-            entry = self.objects.get(insp.object_id)
-            if entry is None or entry.inspected is not None:
-                continue
-            if insp.status is not InspectionStatus.OK:
-                self._uninspected(
-                    entry, UninspectedReason.VISION, insp.reason or "vision gave no result"
-                )
-                continue
-            entry.inspected = InspectionStatus.OK
-            if insp.surface_mm is not None and len(insp.surface_mm):
-                entry.surface = insp.surface_mm
-            rcp = entry.recipe
-            self._emit(
-                EventKind.GOALS_RECEIVED,
-                f"{len(insp.goals)} goals",
-                insp.object_id,
-                goals=len(insp.goals),
-                latency_ms=insp.latency_ms,
-            )
-            for g in insp.goals:
-                treatment = g.treatment
-                self._task_seq += 1
-                task = DefectTask(insp.object_id, entry.obj.s0_mm, g, self._task_seq, rcp.name)
-                if treatment is Treatment.IGNORE:
-                    task.status = TaskStatus.IGNORED
-                    task.reason = f"class {g.defect_class} is not treated by recipe {rcp.name}"
-                    self.counters["ignored"] += 1
-                    self._emit_defect(EventKind.DEFECT_IGNORED, task)
-                elif not self._within_limits(g.goal_mm, g.surface_mm, entry):
-                    task.status = TaskStatus.MISSED
-                    task.reason = "goal outside the software limits"
-                    task.miss = MissReason.OUTSIDE_LIMITS
-                    self.counters["missed"] += 1
-                    self._emit_defect(EventKind.DEFECT_MISSED, task)
-                else:
-                    task.treat_s = self._treat_duration(task, rcp, treatment)
-                entry.tasks.append(task)
-                if task.status is TaskStatus.PENDING:
-                    self.tasks.append(task)
-
-    def _within_limits(
-        self,
-        goal_b: tuple[float, float, float],
-        surf_b: tuple[float, float, float],
-        entry: ObjectEntry,
-    ) -> bool:
-        lim = self.limits
-        for p in (goal_b, surf_b):
-            if not (lim.min_mm[1] <= p[1] <= lim.max_mm[1]):
-                return False
-        return lim.min_mm[2] <= goal_b[2] <= lim.max_mm[2]
-
-    def _treat_duration(self, task: DefectTask, rcp: Recipe, kind: Treatment) -> float:
-        tr = rcp.treatment
-        if kind is Treatment.WATER_JET:
-            return jet_duration_s(
-                task.goal.radius_mm + tr.water_jet.coverage_margin_mm,
-                tr.water_jet.pitch_mm,
-                tr.water_jet.feed_mm_s,
-            )
-        return mill_duration_s(tr.l_offset_mm, tr.mill.depth_mm, tr.mill.feed_mm_s, tr.mill.dwell_s)
-
-    # ------------------------------------------------------------------ window
-
-    def _update_window(self) -> None:
-        s = self.belt.s_mm
-        lay = self.cell.layout
-        done: list[int] = []
-        for oid, e in self.objects.items():
-            lead = e.obj.x_machine(s)
-            if not e.in_window and lead >= lay.window_start_x_mm:
-                e.in_window = True
-                self._emit(EventKind.ENTERED_WINDOW, "", oid)
-            length = (
-                e.obj.length_mm
-                if e.obj.length_mm is not None
-                else e.recipe.product_size.length_mm[1]
-            )
-            if lead - length > lay.window_end_x_mm and not e.left:
-                e.left = True
-                done.append(oid)
-        for oid in done:
-            e = self.objects[oid]
-            if e.inspected is None:
-                self._uninspected(
-                    e,
-                    UninspectedReason.NO_RESULT,
-                    "no vision result before the object left the window",
-                )
-            for t in e.tasks:
-                if t.status is TaskStatus.PENDING:
-                    self._miss(t, MissReason.OBJECT_LEFT, "object left the window")
-            self._sort(e, s)
-            self._emit(
-                EventKind.LEFT_WINDOW,
-                e.inspection_reason,
-                oid,
-                recipe=e.recipe.name,
-                s0_mm=e.obj.s0_mm,
-                s0_counts=e.obj.s0_counts,
-                length_mm=e.obj.length_mm if e.obj.length_mm is not None else -1.0,
-                flags=",".join(sorted(e.obj.flags)),
-                seen=len(e.tasks),
-                status=str(e.inspected or "uninspected"),
-                treated=sum(t.status is TaskStatus.TREATED for t in e.tasks),
-                missed=sum(t.status is TaskStatus.MISSED for t in e.tasks),
-                ignored=sum(t.status is TaskStatus.IGNORED for t in e.tasks),
-            )
-            del self.objects[oid]
-        if done or not self.cycle % TASK_SWEEP_SCANS:
-            self.tasks = [
-                t for t in self.tasks if t.status in (TaskStatus.PENDING, TaskStatus.ACTIVE)
-            ]
-
-    def _sort(self, e: ObjectEntry, s: float) -> None:
-        """Divert the object at the diverter if its recipe says so for its outcome."""
-        when = e.recipe.sorting.divert
-        x_div = self.cell.layout.diverter_x_mm
-        if not when or x_div is None:
-            return
-        why = []
-        if DivertWhen.UNINSPECTED in when and e.inspected is not InspectionStatus.OK:
-            why.append("uninspected")
-        if DivertWhen.MISSED in when and any(t.status is TaskStatus.MISSED for t in e.tasks):
-            why.append("defect missed")
-        if not why:
-            return
-        length = (
-            e.obj.length_mm if e.obj.length_mm is not None else e.recipe.product_size.length_mm[1]
-        )
-        # Belt travel at which the leading edge reaches the gate, less a margin; open
-        # until the trailing edge is past it.
-        s_open = s + (x_div - e.obj.x_machine(s)) - DIVERTER_MARGIN_MM
-        self._divert.append((s_open, s_open + length + 2.0 * DIVERTER_MARGIN_MM, e.obj.object_id))
-        e.obj.flags.add("diverted")
-        self.counters["diverted"] += 1
-        self._emit(EventKind.DIVERTED, ", ".join(why), e.obj.object_id)
+            self.intake.uninspected(entry, UninspectedReason.TOO_CLOSE, reason)
 
     def _drive_diverter(self, state: CellState) -> None:
-        q = self._divert
-        s = self.belt.s_mm
-        while q and q[0][1] < s:
-            q.popleft()
+        is_open = self.intake.diverter.is_open(self.belt.s_mm)
         if state in ABORT_STATES:
             # Aborting (e-stop, guard door, faults): the recipe's safe state.
             self.out.diverter = self.recipe.sorting.divert_on_abort
             return
         # Sorting goes on while stopping or holding (the belt runs down with objects).
-        self.out.diverter = any(lo <= s <= hi for lo, hi, _ in q)
-
-    def _miss(self, task: DefectTask, code: MissReason, reason: str) -> None:
-        task.status = TaskStatus.MISSED
-        task.reason = reason
-        task.miss = code
-        self.counters["missed"] += 1
-        self._emit_defect(EventKind.DEFECT_MISSED, task)
-
-    def _emit_defect(self, kind: EventKind, task: DefectTask) -> None:
-        g = task.goal
-        self._emit(
-            kind,
-            task.reason,
-            task.object_id,
-            g.defect_id,
-            task.miss if kind is EventKind.DEFECT_MISSED else None,
-            defect_class=g.defect_class,
-            treatment=str(g.treatment),
-            x_mm=g.surface_mm[0],
-            y_mm=g.surface_mm[1],
-            z_mm=g.surface_mm[2],
-        )
+        self.out.diverter = is_open
 
     # ------------------------------------------------------------------ faults
 
@@ -957,19 +743,19 @@ class CellController:
         return self._suspend_cause == "starved" and bool(self.objects)
 
     def _approach_ready(self) -> bool:
-        return bool(self._corners) and self._active is not None
+        return self.approach.ready
 
     def _arrived(self) -> bool:
-        return not self._corners and self.gen.finished and self._active is not None
+        return self.approach.arrived
 
     def _approach_abandoned(self) -> bool:
-        return self._active is None
+        return self.approach.active is None
 
     def _treatment_done(self) -> bool:
         return self._treat is None
 
     def _nothing_next(self) -> bool:
-        return self._plan_wait is None and not self._corners and self._active is None
+        return self.approach.idle
 
     def _stopped(self) -> bool:
         i = self._inp
@@ -997,9 +783,9 @@ class CellController:
         self._collect_faults(inp)
         self.tracker.scan(inp.light_barrier, inp.belt_s_mm, inp.belt_counts, self.recipe.name)
         lights = self.sequencer.scan(inp.t_s, inp.belt_s_mm, inp.belt_counts, self.belt.v_mm_s)
-        self._take_inspections()
-        self._take_plans()
-        self._update_window()
+        self.intake.take_inspections(self.inspections.poll())
+        self.approach.take_plans()
+        self.intake.update_window(self.belt.s_mm, self.cycle)
         prev = self.sm.state
         state = self.sm.step(inp.cycle, inp.t_s)
         if self.sm.changed:
@@ -1153,8 +939,8 @@ class CellController:
             self.out.water_jet = False
             self.out.spindle = False
             self._treat = None
-            self._active = None
-            self._miss(
+            self.approach.active = None
+            self.intake.miss(
                 task,
                 MissReason.CYCLES_LOST,
                 f"cycles lost during treatment: {lost} scan(s) did not run",
@@ -1171,7 +957,9 @@ class CellController:
         none of them may be treated (their pending defects are missed on FAULT)."""
         for entry in self.objects.values():
             entry.obj.flags.add("position_lost")
-            self._uninspected(entry, UninspectedReason.BELT_LOST, f"belt position lost: {why}")
+            self.intake.uninspected(
+                entry, UninspectedReason.BELT_LOST, f"belt position lost: {why}"
+            )
 
     def _set_fault(self, code: str, text: str, **data: Any) -> None:
         """The abort cause (the first one wins): a stable code and its text, as an
@@ -1214,22 +1002,21 @@ class CellController:
         if state in (CellState.ABORTING, CellState.STOPPING, CellState.HOLDING):
             out.water_jet = False
             out.spindle = False
-            if self._active is not None:
+            active = self.approach.active
+            if active is not None:
                 reason, code = {
                     CellState.ABORTING: ("abort", MissReason.INTERRUPTED_BY_ABORT),
                     CellState.STOPPING: ("stop", MissReason.INTERRUPTED_BY_STOP),
                     CellState.HOLDING: ("hold", MissReason.INTERRUPTED_BY_HOLD),
                 }[state]
-                self._miss(self._active, code, f"interrupted by {reason}")
-            self._active = None
+                self.intake.miss(active, code, f"interrupted by {reason}")
+            self.approach.clear()
             self._treat = None
-            self._corners = []
-            self._plan_wait = None
             self._retracting = False
         if state in (CellState.ABORTING, CellState.STOPPING):
             for t in self.tasks:
                 if t.status is TaskStatus.PENDING:
-                    self._miss(t, MissReason.CELL_STOPPED, f"cell in {state}")
+                    self.intake.miss(t, MissReason.CELL_STOPPED, f"cell in {state}")
             self.gen.brake()
         if state is CellState.ABORTING:
             self._startup_started_t = self.t_s
@@ -1254,7 +1041,7 @@ class CellController:
         if state in (CellState.HOLDING, CellState.SUSPENDING):
             self._park()
         if state is CellState.WAIT:
-            self._retreat = None
+            self.approach.retreat = None
             if prev in (CellState.UNHOLDING, CellState.UNSUSPENDING):
                 self._last_object_t = self.t_s
             self._park()
@@ -1348,9 +1135,17 @@ class CellController:
                 self._retracting = False
                 self.gen.set_target_machine(self.park_m)
         elif state in (CellState.WAIT, CellState.NEXT):
-            self._choose_and_plan()
+            self.approach.choose_and_plan(
+                state,
+                self.cycle,
+                self.t_s,
+                self.tasks,
+                self.recipe,
+                self.recipes,
+                self.objects.values(),
+            )
         elif state is CellState.APPROACH:
-            self._follow_corners()
+            self.approach.follow()
         elif state is CellState.PROCESS:
             self._process()
         self._step_motion(i)
@@ -1393,176 +1188,19 @@ class CellController:
                 count=n,
             )
 
-    # ------------------------------------------------------------------ approach
-
-    def _approach_time(self, task: DefectTask) -> float:
-        return self.gen.duration_to(Frame.BELT, task.s0_mm, task.goal.goal_mm, self.belt)
-
-    def _choose_and_plan(self) -> None:
-        if self._plan_wait is not None:
-            _ticket, waiting, t_sub = self._plan_wait
-            timeout = self.recipes[waiting.recipe].planning.timeout_s
-            if self.t_s - t_sub > timeout:
-                self._plan_wait = None
-                self._active = None
-                self._miss(
-                    waiting,
-                    MissReason.PLAN_LATE,
-                    f"plan did not arrive within {timeout * 1000:.0f} ms",
-                )
-            return
-        if self._corners:
-            return
-        if self.sm.state is CellState.WAIT and self.cycle % SELECT_EVERY_SCANS:
-            return
-        pending = [t for t in self.tasks if t.status is TaskStatus.PENDING]
-        if not pending:
-            return
-        rcp = self.recipe
-        dec = select(
-            pending,
-            rcp.scheduling.policy.value,
-            self.belt.predicted(),
-            self.belt.v_mm_s,
-            self.window,
-            self._approach_time,
-            rcp.scheduling.margin_s,
-        )
-        for missed, code, reason in dec.missed:
-            self._miss(missed, code, reason)
-        task = dec.chosen
-        if task is None:
-            return
-        task.status = TaskStatus.ACTIVE
-        self._active = task
-        self._plan_ticket += 1
-        start_b, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
-        prefix: list[tuple[float, float, float]] = []
-        if self.sm.state is CellState.NEXT and self._retreat is not None:
-            # Where the tool will be: the retreat point it is backing out to, in the
-            # new task's frame (a point p' of frame s0' is p' + (s0 - s0') in frame s0).
-            s0_old, t = self._retreat
-            shift = task.frame.shift_from(BeltFrame(s0_old))
-            start_b = [t[0] + shift, t[1], t[2]]
-            prefix = [(start_b[0], start_b[1], start_b[2])]
-        self._retreat = None
-        if self.sm.state is CellState.WAIT:
-            # Parked in M, the tool drifts upstream in B while the plan is made.
-            start_b[0] -= self.belt.v_mm_s * self.recipes[task.recipe].planning.timeout_s
-        g, d = task.goal.goal_mm, task.goal.approach_dir
-        back = PRE_GOAL_MM  # plan to a point this far back on the approach line
-        pre = (g[0] - d[0] * back, g[1] - d[1] * back, g[2] - d[2] * back)
-        req = PlanRequest(
-            ticket=self._plan_ticket,
-            start_b=(start_b[0], start_b[1], start_b[2]),
-            goal_b=pre,
-            final_b=g,
-            method=self.recipes[task.recipe].planning.method,
-            clearance_z_mm=self.cell.tool.clearance_z_mm,
-            obstacles=self._obstacles_for(task),
-            cell_mm=self.recipes[task.recipe].planning.voxel_mm,
-            inflate_mm=self.cell.tool.radius_mm + self.cell.tool.safety_margin_mm,
-        )
-        if not self.planner.submit(req):
-            self._active = None
-            self._miss(task, MissReason.PLANNER_FULL, "planner queue full")
-            return
-        self._plan_wait = (self._plan_ticket, task, self.t_s)
-        self._plan_prefix = prefix
-
-    def _obstacles_for(self, task: DefectTask) -> tuple[np.ndarray, ...]:
-        obs: list[np.ndarray] = []
-        for e in self.objects.values():
-            if e.surface is None:
-                continue
-            shift = np.array([task.frame.shift_from(e.obj.frame), 0.0, 0.0])
-            obs.append(e.surface + shift)
-        return tuple(obs)
-
-    def _take_plans(self) -> None:
-        for res in self.planner.poll():
-            self.plan_ms.append(res.plan_ms)
-            if self._plan_wait is None or res.ticket != self._plan_wait[0]:
-                continue
-            _, task, _ = self._plan_wait
-            self._plan_wait = None
-            if not res.ok or not res.corners:
-                self._active = None
-                self._miss(task, MissReason.NO_PATH, f"no path: {res.reason}")
-                continue
-            self._corners = [*self._plan_prefix, *res.corners]
-            self._start_corner(task)
-
-    def _start_corner(self, task: DefectTask) -> None:
-        if self._corners:
-            c = self._corners[0]
-            self.gen.set_target_belt(task.s0_mm, c)
-
-    def _follow_corners(self) -> None:
-        task = self._active
-        if task is None:
-            return
-        # Give up if the goal can no longer be treated inside the window.
-        x_goal = task.frame.x_to_machine(task.goal.goal_mm[0], self.belt.predicted())
-        left_s = (self.window.end_mm - x_goal) / max(self.belt.v_mm_s, 1e-6)
-        if left_s < task.treat_s:
-            self._corners = []
-            self._active = None
-            self._miss(
-                task,
-                MissReason.APPROACH_TOO_SLOW,
-                "approach too slow: the window ends before the treatment would",
-            )
-            return
-        if self._corners and self.gen.finished:
-            self._corners.pop(0)
-            self._start_corner(task)
-        elif len(self._corners) > 1 and self._corner_out_of_travel(task):
-            # A corner the X travel cannot reach any more (the retreat point of an
-            # object leaving the window): go on to the next one, which is near the
-            # target object.
-            self._corners.pop(0)
-            self._start_corner(task)
-
-    def _corner_out_of_travel(self, task: DefectTask) -> bool:
-        c = self._corners[0]
-        x_m = task.frame.x_to_machine(c[0], self.belt.predicted())
-        return (
-            x_m > self.limits.max_mm[0] - CORNER_EDGE_MM
-            or x_m < self.limits.min_mm[0] + CORNER_EDGE_MM
-        )
-
     # ------------------------------------------------------------------ process
 
     def _enter_process(self, task: DefectTask) -> None:
-        rcp = self.recipes[task.recipe]
-        kind = task.goal.treatment
-        tr = _Treatment(task, kind)
-        if kind is Treatment.WATER_JET:
-            wj = rcp.treatment.water_jet
-            tr.program = water_jet_program(
-                task.goal.radius_mm + wj.coverage_margin_mm,
-                wj.pitch_mm,
-                wj.feed_mm_s,
-                self.period_s,
-            )
-        else:
-            m = rcp.treatment.mill
-            tr.program = mill_program(
-                task.goal.approach_dir,
-                rcp.treatment.l_offset_mm,
-                m.depth_mm,
-                m.feed_mm_s,
-                m.dwell_s,
-            )
+        tr = start_treatment(task, self.recipes[task.recipe], self.period_s)
         self._treat = tr
-        self._emit(EventKind.TREATMENT_STARTED, str(kind), task.object_id, task.goal.defect_id)
+        self._emit(EventKind.TREATMENT_STARTED, str(tr.kind), task.object_id, task.goal.defect_id)
 
     def _process(self) -> None:
         tr = self._treat
         if tr is None:
-            if self._active is not None:
-                self._enter_process(self._active)
+            active = self.approach.active
+            if active is not None:
+                self._enter_process(active)
                 tr = self._treat
             if tr is None:
                 return
@@ -1575,64 +1213,24 @@ class CellController:
             out.water_jet = False
             out.spindle = False
             self._treat = None
-            self._active = None
-            self._miss(task, MissReason.WINDOW_ENDED, "window ended during treatment")
+            self.approach.active = None
+            self.intake.miss(task, MissReason.WINDOW_ENDED, "window ended during treatment")
             p, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
             self.gen.set_target_belt(task.s0_mm, (p[0], p[1], max(p[2], g[2])))
             return
-        if tr.kind is Treatment.WATER_JET:
-            prog = tr.program
-            n = len(prog.offsets)
-            if tr.step < n:
-                off = prog.offsets[tr.step]
-                vel = prog.velocities[tr.step]
-                tr.point = (g[0] + off[0], g[1] + off[1], g[2] + off[2])
-                tr.point_velocity = vel
-                out.water_jet = True
-                tr.step += 1
-            else:
-                out.water_jet = False
-                self._finish_treatment(tr)
-        else:
-            prog = tr.program
-            out.spindle = True
-            if tr.phase == 0:
-                self.gen.set_target_belt(
-                    task.s0_mm,
-                    (
-                        g[0] + prog.plunge_offset[0],
-                        g[1] + prog.plunge_offset[1],
-                        g[2] + prog.plunge_offset[2],
-                    ),
-                    velocity_cap=prog.feed_cap,
-                )
-                tr.phase = 1
-            elif tr.phase == 1 and self.gen.finished:
-                tr.phase = 2
-                tr.dwell_left_s = prog.dwell_s
-            elif tr.phase == 2:
-                tr.dwell_left_s -= self.period_s
-                if tr.dwell_left_s <= 0:
-                    self.gen.set_target_belt(task.s0_mm, g)
-                    tr.phase = 3
-            elif tr.phase == 3 and self.gen.finished:
-                out.spindle = False
-                self._finish_treatment(tr)
+        if advance_treatment(tr, self.gen, out, self.period_s):
+            self._finish_treatment(tr)
 
-    def _finish_treatment(self, tr: _Treatment) -> None:
+    def _finish_treatment(self, tr: ActiveTreatment) -> None:
         task = tr.task
-        task.status = TaskStatus.TREATED
-        self.counters["treated"] += 1
-        task.reason = ""
-        self._emit_defect(EventKind.DEFECT_TREATED, task)
+        self.intake.treated(task)
         self._treat = None
-        self._active = None
+        self.approach.active = None
         # Back out along the approach line to where the planner can start from, and
         # hold there relative to the object while the next defect is chosen.
-        g, d = task.goal.goal_mm, task.goal.approach_dir
-        retreat = (g[0] - d[0] * PRE_GOAL_MM, g[1] - d[1] * PRE_GOAL_MM, g[2] - d[2] * PRE_GOAL_MM)
+        retreat = retreat_point(task.goal.goal_mm, task.goal.approach_dir)
         self.gen.set_target_belt(task.s0_mm, retreat)
-        self._retreat = (task.s0_mm, retreat)
+        self.approach.retreat = (task.s0_mm, retreat)
 
     # ------------------------------------------------------------------ status
 
@@ -1646,7 +1244,7 @@ class CellController:
             "pending_recipe": self._pending_recipe.name if self._pending_recipe else None,
             "belt_mm_s": self.belt.v_mm_s,
             "objects_in_cell": len(self.objects),
-            "active": list(self._active.key) if self._active else None,
+            "active": list(self.approach.active.key) if self.approach.active else None,
             "counters": dict(self.counters),
             "fault": self.fault_text,
             "pending_defects": sum(t.status is TaskStatus.PENDING for t in self.tasks),

@@ -6,14 +6,16 @@ string (``ev.kind == "defect_missed"``), hashes like it and formats as it, so th
 records codec, the daemon's log table and older readers keep working on strings.
 A missed defect carries a :class:`MissReason`, an uninspected object an
 :class:`UninspectedReason`, in ``reason``; ``text`` says the same for a person, with
-the numbers.
+the numbers. :class:`CellLog` keeps the events until the host drains them, and the
+cell's counters.
 """
 
 from __future__ import annotations
 
 import enum
+from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 
 class EventKind(enum.StrEnum):
@@ -106,3 +108,60 @@ class CellEvent:
     data: tuple[tuple[str, Any], ...] = ()
     reason: Reason | None = None
     """The code of a miss (``defect_missed``) or an ``uninspected`` object."""
+
+
+COUNTERS: tuple[str, ...] = (
+    "objects",
+    "uninspected",
+    "treated",
+    "missed",
+    "ignored",
+    "chatter",
+    "too_close",
+    "lost_scans",
+    "diverted",
+    "trajectory_errors",
+    "setpoints_clamped",
+)
+"""The cell's counters, all from 0."""
+
+
+class BeltPosition(Protocol):
+    @property
+    def s_mm(self) -> float: ...
+
+
+class CellLog:
+    """What the cell did: its events (for the host to drain) and its counters.
+
+    Every event carries the scan time ``t_s`` (set by the cell each scan) and the belt
+    travel at the moment it is emitted.
+    """
+
+    def __init__(self, belt: BeltPosition) -> None:
+        self.events: deque[CellEvent] = deque()
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self.t_s = 0.0
+        self._belt = belt
+
+    def emit(
+        self,
+        kind: EventKind,
+        text: str = "",
+        obj: int = 0,
+        defect: int = -1,
+        reason: Reason | None = None,
+        **data: Any,
+    ) -> None:
+        self.events.append(
+            CellEvent(
+                kind,
+                self.t_s,
+                self._belt.s_mm,
+                obj,
+                defect,
+                text,
+                tuple(sorted(data.items())),
+                reason,
+            )
+        )
