@@ -44,7 +44,6 @@ from controller.cell.events import (
     CellLog,
     EventKind,
     MissReason,
-    Reason,
     UninspectedReason,
 )
 from controller.cell.intake import Intake, ObjectEntry
@@ -408,7 +407,7 @@ class CellController:
 
     def note_recipe_refused(self, name: str, errors: list[str]) -> None:
         """Record a refused recipe change; the running recipe stays."""
-        self._emit(
+        self.log.emit(
             EventKind.RECIPE_REFUSED,
             "\n".join(errors),
             recipe=name,
@@ -417,20 +416,9 @@ class CellController:
 
     # ------------------------------------------------------------------ events
 
-    def _emit(
-        self,
-        kind: EventKind,
-        text: str = "",
-        obj: int = 0,
-        defect: int = -1,
-        reason: Reason | None = None,
-        **data: Any,
-    ) -> None:
-        self.log.emit(kind, text, obj, defect, reason, **data)
-
     def _on_transition(self, log: TransitionLog) -> None:
         self.transitions.append(log)
-        self._emit(EventKind.TRANSITION, f"{log.source} -> {log.target}: {log.reason}")
+        self.log.emit(EventKind.TRANSITION, f"{log.source} -> {log.target}: {log.reason}")
 
     def _on_track(self, ev: TrackEvent, obj: TrackedObject | None, s_mm: float, text: str) -> None:
         if ev is TrackEvent.TRIGGERED and obj is not None:
@@ -439,7 +427,7 @@ class CellController:
             obj.recipe = self.recipe.name
             entry = self.intake.add(obj, self.recipe)
             self.counters["objects"] += 1
-            self._emit(
+            self.log.emit(
                 EventKind.TRIGGERED,
                 text,
                 obj.object_id,
@@ -466,14 +454,14 @@ class CellController:
             else:
                 self.sequencer.add(obj.object_id, obj.s0_mm, obj.s0_counts, obj.recipe)
         elif ev is TrackEvent.LENGTH and obj is not None:
-            self._emit(EventKind.LENGTH, text, obj.object_id, length_mm=obj.length_mm or 0.0)
+            self.log.emit(EventKind.LENGTH, text, obj.object_id, length_mm=obj.length_mm or 0.0)
         elif ev is TrackEvent.CHATTER:
             self.counters["chatter"] += 1
-            self._emit(EventKind.CHATTER, text)
+            self.log.emit(EventKind.CHATTER, text)
         elif ev is TrackEvent.STUCK:
-            self._emit(EventKind.BARRIER_STUCK, text)
+            self.log.emit(EventKind.BARRIER_STUCK, text)
         elif ev is TrackEvent.RELEASED:
-            self._emit(EventKind.BARRIER_RELEASED, text)
+            self.log.emit(EventKind.BARRIER_RELEASED, text)
 
     def _apply_pending_recipe(self, first_object_id: int) -> None:
         r = self._pending_recipe
@@ -485,13 +473,15 @@ class CellController:
         self.recipes[r.name] = r
         self.tracker.set_settings(self._tracking_settings(r))
         self.sequencer.set_settings(self._sequencer_settings(r))
-        self._emit(EventKind.RECIPE_CHANGED, f"{old} -> {r.name}", first_object_id, recipe=r.name)
+        self.log.emit(
+            EventKind.RECIPE_CHANGED, f"{old} -> {r.name}", first_object_id, recipe=r.name
+        )
 
     def _captured(self, rec: CaptureRecord) -> None:
         entry = self.objects.get(rec.object_id)
         if entry is not None:
             entry.captured = True
-        self._emit(
+        self.log.emit(
             EventKind.CAPTURED,
             "",
             rec.object_id,
@@ -806,7 +796,7 @@ class CellController:
         if self._mode_requested is not None and state in (CellState.STOPPED, CellState.IDLE):
             old, self.mode = self.mode, self._mode_requested
             self._mode_requested = None
-            self._emit(EventKind.MODE_CHANGED, f"{old} -> {self.mode}", mode=str(self.mode))
+            self.log.emit(EventKind.MODE_CHANGED, f"{old} -> {self.mode}", mode=str(self.mode))
         return out
 
     # ------------------------------------------------------------------ requests
@@ -859,7 +849,7 @@ class CellController:
                 self._button("start", self.request_start())
 
     def _button(self, name: str, refused: str) -> None:
-        self._emit(
+        self.log.emit(
             EventKind.COMMAND, refused or "accepted", command=name, source="io", ok=not refused
         )
 
@@ -895,7 +885,7 @@ class CellController:
         if limited:
             self.setpoints_limited += 1
             if self.setpoints_limited == 1 or not self.setpoints_limited % 1000:
-                self._emit(
+                self.log.emit(
                     EventKind.SETPOINT_LIMITED,
                     f"setpoint held to the axis limits in {state}",
                     count=self.setpoints_limited,
@@ -923,7 +913,7 @@ class CellController:
         is recorded as missed, never finished blind.
         """
         self.counters["lost_scans"] += lost
-        self._emit(EventKind.CYCLES_LOST, f"{lost} scan(s) did not run", lost=lost)
+        self.log.emit(EventKind.CYCLES_LOST, f"{lost} scan(s) did not run", lost=lost)
         limit = self.cell.cycle.watchdog_sensitivity
         if lost > limit and not self.fault_text and self.sm.state in RUNNING_STATES:
             # Longer than the drives are required to bridge missing SYNCs: where they
@@ -968,7 +958,7 @@ class CellController:
             return
         self.fault_text = text
         self.fault_code = code
-        self._emit(EventKind.FAULT, text, code=code, **data)
+        self.log.emit(EventKind.FAULT, text, code=code, **data)
 
     def _collect_faults(self, inp: CellInputs) -> None:
         # Faults the drives report while the cell resets them are what the reset is
@@ -980,7 +970,7 @@ class CellController:
             if not self.fault_text and not quiet:
                 self.fault_text = str(f)
                 self.fault_code = "field_device"
-            self._emit(EventKind.FAULT, str(f), code="field_device", data_code=f.code)
+            self.log.emit(EventKind.FAULT, str(f), code="field_device", data_code=f.code)
             if f.device == self.cell.belt.encoder:
                 self._belt_position_lost(str(f))
         for text in inp.scheduler_faults:
@@ -1026,7 +1016,7 @@ class CellController:
             if not self.fault_text:
                 cause = "e-stop chain open" if not self._inp.estop_ok else self._abort_requested
                 self._set_fault("estop" if not self._inp.estop_ok else "abort", cause)
-            self._emit(
+            self.log.emit(
                 EventKind.ABORT, self.fault_text, code=self.fault_code, estop=not self._inp.estop_ok
             )
         if state in (CellState.RESETTING, CellState.CLEARING, CellState.STARTING):
@@ -1182,7 +1172,7 @@ class CellController:
         every thousandth."""
         n = self.counters["trajectory_errors"] = self.counters["trajectory_errors"] + 1
         if n == 1 or not n % 1000:
-            self._emit(
+            self.log.emit(
                 EventKind.TRAJECTORY_ERROR,
                 self.gen.error or "no trajectory to the target",
                 count=n,
@@ -1193,7 +1183,9 @@ class CellController:
     def _enter_process(self, task: DefectTask) -> None:
         tr = start_treatment(task, self.recipes[task.recipe], self.period_s)
         self._treat = tr
-        self._emit(EventKind.TREATMENT_STARTED, str(tr.kind), task.object_id, task.goal.defect_id)
+        self.log.emit(
+            EventKind.TREATMENT_STARTED, str(tr.kind), task.object_id, task.goal.defect_id
+        )
 
     def _process(self) -> None:
         tr = self._treat

@@ -110,22 +110,6 @@ class CellEvent:
     """The code of a miss (``defect_missed``) or an ``uninspected`` object."""
 
 
-COUNTERS: tuple[str, ...] = (
-    "objects",
-    "uninspected",
-    "treated",
-    "missed",
-    "ignored",
-    "chatter",
-    "too_close",
-    "lost_scans",
-    "diverted",
-    "trajectory_errors",
-    "setpoints_clamped",
-)
-"""The cell's counters, all from 0."""
-
-
 class BeltPosition(Protocol):
     @property
     def s_mm(self) -> float: ...
@@ -140,7 +124,20 @@ class CellLog:
 
     def __init__(self, belt: BeltPosition) -> None:
         self.events: deque[CellEvent] = deque()
-        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self.counters: dict[str, int] = {
+            "objects": 0,
+            "uninspected": 0,
+            "treated": 0,
+            "missed": 0,
+            "ignored": 0,
+            "chatter": 0,
+            "too_close": 0,
+            "lost_scans": 0,
+            "diverted": 0,
+            "trajectory_errors": 0,
+            "setpoints_clamped": 0,
+        }
+        """The cell's counters (the status carries those ``STATUS_COUNTERS`` names)."""
         self.t_s = 0.0
         self._belt = belt
 
