@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.cell.controller import CellController, CellEvent
+from controller.cell.controller import CellController
+from controller.cell.events import CellEvent, EventKind, MissReason
 from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
 from controller.cell.planner_service import InlinePlanService
 from controller.cell.sequencer import CaptureRecord
@@ -55,6 +56,7 @@ from drivers import native
 from drivers.bus import TraceRecorder
 from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
+from drivers.units import NS_PER_S
 from harness.oracle import OracleVision
 from harness.scoring import (
     CycleLog,
@@ -68,7 +70,6 @@ from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.plant import ExposureEvent, SimPlant
 from sim_hw.truth import exposure_near
 
-NS_PER_S = 1_000_000_000
 HOUSEKEEPING_PRIORITY = 5
 SCAN_PRIORITY = 30
 PLANT_PRIORITY = 31
@@ -77,6 +78,8 @@ TAIL_MM = 150.0  # run on until the last object is this far past the window end
 MAX_SIM_S_PER_OBJECT = 6.0
 STUCK_STATES = frozenset({CellState.ABORTED})
 STUCK_STOP_S = 3.0
+UNTREATABLE = frozenset({MissReason.INFEASIBLE, MissReason.LEFT_WINDOW, MissReason.OBJECT_LEFT})
+"""Misses that no tool could have avoided: not counted as feasible defects."""
 
 
 class Operator:
@@ -157,18 +160,7 @@ class PipelineVision:
 
         calib_path = cell.resolve(cell.cameras.calibration_file)
         self.rig = CameraRig.from_calibration(calib_path)
-        v = recipe.vision
-        settings = VisionSettings(
-            classifier=v.classifier.value,
-            model_file=v.model_file,
-            model_sha256=v.model_sha256,
-            min_defect_diameter_mm=v.min_defect_diameter_mm,
-            max_object_height_mm=v.max_object_height_mm,
-            max_object_length_mm=recipe.product_size.length_mm[1] + 20.0,
-            l_offset_mm=recipe.treatment.l_offset_mm,
-            voxel_mm=recipe.planning.voxel_mm,
-            treatments={k: str(dc.treatment) for k, dc in recipe.defects.items()},
-        )
+        settings = VisionSettings.from_recipe(recipe)
         self.pipeline = VisionPipeline(Calibration.load(calib_path), settings)
         self.plant = plant
         self.cell = cell
@@ -223,8 +215,8 @@ class PipelineVision:
                 idx = int(truth["object_index"])
                 self.matched[rec.object_id] = idx
                 placed = self.plant.placed[idx]
-                self.shifts[rec.object_id] = (pat.belt_travel_mm - placed.d_mm) - (
-                    rec.pattern.s_mm - rec.s0_mm
+                self.shifts[rec.object_id] = (pat.belt_travel_mm - placed.d_mm) - rec.frame.travel(
+                    rec.pattern.s_mm
                 )
                 bundle: Any = render_capture(
                     self.plant, self.rig, pat, led, relief, idx, self.seed, rec.recipe
@@ -383,7 +375,8 @@ class LockstepRun:
 
     # ------------------------------------------------------------------ tasks
 
-    def _t_s(self, now_ns: int) -> float:
+    def time_s(self, now_ns: int) -> float:
+        """Seconds of the run at virtual time ``now_ns`` (0 at the start of production)."""
         return (now_ns - self._t0_ns) / NS_PER_S
 
     def _plant_task(self, ctx: TaskContext) -> None:
@@ -416,15 +409,14 @@ class LockstepRun:
 
     def _probe(self, t_s: float) -> None:
         c = self.ctrl
-        tr = c._treat
-        if tr is None:
+        task = c.active_treatment
+        if task is None:
             return
-        task = tr.task
         key = task.key
         trace = self.treatments.get(key)
         if trace is None:
             g = task.goal
-            kind = "water_jet" if tr.kind is Treatment.WATER_JET else "mill"
+            kind = "water_jet" if g.treatment is Treatment.WATER_JET else "mill"
             trace = TreatmentTrace(
                 task.object_id,
                 g.defect_id,
@@ -438,13 +430,13 @@ class LockstepRun:
             self.treatments[key] = trace
         pos = c.gen.position
         pred = c.belt.predicted()
-        cmd_b = (pos[0] - (pred - task.s0_mm), pos[1], pos[2])
+        cmd_b = task.frame.to_belt(pos, pred)
         surf = task.goal.surface_mm
         trace.cmd_t.append(t_s)
         trace.cmd_offset.append((cmd_b[0] - surf[0], cmd_b[1] - surf[1], cmd_b[2] - surf[2]))
 
     def _housekeeping(self, ctx: TaskContext) -> None:
-        self.oracle.process(self._t_s(ctx.now_ns))
+        self.oracle.process(self.time_s(ctx.now_ns))
         self._drain_events()
         if self._gc_controlled:
             rtsetup.collect_garbage(0)
@@ -453,7 +445,7 @@ class LockstepRun:
         evs = list(self.ctrl.events)
         self.ctrl.events.clear()
         for ev in evs:
-            if ev.kind == "defect_treated":
+            if ev.kind == EventKind.DEFECT_TREATED:
                 tr = self.treatments.get((ev.object_id, ev.defect_id))
                 if tr is not None:
                     tr.t_end = ev.t_s
@@ -463,7 +455,8 @@ class LockstepRun:
 
     # ------------------------------------------------------------------ run
 
-    def _wait(self, seconds: float) -> None:
+    def wait(self, seconds: float) -> None:
+        """Let the plant run on for ``seconds`` of virtual time, the scheduler still."""
         steps = max(1, math.ceil(seconds * NS_PER_S / self.period_ns))
         for _ in range(steps):
             self.clock.advance(self.period_ns)
@@ -485,7 +478,7 @@ class LockstepRun:
     def _run(self) -> RunResult:
         wall0 = time.perf_counter()
         self.plant.step(0)
-        report_start = self.master.start_up(self.clock.now_ns, self._wait)
+        report_start = self.master.start_up(self.clock.now_ns, self.wait)
         startup_s = (self.clock.now_ns() - BOOT_DELAY_NS) / NS_PER_S
         self._t0_ns = self.clock.now_ns()
         if self.trace is not None:
@@ -521,7 +514,7 @@ class LockstepRun:
         self._drain_events()
         if self.progress is not None:
             self.progress(1.0)
-        sim_s = self._t_s(self.clock.now_ns())
+        sim_s = self.time_s(self.clock.now_ns())
         if self.trace is not None:
             self.trace.close()
         if self.writer is not None:
@@ -626,11 +619,11 @@ class LockstepRun:
         missed = 0
         infeasible = 0
         for ev in self.events:
-            if ev.kind == "defect_missed":
+            if ev.kind == EventKind.DEFECT_MISSED:
                 missed += 1
-                reason = ev.text.split(":")[0]
+                reason = str(ev.reason)
                 missed_reasons[reason] = missed_reasons.get(reason, 0) + 1
-                if reason.startswith(("infeasible", "left the window", "object left the window")):
+                if ev.reason in UNTREATABLE:
                     infeasible += 1
         feasible = max(true_treatable - infeasible, 0)
         all_err = np.concatenate(errors) if errors else np.zeros(0)
@@ -666,6 +659,12 @@ class LockstepRun:
                 "removed_of_treated_pct": round(100.0 * removed / c["treated"], 3)
                 if c["treated"]
                 else None,
+            },
+            # Scans the generator had no Ruckig trajectory, and setpoints it clamped to
+            # the software limits (both 0 in a healthy run).
+            "motion": {
+                "trajectory_errors": c["trajectory_errors"],
+                "setpoints_clamped": c["setpoints_clamped"],
             },
             "tracking_error_mm": {
                 "samples": int(all_err.size),

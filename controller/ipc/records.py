@@ -493,6 +493,7 @@ EVENT_KINDS: Final[tuple[str, ...]] = (
     "command",
     "mode_changed",
     "setpoint_limited",
+    "trajectory_error",
 )
 """Event kind codes (the index; append-only). Code 0, ``other``: a kind not in the
 table travels as ``"kind: text"`` in the text and decodes back to ``kind``."""

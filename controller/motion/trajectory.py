@@ -33,6 +33,8 @@ from ruckig import (
     Trajectory,
 )
 
+from controller.frames import BeltFrame
+
 AXES = 3
 X = 0
 RETRY_ACCEL_SCALE = 1.05
@@ -108,8 +110,11 @@ class TrajectoryGenerator:
         """Height (M) above every object, where the tool waits when held at the edge."""
         self.finished = True
         self.clamped = False
+        """This scan's setpoint was clamped to the software limits."""
         self.error = ""
+        """The last Ruckig error text (empty after a scan without one)."""
         self.errors = 0
+        """Scans without a position trajectory (Ruckig failed; brought to rest instead)."""
         self._last_pred = 0.0
         self._last_vb = 0.0
 
@@ -137,25 +142,9 @@ class TrajectoryGenerator:
         p = list(self.position)
         v = list(self.velocity)
         if frame is Frame.BELT:
-            p[X] -= self._last_pred - s0
+            p[X] = BeltFrame(s0).x_to_belt(p[X], self._last_pred)
             v[X] -= self._last_vb
         return p, v
-
-    def resume_after_gap(self, lost: int, belt: BeltEstimate) -> None:
-        """Go on after ``lost`` scans that sent no SYNC and no setpoint, from where the
-        drives are: a CSP drive that misses SYNCs extrapolates its last setpoint step
-        (sim_hw's drives do for up to 10), so each axis is ``lost`` periods further along
-        at its last velocity (M); acceleration zero. The next step re-plans to the target
-        from that state within the limits (in a belt frame the conversion uses the belt
-        as it is now), so the setpoint that follows steps no further than the axis's
-        velocity covers since the last one sent."""
-        dt = lost * self.period_s
-        self.position = [self.position[k] + self.velocity[k] * dt for k in range(AXES)]
-        self.acceleration = [0.0, 0.0, 0.0]
-        self._last_pred = belt.predicted()
-        self._last_vb = belt.v_mm_s
-        if self.velocity != _ZERO_LIST:
-            self.finished = False
 
     def brake(self) -> None:
         """Come to rest in M as fast as the limits allow (a controlled stop)."""
@@ -237,7 +226,7 @@ class TrajectoryGenerator:
             p = list(self.position)
             v = list(self.velocity)
             if frame is Frame.BELT:
-                p[X] -= self._last_pred - s0
+                p[X] = BeltFrame(s0).x_to_belt(p[X], self._last_pred)
                 v[X] -= self._last_vb
             a = list(self.acceleration)
         else:
@@ -375,8 +364,7 @@ class TrajectoryGenerator:
         becomes that object's; the next Ruckig target starts from this state.
         """
         pred = belt.predicted()
-        offset = pred - s0_mm
-        p = [position_b[0] + offset, position_b[1], position_b[2]]
+        p = list(BeltFrame(s0_mm).to_machine(position_b, pred))
         v = [velocity_b[0] + belt.v_mm_s, velocity_b[1], velocity_b[2]]
         a = [(v[i] - self.velocity[i]) / self.period_s for i in range(AXES)]
         self.frame = Frame.BELT
@@ -398,7 +386,7 @@ class TrajectoryGenerator:
         target = list(self.target)
         vel = list(self.target_velocity)
         if self.frame is Frame.BELT:
-            offset = predicted - self.frame_s0
+            offset = BeltFrame(self.frame_s0).travel(predicted)
             # Keep the stopping distance at the present machine speed in hand too, so
             # the tool can brake before the software limit instead of being clamped.
             v = self.velocity[X]
@@ -485,7 +473,7 @@ class TrajectoryGenerator:
                 a = [0.0, 0.0, 0.0]
             self.finished = False
         if self.frame is Frame.BELT:
-            p[X] += pred - self.frame_s0
+            p[X] = BeltFrame(self.frame_s0).x_to_machine(p[X], pred)
             v[X] += belt.v_mm_s
         return self._commit(p, v, a, belt, pred)
 

@@ -79,10 +79,10 @@ from controller.ops.records import EventRecord, RecordsError, RecordWriter
 from controller.ops.records_bridge import RecordsBridge
 from controller.ops.scan_process import AXES, MODE_CODE, ScanSpec, scan_main
 from controller.ops.snapshot import SnapshotBox
+from drivers.units import NS_PER_S
 
 log = logging.getLogger("controller.daemon")
 
-NS_PER_S: Final = 1_000_000_000
 EVENT_LOG_LEVELS: dict[str, int] = {
     "transition": logging.INFO,
     "recipe_changed": logging.INFO,

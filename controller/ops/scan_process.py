@@ -63,10 +63,10 @@ from controller.runtime.clock import MonotonicClock
 from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec
 from drivers.bus import BusOpenError, TraceRecorder, open_bus
 from drivers.canopen.master import CellMaster, StartupError
+from drivers.units import NS_PER_S
 
 log = logging.getLogger("controller.scan")
 
-NS_PER_S: Final = 1_000_000_000
 SCAN_PRIORITY: Final = 31
 HOUSEKEEPING_PRIORITY: Final = 5
 HISTORY: Final = 1000

@@ -74,10 +74,8 @@ from controller.runtime.specs import SchedulerConfig as SchedulerConfig
 from controller.runtime.specs import TaskSpec as TaskSpec
 from controller.runtime.specs import check_task
 from controller.runtime.stats import TaskStats
+from drivers.units import NS_PER_MS, NS_PER_S, NS_PER_US
 
-NS_PER_US = 1_000
-NS_PER_MS = 1_000_000
-NS_PER_S = 1_000_000_000
 US_PER_S = 1_000_000
 
 SLOW_GUARD_US = 100
@@ -323,6 +321,20 @@ class Scheduler:
         self._runners.append(runner)
         # Stable sort: equal priorities keep the order they were added in.
         self._ordered = sorted(self._runners, key=lambda r: -r.priority)
+
+    def replace_body(self, name: str, body: TaskBody) -> TaskBody:
+        """Run ``body`` as task ``name`` from its next release on; returns the body it
+        replaces (a wrapper may call it). For test rigs and fault injection.
+
+        Raises:
+            KeyError: no such task.
+        """
+        for r in self._runners:
+            if r.name == name:
+                old = r.body
+                r.body = body
+                return old
+        raise KeyError(name)
 
     @property
     def tasks(self) -> tuple[TaskSpec, ...]:

@@ -365,7 +365,7 @@ def test_nothing_moves_until_start_and_a_restart_after_sigterm_comes_up_clean(
     time.sleep(2.0)
     _still(sim_sock)
     assert d2.status()["state"] == "STOPPED"
-    assert not d2.events("fault"), d2.events("fault")
+    assert not d2.events("fault"), [e.get("text") for e in d2.events("fault")]
     assert request(d2.sock, {"cmd": "reset"}, timeout_s=2.0)["ok"] is True
     st = d2.status_when(lambda s: s.get("state") == "IDLE", 5.0)
     assert st["state"] == "IDLE", st
