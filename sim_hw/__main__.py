@@ -3,19 +3,22 @@
     python -m sim_hw --cell config/cell.yaml \\
         [--bus-interface udp_multicast --bus-channel 239.74.163.2] \\
         [--objects N --seed S] [--third-party-eds] [--control /tmp/sim.sock] \\
-        [--omit-node NAME ...]
+        [--omit-node NAME ...] [--cameras sim --camera-socket DIR [--camera-workers N]]
 
 ``--third-party-eds`` makes every axis drive load ``../shared/data/eds/cia402_drive.eds``
 (relative to the project root) instead of ``config/eds/sim_axis.eds``. ``--control``
 serves fault injection (see :mod:`sim_hw.control`). ``--omit-node NAME`` (repeatable)
 leaves node NAME of the cell out, so another device (e.g. a third-party drive or its
-simulator) can take its place on the bus. SIGTERM/SIGINT stop it cleanly.
+simulator) can take its place on the bus. ``--cameras sim`` serves the rig's cameras
+on Unix sockets in ``--camera-socket DIR`` (see :mod:`sim_hw.camserver`), rendering
+ahead in ``--camera-workers`` processes. SIGTERM/SIGINT stop it cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import json
 import os
 import signal
 import sys
@@ -85,7 +88,44 @@ def main(argv: list[str] | None = None) -> int:
         "--camera-dir", help="write one file per camera exposure here (ground truth, oracle mode)"
     )
     p.add_argument("--gap-mm", type=float, nargs=2, default=DEFAULT_GAP_MM, metavar=("MIN", "MAX"))
+    p.add_argument(
+        "--cameras",
+        choices=("none", "sim"),
+        default="none",
+        help="sim: serve the rig's cameras (rendered images) on --camera-socket",
+    )
+    p.add_argument("--camera-socket", metavar="DIR", help="folder of the camera sockets camN.sock")
+    p.add_argument("--camera-workers", type=int, default=2, metavar="N", help="render processes")
+    p.add_argument(
+        "--camera-tolerance-counts",
+        type=int,
+        default=50,
+        metavar="C",
+        help="deliver the image rendered ahead if the trigger came within C encoder counts"
+        " of its predicted position, else render again (0: always exact)",
+    )
+    p.add_argument(
+        "--camera-lookahead-s",
+        type=float,
+        default=1.5,
+        metavar="S",
+        help="render an object when it is this long (at the belt speed) from the cameras",
+    )
+    p.add_argument(
+        "--camera-trigger-offset-mm",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="the recipe's cameras.trigger_offset_mm (where the first exposure is expected)",
+    )
+    p.add_argument("--camera-recipe", default="potato", help="recipe name (the skin palette)")
     args = p.parse_args(argv)
+    if args.cameras == "sim" and not args.camera_socket:
+        print("sim_hw: --cameras sim needs --camera-socket DIR", file=sys.stderr)
+        return 2
+    if args.camera_workers < 1 or args.camera_tolerance_counts < 0:
+        print("sim_hw: --camera-workers >= 1 and --camera-tolerance-counts >= 0", file=sys.stderr)
+        return 2
     try:
         cell = with_bus(load_machine(args.cell), args.bus_interface, args.bus_channel)
     except (MachineFileError, ValueError) as exc:
@@ -140,6 +180,27 @@ def main(argv: list[str] | None = None) -> int:
         from sim_hw.cameras import TruthCameraWriter
 
         TruthCameraWriter(plant, args.camera_dir, cell.layout.camera_x_mm)
+    cameras = None
+    if args.cameras == "sim":
+        from sim_hw.camserver import serve_cameras
+
+        calibration = cell.resolve(cell.cameras.calibration_file)
+        try:
+            cameras = serve_cameras(
+                plant,
+                args.camera_socket,
+                calibration=str(calibration),
+                workers=args.camera_workers,
+                seed=args.seed,
+                recipe=args.camera_recipe,
+                trigger_offset_mm=args.camera_trigger_offset_mm,
+                tolerance_counts=args.camera_tolerance_counts,
+                lookahead_s=args.camera_lookahead_s,
+            )
+        except OSError as exc:
+            print(f"sim_hw: --camera-socket {args.camera_socket}: {exc}", file=sys.stderr)
+            bus.shutdown()
+            return 2
     omitted = f" (omitted: {', '.join(sorted(plant.omitted))})" if plant.omitted else ""
     print(
         f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}{omitted}",
@@ -156,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if control is not None:
             control.close()
+        if cameras is not None:
+            cameras.close()
+            print(f"sim_hw: cameras {json.dumps(cameras.summary())}", flush=True)
         bus.shutdown()
     return 0
 

@@ -15,6 +15,7 @@ import json
 import os
 from pathlib import Path
 
+from sim_hw.objects import TuberSpec
 from sim_hw.plant import ExposureEvent, SimPlant
 from sim_hw.truth import truth_in_view
 
@@ -71,27 +72,66 @@ def render_capture(
     encoder counts it latched and predicted), as a real frame grabber's images
     carry no belt position. Returns the :class:`drivers.cameras.bundle.CaptureBundle`.
     """
+    placed = plant.placed[object_index]
+    cpm = plant.cell.belt.encoder_counts_per_mm
+    return render_object(
+        placed.spec,
+        object_index,
+        lead_counts(pattern.belt_travel_mm, placed.d_mm, cpm),
+        lead_counts(led.belt_travel_mm, placed.d_mm, cpm),
+        None if relief is None else lead_counts(relief.belt_travel_mm, placed.d_mm, cpm),
+        cpm,
+        rig,
+        seed,
+        beam_height_mm=plant.cell.layout.light_barrier_height_mm,
+        velocity_mm_s=max(plant.belt_velocity_mm_s, 1.0),
+        pattern_t_s=pattern.t_ns / 1e9,
+        recipe=recipe,
+    )
+
+
+def lead_counts(belt_travel_mm: float, d_mm: float, counts_per_mm: float) -> int:
+    """Encoder counts of belt travel from an object's light-barrier instant (``d_mm``)
+    to ``belt_travel_mm``: the position the renderer draws the object at."""
+    return round((belt_travel_mm - d_mm) * counts_per_mm)
+
+
+def render_object(
+    spec: TuberSpec,
+    object_index: int,
+    pattern_counts: int,
+    led_counts: int,
+    relief_counts: int | None,
+    counts_per_mm: float,
+    rig: object,
+    seed: int,
+    *,
+    beam_height_mm: float,
+    velocity_mm_s: float = 500.0,
+    pattern_t_s: float = 0.0,
+    recipe: str = "potato",
+) -> object:
+    """The bundle of object ``object_index`` with its exposures at these counts of
+    belt travel since its light-barrier instant (:func:`lead_counts`): what
+    :func:`render_capture` renders, and sim_hw's camera workers too (the images
+    depend on the counts, the object, ``seed`` and the recipe's palette only;
+    ``velocity_mm_s`` and ``pattern_t_s`` go into the meta)."""
     import numpy as np
 
     from sim_hw.scene.render import render_bundle
 
-    placed = plant.placed[object_index]
-    cpm = plant.cell.belt.encoder_counts_per_mm
-    lead_pattern = pattern.belt_travel_mm - placed.d_mm
-    lead_led = led.belt_travel_mm - placed.d_mm
-    relief_counts = None if relief is None else round((relief.belt_travel_mm - placed.d_mm) * cpm)
     bundle, _gt = render_bundle(
-        placed.spec,
+        spec,
         object_index,
         0,
-        round(lead_pattern * cpm),
-        round(lead_led * cpm),
-        cpm,
+        pattern_counts,
+        led_counts,
+        counts_per_mm,
         rig,  # type: ignore[arg-type]
         np.random.default_rng(seed * 100_003 + object_index),
-        beam_height_mm=plant.cell.layout.light_barrier_height_mm,
-        velocity_mm_s=max(plant.belt_velocity_mm_s, 1.0),
-        pattern_t_s=pattern.t_ns / 1e9,
+        beam_height_mm=beam_height_mm,
+        velocity_mm_s=velocity_mm_s,
+        pattern_t_s=pattern_t_s,
         recipe=recipe,
         relief_counts=relief_counts,
     )

@@ -129,6 +129,8 @@ class Layout:
 @dataclass(frozen=True)
 class Cameras:
     trigger_delay_us: int = 200
+    calibration_file: str = "config/calibration/sim_rig.yaml"
+    """The rig's cameras (relative to the cell file's project root, as :meth:`resolve`)."""
 
 
 @dataclass(frozen=True)
