@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--camera-lookahead-s",
         type=float,
-        default=1.5,
+        default=3.0,
         metavar="S",
         help="render an object when it is this long (at the belt speed) from the cameras",
     )

@@ -9,7 +9,8 @@ pattern, LED and relief exposures at the predicted belt positions:
 
 * pattern: ``camera_x_mm + trigger_offset_mm`` past the object's light-barrier
   instant, plus the bias the triggers of earlier objects showed (the controller
-  latches and fires on its scan grid, so a trigger comes up to a scan late);
+  latches the barrier and fires on its scan grid, so a trigger comes late by about
+  half a 2 ms scan twice: ``initial_lag_s`` of belt travel until triggers were seen);
 * LED and relief: one frame interval (the belt's travel in ``frame_interval_s``)
   after the previous exposure, or, once objects were imaged, the median spacing
   their triggers showed (the controller fires on the scan nearest to the interval).
@@ -24,8 +25,10 @@ later exposures moved by the same difference, as they follow on the same scan gr
 with ``tolerance_counts=0`` every frame is exactly what :func:`render_capture` gives
 for the same counts. :attr:`ExposureRenderer.stats` counts hits and re-renders.
 
-Workers run at the lowest priority (``SCHED_OTHER``, nice 19, whatever the parent's
-real-time policy) so that they never delay the plant or the controller.
+Workers run under ``SCHED_OTHER`` whatever the parent's real-time policy, so that
+they never preempt a plant or controller that runs under ``SCHED_FIFO``; at nice 0,
+because a render pool starved by other load (nice 19 gets ~1.5 % of a busy core)
+falls behind the belt.
 """
 
 from __future__ import annotations
@@ -52,7 +55,7 @@ Images = tuple[NDArray[np.uint8], ...]
 KINDS: Final = ("pattern", "led", "relief")
 LEARN_OBJECTS: Final = 8
 """Prediction biases are the median over this many of the last objects."""
-WORKER_NICE: Final = 19
+WORKER_NICE: Final = 0
 MIN_VELOCITY_MM_S: Final = 1.0
 
 
@@ -213,7 +216,8 @@ class ExposureRenderer:
         recipe: str = "potato",
         trigger_offset_mm: float = 0.0,
         frame_interval_s: float = 1.0 / 49.0,
-        lookahead_s: float = 1.5,
+        initial_lag_s: float = 0.001,
+        lookahead_s: float = 3.0,
         tolerance_counts: int = 50,
         image_size: tuple[int, int] = (752, 582),
         camera_count: int = 4,
@@ -232,6 +236,7 @@ class ExposureRenderer:
         self.beam_height_mm = plant.cell.layout.light_barrier_height_mm
         self.nominal_counts = round((plant.cell.layout.camera_x_mm + trigger_offset_mm) * self.cpm)
         self.frame_interval_s = frame_interval_s
+        self.initial_lag_s = initial_lag_s
         self.lookahead_s = lookahead_s
         self.tolerance_counts = tolerance_counts
         self.image_size = image_size
@@ -285,9 +290,19 @@ class ExposureRenderer:
         return None
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+        """Stop the workers (those rendering are terminated) within a bounded time."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            with contextlib.suppress(OSError, ValueError):
+                proc.terminate()
+        for proc in procs:
+            with contextlib.suppress(OSError, ValueError, AssertionError):
+                proc.join(timeout=2.0)
+        pool.shutdown(wait=True)
 
     # -- prediction -------------------------------------------------------------------------
 
@@ -297,7 +312,8 @@ class ExposureRenderer:
     def predicted(self, velocity_mm_s: float) -> tuple[int, int, int]:
         """Lead counts of the next object's three exposures as predicted now."""
         step = round(max(velocity_mm_s, 0.0) * self.frame_interval_s * self.cpm)
-        p = self.nominal_counts + self._median(self._bias, 0)
+        lag = round(max(velocity_mm_s, 0.0) * self.initial_lag_s * self.cpm)
+        p = self.nominal_counts + self._median(self._bias, lag)
         led = p + self._median(self._spacing["led"], step)
         return p, led, led + self._median(self._spacing["relief"], step)
 

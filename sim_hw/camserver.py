@@ -475,7 +475,7 @@ def serve_cameras(
     recipe: str = "potato",
     trigger_offset_mm: float = 0.0,
     tolerance_counts: int = 50,
-    lookahead_s: float = 1.5,
+    lookahead_s: float = 3.0,
 ) -> SimCameraServer:
     """Start the rig's cameras on ``socket_dir`` with a pool of ``workers`` renderers."""
     from sim_hw.scene.rig import CameraRig

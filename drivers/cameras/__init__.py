@@ -4,6 +4,8 @@ the contracts of the camera devices: the camera model and calibration file
 
 ``aravis`` (:mod:`drivers.cameras.aravis`): GigE Vision / USB3 Vision through Aravis,
 imported only when used (it needs PyGObject and Aravis's introspection data).
+``sim`` (:mod:`drivers.cameras.simcam`): sim_hw's cameras over a Unix socket
+(wire format: :mod:`drivers.cameras.simlink`).
 """
 
 from drivers.cameras.interface import (
