@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from controller.cell.controller import FAULT_CODES
+from controller.cell.events import CellEvent, EventKind
 from controller.cell.sequencer import CaptureRecord, Exposure
 from controller.cell.statemachine import UnitMode
 from controller.configuration.cell import BusInterface, CellConfig, load_cell, with_bus
@@ -229,22 +230,10 @@ def _capture_record(c: rec.CaptureRequest) -> CaptureRecord:
     )
 
 
-@dataclass(frozen=True)
-class _Event:
-    """A cell event made here (a refused recipe change), for the records bridge."""
-
-    kind: str
-    t_s: float
-    s_mm: float
-    object_id: int = 0
-    defect_id: int = -1
-    text: str = ""
-    data: tuple[tuple[str, Any], ...] = ()
-
-
-def _refused_event(name: str, errors: list[str], current: str) -> _Event:
-    return _Event(
-        "recipe_refused",
+def _refused_event(name: str, errors: list[str], current: str) -> CellEvent:
+    """A refused recipe change as a cell event, for the records bridge."""
+    return CellEvent(
+        EventKind.RECIPE_REFUSED,
         0.0,
         0.0,
         text="\n".join(errors),
