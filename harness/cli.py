@@ -28,6 +28,7 @@ HARNESS_COMMANDS: tuple[Command, ...] = (
     (("bench", "vision"), "harness.bench.vision", "vision accuracy and latency, SVM vs KNN"),
     (("bench", "soak"), "harness.bench.soak", "real-time soak with injected faults"),
     (("bench", "flood"), "harness.bench.flood", "the scan under floods of the operations side"),
+    (("bench", "hog"), "harness.bench.hog", "lost scans provoked; no setpoint step too large"),
     (
         ("bench", "lockstep"),
         "harness.bench.lockstep",

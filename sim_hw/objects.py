@@ -51,6 +51,11 @@ class DefectSpec:
     radius_mm: float
     height_mm: float = 0.0
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # Pickled by its constructor: the compiled build's frozen dataclasses cannot
+        # be restored field by field (the camera renderer's workers get specs).
+        return (DefectSpec, (self.defect_class, self.direction, self.radius_mm, self.height_mm))
+
 
 @dataclass(frozen=True)
 class TuberSpec:
@@ -79,6 +84,23 @@ class TuberSpec:
     _cache: dict[Any, Any] = field(
         default_factory=dict, init=False, repr=False, compare=False, hash=False
     )
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # Pickled by its constructor (see DefectSpec.__reduce__); the cache is rebuilt.
+        return (
+            TuberSpec,
+            (
+                self.object_index,
+                self.semi_axes_mm,
+                self.deform,
+                self.yaw_deg,
+                self.y_mm,
+                self.gap_before_mm,
+                self.defects,
+                self.texture_seed,
+            ),
+        )
+
     """The dense surface samplings below, computed once per object (see there)."""
 
     # --- geometry in the body frame -------------------------------------------------

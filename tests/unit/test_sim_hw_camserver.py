@@ -208,3 +208,20 @@ def test_server_gone_is_a_clear_disconnect(tmp_path: Path) -> None:
         cam.wait_frame(5.0)
     assert len(gone.value.pending) == 1
     cam.close()
+
+
+def test_object_specs_cross_to_the_render_workers_compiled_or_not() -> None:
+    """The workers get the tuber specs by pickle; the compiled build's frozen
+    dataclasses are rebuilt by their constructors, field for field the same."""
+    import pickle
+
+    import numpy as np
+
+    from sim_hw.objects import DefectMix, ProductRange, generate_objects
+
+    specs = generate_objects(np.random.default_rng(3), 4, ProductRange(), DefectMix(), (60, 200))
+    back = pickle.loads(pickle.dumps(specs))
+    assert back == specs
+    assert [d.defect_class for s in back for d in s.defects] == [
+        d.defect_class for s in specs for d in s.defects
+    ]

@@ -1,0 +1,261 @@
+"""``controller bench hog``: lost scans provoked in real time; no setpoint step too large.
+
+    controller bench hog [--seconds 60] [--hog-ms 20] [--out runs/hog] [--json]
+
+The daemon (the shipped cell file) and sim_hw run in real time in a private network
+namespace, the cell in production, the daemon recording every CAN frame. A hog
+process on the scan's CPU (CPU 1 in ``config/cell.yaml``), under SCHED_FIFO above
+the scan's priority, busy-loops ``--hog-ms`` at random moments (every 0.5-3 s,
+seeded), so the scan loses slots. When the cell aborts (more slots lost than
+``cycle.watchdog_sensitivity``), the bench clears, resets and starts it again, as
+an operator would.
+
+From the trace it reports, per axis, the largest step between two consecutive RPDO
+targets sent while the drive was commanded to operation enabled, against
+``v_max x period`` plus one count (the bound the cell must keep), and the hogs, lost
+scans and aborts of the run. Needs root (``unshare -n``, SCHED_FIFO); the hog is
+bounded in count and time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+from controller.configuration.cell import CellConfig, load_cell
+from controller.ops.control import ControlClientError, request
+from drivers.canopen import objects as o
+from harness.bench.soak import Namespace, _cannot_run
+
+ROOT = Path(__file__).resolve().parents[2]
+HOG_PRIORITY = 90
+"""Above the scan's SCHED_FIFO priority (80 in config/cell.yaml)."""
+ENABLE_OPERATION = 0x000F
+EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
+
+
+def hog(cpu: int, busy_ms: float, seconds: float, seed: int) -> int:
+    """The hog (run as its own process): pinned to ``cpu`` under SCHED_FIFO, busy
+    ``busy_ms`` at random moments for ``seconds``; returns how many times."""
+    os.sched_setaffinity(0, {cpu})
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HOG_PRIORITY))
+    rng = random.Random(seed)
+    t_end = time.monotonic() + seconds
+    n = 0
+    while time.monotonic() < t_end and n < 10_000:
+        time.sleep(rng.uniform(0.5, 3.0))
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < busy_ms / 1000.0:
+            pass
+        n += 1
+    return n
+
+
+def _cell_file(work: Path) -> Path:
+    text = (ROOT / "config/cell.yaml").read_text()
+    text = text.replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
+    text = text.replace("calibration_file: config/", f"calibration_file: {ROOT}/config/")
+    out = work / "config" / "cell.yaml"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    for sub in ("recipes", "models"):
+        if not (work / "config" / sub).exists():
+            shutil.copytree(ROOT / "config" / sub, work / "config" / sub)
+    return out
+
+
+def setpoint_steps(trace: Path, cell: CellConfig) -> dict[str, dict[str, float]]:
+    """Per axis: the largest |target step| (counts) between consecutive RPDO1 frames
+    that both command operation enabled, and the bound ``v_max x period + 1``."""
+    ids = {name: cell.node(a.node).node_id for name, a in cell.axes.items()}
+    last: dict[int, int | None] = {nid: None for nid in ids.values()}
+    worst: dict[int, int] = {nid: 0 for nid in ids.values()}
+    frames: dict[int, int] = {nid: 0 for nid in ids.values()}
+    cob_of = {o.RPDO_BASES[0] + nid: nid for nid in ids.values()}
+    for msg in can.LogReader(str(trace)):
+        nid = cob_of.get(msg.arbitration_id)
+        if nid is None or len(msg.data) < 6:
+            continue
+        cw = int.from_bytes(msg.data[:2], "little")
+        target = int.from_bytes(msg.data[2:6], "little", signed=True)
+        enabled = cw & ENABLE_OPERATION == ENABLE_OPERATION
+        prev = last[nid]
+        if enabled and prev is not None:
+            worst[nid] = max(worst[nid], abs(target - prev))
+            frames[nid] += 1
+        last[nid] = target if enabled else None
+    period_s = cell.cycle.period_us / 1e6
+    out: dict[str, dict[str, float]] = {}
+    for name, nid in ids.items():
+        a = cell.axes[name]
+        bound = a.max_velocity_mm_s * period_s * a.counts_per_mm + 1
+        out[name] = {"max_step_counts": worst[nid], "bound_counts": bound, "steps": frames[nid]}
+    return out
+
+
+class HogRun:
+    def __init__(self, args: argparse.Namespace, work: Path) -> None:
+        self.args = args
+        self.work = work
+        self.sock = work / "control.sock"
+        self.last: dict[str, Any] = {}
+
+    def status(self) -> dict[str, Any]:
+        with contextlib.suppress(ControlClientError):
+            st = request(self.sock, {"cmd": "status"}, timeout_s=2.0)
+            if st.get("ok"):
+                self.last = dict(st)
+        return self.last
+
+    def recover(self) -> None:
+        state = str(self.status().get("state", ""))
+        step = {"ABORTED": "clear", "STOPPED": "reset", "IDLE": "start"}.get(state)
+        if step:
+            with contextlib.suppress(ControlClientError):
+                request(self.sock, {"cmd": step}, timeout_s=2.0)
+
+    def run(self) -> dict[str, Any]:
+        a = self.args
+        cell_path = _cell_file(self.work)
+        cell = load_cell(cell_path)
+        trace = self.work / "trace.log"
+        trace.unlink(missing_ok=True)
+        ns = Namespace(self.work, a.seconds + 120.0)
+        aborts = 0
+        seen_abort = False
+        try:
+            ns.spawn(
+                [
+                    sys.executable,
+                    "-m",
+                    "sim_hw",
+                    "--cell",
+                    str(cell_path),
+                    *ns.bus_args,
+                    "--objects",
+                    str(max(20, int(a.seconds * 2))),
+                    "--seed",
+                    str(a.seed),
+                    "--gap-mm",
+                    "150",
+                    "350",
+                    "--rt-priority",
+                    "70",
+                ],
+                "sim_hw",
+            )
+            time.sleep(1.0)
+            daemon = ns.spawn(
+                [
+                    sys.executable,
+                    "-m",
+                    "harness.cli",
+                    "run",
+                    "--cell",
+                    str(cell_path),
+                    "--recipe",
+                    str(self.work / "config/recipes/potato.yaml"),
+                    *ns.bus_args,
+                    "--socket",
+                    str(self.sock),
+                    "--records",
+                    str(self.work / "production.sqlite"),
+                    "--trace",
+                    str(trace),
+                    "--log-format",
+                    "json",
+                ],
+                "daemon",
+                rt=False,
+            )
+            deadline = time.monotonic() + 60.0
+            while str(self.status().get("state", "")) not in EXECUTE:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the cell did not produce: {self.last}")
+                self.recover()
+                time.sleep(0.2)
+            lost0 = int(self.status().get("cycle", {}).get("lost", 0))
+            cpu = max(cell.cycle.realtime.cpu_affinity or (0,))
+            hogger = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-c",
+                    "import sys; from harness.bench.hog import hog;"
+                    f" print(hog({cpu}, {a.hog_ms}, {a.seconds}, {a.seed}))",
+                ],
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                text=True,
+            )
+            t_end = time.monotonic() + a.seconds
+            while time.monotonic() < t_end:
+                state = str(self.status().get("state", ""))
+                if state in ("ABORTING", "ABORTED") and not seen_abort:
+                    aborts += 1
+                    seen_abort = True
+                elif state in EXECUTE:
+                    seen_abort = False
+                self.recover()
+                time.sleep(0.2)
+            out, _ = hogger.communicate(timeout=10.0)
+            hogs = int(out.strip() or 0)
+            final = self.status()
+            lost = int(final.get("cycle", {}).get("lost", 0)) - lost0
+            daemon.send_signal(signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                daemon.wait(timeout=10.0)
+        finally:
+            ns.close()
+        steps = setpoint_steps(trace, cell)
+        return {
+            "machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg()},
+            "transport": ns.bus_args[1],
+            "seconds": a.seconds,
+            "hog_ms": a.hog_ms,
+            "hogs": hogs,
+            "lost_cycles": lost,
+            "aborts": aborts,
+            "axes": steps,
+            "within_bound": all(s["max_step_counts"] <= s["bound_counts"] for s in steps.values()),
+        }
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seconds", type=float, default=60.0, help="how long to hog")
+    parser.add_argument("--hog-ms", type=float, default=20.0, help="each busy stretch (ms)")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the moments and objects")
+    parser.add_argument("--out", default="runs/hog", help="folder for logs, trace, records")
+    parser.add_argument("--json", action="store_true", help="print the report as one line")
+
+
+def run(args: argparse.Namespace) -> int:
+    why = _cannot_run()
+    if why:
+        print(json.dumps({"error": why}))
+        return 2
+    if not (1.0 <= args.seconds <= 3600.0 and 1.0 <= args.hog_ms <= 100.0):
+        print(json.dumps({"error": "--seconds within [1, 3600], --hog-ms within [1, 100]"}))
+        return 2
+    if (os.cpu_count() or 1) < 2:
+        print(json.dumps({"error": "needs 2 CPUs (the hog takes the scan's)"}))
+        return 2
+    work = Path(args.out).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    for stale in ("control.sock", "production.sqlite", "production.sqlite-wal"):
+        (work / stale).unlink(missing_ok=True)
+    report = HogRun(args, work).run()
+    print(json.dumps(report, indent=None if args.json else 2))
+    return 0 if report["within_bound"] else 1
