@@ -134,6 +134,7 @@ _OPERATION_ENABLED: Final = DriveState.OPERATION_ENABLED
 _FAULT: Final = DriveState.FAULT
 _FAULT_REACTION_ACTIVE: Final = DriveState.FAULT_REACTION_ACTIVE
 _ENABLE: Final = DriveRequest.ENABLE
+_HALT: Final = DriveRequest.HALT
 
 
 @mypyc_attr(native_class=False)  # compiled: an exception stays a Python class
@@ -1686,7 +1687,10 @@ class CellMaster:
             cw = next_controlword(state, request, ax.controlword)
             ax.cw_memo = (state, request, ax.controlword, cw)
         ax.controlword = cw
-        if state is _OPERATION_ENABLED and request is _ENABLE:
+        if state is _OPERATION_ENABLED and (request is _ENABLE or request is _HALT):
+            # Enabled, or halting along the cell's braking setpoints: the cell's target
+            # (never the actual position, which lags the demand by the bus dead time:
+            # sent as a target it would be a step back).
             finite = math.isfinite(c.target_mm)
             # A setpoint that is not a number never reaches the drive: it holds.
             target = mm_to_counts(c.target_mm, ax.cfg.counts_per_mm) if finite else ax.position

@@ -154,6 +154,8 @@ class HogRun:
                     "350",
                     "--rt-priority",
                     "70",
+                    "--camera-dir",
+                    str(self.work / "camera"),
                 ],
                 "sim_hw",
             )
@@ -175,6 +177,12 @@ class HogRun:
                     str(self.work / "production.sqlite"),
                     "--trace",
                     str(trace),
+                    # Goals from sim_hw's truth: the tool moves (approaches and
+                    # treatments), which is what the steps are about.
+                    "--vision",
+                    "oracle",
+                    "--camera-dir",
+                    str(self.work / "camera"),
                     "--log-format",
                     "json",
                 ],
@@ -228,6 +236,7 @@ class HogRun:
             "hogs": hogs,
             "lost_cycles": lost,
             "aborts": aborts,
+            "treated": int(final.get("defects", {}).get("treated", 0)),
             "axes": steps,
             "within_bound": all(s["max_step_counts"] <= s["bound_counts"] for s in steps.values()),
         }
