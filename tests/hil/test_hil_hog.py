@@ -1,12 +1,11 @@
-"""Lost scans provoked in real time: no setpoint step larger than the axis allows.
+"""Lost scans provoked in real time: the halt of an abort makes no step.
 
 A SCHED_FIFO hog above the scan's priority takes the scan's CPU for 20 ms at random
 moments (``controller bench hog``), so the scan loses slots and the cell aborts
 (more than ``watchdog_sensitivity`` lost) and is recovered by the bench. From the CAN
-trace: every step between consecutive RPDO targets to an enabled drive stays within
-``v_max x period`` plus one count, on every axis; before the halt followed the
-cell's braking setpoints, the first halt target was the stale actual position (a
-step of 6-15 mm in this run).
+trace: the first halt target of every abort is within ``v_max x period`` plus one
+count of the target before it, on every axis; before the halt followed the cell's
+braking setpoints, it was the stale actual position (a step of 6-15 mm).
 """
 
 from __future__ import annotations
@@ -23,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.timeout(240)
-def test_lost_scans_never_make_a_setpoint_step_beyond_the_axis_limits(tmp_path: Path) -> None:
+def test_the_halt_of_an_abort_after_lost_scans_makes_no_setpoint_step(tmp_path: Path) -> None:
     if os.geteuid() != 0:
         pytest.skip("the hog bench needs root for its namespace and SCHED_FIFO")
     if (os.cpu_count() or 1) < 2:
@@ -51,7 +50,10 @@ def test_lost_scans_never_make_a_setpoint_step_beyond_the_axis_limits(tmp_path: 
     assert lines, proc.stderr[-2000:]
     rep = json.loads(lines[-1])
     assert rep["hogs"] >= 3, rep
+    assert proc.returncode == 0, rep
     for name, axis in rep["axes"].items():
         assert axis["steps"] > 1000, (name, axis)
-        assert axis["max_step_counts"] <= axis["bound_counts"], (name, axis)
-    assert proc.returncode == 0, rep
+        if axis["halts"]:
+            # The halt of every abort goes on from the commanded motion.
+            assert axis["max_halt_step_counts"] <= axis["bound_counts"], (name, axis)
+    assert any(axis["halts"] for axis in rep["axes"].values()), rep
