@@ -912,11 +912,11 @@ class CellController:
                     f"setpoint held to the axis limits in {state}",
                     count=self.setpoints_limited,
                 )
-            vel = [(sp[k] - prev[k]) / dt for k in range(3)]
-            self.gen.position = list(sp)
-            self.gen.velocity = vel
-            self.gen.acceleration = [0.0, 0.0, 0.0]
-            out.tool_velocity_m = vel
+            # Only what is sent is held back: the trajectory goes on, and the output
+            # catches up with it at the axis's speed limit (feeding the held value
+            # back into the generator's state made it re-plan from a state the drives
+            # never had).
+            out.tool_velocity_m = [(sp[k] - prev[k]) / dt for k in range(3)]
         self._sent = list(sp)
 
     def _belt_estimate(self, inp: CellInputs) -> None:
