@@ -42,6 +42,9 @@ Overrun policy (a PLC watchdog)
     ended are lost (counted, never run), and the next release is the first slot
     at or after its end. There is no burst of catch-up cycles, and the context
     of the next cycle still carries the nominal ``dt_s``: logic does not jump.
+    A cycle whose thread wakes a period or more after its release (preempted
+    before it began) runs as the latest slot whose start has passed, with that
+    slot's time; the slots before it are lost the same way.
     ``watchdog_sensitivity`` overruns in a row raise one
     ``overrun_watchdog`` fault per streak. A body that raises becomes a
     ``task_exception`` fault with the task name and traceback; the task is
@@ -215,7 +218,20 @@ class _TaskRunner:
         release = self.next_release_ns
         cycle = self.cycle
         slot = self.slot
+        period = self.period_ns
         ctx = self.ctx
+        # Woken a period or more after the release (preempted, not an overrun of
+        # the last body): the slots whose start has passed are lost, and this cycle
+        # runs as the latest of them, so its time is the slot it actually serves.
+        # Run as the oldest, it would send the late slot's outputs now and leave
+        # the catch-up to the cycle after.
+        late = (start - release) // period
+        if late > 0:
+            release += late * period
+            slot += late
+            ctx.missed_slots += late
+        else:
+            late = 0
         ctx.now_ns = release
         ctx.cycle = cycle
         ctx.slot = slot
@@ -233,13 +249,14 @@ class _TaskRunner:
                 clock.now_ns(),
             )
         end = clock.now_ns()
-        period = self.period_ns
         # First slot at or after the end of this cycle; at least the next one.
         advance = (end - release + period - 1) // period
         if advance < 1:
             advance = 1
         lost = advance - 1
-        streak = self.stats.record(start - release, end - start, lost)
+        # Lateness to the release it was woken for; the slots skipped at the start
+        # count as lost with those the body overran.
+        streak = self.stats.record(start - self.next_release_ns, end - start, late + lost)
         if streak == self.sensitivity:
             self.stats.watchdog_faults += 1
             self.sched._fault(

@@ -138,6 +138,35 @@ def test_a_late_start_caused_by_a_more_urgent_task_counts_for_the_later_task() -
     assert stats.lost_cycles == 1  # released at 1 ms, ran at 2.5 ms: the 2 ms slot is lost
 
 
+def test_a_cycle_woken_periods_late_serves_the_latest_slot_not_the_oldest() -> None:
+    # Preempted before it starts (as by a hog on its CPU), the scan must run as the
+    # slot it actually serves: its outputs carry that slot's time and the lost slots
+    # are known to this cycle, so the motion catches up now, not one cycle later.
+    sched, clock = lockstep(base_tick_us=1000)
+    seen: list[tuple[int, int, int, int]] = []
+
+    def hog(ctx: TaskContext) -> None:
+        if ctx.cycle == 1:
+            clock.advance(3200 * US)
+
+    sched.add_task(TaskSpec("hog", 4000, 10, hog))
+    sched.add_task(
+        TaskSpec(
+            "scan",
+            1000,
+            5,
+            lambda ctx: seen.append((ctx.cycle, ctx.slot, ctx.now_ns, ctx.missed_slots)),
+        )
+    )
+    sched.run_ticks(12)
+    # The hog's second cycle (at 5 ms) holds the CPU until 8.2 ms: the scan released
+    # at 5 ms wakes at 8.2 ms and serves the 8 ms slot; 5, 6 and 7 ms are lost.
+    assert seen[4:7] == [(4, 7, 8 * MS, 3), (5, 8, 9 * MS, 0), (6, 9, 10 * MS, 0)]
+    stats = sched.task_stats("scan")
+    assert stats.lost_cycles == 3
+    assert stats.lateness.max_ns == 3200 * US
+
+
 def overrun_pattern(pattern: str, sensitivity: int) -> Scheduler:
     """One task; cycle k overruns (by one slot) when pattern[k] == 'x'."""
     sched, clock = lockstep(base_tick_us=1000, watchdog_sensitivity=sensitivity)
