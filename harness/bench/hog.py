@@ -13,10 +13,12 @@ an operator would.
 From the trace it reports, per axis, the largest step between two consecutive RPDO
 targets sent while the drive was commanded to operation enabled, and the largest at
 the first target of a halt (an abort's controlled stop), against ``v_max x period``
-plus one count, and the hogs, lost scans and aborts of the run. After a gap shorter
-than the watchdog's the motion catches up along its plan (the drives extrapolate),
-so a step there may cover the slots of the gap; ``within_bound`` says whether any
-did. Needs root (``unshare -n``, SCHED_FIFO); the hog is
+plus one count, and the hogs, lost scans and aborts of the run. The drives bridge a
+gap shorter than the watchdog's along their last step (setpoint extrapolation), so
+the step after a gap of ``n`` lost slots covers ``n + 1`` periods: the slot measure
+(``max_step_per_slot_counts``, ``within_slot_bound``) divides each step by the SYNC
+slots it covers (from the trace's scan times) and holds it to the same bound;
+``within_bound`` holds the raw steps to it. Needs root (``unshare -n``, SCHED_FIFO); the hog is
 bounded in count and time.
 """
 
@@ -83,13 +85,18 @@ def _cell_file(work: Path) -> Path:
 
 def setpoint_steps(trace: Path, cell: CellConfig) -> dict[str, dict[str, float]]:
     """Per axis: the largest |target step| (counts) between consecutive RPDO1 frames
-    that both command operation enabled, and the bound ``v_max x period + 1``."""
+    that both command operation enabled, the largest per SYNC slot it covers (the
+    frames' scan times apart, in periods), and the bound ``v_max x period + 1``."""
     ids = {name: cell.node(a.node).node_id for name, a in cell.axes.items()}
+    period_s = cell.cycle.period_us / 1e6
     last: dict[int, int | None] = {nid: None for nid in ids.values()}
+    last_t: dict[int, float] = {nid: 0.0 for nid in ids.values()}
     last_cw: dict[int, int] = {nid: 0 for nid in ids.values()}
     worst: dict[int, int] = {nid: 0 for nid in ids.values()}
+    worst_slot: dict[int, float] = {nid: 0.0 for nid in ids.values()}
     worst_halt: dict[int, int] = {nid: 0 for nid in ids.values()}
     frames: dict[int, int] = {nid: 0 for nid in ids.values()}
+    after_gaps: dict[int, int] = {nid: 0 for nid in ids.values()}
     halts: dict[int, int] = {nid: 0 for nid in ids.values()}
     cob_of = {o.RPDO_BASES[0] + nid: nid for nid in ids.values()}
     for msg in can.LogReader(str(trace)):
@@ -102,24 +109,30 @@ def setpoint_steps(trace: Path, cell: CellConfig) -> dict[str, dict[str, float]]
         prev = last[nid]
         if enabled and prev is not None:
             step = abs(target - prev)
+            # The master stamps what it sends with the scan's slot time.
+            slots = max(1, round((msg.timestamp - last_t[nid]) / period_s))
             worst[nid] = max(worst[nid], step)
+            worst_slot[nid] = max(worst_slot[nid], step / slots)
             frames[nid] += 1
+            after_gaps[nid] += slots > 1
             if cw & HALT_BIT and not last_cw[nid] & HALT_BIT:
                 # The first target of a halt (an abort's controlled stop).
                 worst_halt[nid] = max(worst_halt[nid], step)
                 halts[nid] += 1
         last[nid] = target if enabled else None
+        last_t[nid] = msg.timestamp
         last_cw[nid] = cw
-    period_s = cell.cycle.period_us / 1e6
     out: dict[str, dict[str, float]] = {}
     for name, nid in ids.items():
         a = cell.axes[name]
         bound = a.max_velocity_mm_s * period_s * a.counts_per_mm + 1
         out[name] = {
             "max_step_counts": worst[nid],
+            "max_step_per_slot_counts": round(worst_slot[nid], 1),
             "max_halt_step_counts": worst_halt[nid],
             "bound_counts": bound,
             "steps": frames[nid],
+            "steps_after_gaps": after_gaps[nid],
             "halts": halts[nid],
         }
     return out
@@ -258,6 +271,9 @@ class HogRun:
             "treated": int(final.get("defects", {}).get("treated", 0)),
             "axes": steps,
             "within_bound": all(s["max_step_counts"] <= s["bound_counts"] for s in steps.values()),
+            "within_slot_bound": all(
+                s["max_step_per_slot_counts"] <= s["bound_counts"] for s in steps.values()
+            ),
             "halts_within_bound": all(
                 s["max_halt_step_counts"] <= s["bound_counts"] for s in steps.values()
             ),
