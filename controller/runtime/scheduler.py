@@ -42,9 +42,10 @@ Overrun policy (a PLC watchdog)
     ended are lost (counted, never run), and the next release is the first slot
     at or after its end. There is no burst of catch-up cycles, and the context
     of the next cycle still carries the nominal ``dt_s``: logic does not jump.
-    A cycle whose thread wakes a period or more after its release (preempted
-    before it began) runs as the latest slot whose start has passed, with that
-    slot's time; the slots before it are lost the same way.
+    A cycle whose thread wakes more than half a period after its release
+    (preempted before it began) runs as the slot nearest to its wake-up, with that
+    slot's time (waiting for it if it has not begun); the slots before it are
+    lost the same way.
     ``watchdog_sensitivity`` overruns in a row raise one
     ``overrun_watchdog`` fault per streak. A body that raises becomes a
     ``task_exception`` fault with the task name and traceback; the task is
@@ -220,18 +221,23 @@ class _TaskRunner:
         slot = self.slot
         period = self.period_ns
         ctx = self.ctx
-        # Woken a period or more after the release (preempted, not an overrun of
-        # the last body): the slots whose start has passed are lost, and this cycle
-        # runs as the latest of them, so its time is the slot it actually serves.
-        # Run as the oldest, it would send the late slot's outputs now and leave
-        # the catch-up to the cycle after.
-        late = (start - release) // period
+        # Woken more than half a period after the release (preempted, or kept from
+        # the interpreter lock, not an overrun of the last body): the slots whose
+        # start has passed are lost, and the cycle runs as the slot nearest to its
+        # wake-up, with that slot's time (waiting for it when it is about to begin),
+        # so the SYNC it sends goes out in the slot it serves. Run as the oldest, it
+        # would send the late slot's outputs in a later slot and leave the
+        # catch-up to the cycle after.
+        late = (start - release + period // 2 - 1) // period
         if late > 0:
             release += late * period
             slot += late
             ctx.missed_slots += late
+            if release > start:
+                clock.sleep_until(release)
         else:
             late = 0
+        begin = clock.now_ns() if late else start
         ctx.now_ns = release
         ctx.cycle = cycle
         ctx.slot = slot
@@ -256,7 +262,7 @@ class _TaskRunner:
         lost = advance - 1
         # Lateness to the release it was woken for; the slots skipped at the start
         # count as lost with those the body overran.
-        streak = self.stats.record(start - self.next_release_ns, end - start, late + lost)
+        streak = self.stats.record(start - self.next_release_ns, end - begin, late + lost)
         if streak == self.sensitivity:
             self.stats.watchdog_faults += 1
             self.sched._fault(

@@ -167,6 +167,26 @@ def test_a_cycle_woken_periods_late_serves_the_latest_slot_not_the_oldest() -> N
     assert stats.lateness.max_ns == 3200 * US
 
 
+def test_a_cycle_woken_most_of_a_period_late_waits_for_the_next_slot() -> None:
+    # Woken 0.7 periods late, the scan would send its SYNC in the next slot: it
+    # serves that slot instead, from its start, and the one it was due in is lost.
+    sched, clock = lockstep(base_tick_us=1000)
+    seen: list[tuple[int, int, int, int]] = []
+
+    def hog(ctx: TaskContext) -> None:
+        if ctx.cycle == 1:
+            clock.advance(700 * US)
+
+    def scan(ctx: TaskContext) -> None:
+        seen.append((ctx.slot, ctx.now_ns, clock.now_ns(), ctx.missed_slots))
+
+    sched.add_task(TaskSpec("hog", 4000, 10, hog))
+    sched.add_task(TaskSpec("scan", 1000, 5, scan))
+    sched.run_ticks(8)
+    assert seen[4:6] == [(5, 6 * MS, 6 * MS, 1), (6, 7 * MS, 7 * MS, 0)]
+    assert sched.task_stats("scan").lost_cycles == 1
+
+
 def overrun_pattern(pattern: str, sensitivity: int) -> Scheduler:
     """One task; cycle k overruns (by one slot) when pattern[k] == 'x'."""
     sched, clock = lockstep(base_tick_us=1000, watchdog_sensitivity=sensitivity)
