@@ -775,6 +775,13 @@ class CellController:
 
     # ------------------------------------------------------------------ the scan
 
+    def outputs_sent_late(self, slots: int) -> None:
+        """This scan's outputs went out ``slots`` slots after the one it served (its
+        SYNC reached the drives nearer to a later slot): that slot took them and is
+        no gap, so the next scan counts the slots lost from there. The motion's own
+        time runs that much behind the grid; it follows the belt by the encoder."""
+        self.t_s += slots * self.period_s
+
     def update(self, inp: CellInputs) -> CellOutputs:
         """One scan. Never raises for bad input; faults become state."""
         self._last_inputs = inp

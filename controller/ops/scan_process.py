@@ -198,6 +198,8 @@ class ScanSide:
             ),
             MonotonicClock(rt.spin_us),
         )
+        self._period_ns = cell.cycle.period_us * 1000
+        self._half_period_ns = self._period_ns // 2
         self.sched.add_task(TaskSpec("scan", cell.cycle.period_us, SCAN_PRIORITY, self._scan))
         self.sched.add_task(
             TaskSpec(
@@ -222,7 +224,13 @@ class ScanSide:
         out = self.ctrl.update(self.adapter(img, text))
         # The time the SYNC really goes out (a late scan sends it late): the master
         # measures the encoder's travel and the belt velocity between real SYNCs.
-        self.master.write(self.builder(out), time.monotonic_ns())
+        sent_ns = time.monotonic_ns()
+        self.master.write(self.builder(out), sent_ns)
+        # A SYNC sent more than half a period into its slot reaches the drives nearer
+        # to the next one: the cell's outputs took that slot, which is then no gap.
+        late = (sent_ns - ctx.now_ns + self._half_period_ns) // self._period_ns
+        if late > 0:
+            self.ctrl.outputs_sent_late(late)
 
     def _housekeeping(self, ctx: TaskContext) -> None:
         self.exchange()

@@ -128,3 +128,43 @@ def test_a_gap_longer_than_the_watchdog_allows_is_a_controlled_stop_then_reset(
     assert state["reset"] == ""
     assert "ABORTED->CLEARING clear requested" in [t.split(" ", 1)[1] for t in res.transitions]
     assert res.report["defects"]["treated"] >= 1
+
+
+def test_outputs_sent_late_take_the_next_slot_which_is_then_no_gap(tmp_path: Path) -> None:
+    # A scan whose SYNC goes out more than half a period late reaches the drives in
+    # the next slot, which the scheduler then skips: that slot took its outputs, so
+    # the scan after it must make one period's step, not catch up two in one.
+    lr = _lockstep(tmp_path, 6)
+    cell = lr.cell
+    period_s = cell.cycle.period_us / 1e6
+    state = {"skip": 0, "late": 0, "next_t": 0.0}
+    after_late: list[tuple[float, ...]] = []
+
+    def late_scan(ctx: TaskContext) -> None:
+        c = lr.ctrl
+        if state["skip"]:
+            state["skip"] = 0
+            return  # the slot the late outputs went out in
+        before = list(c.out.tool_setpoint_m)
+        was_late = state["late"]
+        scan(ctx)
+        if was_late:
+            state["late"] = 0
+            after_late.append(
+                tuple(abs(a - b) for a, b in zip(before, c.out.tool_setpoint_m, strict=True))
+            )
+        if c.sm.state is CellState.APPROACH and c.t_s >= state["next_t"] and len(after_late) < 30:
+            c.outputs_sent_late(1)
+            state.update(skip=1, late=1, next_t=c.t_s + 0.05)
+
+    scan = _replace_scan(lr, late_scan)
+    res = lr.run()
+    assert len(after_late) >= 10, len(after_late)
+    assert "ABORTING" not in " ".join(res.transitions), res.transitions
+    assert lr.ctrl.counters["lost_scans"] == 0
+    for i, name in enumerate(("x", "y", "z")):
+        vmax = cell.axes[name].max_velocity_mm_s
+        worst = max(d[i] for d in after_late)
+        assert worst <= vmax * period_s + 0.001, (name, worst)
+    # The treatments still follow their objects.
+    assert res.report["tracking_error_mm"]["max"] <= 1.0
