@@ -1,7 +1,8 @@
 """The ``controller`` command: the product's commands plus those of the harness.
 
 The harness adds what wires the controller to the simulated plant: ``simulate``
-(a production run in lockstep), the benchmarks and the training of the classifiers
+(a production run in lockstep), ``report`` (its plots and page, redrawn from its
+folder), the benchmarks and the training of the classifiers
 on rendered scenes. The product's commands are in :mod:`controller.cli`.
 """
 
@@ -16,6 +17,7 @@ from controller.cli import main as _main
 
 HARNESS_COMMANDS: tuple[Command, ...] = (
     (("simulate",), "harness.simulate", "a whole production run in lockstep with sim_hw"),
+    (("report",), "harness.report", "redraw a run's plots and report page from its folder"),
     (("vision", "train"), "harness.train_cli", "train the defect classifiers"),
     (
         ("bench", "ipc"),
