@@ -11,7 +11,9 @@ seed gives a byte-identical report (wall-clock figures aside: ``wall_s``,
 with the compiled modules (``compiled``: true, see :mod:`drivers.native`) or without.
 
 Outputs in ``--out``: ``report.json``, ``trace.log`` (canutils format,
-``can.LogReader`` reads it), ``production.sqlite`` and PNG plots.
+``can.LogReader`` reads it), ``production.sqlite``, ``run_data.json`` (what the report
+needs beyond records and trace, :func:`write_run_data`) and the report's plots and page
+(:mod:`harness.report`; ``controller report DIR`` redraws them).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import numpy as np
 from controller.cell.controller import CellController
 from controller.cell.events import CellEvent, EventKind, MissReason
 from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
-from controller.cell.planner_service import InlinePlanService
+from controller.cell.planner_service import InlinePlanService, PlanRequest, PlanResult, run_plan
 from controller.cell.sequencer import CaptureRecord
 from controller.cell.statemachine import CellState
 from controller.configuration.cell import CellConfig, load_cell
@@ -58,6 +60,7 @@ from drivers.canopen.master import CellMaster, StartupError
 from drivers.lockstep import LockstepHub
 from drivers.units import NS_PER_S
 from harness.oracle import OracleVision
+from harness.report import HTML, PLOTS, RUN_DATA_FORMAT, ReportError, cell_params, write_report
 from harness.scoring import (
     CycleLog,
     TrueObject,
@@ -74,6 +77,8 @@ HOUSEKEEPING_PRIORITY = 5
 SCAN_PRIORITY = 30
 PLANT_PRIORITY = 31
 BOOT_DELAY_NS = 100_000_000
+RUN_DATA = "run_data.json"
+"""The file beside the records and the trace with what the report needs besides them."""
 TAIL_MM = 150.0  # run on until the last object is this far past the window end
 MAX_SIM_S_PER_OBJECT = 6.0
 STUCK_STATES = frozenset({CellState.ABORTED})
@@ -133,6 +138,29 @@ class TreatmentTrace:
     t_end: float = math.inf
     cmd_t: list[float] = field(default_factory=list)
     cmd_offset: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+class PlanProbe:
+    """The planner of a lockstep run, keeping one plan for the run's report.
+
+    It plans with :func:`~controller.cell.planner_service.run_plan` as the inline
+    service would and keeps the request and result of the plan with the most corners
+    (the first of those; a detour among obstacles rather than a straight move), with the
+    object it was for (``object_of`` asks the cell at the moment the plan is made).
+    """
+
+    def __init__(self) -> None:
+        self.object_of: Callable[[], tuple[int, int] | None] = lambda: None
+        self.kept: tuple[PlanRequest, PlanResult, tuple[int, int] | None, float] | None = None
+        self.now_s: Callable[[], float] = lambda: 0.0
+
+    def __call__(self, req: PlanRequest) -> PlanResult:
+        res = run_plan(req)
+        if req.ticket > 0 and res.ok and req.obstacles:
+            best = self.kept
+            if best is None or len(res.corners) > len(best[1].corners):
+                self.kept = (req, res, self.object_of(), self.now_s())
+        return res
 
 
 @dataclass
@@ -320,15 +348,21 @@ class LockstepRun:
                 cell.layout.camera_x_mm + recipe.cameras.trigger_offset_mm,
             )
         self.link = CameraLink(self.oracle)
-        self.planner = InlinePlanService()
+        self.plan_probe = PlanProbe()
+        self.planner = InlinePlanService(self.plan_probe)
         self.ctrl = CellController(cell, recipe, self.link, self.planner, self.link.on_capture)
+        self.plan_probe.object_of = self._planning_for
+        self.plan_probe.now_s = lambda: self.time_s(self.clock.now_ns())
         self.operator = Operator(lambda: self.ctrl)
         self.adapter = InputAdapter(cell)
         self.builder = CommandBuilder(cell)
         self.log = CycleLog()
         self.events: list[CellEvent] = []
         self.treatments: dict[tuple[int, int], TreatmentTrace] = {}
+        self.tracking: dict[tuple[int, int], np.ndarray] = {}
+        """Tracking error (mm) of each scored treatment, one per commanded setpoint."""
         self.exec_us: list[float] = []
+        self.first_scan_s: float | None = None
         self.writer: RecordWriter | None = None
         self.bridge: RecordsBridge | None = None
         if write_files:
@@ -373,6 +407,11 @@ class LockstepRun:
     def _recipe_named(self, name: str) -> Recipe:
         return self.ctrl.recipes.get(name, self.recipe)
 
+    def _planning_for(self) -> tuple[int, int] | None:
+        """(object id, defect id) of the approach being planned now."""
+        task = self.ctrl.approach.active
+        return None if task is None else task.key
+
     # ------------------------------------------------------------------ tasks
 
     def time_s(self, now_ns: int) -> float:
@@ -406,6 +445,8 @@ class LockstepRun:
         self.master.write(self.builder(out), ctx.now_ns)
         self._probe(inp.t_s)
         self.exec_us.append((time.perf_counter() - t0) * 1e6)
+        if self.first_scan_s is None:
+            self.first_scan_s = inp.t_s
 
     def _probe(self, t_s: float) -> None:
         c = self.ctrl
@@ -526,6 +567,7 @@ class LockstepRun:
         sha = ""
         if self.write_files:
             sha = hashlib.sha256((self.out / "trace.log").read_bytes()).hexdigest()
+            write_run_data(self, self.out / RUN_DATA)
         trans = [f"{t.cycle} {t.source}->{t.target} {t.reason}" for t in self.ctrl.transitions]
         return RunResult(report, sha, trans)
 
@@ -590,6 +632,7 @@ class LockstepRun:
             # Tracking error while treating (offsets are relative to the goal's surface point).
             e = tracking_errors(obj, _as_treated(tr), p, self.log, 2 * cell.cycle.period_us / 1e6)
             errors.append(e)
+            self.tracking[key] = e
         # Which true defects a reported goal points at (within its radius + 3 mm).
         seen: set[tuple[int, int]] = set()
         for insp in self.link.delivered:
@@ -758,116 +801,100 @@ def _pcts(values: list[float]) -> dict[str, Any]:
     }
 
 
-# ---------------------------------------------------------------------- plots
+# ------------------------------------------------------------ what the report reads
 
 
-def write_plots(run: LockstepRun, out: Path) -> list[str]:
-    import matplotlib
+def write_run_data(run: LockstepRun, path: Path) -> None:
+    """What the run's report (:mod:`harness.report`) needs beyond the records and the
+    trace, in a file of its own (the trace stays what the bus carried):
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    files = []
-    log = run.log
-    n = log.n
-    t = log.t_s[:n]
-    beam = run.cell.layout.light_barrier_height_mm
-    trues = [TrueObject(p.spec, -p.d_mm, beam) for p in run.plant.placed]
-    shifts = run._frame_shifts()
-    span = t <= t[0] + 8.0
-    fig, (ax, axz) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    ax.plot(t[span], log.tool[:n, 0][span], label="tool x (M, actual)", lw=0.9)
-    labelled = False
-    for key, tr in run.treatments.items():
-        pidx = run.oracle.matched.get(key[0])
-        if pidx is None or not tr.cmd_t or tr.cmd_t[0] > t[0] + 8.0:
-            continue
-        i0 = int(np.searchsorted(t, tr.cmd_t[0]))
-        i1 = int(np.searchsorted(t, tr.cmd_t[-1]))
-        obj = trues[pidx]
-        surf = np.asarray(tr.surface_b) - np.array([shifts.get(key[0], 0.0), 0.0, 0.0])
-        k, _ = match_true_defect(obj, surf, tr.radius_mm + 3.0)
-        if k < 0 or i1 <= i0:
-            continue
-        p = obj.spec.defects_in_b(beam)[k][1]
-        x_true = p[0] + obj.u_mm + log.s_true[i0:i1]
-        ax.plot(
-            t[i0:i1],
-            x_true,
-            color="tab:orange",
-            lw=2.0,
-            alpha=0.7,
-            label=None if labelled else "true defect x while treated",
+    * ``t0_trace_s``: the trace time of run time 0 (start of production);
+    * ``cell``: what decodes the trace (node ids, counts per mm, offsets, output bits)
+      and the layout, :func:`harness.report.cell_params`;
+    * ``target_mm``: the tracking target (the recipe's ``treatment.tolerance_mm``);
+    * ``transitions``: every state change with its run time (the records stamp wall
+      time, at the housekeeping that wrote them);
+    * ``tracking``: per scored treatment, run times and tracking error (mm) against
+      sim_hw's true defect (the samples the report's ``tracking_error_mm`` sums up);
+    * ``scan_work_us``: wall-clock work of each scan body, from ``scan_first_s`` on, one
+      per period;
+    * ``plan``: the kept plan (:class:`PlanProbe`) with its obstacle voxels.
+    """
+    delay = 2 * run.cell.cycle.period_us / 1e6
+    tracking = []
+    for (oid, did), err in sorted(run.tracking.items()):
+        tr = run.treatments[(oid, did)]
+        t = (np.asarray(tr.cmd_t) + delay)[: err.size]
+        tracking.append(
+            {
+                "object_id": oid,
+                "defect_id": did,
+                "kind": tr.kind,
+                "t_s": [round(float(x), 4) for x in t],
+                "error_mm": [round(float(x), 4) for x in err],
+            }
         )
-        labelled = True
-    for axis in (ax, axz):
-        axis.fill_between(
-            t[span],
-            0,
-            1,
-            where=log.jet[:n][span],
-            transform=axis.get_xaxis_transform(),
-            alpha=0.15,
-            label="jet on" if axis is ax else None,
-        )
-        axis.fill_between(
-            t[span],
-            0,
-            1,
-            where=log.spindle[:n][span],
-            transform=axis.get_xaxis_transform(),
-            alpha=0.15,
-            color="red",
-            label="spindle on" if axis is ax else None,
-        )
-    axz.plot(t[span], log.tool[:n, 2][span], color="tab:green", lw=0.9, label="tool z (M)")
-    ax.set_ylabel("x along the belt (mm)")
-    axz.set_ylabel("z (mm)")
-    axz.set_xlabel("time (s)")
-    ax.legend(loc="upper right", fontsize=8)
-    axz.legend(loc="upper right", fontsize=8)
-    ax.set_title("Tool following the belt: first 8 s")
-    fig.tight_layout()
-    fig.savefig(out / "tool_vs_belt.png", dpi=110)
-    plt.close(fig)
-    files.append("tool_vs_belt.png")
+    transitions = []
+    for ev in run.events:
+        if ev.kind == EventKind.TRANSITION:
+            arrow, _, reason = ev.text.partition(": ")
+            src, _, dst = arrow.partition(" -> ")
+            transitions.append([round(ev.t_s, 4), src, dst, reason])
+    data: dict[str, Any] = {
+        "format": RUN_DATA_FORMAT,
+        "t0_trace_s": run._t0_ns / NS_PER_S,
+        "period_us": run.cell.cycle.period_us,
+        "cell": cell_params(run.cell),
+        "recipe": run.recipe.name,
+        "target_mm": run.recipe.treatment.tolerance_mm,
+        "transitions": transitions,
+        "tracking": tracking,
+        "scan_first_s": run.first_scan_s,
+        "scan_work_us": [round(x, 1) for x in run.exec_us],
+        "plan": _plan_data(run),
+    }
+    path.write_text(json.dumps(data, separators=(",", ":")) + "\n")
 
-    errs = []
-    for key, tr in run.treatments.items():
-        pidx = run.oracle.matched.get(key[0])
-        if pidx is None:
-            continue
-        obj = trues[pidx]
-        surf_true = np.asarray(tr.surface_b) - np.array([shifts.get(key[0], 0.0), 0.0, 0.0])
-        k, _ = match_true_defect(obj, surf_true, tr.radius_mm + 3.0)
-        if k < 0:
-            continue
-        p = obj.spec.defects_in_b(beam)[k][1]
-        errs.append(
-            tracking_errors(obj, _as_treated(tr), p, run.log, 2 * run.cell.cycle.period_us / 1e6)
-        )
-    fig, ax = plt.subplots(figsize=(6, 4))
-    if errs:
-        ax.hist(np.concatenate(errs), bins=60)
-    ax.set_xlabel("tracking error during treatment (mm)")
-    ax.set_ylabel("cycles")
-    ax.set_title("Tracking error")
-    fig.tight_layout()
-    fig.savefig(out / "tracking_error_hist.png", dpi=110)
-    plt.close(fig)
-    files.append("tracking_error_hist.png")
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ex = np.asarray(run.exec_us) if run.exec_us else np.zeros(1)
-    ax.hist(ex, bins=80, log=True)
-    ax.set_xlabel("scan execution time (us, wall, lockstep)")
-    ax.set_ylabel("cycles")
-    ax.set_title("Cycle: lateness is 0 on the virtual clock; execution time shown")
-    fig.tight_layout()
-    fig.savefig(out / "cycle_hist.png", dpi=110)
-    plt.close(fig)
-    files.append("cycle_hist.png")
-    return files
+def _plan_data(run: LockstepRun) -> dict[str, Any] | None:
+    """The kept plan and the voxels its planner saw, rebuilt as
+    :func:`~controller.cell.planner_service.voxel_plan` builds them (same bounds,
+    cell, inflation and obstacles)."""
+    kept = run.plan_probe.kept
+    if kept is None:
+        return None
+    req, res, key, t_s = kept
+    from controller.cell.planner_service import PLAN_MARGIN_XY_MM, PLAN_MARGIN_Z_MM
+    from controller.planning import Workspace
+
+    start = np.asarray(req.start_b, dtype=np.float64)
+    goal = np.asarray(req.goal_b, dtype=np.float64)
+    lo = np.minimum(start, goal) - np.array([PLAN_MARGIN_XY_MM, PLAN_MARGIN_XY_MM, 0.0])
+    hi = np.maximum(start, goal) + np.array(
+        [PLAN_MARGIN_XY_MM, PLAN_MARGIN_XY_MM, PLAN_MARGIN_Z_MM]
+    )
+    lo[2] = -req.cell_mm
+    ws = Workspace.from_bounds(lo, hi, req.cell_mm, req.inflate_mm)
+    ws.mark_belt(0.0)
+    for i, pts in enumerate(req.obstacles):
+        ws.mark_point_cloud(pts, fill="columns", name=f"object{i}")
+    belt = ws.names.index("belt")
+    objects = ws.occupied & (ws.owner != belt)
+    return {
+        "object_id": None if key is None else key[0],
+        "defect_id": None if key is None else key[1],
+        "t_s": round(t_s, 4),
+        "method": res.method,
+        "start_b": list(req.start_b),
+        "goal_b": list(req.final_b if req.final_b is not None else req.goal_b),
+        "corners_b": [list(c) for c in res.corners],
+        "cell_mm": ws.cell_mm,
+        "inflation_mm": ws.inflation_mm,
+        "origin_mm": ws.origin_mm.tolist(),
+        "shape": list(ws.shape),
+        "solid": np.argwhere(ws.raw & objects).tolist(),
+        "inflated": np.argwhere(objects & ~ws.raw).tolist(),
+    }
 
 
 # ---------------------------------------------------------------------- CLI
@@ -890,7 +917,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--gap-mm", type=float, nargs=2, default=(60.0, 200.0), metavar=("MIN", "MAX")
     )
-    parser.add_argument("--no-plots", action="store_true")
+    parser.add_argument(
+        "--no-plots", action="store_true", help="skip the plots and report.html (see report)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -958,7 +987,13 @@ def run(args: argparse.Namespace) -> int:
         }
     report["trace_sha256"] = main.trace_sha256
     if not args.no_plots:
-        report["plots"] = write_plots(main_run, out)
+        report["plots"] = [*PLOTS, HTML]
     (out / "report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    if not args.no_plots:
+        try:
+            write_report(out)
+        except ReportError as exc:
+            print(f"simulate: report: {exc}", file=sys.stderr)
+            return 2
     print(json.dumps(report, indent=2, sort_keys=True))
     return 0
