@@ -387,7 +387,7 @@ def state_intervals(run: Run) -> list[tuple[str, float, float]]:
     for i, (t, _src, dst, _r) in enumerate(run.transitions):
         t_next = run.transitions[i + 1][0] if i + 1 < len(run.transitions) else run.end_s
         out.append((dst, t, max(t_next, t)))
-    return [iv for iv in out if iv[2] > iv[1] or iv is out[-1]]
+    return out
 
 
 def _window_text(t0: float, t1: float) -> str:
@@ -763,7 +763,12 @@ def draw_planned_path(run: Run) -> Figure:
     occ = solid | infl
     vlo = np.minimum(path.min(axis=0), goal) - 40.0
     vhi = np.maximum(path.max(axis=0), goal) + 40.0
-    ax1, ax2 = fig.subplots(1, 2)
+    span = vhi - vlo
+    if span[0] > 2.0 * max(span[1], span[2]):  # a long move: one view above the other
+        fig.set_size_inches(11, min(9.0, 2.2 + 9.0 * (span[1] + span[2]) / span[0]))
+        ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    else:
+        ax1, ax2 = fig.subplots(1, 2)
     from matplotlib.colors import ListedColormap
 
     cmap = ListedColormap(["white", "#c9d7e8", "#4a6f9c"])
