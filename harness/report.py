@@ -61,6 +61,8 @@ ENABLE_OPERATION = 0x000F
 """Controlword bits of CiA 402's Enable operation command."""
 DEFAULT_TARGET_MM = 1.0
 MAX_DEFECT_MAPS = 12
+MAX_LABELLED_OBJECTS = 60
+"""Up to this many objects, the outcome strip writes each miss's reason under it."""
 
 OUTCOME_COLOURS = {
     "treated": "tab:green",
@@ -73,7 +75,7 @@ OUTCOME_COLOURS = {
 """Per-object outcome -> colour (also the legend's order)."""
 OUTCOME_TEXT = {
     "treated": "treated: every defect to treat was treated",
-    "missed": "missed: a defect to treat was not treated (reason below)",
+    "missed": "missed: a defect to treat was not treated",
     "diverted": "diverted at the reject gate",
     "uninspected": "uninspected, not diverted",
     "clean": "clean: nothing to treat",
@@ -166,12 +168,23 @@ def _wrap32(d: np.ndarray) -> np.ndarray:
     return np.where(d >= 1 << 31, d - (1 << 32), d)
 
 
+def _open_records(path: Path) -> sqlite3.Connection:
+    """The existing database at ``path``, never created: read-write when it may be (the
+    last connection to close then tidies the WAL files away), else read-only."""
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=rw", uri=True)
+        con.execute("SELECT 1 FROM sqlite_master LIMIT 1").fetchall()
+        return con
+    except sqlite3.OperationalError:
+        return sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+
+
 def read_records(path: Path, run_id: int | None = None) -> dict[str, Any]:
     """The rows of one run (the last one unless ``run_id``) of a records database."""
     if not path.is_file():
         raise ReportError(f"{path}: no production records here (controller simulate writes them)")
     try:
-        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        con = _open_records(path)
         con.row_factory = sqlite3.Row
         try:
             if run_id is None:
@@ -431,11 +444,9 @@ def draw_state_timeline(run: Run) -> Figure:
         "PROCESS": "tab:green", "NEXT": "gold", "ABORTED": "tab:red", "ABORTING": "salmon",
         "HELD": "tab:purple", "HOLDING": "plum", "STOPPING": "dimgrey",
     }  # fmt: skip
-    for state, a, b in ivs:
-        row = seen.index(state)
-        ax.broken_barh(
-            [(a, max(b - a, 1e-3))], (row - 0.4, 0.8), color=cmap.get(state, "tab:brown")
-        )
+    for row, state in enumerate(seen):
+        spans = [(a, max(b - a, 1e-3)) for s, a, b in ivs if s == state]
+        ax.broken_barh(spans, (row - 0.4, 0.8), color=cmap.get(state, "tab:brown"), label=state)
     ax.set_yticks(range(len(seen)), seen)
     ax.set_ylim(-0.6, len(seen) - 0.4)
     ax.invert_yaxis()
@@ -640,13 +651,24 @@ def draw_object_outcomes(run: Run) -> Figure:
                 edge="black" if kind == "in_flight" else "none",
             )
         )
-        if why and kind != "treated":
+        if why and kind != "treated" and len(ids) <= MAX_LABELLED_OBJECTS:
             ax.text(i, -0.08, why, rotation=90, ha="center", va="top", fontsize=7)
     counts = Counter(k for k, _ in outcomes.values())
+    codes = Counter(c for k, why in outcomes.values() if k == "missed" for c in why.split(", "))
     from matplotlib.patches import Patch
 
+    def text(kind: str) -> str:
+        label = f"{OUTCOME_TEXT[kind]}: {counts[kind]}"
+        if kind == "missed":
+            label += (
+                "\n  (objects by miss code: "
+                + ", ".join(f"{c} {n}" for c, n in sorted(codes.items()))
+                + ")"
+            )
+        return label
+
     handles = [
-        Patch(facecolor=c, edgecolor="black", label=f"{OUTCOME_TEXT[k]}: {counts[k]}")
+        Patch(facecolor=c, edgecolor="black", label=text(k))
         for k, c in OUTCOME_COLOURS.items()
         if counts[k]
     ]

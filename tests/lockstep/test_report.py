@@ -150,13 +150,18 @@ def test_timeline_shows_the_recorded_states(run_dir) -> None:  # type: ignore[no
     bars = [c for c in ax.collections if isinstance(c, PolyCollection)]
     labels = [t.get_text() for t in ax.get_yticklabels()]
     drawn = []
-    for bar in bars:
-        y = bar.get_paths()[0].vertices[:, 1].mean()
-        drawn.append((bar.get_paths()[0].vertices[:, 0].min(), labels[round(y)]))
-    states = [s for _, s in sorted(drawn, key=lambda p: p[0])]
-    # every interval drawn, in order
-    assert states == recorded
-    assert states[-1] == report["final_state"]
+    for bar in bars:  # one collection per state, a rectangle per interval
+        for path in bar.get_paths():
+            row = round(float(path.vertices[:, 1].mean()))
+            drawn.append((float(path.vertices[:, 0].min()), labels[row]))
+            assert bar.get_label() == labels[row]
+    # every interval drawn, where the run times of run_data.json put it
+    starts = [min(0.0, run.transitions[0][0])] + [t for t, *_ in run.transitions]
+    want = sorted(zip(starts, recorded, strict=True))
+    assert [s for _, s in sorted(drawn)] == [s for _, s in want]
+    assert [t for t, _ in sorted(drawn)] == pytest.approx([t for t, _ in want], abs=1e-6)
+    assert [s for s, _a, _b in rp.state_intervals(run)] == recorded
+    assert recorded[-1] == report["final_state"]
     assert set(labels) == set(recorded)
 
 
