@@ -363,8 +363,8 @@ def load_run(folder: Path, cell_file: str | Path | None = None, run_id: int | No
 
 
 def object_outcomes(run: Run) -> dict[int, tuple[str, str]]:
-    """Per object id: its outcome (a key of :data:`OUTCOME_COLOURS`) and the reason of a
-    miss (the miss codes of its missed defects) or of an uninspected object."""
+    """Per object id: its outcome (a key of :data:`OUTCOME_COLOURS`) and why: the miss
+    codes of its missed defects, else the reason an uninspected object has."""
     by_obj: dict[int, list[dict[str, Any]]] = {}
     for d in run.defects:
         by_obj.setdefault(int(d["object_id"]), []).append(d)
@@ -377,7 +377,7 @@ def object_outcomes(run: Run) -> dict[int, tuple[str, str]]:
         treated = [d for d in ds if d["outcome"] == "treated"]
         reasons = sorted({str(d["reason"]).split(":")[0] for d in missed})
         if "diverted" in flags:
-            out[oid] = ("diverted", str(o["reason"]))
+            out[oid] = ("diverted", ", ".join(reasons) if missed else str(o["reason"]))
         elif o["status"] == "in_flight":
             out[oid] = ("in_flight", "")
         elif o["status"] != "done":
@@ -499,7 +499,9 @@ def _shade_tools(ax: Axes, run: Run, t0: float, t1: float, legend: bool) -> None
             )  # fmt: skip
 
 
-def draw_tool_position(run: Run, t0: float | None = None, t1: float | None = None) -> Figure:
+def draw_tool_position(
+    run: Run, t0: float | None = None, t1: float | None = None, what: str = ""
+) -> Figure:
     """Commanded (RPDO target) and actual (TPDO) position of each axis in M; on x, the
     objects on the belt (leading to trailing edge) with their ids."""
     whole = t0 is None
@@ -544,9 +546,12 @@ def draw_tool_position(run: Run, t0: float | None = None, t1: float | None = Non
             ax.set_ylim(lo, hi)
     axs[-1].set_xlabel(_time_label(run))
     axs[-1].set_xlim(a0, a1)
-    axs[0].legend(loc="upper left", fontsize=7, ncol=5)
-    what = "whole run" if whole else "one treatment"
-    fig.suptitle(f"Tool position per axis, commanded vs actual, {what}: {_window_text(a0, a1)}")
+    handles, labels = axs[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", fontsize=8, ncol=len(labels))
+    span = "whole run" if whole else "one treatment"
+    fig.suptitle(
+        f"Tool position per axis, commanded vs actual, {span}: {_window_text(a0, a1)}{what}"
+    )
     return fig
 
 
@@ -574,10 +579,7 @@ def draw_tool_position_treatment(run: Run) -> Figure:
         _empty(ax, "no treatment in this run")
         ax.set_title("Tool position during a treatment")
         return fig
-    fig = draw_tool_position(run, win[0], win[1])
-    title = fig.get_suptitle()
-    fig.suptitle(f"{title} ({win[2]})")
-    return fig
+    return draw_tool_position(run, win[0], win[1], f" ({win[2]})")
 
 
 def draw_tracking_error(run: Run) -> Figure:
