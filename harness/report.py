@@ -713,6 +713,7 @@ def draw_defect_maps(run: Run) -> Figure:
         return fig
     axs = fig.subplots(rows, cols, squeeze=False)
     lengths = {int(o["object_id"]): o["length_mm"] for o in run.objects}
+    outlines: dict[str, Any] = (run.data or {}).get("outlines") or {}
     for k, ax in enumerate(axs.flat):
         if k >= len(shown):
             ax.set_axis_off()
@@ -720,10 +721,15 @@ def draw_defect_maps(run: Run) -> Figure:
         oid = shown[k]
         ds = [d for d in run.defects if int(d["object_id"]) == oid]
         length = lengths.get(oid)
+        outline = outlines.get(str(oid))
+        ys = [float(d["y_mm"]) for d in ds]
+        if outline:
+            poly = np.asarray(outline, dtype=float)
+            ax.fill(poly[:, 0], poly[:, 1], color="tan", alpha=0.45, lw=0.8, ec="saddlebrown")
+            ys += [float(poly[:, 1].min()), float(poly[:, 1].max())]
         if length:
-            ax.axvspan(-float(length), 0.0, color="tan", alpha=0.25, lw=0)
-            ax.axvline(0.0, color="tan", lw=0.8)
-            ax.axvline(-float(length), color="tan", lw=0.8)
+            ax.axvline(0.0, color="saddlebrown", lw=0.8, ls=":")
+            ax.axvline(-float(length), color="saddlebrown", lw=0.8, ls=":")
         for d in ds:
             colour = DEFECT_COLOURS.get(str(d["outcome"]), "black")
             ax.plot(d["x_mm"], d["y_mm"], "o", ms=7, color=colour, mec="black", mew=0.5)
@@ -731,7 +737,6 @@ def draw_defect_maps(run: Run) -> Figure:
                 f"{d['defect_id']} {d['class']}", (d["x_mm"], d["y_mm"]),
                 xytext=(4, 3), textcoords="offset points", fontsize=6,
             )  # fmt: skip
-        ys = [float(d["y_mm"]) for d in ds]
         ax.set_ylim(min([*ys, -35.0]) - 10, max([*ys, 35.0]) + 10)
         ax.set_xlim(-(float(length) if length else 100.0) - 15, 15)
         ax.set_aspect("equal", adjustable="box")
@@ -747,10 +752,12 @@ def draw_defect_maps(run: Run) -> Figure:
         Line2D([], [], marker="o", ls="", color=c, mec="black", label=k)
         for k, c in DEFECT_COLOURS.items()
     ]
-    span = _rect(0, 0, 1, 1, "tan")
-    span.set_alpha(0.25)
-    span.set_label("object length at the light barrier")
-    handles.append(span)
+    if outlines:
+        seen = _rect(0, 0, 1, 1, "tan", edge="saddlebrown")
+        seen.set_alpha(0.45)
+        seen.set_label("outline from above, as inspected")
+        handles.append(seen)
+    handles.append(Line2D([], [], color="saddlebrown", ls=":", label="length at the light barrier"))
     fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8)
     more = f"first {len(shown)} of {len(ids)}" if len(ids) > len(shown) else f"all {len(ids)}"
     fig.suptitle(

@@ -818,7 +818,8 @@ def write_run_data(run: LockstepRun, path: Path) -> None:
       sim_hw's true defect (the samples the report's ``tracking_error_mm`` sums up);
     * ``scan_work_us``: wall-clock work of each scan body, from ``scan_first_s`` on, one
       per period;
-    * ``plan``: the kept plan (:class:`PlanProbe`) with its obstacle voxels.
+    * ``plan``: the kept plan (:class:`PlanProbe`) with its obstacle voxels;
+    * ``outlines``: per object, its outline from above as its inspection gave it.
     """
     delay = 2 * run.cell.cycle.period_us / 1e6
     tracking = []
@@ -852,8 +853,28 @@ def write_run_data(run: LockstepRun, path: Path) -> None:
         "scan_first_s": run.first_scan_s,
         "scan_work_us": [round(x, 1) for x in run.exec_us],
         "plan": _plan_data(run),
+        "outlines": _outlines(run),
     }
     path.write_text(json.dumps(data, separators=(",", ":")) + "\n")
+
+
+def _outlines(run: LockstepRun) -> dict[str, list[list[float]]]:
+    """Per object id: the outline from above (convex hull in x, y of B, mm) of the
+    surface its inspection gave the cell, the one the planner took as its obstacle."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    out: dict[str, list[list[float]]] = {}
+    for insp in run.link.delivered:
+        pts = insp.surface_mm
+        if pts is None or len(pts) < 3:
+            continue
+        xy = np.asarray(pts, dtype=np.float64)[:, :2]
+        try:
+            hull = xy[ConvexHull(xy).vertices]
+        except (QhullError, ValueError):
+            continue
+        out[str(insp.object_id)] = [[round(float(x), 1), round(float(y), 1)] for x, y in hull]
+    return out
 
 
 def _plan_data(run: LockstepRun) -> dict[str, Any] | None:

@@ -183,6 +183,25 @@ def test_tool_position_is_the_trace_and_shows_the_objects(run_dir) -> None:  # t
     assert "one treatment" in z.get_suptitle() and "object #" in z.get_suptitle()
 
 
+def test_defect_maps_show_the_recorded_defects_of_each_treated_object(run_dir) -> None:  # type: ignore[no-untyped-def]
+    out, _report, _ = run_dir
+    run = rp.load_run(out)
+    treated = sorted(
+        {r[0] for r in _records(out, "SELECT object_id FROM defects WHERE outcome != 'ignored'")}
+    )
+    assert treated == rp.treated_objects(run) and treated
+    fig = rp.draw_defect_maps(run)
+    maps = [ax for ax in fig.axes if ax.get_title()]
+    assert [ax.get_title().split(":")[0] for ax in maps] == [f"object #{i}" for i in treated]
+    for oid, ax in zip(treated, maps, strict=True):
+        rows = _records(out, f"SELECT x_mm, y_mm, outcome FROM defects WHERE object_id = {oid}")
+        dots = [ln for ln in ax.lines if ln.get_marker() == "o"]
+        assert sorted((ln.get_xdata()[0], ln.get_ydata()[0]) for ln in dots) == sorted(
+            (x, y) for x, y, _ in rows
+        )
+        assert ax.patches  # its outline as inspected, from run_data.json
+
+
 def test_planned_path_and_scan_plot(run_dir) -> None:  # type: ignore[no-untyped-def]
     out, _report, _ = run_dir
     run = rp.load_run(out)
