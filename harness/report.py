@@ -62,6 +62,8 @@ ENABLE_OPERATION = 0x000F
 DEFAULT_TARGET_MM = 1.0
 MAX_DEFECT_MAPS = 12
 MAX_LABELLED_OBJECTS = 60
+MAX_LABELLED_BANDS = 30
+"""Past this many objects the whole-run tool plot names every n-th object only."""
 """Up to this many objects, the outcome strip writes each miss's reason under it."""
 
 OUTCOME_COLOURS = {
@@ -154,6 +156,8 @@ class Run:
     report: dict[str, Any] | None
     target_mm: float
     notes: list[str] = field(default_factory=list)
+    records_span_s: float | None = None
+    """Wall-clock seconds from the start to the end of the records' run (None: open)."""
 
     def travel_counts_at(self, t: np.ndarray) -> np.ndarray:
         """Unwrapped encoder counts at run times ``t`` (held between frames)."""
@@ -356,6 +360,9 @@ def load_run(folder: Path, cell_file: str | Path | None = None, run_id: int | No
         report=report,
         target_mm=target,
         notes=notes,
+        records_span_s=None
+        if run["ended_at_s"] is None
+        else float(run["ended_at_s"]) - float(run["started_at_s"]),
     )
 
 
@@ -363,8 +370,9 @@ def load_run(folder: Path, cell_file: str | Path | None = None, run_id: int | No
 
 
 def object_outcomes(run: Run) -> dict[int, tuple[str, str]]:
-    """Per object id: its outcome (a key of :data:`OUTCOME_COLOURS`) and why: the miss
-    codes of its missed defects, else the reason an uninspected object has."""
+    """Per object id: its outcome (a key of :data:`OUTCOME_COLOURS`) and why: the reasons
+    of its missed defects (their text up to the first colon, e.g. ``infeasible``), else
+    the reason an uninspected object has."""
     by_obj: dict[int, list[dict[str, Any]]] = {}
     for d in run.defects:
         by_obj.setdefault(int(d["object_id"]), []).append(d)
@@ -396,15 +404,16 @@ def state_intervals(run: Run) -> list[tuple[str, float, float]]:
     if not run.transitions:
         return []
     first = run.transitions[0]
+    end = run.end_s if run.transitions_timed else (run.records_span_s or run.transitions[-1][0])
     out: list[tuple[str, float, float]] = [(first[1], min(0.0, first[0]), first[0])]
     for i, (t, _src, dst, _r) in enumerate(run.transitions):
-        t_next = run.transitions[i + 1][0] if i + 1 < len(run.transitions) else run.end_s
+        t_next = run.transitions[i + 1][0] if i + 1 < len(run.transitions) else end
         out.append((dst, t, max(t_next, t)))
     return out
 
 
-def _window_text(t0: float, t1: float) -> str:
-    return f"{t0:.2f}-{t1:.2f} s of run time"
+def _window_text(run: Run, t0: float, t1: float) -> str:
+    return f"{t0:.2f}-{t1:.2f} s of {'run' if run.data is not None else 'trace'} time"
 
 
 def _time_label(run: Run) -> str:
@@ -450,7 +459,7 @@ def draw_state_timeline(run: Run) -> Figure:
     ax.set_yticks(range(len(seen)), seen)
     ax.set_ylim(-0.6, len(seen) - 0.4)
     ax.invert_yaxis()
-    t1 = max(run.end_s, ivs[-1][1])
+    t1 = max(ivs[-1][2], ivs[-1][1])
     ax.set_xlim(ivs[0][1], t1)
     ax.grid(axis="x", alpha=0.3)
     if run.transitions_timed:
@@ -458,9 +467,15 @@ def draw_state_timeline(run: Run) -> Figure:
     else:
         ax.set_xlabel("wall-clock time since the records' run began (s), at housekeeping")
     ax.set_ylabel("PackML state")
+    window = (
+        _window_text(run, ivs[0][1], t1)
+        if run.transitions_timed
+        else f"{ivs[0][1]:.2f}-{t1:.2f} s of wall-clock time"
+    )
     ax.set_title(
-        f"PackML state (WAIT/APPROACH/PROCESS/NEXT: Execute), whole run:"
-        f" {_window_text(ivs[0][1], t1)}; {len(run.transitions)} changes"
+        f"PackML state, whole run: {window}; {len(run.transitions)} changes"
+        " (WAIT, APPROACH, PROCESS, NEXT: Execute)",
+        fontsize=10,
     )
     return fig
 
@@ -529,7 +544,9 @@ def draw_tool_position(
             ax.text(a0, ws, " window start", va="bottom", fontsize=7, color="grey")
             ax.text(a0, we, " window end", va="top", fontsize=7, color="grey")
             labelled = False
-            for oid, t, lead, trail in _object_bands(run):
+            bands = _object_bands(run)
+            every = max(1, math.ceil(len(bands) / MAX_LABELLED_BANDS)) if whole else 1
+            for k, (oid, t, lead, trail) in enumerate(bands):
                 sel = (t >= a0) & (t <= a1) & (lead >= ws - 100) & (trail <= we + 100)
                 if not np.any(sel):
                     continue
@@ -538,6 +555,8 @@ def draw_tool_position(
                     t[sel], trail[sel], lead[sel], color="tab:orange", alpha=0.25, lw=0, label=label
                 )
                 labelled = True
+                if k % every:
+                    continue
                 i = int(np.argmax(sel))
                 ax.annotate(f"#{oid}", (t[i], lead[i]), fontsize=7, color="tab:brown",
                             xytext=(2, 0), textcoords="offset points")  # fmt: skip
@@ -550,7 +569,7 @@ def draw_tool_position(
     fig.legend(handles, labels, loc="outside lower center", fontsize=8, ncol=len(labels))
     span = "whole run" if whole else "one treatment"
     fig.suptitle(
-        f"Tool position per axis, commanded vs actual, {span}: {_window_text(a0, a1)}{what}"
+        f"Tool position per axis, commanded vs actual, {span}: {_window_text(run, a0, a1)}{what}"
     )
     return fig
 
@@ -617,7 +636,7 @@ def draw_tracking_error(run: Run) -> Figure:
     ax.set_ylim(0, max(peak, target) * 1.15)
     ax.set_xlabel(_time_label(run))
     ax.set_ylabel("tool to where it should be over the true defect (mm)")
-    ax.set_title(f"Whole run: {_window_text(0.0, run.end_s)}")
+    ax.set_title(f"Whole run: {_window_text(run, 0.0, run.end_s)}")
     if tracks:
         ax.set_xlim(0.0, run.end_s)
     ax2.set_xlabel("time since the treatment's first setpoint (s)")
@@ -653,8 +672,9 @@ def draw_object_outcomes(run: Run) -> Figure:
                 edge="black" if kind == "in_flight" else "none",
             )
         )
-        if why and kind != "treated" and len(ids) <= MAX_LABELLED_OBJECTS:
+        if why and kind != "treated" and len(ids) <= MAX_LABELLED_OBJECTS:  # else: legend
             ax.text(i, -0.08, why, rotation=90, ha="center", va="top", fontsize=7)
+    labelled = len(ids) <= MAX_LABELLED_OBJECTS
     counts = Counter(k for k, _ in outcomes.values())
     codes = Counter(c for k, why in outcomes.values() if k == "missed" for c in why.split(", "))
     from matplotlib.patches import Patch
@@ -663,7 +683,7 @@ def draw_object_outcomes(run: Run) -> Figure:
         label = f"{OUTCOME_TEXT[kind]}: {counts[kind]}"
         if kind == "missed":
             label += (
-                "\n  (objects by miss code: "
+                "\n  (objects by reason: "
                 + ", ".join(f"{c} {n}" for c, n in sorted(codes.items()))
                 + ")"
             )
@@ -675,10 +695,12 @@ def draw_object_outcomes(run: Run) -> Figure:
         if counts[k]
     ]
     ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.005, 1.0))
-    step = max(1, math.ceil(len(ids) / 40))
+    step = max(1, math.ceil(len(ids) / 30))
     ax.set_xticks(range(0, len(ids), step), [str(ids[i]) for i in range(0, len(ids), step)])
     ax.set_xlim(-0.6, len(ids) - 0.4)
-    ax.set_ylim(-1.25, 1.05)
+    ax.set_ylim(-1.25 if labelled else -0.05, 1.05)
+    if not labelled:
+        fig.set_size_inches(11, 1.9)
     ax.set_yticks([])
     ax.set_xlabel("object id (the cell's number, in the order they passed the light barrier)")
     for s in ("left", "right", "top"):
@@ -870,7 +892,7 @@ def draw_scan_work_time(run: Run) -> Figure:
     ax.plot(t, work, ".", ms=1.5, color="tab:blue")
     ax.set_xlabel(_time_label(run))
     ax.set_ylabel("wall-clock work (ms)")
-    ax.set_title(f"Each scan over the run: {_window_text(t[0], t[-1])}", fontsize=9)
+    ax.set_title(f"Each scan over the run: {_window_text(run, t[0], t[-1])}", fontsize=9)
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax2.hist(work, bins=60, log=True, color="tab:blue")

@@ -109,7 +109,7 @@ def test_outcome_strip_has_one_entry_per_object_with_the_records_counts(run_dir)
     assert colours == Counter(
         {tuple(np.round(to_rgba(rp.OUTCOME_COLOURS[k]), 3)): n for k, n in want.items()}
     )
-    # a missed object shows its reason, the miss code of its defect record
+    # a missed object shows the reasons of its missed defect records
     for oid, (kind, why) in outcomes.items():
         if kind == "missed":
             codes = _records(
