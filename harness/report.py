@@ -603,7 +603,7 @@ def draw_tool_position_treatment(run: Run) -> Figure:
 
 def draw_tracking_error(run: Run) -> Figure:
     fig = _figure(11, 4.2)
-    ax, ax2 = fig.subplots(1, 2, sharey=True, width_ratios=[2.2, 1])
+    ax, ax2 = fig.subplots(1, 2, width_ratios=[2.2, 1])
     tracks = (run.data or {}).get("tracking") or []
     target = run.target_mm
     if not tracks:
@@ -634,13 +634,21 @@ def draw_tracking_error(run: Run) -> Figure:
     ax.text(0.01, target, f" target {target:g} mm", color="red", va="bottom", fontsize=8,
             transform=ax.get_yaxis_transform())  # fmt: skip
     ax.set_ylim(0, max(peak, target) * 1.15)
+    top = max(peak, 1e-3) * 1.25  # the right panel zooms on the errors
+    if target > top:
+        ax2.text(0.02, 0.97, f"target {target:g} mm: above this panel", color="red",
+                 va="top", fontsize=8, transform=ax2.transAxes)  # fmt: skip
+    else:
+        top = max(top, target * 1.15)
+    ax2.set_ylim(0, top)
+    ax2.set_ylabel("tracking error (mm)")
     ax.set_xlabel(_time_label(run))
     ax.set_ylabel("tool to where it should be over the true defect (mm)")
     ax.set_title(f"Whole run: {_window_text(run, 0.0, run.end_s)}")
     if tracks:
         ax.set_xlim(0.0, run.end_s)
     ax2.set_xlabel("time since the treatment's first setpoint (s)")
-    ax2.set_title("Each treatment from its start")
+    ax2.set_title("Each treatment from its start, zoomed", fontsize=10)
     if 0 < len(tracks) <= 8:
         ax2.legend(fontsize=7, ncol=1, loc="upper right")
     over = sum(int(np.sum(np.asarray(tr["error_mm"]) > target)) for tr in tracks)
@@ -819,7 +827,7 @@ def draw_planned_path(run: Run) -> Figure:
     span = vhi - vlo
     if span[0] > 2.0 * max(span[1], span[2]):  # a long move: one view above the other
         fig.set_size_inches(11, min(9.0, 2.2 + 9.0 * (span[1] + span[2]) / span[0]))
-        ax1, ax2 = fig.subplots(2, 1, sharex=True)
+        ax1, ax2 = fig.subplots(2, 1)
     else:
         ax1, ax2 = fig.subplots(1, 2)
     from matplotlib.colors import ListedColormap
