@@ -602,14 +602,17 @@ def draw_tool_position_treatment(run: Run) -> Figure:
 
 
 def draw_tracking_error(run: Run) -> Figure:
-    fig = _figure(11, 4.2)
-    ax, ax2 = fig.subplots(1, 2, width_ratios=[2.2, 1])
     tracks = (run.data or {}).get("tracking") or []
     target = run.target_mm
     if not tracks:
+        fig = _figure(11, 2.5)
+        ax = fig.add_subplot()
         why = f"no {RUN_DATA}" if run.data is None else "no treatment scored in this run"
-        _empty(ax, f"no tracking error: {why}")
-        _empty(ax2, "")
+        _empty(ax, f"no tracking error to show: {why} (target {target:g} mm)")
+        ax.set_title("Tracking error while treating")
+        return fig
+    fig = _figure(11, 4.2)
+    ax, ax2 = fig.subplots(1, 2, width_ratios=[2.2, 1])
     peak = 0.0
     n = 0
     for i, tr in enumerate(tracks):
@@ -800,7 +803,7 @@ def draw_defect_maps(run: Run) -> Figure:
 
 def draw_planned_path(run: Run) -> Figure:
     plan = (run.data or {}).get("plan")
-    fig = _figure(11, 4.8)
+    fig = _figure(11, 4.8 if plan else 2.5)
     if not plan:
         ax = fig.add_subplot()
         why = f"no {RUN_DATA}" if run.data is None else "no voxel plan among obstacles in this run"
@@ -885,15 +888,16 @@ def draw_planned_path(run: Run) -> Figure:
 
 
 def draw_scan_work_time(run: Run) -> Figure:
-    fig = _figure(11, 3.8)
-    ax, ax2 = fig.subplots(1, 2, width_ratios=[2.2, 1])
     work = np.asarray((run.data or {}).get("scan_work_us") or [], dtype=float) / 1000.0
     if work.size == 0:
+        fig = _figure(11, 2.5)
+        ax = fig.add_subplot()
         why = f"no {RUN_DATA}" if run.data is None else "no scan ran"
         _empty(ax, f"no scan work times: {why}")
-        _empty(ax2, "")
-        fig.suptitle("Lockstep: wall-clock work of each scan")
+        ax.set_title("Lockstep: wall-clock work of each scan")
         return fig
+    fig = _figure(11, 3.8)
+    ax, ax2 = fig.subplots(1, 2, width_ratios=[2.2, 1])
     period_s = float(run.data["period_us"]) / 1e6 if run.data else 0.002
     t0 = float((run.data or {}).get("scan_first_s") or 0.0)
     t = t0 + np.arange(work.size) * period_s
