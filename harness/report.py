@@ -996,6 +996,22 @@ def _numbers(run: Run) -> list[tuple[str, str]]:
             ", ".join(f"{k} {outcomes[k]}" for k in OUTCOME_COLOURS if outcomes[k]) or "none",
         )
     )
+    if not rep:  # what the folder itself says
+        defects = Counter(str(d["outcome"]) for d in run.defects)
+        rows.append(
+            ("defects (records)", ", ".join(f"{k} {n}" for k, n in sorted(defects.items())))
+        )
+        rows.append(("state changes (records)", str(len(run.transitions))))
+        errs = [e for tr in (run.data or {}).get("tracking") or [] for e in tr["error_mm"]]
+        if errs:
+            a = np.asarray(errs, dtype=float)
+            rows.append(
+                (
+                    "tracking error (mm)",
+                    f"rms {float(np.sqrt(np.mean(a**2))):.4f}, max {float(a.max()):.4f} over"
+                    f" {a.size} samples; target {run.target_mm:g}",
+                )
+            )
     return rows
 
 
