@@ -57,6 +57,7 @@ MODULES: Final = (
     "controller/cell/fieldbus_adapter.py",
     "controller/cell/intake.py",
     "controller/cell/io.py",
+    "controller/cell/scan.py",
     "controller/cell/selection.py",
     "controller/cell/sequencer.py",
     "controller/cell/sorting.py",

@@ -34,8 +34,9 @@ import numpy as np
 
 from controller.cell.controller import CellController
 from controller.cell.events import CellEvent, EventKind, MissReason
-from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
+from controller.cell.io import CellInputs
 from controller.cell.planner_service import InlinePlanService
+from controller.cell.scan import Scan
 from controller.cell.sequencer import CaptureRecord
 from controller.cell.statemachine import CellState
 from controller.configuration.cell import CellConfig, load_cell
@@ -323,8 +324,6 @@ class LockstepRun:
         self.planner = InlinePlanService()
         self.ctrl = CellController(cell, recipe, self.link, self.planner, self.link.on_capture)
         self.operator = Operator(lambda: self.ctrl)
-        self.adapter = InputAdapter(cell)
-        self.builder = CommandBuilder(cell)
         self.log = CycleLog()
         self.events: list[CellEvent] = []
         self.treatments: dict[tuple[int, int], TreatmentTrace] = {}
@@ -348,6 +347,13 @@ class LockstepRun:
                 switch_interval_us=0,
             ),
             self.clock,
+        )
+        self.scan = Scan(
+            cell,
+            self.master,
+            self.ctrl,
+            faults=self.sched.drain_faults,
+            before_update=self._before_update,
         )
         self.sched.add_task(
             TaskSpec("plant", cell.cycle.period_us, PLANT_PRIORITY, self._plant_task)
@@ -396,16 +402,15 @@ class LockstepRun:
 
     def _scan_task(self, ctx: TaskContext) -> None:
         t0 = time.perf_counter()
-        img = self.master.read(ctx.now_ns)
-        drained = self.sched.drain_faults()
-        faults = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in drained) if drained else ()
-        inp = self.adapter(img, faults)
-        self.oracle.now_s = inp.t_s
-        self.operator.scan()
-        out = self.ctrl.update(inp)
-        self.master.write(self.builder(out), ctx.now_ns)
+        inp = self.scan(ctx.now_ns)
         self._probe(inp.t_s)
         self.exec_us.append((time.perf_counter() - t0) * 1e6)
+
+    def _before_update(self, inp: CellInputs) -> None:
+        """Between the scan's inputs and the cell's update: the oracle's clock, the
+        operator's commands."""
+        self.oracle.now_s = inp.t_s
+        self.operator.scan()
 
     def _probe(self, t_s: float) -> None:
         c = self.ctrl
@@ -483,7 +488,7 @@ class LockstepRun:
         self._t0_ns = self.clock.now_ns()
         if self.trace is not None:
             self.trace.tally_from(self._t0_ns)
-        self.adapter.t0_ns = self._t0_ns
+        self.scan.t0_ns = self._t0_ns
         self.oracle.t0_ns = self._t0_ns
         lay = self.cell.layout
         v = self.recipe.belt.speed_mm_s

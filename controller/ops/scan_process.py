@@ -45,8 +45,8 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from controller.cell.controller import FAULT_CODES, CellController
-from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
 from controller.cell.planner_service import ProcessPlanService
+from controller.cell.scan import Scan
 from controller.cell.sequencer import CaptureRecord
 from controller.cell.statemachine import CellState, UnitMode
 from controller.configuration.cell import CellConfig
@@ -179,8 +179,6 @@ class ScanSide:
         self.ctrl = CellController(
             cell, spec.recipe, self.source, self.planner, self.on_capture, history=HISTORY
         )
-        self.adapter = InputAdapter(cell)
-        self.builder = CommandBuilder(cell)
         self._recipes: dict[int, Recipe] = {}
         self.recipe_generation = 0
         self.last_request_id = 0
@@ -197,6 +195,15 @@ class ScanSide:
                 mlockall=rt.mlockall,
             ),
             MonotonicClock(rt.spin_us),
+        )
+        # The time the SYNC really goes out (a late scan sends it late): the master
+        # measures the encoder's travel and the belt velocity between real SYNCs.
+        self.scan = Scan(
+            cell,
+            master,
+            self.ctrl,
+            faults=self.sched.drain_faults,
+            write_clock=time.monotonic_ns,
         )
         self.sched.add_task(TaskSpec("scan", cell.cycle.period_us, SCAN_PRIORITY, self._scan))
         self.sched.add_task(
@@ -216,13 +223,7 @@ class ScanSide:
     # -- tasks ----------------------------------------------------------------------
 
     def _scan(self, ctx: TaskContext) -> None:
-        img = self.master.read(ctx.now_ns)
-        faults = self.sched.drain_faults()
-        text = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in faults) if faults else ()
-        out = self.ctrl.update(self.adapter(img, text))
-        # The time the SYNC really goes out (a late scan sends it late): the master
-        # measures the encoder's travel and the belt velocity between real SYNCs.
-        self.master.write(self.builder(out), time.monotonic_ns())
+        self.scan(ctx.now_ns)
 
     def _housekeeping(self, ctx: TaskContext) -> None:
         self.exchange()
@@ -387,7 +388,7 @@ class ScanSide:
 
     def run(self) -> int:
         self.t0_ns = time.monotonic_ns()
-        self.adapter.t0_ns = self.t0_ns
+        self.scan.t0_ns = self.t0_ns
         self.status.publish_record(rec.STATUS, self.status_record())
         self.sched.start()
         rt = self.sched.rt_report()
