@@ -22,15 +22,15 @@ import socket
 from collections import deque
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Final
+from typing import IO, Any, Final, Protocol
 
 import can
 from mypy_extensions import mypyc_attr
 
 from drivers.busload import frame_bits_worst
 from drivers.config import BusInterface, BusSettings
-from drivers.lockstep import Frame, LockstepHub
-from drivers.units import NS_PER_US
+from drivers.lockstep import Frame, LockstepBus, LockstepHub
+from drivers.units import NS_PER_S, NS_PER_US
 
 CAN_ERR_FLAG: Final = 0x20000000
 CAN_ERR_BUSERROR: Final = 0x00000080
@@ -175,6 +175,88 @@ def open_bus(
     if multicast and not receive_own_messages:
         return _drop_own_echoes(opened)
     return opened
+
+
+SendFailures = tuple[tuple[int, str], ...]
+"""The frames of a batch that could not be sent: (index in the batch, why)."""
+
+
+class FramePort(Protocol):
+    """A bus as the CANopen master uses it: frames in and out in batches.
+
+    A lockstep endpoint (:class:`~drivers.lockstep.LockstepBus`) is one itself; any
+    other python-can bus becomes one through :class:`PolledPort`. Neither call blocks
+    or raises: a failure comes back as text.
+    """
+
+    def recv_batch(self) -> tuple[list[Frame], str]:
+        """Every frame received and not yet taken, oldest first, as :data:`Frame`
+        tuples; and ``""``, or why receiving stopped (the frames before it are kept)."""
+        ...
+
+    def send_batch(self, frames: list[tuple[int, bytes]]) -> SendFailures:
+        """Send classical 11-bit data frames ``(arbitration_id, data)`` in order."""
+        ...
+
+
+class PolledPort:
+    """:class:`FramePort` of a python-can bus: ``recv(0)`` until it has nothing, one
+    ``send`` per frame (each identifier's ``can.Message`` allocated once and reused:
+    python-can copies or serialises what it sends)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self._msgs: dict[int, can.Message] = {}
+
+    def recv_batch(self) -> tuple[list[Frame], str]:
+        frames: list[Frame] = []
+        bus = self.bus
+        while True:
+            try:
+                msg = bus.recv(0.0)
+            except (can.CanError, OSError) as exc:
+                return frames, f"receive failed: {exc}"
+            if msg is None:
+                return frames, ""
+            data = bytes(msg.data) if msg.data is not None else b""
+            t_ns = round(msg.timestamp * NS_PER_S)
+            channel = str(msg.channel) if msg.channel is not None else ""
+            if (
+                msg.is_extended_id
+                or msg.is_remote_frame
+                or msg.is_error_frame
+                or msg.is_fd
+                or msg.dlc != len(data)
+            ):
+                frames.append((t_ns, msg.arbitration_id, data, channel, msg))
+            else:
+                frames.append((t_ns, msg.arbitration_id, data, channel, None))
+
+    def send_batch(self, frames: list[tuple[int, bytes]]) -> SendFailures:
+        failed: list[tuple[int, str]] = []
+        msgs = self._msgs
+        bus = self.bus
+        for i, (cob, data) in enumerate(frames):
+            msg = msgs.get(cob)
+            if msg is None or len(msg.data) != len(data):
+                msg = msgs[cob] = can.Message(
+                    arbitration_id=cob, data=bytearray(data), is_extended_id=False
+                )
+            else:
+                msg.data[:] = data
+            try:
+                bus.send(msg)
+            except (can.CanError, OSError) as exc:
+                failed.append((i, f"send failed: {exc}"))
+        return tuple(failed)
+
+
+def frame_port(bus: can.BusABC) -> FramePort:
+    """The bus as a :class:`FramePort`: a lockstep endpoint as it is, any other bus
+    polled (:class:`PolledPort`)."""
+    if isinstance(bus, LockstepBus):
+        return bus
+    return PolledPort(bus)
 
 
 _Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool, bool]

@@ -10,8 +10,9 @@ blocking SDO exchange during start-up works by stepping the plant from the wait
 function.
 
 Queued frames are kept as :data:`Frame` tuples; :meth:`LockstepBus.recv` turns them
-into ``can.Message`` objects, while the plant and the master, which share the
-process, may read :attr:`LockstepBus.queue` directly and skip that step.
+into ``can.Message`` objects, while the plant, which shares the process, may read
+:attr:`LockstepBus.queue` directly and skip that step, and the master takes them in
+batches (:meth:`LockstepBus.recv_batch`, :meth:`LockstepBus.send_batch`).
 """
 
 from __future__ import annotations
@@ -234,6 +235,29 @@ class LockstepBus(can.BusABC):
                     accept(frame)
 
         return send_all
+
+    def recv_batch(self) -> tuple[list[Frame], str]:
+        """Every queued frame, oldest first, and why receiving stopped early (never:
+        ``""``); the batch receive of :class:`drivers.bus.FramePort`."""
+        queue = self.queue
+        frames = list(queue)
+        queue.clear()
+        return frames, ""
+
+    def send_batch(self, frames: list[tuple[int, bytes]]) -> tuple[tuple[int, str], ...]:
+        """Send classical data frames ``(arbitration_id, data)`` in order at one instant
+        (``data`` as ``bytes``, delivered as it is); the frames that failed (never: ``()``).
+        The batch send of :class:`drivers.bus.FramePort`."""
+        hub = self.hub
+        hub.frames += len(frames)
+        t_ns = hub._now_ns()
+        channel = self.channel_info
+        targets = self._targets
+        for cob, data in frames:
+            frame: Frame = (t_ns, cob, data, channel, None)
+            for accept in targets:
+                accept(frame)
+        return ()
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """The oldest queued frame, or None at once (lockstep never waits)."""
