@@ -40,10 +40,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from controller.ops.control import ControlClientError, request
+from harness.bench.live import ControlSocket, cell_file, daemon_command, sim_hw_command
 from harness.bench.soak import Namespace, _cannot_run, rss_kib
 
-ROOT = Path(__file__).resolve().parents[2]
 METRICS_PORT = 9464
 WATCHDOG_USEC = 2_000_000
 SOCKET_RATE = 5000.0
@@ -125,25 +124,6 @@ class PingListener:
         self.sock.close()
 
 
-def _cell_file(work: Path) -> Path:
-    """The shipped cell file, paths made absolute, the metrics port on (loopback)."""
-    text = (ROOT / "config/cell.yaml").read_text()
-    text = text.replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
-    text = text.replace("calibration_file: config/", f"calibration_file: {ROOT}/config/")
-    text = text.replace("metrics_port: 0", f"metrics_port: {METRICS_PORT}")
-    out = work / "config" / "cell.yaml"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    recipes = work / "config" / "recipes"
-    if recipes.exists():
-        shutil.rmtree(recipes)
-    shutil.copytree(ROOT / "config" / "recipes", recipes)
-    models = work / "config" / "models"
-    if not models.exists():
-        shutil.copytree(ROOT / "config" / "models", models)
-    return out
-
-
 def _write_loads(work: Path) -> None:
     recipes = work / "config" / "recipes"
     base = (recipes / "potato.yaml").read_text().replace("name: potato", "name: flood_big", 1)
@@ -159,32 +139,13 @@ class Flood:
         self.args = args
         self.work = work
         self.sock = work / "control.sock"
-        self.status_cache: dict[str, Any] = {}
+        self.ctl = ControlSocket(self.sock)
 
     def status(self) -> dict[str, Any]:
-        with contextlib.suppress(ControlClientError):
-            st = request(self.sock, {"cmd": "status"}, timeout_s=2.0)
-            if st.get("ok"):
-                self.status_cache = dict(st)
-        return self.status_cache
+        return self.ctl.status()
 
     def command(self, cmd: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
-        try:
-            return dict(request(self.sock, cmd, timeout_s=timeout_s))
-        except ControlClientError as exc:
-            return {"ok": False, "error": str(exc)}
-
-    def produce(self) -> None:
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline:
-            state = str(self.status().get("state", ""))
-            if state in ("WAIT", "APPROACH", "PROCESS", "NEXT"):
-                return
-            step = {"ABORTED": "clear", "STOPPED": "reset", "IDLE": "start"}.get(state)
-            if step:
-                self.command({"cmd": step})
-            time.sleep(0.1)
-        raise RuntimeError(f"the cell did not produce: {self.status_cache}")
+        return self.ctl.command(cmd, timeout_s)
 
     def window(self, name: str, ns: Namespace, pings: PingListener, pids: dict[str, int]) -> Window:
         w = Window(name)
@@ -250,7 +211,7 @@ class Flood:
         a = self.args
         windows_n = 2 * len(LOADS) + 1
         lifetime = windows_n * (a.window_s + 15.0) + 120.0
-        cell = _cell_file(self.work)
+        cell = cell_file(self.work, metrics_port=METRICS_PORT)
         _write_loads(self.work)
         notify = self.work / "notify.sock"
         notify.unlink(missing_ok=True)
@@ -261,52 +222,19 @@ class Flood:
         try:
             objects = max(20, math.ceil(lifetime / 60.0 * 110))
             ns.spawn(
-                [
-                    *_off_scan_core(),
-                    sys.executable,
-                    "-m",
-                    "sim_hw",
-                    "--cell",
-                    str(cell),
-                    *ns.bus_args,
-                    "--objects",
-                    str(objects),
-                    "--seed",
-                    str(a.seed),
-                    "--gap-mm",
-                    "150",
-                    "350",
-                    "--rt-priority",
-                    "70",
-                ],
+                [*_off_scan_core(), *sim_hw_command(cell, ns.bus_args, objects, a.seed)],
                 "sim_hw",
             )
             time.sleep(1.0)
             daemon = ns.spawn(
-                [
-                    sys.executable,
-                    "-m",
-                    "harness.cli",
-                    "run",
-                    "--cell",
-                    str(cell),
-                    "--recipe",
-                    str(self.work / "config/recipes/potato.yaml"),
-                    *ns.bus_args,
-                    "--socket",
-                    str(self.sock),
-                    "--records",
-                    str(self.work / "production.sqlite"),
-                    "--log-format",
-                    "json",
-                ],
+                daemon_command(cell, self.work, self.sock, ns.bus_args),
                 "daemon",
                 rt=False,  # the operations process runs SCHED_OTHER; the scan sets its own
             )
             deadline = time.monotonic() + 60.0
             while not self.status() and time.monotonic() < deadline:
                 time.sleep(0.2)
-            self.produce()
+            self.ctl.produce(30.0, poll_s=0.1)
             scan_pid = int(self.status().get("scan_pid") or 0)
             ops_pid = _ops_pid(daemon.pid)
             pids = {"ops": ops_pid, "scan": scan_pid}

@@ -27,7 +27,6 @@ import contextlib
 import json
 import os
 import random
-import shutil
 import signal
 import subprocess
 import sys
@@ -38,16 +37,21 @@ from typing import Any
 import can
 
 from controller.configuration.cell import CellConfig, load_cell
-from controller.ops.control import ControlClientError, request
 from drivers.canopen import objects as o
+from harness.bench.live import (
+    EXECUTE,
+    ROOT,
+    ControlSocket,
+    cell_file,
+    daemon_command,
+    sim_hw_command,
+)
 from harness.bench.soak import Namespace, _cannot_run
 
-ROOT = Path(__file__).resolve().parents[2]
 HOG_PRIORITY = 90
 """Above the scan's SCHED_FIFO priority (80 in config/cell.yaml)."""
 ENABLE_OPERATION = 0x000F
 HALT_BIT = 0x0100
-EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
 
 
 def hog(cpu: int, busy_ms: float, seconds: float, seed: int) -> int:
@@ -66,19 +70,6 @@ def hog(cpu: int, busy_ms: float, seconds: float, seed: int) -> int:
             pass
         n += 1
     return n
-
-
-def _cell_file(work: Path) -> Path:
-    text = (ROOT / "config/cell.yaml").read_text()
-    text = text.replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
-    text = text.replace("calibration_file: config/", f"calibration_file: {ROOT}/config/")
-    out = work / "config" / "cell.yaml"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    for sub in ("recipes", "models"):
-        if not (work / "config" / sub).exists():
-            shutil.copytree(ROOT / "config" / sub, work / "config" / sub)
-    return out
 
 
 def setpoint_steps(trace: Path, cell: CellConfig) -> dict[str, dict[str, float]]:
@@ -130,25 +121,11 @@ class HogRun:
         self.args = args
         self.work = work
         self.sock = work / "control.sock"
-        self.last: dict[str, Any] = {}
-
-    def status(self) -> dict[str, Any]:
-        with contextlib.suppress(ControlClientError):
-            st = request(self.sock, {"cmd": "status"}, timeout_s=2.0)
-            if st.get("ok"):
-                self.last = dict(st)
-        return self.last
-
-    def recover(self) -> None:
-        state = str(self.status().get("state", ""))
-        step = {"ABORTED": "clear", "STOPPED": "reset", "IDLE": "start"}.get(state)
-        if step:
-            with contextlib.suppress(ControlClientError):
-                request(self.sock, {"cmd": step}, timeout_s=2.0)
+        self.ctl = ControlSocket(self.sock)
 
     def run(self) -> dict[str, Any]:
         a = self.args
-        cell_path = _cell_file(self.work)
+        cell_path = cell_file(self.work)
         cell = load_cell(cell_path)
         trace = self.work / "trace.log"
         trace.unlink(missing_ok=True)
@@ -157,64 +134,39 @@ class HogRun:
         seen_abort = False
         try:
             ns.spawn(
-                [
-                    sys.executable,
-                    "-m",
-                    "sim_hw",
-                    "--cell",
-                    str(cell_path),
-                    *ns.bus_args,
-                    "--objects",
-                    str(max(20, int(a.seconds * 2))),
-                    "--seed",
-                    str(a.seed),
-                    "--gap-mm",
-                    "150",
-                    "350",
-                    "--rt-priority",
-                    "70",
-                    "--camera-dir",
-                    str(self.work / "camera"),
-                ],
+                sim_hw_command(
+                    cell_path,
+                    ns.bus_args,
+                    max(20, int(a.seconds * 2)),
+                    a.seed,
+                    ["--camera-dir", str(self.work / "camera")],
+                ),
                 "sim_hw",
             )
             time.sleep(1.0)
             daemon = ns.spawn(
-                [
-                    sys.executable,
-                    "-m",
-                    "harness.cli",
-                    "run",
-                    "--cell",
-                    str(cell_path),
-                    "--recipe",
-                    str(self.work / "config/recipes/potato.yaml"),
-                    *ns.bus_args,
-                    "--socket",
-                    str(self.sock),
-                    "--records",
-                    str(self.work / "production.sqlite"),
-                    "--trace",
-                    str(trace),
-                    # Goals from sim_hw's truth: the tool moves (approaches and
-                    # treatments), which is what the steps are about.
-                    "--vision",
-                    "oracle",
-                    "--camera-dir",
-                    str(self.work / "camera"),
-                    "--log-format",
-                    "json",
-                ],
+                daemon_command(
+                    cell_path,
+                    self.work,
+                    self.sock,
+                    ns.bus_args,
+                    [
+                        "--trace",
+                        str(trace),
+                        # Goals from sim_hw's truth: the tool moves (approaches and
+                        # treatments), which is what the steps are about.
+                        "--vision",
+                        "oracle",
+                        "--camera-dir",
+                        str(self.work / "camera"),
+                    ],
+                ),
                 "daemon",
                 rt=False,
             )
-            deadline = time.monotonic() + 60.0
-            while str(self.status().get("state", "")) not in EXECUTE:
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"the cell did not produce: {self.last}")
-                self.recover()
-                time.sleep(0.2)
-            lost0 = int(self.status().get("cycle", {}).get("lost", 0))
+            ctl = self.ctl
+            ctl.produce(60.0)
+            lost0 = int(ctl.status().get("cycle", {}).get("lost", 0))
             cpu = max(cell.cycle.realtime.cpu_affinity or (0,))
             hogger = subprocess.Popen(
                 [
@@ -229,17 +181,17 @@ class HogRun:
             )
             t_end = time.monotonic() + a.seconds
             while time.monotonic() < t_end:
-                state = str(self.status().get("state", ""))
+                state = ctl.state()
                 if state in ("ABORTING", "ABORTED") and not seen_abort:
                     aborts += 1
                     seen_abort = True
                 elif state in EXECUTE:
                     seen_abort = False
-                self.recover()
+                ctl.operator_step(state)
                 time.sleep(0.2)
             out, _ = hogger.communicate(timeout=10.0)
             hogs = int(out.strip() or 0)
-            final = self.status()
+            final = ctl.status()
             lost = int(final.get("cycle", {}).get("lost", 0)) - lost0
             daemon.send_signal(signal.SIGTERM)
             with contextlib.suppress(subprocess.TimeoutExpired):
