@@ -29,7 +29,7 @@ from mypy_extensions import mypyc_attr
 
 from drivers.busload import frame_bits_worst
 from drivers.config import BusInterface, BusSettings
-from drivers.lockstep import Frame, LockstepBus, LockstepHub
+from drivers.lockstep import Frame, LockstepBus, LockstepHub, is_plain
 from drivers.units import NS_PER_S, NS_PER_US
 
 CAN_ERR_FLAG: Final = 0x20000000
@@ -221,16 +221,8 @@ class PolledPort:
             data = bytes(msg.data) if msg.data is not None else b""
             t_ns = round(msg.timestamp * NS_PER_S)
             channel = str(msg.channel) if msg.channel is not None else ""
-            if (
-                msg.is_extended_id
-                or msg.is_remote_frame
-                or msg.is_error_frame
-                or msg.is_fd
-                or msg.dlc != len(data)
-            ):
-                frames.append((t_ns, msg.arbitration_id, data, channel, msg))
-            else:
-                frames.append((t_ns, msg.arbitration_id, data, channel, None))
+            full = None if is_plain(msg, data) else msg
+            frames.append((t_ns, msg.arbitration_id, data, channel, full))
 
     def send_batch(self, frames: list[tuple[int, bytes]]) -> SendFailures:
         failed: list[tuple[int, str]] = []

@@ -35,6 +35,18 @@ the full received ``can.Message`` copy."""
 Accept = Callable[[Frame], None]
 
 
+def is_plain(msg: can.Message, data: bytes) -> bool:
+    """``msg`` is a classical data frame with an 11-bit id and ``data`` (its payload) as
+    long as its DLC: a :data:`Frame` carries it without its message."""
+    return not (
+        msg.is_extended_id
+        or msg.is_remote_frame
+        or msg.is_error_frame
+        or msg.is_fd
+        or msg.dlc != len(data)
+    )
+
+
 def _message(frame: Frame) -> can.Message:
     """The received ``can.Message`` of a queued frame."""
     full = frame[4]
@@ -108,13 +120,7 @@ class LockstepHub:
     def _deliver(self, sender: LockstepBus, msg: can.Message) -> None:
         t_ns = self._now_ns()
         data = bytes(msg.data) if msg.data is not None else b""
-        if (
-            msg.is_extended_id
-            or msg.is_remote_frame
-            or msg.is_error_frame
-            or msg.is_fd
-            or msg.dlc != len(data)
-        ):
+        if not is_plain(msg, data):
             copy = can.Message.__new__(can.Message)
             copy.timestamp = t_ns / NS_PER_S
             copy.arbitration_id = msg.arbitration_id

@@ -25,6 +25,7 @@ arrives one cycle early or late does not count as an error).
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from typing import Final
 
@@ -76,6 +77,17 @@ def _pdo(node: Node, pdo: Pdo | None) -> Pdo:
     return pdo
 
 
+def _soft_limit(link: Link, node: Node, value: float, text: str) -> None:
+    """A setpoint of ``node`` beyond its limit (``value`` as requested) was clamped."""
+    link.fault(node.name, node.node_id, o.EMCY_SOFTWARE_LIMIT, value, text, FaultKind.SOFT_LIMIT)
+
+
+def _codecs(node: Node) -> tuple[struct.Struct, struct.Struct, int]:
+    """The node's TPDO codec, its RPDO codec and the RPDO's COB-ID."""
+    rpdo = _pdo(node, node.rpdo)
+    return _pdo(node, node.tpdo).codec, rpdo.codec, rpdo.cob_id
+
+
 class AxisChannel:
     """One CSP axis drive.
 
@@ -104,9 +116,7 @@ class AxisChannel:
         self.link = link
         self.period_ns = period_ns
         self.dead_cycles = dead_cycles
-        self.tpdo = _pdo(node, node.tpdo).codec
-        self.rpdo = _pdo(node, node.rpdo).codec
-        self.cob_id = _pdo(node, node.rpdo).cob_id
+        self.tpdo, self.rpdo, self.cob_id = _codecs(node)
         cpm = cfg.counts_per_mm
         self.min_counts = mm_to_counts(cfg.min_mm, cpm)
         self.max_counts = mm_to_counts(cfg.max_mm, cpm)
@@ -280,16 +290,13 @@ class AxisChannel:
             if clamped != target or not finite:
                 if not self.limit_active:
                     self.limit_active = True
-                    node = self.node
-                    self.link.fault(
-                        node.name,
-                        node.node_id,
-                        o.EMCY_SOFTWARE_LIMIT,
+                    _soft_limit(
+                        self.link,
+                        self.node,
                         c.target_mm,
                         f"axis {self.name} target {c.target_mm:.3f} mm outside"
                         f" [{self.cfg.min_mm}, {self.cfg.max_mm}] mm: "
                         + ("clamped" if finite else "holding"),
-                        FaultKind.SOFT_LIMIT,
                     )
             else:
                 self.limit_active = False
@@ -319,9 +326,7 @@ class BeltChannel:
         self.encoder = encoder
         self.link = link
         self.period_ns = period_ns
-        self.drive_tpdo = _pdo(drive, drive.tpdo).codec
-        self.drive_rpdo = _pdo(drive, drive.rpdo).codec
-        self.cob_id = _pdo(drive, drive.rpdo).cob_id
+        self.drive_tpdo, self.drive_rpdo, self.cob_id = _codecs(drive)
         self.encoder_tpdo = _pdo(encoder, encoder.tpdo).codec
         self.controlword = 0
         self.command = BeltCommand(0.0, DriveRequest.DISABLE)
@@ -469,14 +474,11 @@ class BeltChannel:
         if limited != v:
             if not self.limit_active:
                 self.limit_active = True
-                node = self.drive
-                self.link.fault(
-                    node.name,
-                    node.node_id,
-                    o.EMCY_SOFTWARE_LIMIT,
+                _soft_limit(
+                    self.link,
+                    self.drive,
                     v,
                     f"belt velocity {v:.1f} mm/s beyond {bcfg.max_speed_mm_s} mm/s: clamped",
-                    FaultKind.SOFT_LIMIT,
                 )
         else:
             self.limit_active = False
@@ -497,9 +499,7 @@ class IoChannel:
     def __init__(self, cell: FieldbusSettings, node: Node) -> None:
         self.node = node
         self.ins = cell.io.inputs
-        self.tpdo = _pdo(node, node.tpdo).codec
-        self.rpdo = _pdo(node, node.rpdo).codec
-        self.cob_id = _pdo(node, node.rpdo).cob_id
+        self.tpdo, self.rpdo, self.cob_id = _codecs(node)
         self.inputs = 0
         out = cell.io.outputs
         self.out_bits = (
