@@ -482,6 +482,8 @@ class LockstepRun:
 
     def _run(self) -> RunResult:
         wall0 = time.perf_counter()
+        # The controller of the run, also when a test put another in its place.
+        self.scan.ctrl = self.ctrl
         self.plant.step(0)
         report_start = self.master.start_up(self.clock.now_ns, self.wait)
         startup_s = (self.clock.now_ns() - BOOT_DELAY_NS) / NS_PER_S
