@@ -36,8 +36,9 @@ import numpy as np
 
 from controller.cell.controller import CellController
 from controller.cell.events import CellEvent, EventKind, MissReason
-from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
+from controller.cell.io import CellInputs
 from controller.cell.planner_service import InlinePlanService, PlanRequest, PlanResult, run_plan
+from controller.cell.scan import Scan
 from controller.cell.sequencer import CaptureRecord
 from controller.cell.statemachine import CellState
 from controller.configuration.cell import CellConfig, load_cell
@@ -354,8 +355,6 @@ class LockstepRun:
         self.plan_probe.object_of = self._planning_for
         self.plan_probe.now_s = lambda: self.time_s(self.clock.now_ns())
         self.operator = Operator(lambda: self.ctrl)
-        self.adapter = InputAdapter(cell)
-        self.builder = CommandBuilder(cell)
         self.log = CycleLog()
         self.events: list[CellEvent] = []
         self.treatments: dict[tuple[int, int], TreatmentTrace] = {}
@@ -382,6 +381,13 @@ class LockstepRun:
                 switch_interval_us=0,
             ),
             self.clock,
+        )
+        self.scan = Scan(
+            cell,
+            self.master,
+            self.ctrl,
+            faults=self.sched.drain_faults,
+            before_update=self._before_update,
         )
         self.sched.add_task(
             TaskSpec("plant", cell.cycle.period_us, PLANT_PRIORITY, self._plant_task)
@@ -435,18 +441,17 @@ class LockstepRun:
 
     def _scan_task(self, ctx: TaskContext) -> None:
         t0 = time.perf_counter()
-        img = self.master.read(ctx.now_ns)
-        drained = self.sched.drain_faults()
-        faults = tuple(f"{f.task}: {f.kind.value}: {f.detail}" for f in drained) if drained else ()
-        inp = self.adapter(img, faults)
-        self.oracle.now_s = inp.t_s
-        self.operator.scan()
-        out = self.ctrl.update(inp)
-        self.master.write(self.builder(out), ctx.now_ns)
+        inp = self.scan(ctx.now_ns)
         self._probe(inp.t_s)
         self.exec_us.append((time.perf_counter() - t0) * 1e6)
         if self.first_scan_s is None:
             self.first_scan_s = inp.t_s
+
+    def _before_update(self, inp: CellInputs) -> None:
+        """Between the scan's inputs and the cell's update: the oracle's clock, the
+        operator's commands."""
+        self.oracle.now_s = inp.t_s
+        self.operator.scan()
 
     def _probe(self, t_s: float) -> None:
         c = self.ctrl
@@ -518,13 +523,15 @@ class LockstepRun:
 
     def _run(self) -> RunResult:
         wall0 = time.perf_counter()
+        # The controller of the run, also when a test put another in its place.
+        self.scan.ctrl = self.ctrl
         self.plant.step(0)
         report_start = self.master.start_up(self.clock.now_ns, self.wait)
         startup_s = (self.clock.now_ns() - BOOT_DELAY_NS) / NS_PER_S
         self._t0_ns = self.clock.now_ns()
         if self.trace is not None:
             self.trace.tally_from(self._t0_ns)
-        self.adapter.t0_ns = self._t0_ns
+        self.scan.t0_ns = self._t0_ns
         self.oracle.t0_ns = self._t0_ns
         lay = self.cell.layout
         v = self.recipe.belt.speed_mm_s
