@@ -885,27 +885,15 @@ def _outlines(run: LockstepRun) -> dict[str, list[list[float]]]:
 
 
 def _plan_data(run: LockstepRun) -> dict[str, Any] | None:
-    """The kept plan and the voxels its planner saw, rebuilt as
-    :func:`~controller.cell.planner_service.voxel_plan` builds them (same bounds,
-    cell, inflation and obstacles)."""
+    """The kept plan and the voxels its planner saw
+    (:func:`~controller.cell.planner_service.plan_workspace`)."""
     kept = run.plan_probe.kept
     if kept is None:
         return None
     req, res, key, t_s = kept
-    from controller.cell.planner_service import PLAN_MARGIN_XY_MM, PLAN_MARGIN_Z_MM
-    from controller.planning import Workspace
+    from controller.cell.planner_service import plan_workspace
 
-    start = np.asarray(req.start_b, dtype=np.float64)
-    goal = np.asarray(req.goal_b, dtype=np.float64)
-    lo = np.minimum(start, goal) - np.array([PLAN_MARGIN_XY_MM, PLAN_MARGIN_XY_MM, 0.0])
-    hi = np.maximum(start, goal) + np.array(
-        [PLAN_MARGIN_XY_MM, PLAN_MARGIN_XY_MM, PLAN_MARGIN_Z_MM]
-    )
-    lo[2] = -req.cell_mm
-    ws = Workspace.from_bounds(lo, hi, req.cell_mm, req.inflate_mm)
-    ws.mark_belt(0.0)
-    for i, pts in enumerate(req.obstacles):
-        ws.mark_point_cloud(pts, fill="columns", name=f"object{i}")
+    ws = plan_workspace(req)
     belt = ws.names.index("belt")
     objects = ws.occupied & (ws.owner != belt)
     return {

@@ -25,9 +25,12 @@ import queue
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from controller.planning import Workspace
 
 Vec3 = tuple[float, float, float]
 
@@ -75,15 +78,15 @@ PLAN_MARGIN_XY_MM = 150.0
 PLAN_MARGIN_Z_MM = 30.0
 
 
-def voxel_plan(req: PlanRequest) -> PlanResult:
-    """The voxel planners of :mod:`controller.planning` on the request's obstacles.
+def plan_workspace(req: PlanRequest) -> Workspace:
+    """The voxels the planner searches for ``req``.
 
     The workspace covers the box spanned by start and goal plus a margin, in the
-    target object's belt frame: the belt surface and every obstacle surface (sample
-    points, filled as columns down to the belt) inflated by the tool radius plus the
-    safety margin.
+    target object's belt frame: the belt surface and every obstacle surface near it
+    (sample points, filled as columns down to the belt) inflated by the tool radius
+    plus the safety margin.
     """
-    from controller.planning import NoPathError, Workspace, plan_in_mm
+    from controller.planning import Workspace
 
     start = np.asarray(req.start_b, dtype=np.float64)
     goal = np.asarray(req.goal_b, dtype=np.float64)
@@ -98,6 +101,14 @@ def voxel_plan(req: PlanRequest) -> PlanResult:
     for i, pts in enumerate(req.obstacles):
         if _any_point_in_box(pts, near_lo, near_hi):
             ws.mark_point_cloud(pts, fill="columns", name=f"object{i}")
+    return ws
+
+
+def voxel_plan(req: PlanRequest) -> PlanResult:
+    """The voxel planners of :mod:`controller.planning` in :func:`plan_workspace`."""
+    from controller.planning import NoPathError, plan_in_mm
+
+    ws = plan_workspace(req)
     try:
         res = plan_in_mm(ws, req.start_b, req.goal_b, method=req.method)
     except NoPathError as exc:
