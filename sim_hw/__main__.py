@@ -112,6 +112,22 @@ def main(argv: list[str] | None = None) -> int:
         help="render an object when it is this long (at the belt speed) from the cameras",
     )
     p.add_argument(
+        "--camera-prerender",
+        type=float,
+        default=None,
+        metavar="MM_S",
+        help="render every object ahead from the start (the plant knows them from its seed),"
+        " at the positions predicted for a belt at MM_S; keeps real time on few cores",
+    )
+    p.add_argument(
+        "--camera-max-delay-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="send an exposure not rendered MS after it as a failed frame ('render late'),"
+        " so later frames are not held up (0: wait for it)",
+    )
+    p.add_argument(
         "--camera-trigger-offset-mm",
         type=float,
         default=0.0,
@@ -196,11 +212,15 @@ def main(argv: list[str] | None = None) -> int:
                 trigger_offset_mm=args.camera_trigger_offset_mm,
                 tolerance_counts=args.camera_tolerance_counts,
                 lookahead_s=args.camera_lookahead_s,
+                prerender_mm_s=args.camera_prerender,
+                max_delay_ms=args.camera_max_delay_ms,
             )
         except OSError as exc:
             print(f"sim_hw: --camera-socket {args.camera_socket}: {exc}", file=sys.stderr)
             bus.shutdown()
             return 2
+    if cameras is not None and control is not None:
+        control.extra["camera"] = cameras.command
     omitted = f" (omitted: {', '.join(sorted(plant.omitted))})" if plant.omitted else ""
     print(
         f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}{omitted}",

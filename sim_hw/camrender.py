@@ -222,6 +222,7 @@ class ExposureRenderer:
         image_size: tuple[int, int] = (752, 582),
         camera_count: int = 4,
         wake: Callable[[], None] | None = None,
+        prerender_mm_s: float | None = None,
     ) -> None:
         if workers < 1:
             raise ValueError(f"workers = {workers}: at least 1")
@@ -243,6 +244,9 @@ class ExposureRenderer:
         self.camera_count = camera_count
         self.max_outstanding = 2 * workers
         self.wake = wake or (lambda: None)
+        self.prerender_mm_s = prerender_mm_s
+        """Render every object ahead, from the start and while the belt stands, at the
+        positions predicted for this belt speed (``None``: ``lookahead_s`` only)."""
         self.stats = RendererStats()
         self._d = [p.d_mm for p in plant.placed]
         self._objects: dict[int, _Object] = {}
@@ -356,13 +360,16 @@ class ExposureRenderer:
             return
         travel = self.plant.travel_mm
         v = self.plant.belt_velocity_mm_s
+        ahead = self.prerender_mm_s is not None
+        if ahead and v < MIN_VELOCITY_MM_S:
+            v = float(self.prerender_mm_s or 0.0)
         while self._next < len(self._d) and v >= MIN_VELOCITY_MM_S:
             if self._next in self._objects:
                 self._next += 1
                 continue
             counts = self.predicted(v)
             first = self._d[self._next] + counts[0] / self.cpm
-            if first - travel > v * self.lookahead_s:
+            if not ahead and first - travel > v * self.lookahead_s:
                 break
             if self._outstanding() >= self.max_outstanding:
                 break
@@ -378,6 +385,15 @@ class ExposureRenderer:
             if not job.done:
                 self._resolve(job)
         self._forget(travel)
+
+    @property
+    def prerendered(self) -> bool:
+        """Every object of the plant has been rendered ahead (with ``prerender_mm_s``)."""
+        return (
+            self.prerender_mm_s is not None
+            and self._next >= len(self._d)
+            and all(o.future.done() for o in self._objects.values())
+        )
 
     def _forget(self, travel: float) -> None:
         """Drop the images of objects well past the cameras."""

@@ -51,7 +51,7 @@ EXPOSURE_RANGE_US: Final = (10.0, 100_000.0)
 GAIN_RANGE_DB: Final = (0.0, 24.0)
 LINES: Final = ("Line0",)
 FORMATS: Final = (PixelFormat.MONO8, PixelFormat.BGR8, PixelFormat.RGB8)
-MAX_QUEUED_FRAMES: Final = 8
+MAX_QUEUED_FRAMES: Final = 32
 POLL_S: Final = 0.005
 
 
@@ -83,8 +83,16 @@ class _Cam:
     counter: int = 0
     pending: deque[_Pending] = field(default_factory=deque)
     last_heartbeat: float = 0.0
+    muted: bool = False
+    """Fault injection: the camera sends nothing (frames, replies, heartbeats)."""
     stats: dict[str, int] = field(
-        default_factory=lambda: {"frames": 0, "failed": 0, "dropped": 0, "connections": 0}
+        default_factory=lambda: {
+            "frames": 0,
+            "failed": 0,
+            "dropped": 0,
+            "connections": 0,
+            "render_late": 0,
+        }
     )
     latency_ms: list[float] = field(default_factory=list)
     """Plant exposure to frame handed to the socket (wall clock), per frame."""
@@ -105,8 +113,12 @@ class SimCameraServer:
         *,
         camera_count: int = 4,
         image_size: tuple[int, int] = (752, 582),
+        max_delay_ms: float = 0.0,
     ) -> None:
         self.plant = plant
+        self.max_delay_ns = int(max_delay_ms * 1e6)
+        """An exposure whose images are not rendered this long after it is sent as a
+        failed frame (``render late``) so that later frames are not held up (0: wait)."""
         self.dir = Path(socket_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.renderer = renderer
@@ -185,6 +197,8 @@ class SimCameraServer:
         for cam in self.cams:
             sel.register(cam.listener, selectors.EVENT_READ, ("accept", cam))
         was_ready = False
+        announced = False
+        t_start = time.monotonic()
         try:
             while not self._stop.is_set():
                 for key, mask in sel.select(POLL_S):
@@ -215,6 +229,13 @@ class SimCameraServer:
                         print(f"sim_hw: cameras ready at {self.dir}", flush=True)
                     else:
                         print(f"sim_hw: camera renderer failed: {failure}", flush=True)
+                if not announced and self.renderer.prerendered:
+                    announced = True
+                    print(
+                        f"sim_hw: cameras prerendered {self.renderer.stats.speculated} objects"
+                        f" in {time.monotonic() - t_start:.1f} s",
+                        flush=True,
+                    )
                 now = time.monotonic()
                 for cam in self.cams:
                     if cam.client is None:
@@ -385,9 +406,28 @@ class SimCameraServer:
             cam.pending.append(_Pending(cam.counter, job, wall_ns))
 
     def _deliver(self, cam: _Cam) -> None:
-        while cam.pending and cam.pending[0].job.done:
-            item = cam.pending.popleft()
+        now = time.monotonic_ns()
+        while cam.pending:
+            item = cam.pending[0]
             job = item.job
+            if not job.done:
+                if not self.max_delay_ns or now - item.exposed_ns < self.max_delay_ns:
+                    return
+                cam.pending.popleft()
+                cam.stats["failed"] += 1
+                cam.stats["render_late"] += 1
+                self._send(
+                    cam,
+                    simlink.failed_message(
+                        cam.name,
+                        item.counter,
+                        job.event.t_ns,
+                        f"render late (not rendered {self.max_delay_ns / 1e6:.0f} ms after"
+                        " the exposure)",
+                    ),
+                )
+                continue
+            cam.pending.popleft()
             if cam.queued_frames >= MAX_QUEUED_FRAMES:
                 cam.stats["dropped"] += 1
                 continue
@@ -425,8 +465,26 @@ class SimCameraServer:
             out = cv2.convertScaleAbs(out, alpha=scale)
         return np.ascontiguousarray(out, dtype=np.uint8)
 
+    def command(self, args: list[str]) -> dict[str, Any]:
+        """``CAM mute|unmute`` (sim_hw's control socket, command ``camera``).
+
+        Raises:
+            ValueError: an unknown camera or word.
+        """
+        if len(args) != 2 or args[1] not in ("mute", "unmute"):
+            raise ValueError("usage: camera CAM mute|unmute")
+        cam = next((c for c in self.cams if c.name == args[0]), None)
+        if cam is None:
+            raise ValueError(f"CAM {args[0]!r}: not among {[c.name for c in self.cams]}")
+        cam.muted = args[1] == "mute"
+        return {"ok": True, "camera": cam.name, "muted": cam.muted}
+
     def _send(self, cam: _Cam, data: bytes | memoryview, frame: bool = False) -> None:
         if cam.client is None:
+            return
+        if cam.muted:
+            if frame:
+                cam.stats["dropped"] += 1
             return
         cam.outbox.append((memoryview(data).cast("B"), frame))
         if frame:
@@ -476,6 +534,8 @@ def serve_cameras(
     trigger_offset_mm: float = 0.0,
     tolerance_counts: int = 50,
     lookahead_s: float = 3.0,
+    prerender_mm_s: float | None = None,
+    max_delay_ms: float = 0.0,
 ) -> SimCameraServer:
     """Start the rig's cameras on ``socket_dir`` with a pool of ``workers`` renderers."""
     from sim_hw.scene.rig import CameraRig
@@ -491,11 +551,17 @@ def serve_cameras(
         trigger_offset_mm=trigger_offset_mm,
         tolerance_counts=tolerance_counts,
         lookahead_s=lookahead_s,
+        prerender_mm_s=prerender_mm_s,
         image_size=(w, h),
         camera_count=len(rig.cameras),
     )
     server = SimCameraServer(
-        plant, socket_dir, renderer, camera_count=len(rig.cameras), image_size=(w, h)
+        plant,
+        socket_dir,
+        renderer,
+        camera_count=len(rig.cameras),
+        image_size=(w, h),
+        max_delay_ms=max_delay_ms,
     )
     os.chmod(server.dir, 0o755)
     server.start()

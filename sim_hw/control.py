@@ -20,6 +20,8 @@ Commands (NODE is a node name of the cell file):
     guard open|close
     errorframes COUNT
     powercycle NODE
+    camera CAM mute|unmute             (with --cameras sim) camera CAM sends nothing
+                                       more, not even heartbeats / sends again
 
 Arguments are checked before anything changes: COUNT of drop 0..1e6, CYCLES 0..10000,
 errorframes COUNT 0..1000, encoder jump COUNTS within +-(2^32 - 1), HALF_PERIOD_MS
@@ -33,6 +35,7 @@ import json
 import os
 import selectors
 import socket
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
@@ -105,7 +108,12 @@ def _no_more(args: list[str], n: int) -> None:
         raise CommandError(f"unexpected argument {args[n]!r}")
 
 
-def apply_command(plant: SimPlant, line: str) -> dict[str, Any]:
+Extra = dict[str, Callable[[list[str]], dict[str, Any]]]
+"""Commands served beside the plant's (e.g. ``camera`` by sim_hw's camera server): a
+handler takes the arguments and returns the reply, raising ``ValueError`` on bad ones."""
+
+
+def apply_command(plant: SimPlant, line: str, extra: Extra | None = None) -> dict[str, Any]:
     """Execute one command line on ``plant``; returns the JSON-able reply.
 
     Never raises: a malformed command, an unknown node or an argument out of range (a
@@ -117,6 +125,8 @@ def apply_command(plant: SimPlant, line: str) -> dict[str, Any]:
         if not words:
             raise CommandError("empty command")
         cmd, args = words[0], words[1:]
+        if extra is not None and cmd in extra:
+            return extra[cmd](args)
         if cmd == "status":
             _no_more(args, 0)
             return {"ok": True, "status": plant.status()}
@@ -194,7 +204,7 @@ def apply_command(plant: SimPlant, line: str) -> dict[str, Any]:
             plant.power_cycle_node(node)
         else:
             raise CommandError(f"unknown command {cmd!r}")
-    except CommandError as exc:
+    except (CommandError, ValueError) as exc:
         return {"ok": False, "error": f"{line.strip()!r}: {exc}"}
     except Exception as exc:
         # Whatever a command runs into, the plant must go on: answer it, never die.
@@ -214,6 +224,7 @@ class ControlServer:
     def __init__(self, path: str | Path, plant: SimPlant) -> None:
         self.path = Path(path)
         self.plant = plant
+        self.extra: Extra = {}
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -246,7 +257,8 @@ class ControlServer:
             buf = self._buffers[sock] + data
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
-                reply = apply_command(self.plant, line.decode(errors="replace"))  # never raises
+                # never raises
+                reply = apply_command(self.plant, line.decode(errors="replace"), self.extra)
                 with contextlib.suppress(OSError):
                     sock.sendall(json.dumps(reply).encode() + b"\n")
             self._buffers[sock] = buf[-MAX_LINE:]
