@@ -50,6 +50,8 @@ if TYPE_CHECKING:
     from controller.configuration.recipe import Recipe
 
 _STOP = "stop"
+WORKER_NICE = -10
+"""The workers' nice value (SCHED_OTHER; needs CAP_SYS_NICE, else they keep 0)."""
 
 
 def freeze_startup_heap() -> int:
@@ -73,6 +75,12 @@ def _worker_main(
 ) -> None:  # pragma: no cover - runs in the child process
     import os
 
+    # Never above the scan or the plant, whatever the parent's policy was; ahead of
+    # ordinary work on its CPUs (an object's goals have a deadline), where allowed.
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, WORKER_NICE)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
 
@@ -281,6 +289,14 @@ class VisionWorker:
                 for oid, h in self._held.items()
                 if h.taken is not None and now - h.taken > self._kill_after
             ]
+            if not hung and self._ready_at is not None:
+                # A ready worker takes its next object at once; one that does not
+                # (stopped, stuck in a call) is hung as well.
+                hung = [
+                    oid
+                    for oid, h in self._held.items()
+                    if h.taken is None and now - max(h.submitted, self._ready_at) > self._kill_after
+                ]
             if hung:
                 self._restart(
                     f"vision worker hung more than {self._kill_after:.2f} s on object "
@@ -301,6 +317,11 @@ class VisionWorker:
                         self._held.pop(oid)
         out, self._out = self._out, []
         return out
+
+    @property
+    def held(self) -> int:
+        """Objects submitted and not yet reported."""
+        return len(self._held)
 
     @property
     def ready(self) -> bool:
