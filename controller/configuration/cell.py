@@ -313,6 +313,18 @@ class VisionConfig:
         default=False,
         metadata=rule(doc="recipes may name model files outside the models folder (config/models)"),
     )
+    workers: int = field(
+        default=0,
+        metadata=rule(
+            ge=0, le=64, doc="vision worker processes; 0: the CPUs not reserved for the scan"
+        ),
+    )
+    hang_s: float = field(
+        default=5.0,
+        metadata=rule(
+            gt=0, le=60, doc="a vision worker busy this long on one object is killed and restarted"
+        ),
+    )
 
 
 @dataclass(frozen=True)
@@ -332,6 +344,10 @@ class OpsConfig:
     metrics_port: int = field(default=0, metadata=rule(ge=0, le=65535))
     bundle_dir: str = field(
         default="/var/lib/cell-controller/bundles", metadata=rule(check=path_text(empty=False))
+    )
+    bundle_quota_mb: float = field(
+        default=2048.0,
+        metadata=rule(ge=0, le=10_000_000, doc="capture bundles saved at most (MiB of files)"),
     )
     lock_path: str = field(
         default="",
