@@ -80,6 +80,12 @@ from controller.ops.records import EventRecord, RecordsError, RecordWriter
 from controller.ops.records_bridge import RecordsBridge
 from controller.ops.scan_process import AXES, MODE_CODE, ScanSpec, scan_main
 from controller.ops.snapshot import SnapshotBox
+from controller.ops.vision_service import (
+    VisionService,
+    deadline_s,
+    parse_cameras,
+)
+from drivers.cameras.interface import CameraError
 from drivers.units import NS_PER_S
 
 log = logging.getLogger("controller.daemon")
@@ -358,9 +364,40 @@ class Daemon:
         except (RecordsError, OSError) as exc:  # before the bus is opened
             raise StartupRefusedError(f"{exc}") from None
         self.interrupted = self.writer.mark_interrupted()
-        self.bridge = RecordsBridge(self.writer.put)
         self.recipes: dict[str, Recipe] = {recipe.name: recipe}
-        self.vision = "oracle" if args.vision == "oracle" and args.camera_dir else "none"
+        self.vision = "none"
+        self.service: VisionService | None = None
+        if args.vision == "oracle" and args.camera_dir:
+            self.vision = "oracle"
+        elif args.vision == "pipeline" and args.cameras:
+            self.vision = "pipeline"
+        elif args.vision == "pipeline":
+            log_event(
+                log,
+                logging.WARNING,
+                "vision_unconfigured",
+                text="--vision pipeline without --cameras: every object is uninspected",
+            )
+        # The test stand-in says so in every record it writes.
+        self.bridge = RecordsBridge(
+            self.writer.put, tag="oracle" if self.vision == "oracle" else ""
+        )
+        if self.vision == "pipeline":
+            try:
+                openers = parse_cameras(args.cameras)
+                self.service = VisionService(
+                    cell,
+                    recipe,
+                    self._recipe_named,
+                    openers,
+                    workers=vision_workers(cell),
+                    hang_s=cell.vision.hang_s,
+                    quota_bytes=int(cell.ops.bundle_quota_mb * 1024 * 1024),
+                )
+                self.service.open_cameras()
+            except (CameraError, ValueError) as exc:  # before the bus is opened
+                self.writer.close(2.0)
+                raise StartupRefusedError(f"--cameras {args.cameras}: {exc}") from None
         if self.vision == "oracle":
             self.link: FileCameraLink | None = FileCameraLink(
                 args.camera_dir, self._recipe_named, cell.belt.encoder_counts_per_mm
@@ -389,6 +426,8 @@ class Daemon:
         self._loads: deque[tuple[PendingCommand, Recipe | None, list[str], str]] = deque()
         self.scan: BaseProcess | None = None
         self._closed = False
+        self._t0_ns: int | None = None
+        """The scan's time origin on this process's monotonic clock (estimated)."""
 
     def _recipe_named(self, name: str) -> Recipe:
         return self.recipes.get(name, self.recipe)
@@ -443,6 +482,11 @@ class Daemon:
         while self._loads:
             self._recipe_loaded(*self._loads.popleft())
         st = self._read_status()
+        if st is not None:
+            t0 = st.published_ns - int(st.t_s * NS_PER_S)
+            self._t0_ns = t0 if self._t0_ns is None else min(self._t0_ns, t0)
+        if self.service is not None and st is not None:
+            self._pipeline_step()
         if self.link is not None and st is not None:
             for payload in self.blocks.captures.drain(32):
                 try:
@@ -459,6 +503,32 @@ class Daemon:
         fresh = st is not None and time.monotonic_ns() - st.published_ns < STATUS_STALE_NS
         # The watchdog follows the scan process's health, not a timer of its own.
         self.pinger.tick(time.monotonic(), fresh and st is not None and st.healthy)
+
+    def _pipeline_step(self) -> None:
+        """Captures to the vision service with their deadlines; its results and its
+        camera faults back."""
+        svc = self.service
+        assert svc is not None and self._t0_ns is not None
+        t0 = self._t0_ns
+        for payload in self.blocks.captures.drain(32):
+            try:
+                cap = _capture_record(rec.CAPTURE.unpack(payload))
+            except rec.RecordError as exc:
+                log_event(log, logging.ERROR, "capture_record_refused", text=str(exc))
+                continue
+            due = deadline_s(cap, self.cell, self._recipe_named(cap.recipe))
+            trig = tuple(t0 + int(e.t_s * NS_PER_S) for e in (cap.pattern, cap.led, cap.relief))
+            svc.on_capture(cap, t0 + int(due * NS_PER_S), (trig[0], trig[1], trig[2]))
+        for insp in svc.poll():
+            self._send_inspection(insp)
+        for camera, text in svc.take_faults():
+            # No images, no inspection: stop the cell (a controlled stop) and say why.
+            log_event(log, logging.ERROR, "camera_fault", camera=camera, text=text)
+            self.writer.put(EventRecord(time.time(), "fault", f"camera_fault: {text}"))
+            self._request_id += 1
+            self.blocks.commands.put_record(
+                rec.COMMAND, rec.CommandRecord(int(rec.CommandCode.STOP), self._request_id)
+            )
 
     def _take(self, payload: bytes) -> None:
         try:
@@ -503,7 +573,11 @@ class Daemon:
         log_event(log, logging.INFO, "command", command=name.value)
         if name is CommandName.BUNDLES:
             self.bundles = bool(cmd.on)
-            pending.reply({"ok": True, "bundles": self.bundles})
+            if self.service is not None:
+                self.service.set_bundles(self.bundles)
+                pending.reply({"ok": True, "bundles": self.bundles})
+            else:
+                pending.reply({"ok": True, "bundles": self.bundles, "note": "no vision pipeline"})
             return
         if name is CommandName.RECIPE_LOAD:
             # Parsing and validating (a large file takes seconds) in a thread of this
@@ -615,7 +689,13 @@ class Daemon:
             },
             "queues": {
                 "records": w.pending,
-                "vision": self.link.depth if self.link is not None else 0,
+                "vision": (
+                    self.link.depth
+                    if self.link is not None
+                    else self.service.depth
+                    if self.service is not None
+                    else 0
+                ),
                 "commands": self.commands.depth(),
             },
             "records": {"written": w.written, "dropped": w.dropped, "alarm": w.alarm},
@@ -625,6 +705,7 @@ class Daemon:
                 "commands_dropped": self.blocks.commands.dropped,
             },
             "bundles": self.bundles,
+            "vision_service": self.service.stats() if self.service is not None else None,
             "scan_pid": self.scan.pid if self.scan is not None else None,
             "uptime_s": time.monotonic() - self.started_mono,
         }
@@ -634,6 +715,8 @@ class Daemon:
     def run(self) -> int:
         self.start_scan()
         self._leave_the_scan_core()
+        if self.service is not None:
+            self.service.start()  # the workers inherit this process's CPUs
         self.control.start()
         if self.cell.ops.metrics_port:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
@@ -716,6 +799,8 @@ class Daemon:
         if self.scan is not None and self.scan.is_alive():
             self.scan.kill()
             self.scan.join(1.0)
+        if self.service is not None:
+            self.service.close()
         self.control.stop(0.5)
         if self.metrics is not None:
             self.metrics.stop()
@@ -733,10 +818,33 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--socket", help="control socket path (default: ops.socket_path)")
     parser.add_argument("--records", help="production records database (default: ops.records_path)")
     parser.add_argument("--trace", help="record every CAN frame to this canutils .log file")
-    parser.add_argument("--vision", choices=("oracle", "none"), default="none")
+    parser.add_argument(
+        "--vision",
+        choices=("pipeline", "oracle", "none"),
+        default="pipeline",
+        help="pipeline: the vision pipeline on the cameras' frames (default); oracle: the"
+        " ground-truth files of --camera-dir (a test stand-in, named in every record); none",
+    )
+    parser.add_argument(
+        "--cameras",
+        help="the cameras of --vision pipeline: sim:DIR (sim_hw's sockets DIR/camN.sock) or"
+        " aravis:ID,ID,... (GigE Vision / USB3 Vision ids or addresses, camera 0 first)",
+    )
     parser.add_argument("--camera-dir", help="folder the camera side delivers exposures into")
     parser.add_argument("--duration", type=float, help="stop by itself after this many seconds")
     parser.add_argument("--log-format", choices=("kv", "json"), default="kv")
+
+
+def vision_workers(cell: CellConfig) -> int:
+    """``vision.workers``, or the CPUs this process may use less the scan's (at least 1)."""
+    if cell.vision.workers:
+        return cell.vision.workers
+    try:
+        allowed = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        allowed = os.cpu_count() or 1
+    scan = len(set(cell.cycle.realtime.cpu_affinity))
+    return max(1, allowed - scan)
 
 
 def run(args: argparse.Namespace) -> int:

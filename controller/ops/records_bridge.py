@@ -9,6 +9,7 @@ rows and puts them on the bounded writer queue (never blocking).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Iterable
 
@@ -55,18 +56,35 @@ class RecordsBridge:
     """
 
     def __init__(
-        self, put: Callable[[Record], bool], wall: Callable[[], float] = time.time
+        self, put: Callable[[Record], bool], wall: Callable[[], float] = time.time, tag: str = ""
     ) -> None:
         self._put = put
+        self.tag = tag
+        """Named in every record (``oracle``: the goals came from the ground truth): a
+        flag of every object row, a ``(tag)`` prefix of every defect's and event's text."""
         self._wall = wall
         self._triggered_at: dict[int, float] = {}
         self.records = 0
         self.rejected = 0
 
     def _send(self, rec: Record) -> None:
+        if self.tag:
+            rec = self._tagged(rec)
         self.records += 1
         if not self._put(rec):
             self.rejected += 1
+
+    def _tagged(self, rec: Record) -> Record:
+        if isinstance(rec, ObjectRecord):
+            return dataclasses.replace(rec, flags=(*rec.flags, self.tag))
+        mark = f"({self.tag})"
+        if isinstance(rec, DefectRecord):
+            return dataclasses.replace(rec, reason=f"{mark} {rec.reason}".rstrip())
+        if isinstance(rec, EventRecord):
+            return dataclasses.replace(rec, text=f"{mark} {rec.text}".rstrip())
+        if isinstance(rec, RecipeChangeRecord):
+            return dataclasses.replace(rec, text=f"{mark} {rec.text}".rstrip())
+        return rec
 
     def feed(self, events: Iterable[EventLike]) -> None:
         for ev in events:

@@ -118,8 +118,8 @@ class ScanSpec:
     blocks: dict[str, str]
     """Shared-memory block names by :data:`BLOCKS` entry."""
     vision: str
-    """``oracle``: captures go to the operations process, which answers with
-    inspections; ``none``: every captured object is uninspected at once."""
+    """``pipeline`` or ``oracle``: captures go to the operations process, which
+    answers with inspections; ``none``: every captured object is uninspected at once."""
     trace: str | None
     log_format: str
     ops_pid: int
@@ -248,7 +248,7 @@ class ScanSide:
             self._take_inspection(payload)
         while self._captures:
             capture = self._captures.popleft()
-            if self.spec.vision == "oracle":
+            if self.spec.vision != "none":
                 self.captures_out.put_record(rec.CAPTURE, capture)
             else:
                 self.source.results.append(
