@@ -30,6 +30,11 @@ HARNESS_COMMANDS: tuple[Command, ...] = (
     (("bench", "flood"), "harness.bench.flood", "the scan under floods of the operations side"),
     (("bench", "hog"), "harness.bench.hog", "lost scans provoked; no setpoint step too large"),
     (
+        ("bench", "pipeline"),
+        "harness.bench.pipeline",
+        "the daemon's vision pipeline in real time; the scan with the workers flat out",
+    ),
+    (
         ("bench", "lockstep"),
         "harness.bench.lockstep",
         "lockstep production run, compiled modules vs sources",
