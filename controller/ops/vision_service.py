@@ -268,6 +268,8 @@ class _Job:
     stage: str = "waiting for frames"
     bundle: CaptureBundle | None = None
     worker: int = -1
+    bundled_ns: int = 0
+    submitted_ns: int = 0
     given_up: bool = False
     """Reported already (late, or a camera down): it still takes its frames, so that
     the next capture gets its own."""
@@ -378,6 +380,11 @@ class VisionService:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self.latency_ms: deque[float] = deque(maxlen=LATENCY_KEPT)
+        self.stages_ms: dict[str, deque[float]] = {
+            k: deque(maxlen=LATENCY_KEPT) for k in ("frames", "queued", "worker", "pipeline")
+        }
+        """Per inspected or late object: capture -> bundle (its frames), bundle -> worker,
+        worker -> result, and the pipeline's own time (ms)."""
         self.counts: dict[str, int] = {
             "captures": 0,
             "inspected": 0,
@@ -438,6 +445,7 @@ class VisionService:
             "restarts": sum(w.restarts for w in self._pool),
             "ready_workers": sum(1 for w in self._pool if w.ready),
             "capture_to_goals_ms": {"p50": pct(0.5), "p99": pct(0.99), "n": len(lat)},
+            "stages_ms": {k: _pcts(v) for k, v in self.stages_ms.items()},
             "cameras": {
                 c.name: {
                     "up": not c.down,
@@ -659,6 +667,7 @@ class VisionService:
             return
         job.frames = []
         job.bundle = bundle
+        job.bundled_ns = self.clock()
         job.stage = "queued for a vision worker"
         if self.bundles_on:
             self.saver.offer(bundle)
@@ -688,6 +697,7 @@ class VisionService:
             if not pool[i].submit(job.cap.object_id, job.bundle):
                 return
             self._queued.popleft()
+            job.submitted_ns = self.clock()
             job.worker = i
             job.stage = f"inside vision worker {i} (pid {pool[i].pid})"
             job.bundle = None
@@ -713,6 +723,9 @@ class VisionService:
         for res in results:
             job = self._held.pop(res.object_id, None)
             if job is None:
+                continue
+            self._time(job, res, now)
+            if job.given_up:
                 self.counts["late_results_dropped"] += 1
                 continue
             self._deliver(job, res, now)
@@ -724,10 +737,9 @@ class VisionService:
         for job in [j for j in self._queued if now > j.deadline_ns]:
             self._queued.remove(job)
             self._late(job, now)
-        for oid, job in list(self._held.items()):
-            if now > job.deadline_ns:
-                del self._held[oid]
-                self._late(job, now)
+        for job in self._held.values():
+            if not job.given_up and now > job.deadline_ns:
+                self._late(job, now)  # its result, if it comes, is only timed
 
     def _late(self, job: _Job, now: int) -> None:
         self.counts["late"] += 1
@@ -747,6 +759,14 @@ class VisionService:
             ObjectInspection(job.cap.object_id, InspectionStatus.UNINSPECTED, reason=reason)
         )
 
+    def _time(self, job: _Job, res: ObjectInspection, now: int) -> None:
+        if job.bundled_ns and job.submitted_ns:
+            st = self.stages_ms
+            st["frames"].append((job.bundled_ns - job.captured_ns) / 1e6)
+            st["queued"].append((job.submitted_ns - job.bundled_ns) / 1e6)
+            st["worker"].append((now - job.submitted_ns) / 1e6)
+            st["pipeline"].append(res.latency_ms)
+
     def _deliver(self, job: _Job, res: ObjectInspection, now: int) -> None:
         if now > job.deadline_ns:
             job.stage = f"inside a vision worker (the pipeline took {res.latency_ms:.0f} ms)"
@@ -758,6 +778,16 @@ class VisionService:
             self._out.append(res)
             return
         self._give_up(job, res.reason or "vision gave no result", key=_key(res.reason))
+
+
+def _pcts(values: deque[float]) -> dict[str, float | None]:
+    v = sorted(values)
+    if not v:
+        return {"p50": None, "p99": None}
+    return {
+        "p50": round(v[len(v) // 2], 1),
+        "p99": round(v[min(len(v) - 1, int(0.99 * len(v)))], 1),
+    }
 
 
 def _key(reason: str) -> str:

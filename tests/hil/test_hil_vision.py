@@ -187,7 +187,7 @@ def test_a_hung_and_a_killed_worker_are_restarted_and_their_objects_recorded(
     objects = 16
     _sim, _sock, d = start(hil, tmp_path, objects, seed=5)
     d.produce()
-    v = wait_vision(d, lambda v: v.get("inspected", 0) >= 1, 60.0)
+    v = wait_vision(d, lambda v: v.get("captures", 0) >= 1, 60.0)
     (hung,) = v["worker_pids"]
     # Hung: stopped; its object passes its deadline, then it is killed and replaced.
     os.kill(hung, signal.SIGSTOP)
@@ -222,7 +222,7 @@ def test_a_camera_that_stops_sending_stops_the_cell(hil: HilNamespace, tmp_path:
     objects = 10
     _sim, sim_sock, d = start(hil, tmp_path, objects, seed=7)
     d.produce()
-    wait_vision(d, lambda v: v.get("inspected", 0) >= 1, 60.0)
+    wait_vision(d, lambda v: v.get("captures", 0) >= 1, 60.0)
     assert send_command(sim_sock, "camera cam2 mute")["ok"]
     fault = d.wait_event("camera_fault", 10.0)
     assert "cam2" in fault["text"], fault
