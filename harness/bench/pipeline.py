@@ -29,10 +29,11 @@ import argparse
 import contextlib
 import json
 import math
+import multiprocessing
 import os
+import re
 import sqlite3
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,14 @@ CELL = ROOT / "config/cell.yaml"
 RECIPE = ROOT / "config/recipes/potato.yaml"
 GAP_MM = (150.0, 350.0)
 EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
+RELAXED = {
+    "watchdog_sensitivity": "50",
+    "tpdo_missing_cycles": "50",
+    "consumer_factor": "8.0",
+    "max_encoder_step_mm": "100.0",
+    "following_error_window_mm": "30.0",
+}
+"""The supervision limits of the HIL tests (``tests/hil/test_hil_daemon.py``)."""
 
 
 def _status(sock: Path) -> dict[str, Any]:
@@ -68,6 +77,11 @@ def hil_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     cell = work / "cell.yaml"
     text = CELL.read_text().replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
+    if args.limits == "relaxed":
+        # As the HIL tests: a stall of the shared machine must not end the run in an
+        # abort (the figures here are the vision's, not the supervision's).
+        for key, value in RELAXED.items():
+            text = re.sub(rf"(\n\s*{key}:)\s*[0-9.]+", rf"\1 {value}", text)
     text = text.replace("calibration_file: config/", f"calibration_file: {ROOT}/config/")
     cell.write_text(text)
     sockets = work / "cams"
@@ -105,6 +119,9 @@ def hil_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 str(args.tolerance_counts),
                 "--camera-max-delay-ms",
                 "250",
+                # Field devices do not stall: below the scan (80), above the rest.
+                "--rt-priority",
+                "70",
             ],
             "sim_hw",
         )
@@ -244,10 +261,13 @@ def lockstep_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     }
 
 
-def _flat_out(stop: threading.Event, feed: threading.Event, workers: int, done: list[int]) -> None:
-    """``workers`` vision worker processes that inspect one bundle back to back while
-    ``feed`` is set (idle otherwise), until ``stop``."""
+def _flat_out(stop: Any, feed: Any, ready: Any, workers: int, done: Any, cpus: list[int]) -> None:
+    """A process of its own (the scan's is never shared with it, not even its
+    interpreter lock): ``workers`` vision worker processes on ``cpus`` that inspect one
+    bundle back to back while ``feed`` is set (idle otherwise), until ``stop``."""
     import numpy as np
+
+    os.sched_setaffinity(0, cpus)
 
     from controller.configuration.recipe import load_recipe
     from controller.vision.worker import VisionWorker
@@ -267,9 +287,17 @@ def _flat_out(stop: threading.Event, feed: threading.Event, workers: int, done: 
     ]
     oid = 0
     try:
+        while not stop.is_set() and not all(w.ready for w in pool):
+            for w in pool:
+                w.poll()
+            time.sleep(0.05)
+        ready.set()
         while not stop.is_set():
             for w in pool:
-                done[0] += len(w.poll())
+                n = len(w.poll())
+                if n:
+                    with done.get_lock():
+                        done.value += n
                 if feed.is_set() and w.ready and w.held < 2:
                     oid += 1
                     w.submit(oid, bundle)
@@ -302,17 +330,22 @@ def scan_part(args: argparse.Namespace) -> dict[str, Any]:
         replies=5,
     )
     # The workers run where the daemon's do: off the scan's CPUs.
-    allowed = os.sched_getaffinity(0)
-    rest = allowed - set(scan_cpus)
-    if rest:
-        os.sched_setaffinity(0, rest)
+    rest = sorted(os.sched_getaffinity(0) - set(scan_cpus)) or sorted(os.sched_getaffinity(0))
     n_workers = vision_workers(cell)
-    stop = threading.Event()
-    feed = threading.Event()
-    done = [0]
-    loader = threading.Thread(target=_flat_out, args=(stop, feed, n_workers, done), daemon=True)
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    feed = ctx.Event()
+    done = ctx.Value("q", 0)
+    ready = ctx.Event()
+    loader = ctx.Process(
+        target=_flat_out,
+        args=(stop, feed, ready, n_workers, done, rest),
+        name="flat-out",
+    )
     loader.start()
-    time.sleep(15.0)  # the workers load their pipelines
+    if not ready.wait(300.0):  # the workers load their pipelines
+        stop.set()
+        raise RuntimeError("the vision workers did not start within 300 s")
     body = CanScanBody("bench-pipeline", 5, 5)
     sides = {"idle": TaskStats(), "flat_out": TaskStats()}
     inspections = {"idle": 0, "flat_out": 0}
@@ -323,16 +356,18 @@ def scan_part(args: argparse.Namespace) -> dict[str, Any]:
                 if side == "flat_out":
                     feed.set()
                     time.sleep(1.0)
-                before = done[0]
+                before = done.value
                 body.drain()
                 stats, _hk, _rt, _f = run_scheduler_slice(settings, body, args.slice_s / 2)
                 sides[side].merge(stats)
-                inspections[side] += done[0] - before
+                inspections[side] += done.value - before
                 feed.clear()
                 time.sleep(1.0)
     finally:
         stop.set()
-        loader.join(5.0)
+        loader.join(10.0)
+        if loader.is_alive():
+            loader.kill()
     out: dict[str, Any] = {"workers": n_workers, "scan_cpus": list(scan_cpus)}
     for side, st in sides.items():
         snap: Any = st.snapshot()
@@ -357,6 +392,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance-counts", type=int, default=100)
     parser.add_argument("--scan-seconds", type=float, default=60.0, help="both sides together")
     parser.add_argument("--slice-s", type=float, default=20.0, help="one idle + one flat-out")
+    parser.add_argument(
+        "--limits",
+        choices=("relaxed", "shipped"),
+        default="relaxed",
+        help="supervision limits of the HIL part: the HIL tests' (default) or the cell file's",
+    )
     parser.add_argument("--part", choices=("all", "hil", "lockstep", "scan"), default="all")
     parser.add_argument("--out", default="runs/bench_pipeline")
     parser.add_argument("--json", action="store_true")
@@ -374,6 +415,7 @@ def run(args: argparse.Namespace) -> int:
         "gap_mm": list(GAP_MM),
         "cpus": os.cpu_count(),
         "load_avg_at_start": [round(x, 2) for x in os.getloadavg()],
+        "limits": args.limits,
     }
     if args.part in ("all", "hil"):
         result["hil"] = hil_part(args, work)
