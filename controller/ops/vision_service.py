@@ -668,7 +668,7 @@ class VisionService:
         job.frames = []
         job.bundle = bundle
         job.bundled_ns = self.clock()
-        job.stage = "queued for a vision worker"
+        job.stage = "queued for a worker"
         if self.bundles_on:
             self.saver.offer(bundle)
         self._queued.append(job)
@@ -699,7 +699,7 @@ class VisionService:
             self._queued.popleft()
             job.submitted_ns = self.clock()
             job.worker = i
-            job.stage = f"inside vision worker {i} (pid {pool[i].pid})"
+            job.stage = f"in worker {i} (pid {pool[i].pid})"
             job.bundle = None
             self._held[job.cap.object_id] = job
 
@@ -745,8 +745,9 @@ class VisionService:
         self.counts["late"] += 1
         self._give_up(
             job,
-            f"vision deadline passed ({(now - job.captured_ns) / 1e6:.0f} ms after the"
-            f" capture) while {job.stage}",
+            # The records keep 77 bytes of it: the stage must fit.
+            f"vision deadline passed {(now - job.captured_ns) / 1e6:.0f} ms after the"
+            f" capture, {job.stage}",
             key="late",
         )
 
@@ -769,7 +770,7 @@ class VisionService:
 
     def _deliver(self, job: _Job, res: ObjectInspection, now: int) -> None:
         if now > job.deadline_ns:
-            job.stage = f"inside a vision worker (the pipeline took {res.latency_ms:.0f} ms)"
+            job.stage = f"in a worker (pipeline {res.latency_ms:.0f} ms)"
             self._late(job, now)
             return
         if res.status is InspectionStatus.OK:

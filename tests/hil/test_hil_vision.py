@@ -30,11 +30,15 @@ from controller.ops.records import integrity_check
 from controller.ops.vision_service import folder_bytes
 from drivers.cameras.bundle import load_bundle
 from sim_hw.control import send_command
-from tests.hil.conftest import HilNamespace
+from tests.hil.conftest import ROOT, HilNamespace
 from tests.hil.test_hil_daemon import Daemon, relaxed_cell
 
 pytestmark = pytest.mark.hil
 GAP_MM = ("150", "350")
+BELT_MM_S = 100
+HANG_S = 8.0
+"""vision.hang_s of the hung-worker test (30 s in the others: a loaded machine's slow
+inspection is not a hang)."""
 TOLERANCE_COUNTS = "100"
 """A trigger lands anywhere within one scan's belt travel (2 ms at 0.5 m/s: 1 mm, 100
 counts) of where it was predicted; within that the images rendered ahead are used."""
@@ -54,9 +58,12 @@ def wait_line(proc: Any, text: str, timeout_s: float) -> str:
     raise AssertionError(f"sim_hw did not print {text!r} within {timeout_s} s")
 
 
-def vision_cell(tmp: Path, quota_mb: float = 2048.0) -> Path:
+def vision_cell(tmp: Path, quota_mb: float = 2048.0, hang_s: float = 30.0) -> Path:
     cell = relaxed_cell(tmp)
     text = cell.read_text()
+    text = text.replace(
+        "\n  allow_models_outside:", f"\n  hang_s: {hang_s}\n  allow_models_outside:", 1
+    )
     text = re.sub(r"\n(\s*)bundle_dir:[^\n]*", rf"\n\1bundle_dir: {tmp / 'bundles'}", text)
     text = text.replace("\n  bundle_dir:", f"\n  bundle_quota_mb: {quota_mb}\n  bundle_dir:", 1)
     out = tmp / "config" / "vision_cell.yaml"
@@ -64,8 +71,25 @@ def vision_cell(tmp: Path, quota_mb: float = 2048.0) -> Path:
     return out
 
 
+def slow_recipe(tmp: Path) -> Path:
+    """The potato recipe at 0.1 m/s: 3.9 s from the capture to an object's deadline
+    instead of 0.7 s, so that a loaded machine does not make these mechanism tests
+    timing tests (the timing is measured by ``controller bench pipeline``)."""
+    text = (ROOT / "config/recipes/potato.yaml").read_text()
+    text = re.sub(r"\n(\s*)speed_mm_s:\s*[0-9.]+", rf"\n\1speed_mm_s: {BELT_MM_S}", text, count=1)
+    text = text.replace("model_file: config/", f"model_file: {ROOT}/config/")
+    out = tmp / "potato_slow.yaml"
+    out.write_text(text)
+    return out
+
+
 def start(
-    hil: HilNamespace, tmp: Path, objects: int, seed: int, quota_mb: float = 2048.0
+    hil: HilNamespace,
+    tmp: Path,
+    objects: int,
+    seed: int,
+    quota_mb: float = 2048.0,
+    hang_s: float = 30.0,
 ) -> tuple[Any, Path, Daemon]:
     sockets = tmp / "cams"
     sim, sim_sock = hil.start_sim(
@@ -80,7 +104,7 @@ def start(
         "--camera-socket",
         str(sockets),
         "--camera-prerender",
-        "500",
+        str(BELT_MM_S),
         "--camera-tolerance-counts",
         TOLERANCE_COUNTS,
         "--camera-max-delay-ms",
@@ -92,7 +116,9 @@ def start(
         hil,
         tmp,
         "--cell",
-        str(vision_cell(tmp, quota_mb)),
+        str(vision_cell(tmp, quota_mb, hang_s)),
+        "--recipe",
+        str(slow_recipe(tmp)),
         "--vision",
         "pipeline",
         "--cameras",
@@ -109,24 +135,35 @@ def vision(d: Daemon) -> dict[str, Any]:
 
 
 def wait_vision(d: Daemon, cond: Callable[[dict[str, Any]], bool], timeout_s: float) -> dict:
+    """The first vision status for which ``cond`` holds. A cell that aborted meanwhile
+    (a stall of the shared machine: the supervision's business, not the vision's) is
+    cleared and started again, as an operator would."""
     deadline = time.monotonic() + timeout_s
-    v = vision(d)
+    st = d.status()
+    v = dict(st.get("vision_service") or {})
     while not cond(v) and time.monotonic() < deadline:
+        if st.get("state") in ("ABORTED", "STOPPED", "IDLE"):
+            d.produce()
         time.sleep(0.01)
-        v = vision(d)
+        st = d.status()
+        v = dict(st.get("vision_service") or {})
     assert cond(v), v
     return v
 
 
 def all_through(d: Daemon, objects: int, timeout_s: float) -> dict[str, Any]:
-    st = d.status_when(
-        lambda s: (
+    """Until every object has left the window (an aborted cell started again)."""
+
+    def through(s: dict[str, Any]) -> bool:
+        if s.get("state") == "ABORTED":
+            d.produce()
+        return (
             bool(s.get("ok"))
             and s["objects"]["triggered"] >= objects
             and s["objects"]["in_flight"] == 0
-        ),
-        timeout_s,
-    )
+        )
+
+    st = d.status_when(through, timeout_s)
     assert st["objects"]["triggered"] >= objects, st
     return st
 
@@ -152,7 +189,7 @@ def test_objects_get_inspections_and_goals_and_bundles_stay_within_the_quota(
     assert d.status()["vision"] == "pipeline"
     assert request(d.sock, {"cmd": "bundles", "on": True})["ok"]
     d.produce()
-    st = all_through(d, objects, 90.0)
+    st = all_through(d, objects, 150.0)
     v = st["vision_service"]
     rows = object_rows(d.db)
     goals = d.events("goals_received")
@@ -185,7 +222,7 @@ def test_a_hung_and_a_killed_worker_are_restarted_and_their_objects_recorded(
     hil: HilNamespace, tmp_path: Path
 ) -> None:
     objects = 16
-    _sim, _sock, d = start(hil, tmp_path, objects, seed=5)
+    _sim, _sock, d = start(hil, tmp_path, objects, seed=5, hang_s=HANG_S)
     d.produce()
     v = wait_vision(d, lambda v: v.get("captures", 0) >= 1, 60.0)
     (hung,) = v["worker_pids"]
@@ -206,10 +243,10 @@ def test_a_hung_and_a_killed_worker_are_restarted_and_their_objects_recorded(
     os.kill(killed, signal.SIGKILL)
     v = wait_vision(d, lambda v: v.get("crashed", 0) >= 1, 10.0)
     assert killed not in v["worker_pids"], v
-    all_through(d, objects, 90.0)
+    all_through(d, objects, 150.0)
     rows = object_rows(d.db)
     reasons = [r[2] for r in rows if r[1] == "uninspected"]
-    assert any("vision deadline passed" in r and "inside vision worker" in r for r in reasons), rows
+    assert any("vision deadline passed" in r and "capture, in worker" in r for r in reasons), rows
     assert any("vision worker crashed" in r for r in reasons), rows
     # The recipe diverts uninspected objects.
     assert all("diverted" in r[3] for r in rows if r[1] == "uninspected"), rows

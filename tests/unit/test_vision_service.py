@@ -209,7 +209,7 @@ def test_late_objects_are_uninspected_with_their_stage_and_late_results_dropped(
     clock.ns += 400 * MS
     svc.step()
     (res,) = svc.poll()
-    assert "inside vision worker 0" in res.reason, res.reason
+    assert "capture, in worker 0 (pid 4242)" in res.reason, res.reason
     w.results.append(ObjectInspection(4, InspectionStatus.OK))
     svc.step()
     assert svc.poll() == [] and svc.stats()["late_results_dropped"] == 1
