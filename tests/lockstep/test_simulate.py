@@ -37,6 +37,9 @@ def run20(cell, recipe, tmp_path_factory):  # type: ignore[no-untyped-def]
     states: list[str] = []
     tool_outside: list[bool] = []
     plant = lr.plant
+    # Objects another test left frozen would make the run keep its own frozen too (it
+    # unfreezes only what it froze on an empty permanent generation).
+    gc.unfreeze()
     gc_before = (gc.isenabled(), gc.get_freeze_count())
     gc_during: set[bool] = set()
 
