@@ -46,7 +46,7 @@ from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Tre
 from controller.ipc.arena import SurfaceRef
 from controller.ipc.errors import RecordError
 
-SCHEMA_VERSION: Final = 2
+SCHEMA_VERSION: Final = 3
 """The record schema of this module; rings and blocks carry it (bump on any layout change)."""
 
 TAG_STATUS: Final = 1
@@ -534,6 +534,34 @@ EVENT_KEYS: Final[tuple[str, ...]] = (
 bool) go to the numeric fields, strings to the string fields; a key not in the
 table, a value of another type, or more fields than there is room for are left
 out and set the record's ``fields_dropped`` flag."""
+REASON_CODES: Final[tuple[str, ...]] = (
+    "",
+    "outside_limits",
+    "left_window",
+    "no_trajectory",
+    "infeasible",
+    "object_left",
+    "plan_late",
+    "planner_full",
+    "no_path",
+    "approach_too_slow",
+    "window_ended",
+    "cycles_lost",
+    "interrupted_by_abort",
+    "interrupted_by_stop",
+    "interrupted_by_hold",
+    "cell_stopped",
+    "too_close",
+    "not_production",
+    "not_capturing",
+    "vision",
+    "no_result",
+    "belt_lost",
+)
+"""The reason codes an event carries (the index; append-only; 0 = none): the values of
+:class:`~controller.cell.events.MissReason` and
+:class:`~controller.cell.events.UninspectedReason`. A reason not in the table crosses
+as none (a unit test keeps the table complete)."""
 EVENT_NUMBERS: Final = 8
 EVENT_STRINGS: Final = 3
 EVENT_STRING_BYTES: Final = 32
@@ -541,6 +569,7 @@ EVENT_TEXT_BYTES: Final = 80
 FLAG_FIELDS_DROPPED: Final = 0x02
 _KIND_CODE: Final = {k: i for i, k in enumerate(EVENT_KINDS)}
 _KEY_CODE: Final = {k: i for i, k in enumerate(EVENT_KEYS) if k}
+_REASON_CODE: Final = {k: i for i, k in enumerate(REASON_CODES) if k}
 _MAX_EXACT_INT: Final = 1 << 53
 
 
@@ -581,14 +610,21 @@ class EventRecord:
     data: tuple[tuple[str, Any], ...] = ()
     text_truncated: bool = False
     fields_dropped: bool = False
+    reason: str = ""
+    """The event's reason code (``CellEvent.reason``: a miss or an uninspected
+    object), ``""`` for none."""
 
 
 class EventCodec:
-    """An :class:`EventLike` -> :class:`EventRecord`, 284 bytes."""
+    """An :class:`EventLike` -> :class:`EventRecord`, 286 bytes.
+
+    The event's ``reason`` (when it has one, see :data:`REASON_CODES`) travels as a
+    code beside its kind.
+    """
 
     tag = TAG_EVENT
     _st = struct.Struct(
-        "<BBH"  # tag, flags, kind code
+        "<BBHH"  # tag, flags, kind code, reason code
         "ddqi"  # t_s, s_mm, object_id, defect_id
         f"{EVENT_NUMBERS}BB{EVENT_NUMBERS}d"  # numeric keys, is-int bits, values
         f"{EVENT_STRINGS}B"  # string keys
@@ -600,6 +636,8 @@ class EventCodec:
     def pack_into(self, buf: Any, offset: int, ev: EventLike) -> int:
         kind = ev.kind
         code = _KIND_CODE.get(kind, 0)
+        why = getattr(ev, "reason", None)
+        reason_code = _REASON_CODE.get(str(why), 0) if why else 0
         text_in = ev.text if code else f"{kind}: {ev.text}"
         text, cut = fit_text(text_in, EVENT_TEXT_BYTES)
         num_keys = [0] * EVENT_NUMBERS
@@ -640,6 +678,7 @@ class EventCodec:
             TAG_EVENT,
             flags,
             code,
+            reason_code,
             ev.t_s,
             ev.s_mm,
             ev.object_id,
@@ -656,8 +695,8 @@ class EventCodec:
     def unpack(self, buf: Any) -> EventRecord:
         _check(buf, TAG_EVENT, self._st, "event record")
         v = self._st.unpack_from(buf, 0)
-        flags, code = v[1], v[2]
-        i = 7
+        flags, code, reason_code = v[1], v[2], v[3]
+        i = 8
         num_keys = v[i : i + EVENT_NUMBERS]
         int_bits = v[i + EVENT_NUMBERS]
         num_vals = v[i + EVENT_NUMBERS + 1 : i + 2 * EVENT_NUMBERS + 1]
@@ -681,14 +720,15 @@ class EventCodec:
             kind = kind if sep else "other"
         return EventRecord(
             kind,
-            v[3],
             v[4],
             v[5],
             v[6],
+            v[7],
             text,
             tuple(items),
             bool(flags & FLAG_TRUNCATED),
             bool(flags & FLAG_FIELDS_DROPPED),
+            REASON_CODES[reason_code] if 0 < reason_code < len(REASON_CODES) else "",
         )
 
 

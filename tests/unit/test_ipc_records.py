@@ -168,6 +168,22 @@ def test_an_event_beyond_the_layout_is_cut_and_flagged() -> None:
     assert dict(back.data)["flags"] == "é" * 14 + "…"
 
 
+def test_a_cell_events_reason_code_crosses_the_ring() -> None:
+    from controller.cell.events import CellEvent, EventKind, MissReason, UninspectedReason
+
+    ev = CellEvent(
+        EventKind.DEFECT_MISSED, 1.0, 2.0, 3, 0, "infeasible: needs 1016 ms, 474 ms left",
+        reason=MissReason.INFEASIBLE,
+    )  # fmt: skip
+    back = _event_back(ev)  # type: ignore[arg-type]
+    assert (back.kind, back.reason) == ("defect_missed", "infeasible")
+    assert _event_back(_Event("transition", 0.0, 0.0)).reason == ""
+    # every code the cell can give has its place in the append-only table
+    for code in (*MissReason, *UninspectedReason):
+        assert code.value in rec.REASON_CODES, code
+    assert len(set(rec.REASON_CODES)) == len(rec.REASON_CODES)
+
+
 def test_an_event_kind_outside_the_table_keeps_its_name() -> None:
     back = _event_back(_Event("new_kind", 0.0, 0.0, text="hello"))
     assert (back.kind, back.text) == ("new_kind", "hello")
