@@ -76,7 +76,7 @@ from controller.ops.logs import log_event, setup_logging
 from controller.ops.metrics import LOCALHOST, MetricsServer, start_metrics
 from controller.ops.notify import Notifier, WatchdogPinger, watchdog_interval_s
 from controller.ops.recipe_change import load_for_change
-from controller.ops.records import EventRecord, RecordsError, RecordWriter
+from controller.ops.records import EventRecord, ObjectReason, RecordsError, RecordWriter
 from controller.ops.records_bridge import RecordsBridge
 from controller.ops.scan_process import AXES, MODE_CODE, ScanSpec, scan_main
 from controller.ops.snapshot import SnapshotBox
@@ -677,6 +677,7 @@ class Daemon:
         text = f"scan process ended unexpectedly (exit code {code})"
         log_event(log, logging.ERROR, "scan_died", text=text)
         self.writer.put(EventRecord(time.time(), "scan_died", text))
+        self.writer.close(2.0, ObjectReason.SCAN_DIED)
         self.close()
         return EXIT_SCAN_DIED
 
@@ -703,7 +704,7 @@ class Daemon:
             self._take(payload)
         st = self._read_status() or self.status
         state = st.substate if st else ""
-        self.writer.put(EventRecord(time.time(), "info", f"stopped in state {state}"))
+        self.writer.put(EventRecord(time.time(), "stopped", f"stopped in state {state}"))
         self.close()
         log_event(log, logging.INFO, "stopped", state=state, seconds=f"{time.monotonic() - t0:.3f}")
         return 0

@@ -32,17 +32,37 @@ again the alarm clears (an ``alarm_cleared`` event, also written to ``events``,
 says how many were dropped). The cell keeps running throughout.
 
 Schema (``PRAGMA user_version`` = :data:`SCHEMA_VERSION`) -- see
-docs/operations.md for the column meanings::
+docs/operations.md ("Production records") for the column meanings; a test holds the
+two together::
 
     runs(run_id, started_at_s, pid, recipe, ended_at_s, clean_stop, dropped)
     objects(run_id, object_id, recipe, status, triggered_at_mm, latch_counts,
             triggered_at_s, length_mm, flags, defects_seen, defects_treated,
-            defects_missed, left_at_s, reason)
+            defects_missed, left_at_s, reason, detail)
     defects(run_id, object_id, defect_id, class, treatment, x_mm, y_mm, z_mm,
-            outcome, reason, time_s)
+            outcome, reason, detail, time_s, scan_t_s)
     recipe_changes(id, run_id, time_s, old_recipe, new_recipe, accepted,
                    first_object_id, text)
-    events(id, run_id, time_s, kind, text)
+    events(id, run_id, time_s, kind, code, text)
+    alarms(id, run_id, time_s, alarm_id, code, severity, action, state, text)
+
+Every ``*_s`` time is Unix seconds (UTC) except ``defects.scan_t_s`` (the scan's own
+clock). ``reason`` columns hold a stable code (``infeasible``, ``cycles_lost``, ...:
+:data:`OBJECT_REASONS`, :data:`DEFECT_REASONS`), the text for a person with its
+numbers is in ``detail`` beside it, so ``GROUP BY reason`` gives one row per reason.
+
+Versions. Schema 1 (before the reason codes) is migrated in place when a writer
+opens it: its free-text reasons move to ``detail`` with the code ``legacy``, its
+``defects.time_s`` (then seconds on the scan's clock) moves to ``scan_t_s`` and
+``time_s`` becomes the run's start plus that (Unix seconds, as close as the run's
+start-up lets it be), ``events.kind = 'info'`` becomes ``stopped``. A file of a newer
+schema than this program's is refused with a message that says so.
+
+Clean ends. :meth:`RecordWriter.close` closes every object of its run still
+``in_flight`` (on the belt when the cell stopped) as ``interrupted`` with the
+reason it is given (``daemon_stopped`` by default, ``scan_died`` when the scan process
+died); the next run marks what a killed run left as ``interrupted`` /
+``daemon_died``.
 """
 
 from __future__ import annotations
@@ -59,10 +79,13 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Final
+
+from controller.cell.events import MissReason, UninspectedReason
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class ObjectStatus(enum.StrEnum):
@@ -72,6 +95,63 @@ class ObjectStatus(enum.StrEnum):
     DONE = "done"  # left the cell after inspection (treated or not)
     UNINSPECTED = "uninspected"  # left the cell without a usable inspection
     INTERRUPTED = "interrupted"  # the run ended (crash, kill) while it was in the cell
+
+
+class ObjectReason(enum.StrEnum):
+    """Codes of ``objects.reason`` that are not the cell's :class:`UninspectedReason`."""
+
+    DAEMON_STOPPED = "daemon_stopped"
+    """The daemon stopped (SIGTERM, ``--duration``) while the object was on the belt."""
+    SCAN_DIED = "scan_died"
+    """The scan process died while the object was in the cell."""
+    DAEMON_DIED = "daemon_died"
+    """The run ended without closing its records (killed, crashed, power cut); marked
+    by the next run."""
+    LEGACY = "legacy"
+    """A row of schema 1: its text is in ``detail``."""
+
+
+class DefectReason(enum.StrEnum):
+    """Codes of ``defects.reason`` that are not the cell's :class:`MissReason`."""
+
+    CLASS_IGNORED = "class_ignored"
+    """``ignored``: the recipe leaves this class untreated."""
+    LEGACY = "legacy"
+    """A row of schema 1: its text is in ``detail``."""
+
+
+OBJECT_REASONS: Final[tuple[str, ...]] = (
+    *(r.value for r in UninspectedReason),
+    *(r.value for r in ObjectReason),
+)
+"""Every code ``objects.reason`` may hold besides ``""`` (done, or still in flight)."""
+DEFECT_REASONS: Final[tuple[str, ...]] = (
+    *(r.value for r in MissReason),
+    *(r.value for r in DefectReason),
+)
+"""Every code ``defects.reason`` may hold besides ``""`` (treated)."""
+EVENT_KINDS: Final[tuple[str, ...]] = (
+    "transition",
+    "fault",
+    "abort",
+    "command",
+    "mode_changed",
+    "uninspected",
+    "chatter",
+    "barrier_stuck",
+    "barrier_released",
+    "cycles_lost",
+    "setpoint_limited",
+    "trajectory_error",
+    "alarm",
+    "alarm_cleared",
+    "scan_died",
+    "stopped",
+)
+"""Every ``events.kind`` the daemon and the lockstep rig write (docs/operations.md
+lists the same, a test holds them together): the cell's events by their
+:class:`~controller.cell.events.EventKind` name, then the records' own alarm and
+``alarm_cleared`` (the disk), ``scan_died`` and ``stopped`` (the end of a run)."""
 
 
 class DefectOutcome(enum.StrEnum):
@@ -97,7 +177,9 @@ class ObjectRecord:
         flags: short tags (``"chatter"``, ``"too_close"``, ``"diverted"``, ...).
         defects_seen / defects_treated / defects_missed: counts for this object.
         left_at_s: wall-clock time it left the working window, Unix seconds.
-        reason: why it is uninspected or interrupted, else empty.
+        reason: why it is uninspected or interrupted, a code of
+            :data:`OBJECT_REASONS`, else empty.
+        detail: the same for a person, with its numbers.
     """
 
     object_id: int
@@ -113,6 +195,7 @@ class ObjectRecord:
     defects_missed: int = 0
     left_at_s: float | None = None
     reason: str = ""
+    detail: str = ""
 
 
 @dataclass(frozen=True)
@@ -126,8 +209,11 @@ class DefectRecord:
         x_mm, y_mm, z_mm: defect position (surface centroid) in the object's belt
             frame B, mm.
         outcome: see :class:`DefectOutcome`.
-        reason: why it was missed (``"unreachable"``, ``"window_exit"``, ...).
+        reason: why it was missed or ignored, a code of :data:`DEFECT_REASONS`
+            (``"infeasible"``, ``"cycles_lost"``, ...), empty when treated.
         time_s: wall-clock time of the outcome, Unix seconds.
+        detail: the reason for a person, with its numbers.
+        scan_t_s: the scan's clock at the outcome (seconds since the scan started).
     """
 
     object_id: int
@@ -140,6 +226,8 @@ class DefectRecord:
     outcome: DefectOutcome
     reason: str = ""
     time_s: float = 0.0
+    detail: str = ""
+    scan_t_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -162,16 +250,32 @@ class RecipeChangeRecord:
 class EventRecord:
     """A fault, a state change or another event; ``time_s`` is wall-clock Unix seconds.
 
-    ``kind`` is a short word: ``fault``, ``fault_cleared``, ``state``, ``alarm``,
-    ``alarm_cleared``, ``info`` ...
+    ``kind`` is one of :data:`EVENT_KINDS`; ``code`` a stable code where the event has
+    one (a fault's cause: ``estop``, ``drive_fault``, ...; an uninspected object's
+    reason), else empty.
     """
 
     time_s: float
     kind: str
     text: str
+    code: str = ""
 
 
-Record = ObjectRecord | DefectRecord | RecipeChangeRecord | EventRecord
+@dataclass(frozen=True)
+class AlarmRecord:
+    """A change of an alarm's state (raised, acknowledged, cleared), see
+    :mod:`controller.ops.alarms`; ``time_s`` is wall-clock Unix seconds."""
+
+    time_s: float
+    alarm_id: int
+    code: str
+    severity: str
+    action: str
+    state: str
+    text: str
+
+
+Record = ObjectRecord | DefectRecord | RecipeChangeRecord | EventRecord | AlarmRecord
 
 
 @dataclass(frozen=True)
@@ -214,6 +318,10 @@ class _Flush:
 
 
 _WAKE = object()
+_INTERRUPTED_TEXT: Final = {
+    ObjectReason.DAEMON_STOPPED: "the daemon stopped while the object was on the belt",
+    ObjectReason.SCAN_DIED: "the scan process died while the object was in the cell",
+}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -240,6 +348,7 @@ CREATE TABLE IF NOT EXISTS objects (
     defects_missed INTEGER NOT NULL DEFAULT 0,
     left_at_s REAL,
     reason TEXT NOT NULL DEFAULT '',
+    detail TEXT NOT NULL DEFAULT '',
     PRIMARY KEY (run_id, object_id)
 );
 CREATE INDEX IF NOT EXISTS objects_status ON objects (status);
@@ -254,7 +363,9 @@ CREATE TABLE IF NOT EXISTS defects (
     z_mm REAL NOT NULL,
     outcome TEXT NOT NULL,
     reason TEXT NOT NULL DEFAULT '',
+    detail TEXT NOT NULL DEFAULT '',
     time_s REAL NOT NULL,
+    scan_t_s REAL,
     PRIMARY KEY (run_id, object_id, defect_id)
 );
 CREATE TABLE IF NOT EXISTS recipe_changes (
@@ -272,32 +383,63 @@ CREATE TABLE IF NOT EXISTS events (
     run_id INTEGER NOT NULL,
     time_s REAL NOT NULL,
     kind TEXT NOT NULL,
+    code TEXT NOT NULL DEFAULT '',
     text TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS alarms (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    run_id INTEGER NOT NULL,
+    time_s REAL NOT NULL,
+    alarm_id INTEGER NOT NULL,
+    code TEXT NOT NULL,
+    severity TEXT NOT NULL,
+    action TEXT NOT NULL,
+    state TEXT NOT NULL,
+    text TEXT NOT NULL DEFAULT ''
+);
+"""
+
+_MIGRATE_1_TO_2 = """
+ALTER TABLE objects ADD COLUMN detail TEXT NOT NULL DEFAULT '';
+UPDATE objects SET detail = reason,
+    reason = CASE WHEN reason = '' THEN ''
+                  WHEN reason = 'the run ended while the object was in the cell'
+                      THEN 'daemon_died'
+                  ELSE 'legacy' END;
+ALTER TABLE defects ADD COLUMN detail TEXT NOT NULL DEFAULT '';
+ALTER TABLE defects ADD COLUMN scan_t_s REAL;
+UPDATE defects SET detail = reason,
+    reason = CASE WHEN reason = '' THEN '' ELSE 'legacy' END,
+    scan_t_s = time_s,
+    time_s = time_s + coalesce(
+        (SELECT started_at_s FROM runs WHERE runs.run_id = defects.run_id), 0.0);
+ALTER TABLE events ADD COLUMN code TEXT NOT NULL DEFAULT '';
+UPDATE events SET kind = 'stopped' WHERE kind = 'info';
 """
 
 _UPSERT_OBJECT = """
 INSERT INTO objects (run_id, object_id, recipe, status, triggered_at_mm, latch_counts,
     triggered_at_s, length_mm, flags, defects_seen, defects_treated, defects_missed,
-    left_at_s, reason)
-VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+    left_at_s, reason, detail)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
 ON CONFLICT (run_id, object_id) DO UPDATE SET
     recipe = excluded.recipe, status = excluded.status,
     triggered_at_mm = excluded.triggered_at_mm, latch_counts = excluded.latch_counts,
     triggered_at_s = excluded.triggered_at_s, length_mm = excluded.length_mm,
     flags = excluded.flags, defects_seen = excluded.defects_seen,
     defects_treated = excluded.defects_treated, defects_missed = excluded.defects_missed,
-    left_at_s = excluded.left_at_s, reason = excluded.reason
+    left_at_s = excluded.left_at_s, reason = excluded.reason, detail = excluded.detail
 """
 
 _UPSERT_DEFECT = """
 INSERT INTO defects (run_id, object_id, defect_id, class, treatment, x_mm, y_mm, z_mm,
-    outcome, reason, time_s)
-VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+    outcome, reason, detail, time_s, scan_t_s)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
 ON CONFLICT (run_id, object_id, defect_id) DO UPDATE SET
     class = excluded.class, treatment = excluded.treatment, x_mm = excluded.x_mm,
     y_mm = excluded.y_mm, z_mm = excluded.z_mm, outcome = excluded.outcome,
-    reason = excluded.reason, time_s = excluded.time_s
+    reason = excluded.reason, detail = excluded.detail, time_s = excluded.time_s,
+    scan_t_s = excluded.scan_t_s
 """
 
 
@@ -327,9 +469,17 @@ def connect(
         version = conn.execute("PRAGMA user_version").fetchone()[0]
         if version > SCHEMA_VERSION:
             raise RecordsError(
-                f"{path}: schema version {version} is newer than this program's {SCHEMA_VERSION}"
+                f"{path}: records of schema version {version}, newer than this program's"
+                f" {SCHEMA_VERSION}; refusing to write them (use the program that wrote"
+                " them, or another ops.records_path)"
             )
         conn.execute("BEGIN IMMEDIATE")
+        # Read again inside the write lock: another process may have migrated meanwhile.
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if version == 1:
+            for statement in _MIGRATE_1_TO_2.split(";"):
+                if statement.strip():
+                    conn.execute(statement)
         for statement in _SCHEMA.split(";"):
             if statement.strip():
                 conn.execute(statement)
@@ -424,6 +574,7 @@ class RecordWriter:
         self._events: deque[EventRecord] = deque(maxlen=256)
         self._closing = threading.Event()
         self._closed = False
+        self._interrupted_reason = ObjectReason.DAEMON_STOPPED
         self._thread = threading.Thread(target=self._run, name="records-writer", daemon=True)
         self._thread.start()
 
@@ -491,14 +642,20 @@ class RecordWriter:
             return False
         return marker.done.wait(max(deadline - time.monotonic(), 0.0))
 
-    def close(self, timeout_s: float = 5.0) -> bool:
-        """Commit what is queued, end the run and stop the thread.
+    def close(
+        self, timeout_s: float = 5.0, interrupted: ObjectReason = ObjectReason.DAEMON_STOPPED
+    ) -> bool:
+        """Commit what is queued, close the objects left in flight, end the run and
+        stop the thread.
 
+        Objects of this run still ``in_flight`` once everything is written (on the belt
+        when the cell stopped) become ``interrupted`` with the reason ``interrupted``.
         Returns ``True`` when every accepted record was committed. Records still
         unwritten when the writer gives up (the disk stays full, or ``timeout_s``
         seconds pass) are counted as dropped. Idempotent.
         """
         if not self._closed:
+            self._interrupted_reason = ObjectReason(interrupted)
             self._closed = True
             self._closing.set()
             with contextlib.suppress(queue.Full):
@@ -516,10 +673,12 @@ class RecordWriter:
         try:
             conn.execute("BEGIN IMMEDIATE")
             cur = conn.execute(
-                "UPDATE objects SET status = ?, reason = ? WHERE status = ? AND run_id < ?",
+                "UPDATE objects SET status = ?, reason = ?, detail = ?"
+                " WHERE status = ? AND run_id < ?",
                 (
                     ObjectStatus.INTERRUPTED.value,
-                    "the run ended while the object was in the cell",
+                    ObjectReason.DAEMON_DIED.value,
+                    "the run ended without closing its records while the object was in the cell",
                     ObjectStatus.IN_FLIGHT.value,
                     self.run_id,
                 ),
@@ -681,12 +840,12 @@ class RecordWriter:
                 f"records: writing again; {dropped_meanwhile} record(s) dropped during the outage"
             )
             log.warning(text)
-            ev = EventRecord(time.time(), "alarm_cleared", text)
+            ev = EventRecord(time.time(), "alarm_cleared", text, "records_write")
             self._events.append(ev)
             with contextlib.suppress(sqlite3.Error):
                 self._conn.execute(
-                    "INSERT INTO events (run_id, time_s, kind, text) VALUES (?, ?, ?, ?)",
-                    (self.run_id, ev.time_s, ev.kind, ev.text),
+                    "INSERT INTO events (run_id, time_s, kind, code, text) VALUES (?, ?, ?, ?, ?)",
+                    (self.run_id, ev.time_s, ev.kind, ev.code, ev.text),
                 )
         if self._on_commit is not None:
             try:
@@ -704,7 +863,7 @@ class RecordWriter:
                 self._dropped_at_alarm = self._dropped
         if first:
             log.error(text)
-            self._events.append(EventRecord(time.time(), "alarm", text))
+            self._events.append(EventRecord(time.time(), "alarm", text, "records_write"))
 
     def _set_error(self, text: str) -> None:
         with self._lock:
@@ -730,6 +889,7 @@ class RecordWriter:
                     int(r.defects_missed),
                     None if r.left_at_s is None else float(r.left_at_s),
                     r.reason,
+                    r.detail,
                 ),
             )
         elif isinstance(r, DefectRecord):
@@ -746,7 +906,9 @@ class RecordWriter:
                     float(r.z_mm),
                     DefectOutcome(r.outcome).value,
                     r.reason,
+                    r.detail,
                     float(r.time_s),
+                    None if r.scan_t_s is None else float(r.scan_t_s),
                 ),
             )
         elif isinstance(r, RecipeChangeRecord):
@@ -765,8 +927,23 @@ class RecordWriter:
             )
         elif isinstance(r, EventRecord):
             c.execute(
-                "INSERT INTO events (run_id, time_s, kind, text) VALUES (?, ?, ?, ?)",
-                (self.run_id, float(r.time_s), r.kind, r.text),
+                "INSERT INTO events (run_id, time_s, kind, code, text) VALUES (?, ?, ?, ?, ?)",
+                (self.run_id, float(r.time_s), r.kind, r.code, r.text),
+            )
+        elif isinstance(r, AlarmRecord):
+            c.execute(
+                "INSERT INTO alarms (run_id, time_s, alarm_id, code, severity, action, state,"
+                " text) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    self.run_id,
+                    float(r.time_s),
+                    int(r.alarm_id),
+                    r.code,
+                    r.severity,
+                    r.action,
+                    r.state,
+                    r.text,
+                ),
             )
         else:
             raise TypeError(f"not a record: {type(r).__name__}")
@@ -786,6 +963,19 @@ class RecordWriter:
     def _end_run(self, *, clean: bool) -> None:
         with contextlib.suppress(sqlite3.Error):
             self._rollback()
+            reason = self._interrupted_reason
+            self._conn.execute(
+                "UPDATE objects SET status = ?, reason = ?, detail = ?"
+                " WHERE run_id = ? AND status = ?",
+                (
+                    ObjectStatus.INTERRUPTED.value,
+                    reason.value,
+                    _INTERRUPTED_TEXT.get(reason, reason.value),
+                    self.run_id,
+                    ObjectStatus.IN_FLIGHT.value,
+                ),
+            )
+        with contextlib.suppress(sqlite3.Error):
             self._conn.execute(
                 "UPDATE runs SET ended_at_s = ?, clean_stop = ?, dropped = ? WHERE run_id = ?",
                 (time.time(), 1 if clean else 0, self._dropped, self.run_id),

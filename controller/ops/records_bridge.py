@@ -5,6 +5,13 @@ daemon they cross from the scan process on the event ring and arrive here as
 :class:`~controller.ipc.records.EventRecord` (the same fields); the lockstep harness
 hands the cell's own events. The bridge turns them into :mod:`controller.ops.records`
 rows and puts them on the bounded writer queue (never blocking).
+
+Codes and text. A missed defect's row takes the event's reason code
+(:class:`~controller.cell.events.MissReason`) as ``reason`` and its text as
+``detail``; an uninspected object's row the code of its ``uninspected`` event
+(:class:`~controller.cell.events.UninspectedReason`); an event row its fault code
+(``estop``, ...) or reason code as ``code``. Times on the rows are wall-clock Unix
+seconds from ``wall``; a defect also keeps the scan's clock (``scan_t_s``).
 """
 
 from __future__ import annotations
@@ -15,7 +22,9 @@ from collections.abc import Callable, Iterable
 from controller.cell.events import EventKind
 from controller.ipc.records import EventLike
 from controller.ops.records import (
+    EVENT_KINDS,
     DefectOutcome,
+    DefectReason,
     DefectRecord,
     EventRecord,
     ObjectRecord,
@@ -45,6 +54,13 @@ _LOGGED: frozenset[str] = frozenset(
         EventKind.TRAJECTORY_ERROR,
     }
 )
+assert frozenset(EVENT_KINDS) >= _LOGGED
+
+
+def reason_of(ev: EventLike) -> str:
+    """The event's reason code (``CellEvent.reason`` or the ring's), ``""`` for none."""
+    why = getattr(ev, "reason", None)
+    return str(why) if why else ""
 
 
 class RecordsBridge:
@@ -60,8 +76,13 @@ class RecordsBridge:
         self._put = put
         self._wall = wall
         self._triggered_at: dict[int, float] = {}
+        self._uninspected: dict[int, str] = {}
         self.records = 0
         self.rejected = 0
+        self.done = 0
+        """Objects that left the cell inspected (``done`` rows)."""
+        self.left_uninspected = 0
+        """Objects that left the cell uninspected."""
 
     def _send(self, rec: Record) -> None:
         self.records += 1
@@ -87,6 +108,12 @@ class RecordsBridge:
                 )
             elif ev.kind == EventKind.LEFT_WINDOW:
                 status = ObjectStatus.DONE if d.get("status") == "ok" else ObjectStatus.UNINSPECTED
+                code = self._uninspected.pop(ev.object_id, "")
+                if status is ObjectStatus.DONE:
+                    self.done += 1
+                    code = ""
+                else:
+                    self.left_uninspected += 1
                 length = float(d.get("length_mm", -1.0))
                 self._send(
                     ObjectRecord(
@@ -102,10 +129,18 @@ class RecordsBridge:
                         defects_treated=int(d.get("treated", 0)),
                         defects_missed=int(d.get("missed", 0)),
                         left_at_s=self._wall(),
-                        reason=ev.text,
+                        reason=code,
+                        detail=ev.text,
                     )
                 )
             elif ev.kind in _OUTCOME:
+                outcome = _OUTCOME[ev.kind]
+                if outcome is DefectOutcome.MISSED:
+                    why = reason_of(ev)
+                elif outcome is DefectOutcome.IGNORED:
+                    why = DefectReason.CLASS_IGNORED.value
+                else:
+                    why = ""
                 self._send(
                     DefectRecord(
                         object_id=ev.object_id,
@@ -115,9 +150,11 @@ class RecordsBridge:
                         x_mm=float(d.get("x_mm", 0.0)),
                         y_mm=float(d.get("y_mm", 0.0)),
                         z_mm=float(d.get("z_mm", 0.0)),
-                        outcome=_OUTCOME[ev.kind],
-                        reason=ev.text,
-                        time_s=ev.t_s,
+                        outcome=outcome,
+                        reason=why,
+                        time_s=self._wall(),
+                        detail=ev.text,
+                        scan_t_s=ev.t_s,
                     )
                 )
             elif ev.kind == EventKind.RECIPE_CHANGED:
@@ -137,4 +174,8 @@ class RecordsBridge:
                     )
                 )
             elif ev.kind in _LOGGED:
-                self._send(EventRecord(self._wall(), str(ev.kind), ev.text))
+                if ev.kind == EventKind.UNINSPECTED:
+                    self._uninspected[ev.object_id] = reason_of(ev)
+                given = d.get("code")
+                code = str(given) if given is not None else reason_of(ev)
+                self._send(EventRecord(self._wall(), str(ev.kind), ev.text, code))

@@ -202,7 +202,7 @@ def _stopped_by_lost_scans(db: Path) -> bool:
     finally:
         con.close()
     return not any(o == "treated" for o, _ in rows) and any(
-        o == "missed" and str(r).startswith("cycles lost during treatment") for o, r in rows
+        o == "missed" and r == "cycles_lost" for o, r in rows
     )
 
 

@@ -731,8 +731,12 @@ def test_vision_crash_hang_and_unreachable_goal_keep_the_cell_running(
     sc.lr.ctrl.inspections = vision
     sc.run()
     rows = left_rows(sc)
-    assert rows[2] == ("uninspected", "vision worker crashed (restarted)")
-    assert rows[3] == ("uninspected", "no vision result before the object left the window")
+    assert rows[2] == ("uninspected", "vision", "vision worker crashed (restarted)")
+    assert rows[3] == (
+        "uninspected",
+        "no_result",
+        "no vision result before the object left the window",
+    )
     missed = [e for e in sc.lr.events if e.kind == "defect_missed" and e.object_id == 5]
     assert any(e.text == "goal outside the software limits" for e in missed)
     assert not any(t.endswith("ABORTING fault") for t in sc.transitions())
@@ -740,14 +744,14 @@ def test_vision_crash_hang_and_unreachable_goal_keep_the_cell_running(
     sc.records_complete()
 
 
-def left_rows(sc: Scenario) -> dict[int, tuple[str, str]]:
-    """Object id -> (status, reason) of its final row in the production records."""
+def left_rows(sc: Scenario) -> dict[int, tuple[str, str, str]]:
+    """Object id -> (status, reason code, detail) of its final row in the records."""
     con = sqlite3.connect(sc.lr.out / "production.sqlite")
     try:
-        rows = con.execute("SELECT object_id, status, reason FROM objects").fetchall()
+        rows = con.execute("SELECT object_id, status, reason, detail FROM objects").fetchall()
     finally:
         con.close()
-    return {int(r[0]): (str(r[1]), str(r[2] or "")) for r in rows}
+    return {int(r[0]): (str(r[1]), str(r[2] or ""), str(r[3] or "")) for r in rows}
 
 
 def test_barrier_chatter_between_objects_makes_no_ghosts_and_loses_no_object(
@@ -817,7 +821,7 @@ def test_objects_too_close_are_recorded_uninspected_and_the_cell_keeps_running(
     assert len(flagged) == 1
     rows = left_rows(sc)
     assert rows[flagged[0].object_id][0] == "uninspected"
-    assert rows[flagged[0].object_id][1].startswith("too_close")
+    assert rows[flagged[0].object_id][1] == "too_close"
     assert sc.lr.ctrl.counters["too_close"] == 1
     assert not any(t.endswith("ABORTING fault") for t in sc.transitions())
     assert treated_since(sc, sc.step("release").t_ns) > 0

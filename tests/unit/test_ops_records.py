@@ -19,6 +19,7 @@ from controller.ops.records import (
     DefectOutcome,
     DefectRecord,
     EventRecord,
+    ObjectReason,
     ObjectRecord,
     ObjectStatus,
     RecipeChangeRecord,
@@ -98,8 +99,10 @@ def test_an_object_life_and_its_defects(tmp_path: Path) -> None:
         " defects_missed, left_at_s FROM objects ORDER BY object_id",
     ) == [
         (1, "potato", "done", 70.0, "diverted,late", 2, 1, 1, 1_700_000_009.5),
-        (2, "potato", "in_flight", None, "", 0, 0, 0, None),
+        # still on the belt when the writer closed: closed with a defined outcome
+        (2, "potato", "interrupted", None, "", 0, 0, 0, None),
     ]
+    assert rows(db, "SELECT reason FROM objects WHERE object_id = 2") == [("daemon_stopped",)]
     assert rows(db, "SELECT object_id, defect_id, class, outcome, reason FROM defects") == [
         (1, 0, "dark_spot", "treated", ""),
         (1, 1, "dent", "missed", "unreachable"),
@@ -122,15 +125,37 @@ def test_next_run_marks_objects_in_flight_as_interrupted(tmp_path: Path) -> None
         first.put(obj(1))
         first.put(obj(2))
         first.put(obj(1, ObjectStatus.DONE))
+    # what a killed run leaves: a row still in flight (its writer never closed)
+    conn = sqlite3.connect(str(db))
+    conn.execute(
+        "INSERT INTO objects (run_id, object_id, recipe, status, triggered_at_mm,"
+        " latch_counts, triggered_at_s) VALUES (1, 3, 'potato', 'in_flight', 0, 0, 0)"
+    )
+    conn.commit()
+    conn.close()
     with RecordWriter(db) as second:
         assert second.run_id == 2
         second.put(obj(1))  # the same object id in the new run is another object
         assert second.flush(10.0)
         assert second.mark_interrupted() == 1
-    assert rows(db, "SELECT run_id, object_id, status FROM objects ORDER BY run_id, object_id") == [
-        (1, 1, "done"),
-        (1, 2, "interrupted"),
-        (2, 1, "in_flight"),
+        assert rows(db, "SELECT run_id, object_id, status, reason FROM objects"
+                    " ORDER BY run_id, object_id") == [
+            (1, 1, "done", ""),
+            (1, 2, "interrupted", "daemon_stopped"),  # closed by the first run's close
+            (1, 3, "interrupted", "daemon_died"),  # marked by the next run
+            (2, 1, "in_flight", ""),
+        ]  # fmt: skip
+    # a clean close leaves nothing in flight
+    assert rows(db, "SELECT count(*) FROM objects WHERE status = 'in_flight'") == [(0,)]
+
+
+def test_a_scan_death_closes_the_objects_with_its_own_reason(tmp_path: Path) -> None:
+    db = tmp_path / "p.sqlite"
+    w = RecordWriter(db)
+    w.put(obj(1))
+    assert w.close(5.0, ObjectReason.SCAN_DIED)
+    assert rows(db, "SELECT status, reason, detail FROM objects") == [
+        ("interrupted", "scan_died", "the scan process died while the object was in the cell")
     ]
 
 
@@ -167,7 +192,7 @@ def test_newer_schema_is_refused(tmp_path: Path) -> None:
     conn = sqlite3.connect(str(db))
     conn.execute("PRAGMA user_version = 99")
     conn.close()
-    with pytest.raises(RecordsError, match="schema version 99 is newer"):
+    with pytest.raises(RecordsError, match="schema version 99, newer than this program's 2"):
         RecordWriter(db)
 
 
@@ -279,7 +304,7 @@ WRITER_SCRIPT = textwrap.dedent(
             w.put(ObjectRecord(j, "potato", ObjectStatus.DONE, 1.0 * j, 100 * j, time.time(),
                                defects_seen=1, defects_treated=1, left_at_s=time.time()))
         if i % 50 == 0:
-            w.put(EventRecord(time.time(), "info", f"e{i}"))
+            w.put(EventRecord(time.time(), "stopped", f"e{i}"))
         while w.stats().queued > 1000:
             time.sleep(0.001)
     """
