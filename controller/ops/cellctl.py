@@ -6,6 +6,8 @@ Usage::
     cellctl start | stop | reset [--json]
     cellctl recipe load NAME [--json]
     cellctl bundles on|off [--json]
+    cellctl alarms [--json]
+    cellctl ack ID|CODE|all [--json]
 
 The socket defaults to ``$CELL_CONTROLLER_SOCKET`` or
 ``/run/cell-controller/control.sock``. Exit codes: 0 ok, 1 the controller refused
@@ -23,6 +25,7 @@ import sys
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, TextIO
 
+from controller.ops.alarms import describe
 from controller.ops.control import TOO_MANY_CLIENTS, ControlClientError, request
 
 DEFAULT_SOCKET = "/run/cell-controller/control.sock"
@@ -83,6 +86,11 @@ def build_parser() -> argparse.ArgumentParser:
     load.add_argument("name", help="recipe name (config/recipes/NAME.yaml)")
     bundles = sub.add_parser("bundles", parents=[common], help="save capture bundles on/off")
     bundles.add_argument("switch", choices=("on", "off"))
+    sub.add_parser(
+        "alarms", parents=[common], help="the alarms not normal: active or unacknowledged"
+    )
+    ack = sub.add_parser("ack", parents=[common], help="acknowledge an alarm (or all)")
+    ack.add_argument("alarm", help="the alarm's number or code (cellctl alarms), or all")
     return parser
 
 
@@ -96,7 +104,17 @@ def payload_of(args: argparse.Namespace) -> dict[str, Any]:
         return {"cmd": "mode", "mode": args.unit_mode}
     if args.command == "jog":
         return {"cmd": "jog", "axis": args.axis, "mm": args.mm}
+    if args.command == "ack":
+        return {"cmd": "ack", "alarm": args.alarm}
     return {"cmd": args.command}
+
+
+def format_alarms(reply: Mapping[str, Any]) -> str:
+    """``cellctl alarms``: one line per alarm, most urgent first."""
+    shown = reply.get("alarms") or reply.get("acknowledged") or []
+    if not shown:
+        return "no alarms"
+    return "\n".join(describe(a) for a in shown if isinstance(a, Mapping))
 
 
 def _flatten(value: Any, prefix: str = "") -> Iterator[tuple[str, str]]:
@@ -166,7 +184,8 @@ def main(
             print(f"cellctl: {args.command}: {reply.get('error', 'refused')}", file=stderr)
         return EXIT_REFUSED
     if not as_json:
-        print(format_reply(reply), file=stdout)
+        alarmish = args.command in ("alarms", "ack")
+        print(format_alarms(reply) if alarmish else format_reply(reply), file=stdout)
     return EXIT_OK
 
 

@@ -7,6 +7,8 @@ no TCP port) and sends one JSON object per line; each gets one JSON reply line::
     {"cmd": "start"} / {"cmd": "stop"} / {"cmd": "reset"}
     {"cmd": "recipe_load", "name": "apple"}
     {"cmd": "bundles", "on": true}
+    {"cmd": "alarms"}                         -> {"ok": true, "alarms": [...], ...}
+    {"cmd": "ack", "alarm": "1002"}           (a number, a code, or "all")
     anything wrong                            -> {"ok": false, "error": "..."}
 
 A request may carry an ``"id"`` (string or integer) that the reply echoes. A
@@ -82,6 +84,8 @@ class CommandName(enum.StrEnum):
     HOME = "home"
     RECIPE_LOAD = "recipe_load"
     BUNDLES = "bundles"
+    ALARMS = "alarms"
+    ACK = "ack"
 
 
 # The fields each command takes besides "cmd" and "id": name -> JSON type.
@@ -99,7 +103,10 @@ _FIELDS: dict[CommandName, dict[str, type]] = {
     CommandName.HOME: {},
     CommandName.RECIPE_LOAD: {"name": str},
     CommandName.BUNDLES: {"on": bool},
+    CommandName.ALARMS: {},
+    CommandName.ACK: {"alarm": str},
 }
+ALARM_NAME_RE = re.compile(r"^[a-z0-9_]{1,32}$")
 
 
 @dataclass(frozen=True)
@@ -112,6 +119,7 @@ class Command:
         on: the switch for ``bundles``.
         mode: the unit mode for ``mode`` (``production``, ``maintenance``, ``manual``).
         axis, mm: the axis and its target (axis coordinates, mm) for ``jog``.
+        alarm: the alarm's number or code for ``ack``, or ``all``.
         request_id: the client's ``id``, echoed in the reply.
     """
 
@@ -122,6 +130,7 @@ class Command:
     mode: str | None = None
     axis: str | None = None
     mm: float | None = None
+    alarm: str | None = None
 
 
 class RequestError(ValueError):
@@ -197,6 +206,11 @@ def parse_request(line: bytes) -> Command:
         return Command(name, recipe=recipe, request_id=rid)
     if name is CommandName.BUNDLES:
         return Command(name, on=bool(data["on"]), request_id=rid)
+    if name is CommandName.ACK:
+        alarm = str(data["alarm"]).lower()
+        if not ALARM_NAME_RE.match(alarm):
+            raise RequestError("ack needs an alarm number, code or 'all'", rid)
+        return Command(name, alarm=alarm, request_id=rid)
     if name is CommandName.MODE:
         mode = str(data["mode"]).lower()
         if mode not in UNIT_MODES:
@@ -333,6 +347,17 @@ class CellHandler:
             if not snap:
                 return error_reply("the cell has not published a status yet")
             return {"ok": True, **snap, "snapshot_age_s": self.snapshots.age_s()}
+        if command.name is CommandName.ALARMS:
+            snap = self.snapshots.latest()
+            if not snap:
+                return error_reply("the cell has not published a status yet")
+            alarms = snap.get("alarms") or {}
+            return {
+                "ok": True,
+                "alarms": list(alarms.get("shown", [])),
+                "active": alarms.get("active", 0),
+                "unacknowledged": alarms.get("unacknowledged", 0),
+            }
         pending = self.commands.submit(command)
         if pending is None:
             return error_reply("the cell is busy (command queue full); not executed")

@@ -63,6 +63,7 @@ from controller.ipc.arena import SurfaceWriter
 from controller.ipc.latest import LatestReader, LatestWriter
 from controller.ipc.recipe import encode_recipe
 from controller.ipc.ring import RingReader, RingWriter
+from controller.ops.alarms import AckError, Alarm, AlarmAction, AlarmManager, Severity
 from controller.ops.camera_link import FileCameraLink
 from controller.ops.control import (
     CellHandler,
@@ -74,7 +75,13 @@ from controller.ops.control import (
 )
 from controller.ops.logs import log_event, setup_logging
 from controller.ops.metrics import LOCALHOST, MetricsServer, start_metrics
-from controller.ops.notify import Notifier, WatchdogPinger, watchdog_interval_s
+from controller.ops.notify import (
+    Notifier,
+    StatusLine,
+    WatchdogPinger,
+    cell_status,
+    watchdog_interval_s,
+)
 from controller.ops.recipe_change import load_for_change
 from controller.ops.records import EventRecord, ObjectReason, RecordsError, RecordWriter
 from controller.ops.records_bridge import RecordsBridge
@@ -230,6 +237,30 @@ def _capture_record(c: rec.CaptureRequest) -> CaptureRecord:
     )
 
 
+def _fault_name(code: int) -> str:
+    """The status record's fault number as its code (``""`` for none)."""
+    return FAULT_CODES[code] if 0 <= code < len(FAULT_CODES) else ""
+
+
+def _log_alarm(alarm: Alarm, action: AlarmAction) -> None:
+    """An alarm's transition in the journal: a raise at warning (error when high)."""
+    if action is AlarmAction.RAISED:
+        level = logging.ERROR if alarm.spec.severity is Severity.HIGH else logging.WARNING
+    else:
+        level = logging.INFO
+    log_event(
+        log,
+        level,
+        "alarm",
+        action=str(action),
+        id=alarm.spec.alarm_id,
+        code=alarm.spec.code,
+        severity=str(alarm.spec.severity),
+        state=str(alarm.state),
+        text=alarm.text,
+    )
+
+
 def _refused_event(name: str, errors: list[str], current: str) -> CellEvent:
     """A refused recipe change as a cell event, for the records bridge."""
     return CellEvent(
@@ -379,6 +410,8 @@ class Daemon:
         )
         self.notifier = Notifier.from_env()
         self.pinger = WatchdogPinger(self.notifier, watchdog_interval_s())
+        self.alarms = AlarmManager(self.writer.put, on_change=_log_alarm)
+        self.status_line = StatusLine(self.notifier)
         self.metrics: MetricsServer | None = None
         self.bundles = False
         self.started_mono = time.monotonic()
@@ -455,6 +488,7 @@ class Daemon:
             self.link.process(now_s)
             for insp in self.link.poll():
                 self._send_inspection(insp)
+        self._alarms_round(st)
         self.snapshots.publish(self._snapshot())
         fresh = st is not None and time.monotonic_ns() - st.published_ns < STATUS_STALE_NS
         # The watchdog follows the scan process's health, not a timer of its own.
@@ -486,6 +520,32 @@ class Daemon:
         if ev.kind == "recipe_changed":
             pass
         self.bridge.feed((ev,))
+        self.alarms.on_event(ev.kind, str(dict(ev.data).get("code", "")), ev.text, ev.t_s)
+
+    def _alarms_round(self, st: rec.StatusRecord | None) -> None:
+        """Alarms from the status and the records; ``STATUS=`` for systemd."""
+        w = self.writer.stats()
+        self.alarms.set_level("records_write", w.alarm, f"records: {w.last_error}")
+        if st is None:
+            return
+        self.alarms.on_status(
+            _fault_name(st.fault_code),
+            st.fault_text,
+            st.t_s,
+            st.healthy,
+            st.counters.get("events_dropped", 0),
+        )
+        shown = self.alarms.shown()
+        self.status_line.update(
+            cell_status(
+                rec.PackMLState(st.state).name.capitalize(),
+                st.substate,
+                rec.UnitMode(st.mode).name,
+                st.recipe,
+                shown[0].as_dict() if shown else None,
+                len(shown) - 1 if shown else 0,
+            )
+        )
 
     def _send(self, pending: PendingCommand, record: rec.CommandRecord) -> None:
         if not self.blocks.commands.put_record(rec.COMMAND, record):
@@ -504,6 +564,14 @@ class Daemon:
         if name is CommandName.BUNDLES:
             self.bundles = bool(cmd.on)
             pending.reply({"ok": True, "bundles": self.bundles})
+            return
+        if name is CommandName.ACK:
+            try:
+                acked = self.alarms.acknowledge(str(cmd.alarm), by="the control socket")
+            except AckError as exc:
+                pending.reply({"ok": False, "error": str(exc)})
+                return
+            pending.reply({"ok": True, "acknowledged": [a.as_dict() for a in acked]})
             return
         if name is CommandName.RECIPE_LOAD:
             # Parsing and validating (a large file takes seconds) in a thread of this
@@ -575,7 +643,7 @@ class Daemon:
         if st is None:
             return {}
         c = st.counters
-        fault_code = FAULT_CODES[st.fault_code] if 0 <= st.fault_code < len(FAULT_CODES) else ""
+        fault_code = _fault_name(st.fault_code)
         return {
             "state": st.substate,
             "packml_state": rec.PackMLState(st.state).name.capitalize(),
@@ -604,11 +672,13 @@ class Daemon:
             "belt": {"v_mm_s": round(st.belt_mm_s, 1), "s_mm": round(st.belt_s_mm, 1)},
             "objects": {
                 "triggered": c.get("objects", 0),
+                "done": self.bridge.done,
                 "uninspected": c.get("uninspected", 0),
                 "in_flight": st.objects_in_cell,
                 "interrupted": self.interrupted,
             },
             "defects": {
+                "seen": self.bridge.seen,
                 "treated": c.get("treated", 0),
                 "missed": c.get("missed", 0),
                 "ignored": c.get("ignored", 0),
@@ -624,6 +694,7 @@ class Daemon:
                 "captures_dropped": c.get("captures_dropped", 0),
                 "commands_dropped": self.blocks.commands.dropped,
             },
+            "alarms": self.alarms.snapshot(),
             "bundles": self.bundles,
             "scan_pid": self.scan.pid if self.scan is not None else None,
             "uptime_s": time.monotonic() - self.started_mono,

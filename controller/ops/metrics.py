@@ -27,6 +27,10 @@ Exposed (all prefixed ``cell_``; times in seconds)::
     cell_records_dropped_total                counter
     cell_records_alarm                        gauge   1 while records cannot be written
     cell_bundles_enabled                      gauge
+    cell_alarms_active                        gauge   alarms active now
+    cell_alarms_unacknowledged                gauge   alarms waiting for an acknowledgement
+    cell_alarms_raised_total                  counter
+    cell_alarm{id,code,severity,state}        gauge   1 per alarm not normal
 """
 
 from __future__ import annotations
@@ -146,6 +150,29 @@ class SnapshotCollector(Collector):
         yield from self._gauge(
             "cell_bundles_enabled", "1 while capture bundles are saved", snap, "bundles"
         )
+        yield from self._gauge("cell_alarms_active", "alarms active now", snap, "alarms", "active")
+        yield from self._gauge(
+            "cell_alarms_unacknowledged",
+            "alarms waiting for an acknowledgement",
+            snap,
+            "alarms",
+            "unacknowledged",
+        )
+        yield from self._counter(
+            "cell_alarms_raised", "alarms raised", snap, "alarms", "raised_total"
+        )
+        shown = _get(snap, "alarms", "shown")
+        if isinstance(shown, (list, tuple)):
+            fam = GaugeMetricFamily(
+                "cell_alarm",
+                "1 for each alarm not normal (active or unacknowledged)",
+                labels=["id", "code", "severity", "state"],
+            )
+            for a in shown:
+                if isinstance(a, Mapping):
+                    labels = [str(a.get(k, "")) for k in ("id", "code", "severity", "state")]
+                    fam.add_metric(labels, 1.0)
+            yield fam
 
     @staticmethod
     def _gauge(name: str, doc: str, snap: Mapping[str, Any], *path: str) -> Iterator[Metric]:

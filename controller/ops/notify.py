@@ -1,6 +1,8 @@
 """The systemd notify protocol (``sd_notify``) over ``$NOTIFY_SOCKET``.
 
-``READY=1`` when the cell is up, ``STATUS=...`` for ``systemctl status``,
+``READY=1`` when the cell is up, ``STATUS=...`` for ``systemctl status`` (the PackML
+state, the unit mode, the recipe and the most urgent alarm: :func:`cell_status`, sent
+by :class:`StatusLine` whenever it changes),
 ``WATCHDOG=1`` keep-alives and ``STOPPING=1`` at a controlled stop. Each message
 is one datagram on the Unix socket systemd names in ``$NOTIFY_SOCKET`` (a name
 starting with ``@`` is in the abstract namespace). Without the variable (not run
@@ -20,6 +22,7 @@ import logging
 import os
 import socket
 from collections.abc import Mapping
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -139,5 +142,53 @@ class WatchdogPinger:
         self._last_s = now_s
         if self.notifier.watchdog():
             self.pings += 1
+            return True
+        return False
+
+
+def cell_status(
+    packml_state: str,
+    substate: str,
+    mode: str,
+    recipe: str,
+    alarm: Mapping[str, Any] | None = None,
+    more_alarms: int = 0,
+) -> str:
+    """The ``STATUS=`` line: ``Execute (WAIT), production, recipe potato`` and, when an
+    alarm is shown, ``; ALARM 1002 guard_open (high, active, unacknowledged): guard door
+    open`` (``; +N more alarms`` when there are others)."""
+    text = f"{packml_state} ({substate}), {mode.lower()}, recipe {recipe or '-'}"
+    if alarm is not None:
+        state = str(alarm.get("state", ""))
+        words = {
+            "unack_active": "active, unacknowledged",
+            "ack_active": "active, acknowledged",
+            "unack_cleared": "cleared, unacknowledged",
+        }.get(state, state)
+        text += (
+            f"; ALARM {alarm.get('id')} {alarm.get('code')} ({alarm.get('severity')},"
+            f" {words}): {alarm.get('message')}"
+        )
+        if more_alarms:
+            text += f"; +{more_alarms} more alarm{'s' if more_alarms > 1 else ''}"
+    return text
+
+
+class StatusLine:
+    """Sends ``STATUS=`` when its text changes (never more often)."""
+
+    def __init__(self, notifier: Notifier) -> None:
+        self.notifier = notifier
+        self.text = ""
+        self.sent = 0
+
+    def update(self, text: str) -> bool:
+        """``True`` when ``text`` differs from the last one and was sent."""
+        text = _one_line(text)
+        if text == self.text:
+            return False
+        self.text = text
+        if self.notifier.status(text):
+            self.sent += 1
             return True
         return False

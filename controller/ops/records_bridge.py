@@ -83,6 +83,8 @@ class RecordsBridge:
         """Objects that left the cell inspected (``done`` rows)."""
         self.left_uninspected = 0
         """Objects that left the cell uninspected."""
+        self.seen = 0
+        """Defects the vision reported (goals received)."""
 
     def _send(self, rec: Record) -> None:
         self.records += 1
@@ -133,6 +135,8 @@ class RecordsBridge:
                         detail=ev.text,
                     )
                 )
+            elif ev.kind == EventKind.GOALS_RECEIVED:
+                self.seen += int(d.get("goals", 0))
             elif ev.kind in _OUTCOME:
                 outcome = _OUTCOME[ev.kind]
                 if outcome is DefectOutcome.MISSED:

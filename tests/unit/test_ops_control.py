@@ -38,7 +38,7 @@ MY_GROUP = grp.getgrgid(os.getgid()).gr_name
 
 KNOWN = (
     "(one of status, start, stop, reset, clear, hold, unhold, abort, mode, jog, home,"
-    " recipe_load, bundles)"
+    " recipe_load, bundles, alarms, ack)"
 )
 
 
