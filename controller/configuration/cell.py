@@ -7,6 +7,7 @@ An axis position converts to M by ``machine = axis + offset_mm``.
 
 from __future__ import annotations
 
+import ipaddress
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,14 @@ def _group(value: str) -> str | None:
     ok = len(value) <= 32 and value[0] != "-"
     if not ok or not all(c.isalnum() or c in "._-" for c in value):
         return "must be a group name of 1-32 letters, digits, '.', '_' or '-' (or empty)"
+    return None
+
+
+def _ip_address(value: str) -> str | None:
+    try:
+        ipaddress.ip_address(value)
+    except ValueError:
+        return "must be an IPv4 or IPv6 address (127.0.0.1: loopback only)"
     return None
 
 
@@ -346,6 +355,27 @@ class OpsConfig:
             ge=0.1,
             le=60.0,
             doc="control socket: a request line must end this long after its first byte",
+        ),
+    )
+    opcua_port: int = field(
+        default=0, metadata=rule(ge=0, le=65535, doc="the OPC UA server's TCP port; 0: off")
+    )
+    opcua_host: str = field(
+        default="127.0.0.1",
+        metadata=rule(check=_ip_address, doc="the address the OPC UA server listens on"),
+    )
+    opcua_users: str = field(
+        default="",
+        metadata=rule(
+            check=path_text(),
+            doc="the OPC UA users' file (name:hash lines); empty: no user, read-only",
+        ),
+    )
+    opcua_pki_dir: str = field(
+        default="",
+        metadata=rule(
+            check=path_text(),
+            doc="where the OPC UA server keeps its certificate; empty: next to the records",
         ),
     )
 

@@ -237,6 +237,18 @@ def _capture_record(c: rec.CaptureRequest) -> CaptureRecord:
     )
 
 
+def _opcua_users(cell: CellConfig) -> dict[str, str]:
+    """The OPC UA users' file (``ops.opcua_users``); :class:`StartupRefusedError`."""
+    if not cell.ops.opcua_port or not cell.ops.opcua_users:
+        return {}
+    from controller.ops.opcua import UsersFileError, load_users
+
+    try:
+        return load_users(cell.ops.opcua_users)
+    except UsersFileError as exc:
+        raise StartupRefusedError(str(exc)) from None
+
+
 def _fault_name(code: int) -> str:
     """The status record's fault number as its code (``""`` for none)."""
     return FAULT_CODES[code] if 0 <= code < len(FAULT_CODES) else ""
@@ -343,6 +355,19 @@ def preflight(cell: CellConfig, args: argparse.Namespace) -> None:
         _control_probe(cell, args).preflight()
     except ControlServerError as exc:
         raise StartupRefusedError(str(exc)) from None
+    opcua = cell.ops.opcua_port
+    if opcua:
+        probe = socket.socket(socket.AF_INET6 if ":" in cell.ops.opcua_host else socket.AF_INET)
+        try:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind((cell.ops.opcua_host, opcua))
+        except OSError as exc:
+            raise StartupRefusedError(
+                f"ops.opcua_port = {opcua}: cannot listen on {cell.ops.opcua_host}:{opcua}:"
+                f" {exc.strerror or exc}"
+            ) from None
+        finally:
+            probe.close()
     port = cell.ops.metrics_port
     if port:
         probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -402,12 +427,15 @@ class Daemon:
         self.commands = CommandQueue()
         self.snapshots = SnapshotBox()
         socket_path = args.socket or cell.ops.socket_path
+        self.handler = CellHandler(self.commands, self.snapshots)
         self.control = ControlServer(
             socket_path,
             cell.ops.socket_group,
-            CellHandler(self.commands, self.snapshots),
+            self.handler,
             request_deadline_s=cell.ops.request_deadline_s,
         )
+        self.opcua: Any = None
+        self._opcua_users = _opcua_users(cell)  # a bad file is refused before the bus
         self.notifier = Notifier.from_env()
         self.pinger = WatchdogPinger(self.notifier, watchdog_interval_s())
         self.alarms = AlarmManager(self.writer.put, on_change=_log_alarm)
@@ -647,7 +675,9 @@ class Daemon:
         return {
             "state": st.substate,
             "packml_state": rec.PackMLState(st.state).name.capitalize(),
+            "packml_state_number": int(st.state),
             "unit_mode": rec.UnitMode(st.mode).name,
+            "unit_mode_number": int(st.mode),
             "recipe": st.recipe,
             "pending_recipe": st.pending_recipe or None,
             "current_object": st.active_object if st.active_object >= 0 else None,
@@ -669,7 +699,15 @@ class Daemon:
                 "lateness_max_us": st.lateness_max_us,
                 "healthy": st.healthy,
             },
-            "belt": {"v_mm_s": round(st.belt_mm_s, 1), "s_mm": round(st.belt_s_mm, 1)},
+            "belt": {
+                "v_mm_s": round(st.belt_mm_s, 1),
+                "s_mm": round(st.belt_s_mm, 1),
+                "set_mm_s": self._recipe_named(st.recipe).belt.speed_mm_s,
+            },
+            "production": {
+                "processed": self.bridge.done + self.bridge.left_uninspected,
+                "defective": self.bridge.defective,
+            },
             "objects": {
                 "triggered": c.get("objects", 0),
                 "done": self.bridge.done,
@@ -708,6 +746,8 @@ class Daemon:
         self.control.start()
         if self.cell.ops.metrics_port:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
+        if self.cell.ops.opcua_port:
+            self._start_opcua(records_path=Path(self.writer.path))
         self.notifier.ready("cell controller running")
         log_event(log, logging.INFO, "ops_running", recipe=self.recipe.name)
         deadline = time.monotonic() + self.args.duration if self.args.duration else None
@@ -720,6 +760,29 @@ class Daemon:
                 return self._scan_died()
             self.stop_event.wait(OPS_PERIOD_S)
         return self.shutdown()
+
+    def _start_opcua(self, records_path: Path) -> None:
+        """The OPC UA server (PackTags) in a thread of this process, never the scan's."""
+        from controller.ops.opcua import OpcUaServer
+
+        ops = self.cell.ops
+        self.opcua = OpcUaServer(
+            ops.opcua_host,
+            ops.opcua_port,
+            self.cell.name,
+            self.snapshots.latest,
+            self.handler,
+            users=self._opcua_users,
+            pki_dir=ops.opcua_pki_dir or records_path.parent / "opcua-pki",
+            on_login_refused=self._opcua_login_refused,
+        )
+        self.opcua.start()
+
+    def _opcua_login_refused(self, user: str) -> None:
+        """From the OPC UA thread: a wrong user name or password, logged and recorded."""
+        text = f"OPC UA login refused for user {user[:64]!r}"
+        log_event(log, logging.WARNING, "opcua_login_refused", text=text)
+        self.writer.put(EventRecord(time.time(), "opcua_login_refused", text))
 
     def _leave_the_scan_core(self) -> None:
         """Keep this process (and the threads and processes it starts from now on)
@@ -791,6 +854,8 @@ class Daemon:
         self.control.stop(0.5)
         if self.metrics is not None:
             self.metrics.stop()
+        if self.opcua is not None:
+            self.opcua.stop()
         self.writer.close(2.0)
         self.blocks.close()
 

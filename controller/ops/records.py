@@ -147,6 +147,7 @@ EVENT_KINDS: Final[tuple[str, ...]] = (
     "alarm_cleared",
     "scan_died",
     "stopped",
+    "opcua_login_refused",
 )
 """Every ``events.kind`` the daemon and the lockstep rig write (docs/operations.md
 lists the same, a test holds them together): the cell's events by their

@@ -85,6 +85,8 @@ class RecordsBridge:
         """Objects that left the cell uninspected."""
         self.seen = 0
         """Defects the vision reported (goals received)."""
+        self.defective = 0
+        """Objects that left uninspected or with a missed defect."""
 
     def _send(self, rec: Record) -> None:
         self.records += 1
@@ -116,6 +118,8 @@ class RecordsBridge:
                     code = ""
                 else:
                     self.left_uninspected += 1
+                if status is not ObjectStatus.DONE or int(d.get("missed", 0)) > 0:
+                    self.defective += 1
                 length = float(d.get("length_mm", -1.0))
                 self._send(
                     ObjectRecord(

@@ -223,6 +223,8 @@ def ops_side(tmp_path: Path, notify_path: str) -> Any:
     d.started_mono = time.monotonic()
     d.interrupted = 0
     d._request_id = 0
+    d.recipes = {}
+    d.recipe = SimpleNamespace(name="potato", belt=SimpleNamespace(speed_mm_s=200.0))
     return d
 
 

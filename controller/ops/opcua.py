@@ -1,0 +1,445 @@
+"""The OPC UA server: PackTags after OPC 30050 (PackML), served by the operations process.
+
+It runs in a thread of the operations process (its own asyncio loop), never in the
+scan process: it reads the snapshot the operations loop publishes (the same one
+``cellctl status`` and the metrics read) and sends commands through the same
+:class:`~controller.ops.control.CellHandler` as the control socket, so a command has
+the same result and the same refusal, word for word, as with ``cellctl``.
+
+Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
+
+    Status/StateCurrent         Int32    PackML state number (Stopped 2, Execute 6, ...)
+    Status/StateCurrentName     String   its name, and the cell's own state in brackets
+    Status/UnitModeCurrent      Int32    1 production, 2 maintenance, 3 manual
+    Status/MachSpeed            Double   the belt speed the recipe sets, mm/s
+    Status/CurMachSpeed         Double   the belt speed now, mm/s
+    Status/RecipeCurrent        String
+    Admin/ProdProcessedCount    Int32    objects that left the cell (done + uninspected)
+    Admin/ProdDefectiveCount    Int32    of those, uninspected or with a missed defect
+    Admin/DefectsSeen, DefectsTreated, DefectsMissed, DefectsIgnored   Int32
+    Admin/AlarmExtent           Int32    alarms shown (active or unacknowledged)
+    Admin/Alarm/ID, Value, Message, Category, State, DateTime   arrays, one entry per
+                                         alarm (Value: OPC UA severity 1-1000,
+                                         Category: the alarm's code)
+    Admin/AcknowledgeAlarm(ID: String) -> (Ok: Boolean, Text: String)
+    Command/CntrlCmd            Int32    the last command taken (PackML numbers)
+    Command/CmdChangeRequest    Boolean  false (commands go through Execute)
+    Command/Execute(CntrlCmd: Int32) -> (Ok: Boolean, Text: String)
+
+Security. Anonymous sessions read and subscribe only: a write or a method call is
+refused (``BadUserAccessDenied``) on every endpoint. Commands and acknowledgements
+need a user of the users' file (``ops.opcua_users``: ``name:pbkdf2_sha256$rounds$salt$hash``
+lines, :func:`hash_password`) on the Basic256Sha256 Sign&Encrypt endpoint, whose
+certificate the server generates on its first start (``ops.opcua_pki_dir``); the
+unencrypted endpoint takes no command from anyone. A wrong password is refused and
+reported through ``on_login_refused`` (the daemon records it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import hmac
+import logging
+import os
+import secrets
+import socket
+import threading
+import time
+from collections.abc import Callable, Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Final
+
+from asyncua import Server, ua
+from asyncua.crypto import cert_gen
+from asyncua.crypto.permission_rules import USER_TYPES, SimpleRoleRuleset, User, UserRole
+from asyncua.crypto.security_policies import SecurityPolicyNone
+from asyncua.server.user_managers import UserManager
+from cryptography.x509.oid import ExtendedKeyUsageOID
+
+from controller.ops.control import Command, CommandName
+
+log = logging.getLogger("controller.opcua")
+
+NAMESPACE: Final = "urn:cell-controller:packtags"
+UPDATE_S: Final = 0.1
+"""How often the variables follow the snapshot (the status block is published every
+housekeeping cycle, 100 ms by default)."""
+CNTRL_CMD: Final[dict[int, CommandName]] = {
+    1: CommandName.RESET,
+    2: CommandName.START,
+    3: CommandName.STOP,
+    4: CommandName.HOLD,
+    5: CommandName.UNHOLD,
+    8: CommandName.ABORT,
+    9: CommandName.CLEAR,
+}
+"""PackML CntrlCmd numbers (OPC 30050) and the cellctl command each one is."""
+PBKDF2_ROUNDS: Final = 200_000
+
+_WRITE: Final = ua.NodeId(ua.Int32(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary))
+_CALL: Final = ua.NodeId(ua.Int32(ua.ObjectIds.CallRequest_Encoding_DefaultBinary))
+_READ_ONLY: Final = frozenset(ua.NodeId(ua.Int32(t)) for t in USER_TYPES) - {_WRITE, _CALL}
+_WITH_CALLS: Final = _READ_ONLY | {_CALL}
+
+Handler = Callable[[Command], Mapping[str, Any]]
+
+
+def hash_password(password: str, rounds: int = PBKDF2_ROUNDS) -> str:
+    """The users' file form of ``password``: ``pbkdf2_sha256$ROUNDS$SALT$HASH`` (hex)."""
+    salt = secrets.token_bytes(16)
+    digest = hashlib.pbkdf2_hmac("sha256", password.encode(), salt, rounds)
+    return f"pbkdf2_sha256${rounds}${salt.hex()}${digest.hex()}"
+
+
+def check_password(password: str, stored: str) -> bool:
+    try:
+        scheme, rounds, salt, digest = stored.split("$")
+        if scheme != "pbkdf2_sha256":
+            return False
+        got = hashlib.pbkdf2_hmac("sha256", password.encode(), bytes.fromhex(salt), int(rounds))
+    except ValueError:
+        return False
+    return hmac.compare_digest(got.hex(), digest)
+
+
+class UsersFileError(ValueError):
+    """The users' file cannot be read or has a bad line."""
+
+
+def load_users(path: str | Path) -> dict[str, str]:
+    """``name:hash`` lines (``#`` comments, blank lines) -> {name: hash}."""
+    users: dict[str, str] = {}
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise UsersFileError(f"{path}: cannot read the OPC UA users: {exc.strerror}") from None
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        name, sep, stored = line.partition(":")
+        if not sep or not name or not stored.startswith("pbkdf2_sha256$"):
+            raise UsersFileError(f"{path}:{n}: must be name:pbkdf2_sha256$rounds$salt$hash")
+        users[name] = stored
+    return users
+
+
+class _Users(UserManager):
+    """Anonymous: read only; a user of the file with the right password: commands."""
+
+    def __init__(self, users: Mapping[str, str], refused: Callable[[str], None]) -> None:
+        self.users = dict(users)
+        self.refused = refused
+
+    def get_user(
+        self, iserver: Any, username: str | None = None, password: str | None = None,
+        certificate: Any = None,
+    ) -> User | None:  # fmt: skip
+        if username is None:
+            return User(role=UserRole.Anonymous)
+        stored = self.users.get(username)
+        if stored is None or password is None or not check_password(password, stored):
+            self.refused(username)
+            return None
+        return User(role=UserRole.User, name=username)
+
+
+class _Rules(SimpleRoleRuleset):
+    """Who may do what on one endpoint: anonymous sessions read only; users call the
+    command methods where ``commands`` (the encrypted endpoint); nobody writes."""
+
+    def __init__(self, commands: bool) -> None:
+        super().__init__()
+        self.commands = commands
+
+    def check_validity(self, user: User, action_type_id: ua.NodeId, body: Any) -> bool:
+        if user.role is UserRole.User and self.commands:
+            return action_type_id in _WITH_CALLS
+        return action_type_id in _READ_ONLY
+
+
+class OpcUaServer:
+    """The PackTags server in its own thread.
+
+    Args:
+        host, port: where to listen (``ops.opcua_host``, ``ops.opcua_port``).
+        name: the cell's name (the object under ``Objects``).
+        source: the latest snapshot (``SnapshotBox.latest``).
+        handler: the control socket's handler (the same commands, the same refusals).
+        users: {name: password hash}; empty: anonymous read-only, no encrypted endpoint.
+        pki_dir: where the certificate and key are kept (made on the first start).
+        on_login_refused: called with the user name of a refused login.
+    """
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        name: str,
+        source: Callable[[], Mapping[str, Any]],
+        handler: Handler,
+        users: Mapping[str, str] | None = None,
+        pki_dir: str | Path | None = None,
+        on_login_refused: Callable[[str], None] | None = None,
+    ) -> None:
+        self.host = host
+        self.port = port
+        self.name = name
+        self.source = source
+        self.handler = handler
+        self.users = dict(users or {})
+        self.pki_dir = Path(pki_dir) if pki_dir else None
+        self.on_login_refused = on_login_refused
+        self.endpoint = f"opc.tcp://{_url_host(host)}:{port}/cell-controller/"
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._started = threading.Event()
+        self._error: BaseException | None = None
+        self._nodes: dict[str, Any] = {}
+        self._last: dict[str, Any] = {}
+        self.updates = 0
+
+    # -- life cycle (the operations loop's thread) -----------------------------------
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        """Start serving; raise ``OSError``/``RuntimeError`` when it cannot."""
+        self._thread = threading.Thread(target=self._run, name="opcua", daemon=True)
+        self._thread.start()
+        if not self._started.wait(timeout_s):
+            raise RuntimeError(f"the OPC UA server did not start within {timeout_s} s")
+        if self._error is not None:
+            raise RuntimeError(f"OPC UA server on {self.endpoint}: {self._error}")
+        log.info("OPC UA on %s", self.endpoint)
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(stop.set)
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+
+    # -- the server thread -------------------------------------------------------------
+
+    def _run(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as exc:  # said by start(), or logged when it ends later
+            if not self._started.is_set():
+                self._error = exc
+                self._started.set()
+            else:
+                log.exception("OPC UA server ended")
+
+    async def _serve(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        refused = self.on_login_refused or (lambda name: None)
+        server = Server(user_manager=_Users(self.users, refused))
+        await server.init()
+        server.set_endpoint(self.endpoint)
+        server.set_server_name(f"cell-controller {self.name}")
+        uri = f"urn:cell-controller:{self.name}"
+        await server.set_application_uri(uri)
+        policies = [ua.SecurityPolicyType.NoSecurity]
+        if self.users:
+            await self._certificate(server, uri)
+            policies.append(ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt)
+        server.set_security_policy(policies, permission_ruleset=_Rules(commands=True))
+        tokens: list[type] = [ua.AnonymousIdentityToken]
+        if self.users:
+            tokens.append(ua.UserNameIdentityToken)
+        server.set_identity_tokens(tokens)
+        idx = await server.register_namespace(NAMESPACE)
+        await self._build(server, idx)
+        await self._update()
+        async with server:
+            # The unencrypted endpoint takes no command from anyone (asyncua 2.1 keeps
+            # one factory per endpoint; its ruleset is asked on every request).
+            for factory in server._policies:
+                if factory.cls is SecurityPolicyNone:
+                    factory.permission_ruleset = _Rules(commands=False)
+            self._started.set()
+            while not self._stop.is_set():
+                try:
+                    await self._update()
+                except Exception:
+                    log.exception("OPC UA update failed")
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), UPDATE_S)
+
+    async def _certificate(self, server: Server, uri: str) -> None:
+        pki = self.pki_dir or Path(".")
+        pki.mkdir(parents=True, exist_ok=True, mode=0o700)
+        key, cert = pki / "opcua-server-key.pem", pki / "opcua-server-cert.der"
+        await cert_gen.setup_self_signed_certificate(
+            key,
+            cert,
+            uri,
+            socket.gethostname(),
+            [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH],
+            {"commonName": f"cell-controller {self.name}"},
+        )
+        with contextlib.suppress(OSError):
+            os.chmod(key, 0o600)
+        await server.load_certificate(str(cert))
+        await server.load_private_key(str(key))
+
+    async def _build(self, server: Server, idx: int) -> None:
+        cell = await server.nodes.objects.add_object(idx, self.name)
+        status = await cell.add_object(idx, "Status")
+        admin = await cell.add_object(idx, "Admin")
+        alarm = await admin.add_object(idx, "Alarm")
+        command = await cell.add_object(idx, "Command")
+        vt = ua.VariantType
+        spec: tuple[tuple[Any, str, Any, ua.VariantType], ...] = (
+            (status, "StateCurrent", 0, vt.Int32),
+            (status, "StateCurrentName", "", vt.String),
+            (status, "UnitModeCurrent", 0, vt.Int32),
+            (status, "MachSpeed", 0.0, vt.Double),
+            (status, "CurMachSpeed", 0.0, vt.Double),
+            (status, "RecipeCurrent", "", vt.String),
+            (admin, "ProdProcessedCount", 0, vt.Int32),
+            (admin, "ProdDefectiveCount", 0, vt.Int32),
+            (admin, "DefectsSeen", 0, vt.Int32),
+            (admin, "DefectsTreated", 0, vt.Int32),
+            (admin, "DefectsMissed", 0, vt.Int32),
+            (admin, "DefectsIgnored", 0, vt.Int32),
+            (admin, "AlarmExtent", 0, vt.Int32),
+            (alarm, "ID", [], vt.Int32),
+            (alarm, "Value", [], vt.Int32),
+            (alarm, "Message", [], vt.String),
+            (alarm, "Category", [], vt.String),
+            (alarm, "State", [], vt.String),
+            (alarm, "DateTime", [], vt.DateTime),
+            (command, "CntrlCmd", 0, vt.Int32),
+            (command, "CmdChangeRequest", False, vt.Boolean),
+        )
+        for parent, name, value, kind in spec:
+            key = "Alarm." + name if parent is alarm else name
+            self._nodes[key] = await parent.add_variable(idx, name, ua.Variant(value, kind))
+        i32, text, ok = vt.Int32, vt.String, vt.Boolean
+        await command.add_method(idx, "Execute", self._execute, [i32], [ok, text])
+        await admin.add_method(idx, "AcknowledgeAlarm", self._acknowledge, [text], [ok, text])
+
+    async def _set(self, key: str, value: Any, kind: ua.VariantType) -> None:
+        if self._last.get(key) == value:
+            return
+        self._last[key] = value
+        await self._nodes[key].write_value(ua.Variant(value, kind))
+
+    async def _update(self) -> None:
+        snap = self.source() or {}
+        vt = ua.VariantType
+        self.updates += 1
+        if not snap:
+            return
+        defects = snap.get("defects", {})
+        belt = snap.get("belt", {})
+        await self._set("StateCurrent", int(snap.get("packml_state_number", 0)), vt.Int32)
+        await self._set(
+            "StateCurrentName",
+            f"{snap.get('packml_state', '')} ({snap.get('state', '')})",
+            vt.String,
+        )
+        await self._set("UnitModeCurrent", int(snap.get("unit_mode_number", 0)), vt.Int32)
+        await self._set("MachSpeed", float(belt.get("set_mm_s", 0.0)), vt.Double)
+        await self._set("CurMachSpeed", float(belt.get("v_mm_s", 0.0)), vt.Double)
+        await self._set("RecipeCurrent", str(snap.get("recipe", "")), vt.String)
+        production = snap.get("production", {})
+        await self._set("ProdProcessedCount", int(production.get("processed", 0)), vt.Int32)
+        await self._set("ProdDefectiveCount", int(production.get("defective", 0)), vt.Int32)
+        for key, name in (
+            ("seen", "DefectsSeen"),
+            ("treated", "DefectsTreated"),
+            ("missed", "DefectsMissed"),
+            ("ignored", "DefectsIgnored"),
+        ):
+            await self._set(name, int(defects.get(key, 0)), vt.Int32)
+        shown = list((snap.get("alarms") or {}).get("shown", []))
+        await self._set("AlarmExtent", len(shown), vt.Int32)
+        await self._set("Alarm.ID", [int(a["id"]) for a in shown], vt.Int32)
+        await self._set("Alarm.Value", [_severity(a) for a in shown], vt.Int32)
+        await self._set("Alarm.Message", [str(a["message"]) for a in shown], vt.String)
+        await self._set("Alarm.Category", [str(a["code"]) for a in shown], vt.String)
+        await self._set("Alarm.State", [str(a["state"]) for a in shown], vt.String)
+        times = [datetime.fromtimestamp(float(a["raised_at_s"]), UTC) for a in shown]
+        await self._set("Alarm.DateTime", times, vt.DateTime)
+
+    # -- commands (a user on the encrypted endpoint) -------------------------------------
+
+    async def _execute(self, parent: Any, cmd: ua.Variant) -> list[ua.Variant]:
+        number = int(cmd.Value)
+        name = CNTRL_CMD.get(number)
+        if name is None:
+            return _answer(False, f"CntrlCmd {number} is not a command of this cell")
+        reply = await self._ask(Command(name))
+        if reply.get("ok"):
+            await self._set("CntrlCmd", number, ua.VariantType.Int32)
+        return _answer(bool(reply.get("ok")), _text(reply))
+
+    async def _acknowledge(self, parent: Any, which: ua.Variant) -> list[ua.Variant]:
+        alarm = str(which.Value or "").strip().lower()
+        if not alarm or len(alarm) > 32 or not all(c.isalnum() or c == "_" for c in alarm):
+            return _answer(False, "ack needs an alarm number, code or 'all'")
+        reply = await self._ask(Command(CommandName.ACK, alarm=alarm))
+        return _answer(bool(reply.get("ok")), _text(reply))
+
+    async def _ask(self, command: Command) -> Mapping[str, Any]:
+        loop = asyncio.get_running_loop()
+        t0 = time.monotonic()
+        reply = await loop.run_in_executor(None, self.handler, command)
+        log.info(
+            "OPC UA command %s: %s (%.3f s)", command.name, reply.get("ok"), time.monotonic() - t0
+        )
+        return reply
+
+
+def _severity(alarm: Mapping[str, Any]) -> int:
+    return {"high": 800, "medium": 500, "low": 200}.get(str(alarm.get("severity")), 0)
+
+
+def _text(reply: Mapping[str, Any]) -> str:
+    if reply.get("ok"):
+        if "state" in reply:
+            return str(reply["state"])
+        acked = reply.get("acknowledged")
+        if isinstance(acked, list):
+            return ", ".join(f"{a.get('id')} {a.get('state')}" for a in acked)
+        return "ok"
+    return str(reply.get("error", "refused"))
+
+
+def _answer(ok: bool, text: str) -> list[ua.Variant]:
+    return [ua.Variant(ok, ua.VariantType.Boolean), ua.Variant(text, ua.VariantType.String)]
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m controller.ops.opcua hash``: a users' file line for a password read
+    from stdin (``name:`` is prefixed with ``--user NAME``)."""
+    import argparse
+    import getpass
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m controller.ops.opcua")
+    sub = parser.add_subparsers(dest="command", required=True)
+    h = sub.add_parser("hash", help="print a users' file line for a password")
+    h.add_argument("--user", required=True)
+    args = parser.parse_args(argv)
+    if args.command == "hash":
+        password = getpass.getpass() if sys.stdin.isatty() else sys.stdin.readline().rstrip("\n")
+        print(f"{args.user}:{hash_password(password)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

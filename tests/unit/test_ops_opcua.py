@@ -1,0 +1,225 @@
+"""The OPC UA server with a real asyncua client: PackTags from the snapshot, anonymous
+read-only, commands by a user over Basic256Sha256 Sign&Encrypt only, wrong passwords
+refused and reported."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import pytest
+from asyncua import Client, ua
+from asyncua.crypto import cert_gen
+from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+from cryptography.x509.oid import ExtendedKeyUsageOID
+
+from controller.ops.control import Command, CommandName
+from controller.ops.opcua import (
+    NAMESPACE,
+    OpcUaServer,
+    UsersFileError,
+    check_password,
+    hash_password,
+    load_users,
+)
+
+SNAPSHOT: dict[str, Any] = {
+    "state": "WAIT",
+    "packml_state": "Execute",
+    "packml_state_number": 6,
+    "unit_mode_number": 1,
+    "recipe": "potato",
+    "belt": {"v_mm_s": 199.5, "s_mm": 1000.0, "set_mm_s": 200.0},
+    "production": {"processed": 7, "defective": 2},
+    "defects": {"seen": 9, "treated": 6, "missed": 1, "ignored": 2},
+    "alarms": {
+        "shown": [
+            {
+                "id": 2001,
+                "code": "cycles_lost",
+                "severity": "medium",
+                "state": "unack_cleared",
+                "message": "3 scan(s) did not run",
+                "raised_at_s": 1_766_000_000.0,
+            },
+        ]
+    },
+}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class FakeCell:
+    """The control socket's handler as the daemon's: Start is refused while Stopped."""
+
+    def __init__(self) -> None:
+        self.seen: list[Command] = []
+
+    def __call__(self, command: Command) -> Mapping[str, Any]:
+        self.seen.append(command)
+        if command.name is CommandName.START:
+            return {"ok": False, "error": "start refused in STOPPED: reset first"}
+        if command.name is CommandName.ACK:
+            return {"ok": True, "acknowledged": [{"id": 2001, "state": "normal"}]}
+        return {"ok": True, "state": "IDLE"}
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[tuple[OpcUaServer, FakeCell, list[str]]]:
+    cell = FakeCell()
+    refused: list[str] = []
+    srv = OpcUaServer(
+        "127.0.0.1",
+        free_port(),
+        "cell1",
+        lambda: SNAPSHOT,
+        cell,
+        users={"operator": hash_password("s3cret", rounds=1000)},
+        pki_dir=tmp_path / "pki",
+        on_login_refused=refused.append,
+    )
+    srv.start()
+    yield srv, cell, refused
+    srv.stop()
+
+
+async def client_cert(tmp: Path) -> tuple[Path, Path]:
+    key, cert = tmp / "client-key.pem", tmp / "client-cert.der"
+    await cert_gen.setup_self_signed_certificate(
+        key, cert, "urn:test:client", "localhost",
+        [ExtendedKeyUsageOID.CLIENT_AUTH], {"commonName": "test client"},
+    )  # fmt: skip
+    return key, cert
+
+
+async def secure(url: str, tmp: Path, user: str, password: str) -> Client:
+    key, cert = await client_cert(tmp)
+    c = Client(url)
+    c.application_uri = "urn:test:client"
+    c.set_user(user)
+    c.set_password(password)
+    await c.set_security(
+        SecurityPolicyBasic256Sha256,
+        str(cert),
+        str(key),
+        mode=ua.MessageSecurityMode.SignAndEncrypt,
+    )
+    return c
+
+
+async def node(c: Client, *path: str) -> Any:
+    idx = await c.get_namespace_index(NAMESPACE)
+    return await c.nodes.objects.get_child([f"{idx}:{p}" for p in ("cell1", *path)])
+
+
+def test_anonymous_reads_the_packtags_and_may_not_write_or_command(
+    server: tuple[OpcUaServer, FakeCell, list[str]],
+) -> None:
+    srv, cell, _ = server
+
+    async def go() -> None:
+        async with Client(srv.endpoint) as c:
+            assert await (await node(c, "Status", "StateCurrent")).read_value() == 6
+            assert await (await node(c, "Status", "UnitModeCurrent")).read_value() == 1
+            assert await (await node(c, "Status", "MachSpeed")).read_value() == 200.0
+            assert await (await node(c, "Status", "CurMachSpeed")).read_value() == 199.5
+            name = await (await node(c, "Status", "StateCurrentName")).read_value()
+            assert name == "Execute (WAIT)"
+            assert await (await node(c, "Admin", "ProdProcessedCount")).read_value() == 7
+            assert await (await node(c, "Admin", "ProdDefectiveCount")).read_value() == 2
+            assert await (await node(c, "Admin", "AlarmExtent")).read_value() == 1
+            assert await (await node(c, "Admin", "Alarm", "ID")).read_value() == [2001]
+            assert await (await node(c, "Admin", "Alarm", "Value")).read_value() == [500]
+            state = await node(c, "Status", "StateCurrent")
+            with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                await state.write_value(ua.Variant(2, ua.VariantType.Int32))
+            cmd = await node(c, "Command")
+            execute = await node(c, "Command", "Execute")
+            with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                await cmd.call_method(execute, ua.Variant(1, ua.VariantType.Int32))
+
+    asyncio.run(go())
+    assert cell.seen == []
+
+
+def test_a_user_commands_over_sign_and_encrypt_with_the_same_refusals(
+    server: tuple[OpcUaServer, FakeCell, list[str]], tmp_path: Path
+) -> None:
+    srv, cell, refused = server
+
+    async def go() -> None:
+        c = await secure(srv.endpoint, tmp_path, "operator", "s3cret")
+        async with c:
+            cmd = await node(c, "Command")
+            execute = await node(c, "Command", "Execute")
+            i32 = ua.VariantType.Int32
+            assert await cmd.call_method(execute, ua.Variant(1, i32)) == [True, "IDLE"]
+            assert await cmd.call_method(execute, ua.Variant(2, i32)) == [
+                False,
+                "start refused in STOPPED: reset first",
+            ]
+            assert await cmd.call_method(execute, ua.Variant(10, i32)) == [
+                False,
+                "CntrlCmd 10 is not a command of this cell",
+            ]
+            admin = await node(c, "Admin")
+            ack = await node(c, "Admin", "AcknowledgeAlarm")
+            got = await admin.call_method(ack, ua.Variant("2001", ua.VariantType.String))
+            assert got == [True, "2001 normal"]
+            assert await (await node(c, "Command", "CntrlCmd")).read_value() == 1
+
+    asyncio.run(go())
+    assert [x.name for x in cell.seen] == ["reset", "start", "ack"]
+    assert refused == []
+
+
+def test_a_user_on_the_unencrypted_endpoint_may_not_command(
+    server: tuple[OpcUaServer, FakeCell, list[str]],
+) -> None:
+    srv, cell, _ = server
+
+    async def go() -> None:
+        c = Client(srv.endpoint)
+        c.set_user("operator")
+        c.set_password("s3cret")
+        async with c:
+            cmd = await node(c, "Command")
+            execute = await node(c, "Command", "Execute")
+            with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                await cmd.call_method(execute, ua.Variant(1, ua.VariantType.Int32))
+
+    asyncio.run(go())
+    assert cell.seen == []
+
+
+def test_a_wrong_password_is_refused_and_reported(
+    server: tuple[OpcUaServer, FakeCell, list[str]], tmp_path: Path
+) -> None:
+    srv, _, refused = server
+
+    async def go() -> None:
+        c = await secure(srv.endpoint, tmp_path, "operator", "wrong")
+        with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+            await c.connect()
+
+    asyncio.run(go())
+    assert refused == ["operator"]
+
+
+def test_users_file(tmp_path: Path) -> None:
+    f = tmp_path / "users"
+    f.write_text(f"# operators\noperator:{hash_password('pw', rounds=1000)}\n\n")
+    users = load_users(f)
+    assert check_password("pw", users["operator"]) and not check_password("px", users["operator"])
+    f.write_text("operator:plain\n")
+    with pytest.raises(UsersFileError, match=r"users:1: must be name:pbkdf2_sha256"):
+        load_users(f)
+    with pytest.raises(UsersFileError, match="cannot read"):
+        load_users(tmp_path / "none")
