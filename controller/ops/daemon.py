@@ -776,7 +776,13 @@ class Daemon:
             pki_dir=ops.opcua_pki_dir or records_path.parent / "opcua-pki",
             on_login_refused=self._opcua_login_refused,
         )
-        self.opcua.start()
+        try:
+            self.opcua.start()
+        except (OSError, RuntimeError) as exc:
+            # Checked free before the bus; lost since: production goes on without it.
+            log_event(log, logging.ERROR, "opcua_failed", text=str(exc))
+            self.opcua.stop()
+            self.opcua = None
 
     def _opcua_login_refused(self, user: str) -> None:
         """From the OPC UA thread: a wrong user name or password, logged and recorded."""

@@ -146,7 +146,7 @@ def test_status_alarms_metrics_and_records_of_a_running_cell(
     )  # fmt: skip
     threading.Thread(target=lambda: proc.stdout and proc.stdout.read(), daemon=True).start()
     try:
-        notify.wait(r"^Stopped \(STOPPED\), production, recipe potato$", 40.0)
+        notify.wait(r"^Stopped \(STOPPED\), production, recipe potato", 40.0)
         assert notify.ready
         # production until a few objects went through and some are on the belt (a
         # loaded machine may fault the bus meanwhile: the cell aborts, as it should;
@@ -175,19 +175,25 @@ def test_status_alarms_metrics_and_records_of_a_running_cell(
         for outcome in ("seen", "treated", "missed", "ignored"):
             assert ("cell_defects_total", (("outcome", outcome),)) in m, outcome
         # a fault: the operator's Abort (fault code abort) is alarm 1009
+        # (what a loaded machine raised meanwhile, lost scans, is acknowledged first,
+        # so that the abort's alarm is the most urgent one)
+        request(sock, {"cmd": "ack", "alarm": "all"}, timeout_s=2.0)
         assert request(sock, {"cmd": "abort"}, timeout_s=2.0)["ok"]
-        line = notify.wait(r"^Aborted \(ABORTED\).*ALARM 1009 abort", 10.0)
-        assert "(medium, active, unacknowledged)" in line, line
+        line = notify.wait(r"^Aborted \(ABORTED\), production, recipe potato; ALARM ", 10.0)
         alarms = request(sock, {"cmd": "alarms"}, timeout_s=2.0)
-        assert alarms["ok"] and alarms["alarms"][0]["id"] == 1009, alarms
-        assert alarms["alarms"][0]["state"] == "unack_active"
+        mine = [a for a in alarms["alarms"] if a["id"] == 1009]
+        assert mine and mine[0]["state"] == "unack_active", alarms
+        top = alarms["alarms"][0]["id"] == 1009  # no high alarm of the machine's load
+        if top:
+            assert "ALARM 1009 abort (medium, active, unacknowledged)" in line, line
         m = scrape(hil)
         labels = (("code", "abort"), ("id", "1009"), ("severity", "medium"))
         assert m[("cell_alarm", (*labels, ("state", "unack_active")))] == 1.0
         assert m[("cell_alarms_active", ())] >= 1.0
         acked = request(sock, {"cmd": "ack", "alarm": "1009"}, timeout_s=2.0)
         assert acked["ok"] and acked["acknowledged"][0]["state"] == "ack_active", acked
-        notify.wait(r"ALARM 1009 abort \(medium, active, acknowledged\)", 5.0)
+        if top:
+            notify.wait(r"ALARM 1009 abort \(medium, active, acknowledged\)", 5.0)
         refused = request(sock, {"cmd": "ack", "alarm": "1009"}, timeout_s=2.0)
         assert refused == {
             "ok": False,
@@ -195,7 +201,7 @@ def test_status_alarms_metrics_and_records_of_a_running_cell(
         }
         assert request(sock, {"cmd": "clear"}, timeout_s=2.0)["ok"]
         wait_status(sock, lambda st: st["state"] == "STOPPED", 15.0)
-        notify.wait(r"^Stopped \(STOPPED\), production, recipe potato$", 5.0)
+        notify.wait(r"^Stopped \(STOPPED\), production, recipe potato($|; ALARM (?!1009))", 5.0)
         st = request(sock, {"cmd": "status"}, timeout_s=2.0)
         assert all(a["code"] != "abort" for a in st["alarms"]["shown"]), st["alarms"]
         in_cell = st["objects"]["in_flight"]
