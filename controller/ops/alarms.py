@@ -37,7 +37,7 @@ status block.
 * ``records_write`` is active while the records cannot be written;
   ``events_lost`` is raised when the scan's event ring dropped events (momentary);
   ``scan_unhealthy`` is active while the scan reports an unhealthy scheduler (after it
-  was healthy once).
+  was healthy once) and until it has been healthy for :data:`HEALTHY_CLEAR_S`.
 
 An :class:`AlarmManager` is used from one thread (the operations loop); its
 :meth:`~AlarmManager.snapshot` is what ``cellctl status``/``alarms`` and the metrics
@@ -128,6 +128,8 @@ ALARMS: Final[tuple[AlarmDef, ...]] = (
 docs/operations.md lists the same ("Alarms"), a test holds them together."""
 BY_CODE: Final = {a.code: a for a in ALARMS}
 BY_ID: Final = {a.alarm_id: a for a in ALARMS}
+HEALTHY_CLEAR_S: Final = 1.0
+"""``scan_unhealthy`` clears once the scan has been healthy this long (scan clock)."""
 WARNING_EVENTS: Final = frozenset({"cycles_lost", "setpoint_limited", "trajectory_error"})
 """Cell event kinds that raise the momentary alarm of the same code."""
 
@@ -196,6 +198,7 @@ class AlarmManager:
         self.raised_total = 0
         self._events_dropped = 0
         self._was_healthy = False
+        self._unhealthy_t_s = -HEALTHY_CLEAR_S
 
     # -- what raises and clears -------------------------------------------------------
 
@@ -229,7 +232,13 @@ class AlarmManager:
             self.raise_(fault_code, fault_text, scan_t_s)
         if healthy:
             self._was_healthy = True
-        self.set_level("scan_unhealthy", self._was_healthy and not healthy)
+        elif self._was_healthy:
+            self._unhealthy_t_s = scan_t_s
+        # Off-delay: cleared once healthy for HEALTHY_CLEAR_S of scan time, so that a
+        # scan that keeps slipping is one alarm, not one per status.
+        calm = scan_t_s - self._unhealthy_t_s >= HEALTHY_CLEAR_S
+        unhealthy = self._was_healthy and (not healthy or not calm)
+        self.set_level("scan_unhealthy", unhealthy)
         if events_dropped > self._events_dropped:
             lost = events_dropped - self._events_dropped
             self.raise_("events_lost", f"{lost} cell event(s) lost on the event ring", scan_t_s)

@@ -164,6 +164,11 @@ def test_level_alarms_and_lost_events() -> None:
     m.on_status("", "", 2.0, True, 0)
     m.on_status("", "", 3.0, False, 4)
     assert m.alarms["scan_unhealthy"].state is AlarmState.UNACK_ACTIVE
+    m.on_status("", "", 3.5, True, 4)  # healthy again, but not for long enough
+    m.on_status("", "", 3.6, False, 4)
+    assert m.alarms["scan_unhealthy"].state is AlarmState.UNACK_ACTIVE
+    m.on_status("", "", 4.7, True, 4)
+    assert m.alarms["scan_unhealthy"].state is AlarmState.UNACK_CLEARED
     assert m.alarms["events_lost"].state is AlarmState.UNACK_CLEARED
     assert m.alarms["events_lost"].text == "4 cell event(s) lost on the event ring"
     m.set_level("records_write", True, "records: database or disk is full")
