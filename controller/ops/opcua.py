@@ -25,6 +25,8 @@ Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
     Command/CntrlCmd            Int32    the last command taken (PackML numbers)
     Command/CmdChangeRequest    Boolean  false (commands go through Execute)
     Command/Execute(CntrlCmd: Int32) -> (Ok: Boolean, Text: String)
+    Command/SetUnitMode(UnitMode: Int32) -> (Ok, Text)    1 production, 2 maintenance, 3 manual
+    Command/LoadRecipe(Name: String) -> (Ok, Text)        as ``cellctl recipe load NAME``
 
 Security. Anonymous sessions read and subscribe only: a write or a method call is
 refused (``BadUserAccessDenied``) on every endpoint. Commands and acknowledgements
@@ -59,7 +61,7 @@ from asyncua.crypto.security_policies import SecurityPolicyNone
 from asyncua.server.user_managers import UserManager
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-from controller.ops.control import Command, CommandName
+from controller.ops.control import RECIPE_NAME_RE, Command, CommandName
 
 log = logging.getLogger("controller.opcua")
 
@@ -77,6 +79,8 @@ CNTRL_CMD: Final[dict[int, CommandName]] = {
     9: CommandName.CLEAR,
 }
 """PackML CntrlCmd numbers (OPC 30050) and the cellctl command each one is."""
+UNIT_MODES: Final[dict[int, str]] = {1: "production", 2: "maintenance", 3: "manual"}
+"""PackML unit mode numbers (``UnitModeCurrent``) and cellctl's names."""
 PBKDF2_ROUNDS: Final = 200_000
 
 _WRITE: Final = ua.NodeId(ua.Int32(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary))
@@ -325,6 +329,8 @@ class OpcUaServer:
             self._nodes[key] = await parent.add_variable(idx, name, ua.Variant(value, kind))
         i32, text, ok = vt.Int32, vt.String, vt.Boolean
         await command.add_method(idx, "Execute", self._execute, [i32], [ok, text])
+        await command.add_method(idx, "SetUnitMode", self._unit_mode, [i32], [ok, text])
+        await command.add_method(idx, "LoadRecipe", self._load_recipe, [text], [ok, text])
         await admin.add_method(idx, "AcknowledgeAlarm", self._acknowledge, [text], [ok, text])
 
     async def _set(self, key: str, value: Any, kind: ua.VariantType) -> None:
@@ -383,6 +389,22 @@ class OpcUaServer:
             await self._set("CntrlCmd", number, ua.VariantType.Int32)
         return _answer(bool(reply.get("ok")), _text(reply))
 
+    async def _unit_mode(self, parent: Any, mode: ua.Variant) -> list[ua.Variant]:
+        name = UNIT_MODES.get(int(mode.Value))
+        if name is None:
+            return _answer(False, f"UnitMode {int(mode.Value)} is not a mode of this cell")
+        reply = await self._ask(Command(CommandName.MODE, mode=name))
+        return _answer(bool(reply.get("ok")), _text(reply))
+
+    async def _load_recipe(self, parent: Any, name: ua.Variant) -> list[ua.Variant]:
+        recipe = str(name.Value or "")
+        if not RECIPE_NAME_RE.match(recipe) or ".." in recipe:
+            return _answer(False, "recipe name must be 1-64 letters, digits, '_', '.' or '-'")
+        reply = await self._ask(Command(CommandName.RECIPE_LOAD, recipe=recipe))
+        if not reply.get("ok") and reply.get("errors"):
+            return _answer(False, f"{reply.get('error')}: " + "; ".join(reply["errors"]))
+        return _answer(bool(reply.get("ok")), _text(reply))
+
     async def _acknowledge(self, parent: Any, which: ua.Variant) -> list[ua.Variant]:
         alarm = str(which.Value or "").strip().lower()
         if not alarm or len(alarm) > 32 or not all(c.isalnum() or c == "_" for c in alarm):
@@ -408,6 +430,8 @@ def _text(reply: Mapping[str, Any]) -> str:
     if reply.get("ok"):
         if "state" in reply:
             return str(reply["state"])
+        if "recipe" in reply:
+            return f"recipe {reply['recipe']} {reply.get('applies', '')}".strip()
         acked = reply.get("acknowledged")
         if isinstance(acked, list):
             return ", ".join(f"{a.get('id')} {a.get('state')}" for a in acked)

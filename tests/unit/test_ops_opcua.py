@@ -66,6 +66,12 @@ class FakeCell:
         self.seen.append(command)
         if command.name is CommandName.START:
             return {"ok": False, "error": "start refused in STOPPED: reset first"}
+        if command.name is CommandName.RECIPE_LOAD and command.recipe == "broken":
+            return {"ok": False, "error": "recipe refused", "errors": ["belt.speed_mm_s = -3"]}
+        if command.name is CommandName.RECIPE_LOAD:
+            return {"ok": True, "recipe": command.recipe, "applies": "from the next object"}
+        if command.name is CommandName.MODE:
+            return {"ok": True, "state": f"mode {command.mode}"}
         if command.name is CommandName.ACK:
             return {"ok": True, "acknowledged": [{"id": 2001, "state": "normal"}]}
         return {"ok": True, "state": "IDLE"}
@@ -174,9 +180,28 @@ def test_a_user_commands_over_sign_and_encrypt_with_the_same_refusals(
             got = await admin.call_method(ack, ua.Variant("2001", ua.VariantType.String))
             assert got == [True, "2001 normal"]
             assert await (await node(c, "Command", "CntrlCmd")).read_value() == 1
+            mode = await node(c, "Command", "SetUnitMode")
+            assert await cmd.call_method(mode, ua.Variant(2, i32)) == [True, "mode maintenance"]
+            assert await cmd.call_method(mode, ua.Variant(7, i32)) == [
+                False,
+                "UnitMode 7 is not a mode of this cell",
+            ]
+            load = await node(c, "Command", "LoadRecipe")
+            s = ua.VariantType.String
+            assert await cmd.call_method(load, ua.Variant("apple", s)) == [
+                True,
+                "recipe apple from the next object",
+            ]
+            assert await cmd.call_method(load, ua.Variant("broken", s)) == [
+                False,
+                "recipe refused: belt.speed_mm_s = -3",
+            ]
+            assert (await cmd.call_method(load, ua.Variant("../etc/x", s)))[0] is False
 
     asyncio.run(go())
-    assert [x.name for x in cell.seen] == ["reset", "start", "ack"]
+    assert [x.name for x in cell.seen] == [
+        "reset", "start", "ack", "mode", "recipe_load", "recipe_load",
+    ]  # fmt: skip
     assert refused == []
 
 
