@@ -776,13 +776,10 @@ class Daemon:
             pki_dir=ops.opcua_pki_dir or records_path.parent / "opcua-pki",
             on_login_refused=self._opcua_login_refused,
         )
-        try:
-            self.opcua.start()
-        except (OSError, RuntimeError) as exc:
-            # Checked free before the bus; lost since: production goes on without it.
-            log_event(log, logging.ERROR, "opcua_failed", text=str(exc))
-            self.opcua.stop()
-            self.opcua = None
+        # Not waited for: asyncua builds its address space for seconds, and this loop
+        # pings the watchdog. A failure (the port was checked free before the bus) is
+        # logged from the server's thread; production goes on without it.
+        self.opcua.start(wait=False)
 
     def _opcua_login_refused(self, user: str) -> None:
         """From the OPC UA thread: a wrong user name or password, logged and recorded."""

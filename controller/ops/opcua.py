@@ -22,14 +22,17 @@ Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
                                          alarm (Value: OPC UA severity 1-1000,
                                          Category: the alarm's code)
     Admin/AcknowledgeAlarm(ID: String) -> (Ok: Boolean, Text: String)
-    Command/CntrlCmd            Int32    the last command taken (PackML numbers)
-    Command/CmdChangeRequest    Boolean  false (commands go through Execute)
+    Command/CntrlCmd            Int32    the command (PackML numbers), written by a user
+    Command/CmdChangeRequest    Boolean  written true by a user: CntrlCmd is executed,
+                                         then it is false again and CmdResult says how
+    Command/CmdResult           String   ``ok: STATE`` or ``refused: REASON``
     Command/Execute(CntrlCmd: Int32) -> (Ok: Boolean, Text: String)
     Command/SetUnitMode(UnitMode: Int32) -> (Ok, Text)    1 production, 2 maintenance, 3 manual
     Command/LoadRecipe(Name: String) -> (Ok, Text)        as ``cellctl recipe load NAME``
 
 Security. Anonymous sessions read and subscribe only: a write or a method call is
-refused (``BadUserAccessDenied``) on every endpoint. Commands and acknowledgements
+refused (``BadUserAccessDenied``) on every endpoint; only the two command variables
+are writable at all. Commands and acknowledgements
 need a user of the users' file (``ops.opcua_users``: ``name:pbkdf2_sha256$rounds$salt$hash``
 lines, :func:`hash_password`) on the Basic256Sha256 Sign&Encrypt endpoint, whose
 certificate the server generates on its first start (``ops.opcua_pki_dir``); the
@@ -86,7 +89,7 @@ PBKDF2_ROUNDS: Final = 200_000
 _WRITE: Final = ua.NodeId(ua.Int32(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary))
 _CALL: Final = ua.NodeId(ua.Int32(ua.ObjectIds.CallRequest_Encoding_DefaultBinary))
 _READ_ONLY: Final = frozenset(ua.NodeId(ua.Int32(t)) for t in USER_TYPES) - {_WRITE, _CALL}
-_WITH_CALLS: Final = _READ_ONLY | {_CALL}
+_WITH_CALLS: Final = _READ_ONLY | {_CALL, _WRITE}
 
 Handler = Callable[[Command], Mapping[str, Any]]
 
@@ -153,7 +156,8 @@ class _Users(UserManager):
 
 class _Rules(SimpleRoleRuleset):
     """Who may do what on one endpoint: anonymous sessions read only; users call the
-    command methods where ``commands`` (the encrypted endpoint); nobody writes."""
+    command methods and write the two command variables (every other variable is not
+    writable) where ``commands`` (the encrypted endpoint)."""
 
     def __init__(self, commands: bool) -> None:
         super().__init__()
@@ -204,20 +208,29 @@ class OpcUaServer:
         self._started = threading.Event()
         self._error: BaseException | None = None
         self._nodes: dict[str, Any] = {}
+        self._command_task: asyncio.Task[None] | None = None
         self._last: dict[str, Any] = {}
         self.updates = 0
 
     # -- life cycle (the operations loop's thread) -----------------------------------
 
-    def start(self, timeout_s: float = 30.0) -> None:
-        """Start serving; raise ``OSError``/``RuntimeError`` when it cannot."""
+    def start(self, wait: bool = True, timeout_s: float = 120.0) -> None:
+        """Start serving; with ``wait``, until it serves (raise ``RuntimeError`` when it
+        cannot). Without, return at once: building the address space takes seconds
+        (asyncua's standard nodes), which the caller's loop must not wait for; a failure
+        is then logged from the server's thread."""
         self._thread = threading.Thread(target=self._run, name="opcua", daemon=True)
         self._thread.start()
+        if not wait:
+            return
         if not self._started.wait(timeout_s):
             raise RuntimeError(f"the OPC UA server did not start within {timeout_s} s")
         if self._error is not None:
             raise RuntimeError(f"OPC UA server on {self.endpoint}: {self._error}")
-        log.info("OPC UA on %s", self.endpoint)
+
+    @property
+    def serving(self) -> bool:
+        return self._started.is_set() and self._error is None
 
     def stop(self, timeout_s: float = 3.0) -> None:
         loop, stop = self._loop, self._stop
@@ -233,12 +246,11 @@ class OpcUaServer:
     def _run(self) -> None:
         try:
             asyncio.run(self._serve())
-        except BaseException as exc:  # said by start(), or logged when it ends later
+        except BaseException as exc:  # said by start(wait=True), and logged
+            log.error("OPC UA server on %s failed: %s", self.endpoint, exc)
             if not self._started.is_set():
                 self._error = exc
                 self._started.set()
-            else:
-                log.exception("OPC UA server ended")
 
     async def _serve(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -269,6 +281,7 @@ class OpcUaServer:
                 if factory.cls is SecurityPolicyNone:
                     factory.permission_ruleset = _Rules(commands=False)
             self._started.set()
+            log.info("OPC UA serving on %s", self.endpoint)
             while not self._stop.is_set():
                 try:
                     await self._update()
@@ -323,10 +336,14 @@ class OpcUaServer:
             (alarm, "DateTime", [], vt.DateTime),
             (command, "CntrlCmd", 0, vt.Int32),
             (command, "CmdChangeRequest", False, vt.Boolean),
+            (command, "CmdResult", "", vt.String),
         )
         for parent, name, value, kind in spec:
             key = "Alarm." + name if parent is alarm else name
             self._nodes[key] = await parent.add_variable(idx, name, ua.Variant(value, kind))
+        # PackML's handshake: a user writes CntrlCmd, then CmdChangeRequest = true
+        for key in ("CntrlCmd", "CmdChangeRequest"):
+            await self._nodes[key].set_writable()
         i32, text, ok = vt.Int32, vt.String, vt.Boolean
         await command.add_method(idx, "Execute", self._execute, [i32], [ok, text])
         await command.add_method(idx, "SetUnitMode", self._unit_mode, [i32], [ok, text])
@@ -340,6 +357,7 @@ class OpcUaServer:
         await self._nodes[key].write_value(ua.Variant(value, kind))
 
     async def _update(self) -> None:
+        await self._handshake()
         snap = self.source() or {}
         vt = ua.VariantType
         self.updates += 1
@@ -379,15 +397,37 @@ class OpcUaServer:
 
     # -- commands (a user on the encrypted endpoint) -------------------------------------
 
-    async def _execute(self, parent: Any, cmd: ua.Variant) -> list[ua.Variant]:
-        number = int(cmd.Value)
+    async def _handshake(self) -> None:
+        """A ``CmdChangeRequest`` written true: its ``CntrlCmd`` is executed (in a task,
+        the variables go on following the snapshot), the request set back to false and
+        the answer put in ``CmdResult`` (``ok: STATE`` or ``refused: REASON``)."""
+        if self._command_task is not None and not self._command_task.done():
+            return
+        if not await self._nodes["CmdChangeRequest"].read_value():
+            return
+        number = int(await self._nodes["CntrlCmd"].read_value())
+        await self._nodes["CmdChangeRequest"].write_value(ua.Variant(False, ua.VariantType.Boolean))
+
+        async def run() -> None:
+            ok, text = await self._command(number)
+            result = f"{'ok' if ok else 'refused'}: {text}"
+            await self._nodes["CmdResult"].write_value(ua.Variant(result, ua.VariantType.String))
+
+        self._command_task = asyncio.create_task(run())
+
+    async def _command(self, number: int) -> tuple[bool, str]:
         name = CNTRL_CMD.get(number)
         if name is None:
-            return _answer(False, f"CntrlCmd {number} is not a command of this cell")
+            return False, f"CntrlCmd {number} is not a command of this cell"
         reply = await self._ask(Command(name))
-        if reply.get("ok"):
-            await self._set("CntrlCmd", number, ua.VariantType.Int32)
-        return _answer(bool(reply.get("ok")), _text(reply))
+        return bool(reply.get("ok")), _text(reply)
+
+    async def _execute(self, parent: Any, cmd: ua.Variant) -> list[ua.Variant]:
+        number = int(cmd.Value)
+        ok, text = await self._command(number)
+        if ok:
+            await self._nodes["CntrlCmd"].write_value(ua.Variant(number, ua.VariantType.Int32))
+        return _answer(ok, text)
 
     async def _unit_mode(self, parent: Any, mode: ua.Variant) -> list[ua.Variant]:
         name = UNIT_MODES.get(int(mode.Value))

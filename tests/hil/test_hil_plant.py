@@ -271,7 +271,14 @@ async def main():
     await cert_gen.setup_self_signed_certificate(
         key, cert, "urn:test:client", "localhost", [ExtendedKeyUsageOID.CLIENT_AUTH],
         {{"commonName": "test client"}})
-    async with Client(EP) as anon:
+    for _ in range(240):  # the server builds its address space for seconds
+        anon = Client(EP)
+        try:
+            await anon.connect()
+            break
+        except Exception:
+            await asyncio.sleep(0.5)
+    try:
         state = await tag(anon, "Status", "StateCurrent")
         try:
             await state.write_value(ua.Variant(6, ua.VariantType.Int32))
@@ -284,6 +291,8 @@ async def main():
             out["anonymous_call"] = "accepted"
         except ua.UaStatusCodeError as exc:
             out["anonymous_call"] = type(exc).__name__
+    finally:
+        await anon.disconnect()
     user = Client(EP)
     user.application_uri = "urn:test:client"
     user.set_user("operator")

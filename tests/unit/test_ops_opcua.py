@@ -197,10 +197,25 @@ def test_a_user_commands_over_sign_and_encrypt_with_the_same_refusals(
                 "recipe refused: belt.speed_mm_s = -3",
             ]
             assert (await cmd.call_method(load, ua.Variant("../etc/x", s)))[0] is False
+            # PackML's handshake: CntrlCmd, then CmdChangeRequest; the answer in CmdResult
+            cntrl = await node(c, "Command", "CntrlCmd")
+            change = await node(c, "Command", "CmdChangeRequest")
+            result = await node(c, "Command", "CmdResult")
+            await cntrl.write_value(ua.Variant(2, i32))
+            await change.write_value(ua.Variant(True, ua.VariantType.Boolean))
+            for _ in range(100):
+                if await result.read_value():
+                    break
+                await asyncio.sleep(0.05)
+            assert await result.read_value() == "refused: start refused in STOPPED: reset first"
+            assert await change.read_value() is False
+            state = await node(c, "Status", "StateCurrent")
+            with pytest.raises(ua.UaStatusCodeError, match=r"BadNotWritable|BadUserAccessDenied"):
+                await state.write_value(ua.Variant(6, i32))
 
     asyncio.run(go())
     assert [x.name for x in cell.seen] == [
-        "reset", "start", "ack", "mode", "recipe_load", "recipe_load",
+        "reset", "start", "ack", "mode", "recipe_load", "recipe_load", "start",
     ]  # fmt: skip
     assert refused == []
 
