@@ -141,6 +141,10 @@ def format_reply(reply: Mapping[str, Any]) -> str:
     body = {k: v for k, v in reply.items() if k not in ("ok", "id")}
     if not body:
         return "ok"
+    alarms = body.get("alarms")
+    if isinstance(alarms, Mapping) and isinstance(alarms.get("shown"), list):
+        shown = [describe(a) for a in alarms["shown"] if isinstance(a, Mapping)]
+        body["alarms"] = {**alarms, "shown": "; ".join(shown) or "-"}
     pairs = list(_flatten(body))
     width = max(len(k) for k, _ in pairs)
     return "\n".join(f"{k + ':':<{width + 1}} {v}" for k, v in pairs)

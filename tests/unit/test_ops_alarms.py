@@ -408,3 +408,6 @@ def test_cellctl_alarms_and_ack(tmp_path: Path) -> None:
         t.join(5.0)
         server.stop()
     assert describe(m.alarms["estop"].as_dict()).startswith("1001 estop (high, active")
+    text = cellctl.format_reply({"ok": True, "state": "ABORTED", "alarms": m.snapshot()})
+    assert "alarms.shown:          1001 estop (high, active, unacknowledged): e-stop" in text
+    assert "alarms.unacknowledged: 1" in text
