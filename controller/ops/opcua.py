@@ -202,6 +202,11 @@ class OpcUaServer:
         self.pki_dir = Path(pki_dir) if pki_dir else None
         self.on_login_refused = on_login_refused
         self.endpoint = f"opc.tcp://{_url_host(host)}:{port}/cell-controller/"
+        # asyncua says a lot at INFO (every session, every listen); the journal gets
+        # its warnings and errors, and this module's own lines.
+        quiet = logging.getLogger("asyncua")
+        if quiet.getEffectiveLevel() < logging.WARNING:
+            quiet.setLevel(logging.WARNING)
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -280,8 +285,8 @@ class OpcUaServer:
             for factory in server._policies:
                 if factory.cls is SecurityPolicyNone:
                     factory.permission_ruleset = _Rules(commands=False)
-            self._started.set()
             log.info("OPC UA serving on %s", self.endpoint)
+            self._started.set()
             while not self._stop.is_set():
                 try:
                     await self._update()
