@@ -707,7 +707,9 @@ class Daemon:
             "production": {
                 "processed": self.bridge.done + self.bridge.left_uninspected,
                 "defective": self.bridge.defective,
+                "diverted": c.get("diverted", 0),
             },
+            "defect_classes": {k: dict(v) for k, v in self.bridge.by_class.items()},
             "objects": {
                 "triggered": c.get("objects", 0),
                 "done": self.bridge.done,

@@ -17,6 +17,8 @@ Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
     Admin/ProdProcessedCount    Int32    objects that left the cell (done + uninspected)
     Admin/ProdDefectiveCount    Int32    of those, uninspected or with a missed defect
     Admin/DefectsSeen, DefectsTreated, DefectsMissed, DefectsIgnored   Int32
+    Admin/ProdDivertedCount     Int32    objects the diverter pushed off the line
+    Admin/DefectClass/Name, Treated, Missed, Ignored   arrays, one entry per class
     Admin/AlarmExtent           Int32    alarms shown (active or unacknowledged)
     Admin/Alarm/ID, Value, Message, Category, State, DateTime   arrays, one entry per
                                          alarm (Value: OPC UA severity 1-1000,
@@ -317,6 +319,7 @@ class OpcUaServer:
         status = await cell.add_object(idx, "Status")
         admin = await cell.add_object(idx, "Admin")
         alarm = await admin.add_object(idx, "Alarm")
+        classes = await admin.add_object(idx, "DefectClass")
         command = await cell.add_object(idx, "Command")
         vt = ua.VariantType
         spec: tuple[tuple[Any, str, Any, ua.VariantType], ...] = (
@@ -332,7 +335,12 @@ class OpcUaServer:
             (admin, "DefectsTreated", 0, vt.Int32),
             (admin, "DefectsMissed", 0, vt.Int32),
             (admin, "DefectsIgnored", 0, vt.Int32),
+            (admin, "ProdDivertedCount", 0, vt.Int32),
             (admin, "AlarmExtent", 0, vt.Int32),
+            (classes, "Name", [], vt.String),
+            (classes, "Treated", [], vt.Int32),
+            (classes, "Missed", [], vt.Int32),
+            (classes, "Ignored", [], vt.Int32),
             (alarm, "ID", [], vt.Int32),
             (alarm, "Value", [], vt.Int32),
             (alarm, "Message", [], vt.String),
@@ -344,7 +352,7 @@ class OpcUaServer:
             (command, "CmdResult", "", vt.String),
         )
         for parent, name, value, kind in spec:
-            key = "Alarm." + name if parent is alarm else name
+            key = {alarm: "Alarm.", classes: "DefectClass."}.get(parent, "") + name
             self._nodes[key] = await parent.add_variable(idx, name, ua.Variant(value, kind))
         # PackML's handshake: a user writes CntrlCmd, then CmdChangeRequest = true
         for key in ("CntrlCmd", "CmdChangeRequest"):
@@ -383,6 +391,13 @@ class OpcUaServer:
         production = snap.get("production", {})
         await self._set("ProdProcessedCount", int(production.get("processed", 0)), vt.Int32)
         await self._set("ProdDefectiveCount", int(production.get("defective", 0)), vt.Int32)
+        await self._set("ProdDivertedCount", int(production.get("diverted", 0)), vt.Int32)
+        per_class = dict(snap.get("defect_classes") or {})
+        names = sorted(per_class)
+        await self._set("DefectClass.Name", names, vt.String)
+        for key in ("Treated", "Missed", "Ignored"):
+            values = [int(per_class[n].get(key.lower(), 0)) for n in names]
+            await self._set(f"DefectClass.{key}", values, vt.Int32)
         for key, name in (
             ("seen", "DefectsSeen"),
             ("treated", "DefectsTreated"),

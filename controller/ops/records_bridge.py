@@ -87,6 +87,8 @@ class RecordsBridge:
         """Defects the vision reported (goals received)."""
         self.defective = 0
         """Objects that left uninspected or with a missed defect."""
+        self.by_class: dict[str, dict[str, int]] = {}
+        """Defect outcomes per class: {class: {treated, missed, ignored}}."""
 
     def _send(self, rec: Record) -> None:
         self.records += 1
@@ -143,6 +145,10 @@ class RecordsBridge:
                 self.seen += int(d.get("goals", 0))
             elif ev.kind in _OUTCOME:
                 outcome = _OUTCOME[ev.kind]
+                counts = self.by_class.setdefault(
+                    str(d.get("defect_class", "")), {"treated": 0, "missed": 0, "ignored": 0}
+                )
+                counts[outcome.value] += 1
                 if outcome is DefectOutcome.MISSED:
                     why = reason_of(ev)
                 elif outcome is DefectOutcome.IGNORED:

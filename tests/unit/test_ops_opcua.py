@@ -33,7 +33,11 @@ SNAPSHOT: dict[str, Any] = {
     "unit_mode_number": 1,
     "recipe": "potato",
     "belt": {"v_mm_s": 199.5, "s_mm": 1000.0, "set_mm_s": 200.0},
-    "production": {"processed": 7, "defective": 2},
+    "production": {"processed": 7, "defective": 2, "diverted": 1},
+    "defect_classes": {
+        "dent": {"treated": 1, "missed": 1, "ignored": 0},
+        "dark_spot": {"treated": 5, "missed": 0, "ignored": 2},
+    },
     "defects": {"seen": 9, "treated": 6, "missed": 1, "ignored": 2},
     "alarms": {
         "shown": [
@@ -141,6 +145,11 @@ def test_anonymous_reads_the_packtags_and_may_not_write_or_command(
             assert await (await node(c, "Admin", "ProdProcessedCount")).read_value() == 7
             assert await (await node(c, "Admin", "ProdDefectiveCount")).read_value() == 2
             assert await (await node(c, "Admin", "AlarmExtent")).read_value() == 1
+            assert await (await node(c, "Admin", "ProdDivertedCount")).read_value() == 1
+            names = await (await node(c, "Admin", "DefectClass", "Name")).read_value()
+            assert names == ["dark_spot", "dent"]
+            missed = await (await node(c, "Admin", "DefectClass", "Missed")).read_value()
+            assert missed == [0, 1]
             assert await (await node(c, "Admin", "Alarm", "ID")).read_value() == [2001]
             assert await (await node(c, "Admin", "Alarm", "Value")).read_value() == [500]
             state = await node(c, "Status", "StateCurrent")
