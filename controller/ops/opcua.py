@@ -32,7 +32,7 @@ Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
     Command/SetUnitMode(UnitMode: Int32) -> (Ok, Text)    1 production, 2 maintenance, 3 manual
     Command/LoadRecipe(Name: String) -> (Ok, Text)        as ``cellctl recipe load NAME``
 
-Security. Anonymous sessions read and subscribe only: a write or a method call is
+Security. Anonymous clients read and subscribe only: a write or a method call is
 refused (``BadUserAccessDenied``) on every endpoint; only the two command variables
 are writable at all. Commands and acknowledgements
 need a user of the users' file (``ops.opcua_users``: ``name:pbkdf2_sha256$rounds$salt$hash``
@@ -157,7 +157,7 @@ class _Users(UserManager):
 
 
 class _Rules(SimpleRoleRuleset):
-    """Who may do what on one endpoint: anonymous sessions read only; users call the
+    """Who may do what on one endpoint: anonymous clients read only; users call the
     command methods and write the two command variables (every other variable is not
     writable) where ``commands`` (the encrypted endpoint)."""
 
@@ -204,7 +204,7 @@ class OpcUaServer:
         self.pki_dir = Path(pki_dir) if pki_dir else None
         self.on_login_refused = on_login_refused
         self.endpoint = f"opc.tcp://{_url_host(host)}:{port}/cell-controller/"
-        # asyncua says a lot at INFO (every session, every listen); the journal gets
+        # asyncua says a lot at INFO (every connection, every listen); the journal gets
         # its warnings and errors, and this module's own lines.
         quiet = logging.getLogger("asyncua")
         if quiet.getEffectiveLevel() < logging.WARNING:
