@@ -43,7 +43,7 @@ two together::
             outcome, reason, detail, time_s, scan_t_s)
     recipe_changes(id, run_id, time_s, old_recipe, new_recipe, accepted,
                    first_object_id, text)
-    events(id, run_id, time_s, kind, code, text)
+    events(id, run_id, time_s, kind, code, text, object_id)
     alarms(id, run_id, time_s, alarm_id, code, severity, action, state, text)
 
 Every ``*_s`` time is Unix seconds (UTC) except ``defects.scan_t_s`` (the scan's own
@@ -143,6 +143,7 @@ EVENT_KINDS: Final[tuple[str, ...]] = (
     "cycles_lost",
     "setpoint_limited",
     "trajectory_error",
+    "diverted",
     "alarm",
     "alarm_cleared",
     "scan_died",
@@ -260,6 +261,8 @@ class EventRecord:
     kind: str
     text: str
     code: str = ""
+    object_id: int | None = None
+    """The object the event is about (``uninspected``, ``diverted``), else ``None``."""
 
 
 @dataclass(frozen=True)
@@ -385,7 +388,8 @@ CREATE TABLE IF NOT EXISTS events (
     time_s REAL NOT NULL,
     kind TEXT NOT NULL,
     code TEXT NOT NULL DEFAULT '',
-    text TEXT NOT NULL
+    text TEXT NOT NULL,
+    object_id INTEGER
 );
 CREATE TABLE IF NOT EXISTS alarms (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -415,6 +419,7 @@ UPDATE defects SET detail = reason,
     time_s = time_s + coalesce(
         (SELECT started_at_s FROM runs WHERE runs.run_id = defects.run_id), 0.0);
 ALTER TABLE events ADD COLUMN code TEXT NOT NULL DEFAULT '';
+ALTER TABLE events ADD COLUMN object_id INTEGER;
 UPDATE events SET kind = 'stopped' WHERE kind = 'info';
 """
 
@@ -928,8 +933,9 @@ class RecordWriter:
             )
         elif isinstance(r, EventRecord):
             c.execute(
-                "INSERT INTO events (run_id, time_s, kind, code, text) VALUES (?, ?, ?, ?, ?)",
-                (self.run_id, float(r.time_s), r.kind, r.code, r.text),
+                "INSERT INTO events (run_id, time_s, kind, code, text, object_id)"
+                " VALUES (?, ?, ?, ?, ?, ?)",
+                (self.run_id, float(r.time_s), r.kind, r.code, r.text, r.object_id),
             )
         elif isinstance(r, AlarmRecord):
             c.execute(

@@ -52,8 +52,12 @@ _LOGGED: frozenset[str] = frozenset(
         EventKind.MODE_CHANGED,
         EventKind.SETPOINT_LIMITED,
         EventKind.TRAJECTORY_ERROR,
+        EventKind.DIVERTED,
     }
 )
+_DIVERT_CODES: dict[str, str] = {"uninspected": "uninspected", "defect missed": "missed"}
+"""The diverter's reasons (``controller.cell.sorting``) as the recipe's
+``sorting.divert`` codes."""
 assert frozenset(EVENT_KINDS) >= _LOGGED
 
 
@@ -192,4 +196,12 @@ class RecordsBridge:
                     self._uninspected[ev.object_id] = reason_of(ev)
                 given = d.get("code")
                 code = str(given) if given is not None else reason_of(ev)
-                self._send(EventRecord(self._wall(), str(ev.kind), ev.text, code))
+                if ev.kind == EventKind.DIVERTED:
+                    parts = [p.strip() for p in ev.text.split(",") if p.strip()]
+                    code = ",".join(_DIVERT_CODES.get(p, p) for p in parts)
+                about = ev.kind in (EventKind.UNINSPECTED, EventKind.DIVERTED)
+                self._send(
+                    EventRecord(
+                        self._wall(), str(ev.kind), ev.text, code, ev.object_id if about else None
+                    )
+                )

@@ -58,6 +58,15 @@ def test_the_diverter_pushes_off_uninspected_and_missed_objects_and_only_those(
     diverted = {oid for oid, (_, f) in flags.items() if "diverted" in f}
     assert diverted == should
     assert ctrl.counters["diverted"] == len(should)
+    # ... with its reason as the recipe's codes, in the events table
+    con = sqlite3.connect(sc.lr.out / "production.sqlite")
+    try:
+        why = dict(con.execute("SELECT object_id, code FROM events WHERE kind = 'diverted'"))
+    finally:
+        con.close()
+    assert set(why) == should
+    assert why[2] == why[4] == "uninspected"
+    assert all(set(c.split(",")) <= {"uninspected", "missed"} for c in why.values()), why
     # The gate really pushed exactly those off (sim_hw truth), none of the others.
     matched = sc.lr.oracle.matched
     truth = {oid for oid, idx in matched.items() if idx in set(sc.lr.plant.diverted)}

@@ -65,6 +65,7 @@ def produce(db: Path) -> None:
             ev(EventKind.LEFT_WINDOW, 5.0, 1, status="ok", seen=2, missed=2),
             ev(EventKind.LEFT_WINDOW, 5.1, 3, text="vision worker crashed (restarted)",
                status="uninspected"),
+            ev(EventKind.DIVERTED, 5.2, 3, text="uninspected"),
             ev(EventKind.FAULT, 6.0, text="guard door open", code="guard_open"),
         ]  # fmt: skip
         for e in events:
@@ -102,9 +103,10 @@ def test_group_by_reason_gives_one_row_per_reason(tmp_path: Path) -> None:
          "the daemon stopped while the object was on the belt"),
         (3, "uninspected", "vision", "vision worker crashed (restarted)"),
     ]  # fmt: skip
-    assert rows(db, "SELECT kind, code, text FROM events ORDER BY id") == [
-        ("uninspected", "vision", "vision worker crashed (restarted)"),
-        ("fault", "guard_open", "guard door open"),
+    assert rows(db, "SELECT kind, code, text, object_id FROM events ORDER BY id") == [
+        ("uninspected", "vision", "vision worker crashed (restarted)", 3),
+        ("diverted", "uninspected", "uninspected", 3),
+        ("fault", "guard_open", "guard door open", None),
     ]
     for (r,) in rows(db, "SELECT DISTINCT reason FROM defects WHERE reason != ''"):
         assert r in DEFECT_REASONS
