@@ -63,6 +63,7 @@ from controller.ipc.arena import SurfaceWriter
 from controller.ipc.latest import LatestReader, LatestWriter
 from controller.ipc.recipe import encode_recipe
 from controller.ipc.ring import RingReader, RingWriter
+from controller.ops.alarms import AckError, Alarm, AlarmAction, AlarmManager, Severity
 from controller.ops.camera_link import FileCameraLink
 from controller.ops.control import (
     CellHandler,
@@ -74,9 +75,15 @@ from controller.ops.control import (
 )
 from controller.ops.logs import log_event, setup_logging
 from controller.ops.metrics import LOCALHOST, MetricsServer, start_metrics
-from controller.ops.notify import Notifier, WatchdogPinger, watchdog_interval_s
+from controller.ops.notify import (
+    Notifier,
+    StatusLine,
+    WatchdogPinger,
+    cell_status,
+    watchdog_interval_s,
+)
 from controller.ops.recipe_change import load_for_change
-from controller.ops.records import EventRecord, RecordsError, RecordWriter
+from controller.ops.records import EventRecord, ObjectReason, RecordsError, RecordWriter
 from controller.ops.records_bridge import RecordsBridge
 from controller.ops.scan_process import AXES, MODE_CODE, ScanSpec, scan_main
 from controller.ops.snapshot import SnapshotBox
@@ -236,6 +243,42 @@ def _capture_record(c: rec.CaptureRequest) -> CaptureRecord:
     )
 
 
+def _opcua_users(cell: CellConfig) -> dict[str, str]:
+    """The OPC UA users' file (``ops.opcua_users``); :class:`StartupRefusedError`."""
+    if not cell.ops.opcua_port or not cell.ops.opcua_users:
+        return {}
+    from controller.ops.opcua import UsersFileError, load_users
+
+    try:
+        return load_users(cell.ops.opcua_users)
+    except UsersFileError as exc:
+        raise StartupRefusedError(str(exc)) from None
+
+
+def _fault_name(code: int) -> str:
+    """The status record's fault number as its code (``""`` for none)."""
+    return FAULT_CODES[code] if 0 <= code < len(FAULT_CODES) else ""
+
+
+def _log_alarm(alarm: Alarm, action: AlarmAction) -> None:
+    """An alarm's transition in the journal: a raise at warning (error when high)."""
+    if action is AlarmAction.RAISED:
+        level = logging.ERROR if alarm.spec.severity is Severity.HIGH else logging.WARNING
+    else:
+        level = logging.INFO
+    log_event(
+        log,
+        level,
+        "alarm",
+        action=str(action),
+        id=alarm.spec.alarm_id,
+        code=alarm.spec.code,
+        severity=str(alarm.spec.severity),
+        state=str(alarm.state),
+        text=alarm.text,
+    )
+
+
 def _refused_event(name: str, errors: list[str], current: str) -> CellEvent:
     """A refused recipe change as a cell event, for the records bridge."""
     return CellEvent(
@@ -318,6 +361,19 @@ def preflight(cell: CellConfig, args: argparse.Namespace) -> None:
         _control_probe(cell, args).preflight()
     except ControlServerError as exc:
         raise StartupRefusedError(str(exc)) from None
+    opcua = cell.ops.opcua_port
+    if opcua:
+        probe = socket.socket(socket.AF_INET6 if ":" in cell.ops.opcua_host else socket.AF_INET)
+        try:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind((cell.ops.opcua_host, opcua))
+        except OSError as exc:
+            raise StartupRefusedError(
+                f"ops.opcua_port = {opcua}: cannot listen on {cell.ops.opcua_host}:{opcua}:"
+                f" {exc.strerror or exc}"
+            ) from None
+        finally:
+            probe.close()
     port = cell.ops.metrics_port
     if port:
         probe = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -408,14 +464,19 @@ class Daemon:
         self.commands = CommandQueue()
         self.snapshots = SnapshotBox()
         socket_path = args.socket or cell.ops.socket_path
+        self.handler = CellHandler(self.commands, self.snapshots)
         self.control = ControlServer(
             socket_path,
             cell.ops.socket_group,
-            CellHandler(self.commands, self.snapshots),
+            self.handler,
             request_deadline_s=cell.ops.request_deadline_s,
         )
+        self.opcua: Any = None
+        self._opcua_users = _opcua_users(cell)  # a bad file is refused before the bus
         self.notifier = Notifier.from_env()
         self.pinger = WatchdogPinger(self.notifier, watchdog_interval_s())
+        self.alarms = AlarmManager(self.writer.put, on_change=_log_alarm)
+        self.status_line = StatusLine(self.notifier)
         self.metrics: MetricsServer | None = None
         self.bundles = False
         self.started_mono = time.monotonic()
@@ -499,6 +560,7 @@ class Daemon:
             self.link.process(now_s)
             for insp in self.link.poll():
                 self._send_inspection(insp)
+        self._alarms_round(st)
         self.snapshots.publish(self._snapshot())
         fresh = st is not None and time.monotonic_ns() - st.published_ns < STATUS_STALE_NS
         # The watchdog follows the scan process's health, not a timer of its own.
@@ -556,6 +618,32 @@ class Daemon:
         if ev.kind == "recipe_changed":
             pass
         self.bridge.feed((ev,))
+        self.alarms.on_event(ev.kind, str(dict(ev.data).get("code", "")), ev.text, ev.t_s)
+
+    def _alarms_round(self, st: rec.StatusRecord | None) -> None:
+        """Alarms from the status and the records; ``STATUS=`` for systemd."""
+        w = self.writer.stats()
+        self.alarms.set_level("records_write", w.alarm, f"records: {w.last_error}")
+        if st is None:
+            return
+        self.alarms.on_status(
+            _fault_name(st.fault_code),
+            st.fault_text,
+            st.t_s,
+            st.healthy,
+            st.counters.get("events_dropped", 0),
+        )
+        shown = self.alarms.shown()
+        self.status_line.update(
+            cell_status(
+                rec.PackMLState(st.state).name.capitalize(),
+                st.substate,
+                rec.UnitMode(st.mode).name,
+                st.recipe,
+                shown[0].as_dict() if shown else None,
+                len(shown) - 1 if shown else 0,
+            )
+        )
 
     def _send(self, pending: PendingCommand, record: rec.CommandRecord) -> None:
         if not self.blocks.commands.put_record(rec.COMMAND, record):
@@ -578,6 +666,14 @@ class Daemon:
                 pending.reply({"ok": True, "bundles": self.bundles})
             else:
                 pending.reply({"ok": True, "bundles": self.bundles, "note": "no vision pipeline"})
+            return
+        if name is CommandName.ACK:
+            try:
+                acked = self.alarms.acknowledge(str(cmd.alarm), by="the control socket")
+            except AckError as exc:
+                pending.reply({"ok": False, "error": str(exc)})
+                return
+            pending.reply({"ok": True, "acknowledged": [a.as_dict() for a in acked]})
             return
         if name is CommandName.RECIPE_LOAD:
             # Parsing and validating (a large file takes seconds) in a thread of this
@@ -649,11 +745,13 @@ class Daemon:
         if st is None:
             return {}
         c = st.counters
-        fault_code = FAULT_CODES[st.fault_code] if 0 <= st.fault_code < len(FAULT_CODES) else ""
+        fault_code = _fault_name(st.fault_code)
         return {
             "state": st.substate,
             "packml_state": rec.PackMLState(st.state).name.capitalize(),
+            "packml_state_number": int(st.state),
             "unit_mode": rec.UnitMode(st.mode).name,
+            "unit_mode_number": int(st.mode),
             "recipe": st.recipe,
             "pending_recipe": st.pending_recipe or None,
             "current_object": st.active_object if st.active_object >= 0 else None,
@@ -675,14 +773,26 @@ class Daemon:
                 "lateness_max_us": st.lateness_max_us,
                 "healthy": st.healthy,
             },
-            "belt": {"v_mm_s": round(st.belt_mm_s, 1), "s_mm": round(st.belt_s_mm, 1)},
+            "belt": {
+                "v_mm_s": round(st.belt_mm_s, 1),
+                "s_mm": round(st.belt_s_mm, 1),
+                "set_mm_s": self._recipe_named(st.recipe).belt.speed_mm_s,
+            },
+            "production": {
+                "processed": self.bridge.done + self.bridge.left_uninspected,
+                "defective": self.bridge.defective,
+                "diverted": c.get("diverted", 0),
+            },
+            "defect_classes": {k: dict(v) for k, v in self.bridge.by_class.items()},
             "objects": {
                 "triggered": c.get("objects", 0),
+                "done": self.bridge.done,
                 "uninspected": c.get("uninspected", 0),
                 "in_flight": st.objects_in_cell,
                 "interrupted": self.interrupted,
             },
             "defects": {
+                "seen": self.bridge.seen,
                 "treated": c.get("treated", 0),
                 "missed": c.get("missed", 0),
                 "ignored": c.get("ignored", 0),
@@ -704,6 +814,7 @@ class Daemon:
                 "captures_dropped": c.get("captures_dropped", 0),
                 "commands_dropped": self.blocks.commands.dropped,
             },
+            "alarms": self.alarms.snapshot(),
             "bundles": self.bundles,
             "vision_service": self.service.stats() if self.service is not None else None,
             "scan_pid": self.scan.pid if self.scan is not None else None,
@@ -720,6 +831,8 @@ class Daemon:
         self.control.start()
         if self.cell.ops.metrics_port:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
+        if self.cell.ops.opcua_port:
+            self._start_opcua(records_path=Path(self.writer.path))
         self.notifier.ready("cell controller running")
         log_event(log, logging.INFO, "ops_running", recipe=self.recipe.name)
         deadline = time.monotonic() + self.args.duration if self.args.duration else None
@@ -732,6 +845,32 @@ class Daemon:
                 return self._scan_died()
             self.stop_event.wait(OPS_PERIOD_S)
         return self.shutdown()
+
+    def _start_opcua(self, records_path: Path) -> None:
+        """The OPC UA server (PackTags) in a thread of this process, never the scan's."""
+        from controller.ops.opcua import OpcUaServer
+
+        ops = self.cell.ops
+        self.opcua = OpcUaServer(
+            ops.opcua_host,
+            ops.opcua_port,
+            self.cell.name,
+            self.snapshots.latest,
+            self.handler,
+            users=self._opcua_users,
+            pki_dir=ops.opcua_pki_dir or records_path.parent / "opcua-pki",
+            on_login_refused=self._opcua_login_refused,
+        )
+        # Not waited for: asyncua builds its address space for seconds, and this loop
+        # pings the watchdog. A failure (the port was checked free before the bus) is
+        # logged from the server's thread; production goes on without it.
+        self.opcua.start(wait=False)
+
+    def _opcua_login_refused(self, user: str) -> None:
+        """From the OPC UA thread: a wrong user name or password, logged and recorded."""
+        text = f"OPC UA login refused for user {user[:64]!r}"
+        log_event(log, logging.WARNING, "opcua_login_refused", text=text)
+        self.writer.put(EventRecord(time.time(), "opcua_login_refused", text))
 
     def _leave_the_scan_core(self) -> None:
         """Keep this process (and the threads and processes it starts from now on)
@@ -760,6 +899,7 @@ class Daemon:
         text = f"scan process ended unexpectedly (exit code {code})"
         log_event(log, logging.ERROR, "scan_died", text=text)
         self.writer.put(EventRecord(time.time(), "scan_died", text))
+        self.writer.close(2.0, ObjectReason.SCAN_DIED)
         self.close()
         return EXIT_SCAN_DIED
 
@@ -786,7 +926,7 @@ class Daemon:
             self._take(payload)
         st = self._read_status() or self.status
         state = st.substate if st else ""
-        self.writer.put(EventRecord(time.time(), "info", f"stopped in state {state}"))
+        self.writer.put(EventRecord(time.time(), "stopped", f"stopped in state {state}"))
         self.close()
         log_event(log, logging.INFO, "stopped", state=state, seconds=f"{time.monotonic() - t0:.3f}")
         return 0
@@ -804,6 +944,8 @@ class Daemon:
         self.control.stop(0.5)
         if self.metrics is not None:
             self.metrics.stop()
+        if self.opcua is not None:
+            self.opcua.stop()
         self.writer.close(2.0)
         self.blocks.close()
 
