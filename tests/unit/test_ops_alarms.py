@@ -221,6 +221,7 @@ def ops_side(tmp_path: Path, notify_path: str) -> Any:
     d.status = None
     d.vision = "none"
     d.link = None
+    d.service = None
     d.commands = CommandQueue()
     d.blocks = SimpleNamespace(commands=SimpleNamespace(dropped=0))
     d.bundles = False
