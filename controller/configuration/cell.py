@@ -47,6 +47,16 @@ def _group(value: str) -> str | None:
     return None
 
 
+def _address(value: str) -> str | None:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(value)
+    except ValueError:
+        return "must be an IP address (127.0.0.1: this machine only; 0.0.0.0: every interface)"
+    return None
+
+
 def _cpus(value: tuple[int, ...]) -> str | None:
     if len(value) > 1024 or any(not 0 <= c < 1024 for c in value):
         return "must be CPU numbers 0..1023"
@@ -351,6 +361,27 @@ class OpsConfig:
 
 
 @dataclass(frozen=True)
+class HmiConfig:
+    """The operator's web page (``controller.hmi``), served by a child process of the
+    operations process; off while ``port`` is 0."""
+
+    port: int = field(default=0, metadata=rule(ge=0, le=65535, doc="HTTP port; 0: no HMI"))
+    address: str = field(
+        default="127.0.0.1", metadata=rule(check=_address, doc="the address it listens on")
+    )
+    users_file: str = field(
+        default="",
+        metadata=rule(
+            check=path_text(),
+            doc="who may command the cell from the page (controller hmi passwd); empty: nobody",
+        ),
+    )
+    session_s: float = field(
+        default=8 * 3600.0, metadata=rule(ge=60, le=7 * 24 * 3600, doc="a login lasts this long")
+    )
+
+
+@dataclass(frozen=True)
 class CellConfig:
     """The whole machine description (``config/cell.yaml``)."""
 
@@ -368,6 +399,7 @@ class CellConfig:
     modes: ModesConfig = field(default_factory=ModesConfig)
     ops: OpsConfig = field(default_factory=OpsConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
+    hmi: HmiConfig = field(default_factory=HmiConfig)
     base_dir: str = field(
         default=".", metadata=rule(doc="directory relative paths resolve to", internal=True)
     )
