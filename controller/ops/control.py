@@ -113,6 +113,8 @@ class Command:
         mode: the unit mode for ``mode`` (``production``, ``maintenance``, ``manual``).
         axis, mm: the axis and its target (axis coordinates, mm) for ``jog``.
         request_id: the client's ``id``, echoed in the reply.
+        user: who gives the command (the optional ``"user"`` of any request, e.g. the
+            HMI's logged-in user), recorded with it.
     """
 
     name: CommandName
@@ -122,6 +124,10 @@ class Command:
     mode: str | None = None
     axis: str | None = None
     mm: float | None = None
+    user: str | None = None
+
+
+USER_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.@-]{0,31}$")
 
 
 class RequestError(ValueError):
@@ -179,8 +185,11 @@ def parse_request(line: bytes) -> Command:
         raise RequestError(f"unknown command {cmd[:40]!r} (one of {known})", rid) from None
     fields = _FIELDS[name]
     for key in data:
-        if key not in ("cmd", "id") and key not in fields:
+        if key not in ("cmd", "id", "user") and key not in fields:
             raise RequestError(f"unknown field {str(key)[:40]!r} for {name.value}", rid)
+    user = data.get("user")
+    if user is not None and (not isinstance(user, str) or not USER_RE.match(user)):
+        raise RequestError("user must be 1-32 letters, digits, '_', '.', '@' or '-'", rid)
     for key, tp in fields.items():
         value = data.get(key)
         kinds: tuple[type, ...] = (int, float) if tp is float else (tp,)
@@ -194,22 +203,22 @@ def parse_request(line: bytes) -> Command:
             raise RequestError(
                 "recipe name must be 1-64 letters, digits, '_', '.' or '-' (no path)", rid
             )
-        return Command(name, recipe=recipe, request_id=rid)
+        return Command(name, recipe=recipe, request_id=rid, user=user)
     if name is CommandName.BUNDLES:
-        return Command(name, on=bool(data["on"]), request_id=rid)
+        return Command(name, on=bool(data["on"]), request_id=rid, user=user)
     if name is CommandName.MODE:
         mode = str(data["mode"]).lower()
         if mode not in UNIT_MODES:
             raise RequestError(
                 f"unknown unit mode {mode[:20]!r} (one of {', '.join(UNIT_MODES)})", rid
             )
-        return Command(name, mode=mode, request_id=rid)
+        return Command(name, mode=mode, request_id=rid, user=user)
     if name is CommandName.JOG:
         axis = str(data["axis"])
         if axis not in ("x", "y", "z"):
             raise RequestError(f"unknown axis {axis[:10]!r} (one of x, y, z)", rid)
-        return Command(name, axis=axis, mm=float(data["mm"]), request_id=rid)
-    return Command(name, request_id=rid)
+        return Command(name, axis=axis, mm=float(data["mm"]), request_id=rid, user=user)
+    return Command(name, request_id=rid, user=user)
 
 
 def encode_reply(reply: Mapping[str, Any]) -> bytes:
@@ -321,11 +330,17 @@ class CellHandler:
     """
 
     def __init__(
-        self, commands: CommandQueue, snapshots: SnapshotBox, timeout_s: float = 1.0
+        self,
+        commands: CommandQueue,
+        snapshots: SnapshotBox,
+        timeout_s: float = 1.0,
+        on_command: Callable[[Command, Mapping[str, Any]], None] | None = None,
     ) -> None:
         self.commands = commands
         self.snapshots = snapshots
         self.timeout_s = timeout_s
+        self.on_command = on_command
+        """Called with every command but ``status`` and its reply (to record it)."""
 
     def __call__(self, command: Command) -> Mapping[str, Any]:
         if command.name is CommandName.STATUS:
@@ -333,6 +348,12 @@ class CellHandler:
             if not snap:
                 return error_reply("the cell has not published a status yet")
             return {"ok": True, **snap, "snapshot_age_s": self.snapshots.age_s()}
+        reply = self._execute(command)
+        if self.on_command is not None:
+            self.on_command(command, reply)
+        return reply
+
+    def _execute(self, command: Command) -> Mapping[str, Any]:
         pending = self.commands.submit(command)
         if pending is None:
             return error_reply("the cell is busy (command queue full); not executed")
