@@ -1,0 +1,293 @@
+"use strict";
+// The operator page: one EventSource for the live status, fetch() for the commands.
+const $ = (id) => document.getElementById(id);
+const SVG = "http://www.w3.org/2000/svg";
+const TIMELINE_S = 300;
+const PALETTE = ["#2563eb", "#db2777", "#ea580c", "#7c3aed", "#0891b2", "#65a30d", "#ca8a04", "#4b5563"];
+const STATE_COLOURS = {
+  EXECUTE: "#059669", IDLE: "#9ca3af", STOPPED: "#6b7280", HELD: "#d97706", HOLDING: "#f59e0b",
+  UNHOLDING: "#fbbf24", SUSPENDED: "#b45309", SUSPENDING: "#f59e0b", UNSUSPENDING: "#fbbf24",
+  STARTING: "#3b82f6", RESETTING: "#60a5fa", STOPPING: "#1d4ed8", CLEARING: "#93c5fd",
+  ABORTING: "#ef4444", ABORTED: "#b91c1c",
+};
+const EXECUTE_SUBSTATES = ["WAIT", "APPROACH", "PROCESS", "NEXT"];
+let layout = null;
+let user = null;
+const classColour = {};
+window.hmi = { updates: 0, last: null, firstUpdateMs: null };
+
+function packmlOf(sub) { return EXECUTE_SUBSTATES.includes(sub) ? "EXECUTE" : sub; }
+function colourOfClass(name) {
+  if (!(name in classColour)) classColour[name] = PALETTE[Object.keys(classColour).length % PALETTE.length];
+  return classColour[name];
+}
+function el(tag, attrs, parent) {
+  const e = document.createElementNS(SVG, tag);
+  for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+function text(parent, x, y, s, attrs) {
+  const t = el("text", Object.assign({ x, y, "font-size": 12, fill: "#374151" }, attrs || {}), parent);
+  t.textContent = s;
+  return t;
+}
+function fmt(v, digits) { return v === null || v === undefined ? "-" : Number(v).toFixed(digits); }
+function setText(id, s) { const e = $(id); if (e.textContent !== String(s)) e.textContent = s; }
+
+// -- the belt ---------------------------------------------------------------------------
+let beltScale = null;
+function beltGeometry() {
+  const x0 = -150, x1 = Math.max(layout.diverter_x_mm || 0, layout.window_end_x_mm) + 150;
+  const w = layout.belt_width_mm, top = 26, bottom = 22, px = 1200;
+  const k = px / (x1 - x0);
+  const h = top + w * k + bottom;
+  return { x0, x1, w, top, k, h, X: (x) => (x - x0) * k, Y: (y) => top + (w / 2 - y) * k };
+}
+function drawBeltStatic() {
+  const g = beltGeometry();
+  beltScale = g;
+  const svg = $("belt");
+  svg.setAttribute("viewBox", `0 0 1200 ${g.h}`);
+  svg.innerHTML = "";
+  el("rect", { x: 0, y: g.top, width: 1200, height: g.w * g.k, fill: "#e5e7eb" }, svg);
+  // the tool's reach (x and y axes), the working window, barrier, cameras, diverter
+  const ax = layout.axes.x, ay = layout.axes.y;
+  if (ax && ay) {
+    const rx0 = ax.min_mm + ax.offset_mm, rx1 = ax.max_mm + ax.offset_mm;
+    const ry0 = ay.min_mm + ay.offset_mm, ry1 = ay.max_mm + ay.offset_mm;
+    el("rect", { x: g.X(rx0), y: g.Y(ry1), width: (rx1 - rx0) * g.k, height: (ry1 - ry0) * g.k,
+      fill: "none", stroke: "#6b7280", "stroke-dasharray": "2 4" }, svg);
+  }
+  el("rect", { x: g.X(layout.window_start_x_mm), y: g.top, width: (layout.window_end_x_mm - layout.window_start_x_mm) * g.k,
+    height: g.w * g.k, fill: "#bfdbfe", opacity: 0.45, stroke: "#3b82f6" }, svg);
+  text(svg, g.X(layout.window_start_x_mm) + 4, g.top - 8, "working window (tool)", { fill: "#1d4ed8" });
+  const mark = (x, colour, label, dash) => {
+    el("line", { x1: g.X(x), x2: g.X(x), y1: g.top - 4, y2: g.top + g.w * g.k + 4, stroke: colour, "stroke-width": 2,
+      "stroke-dasharray": dash || "" }, svg);
+    text(svg, g.X(x) + 3, g.top - 8, label, { fill: colour });
+  };
+  mark(layout.barrier_x_mm, "#b91c1c", "light barrier", "6 3");
+  mark(layout.camera_x_mm, "#7c3aed", "cameras", "2 2");
+  if (layout.diverter_x_mm) mark(layout.diverter_x_mm, "#b45309", "diverter");
+  for (let x = 0; x <= g.x1; x += 200) {
+    el("line", { x1: g.X(x), x2: g.X(x), y1: g.top + g.w * g.k, y2: g.top + g.w * g.k + 5, stroke: "#6b7280" }, svg);
+    text(svg, g.X(x) - 8, g.h - 5, String(x), { "font-size": 11, fill: "#6b7280" });
+  }
+  el("g", { id: "belt-objects" }, svg);
+}
+function drawObjects(view, st) {
+  const g = beltScale;
+  const layer = $("belt-objects");
+  if (!g || !layer) return;
+  layer.innerHTML = "";
+  for (const o of view.objects || []) {
+    const L = o.length_mm || 70;
+    const lead = o.x_mm;
+    if (lead - L > g.x1 || lead < g.x0) continue;
+    const ys = (o.defects || []).map((d) => d.y_mm);
+    const yc = ys.length ? ys.reduce((a, b) => a + b, 0) / ys.length : 0;
+    const active = st.current_object === o.id;
+    const fill = o.status === "uninspected" ? "#fde68a" : o.flags.includes("diverted") ? "#fdba74" : "#d6b48a";
+    el("ellipse", { cx: g.X(lead - L / 2), cy: g.Y(yc), rx: (L / 2) * g.k, ry: Math.min(L * 0.36, g.w / 2) * g.k,
+      fill, stroke: active ? "#facc15" : "#78350f", "stroke-width": active ? 3 : 1, class: "object",
+      "data-object": o.id }, layer);
+    text(layer, g.X(lead - L / 2) - 6, g.Y(yc) - Math.min(L * 0.36, g.w / 2) * g.k - 3, `#${o.id}`, { "font-size": 11 });
+    for (const d of o.defects || []) {
+      const cx = g.X(lead + d.x_mm), cy = g.Y(d.y_mm), r = Math.max(3, (d.r_mm || 2) * g.k);
+      const c = colourOfClass(d.class);
+      const attrs = { cx, cy, r, fill: c, stroke: "#fff", "stroke-width": 1.5, class: `defect ${d.outcome}` };
+      if (d.outcome === "treated") Object.assign(attrs, { "fill-opacity": 0.35, stroke: "#059669", "stroke-width": 2.5 });
+      if (d.outcome === "ignored") Object.assign(attrs, { fill: "#9ca3af" });
+      if (d.outcome === "missed") Object.assign(attrs, { stroke: "#dc2626", "stroke-width": 2.5 });
+      if (d.outcome === "active") Object.assign(attrs, { stroke: "#facc15", "stroke-width": 3.5 });
+      const circle = el("circle", attrs, layer);
+      const title = el("title", {}, circle);
+      title.textContent = `object ${o.id} defect ${d.id}: ${d.class}, ${d.treatment}, ${d.outcome}`;
+      if (d.outcome === "missed") {
+        el("path", { d: `M${cx - r} ${cy - r}L${cx + r} ${cy + r}M${cx - r} ${cy + r}L${cx + r} ${cy - r}`,
+          stroke: "#dc2626", "stroke-width": 2 }, layer);
+      }
+    }
+  }
+}
+function drawBeltLegend() {
+  const items = Object.entries(classColour).map(([k, c]) => `<span><span class="sw" style="background:${c}"></span>${k}</span>`);
+  items.push('<span><span class="sw" style="background:#fff;border:2px solid #facc15"></span>being treated</span>');
+  items.push('<span><span class="sw" style="background:#fff;border:2px solid #059669"></span>removed</span>');
+  items.push('<span><span class="sw" style="background:#fff;border:2px solid #dc2626"></span>missed (×)</span>');
+  items.push('<span><span class="sw" style="background:#9ca3af"></span>ignored by the recipe</span>');
+  items.push('<span><span class="sw" style="background:#fde68a"></span>uninspected object</span>');
+  items.push('<span><span class="sw" style="background:#fdba74"></span>diverted object</span>');
+  items.push("<span>dashed box: the tool's reach; the tool's own position is not in the status</span>");
+  const html = items.join("");
+  if ($("belt-legend").innerHTML !== html) $("belt-legend").innerHTML = html;
+}
+
+// -- the timeline -------------------------------------------------------------------------
+function drawTimeline(view) {
+  const svg = $("timeline");
+  svg.innerHTML = "";
+  const now = view.now_s, t0 = now - TIMELINE_S, W = 1200, k = W / TIMELINE_S;
+  const tl = view.timeline || [];
+  const seen = new Set();
+  for (let i = 0; i < tl.length; i++) {
+    const a = Math.max(tl[i].t_s, t0), b = i + 1 < tl.length ? tl[i + 1].t_s : now;
+    if (b < t0) continue;
+    const state = packmlOf(tl[i].state);
+    seen.add(state);
+    const r = el("rect", { x: (a - t0) * k, y: 6, width: Math.max(1.5, (b - a) * k), height: 34,
+      fill: STATE_COLOURS[state] || "#d1d5db", class: "segment", "data-state": state }, svg);
+    el("title", {}, r).textContent = `${tl[i].state} from ${new Date(tl[i].t_s * 1000).toLocaleTimeString()}: ${tl[i].reason}`;
+  }
+  for (let m = 0; m <= TIMELINE_S / 60; m++) {
+    const x = W - m * 60 * k;
+    el("line", { x1: x, x2: x, y1: 40, y2: 46, stroke: "#6b7280" }, svg);
+    const t = text(svg, Math.min(Math.max(x, 14), W - 14), 60, m === 0 ? "now" : `-${m} min`, { "font-size": 11, "text-anchor": "middle" });
+    t.setAttribute("fill", "#6b7280");
+  }
+  const html = [...seen].map((s) => `<span><span class="sw" style="background:${STATE_COLOURS[s] || "#d1d5db"}"></span>${s}</span>`).join("");
+  if ($("timeline-legend").innerHTML !== html) $("timeline-legend").innerHTML = html;
+}
+
+// -- the status ---------------------------------------------------------------------------
+function show(st) {
+  window.hmi.updates += 1;
+  window.hmi.last = st;
+  if (window.hmi.firstUpdateMs === null) window.hmi.firstUpdateMs = performance.now();
+  if (!st.ok) {
+    setText("link", "no status");
+    $("link").classList.add("stale");
+    setText("rate", st.error || "");
+    return;
+  }
+  const age = st.snapshot_age_s || 0;
+  setText("link", age > 1 ? `stale ${age.toFixed(1)} s` : "live");
+  $("link").classList.toggle("stale", age > 1);
+  const packml = (st.packml_state || "-").toUpperCase();
+  setText("packml-state", packml);
+  setText("substate", st.state === packml ? "" : `(${st.state})`);
+  $("state-box").className = `state ${packml.toLowerCase()}`;
+  setText("unit-mode", st.unit_mode || "-");
+  setText("recipe", st.recipe || "-");
+  setText("pending-recipe", st.pending_recipe ? `next: ${st.pending_recipe}` : "");
+  const f = st.faults || {};
+  $("fault-bar").hidden = !(f.active && f.active.length);
+  setText("fault-bar", f.active && f.active.length ? `Fault ${f.code || ""}: ${f.active.join("; ")}` : "");
+  const o = st.objects || {}, d = st.defects || {}, c = st.cycle || {}, v = st.view || {};
+  setText("c-objects", o.triggered ?? "-");
+  setText("c-in-flight", o.in_flight ?? "-");
+  setText("c-uninspected", o.uninspected ?? "-");
+  setText("c-treated", d.treated ?? "-");
+  setText("c-missed", d.missed ?? "-");
+  setText("c-ignored", d.ignored ?? "-");
+  setText("c-diverted", v.diverted ?? "-");
+  setText("c-belt", st.belt ? `${fmt(st.belt.v_mm_s, 0)} mm/s, ${fmt(st.belt.s_mm / 1000, 2)} m` : "-");
+  setText("s-period", c.period_us ? `${c.period_us} µs` : "-");
+  setText("s-lateness", `${fmt(c.lateness_mean_us, 0)} / ${fmt(c.lateness_p99_us, 0)} / ${fmt(c.lateness_max_us, 0)} µs`);
+  setText("s-exec", `${fmt(c.exec_mean_us, 0)} / ${fmt(c.exec_max_us, 0)} µs`);
+  setText("s-lost", c.lost ?? "-");
+  setText("s-overruns", c.overruns ?? "-");
+  setText("s-healthy", c.healthy ? "healthy" : "NOT healthy");
+  $("s-healthy").classList.toggle("stale", !c.healthy);
+  setText("s-records", st.records ? `${st.records.written} / ${st.records.dropped}` : "-");
+  const tbody = $("classes").tBodies[0];
+  const rows = Object.entries(v.classes || {}).map(([k, n]) =>
+    `<tr><td><span class="sw" style="display:inline-block;width:10px;height:10px;background:${colourOfClass(k)}"></span> ${k}</td><td>${n.treated}</td><td>${n.missed}</td><td>${n.ignored}</td></tr>`).join("");
+  const html = rows || '<tr><td colspan="4" class="sub">none yet</td></tr>';
+  if (tbody.innerHTML !== html) tbody.innerHTML = html;
+  if (layout) {
+    drawObjects(v, st);
+    drawBeltLegend();
+  }
+  if (v.timeline) drawTimeline(v);
+}
+
+let rateCount = 0;
+setInterval(() => { setText("rate", `${rateCount} updates/s`); rateCount = 0; }, 1000);
+function connect() {
+  const es = new EventSource("/api/events");
+  es.onmessage = (ev) => { rateCount += 1; try { show(JSON.parse(ev.data)); } catch (e) { console.error(e); } };
+  es.onerror = () => { setText("link", "reconnecting"); $("link").classList.add("stale"); };
+}
+
+// -- login and commands -------------------------------------------------------------------
+function setUser(name) {
+  user = name;
+  $("login-form").hidden = !!name;
+  $("logged-in").hidden = !name;
+  setText("user-name", name ? `logged in: ${name}` : "");
+  document.body.classList.toggle("readonly", !name);
+  setText("write-note", name ? `as ${name}` : "log in to command");
+}
+async function post(path, body) {
+  const r = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(body), credentials: "same-origin" });
+  let data = {};
+  try { data = await r.json(); } catch (e) { data = { ok: false, error: `HTTP ${r.status}` }; }
+  data.httpStatus = r.status;
+  return data;
+}
+function message(id, ok, s) {
+  const m = $(id);
+  m.className = `message ${ok ? "ok" : "error"}`;
+  m.textContent = s;
+}
+async function command(body) {
+  const label = body.cmd === "recipe_load" ? `recipe ${body.name}` : body.cmd === "mode" ? `mode ${body.mode}` : body.cmd;
+  message("command-message", true, `${label}: sent…`);
+  const r = await post("/api/command", body);
+  if (r.httpStatus === 401) setUser(null);
+  if (r.ok) message("command-message", true, `${label}: accepted${r.state ? ` (${r.state})` : ""}${r.applies ? `, ${r.applies}` : ""}`);
+  else message("command-message", false, `${label}: ${r.error || "refused"}`);
+  return r;
+}
+function showRecipeErrors(r) {
+  const ul = $("recipe-errors");
+  ul.innerHTML = "";
+  $("recipe-input").classList.toggle("invalid", !r.ok && !!r.fields);
+  for (const f of r.fields || []) {
+    const li = document.createElement("li");
+    if (f.field) {
+      const code = document.createElement("code");
+      code.textContent = f.field;
+      li.appendChild(code);
+      li.appendChild(document.createTextNode(f.value ? ` = ${f.value}: ${f.rule}` : `: ${f.rule}`));
+    } else li.textContent = f.text;
+    li.title = f.text;
+    ul.appendChild(li);
+  }
+}
+function wire() {
+  for (const b of document.querySelectorAll("button[data-cmd]")) {
+    b.addEventListener("click", () => command({ cmd: b.dataset.cmd }));
+  }
+  $("mode-button").addEventListener("click", () => command({ cmd: "mode", mode: $("mode-select").value }));
+  $("recipe-button").addEventListener("click", async () => {
+    const name = $("recipe-input").value.trim();
+    const r = await command({ cmd: "recipe_load", name });
+    showRecipeErrors(r);
+  });
+  $("login-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const r = await post("/api/login", { user: $("login-user").value, password: $("login-password").value });
+    $("login-password").value = "";
+    if (r.ok) { setUser(r.user); message("login-message", true, ""); }
+    else message("login-message", false, r.error || "login refused");
+  });
+  $("logout-button").addEventListener("click", async () => { await post("/api/logout", {}); setUser(null); });
+}
+
+async function init() {
+  wire();
+  setUser(null);
+  const r = await fetch("/api/layout", { credentials: "same-origin" });
+  layout = await r.json();
+  setText("cell-name", layout.cell);
+  document.title = `${layout.cell}: HMI`;
+  setUser(layout.user || null);
+  $("recipe-list").innerHTML = layout.recipes.map((n) => `<option value="${n}">`).join("");
+  drawBeltStatic();
+  connect();
+}
+init();
