@@ -44,6 +44,7 @@ import threading
 import time
 import types
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from multiprocessing.process import BaseProcess
 from pathlib import Path
@@ -57,6 +58,9 @@ from controller.configuration.cell import BusInterface, CellConfig, load_cell, w
 from controller.configuration.recipe import Recipe, check_against_cell, load_recipe
 from controller.configuration.schema import ConfigError
 from controller.goals import ObjectInspection
+from controller.hmi.child import HmiChild, HmiStartupError
+from controller.hmi.child import preflight as hmi_preflight
+from controller.hmi.view import CellView
 from controller.ipc import RING_SLOTS
 from controller.ipc import records as rec
 from controller.ipc.arena import SurfaceWriter
@@ -66,6 +70,7 @@ from controller.ipc.ring import RingReader, RingWriter
 from controller.ops.camera_link import FileCameraLink
 from controller.ops.control import (
     CellHandler,
+    Command,
     CommandName,
     CommandQueue,
     ControlServer,
@@ -325,6 +330,10 @@ def preflight(cell: CellConfig, args: argparse.Namespace) -> None:
             ) from None
         finally:
             probe.close()
+    try:
+        hmi_preflight(cell)
+    except HmiStartupError as exc:
+        raise StartupRefusedError(str(exc)) from None
 
 
 def _no_handler(command: Any) -> dict[str, Any]:
@@ -374,12 +383,14 @@ class Daemon:
         self.control = ControlServer(
             socket_path,
             cell.ops.socket_group,
-            CellHandler(self.commands, self.snapshots),
+            CellHandler(self.commands, self.snapshots, on_command=self._record_command),
             request_deadline_s=cell.ops.request_deadline_s,
         )
         self.notifier = Notifier.from_env()
         self.pinger = WatchdogPinger(self.notifier, watchdog_interval_s())
         self.metrics: MetricsServer | None = None
+        self.view = CellView()
+        self.hmi = HmiChild.for_cell(cell, args.cell, socket_path)
         self.bundles = False
         self.started_mono = time.monotonic()
         self.status: rec.StatusRecord | None = None
@@ -485,6 +496,7 @@ class Daemon:
                 log_event(log, level, ev.kind, text=ev.text, object=ev.object_id)
         if ev.kind == "recipe_changed":
             pass
+        self.view.feed(ev)
         self.bridge.feed((ev,))
 
     def _send(self, pending: PendingCommand, record: rec.CommandRecord) -> None:
@@ -561,7 +573,14 @@ class Daemon:
         )
         pending.reply({"ok": True, "recipe": name, "applies": "from the next object"})
 
+    def _record_command(self, command: Command, reply: Mapping[str, Any]) -> None:
+        """Every control-socket command, with its user and its outcome (socket thread)."""
+        outcome = "accepted" if reply.get("ok") else f"refused: {reply.get('error', '')}"
+        text = f"{command.name.value} by {command.user or 'an unnamed client'}: {outcome}"
+        self.writer.put(EventRecord(time.time(), "command", text[:400]))
+
     def _send_inspection(self, insp: ObjectInspection) -> None:
+        self.view.inspection(insp)
         surface = None
         if insp.surface_mm is not None and len(insp.surface_mm):
             surface = self.blocks.surface.put(insp.surface_mm)
@@ -625,6 +644,9 @@ class Daemon:
                 "commands_dropped": self.blocks.commands.dropped,
             },
             "bundles": self.bundles,
+            "view": self.view.snapshot(
+                st.belt_s_mm, st.substate, (st.active_object, st.active_defect)
+            ),
             "scan_pid": self.scan.pid if self.scan is not None else None,
             "uptime_s": time.monotonic() - self.started_mono,
         }
@@ -635,6 +657,8 @@ class Daemon:
         self.start_scan()
         self._leave_the_scan_core()
         self.control.start()
+        if self.hmi is not None:
+            self.hmi.start()
         if self.cell.ops.metrics_port:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
         self.notifier.ready("cell controller running")
@@ -645,6 +669,8 @@ class Daemon:
             if deadline is not None and time.monotonic() >= deadline:
                 break
             self.step()
+            if self.hmi is not None and (code := self.hmi.tick()) is not None:
+                log_event(log, logging.WARNING, "hmi_restarted", code=code)
             if not self.scan.is_alive():
                 return self._scan_died()
             self.stop_event.wait(OPS_PERIOD_S)
@@ -717,6 +743,8 @@ class Daemon:
             self.scan.kill()
             self.scan.join(1.0)
         self.control.stop(0.5)
+        if self.hmi is not None:
+            self.hmi.stop()
         if self.metrics is not None:
             self.metrics.stop()
         self.writer.close(2.0)
