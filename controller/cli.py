@@ -32,6 +32,12 @@ COMMANDS: tuple[Command, ...] = (
         "stereo calibration from chessboards",
     ),
     (("vision", "inspect"), "controller.vision.inspect_cli", "run the pipeline on a saved bundle"),
+    (
+        ("hmi", "passwd"),
+        "controller.hmi.passwd_cli",
+        "add a user of the web HMI, or change a password",
+    ),
+    (("hmi", "serve"), "controller.hmi.server", "serve the web HMI (controller run starts it)"),
     (("native", "build"), "controller.native_cli", "compile the cycle's modules (mypyc)"),
     (("native", "status"), "controller.native_cli", "whether the compiled modules are in use"),
 )
