@@ -396,7 +396,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _ordinary_scheduling() -> None:
+    """Page traffic is no real-time work: leave a SCHED_FIFO inherited from the daemon
+    (its threads, made later, follow)."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
 def run(args: argparse.Namespace) -> int:
+    _ordinary_scheduling()
     logging.basicConfig(
         level=logging.INFO,
         format="level=%(levelname)s logger=%(name)s %(message)s",

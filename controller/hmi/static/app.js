@@ -32,6 +32,26 @@ function text(parent, x, y, s, attrs) {
   t.textContent = s;
   return t;
 }
+// Legends are built with the DOM (the page's CSP allows no inline style attributes).
+function swatch(colour, border) {
+  const sw = document.createElement("span");
+  sw.className = "sw";
+  sw.style.background = colour;
+  if (border) sw.style.border = `2px solid ${border}`;
+  return sw;
+}
+function setLegend(id, items) {
+  const key = JSON.stringify(items);
+  const box = $(id);
+  if (box.dataset.key === key) return;
+  box.dataset.key = key;
+  box.replaceChildren(...items.map(([colour, border, label]) => {
+    const item = document.createElement("span");
+    if (colour) item.appendChild(swatch(colour, border));
+    item.appendChild(document.createTextNode(label));
+    return item;
+  }));
+}
 function fmt(v, digits) { return v === null || v === undefined ? "-" : Number(v).toFixed(digits); }
 function setText(id, s) { const e = $(id); if (e.textContent !== String(s)) e.textContent = s; }
 
@@ -62,13 +82,14 @@ function drawBeltStatic() {
   el("rect", { x: g.X(layout.window_start_x_mm), y: g.top, width: (layout.window_end_x_mm - layout.window_start_x_mm) * g.k,
     height: g.w * g.k, fill: "#bfdbfe", opacity: 0.45, stroke: "#3b82f6" }, svg);
   text(svg, g.X(layout.window_start_x_mm) + 4, g.top - 8, "working window (tool)", { fill: "#1d4ed8" });
-  const mark = (x, colour, label, dash) => {
+  const mark = (x, colour, label, dash, before) => {
     el("line", { x1: g.X(x), x2: g.X(x), y1: g.top - 4, y2: g.top + g.w * g.k + 4, stroke: colour, "stroke-width": 2,
       "stroke-dasharray": dash || "" }, svg);
-    text(svg, g.X(x) + 3, g.top - 8, label, { fill: colour });
+    text(svg, g.X(x) + (before ? -3 : 3), g.top - 8, label, { fill: colour, "text-anchor": before ? "end" : "start" });
   };
-  mark(layout.barrier_x_mm, "#b91c1c", "light barrier", "6 3");
-  mark(layout.camera_x_mm, "#7c3aed", "cameras", "2 2");
+  const barrierFirst = layout.barrier_x_mm <= layout.camera_x_mm;
+  mark(layout.barrier_x_mm, "#b91c1c", "light barrier", "6 3", barrierFirst);
+  mark(layout.camera_x_mm, "#7c3aed", "cameras", "2 2", !barrierFirst);
   if (layout.diverter_x_mm) mark(layout.diverter_x_mm, "#b45309", "diverter");
   for (let x = 0; x <= g.x1; x += 200) {
     el("line", { x1: g.X(x), x2: g.X(x), y1: g.top + g.w * g.k, y2: g.top + g.w * g.k + 5, stroke: "#6b7280" }, svg);
@@ -94,7 +115,7 @@ function drawObjects(view, st) {
       "data-object": o.id }, layer);
     text(layer, g.X(lead - L / 2) - 6, g.Y(yc) - Math.min(L * 0.36, g.w / 2) * g.k - 3, `#${o.id}`, { "font-size": 11 });
     for (const d of o.defects || []) {
-      const cx = g.X(lead + d.x_mm), cy = g.Y(d.y_mm), r = Math.max(3, (d.r_mm || 2) * g.k);
+      const cx = g.X(lead + d.x_mm), cy = g.Y(d.y_mm), r = Math.max(5, (d.r_mm || 2) * g.k);
       const c = colourOfClass(d.class);
       const attrs = { cx, cy, r, fill: c, stroke: "#fff", "stroke-width": 1.5, class: `defect ${d.outcome}` };
       if (d.outcome === "treated") Object.assign(attrs, { "fill-opacity": 0.35, stroke: "#059669", "stroke-width": 2.5 });
@@ -112,16 +133,12 @@ function drawObjects(view, st) {
   }
 }
 function drawBeltLegend() {
-  const items = Object.entries(classColour).map(([k, c]) => `<span><span class="sw" style="background:${c}"></span>${k}</span>`);
-  items.push('<span><span class="sw" style="background:#fff;border:2px solid #facc15"></span>being treated</span>');
-  items.push('<span><span class="sw" style="background:#fff;border:2px solid #059669"></span>removed</span>');
-  items.push('<span><span class="sw" style="background:#fff;border:2px solid #dc2626"></span>missed (×)</span>');
-  items.push('<span><span class="sw" style="background:#9ca3af"></span>ignored by the recipe</span>');
-  items.push('<span><span class="sw" style="background:#fde68a"></span>uninspected object</span>');
-  items.push('<span><span class="sw" style="background:#fdba74"></span>diverted object</span>');
-  items.push("<span>dashed box: the tool's reach; the tool's own position is not in the status</span>");
-  const html = items.join("");
-  if ($("belt-legend").innerHTML !== html) $("belt-legend").innerHTML = html;
+  const items = Object.entries(classColour).map(([k, c]) => [c, null, k]);
+  items.push(["#fff", "#facc15", "being treated"], ["#fff", "#059669", "removed"],
+    ["#fff", "#dc2626", "missed (×)"], ["#9ca3af", null, "ignored by the recipe"],
+    ["#d6b48a", null, "object"], ["#fde68a", null, "uninspected object"], ["#fdba74", null, "diverted object"],
+    [null, null, "dashed box: the tool's reach (the tool's own position is not in the status)"]);
+  setLegend("belt-legend", items);
 }
 
 // -- the timeline -------------------------------------------------------------------------
@@ -146,8 +163,7 @@ function drawTimeline(view) {
     const t = text(svg, Math.min(Math.max(x, 14), W - 14), 60, m === 0 ? "now" : `-${m} min`, { "font-size": 11, "text-anchor": "middle" });
     t.setAttribute("fill", "#6b7280");
   }
-  const html = [...seen].map((s) => `<span><span class="sw" style="background:${STATE_COLOURS[s] || "#d1d5db"}"></span>${s}</span>`).join("");
-  if ($("timeline-legend").innerHTML !== html) $("timeline-legend").innerHTML = html;
+  setLegend("timeline-legend", [...seen].map((s) => [STATE_COLOURS[s] || "#d1d5db", null, s]));
 }
 
 // -- the status ---------------------------------------------------------------------------
@@ -191,23 +207,66 @@ function show(st) {
   setText("s-healthy", c.healthy ? "healthy" : "NOT healthy");
   $("s-healthy").classList.toggle("stale", !c.healthy);
   setText("s-records", st.records ? `${st.records.written} / ${st.records.dropped}` : "-");
-  const tbody = $("classes").tBodies[0];
-  const rows = Object.entries(v.classes || {}).map(([k, n]) =>
-    `<tr><td><span class="sw" style="display:inline-block;width:10px;height:10px;background:${colourOfClass(k)}"></span> ${k}</td><td>${n.treated}</td><td>${n.missed}</td><td>${n.ignored}</td></tr>`).join("");
-  const html = rows || '<tr><td colspan="4" class="sub">none yet</td></tr>';
-  if (tbody.innerHTML !== html) tbody.innerHTML = html;
+  drawClasses(v.classes || {});
+  const now = performance.now();
   if (layout) {
     drawObjects(v, st);
     drawBeltLegend();
   }
-  if (v.timeline) drawTimeline(v);
+  if (v.timeline && now - lastTimelineMs > 500) {
+    lastTimelineMs = now;
+    drawTimeline(v);
+  }
+}
+let lastTimelineMs = -1e9;
+function drawClasses(classes) {
+  const tbody = $("classes").tBodies[0];
+  const key = JSON.stringify(classes);
+  if (tbody.dataset.key === key) return;
+  tbody.dataset.key = key;
+  const rows = Object.entries(classes).map(([k, n]) => {
+    const tr = document.createElement("tr");
+    const name = document.createElement("td");
+    name.append(swatch(colourOfClass(k)), k);
+    tr.appendChild(name);
+    for (const o of ["treated", "missed", "ignored"]) {
+      const td = document.createElement("td");
+      td.textContent = n[o];
+      tr.appendChild(td);
+    }
+    return tr;
+  });
+  if (!rows.length) {
+    const tr = document.createElement("tr");
+    const td = document.createElement("td");
+    td.colSpan = 4;
+    td.className = "sub";
+    td.textContent = "none yet";
+    tr.appendChild(td);
+    rows.push(tr);
+  }
+  tbody.replaceChildren(...rows);
 }
 
 let rateCount = 0;
+const RENDER_MS = 80;  // the page redraws at 12.5 Hz at most, always the newest status
+let pending = null, timer = null, lastRenderMs = -1e9;
+function render() {
+  timer = null;
+  lastRenderMs = performance.now();
+  const data = pending;
+  pending = null;
+  if (data) { try { show(JSON.parse(data)); } catch (e) { console.error(e); } }
+}
 setInterval(() => { setText("rate", `${rateCount} updates/s`); rateCount = 0; }, 1000);
 function connect() {
   const es = new EventSource("/api/events");
-  es.onmessage = (ev) => { rateCount += 1; try { show(JSON.parse(ev.data)); } catch (e) { console.error(e); } };
+  es.onmessage = (ev) => {
+    rateCount += 1;
+    window.hmi.received = (window.hmi.received || 0) + 1;
+    pending = ev.data;
+    if (!timer) timer = setTimeout(render, Math.max(0, RENDER_MS - (performance.now() - lastRenderMs)));
+  };
   es.onerror = () => { setText("link", "reconnecting"); $("link").classList.add("stale"); };
 }
 

@@ -1,0 +1,141 @@
+"""HIL: the operator's web HMI in a real headless Chromium against the daemon and
+sim_hw, all in one private network namespace.
+
+The page loads; a write without login is refused; after the login Reset and Start
+from the page reach the cell and the page shows the new state; live values change
+as objects pass (at 10 Hz or more); a bad recipe shows its errors next to the
+field; Hold and Stop. Every step leaves a screenshot in ``<tmp_path>/screens``
+(``pytest --basetemp DIR`` keeps them where you want them). The records hold every
+command the page gave, with the user's name.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sqlite3
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from controller.hmi.users import set_password
+from tests.hil import test_hil_daemon
+from tests.hil.conftest import PYTHON, ROOT, HilNamespace
+from tests.hil.test_hil_daemon import Daemon, relaxed_cell
+
+pytestmark = pytest.mark.hil
+HMI_PORT = 8471
+USER, PASSWORD = "operator", "potato-line-7"
+
+
+def _browser_missing() -> str | None:
+    for tool in ("chromium", "chromedriver"):
+        if shutil.which(tool) is None:
+            return f"the HMI test needs {tool} (apt-get install chromium chromium-driver)"
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "the HMI test needs selenium (the dev extra)"
+    return None
+
+
+def _cell_with_hmi(tmp: Path) -> Path:
+    cell = relaxed_cell(tmp)
+    users = tmp / "hmi-users"
+    if not users.exists():
+        set_password(users, USER, PASSWORD)
+    cell.write_text(
+        cell.read_text()
+        + f"\nhmi:\n  port: {HMI_PORT}\n  address: 127.0.0.1\n  users_file: {users}\n"
+    )
+    bad = tmp / "config/recipes/bad.yaml"
+    potato = (ROOT / "config/recipes/potato.yaml").read_text()
+    bad.write_text(potato.replace("speed_mm_s:", "speed_mm_s: -3 #", 1))
+    return cell
+
+
+def test_operator_at_the_web_hmi(
+    hil: HilNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    missing = _browser_missing()
+    if missing:
+        pytest.skip(missing)
+    monkeypatch.setattr(test_hil_daemon, "relaxed_cell", _cell_with_hmi)
+    cam = tmp_path / "cam"
+    hil.start_sim(
+        "--objects", "12", "--seed", "3", "--gap-mm", "150", "300", "--camera-dir", str(cam)
+    )
+    d = Daemon(hil, tmp_path, "--vision", "oracle", "--camera-dir", str(cam))
+    d.wait_event("running", 30.0)
+    screens = tmp_path / "screens"
+    browser = hil.spawn(
+        [
+            PYTHON,
+            "-m",
+            "tests.hil.hmi_browser",
+            f"http://127.0.0.1:{HMI_PORT}/",
+            str(screens),
+            USER,
+            PASSWORD,
+        ],
+        name="browser",
+        rt_priority=None,  # a browser is no real-time work
+    )
+    steps: dict[str, dict[str, Any]] = {}
+    states: list[str] = []
+    assert browser.stdout is not None
+    deadline = time.monotonic() + 240.0
+    for line in browser.stdout:
+        step = json.loads(line)
+        steps[step["step"]] = step
+        states.append(str(d.status().get("state")))
+        if not step["ok"] or step["step"] == "stopped" or time.monotonic() > deadline:
+            break
+    browser.wait(timeout=30.0)
+    (tmp_path / "steps.json").write_text(json.dumps(steps, indent=1))
+    print(f"screenshots: {screens}")
+    failed = steps.get("failed")
+    assert failed is None, (failed, hil.stderr("browser")[-3000:], hil.stderr("controller")[-3000:])
+
+    loaded = steps["loaded"]
+    assert loaded["state"] == "STOPPED", loaded
+    refused = steps["refused_without_login"]
+    assert "log in" in refused["message"] and refused["state"] == "STOPPED", refused
+    assert "operator" in steps["logged_in"]["user"]
+    assert steps["started"]["state"] == "EXECUTE", steps["started"]
+    live = steps["live"]
+    assert live["rate_hz"] >= 10.0 and live["redraw_hz"] >= 10.0, live
+    assert live["objects"] >= 2 and int(live["treated"]) >= 1, live
+    assert live["defects_drawn"] >= 1 and live["belt_before"] != live["belt_after"], live
+    assert live["segments"] >= 3, live  # Stopped, Resetting/Idle, Starting, Execute ...
+    bad = steps["bad_recipe"]
+    assert any("belt.speed_mm_s" in e and "must be > 0" in e for e in bad["errors"]), bad
+    assert bad["recipe"] == "potato", bad
+    assert steps["held"]["state"] == "HELD"
+    assert steps["stopped"]["state"] == "STOPPED"
+    for step in steps.values():
+        assert Path(step["shot"]).stat().st_size > 10_000, step
+
+    # Every command of the page is in the records with its user; the refused write
+    # never reached the daemon.
+    rows: list[str] = []
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        con = sqlite3.connect(d.db)
+        rows = [
+            r[0]
+            for r in con.execute("SELECT text FROM events WHERE kind = 'command' ORDER BY rowid")
+        ]
+        con.close()
+        if any(r.startswith("stop ") for r in rows):
+            break
+        time.sleep(0.2)
+    ours = [r for r in rows if " by " in r]
+    assert ours[:3] == [
+        "reset by operator: accepted",
+        "start by operator: accepted",
+        "recipe_load by operator: refused: recipe refused",
+    ], rows
+    assert "hold by operator: accepted" in ours and "stop by operator: accepted" in ours, rows
