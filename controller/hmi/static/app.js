@@ -2,7 +2,8 @@
 // The operator page: one EventSource for the live status, fetch() for the commands.
 const $ = (id) => document.getElementById(id);
 const SVG = "http://www.w3.org/2000/svg";
-const TIMELINE_S = 300;
+const TIMELINE_S = 300;  // the longest span the timeline shows
+const TIMELINE_MIN_S = 60;  // the shortest: a young history is drawn over one minute
 const PALETTE = ["#2563eb", "#db2777", "#ea580c", "#7c3aed", "#0891b2", "#65a30d", "#ca8a04", "#4b5563"];
 const STATE_COLOURS = {
   EXECUTE: "#059669", IDLE: "#9ca3af", STOPPED: "#6b7280", HELD: "#d97706", HOLDING: "#f59e0b",
@@ -145,8 +146,11 @@ function drawBeltLegend() {
 function drawTimeline(view) {
   const svg = $("timeline");
   svg.innerHTML = "";
-  const now = view.now_s, t0 = now - TIMELINE_S, W = 1200, k = W / TIMELINE_S;
   const tl = view.timeline || [];
+  const now = view.now_s, W = 1200;
+  const span = Math.min(TIMELINE_S, Math.max(TIMELINE_MIN_S, tl.length ? now - tl[0].t_s : 0));
+  const t0 = now - span, k = W / span;
+  setText("timeline-span", span >= TIMELINE_S ? "last 5 minutes" : `last ${Math.ceil(span / 60)} min (since the page's view began)`);
   const seen = new Set();
   for (let i = 0; i < tl.length; i++) {
     const a = Math.max(tl[i].t_s, t0), b = i + 1 < tl.length ? tl[i + 1].t_s : now;
@@ -157,10 +161,12 @@ function drawTimeline(view) {
       fill: STATE_COLOURS[state] || "#d1d5db", class: "segment", "data-state": state }, svg);
     el("title", {}, r).textContent = `${tl[i].state} from ${new Date(tl[i].t_s * 1000).toLocaleTimeString()}: ${tl[i].reason}`;
   }
-  for (let m = 0; m <= TIMELINE_S / 60; m++) {
-    const x = W - m * 60 * k;
+  const step = span > 120 ? 60 : span > 60 ? 30 : 10;
+  for (let dt = 0; dt <= span + 0.01; dt += step) {
+    const x = W - dt * k;
     el("line", { x1: x, x2: x, y1: 40, y2: 46, stroke: "#6b7280" }, svg);
-    const t = text(svg, Math.min(Math.max(x, 14), W - 14), 60, m === 0 ? "now" : `-${m} min`, { "font-size": 11, "text-anchor": "middle" });
+    const label = dt === 0 ? "now" : dt % 60 === 0 ? `-${dt / 60} min` : `-${dt} s`;
+    const t = text(svg, Math.min(Math.max(x, 14), W - 14), 60, label, { "font-size": 11, "text-anchor": "middle" });
     t.setAttribute("fill", "#6b7280");
   }
   setLegend("timeline-legend", [...seen].map((s) => [STATE_COLOURS[s] || "#d1d5db", null, s]));
@@ -297,7 +303,7 @@ async function command(body) {
   message("command-message", true, `${label}: sent…`);
   const r = await post("/api/command", body);
   if (r.httpStatus === 401) setUser(null);
-  if (r.ok) message("command-message", true, `${label}: accepted${r.state ? ` (${r.state})` : ""}${r.applies ? `, ${r.applies}` : ""}`);
+  if (r.ok) message("command-message", true, `${label}: accepted${r.applies ? `, ${r.applies}` : ""}`);
   else message("command-message", false, `${label}: ${r.error || "refused"}`);
   return r;
 }
