@@ -9,7 +9,8 @@ no TCP port) and sends one JSON object per line; each gets one JSON reply line::
     {"cmd": "bundles", "on": true}
     anything wrong                            -> {"ok": false, "error": "..."}
 
-A request may carry an ``"id"`` (string or integer) that the reply echoes. A
+A request may carry an ``"id"`` (string or integer) that the reply echoes, and a
+``"user"`` (who gives the command; the daemon records it with the command). A
 request line longer than ``max_request_bytes`` (4 KiB) gets an error reply and the
 connection is closed; so does a line not finished ``request_deadline_s`` (2 s) after
 its first byte (an absolute deadline: trickling bytes does not extend it), a client
