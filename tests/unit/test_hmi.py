@@ -200,7 +200,7 @@ def served(tmp_path: Path) -> Iterator[Served]:
 
 
 def test_reads_need_no_login(served: Served) -> None:
-    status, data, resp = served.call("GET", "/")
+    status, data, _ = served.call("GET", "/")
     assert status == 200 and "Cell HMI" in data["raw"]
     status, data, _ = served.call("GET", "/api/layout")
     assert status == 200 and data["user"] is None and data["logins"] is True
