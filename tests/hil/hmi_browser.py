@@ -9,6 +9,7 @@ screenshot ``OUTDIR/NN_step.png``. It stops at the first step that fails.
 from __future__ import annotations
 
 import contextlib
+import http.client
 import json
 import shutil
 import sys
@@ -17,11 +18,13 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from selenium import webdriver
 from selenium.common.exceptions import WebDriverException
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
+from selenium.webdriver.support.ui import Select
 
 EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
 
@@ -100,7 +103,7 @@ def report(step: str, ok: bool, **fields: Any) -> None:
 def walk(op: Operator, user: str, password: str) -> None:
     d = op.driver
     # 1. the page loads (the HMI may still be starting) and shows the live status
-    op.until("page served", lambda: _get(op), 30.0)
+    op.until("page served", lambda: open_page(op), 30.0)
     op.until("live status", lambda: op.text("link") == "live" and op.state() != "-", 15.0)
     report("loaded", True, state=op.state(), shot=op.shot("loaded"))
     # 2. a write without login is refused by the server, the cell does not move
@@ -118,60 +121,70 @@ def walk(op: Operator, user: str, password: str) -> None:
     op.click("login-button")
     op.until("logged in", lambda: user in op.text("user-name"), 10.0)
     report("logged_in", True, user=op.text("user-name"), shot=op.shot("logged_in"))
+
     # 4. Reset and Start from the page; the state changes on the page
-    if op.state() == "ABORTED":
-        op.click("cmd-clear")
-        op.until("Stopped", lambda: op.state() == "STOPPED", 15.0)
-    op.click("cmd-reset")
-    op.until("Idle", lambda: op.state() == "IDLE", 15.0)
-    idle_shot = op.shot("idle")
-    op.click("cmd-start")
-    op.until("Execute", lambda: op.state() == "EXECUTE", 20.0)
-    report(
-        "started",
-        True,
-        state=op.state(),
-        substate=op.substate(),
-        idle_shot=idle_shot,
-        shot=op.shot("started"),
-    )
+    def start() -> None:
+        op.click("cmd-reset")
+        op.until("Idle", lambda: op.state() == "IDLE", 15.0)
+        idle_shot = op.shot("idle")
+        op.click("cmd-start")
+        op.until("Execute", lambda: op.state() == "EXECUTE", 20.0)
+        report(
+            "started",
+            True,
+            state=op.state(),
+            substate=op.substate(),
+            idle_shot=idle_shot,
+            shot=op.shot("started"),
+        )
+
+    retry_on_abort(op, start)
+
     # 5. live values change as objects pass; updates arrive at 10 Hz or more
-    counts = "return [window.hmi.received, window.hmi.updates]"
-    (r0, u0), t0 = op.js(counts), time.monotonic()
-    time.sleep(2.0)
-    (r1, u1), dt = op.js(counts), time.monotonic() - t0
-    rate, drawn = (r1 - r0) / dt, (u1 - u0) / dt
-    belt0 = op.text("c-belt")
-    seen = op.until(
-        "objects on the belt view",
-        lambda: (
-            int(op.text("c-objects") or 0) >= 2
-            and len(d.find_elements(By.CSS_SELECTOR, "#belt ellipse.object")) >= 1
-            and int(op.text("c-objects"))
-        ),
-        60.0,
-    )
-    treated = op.until(
-        "a defect removed",
-        lambda: int(op.text("c-treated") or 0) >= 1 and op.text("c-treated"),
-        60.0,
-    )
-    defects = len(d.find_elements(By.CSS_SELECTOR, "#belt circle.defect"))
-    report(
-        "live",
-        True,
-        rate_hz=round(rate, 1),
-        redraw_hz=round(drawn, 1),
-        objects=seen,
-        treated=treated,
-        defects_drawn=defects,
-        belt_before=belt0,
-        belt_after=op.text("c-belt"),
-        lateness=op.text("s-lateness"),
-        lost=op.text("s-lost"),
-        segments=len(d.find_elements(By.CSS_SELECTOR, "#timeline rect.segment")),
-        shot=op.shot("objects"),
-    )
+    def live() -> None:
+        stream_hz = stream_rate(op.url + "api/events", 2.0)
+        counts = "return [window.hmi.received, window.hmi.updates]"
+        (r0, u0), t0 = op.js(counts), time.monotonic()
+        time.sleep(2.0)
+        (r1, u1), dt = op.js(counts), time.monotonic() - t0
+        rate, drawn = (r1 - r0) / dt, (u1 - u0) / dt
+        belt0 = op.text("c-belt")
+        n0 = int(op.text("c-objects") or 0)
+        seen = op.until(
+            "objects passing on the belt view",
+            lambda: (
+                int(op.text("c-objects") or 0) >= n0 + 2
+                and len(d.find_elements(By.CSS_SELECTOR, "#belt ellipse.object")) >= 1
+                and int(op.text("c-objects"))
+            ),
+            60.0,
+        )
+        treated = op.until(
+            "a defect removed",
+            lambda: int(op.text("c-treated") or 0) >= 1 and op.text("c-treated"),
+            60.0,
+        )
+        if op.state() != "EXECUTE":
+            raise StepError(f"the cell left Execute: {op.state()}")
+        report(
+            "live",
+            True,
+            stream_hz=round(stream_hz, 1),
+            rate_hz=round(rate, 1),
+            redraw_hz=round(drawn, 1),
+            objects_before=n0,
+            objects=seen,
+            treated=treated,
+            defects_drawn=len(d.find_elements(By.CSS_SELECTOR, "#belt circle.defect")),
+            belt_before=belt0,
+            belt_after=op.text("c-belt"),
+            lateness=op.text("s-lateness"),
+            lost=op.text("s-lost"),
+            segments=len(d.find_elements(By.CSS_SELECTOR, "#timeline rect.segment")),
+            shot=op.shot("objects"),
+        )
+
+    retry_on_abort(op, live)
     # 6. a bad recipe shows its errors next to the field
     field = d.find_element(By.ID, "recipe-input")
     field.clear()
@@ -191,33 +204,67 @@ def walk(op: Operator, user: str, password: str) -> None:
         recipe=op.text("recipe"),
         shot=op.shot("bad_recipe"),
     )
-    # 7. Hold and Unhold, then Stop. A loaded machine may have aborted the cell (a
-    # following error, the bus silent): the operator clears, resets and starts again.
-    recovered = _recover(op)
-    op.click("cmd-hold")
-    op.until("Held", lambda: op.state() == "HELD", 20.0)
-    report("held", True, state=op.state(), recovered=recovered, shot=op.shot("held"))
-    op.click("cmd-unhold")
-    op.until("Execute again", lambda: op.state() == "EXECUTE", 20.0)
-    op.click("cmd-stop")
-    op.until("Stopped", lambda: op.state() == "STOPPED", 20.0)
-    report("stopped", True, state=op.state(), shot=op.shot("stopped"))
+
+    # 7. Hold and Unhold, then Stop.
+    def hold() -> None:
+        op.click("cmd-hold")
+        op.until("Held", lambda: op.state() == "HELD", 20.0)
+        report("held", True, state=op.state(), shot=op.shot("held"))
+        op.click("cmd-unhold")
+        op.until("Execute again", lambda: op.state() == "EXECUTE", 20.0)
+        op.click("cmd-stop")
+        op.until("Stopped", lambda: op.state() == "STOPPED", 20.0)
+        report("stopped", True, state=op.state(), shot=op.shot("stopped"))
+
+    retry_on_abort(op, hold)
+    # 8. the unit mode, while Stopped
+    Select(d.find_element(By.ID, "mode-select")).select_by_visible_text("maintenance")
+    op.click("mode-button")
+    op.until("Maintenance", lambda: op.text("unit-mode").lower() == "maintenance", 15.0)
+    report("mode", True, mode=op.text("unit-mode"), shot=op.shot("maintenance"))
 
 
-def _recover(op: Operator) -> str:
-    if op.state() != "ABORTED":
-        return ""
-    fault = op.text("fault-bar")
-    op.click("cmd-clear")
-    op.until("Stopped after the clear", lambda: op.state() == "STOPPED", 20.0)
-    op.click("cmd-reset")
-    op.until("Idle", lambda: op.state() == "IDLE", 15.0)
-    op.click("cmd-start")
-    op.until("Execute", lambda: op.state() == "EXECUTE", 20.0)
-    return fault
+def retry_on_abort(op: Operator, segment: Callable[[], None], tries: int = 3) -> None:
+    """Run ``segment``; a loaded machine may abort the cell meanwhile (a following
+    error, the bus silent for a moment): the operator clears, resets and starts again
+    from the page, and the segment runs once more."""
+    for attempt in range(tries):
+        if op.state() == "ABORTED":
+            fault = op.text("fault-bar")
+            report("aborted", True, fault=fault, attempt=attempt, shot=op.shot("aborted"))
+            op.click("cmd-clear")
+            op.until("Stopped after the clear", lambda: op.state() == "STOPPED", 20.0)
+            if segment.__name__ != "start":
+                op.click("cmd-reset")
+                op.until("Idle", lambda: op.state() == "IDLE", 15.0)
+                op.click("cmd-start")
+                op.until("Execute", lambda: op.state() == "EXECUTE", 20.0)
+        try:
+            segment()
+            return
+        except StepError:
+            if attempt == tries - 1 or op.state() != "ABORTED":
+                raise
 
 
-def _get(op: Operator) -> bool:
+def stream_rate(url: str, seconds: float) -> float:
+    """Status messages per second on the page's event stream, read without a browser."""
+    parts = urlsplit(url)
+    conn = http.client.HTTPConnection(parts.hostname or "127.0.0.1", parts.port, timeout=5)
+    conn.request("GET", parts.path)
+    resp = conn.getresponse()
+    n, t0 = 0, time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        line = resp.fp.readline()
+        if not line:
+            break
+        n += line.startswith(b"data: ")
+    dt = time.monotonic() - t0
+    conn.close()
+    return n / dt
+
+
+def open_page(op: Operator) -> bool:
     try:
         op.driver.get(op.url)
     except WebDriverException:
