@@ -146,8 +146,8 @@ class CellView:
     def inspection(self, insp: ObjectInspection) -> None:
         """The goals of an inspection as the object's pending defects."""
         obj = self._objects.get(insp.object_id)
-        if obj is None:
-            return
+        if obj is None or obj.status == "uninspected":
+            return  # the cell does not take an inspection of an object it gave up
         for g in insp.goals:
             obj.defects.setdefault(
                 g.defect_id,

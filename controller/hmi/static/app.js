@@ -146,20 +146,26 @@ function drawBeltLegend() {
 function drawTimeline(view) {
   const svg = $("timeline");
   svg.innerHTML = "";
-  const tl = view.timeline || [];
+  // one band per PackML state: the Execute substates (WAIT, APPROACH, ...) merge
+  const tl = [];
+  for (const e of view.timeline || []) {
+    const state = packmlOf(e.state);
+    if (tl.length && tl[tl.length - 1].state === state) continue;
+    tl.push({ t_s: e.t_s, state, reason: e.reason, name: e.state });
+  }
   const now = view.now_s, W = 1200;
   const span = Math.min(TIMELINE_S, Math.max(TIMELINE_MIN_S, tl.length ? now - tl[0].t_s : 0));
   const t0 = now - span, k = W / span;
-  setText("timeline-span", span >= TIMELINE_S ? "last 5 minutes" : `last ${Math.ceil(span / 60)} min (since the page's view began)`);
+  setText("timeline-span", span >= TIMELINE_S ? "last 5 minutes" : `last ${Math.ceil(span / 60)} min (the controller's history so far)`);
   const seen = new Set();
   for (let i = 0; i < tl.length; i++) {
     const a = Math.max(tl[i].t_s, t0), b = i + 1 < tl.length ? tl[i + 1].t_s : now;
     if (b < t0) continue;
-    const state = packmlOf(tl[i].state);
+    const state = tl[i].state;
     seen.add(state);
     const r = el("rect", { x: (a - t0) * k, y: 6, width: Math.max(1.5, (b - a) * k), height: 34,
       fill: STATE_COLOURS[state] || "#d1d5db", class: "segment", "data-state": state }, svg);
-    el("title", {}, r).textContent = `${tl[i].state} from ${new Date(tl[i].t_s * 1000).toLocaleTimeString()}: ${tl[i].reason}`;
+    el("title", {}, r).textContent = `${tl[i].name} from ${new Date(tl[i].t_s * 1000).toLocaleTimeString()}: ${tl[i].reason}`;
   }
   const step = span > 120 ? 60 : span > 60 ? 30 : 10;
   for (let dt = 0; dt <= span + 0.01; dt += step) {
