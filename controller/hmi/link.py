@@ -127,7 +127,7 @@ class StatusPoller:
     def _run(self) -> None:
         next_t = time.monotonic()
         while not self._stop.is_set():
-            reply = self.link.call({"cmd": "status"}, timeout_s=2.0)
+            reply = self.link.call({"cmd": "status", "view": True}, timeout_s=2.0)
             reply["hmi_time_s"] = time.time()
             data = json.dumps(reply, separators=(",", ":"), default=str).encode()
             with self._cond:

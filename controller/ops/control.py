@@ -116,6 +116,8 @@ class Command:
         request_id: the client's ``id``, echoed in the reply.
         user: who gives the command (the optional ``"user"`` of any request, e.g. the
             HMI's logged-in user), recorded with it.
+        view: ``status`` with ``"view": true``: the reply holds the belt view the web
+            HMI draws (objects, classes, state timeline) too.
     """
 
     name: CommandName
@@ -126,6 +128,7 @@ class Command:
     axis: str | None = None
     mm: float | None = None
     user: str | None = None
+    view: bool = False
 
 
 USER_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.@-]{0,31}$")
@@ -186,8 +189,13 @@ def parse_request(line: bytes) -> Command:
         raise RequestError(f"unknown command {cmd[:40]!r} (one of {known})", rid) from None
     fields = _FIELDS[name]
     for key in data:
-        if key not in ("cmd", "id", "user") and key not in fields:
+        if key in ("cmd", "id", "user") or key in fields:
+            continue
+        if not (key == "view" and name is CommandName.STATUS):
             raise RequestError(f"unknown field {str(key)[:40]!r} for {name.value}", rid)
+    view = data.get("view", False)
+    if not isinstance(view, bool):
+        raise RequestError("status needs 'view' (bool)", rid)
     user = data.get("user")
     if user is not None and (not isinstance(user, str) or not USER_RE.match(user)):
         raise RequestError("user must be 1-32 letters, digits, '_', '.', '@' or '-'", rid)
@@ -219,7 +227,7 @@ def parse_request(line: bytes) -> Command:
         if axis not in ("x", "y", "z"):
             raise RequestError(f"unknown axis {axis[:10]!r} (one of x, y, z)", rid)
         return Command(name, axis=axis, mm=float(data["mm"]), request_id=rid, user=user)
-    return Command(name, request_id=rid, user=user)
+    return Command(name, request_id=rid, user=user, view=view)
 
 
 def encode_reply(reply: Mapping[str, Any]) -> bytes:
@@ -348,6 +356,8 @@ class CellHandler:
             snap = self.snapshots.latest()
             if not snap:
                 return error_reply("the cell has not published a status yet")
+            if not command.view:
+                snap = {k: v for k, v in snap.items() if k != "view"}
             return {"ok": True, **snap, "snapshot_age_s": self.snapshots.age_s()}
         reply = self._execute(command)
         if self.on_command is not None:

@@ -25,7 +25,15 @@ from controller.hmi.users import (
     set_password,
 )
 from controller.hmi.view import CellView
-from controller.ops.control import Command, ControlServer, RequestError, parse_request
+from controller.ops.control import (
+    CellHandler,
+    Command,
+    CommandQueue,
+    ControlServer,
+    RequestError,
+    parse_request,
+)
+from controller.ops.snapshot import SnapshotBox
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -94,6 +102,20 @@ def test_control_requests_carry_a_user() -> None:
     assert parse_request(b'{"cmd": "stop"}').user is None
     with pytest.raises(RequestError, match="user must be"):
         parse_request(b'{"cmd": "start", "user": "a b"}')
+
+
+def test_the_belt_view_only_when_asked() -> None:
+    box = SnapshotBox()
+    box.publish({"state": "WAIT", "view": {"objects": []}})
+    handler = CellHandler(CommandQueue(), box)
+    plain = handler(parse_request(b'{"cmd": "status"}'))
+    assert plain["state"] == "WAIT" and "view" not in plain  # cellctl status stays short
+    full = handler(parse_request(b'{"cmd": "status", "view": true}'))
+    assert full["view"] == {"objects": []}
+    with pytest.raises(RequestError, match="unknown field 'view' for start"):
+        parse_request(b'{"cmd": "start", "view": true}')
+    with pytest.raises(RequestError, match="'view'"):
+        parse_request(b'{"cmd": "status", "view": 1}')
 
 
 @dataclass
