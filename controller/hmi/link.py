@@ -18,6 +18,8 @@ from typing import Any
 
 POLL_S = 0.05
 """The status poll period (20 Hz: the page updates at 10 Hz or more)."""
+RETRY_S = 0.25
+"""The poll period while the daemon does not answer with a status."""
 REQUEST_TIMEOUT_S = 5.0
 RECIPE_TIMEOUT_S = 40.0
 
@@ -135,8 +137,9 @@ class StatusPoller:
                 self._latest = data
                 self._cond.notify_all()
             next_t += self.period_s
-            delay = next_t - time.monotonic()
-            if delay < 0:
-                next_t = time.monotonic()
-                delay = self.period_s if not reply.get("ok") else 0.0
-            self._stop.wait(delay)
+            now = time.monotonic()
+            if not reply.get("ok"):
+                next_t = now + RETRY_S  # no daemon, or no status yet: ask less often
+            elif next_t < now:
+                next_t = now  # late (a slow reply): the next at once, no catching up
+            self._stop.wait(next_t - now)
