@@ -60,6 +60,10 @@ MAX_STREAMS = 32
 COOKIE = "hmi_session"
 COMMANDS = ("start", "stop", "hold", "unhold", "reset", "clear", "abort", "mode", "recipe_load")
 LOGIN_FAIL_DELAY_S = 0.5
+LOGIN_FAILS = 5
+LOGIN_LOCK_S = 60.0
+"""More than LOGIN_FAILS wrong logins from one address within LOGIN_LOCK_S: that
+address may not try again until LOGIN_LOCK_S after the last one (429)."""
 EXIT_CONFIG = 2
 
 
@@ -81,11 +85,24 @@ class Hmi:
         self.users = users
         self.session_s = session_s
         self._sessions: dict[str, Session] = {}
+        self._fails: dict[str, list[float]] = {}
         self._lock = threading.Lock()
         self.streams = 0
 
-    def login(self, user: str, password: str) -> str | None:
+    def locked_out(self, address: str) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            recent = [t for t in self._fails.get(address, []) if now - t < LOGIN_LOCK_S]
+            if recent:
+                self._fails[address] = recent
+            else:
+                self._fails.pop(address, None)
+            return len(recent) >= LOGIN_FAILS
+
+    def login(self, user: str, password: str, address: str = "") -> str | None:
         if not check_login(self.users, user, password):
+            with self._lock:
+                self._fails.setdefault(address, []).append(time.monotonic())
             return None
         token = secrets.token_urlsafe(32)
         with self._lock:
@@ -321,7 +338,14 @@ class Handler(http.server.BaseHTTPRequestHandler):
         if not isinstance(user, str) or not isinstance(password, str):
             self._json(HTTPStatus.BAD_REQUEST, {"ok": False, "error": "user and password needed"})
             return
-        token = self.hmi.login(user, password)
+        address = self.client_address[0]
+        if self.hmi.locked_out(address):
+            self._json(
+                HTTPStatus.TOO_MANY_REQUESTS,
+                {"ok": False, "error": f"too many wrong logins; wait {LOGIN_LOCK_S:g} s"},
+            )
+            return
+        token = self.hmi.login(user, password, address)
         if token is None:
             log.warning("hmi login refused for %r (%s)", user[:32], self.address_string())
             time.sleep(LOGIN_FAIL_DELAY_S)

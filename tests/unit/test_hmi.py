@@ -273,3 +273,12 @@ def test_writes_need_a_login_and_this_origin(served: Served) -> None:
         "POST", "/api/command", {"cmd": "stop"}, {**origin, "Cookie": cookie}
     )
     assert status == 401
+
+
+def test_wrong_logins_lock_the_address_out(served: Served) -> None:
+    origin = {"Origin": f"http://127.0.0.1:{served.port}"}
+    for _ in range(5):
+        status, _, _ = served.call("POST", "/api/login", {"user": "alice", "password": "x"}, origin)
+        assert status == 401
+    status, data, _ = served.call("POST", "/api/login", {"user": "alice", "password": "pw"}, origin)
+    assert status == 429 and "too many wrong logins" in data["error"]
