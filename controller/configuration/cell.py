@@ -376,7 +376,7 @@ class HmiConfig:
             doc="who may command the cell from the page (controller hmi passwd); empty: nobody",
         ),
     )
-    session_s: float = field(
+    login_s: float = field(
         default=8 * 3600.0, metadata=rule(ge=60, le=7 * 24 * 3600, doc="a login lasts this long")
     )
 

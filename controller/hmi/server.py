@@ -10,12 +10,12 @@ does. The scan process never sees it.
 ``GET /api/layout``         the machine as the page draws it, the recipes, who is logged in
 ``GET /api/status``         the latest status (as ``cellctl status --json``)
 ``GET /api/events``         Server-Sent Events: every new status (20 Hz)
-``POST /api/login``         ``{"user", "password"}`` -> a session cookie
+``POST /api/login``         ``{"user", "password"}`` -> a login cookie
 ``POST /api/logout``
 ``POST /api/command``       ``{"cmd": "start" | ... , "mode"?, "name"?}``; needs a login
 ==========================  ============================================================
 
-Reads need no login; every write does (401 without a session, 403 from another
+Reads need no login; every write does (401 without a login, 403 from another
 origin). A command goes to the daemon with ``"user"``, which records it with the
 user's name. Passwords are checked against the users file (scrypt,
 :mod:`controller.hmi.users`).
@@ -57,7 +57,7 @@ FILES = {
 MAX_BODY = 4096
 MAX_STREAMS = 32
 """Live pages served at once; more get 503 (each is one thread of this process)."""
-COOKIE = "hmi_session"
+COOKIE = "hmi_login"
 COMMANDS = ("start", "stop", "hold", "unhold", "reset", "clear", "abort", "mode", "recipe_load")
 LOGIN_FAIL_DELAY_S = 0.5
 LOGIN_FAILS = 5
@@ -68,7 +68,7 @@ EXIT_CONFIG = 2
 
 
 @dataclass
-class Session:
+class Login:
     user: str
     expires_s: float
 
@@ -77,14 +77,14 @@ class Hmi:
     """The state the request handlers share."""
 
     def __init__(
-        self, cell: CellConfig, link: ControlLink, users: dict[str, Credential], session_s: float
+        self, cell: CellConfig, link: ControlLink, users: dict[str, Credential], login_s: float
     ) -> None:
         self.cell = cell
         self.link = link
         self.poller = StatusPoller(link)
         self.users = users
-        self.session_s = session_s
-        self._sessions: dict[str, Session] = {}
+        self.login_s = login_s
+        self._logins: dict[str, Login] = {}
         self._fails: dict[str, list[float]] = {}
         self._lock = threading.Lock()
         self.streams = 0
@@ -107,22 +107,22 @@ class Hmi:
         token = secrets.token_urlsafe(32)
         with self._lock:
             now = time.monotonic()
-            for t in [t for t, s in self._sessions.items() if s.expires_s < now]:
-                del self._sessions[t]
-            self._sessions[token] = Session(user, now + self.session_s)
+            for t in [t for t, s in self._logins.items() if s.expires_s < now]:
+                del self._logins[t]
+            self._logins[token] = Login(user, now + self.login_s)
         return token
 
     def logout(self, token: str | None) -> None:
         with self._lock:
-            self._sessions.pop(token or "", None)
+            self._logins.pop(token or "", None)
 
     def user_of(self, token: str | None) -> str | None:
         if not token:
             return None
         with self._lock:
-            s = self._sessions.get(token)
+            s = self._logins.get(token)
             if s is None or s.expires_s < time.monotonic():
-                self._sessions.pop(token, None)
+                self._logins.pop(token, None)
                 return None
             return s.user
 
@@ -356,7 +356,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
             HTTPStatus.OK,
             {"ok": True, "user": user},
             {
-                "Set-Cookie": f"{COOKIE}={token}; Path=/; Max-Age={int(self.hmi.session_s)};"
+                "Set-Cookie": f"{COOKIE}={token}; Path=/; Max-Age={int(self.hmi.login_s)};"
                 " HttpOnly; SameSite=Strict"
             },
         )
@@ -449,7 +449,7 @@ def run(args: argparse.Namespace) -> int:
         print("controller hmi: no port (hmi.port is 0 in the cell file)", file=sys.stderr)
         return EXIT_CONFIG
     link = ControlLink(args.socket or cell.ops.socket_path)
-    hmi = Hmi(cell, link, users, cell.hmi.session_s)
+    hmi = Hmi(cell, link, users, cell.hmi.login_s)
     try:
         server = make_server(hmi, address, port)
     except OSError as exc:
