@@ -25,7 +25,8 @@ def main() -> int:
             op.until("page served", lambda: open_page(op), 30.0)
             op.until("live", lambda: op.text("link") == "live", 15.0)
             handles.append(d.current_window_handle)
-        counts = "return [window.hmi.received || 0, window.hmi.updates]"
+        # each window's counts with its own clock: reading five windows takes a while
+        counts = "return [window.hmi.received || 0, window.hmi.updates, performance.now()]"
         start = []
         for h in handles:
             d.switch_to.window(h)
@@ -35,11 +36,12 @@ def main() -> int:
         time.sleep(seconds)
         dt = time.monotonic() - t0
         rates = []
-        for h, (r0, u0) in zip(handles, start, strict=True):
+        for h, (r0, u0, ms0) in zip(handles, start, strict=True):
             d.switch_to.window(h)
-            r1, u1 = d.execute_script(counts)
+            r1, u1, ms1 = d.execute_script(counts)
+            span = (ms1 - ms0) / 1000.0
             rates.append(
-                {"received_hz": round((r1 - r0) / dt, 1), "redraw_hz": round((u1 - u0) / dt, 1)}
+                {"received_hz": round((r1 - r0) / span, 1), "redraw_hz": round((u1 - u0) / span, 1)}
             )
         print(json.dumps({"pages": rates, "seconds": round(dt, 2)}), flush=True)
     finally:
