@@ -397,6 +397,27 @@ class OpsConfig:
 
 
 @dataclass(frozen=True)
+class HmiConfig:
+    """The operator's web page (``controller.hmi``), served by a child process of the
+    operations process; off while ``port`` is 0."""
+
+    port: int = field(default=0, metadata=rule(ge=0, le=65535, doc="HTTP port; 0: no HMI"))
+    address: str = field(
+        default="127.0.0.1", metadata=rule(check=_ip_address, doc="the address it listens on")
+    )
+    users_file: str = field(
+        default="",
+        metadata=rule(
+            check=path_text(),
+            doc="who may command the cell from the page (controller hmi passwd); empty: nobody",
+        ),
+    )
+    login_s: float = field(
+        default=8 * 3600.0, metadata=rule(ge=60, le=7 * 24 * 3600, doc="a login lasts this long")
+    )
+
+
+@dataclass(frozen=True)
 class CellConfig:
     """The whole machine description (``config/cell.yaml``)."""
 
@@ -414,6 +435,7 @@ class CellConfig:
     modes: ModesConfig = field(default_factory=ModesConfig)
     ops: OpsConfig = field(default_factory=OpsConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
+    hmi: HmiConfig = field(default_factory=HmiConfig)
     base_dir: str = field(
         default=".", metadata=rule(doc="directory relative paths resolve to", internal=True)
     )

@@ -11,7 +11,8 @@ no TCP port) and sends one JSON object per line; each gets one JSON reply line::
     {"cmd": "ack", "alarm": "1002"}           (a number, a code, or "all")
     anything wrong                            -> {"ok": false, "error": "..."}
 
-A request may carry an ``"id"`` (string or integer) that the reply echoes. A
+A request may carry an ``"id"`` (string or integer) that the reply echoes, and a
+``"user"`` (who gives the command; the daemon records it with the command). A
 request line longer than ``max_request_bytes`` (4 KiB) gets an error reply and the
 connection is closed; so does a line not finished ``request_deadline_s`` (2 s) after
 its first byte (an absolute deadline: trickling bytes does not extend it), a client
@@ -121,6 +122,10 @@ class Command:
         axis, mm: the axis and its target (axis coordinates, mm) for ``jog``.
         alarm: the alarm's number or code for ``ack``, or ``all``.
         request_id: the client's ``id``, echoed in the reply.
+        user: who gives the command (the optional ``"user"`` of any request, e.g. the
+            HMI's logged-in user), recorded with it.
+        view: ``status`` with ``"view": true``: the reply holds the belt view the web
+            HMI draws (objects, classes, state timeline) too.
     """
 
     name: CommandName
@@ -131,6 +136,11 @@ class Command:
     axis: str | None = None
     mm: float | None = None
     alarm: str | None = None
+    user: str | None = None
+    view: bool = False
+
+
+USER_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.@-]{0,31}$")
 
 
 class RequestError(ValueError):
@@ -188,8 +198,16 @@ def parse_request(line: bytes) -> Command:
         raise RequestError(f"unknown command {cmd[:40]!r} (one of {known})", rid) from None
     fields = _FIELDS[name]
     for key in data:
-        if key not in ("cmd", "id") and key not in fields:
+        if key in ("cmd", "id", "user") or key in fields:
+            continue
+        if not (key == "view" and name is CommandName.STATUS):
             raise RequestError(f"unknown field {str(key)[:40]!r} for {name.value}", rid)
+    view = data.get("view", False)
+    if not isinstance(view, bool):
+        raise RequestError("status needs 'view' (bool)", rid)
+    user = data.get("user")
+    if user is not None and (not isinstance(user, str) or not USER_RE.match(user)):
+        raise RequestError("user must be 1-32 letters, digits, '_', '.', '@' or '-'", rid)
     for key, tp in fields.items():
         value = data.get(key)
         kinds: tuple[type, ...] = (int, float) if tp is float else (tp,)
@@ -203,27 +221,27 @@ def parse_request(line: bytes) -> Command:
             raise RequestError(
                 "recipe name must be 1-64 letters, digits, '_', '.' or '-' (no path)", rid
             )
-        return Command(name, recipe=recipe, request_id=rid)
+        return Command(name, recipe=recipe, request_id=rid, user=user)
     if name is CommandName.BUNDLES:
-        return Command(name, on=bool(data["on"]), request_id=rid)
+        return Command(name, on=bool(data["on"]), request_id=rid, user=user)
     if name is CommandName.ACK:
         alarm = str(data["alarm"]).lower()
         if not ALARM_NAME_RE.match(alarm):
             raise RequestError("ack needs an alarm number, code or 'all'", rid)
-        return Command(name, alarm=alarm, request_id=rid)
+        return Command(name, alarm=alarm, request_id=rid, user=user)
     if name is CommandName.MODE:
         mode = str(data["mode"]).lower()
         if mode not in UNIT_MODES:
             raise RequestError(
                 f"unknown unit mode {mode[:20]!r} (one of {', '.join(UNIT_MODES)})", rid
             )
-        return Command(name, mode=mode, request_id=rid)
+        return Command(name, mode=mode, request_id=rid, user=user)
     if name is CommandName.JOG:
         axis = str(data["axis"])
         if axis not in ("x", "y", "z"):
             raise RequestError(f"unknown axis {axis[:10]!r} (one of x, y, z)", rid)
-        return Command(name, axis=axis, mm=float(data["mm"]), request_id=rid)
-    return Command(name, request_id=rid)
+        return Command(name, axis=axis, mm=float(data["mm"]), request_id=rid, user=user)
+    return Command(name, request_id=rid, user=user, view=view)
 
 
 def encode_reply(reply: Mapping[str, Any]) -> bytes:
@@ -335,17 +353,25 @@ class CellHandler:
     """
 
     def __init__(
-        self, commands: CommandQueue, snapshots: SnapshotBox, timeout_s: float = 1.0
+        self,
+        commands: CommandQueue,
+        snapshots: SnapshotBox,
+        timeout_s: float = 1.0,
+        on_command: Callable[[Command, Mapping[str, Any]], None] | None = None,
     ) -> None:
         self.commands = commands
         self.snapshots = snapshots
         self.timeout_s = timeout_s
+        self.on_command = on_command
+        """Called with every command but ``status`` and its reply (to record it)."""
 
     def __call__(self, command: Command) -> Mapping[str, Any]:
         if command.name is CommandName.STATUS:
             snap = self.snapshots.latest()
             if not snap:
                 return error_reply("the cell has not published a status yet")
+            if not command.view:
+                snap = {k: v for k, v in snap.items() if k != "view"}
             return {"ok": True, **snap, "snapshot_age_s": self.snapshots.age_s()}
         if command.name is CommandName.ALARMS:
             snap = self.snapshots.latest()
@@ -358,6 +384,12 @@ class CellHandler:
                 "active": alarms.get("active", 0),
                 "unacknowledged": alarms.get("unacknowledged", 0),
             }
+        reply = self._execute(command)
+        if self.on_command is not None:
+            self.on_command(command, reply)
+        return reply
+
+    def _execute(self, command: Command) -> Mapping[str, Any]:
         pending = self.commands.submit(command)
         if pending is None:
             return error_reply("the cell is busy (command queue full); not executed")

@@ -44,6 +44,7 @@ import threading
 import time
 import types
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from multiprocessing.process import BaseProcess
 from pathlib import Path
@@ -57,6 +58,9 @@ from controller.configuration.cell import BusInterface, CellConfig, load_cell, w
 from controller.configuration.recipe import Recipe, check_against_cell, load_recipe
 from controller.configuration.schema import ConfigError
 from controller.goals import ObjectInspection
+from controller.hmi.child import HmiChild, HmiStartupError
+from controller.hmi.child import preflight as hmi_preflight
+from controller.hmi.view import CellView
 from controller.ipc import RING_SLOTS
 from controller.ipc import records as rec
 from controller.ipc.arena import SurfaceWriter
@@ -67,6 +71,7 @@ from controller.ops.alarms import AckError, Alarm, AlarmAction, AlarmManager, Se
 from controller.ops.camera_link import FileCameraLink
 from controller.ops.control import (
     CellHandler,
+    Command,
     CommandName,
     CommandQueue,
     ControlServer,
@@ -387,6 +392,10 @@ def preflight(cell: CellConfig, args: argparse.Namespace) -> None:
             ) from None
         finally:
             probe.close()
+    try:
+        hmi_preflight(cell)
+    except HmiStartupError as exc:
+        raise StartupRefusedError(str(exc)) from None
 
 
 def _no_handler(command: Any) -> dict[str, Any]:
@@ -464,7 +473,7 @@ class Daemon:
         self.commands = CommandQueue()
         self.snapshots = SnapshotBox()
         socket_path = args.socket or cell.ops.socket_path
-        self.handler = CellHandler(self.commands, self.snapshots)
+        self.handler = CellHandler(self.commands, self.snapshots, on_command=self._record_command)
         self.control = ControlServer(
             socket_path,
             cell.ops.socket_group,
@@ -478,6 +487,8 @@ class Daemon:
         self.alarms = AlarmManager(self.writer.put, on_change=_log_alarm)
         self.status_line = StatusLine(self.notifier)
         self.metrics: MetricsServer | None = None
+        self.view = CellView()
+        self.hmi = HmiChild.for_cell(cell, args.cell, socket_path)
         self.bundles = False
         self.started_mono = time.monotonic()
         self.status: rec.StatusRecord | None = None
@@ -617,6 +628,7 @@ class Daemon:
                 log_event(log, level, ev.kind, text=ev.text, object=ev.object_id)
         if ev.kind == "recipe_changed":
             pass
+        self.view.feed(ev)
         self.bridge.feed((ev,))
         self.alarms.on_event(ev.kind, str(dict(ev.data).get("code", "")), ev.text, ev.t_s)
 
@@ -731,7 +743,14 @@ class Daemon:
         )
         pending.reply({"ok": True, "recipe": name, "applies": "from the next object"})
 
+    def _record_command(self, command: Command, reply: Mapping[str, Any]) -> None:
+        """Every control-socket command, with its user and its outcome (socket thread)."""
+        outcome = "accepted" if reply.get("ok") else f"refused: {reply.get('error', '')}"
+        text = f"{command.name.value} by {command.user or 'an unnamed client'}: {outcome}"
+        self.writer.put(EventRecord(time.time(), "command", text[:400]))
+
     def _send_inspection(self, insp: ObjectInspection) -> None:
+        self.view.inspection(insp)
         surface = None
         if insp.surface_mm is not None and len(insp.surface_mm):
             surface = self.blocks.surface.put(insp.surface_mm)
@@ -817,6 +836,9 @@ class Daemon:
             "alarms": self.alarms.snapshot(),
             "bundles": self.bundles,
             "vision_service": self.service.stats() if self.service is not None else None,
+            "view": self.view.snapshot(
+                st.belt_s_mm, st.substate, (st.active_object, st.active_defect)
+            ),
             "scan_pid": self.scan.pid if self.scan is not None else None,
             "uptime_s": time.monotonic() - self.started_mono,
         }
@@ -829,6 +851,8 @@ class Daemon:
         if self.service is not None:
             self.service.start()  # the workers inherit this process's CPUs
         self.control.start()
+        if self.hmi is not None:
+            self.hmi.start()
         if self.cell.ops.metrics_port:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
         if self.cell.ops.opcua_port:
@@ -841,6 +865,8 @@ class Daemon:
             if deadline is not None and time.monotonic() >= deadline:
                 break
             self.step()
+            if self.hmi is not None and (code := self.hmi.tick()) is not None:
+                log_event(log, logging.WARNING, "hmi_restarted", code=code)
             if not self.scan.is_alive():
                 return self._scan_died()
             self.stop_event.wait(OPS_PERIOD_S)
@@ -942,6 +968,8 @@ class Daemon:
         if self.service is not None:
             self.service.close()
         self.control.stop(0.5)
+        if self.hmi is not None:
+            self.hmi.stop()
         if self.metrics is not None:
             self.metrics.stop()
         if self.opcua is not None:
