@@ -222,6 +222,7 @@ def ops_side(tmp_path: Path, notify_path: str) -> Any:
     d.vision = "none"
     d.link = None
     d.service = None
+    d.view = daemon_mod.CellView()
     d.commands = CommandQueue()
     d.blocks = SimpleNamespace(commands=SimpleNamespace(dropped=0))
     d.bundles = False
