@@ -38,8 +38,6 @@ COMMANDS: tuple[Command, ...] = (
         "add a user of the web HMI, or change a password",
     ),
     (("hmi", "serve"), "controller.hmi.server", "serve the web HMI (controller run starts it)"),
-    (("native", "build"), "controller.native_cli", "compile the cycle's modules (mypyc)"),
-    (("native", "status"), "controller.native_cli", "whether the compiled modules are in use"),
 )
 
 

@@ -19,6 +19,8 @@ HARNESS_COMMANDS: tuple[Command, ...] = (
     (("simulate",), "harness.simulate", "a whole production run in lockstep with sim_hw"),
     (("report",), "harness.report", "redraw a run's plots and report page from its folder"),
     (("vision", "train"), "harness.train_cli", "train the defect classifiers"),
+    (("native", "build"), "harness.native_build", "compile the cycle's modules (mypyc)"),
+    (("native", "status"), "harness.native_build", "whether the compiled modules are in use"),
     (
         ("bench", "ipc"),
         "harness.bench.ipc",

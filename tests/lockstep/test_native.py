@@ -14,6 +14,7 @@ import pytest
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from drivers import native
+from harness import native_build
 from harness.simulate import LockstepRun
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -22,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def _fake_build(tmp: Path) -> tuple[Path, Path]:
     """A source tree of three packages and a 'build' of it whose manifest matches."""
     root = tmp / "src"
-    for pkg in native.PACKAGES:
+    for pkg in native_build.PACKAGES:
         (root / pkg).mkdir(parents=True)
         (root / pkg / "__init__.py").write_text("")
     (root / "drivers" / "fast.py").write_text("from drivers import helper\n\nX = helper.Y\n")
@@ -36,9 +37,9 @@ def _fake_build(tmp: Path) -> tuple[Path, Path]:
     (build / "drivers" / f"fast{suffix}").write_bytes(b"")
     manifest = {
         "format": native.FORMAT,
-        "interpreter": native._interpreter(),
+        "interpreter": native.interpreter(),
         "modules": ["drivers/fast.py"],
-        "sources": native.source_hashes(["drivers/fast.py"], root),
+        "sources": native_build.source_hashes(["drivers/fast.py"], root),
     }
     (build / native.MANIFEST).write_text(json.dumps(manifest))
     return root, build
@@ -49,7 +50,7 @@ def test_a_build_is_used_only_while_the_sources_it_depends_on_are_unchanged(
 ) -> None:
     root, build = _fake_build(tmp_path)
     # the compiled module, what it imports, and the packages on the way
-    assert native.source_files(["drivers/fast.py"], root) == [
+    assert native_build.source_files(["drivers/fast.py"], root) == [
         "drivers/__init__.py",
         "drivers/fast.py",
         "drivers/helper.py",
@@ -149,7 +150,8 @@ def test_bench_lockstep_alternates_compiled_and_sources_and_compares_traces() ->
 
 
 def test_native_build_takes_jobs_only_as_build_and_status_prints_why() -> None:
-    from controller.cli import COMMANDS, _build_parser
+    from controller.cli import _build_parser
+    from harness.cli import COMMANDS
 
     parser, _ = _build_parser(["native", "build"], COMMANDS)
     assert parser.parse_args(["native", "build", "--jobs", "3"]).jobs == 3
@@ -157,7 +159,7 @@ def test_native_build_takes_jobs_only_as_build_and_status_prints_why() -> None:
     with pytest.raises(SystemExit):
         parser.parse_args(["native", "status", "--jobs", "3"])
     proc = subprocess.run(
-        [sys.executable, "-m", "controller.cli", "native", "status", "--json"],
+        [sys.executable, "-m", "harness.cli", "native", "status", "--json"],
         capture_output=True,
         text=True,
         timeout=120,
