@@ -16,9 +16,10 @@ import time
 from collections import OrderedDict, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 from controller.goals import ObjectInspection
+from controller.ipc.records import EventLike
 
 TIMELINE_S = 600.0
 """How far back the state timeline reaches (s)."""
@@ -28,23 +29,6 @@ MAX_OBJECTS = 64
 KEEP_AFTER_LEFT_MM = 400.0
 """An object that left the window stays on the view this far of belt travel."""
 OUTCOMES = ("treated", "missed", "ignored")
-
-
-class EventLike(Protocol):
-    @property
-    def kind(self) -> str: ...
-    @property
-    def t_s(self) -> float: ...
-    @property
-    def s_mm(self) -> float: ...
-    @property
-    def object_id(self) -> int: ...
-    @property
-    def defect_id(self) -> int: ...
-    @property
-    def text(self) -> str: ...
-    @property
-    def data(self) -> tuple[tuple[str, Any], ...]: ...
 
 
 @dataclass
