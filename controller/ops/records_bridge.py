@@ -81,7 +81,8 @@ class RecordsBridge:
         self._put = put
         self.tag = tag
         """Named in every record (``oracle``: the goals came from the ground truth): a
-        flag of every object row, a ``(tag)`` prefix of every defect's and event's text."""
+        flag of every object row, a ``(tag)`` prefix of every defect's detail and of
+        every event's text."""
         self._wall = wall
         self._triggered_at: dict[int, float] = {}
         self._uninspected: dict[int, str] = {}
@@ -110,7 +111,8 @@ class RecordsBridge:
             return dataclasses.replace(rec, flags=(*rec.flags, self.tag))
         mark = f"({self.tag})"
         if isinstance(rec, DefectRecord):
-            return dataclasses.replace(rec, reason=f"{mark} {rec.reason}".rstrip())
+            # The reason stays a code (GROUP BY reason); the text for a person says it.
+            return dataclasses.replace(rec, detail=f"{mark} {rec.detail}".rstrip())
         if isinstance(rec, EventRecord):
             return dataclasses.replace(rec, text=f"{mark} {rec.text}".rstrip())
         if isinstance(rec, RecipeChangeRecord):

@@ -168,13 +168,14 @@ def all_through(d: Daemon, objects: int, timeout_s: float) -> dict[str, Any]:
     return st
 
 
-def object_rows(db: Path) -> list[tuple[int, str, str, str]]:
+def object_rows(db: Path) -> list[tuple[int, str, str, str, str]]:
+    """(object, status, reason code, flags, the reason's text) of every object row."""
     assert integrity_check(db) == "ok"
     con = sqlite3.connect(db)
     try:
         return [
-            (int(r[0]), str(r[1]), str(r[2] or ""), str(r[3] or ""))
-            for r in con.execute("SELECT object_id, status, reason, flags FROM objects")
+            (int(r[0]), str(r[1]), str(r[2] or ""), str(r[3] or ""), str(r[4] or ""))
+            for r in con.execute("SELECT object_id, status, reason, flags, detail FROM objects")
         ]
     finally:
         con.close()
@@ -245,7 +246,9 @@ def test_a_hung_and_a_killed_worker_are_restarted_and_their_objects_recorded(
     assert killed not in v["worker_pids"], v
     all_through(d, objects, 150.0)
     rows = object_rows(d.db)
-    reasons = [r[2] for r in rows if r[1] == "uninspected"]
+    # The reason is a code; what the vision said is its text.
+    assert {r[2] for r in rows if r[1] == "uninspected"} <= {"vision"}, rows
+    reasons = [r[4] for r in rows if r[1] == "uninspected"]
     assert any("vision deadline passed" in r and "capture, in worker" in r for r in reasons), rows
     assert any("vision worker crashed" in r for r in reasons), rows
     # The recipe diverts uninspected objects.

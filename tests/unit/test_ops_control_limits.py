@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import socket
 import time
@@ -75,6 +76,9 @@ def test_a_trickling_client_is_closed_at_the_request_deadline(sock_path: Path) -
             try:
                 s.sendall(b" ")  # one byte at a time: never idle, never finished
             except OSError:
+                # Closed by the server: what it said before is still to be read.
+                with contextlib.suppress(OSError):
+                    buf += s.recv(4096)
                 break
             try:
                 chunk = s.recv(4096)

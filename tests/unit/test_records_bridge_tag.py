@@ -27,7 +27,10 @@ def test_every_record_of_the_oracle_says_so() -> None:
     rows = feed("oracle")
     objects = [r for r in rows if isinstance(r, ObjectRecord)]
     assert len(objects) == 2 and all("oracle" in r.flags for r in objects)
-    assert all(r.reason.startswith("(oracle)") for r in rows if isinstance(r, DefectRecord))
+    defects = [r for r in rows if isinstance(r, DefectRecord)]
+    assert defects and all(r.detail.startswith("(oracle)") for r in defects)
+    # The reason stays a code: the treated defect has none.
+    assert all(r.reason == "" for r in defects)
     assert [r.text for r in rows if isinstance(r, RowEvent)] == ["(oracle) estop"]
 
 
