@@ -277,4 +277,6 @@ def test_a_camera_that_stops_sending_stops_the_cell(hil: HilNamespace, tmp_path:
     # The camera answers again: it is reopened.
     assert send_command(sim_sock, "camera cam2 unmute")["ok"]
     d.wait_event("camera_restored", 15.0)
-    assert vision(d)["cameras"]["cam2"]["up"] is True
+    # The status is a snapshot published a moment after the log line.
+    v = wait_vision(d, lambda v: v.get("cameras", {}).get("cam2", {}).get("up") is True, 5.0)
+    assert v["cameras"]["cam2"]["up"] is True, v
