@@ -1,7 +1,8 @@
-# The potato cell: one belt, two stereo camera modules, a 3-axis gantry tool.
+# The potato cell: one belt, two stereo camera modules, four 3-axis gantry tool stations
+# along the belt (the paper's one-gantry layout is config/cell-one-gantry.yaml).
 # Machine frame M (mm): X downstream along the belt, Y across, Z up, origin on the
 # belt surface under the light barrier. Axis positions convert by machine = axis + offset_mm.
-name: potato-cell-sim
+name: potato-cell-stations
 
 bus:
   # socketcan on can0/vcan0 on a real controller; udp_multicast across processes inside a
@@ -11,8 +12,10 @@ bus:
   bitrate: 1000000
 
 cycle:
-  period_us: 2000
-  housekeeping_period_us: 100000
+  # 12 axes, the belt, its encoder and the I/O module on one bus: at 6 ms the worst-case
+  # load is 53 % (`controller bench bus`; at 2 ms it would be 150 %).
+  period_us: 6000
+  housekeeping_period_us: 120000
   watchdog_sensitivity: 5
   realtime:
     fifo_priority: 80
@@ -33,6 +36,15 @@ nodes:
   - {name: axis_x, node_id: 1, role: axis, eds: config/eds/sim_axis.eds}
   - {name: axis_y, node_id: 2, role: axis, eds: config/eds/sim_axis.eds}
   - {name: axis_z, node_id: 3, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_x2, node_id: 4, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_y2, node_id: 5, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_z2, node_id: 6, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_x3, node_id: 7, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_y3, node_id: 8, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_z3, node_id: 9, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_x4, node_id: 20, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_y4, node_id: 21, role: axis, eds: config/eds/sim_axis.eds}
+  - {name: axis_z4, node_id: 22, role: axis, eds: config/eds/sim_axis.eds}
   - {name: belt_drive, node_id: 10, role: belt_drive, eds: config/eds/sim_belt_drive.eds}
   - {name: belt_encoder, node_id: 11, role: encoder, eds: config/eds/sim_encoder.eds}
   - {name: io, node_id: 12, role: io, eds: config/eds/sim_io.eds}
@@ -42,14 +54,14 @@ axes:
     node: axis_x
     counts_per_mm: 1000
     min_mm: 0.0
-    max_mm: 700.0
-    offset_mm: 400.0        # axis x = 0 at M x = 400 (just upstream of the working window)
+    max_mm: 680.0
+    offset_mm: 410.0
     max_velocity_mm_s: 1500
     max_acceleration_mm_s2: 20000
     max_jerk_mm_s3: 1000000
     quick_stop_deceleration_mm_s2: 30000
     following_error_window_mm: 5.0
-    park_mm: 60.0
+    park_mm: 50.0
   y:
     node: axis_y
     counts_per_mm: 1000
@@ -64,6 +76,114 @@ axes:
     park_mm: 150.0
   z:
     node: axis_z
+    counts_per_mm: 1000
+    min_mm: 2.0
+    max_mm: 200.0
+    offset_mm: 0.0
+    max_velocity_mm_s: 1000
+    max_acceleration_mm_s2: 15000
+    max_jerk_mm_s3: 800000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 120.0
+  x2:
+    node: axis_x2
+    counts_per_mm: 1000
+    min_mm: 0.0
+    max_mm: 680.0
+    offset_mm: 1110.0
+    max_velocity_mm_s: 1500
+    max_acceleration_mm_s2: 20000
+    max_jerk_mm_s3: 1000000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 50.0
+  y2:
+    node: axis_y2
+    counts_per_mm: 1000
+    min_mm: 0.0
+    max_mm: 300.0
+    offset_mm: -150.0
+    max_velocity_mm_s: 1500
+    max_acceleration_mm_s2: 20000
+    max_jerk_mm_s3: 1000000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 150.0
+  z2:
+    node: axis_z2
+    counts_per_mm: 1000
+    min_mm: 2.0
+    max_mm: 200.0
+    offset_mm: 0.0
+    max_velocity_mm_s: 1000
+    max_acceleration_mm_s2: 15000
+    max_jerk_mm_s3: 800000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 120.0
+  x3:
+    node: axis_x3
+    counts_per_mm: 1000
+    min_mm: 0.0
+    max_mm: 680.0
+    offset_mm: 1810.0
+    max_velocity_mm_s: 1500
+    max_acceleration_mm_s2: 20000
+    max_jerk_mm_s3: 1000000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 50.0
+  y3:
+    node: axis_y3
+    counts_per_mm: 1000
+    min_mm: 0.0
+    max_mm: 300.0
+    offset_mm: -150.0
+    max_velocity_mm_s: 1500
+    max_acceleration_mm_s2: 20000
+    max_jerk_mm_s3: 1000000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 150.0
+  z3:
+    node: axis_z3
+    counts_per_mm: 1000
+    min_mm: 2.0
+    max_mm: 200.0
+    offset_mm: 0.0
+    max_velocity_mm_s: 1000
+    max_acceleration_mm_s2: 15000
+    max_jerk_mm_s3: 800000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 120.0
+  x4:
+    node: axis_x4
+    counts_per_mm: 1000
+    min_mm: 0.0
+    max_mm: 680.0
+    offset_mm: 2510.0
+    max_velocity_mm_s: 1500
+    max_acceleration_mm_s2: 20000
+    max_jerk_mm_s3: 1000000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 50.0
+  y4:
+    node: axis_y4
+    counts_per_mm: 1000
+    min_mm: 0.0
+    max_mm: 300.0
+    offset_mm: -150.0
+    max_velocity_mm_s: 1500
+    max_acceleration_mm_s2: 20000
+    max_jerk_mm_s3: 1000000
+    quick_stop_deceleration_mm_s2: 30000
+    following_error_window_mm: 5.0
+    park_mm: 150.0
+  z4:
+    node: axis_z4
     counts_per_mm: 1000
     min_mm: 2.0
     max_mm: 200.0
@@ -90,14 +210,44 @@ layout:
   light_barrier_height_mm: 10.0
   camera_x_mm: 50.0
   window_start_x_mm: 450.0
-  window_end_x_mm: 1050.0
+  window_end_x_mm: 3150.0
   belt_width_mm: 300.0
-  diverter_x_mm: 1150.0         # the reject gate (recipes choose what it diverts: sorting.divert)
+  diverter_x_mm: 3260.0         # the reject gate, downstream of the last station (sorting.divert)
 
 tool:
   radius_mm: 3.0
   safety_margin_mm: 2.0
   clearance_z_mm: 110.0
+
+# Tool stations, upstream first: each a gantry on its own axes (keys of axes) with its
+# working window in M and the I/O outputs of its water jet and spindle. Windows never
+# overlap; each X travel reaches 40 mm beyond its window into the 100 mm gap to the
+# next, never into another station's window or travel.
+stations:
+  - name: station_1
+    axes: {x: x, y: y, z: z}
+    window_start_x_mm: 450.0
+    window_end_x_mm: 1050.0
+    water_jet: 3
+    spindle: 4
+  - name: station_2
+    axes: {x: x2, y: y2, z: z2}
+    window_start_x_mm: 1150.0
+    window_end_x_mm: 1750.0
+    water_jet: 7
+    spindle: 8
+  - name: station_3
+    axes: {x: x3, y: y3, z: z3}
+    window_start_x_mm: 1850.0
+    window_end_x_mm: 2450.0
+    water_jet: 9
+    spindle: 10
+  - name: station_4
+    axes: {x: x4, y: y4, z: z4}
+    window_start_x_mm: 2550.0
+    window_end_x_mm: 3150.0
+    water_jet: 11
+    spindle: 12
 
 io:
   node: io
@@ -105,11 +255,13 @@ io:
   # led: the camera modules' LEDs; raking_led: the raking LED bar upstream of them (on for
   # the LED exposure, off for the relief exposure).
   outputs:
-    {camera_trigger: 0, laser: 1, led: 2, water_jet: 3, spindle: 4, diverter: 5, raking_led: 6}
+    {camera_trigger: 0, laser: 1, led: 2, diverter: 5, raking_led: 6}   # heads: stations
 
 cameras:
   calibration_file: config/calibration/sim_rig.yaml
   trigger_delay_us: 200
+  # Per stereo module of the calibration: colour (BGR8) or mono (Mono8); default colour.
+  module_kinds: [colour, colour]
 
 vision:
   allow_models_outside: false   # recipes' model files must lie in config/models

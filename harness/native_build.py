@@ -38,6 +38,7 @@ MODULES: Final = (
     "controller/cell/selection.py",
     "controller/cell/sequencer.py",
     "controller/cell/sorting.py",
+    "controller/cell/station.py",
     "controller/cell/statemachine.py",
     "controller/cell/tracking.py",
     "controller/cell/treating.py",

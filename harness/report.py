@@ -977,6 +977,15 @@ def _numbers(run: Run) -> list[tuple[str, str]]:
                                f" {d.get('missed_reasons')}, {d.get('ignored')} ignored,"
                                f" {d.get('false_treatments')} false treatments"),
             ("removed of feasible", f"{d.get('removed_of_feasible_pct')} %"),
+            ("removed of the treatable", f"{rep.get('treatable_removed_pct')} %"),
+            ("left the line", f"{rep.get('objects_shipped')} shipped,"
+                              f" {rep.get('objects_shipped_defective')} of them with an"
+                              f" untreated defect; diverted"
+                              f" {(rep.get('objects_diverted') or {}).get('by_reason')}"),
+            ("stations", "; ".join(f"{st.get('name')}: busy {st.get('busy_pct')} %,"
+                                   f" treating {st.get('treating_pct')} %,"
+                                   f" {st.get('treated')} treated"
+                                   for st in rep.get("stations") or [])),
             ("tracking error (mm)", f"rms {te.get('rms')}, p99 {te.get('p99')}, max"
                                     f" {te.get('max')} over {te.get('samples')} samples;"
                                     f" target {run.target_mm:g}"),

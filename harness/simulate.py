@@ -27,7 +27,7 @@ import math
 import sys
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,8 +39,9 @@ from controller.cell.events import CellEvent, EventKind, MissReason
 from controller.cell.io import CellInputs
 from controller.cell.planner_service import InlinePlanService, PlanRequest, PlanResult, run_plan
 from controller.cell.scan import Scan
+from controller.cell.selection import DefectTask
 from controller.cell.sequencer import CaptureRecord
-from controller.cell.statemachine import CellState
+from controller.cell.statemachine import EXECUTE, CellState
 from controller.configuration.cell import CellConfig, load_cell
 from controller.configuration.recipe import (
     Recipe,
@@ -50,8 +51,8 @@ from controller.configuration.recipe import (
 )
 from controller.configuration.schema import ConfigError
 from controller.goals import InspectionStatus, ObjectInspection, Treatment
-from controller.ops.records import RecordWriter
-from controller.ops.records_bridge import RecordsBridge
+from controller.ops.records import Record, RecordWriter
+from controller.ops.records_bridge import DIVERT_CODES, RecordsBridge
 from controller.runtime import rtsetup
 from controller.runtime.clock import VirtualClock
 from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext, TaskSpec
@@ -137,6 +138,8 @@ class TreatmentTrace:
     defect_class: str
     t_start: float
     t_end: float = math.inf
+    station: int = 0
+    """The tool station that treated it."""
     cmd_t: list[float] = field(default_factory=list)
     cmd_offset: list[tuple[float, float, float]] = field(default_factory=list)
 
@@ -171,6 +174,16 @@ class RunResult:
     transitions: list[str]
 
 
+def _grey_of(images: tuple[Any, ...], cams: set[int]) -> tuple[Any, ...]:
+    """``images`` with those of cameras ``cams`` converted to grey (Mono8)."""
+    import cv2
+
+    return tuple(
+        cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if i in cams and img.ndim == 3 else img
+        for i, img in enumerate(images)
+    )
+
+
 class PipelineVision:
     """The real vision pipeline on images sim_hw renders for each capture (lockstep).
 
@@ -189,8 +202,18 @@ class PipelineVision:
 
         calib_path = cell.resolve(cell.cameras.calibration_file)
         self.rig = CameraRig.from_calibration(calib_path)
-        settings = VisionSettings.from_recipe(recipe)
-        self.pipeline = VisionPipeline(Calibration.load(calib_path), settings)
+        kinds = tuple(str(k) for k in cell.cameras.module_kinds)
+        settings = VisionSettings.from_recipe(recipe, camera_kinds=kinds)
+        calib = Calibration.load(calib_path)
+        self.pipeline = VisionPipeline(calib, settings)
+        # Cameras of mono modules deliver grey LED images (Mono8, as sim_hw's camera
+        # server converts them).
+        self.mono_cams = {
+            cam
+            for m, mod in enumerate(calib.modules)
+            if settings.kind_of_module(m) == "mono"
+            for cam in (mod.left, mod.right)
+        }
         self.plant = plant
         self.cell = cell
         self.seed = seed
@@ -267,6 +290,12 @@ class PipelineVision:
                         relief_t_s=rec.relief.t_s,
                     ),
                 )
+                if self.mono_cams:
+                    bundle = dataclasses.replace(
+                        bundle,
+                        led=_grey_of(bundle.led, self.mono_cams),
+                        relief=_grey_of(bundle.relief, self.mono_cams),
+                    )
                 t0 = time.perf_counter()
                 insp = self.pipeline.inspect(bundle)
                 self.wall_ms.append((time.perf_counter() - t0) * 1000.0)
@@ -313,6 +342,7 @@ class LockstepRun:
         gap_mm: tuple[float, float] = (60.0, 200.0),
         progress: Callable[[float], None] | None = None,
         write_files: bool = True,
+        on_commit: Callable[[Sequence[Record]], None] | None = None,
     ) -> None:
         if policy is not None:
             recipe = dataclasses.replace(
@@ -356,19 +386,30 @@ class LockstepRun:
         self.plan_probe.now_s = lambda: self.time_s(self.clock.now_ns())
         self.operator = Operator(lambda: self.ctrl)
         self.log = CycleLog()
+        """The first station's tool, jet and spindle, every cycle."""
+        self.station_logs = [self.log] + [CycleLog() for _ in self.plant.stations[1:]]
+        """The same for every station (the first is :attr:`log`)."""
         self.events: list[CellEvent] = []
         self.treatments: dict[tuple[int, int], TreatmentTrace] = {}
         self.tracking: dict[tuple[int, int], np.ndarray] = {}
         """Tracking error (mm) of each scored treatment, one per commanded setpoint."""
         self.exec_us: list[float] = []
+        self.execute_scans = 0
+        """Scans in Execute (WAIT, APPROACH, PROCESS, NEXT)."""
+        self.station_scans: list[list[int]] = [[0, 0] for _ in self.ctrl.station_activity()]
+        """Per station: Execute scans with a defect being approached or treated, and
+        with a treatment running."""
         self.first_scan_s: float | None = None
         self.writer: RecordWriter | None = None
         self.bridge: RecordsBridge | None = None
+        self._inspections_fed = 0
         if write_files:
             db = out / "production.sqlite"
             for suffix in ("", "-wal", "-shm"):
                 Path(str(db) + suffix).unlink(missing_ok=True)
-            self.writer = RecordWriter(db, recipe=recipe.name, synchronous="NORMAL")
+            self.writer = RecordWriter(
+                db, recipe=recipe.name, synchronous="NORMAL", on_commit=on_commit
+            )
             self.bridge = RecordsBridge(self.writer.put)
         self.sched = Scheduler(
             SchedulerConfig(
@@ -428,13 +469,12 @@ class LockstepRun:
         p = self.plant
         now_ns = ctx.now_ns
         p.step(now_ns)
-        self.log.append(
-            (now_ns - self._t0_ns) / NS_PER_S,
-            p.travel_mm,
-            p.tool_position_m(),
-            p.water_jet,
-            p.spindle,
-        )
+        t = (now_ns - self._t0_ns) / NS_PER_S
+        self.log.append(t, p.travel_mm, p.tool_position_m(), p.water_jet, p.spindle)
+        logs = self.station_logs
+        for k in range(1, len(logs)):
+            jet, spindle = p.station_heads(k)
+            logs[k].append(t, p.travel_mm, p.station_tool_m(k), jet, spindle)
         if self.after_plant_step:
             for hook in self.after_plant_step:
                 hook()
@@ -455,12 +495,24 @@ class LockstepRun:
 
     def _probe(self, t_s: float) -> None:
         c = self.ctrl
-        task = c.active_treatment
-        if task is None:
-            return
+        if c.sm.state in EXECUTE:
+            self.execute_scans += 1
+            for k, (busy, treating) in enumerate(c.station_activity()):
+                use = self.station_scans[k]
+                use[0] += busy
+                use[1] += treating
+        for k in range(len(c.stations)):
+            task = c.station_treatment(k)
+            if task is not None:
+                self._probe_station(t_s, k, task)
+
+    def _probe_station(self, t_s: float, station: int, task: DefectTask) -> None:
+        c = self.ctrl
         key = task.key
         trace = self.treatments.get(key)
-        if trace is None:
+        if trace is None or trace.station != station:
+            # (a treatment an upstream station left when its window ended is done
+            # again downstream: the one scored is the last)
             g = task.goal
             kind = "water_jet" if g.treatment is Treatment.WATER_JET else "mill"
             trace = TreatmentTrace(
@@ -472,9 +524,10 @@ class LockstepRun:
                 g.radius_mm,
                 g.defect_class,
                 t_s,
+                station=station,
             )
             self.treatments[key] = trace
-        pos = c.gen.position
+        pos = c.stations[station].gen.position
         pred = c.belt.predicted()
         cmd_b = task.frame.to_belt(pos, pred)
         surf = task.goal.surface_mm
@@ -497,6 +550,10 @@ class LockstepRun:
                     tr.t_end = ev.t_s
         self.events.extend(evs)
         if self.bridge is not None:
+            delivered = self.link.delivered
+            for i in range(self._inspections_fed, len(delivered)):
+                self.bridge.inspection(delivered[i])
+            self._inspections_fed = len(delivered)
             self.bridge.feed(evs)
 
     # ------------------------------------------------------------------ run
@@ -605,6 +662,7 @@ class LockstepRun:
         treated_true: set[tuple[int, int]] = set()
         false_treatments = 0
         errors: list[np.ndarray] = []
+        station_errors: list[list[np.ndarray]] = [[] for _ in self.station_logs]
         removed_keys: set[tuple[int, int]] = set()
         for key, tr in self.treatments.items():
             oid = key[0]
@@ -624,21 +682,23 @@ class LockstepRun:
                 continue
             treated_true.add((pidx, k))
             t_end = tr.t_end if math.isfinite(tr.t_end) else sim_s
-            ts = self.log.t_s[: self.log.n]
+            log = self.station_logs[tr.station]
+            ts = log.t_s[: log.n]
             sel_window = (ts >= tr.t_start - 0.01) & (ts <= t_end + 0.02)
             if tr.kind == "water_jet":
-                sel = sel_window & self.log.jet[: self.log.n]
-                ok = jet_removed(obj, p, dfc.radius_mm, self.log, sel, reach)
+                sel = sel_window & log.jet[: log.n]
+                ok = jet_removed(obj, p, dfc.radius_mm, log, sel, reach)
             else:
-                sel = sel_window & self.log.spindle[: self.log.n]
+                sel = sel_window & log.spindle[: log.n]
                 ok = mill_removed(
-                    obj, p, np.asarray(tr.approach), rcp.treatment.mill.depth_mm, tol, self.log, sel
+                    obj, p, np.asarray(tr.approach), rcp.treatment.mill.depth_mm, tol, log, sel
                 )
             if ok:
                 removed_keys.add((pidx, k))
             # Tracking error while treating (offsets are relative to the goal's surface point).
-            e = tracking_errors(obj, _as_treated(tr), p, self.log, 2 * cell.cycle.period_us / 1e6)
+            e = tracking_errors(obj, _as_treated(tr), p, log, 2 * cell.cycle.period_us / 1e6)
             errors.append(e)
+            station_errors[tr.station].append(e)
             self.tracking[key] = e
         # Which true defects a reported goal points at (within its radius + 3 mm).
         seen: set[tuple[int, int]] = set()
@@ -665,6 +725,33 @@ class LockstepRun:
                     detected += 1
                 if (i, k) in removed_keys:
                     removed += 1
+        # What left the line: objects past the gate (or the window's end where the cell
+        # has none) that it did not push off, with a true defect of a treated class
+        # (of the recipe's minimum size) that was not removed.
+        gate_x = cell.layout.diverter_x_mm
+        left_x = gate_x if gate_x is not None else end_x + 50.0
+        diverted_true = set(plant.diverted)
+        shipped = [
+            i
+            for i in range(len(plant.placed))
+            if plant.object_centre_m(i)[0] > left_x and i not in diverted_true
+        ]
+        shipped_defective: list[int] = []
+        for i in shipped:
+            for k, (dfc, _p, _n) in enumerate(trues[i].spec.defects_in_b(beam)):
+                if 2 * dfc.radius_mm < min_d:
+                    continue
+                if rcp.treatment_of(dfc.defect_class) is Treatment.IGNORE:
+                    continue
+                if (i, k) not in removed_keys:
+                    shipped_defective.append(i)
+                    break
+        diverted_by: dict[str, int] = {}
+        for ev in self.events:
+            if ev.kind == EventKind.DIVERTED:
+                for why in str(ev.text).split(", "):
+                    code = DIVERT_CODES.get(why, why)
+                    diverted_by[code] = diverted_by.get(code, 0) + 1
         missed_reasons: dict[str, int] = {}
         missed = 0
         infeasible = 0
@@ -692,7 +779,18 @@ class LockstepRun:
             "objects_uninspected": c["uninspected"],
             # Sorting: objects the cell decided to divert, and those sim_hw's gate
             # really pushed off (truth).
-            "objects_diverted": {"decided": c["diverted"], "truth": len(self.plant.diverted)},
+            "objects_diverted": {
+                "decided": c["diverted"],
+                "truth": len(self.plant.diverted),
+                "by_reason": dict(sorted(diverted_by.items())),
+            },
+            "objects_shipped": len(shipped),
+            "objects_shipped_defective": len(shipped_defective),
+            "shipped_defective_objects": shipped_defective[:20],
+            "treatable_removed_pct": round(100.0 * removed / true_treatable, 3)
+            if true_treatable
+            else None,
+            "stations": self._station_report(station_errors),
             "defects": {
                 "true": true_treatable,
                 "detected": detected,
@@ -767,6 +865,32 @@ class LockstepRun:
             "records": self.bridge.records if self.bridge else 0,
         }
         return report
+
+    def _station_report(self, errors: list[list[np.ndarray]]) -> list[dict[str, Any]]:
+        """Per station: its name, the share of the Execute time it was busy
+        (approaching or treating a defect) and treating, what it treated, and its
+        tracking error while treating (mm)."""
+        n = max(self.execute_scans, 1)
+        out = []
+        for name, use, treated, errs in zip(
+            self.ctrl.station_names(),
+            self.station_scans,
+            self.ctrl.station_treated(),
+            errors,
+            strict=True,
+        ):
+            e = np.concatenate(errs) if errs else np.zeros(0)
+            out.append(
+                {
+                    "name": name,
+                    "busy_pct": round(100.0 * use[0] / n, 2),
+                    "treating_pct": round(100.0 * use[1] / n, 2),
+                    "treated": treated,
+                    "tracking_rms_mm": _r(float(np.sqrt(np.mean(e**2)))) if e.size else None,
+                    "tracking_max_mm": _r(float(e.max())) if e.size else None,
+                }
+            )
+        return out
 
     def _frame_shifts(self) -> dict[int, float]:
         """Per controller object id: controller belt frame minus true belt frame (X, mm)."""
@@ -929,7 +1053,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="goals from the vision pipeline on rendered images (default), or sim_hw's"
         " ground truth through the same interface (oracle; the report names it)",
     )
-    parser.add_argument("--policy", choices=("edf", "fifo", "both"), default=None)
+    parser.add_argument(
+        "--policy",
+        choices=("edf", "fifo", "tour", "both", "all"),
+        default=None,
+        help="defect selection of every station; both: edf and fifo, all: edf, fifo, tour",
+    )
     parser.add_argument(
         "--gap-mm", type=float, nargs=2, default=(60.0, 200.0), metavar=("MIN", "MAX")
     )
@@ -960,7 +1089,9 @@ def run(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return 2
     out = Path(args.out)
-    policies = ["edf", "fifo"] if args.policy == "both" else [args.policy]
+    policies = {"both": ["edf", "fifo"], "all": ["edf", "fifo", "tour"]}.get(
+        args.policy, [args.policy]
+    )
     reports = {}
     main: RunResult | None = None
     main_run: LockstepRun | None = None

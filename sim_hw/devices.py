@@ -492,13 +492,13 @@ class Encoder(SimNode):
 
 
 class IoModule(SimNode):
-    """CiA 401 module: 8 inputs 0x6000:1 from the plant, 8 outputs 0x6200:1 to it.
+    """CiA 401 module: 8 inputs 0x6000:1 from the plant, 16 outputs 0x6200:1-2 to it.
 
     On loss of the master's heartbeat the outputs go to 0 (jet, spindle, lights off).
 
     Args:
         inputs_fn: the input byte now.
-        outputs_fn: called with the new output byte whenever it changes.
+        outputs_fn: called with the new outputs (bits 0-15) whenever they change.
     """
 
     write_hooks: ClassVar[frozenset[int] | None] = frozenset({o.DIGITAL_OUTPUTS_8})
@@ -520,7 +520,9 @@ class IoModule(SimNode):
 
     def on_write(self, index: int, sub: int, value: Value) -> None:
         if index == o.DIGITAL_OUTPUTS_8 and sub == o.IO_FIRST_BLOCK:
-            self._set_outputs(int(value))
+            self._set_outputs(self.outputs & 0xFF00 | int(value) & 0xFF)
+        elif index == o.DIGITAL_OUTPUTS_8 and sub == o.IO_SECOND_BLOCK:
+            self._set_outputs(self.outputs & 0xFF | (int(value) & 0xFF) << 8)
 
     def _set_outputs(self, value: int) -> None:
         if value != self.outputs:

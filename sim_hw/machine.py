@@ -62,6 +62,28 @@ class PlantLayout(Protocol):
     def diverter_x_mm(self) -> float | None: ...
 
 
+class PlantStationAxes(Protocol):
+    @property
+    def x(self) -> str: ...
+    @property
+    def y(self) -> str: ...
+    @property
+    def z(self) -> str: ...
+
+
+class PlantStation(Protocol):
+    """A tool station: the names of its gantry's axes and its heads' output bits."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def axes(self) -> PlantStationAxes: ...
+    @property
+    def water_jet(self) -> int: ...
+    @property
+    def spindle(self) -> int: ...
+
+
 class PlantCameras(Protocol):
     @property
     def trigger_delay_us(self) -> int: ...
@@ -82,6 +104,8 @@ class PlantSettings(Protocol):
     def layout(self) -> PlantLayout: ...
     @property
     def cameras(self) -> PlantCameras: ...
+    @property
+    def tool_stations(self) -> Sequence[PlantStation]: ...
 
     def resolve(self, relative: str) -> Path: ...
 
@@ -153,6 +177,21 @@ class Outputs:
 
 
 @dataclass(frozen=True)
+class StationAxes:
+    x: str
+    y: str
+    z: str
+
+
+@dataclass(frozen=True)
+class Station:
+    name: str
+    axes: StationAxes
+    water_jet: int
+    spindle: int
+
+
+@dataclass(frozen=True)
 class Io:
     node: str
     outputs: Outputs
@@ -171,10 +210,20 @@ class Machine:
     layout: Layout
     cameras: Cameras
     base_dir: str
+    stations: tuple[Station, ...] = ()
 
     def resolve(self, relative: str) -> Path:
         p = Path(relative)
         return p if p.is_absolute() else Path(self.base_dir) / p
+
+    @property
+    def tool_stations(self) -> tuple[Station, ...]:
+        """The tool stations, upstream first (without ``stations``: one gantry on the
+        axes x, y, z with io.outputs.water_jet and spindle)."""
+        if self.stations:
+            return self.stations
+        outs = self.io.outputs
+        return (Station("gantry", StationAxes("x", "y", "z"), outs.water_jet, outs.spindle),)
 
 
 def project_root(cell_file: Path) -> Path:
@@ -283,7 +332,29 @@ def load_machine(path: str | Path) -> Machine:
         r.fill(Outputs, r.section(io_doc, "outputs", "io."), "io.outputs."),
         r.fill(Inputs, r.section(io_doc, "inputs", "io."), "io.inputs."),
     )
+    stations_doc = doc.get("stations", [])
+    if not isinstance(stations_doc, list):
+        raise MachineFileError(f"{path}: stations must be a list")
+    stations = []
+    for i, sd in enumerate(stations_doc):
+        where = f"stations[{i}]."
+        if not isinstance(sd, Mapping):
+            raise MachineFileError(f"{path}: stations[{i}] must be a mapping")
+        ax = r.section(sd, "axes", where)
+        names = [r.value(ax, k, f"{where}axes.", str) for k in ("x", "y", "z")]
+        for k, n in zip(("x", "y", "z"), names, strict=True):
+            if n not in axes:
+                raise MachineFileError(f"{path}: {where}axes.{k} = {n!r}: not an axis of axes")
+        stations.append(
+            Station(
+                r.value(sd, "name", where, str),
+                StationAxes(*names),
+                r.value(sd, "water_jet", where, int),
+                r.value(sd, "spindle", where, int),
+            )
+        )
     return Machine(
+        stations=tuple(stations),
         bus=bus,
         nodes=tuple(nodes),
         axes=axes,

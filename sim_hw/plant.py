@@ -204,12 +204,22 @@ class SimPlant:
             self.nodes[n.name] = node
         self._node_list = list(self.nodes.values())
         self._axis_list = list(self.axes.values())
-        self._tool_axes = tuple(
-            (self.axes[n], cell.axes[n].counts_per_mm, cell.axes[n].offset_mm)
-            for n in ("x", "y", "z")
-            if n in self.axes
-        )
-        """(drive, counts per mm, offset mm) of the tool axes x, y, z."""
+        self.stations = tuple(cell.tool_stations)
+        """The tool stations, upstream first."""
+        self._station_axes = [
+            tuple(
+                (self.axes[n], cell.axes[n].counts_per_mm, cell.axes[n].offset_mm)
+                for n in (st.axes.x, st.axes.y, st.axes.z)
+                if n in self.axes
+            )
+            for st in self.stations
+        ]
+        """Per station: (drive, counts per mm, offset mm) of its axes x, y, z."""
+        self._tool_axes = self._station_axes[0]
+        self._head_bits = [(st.water_jet, st.spindle) for st in self.stations]
+        self.heads_on_ns = [0 for _ in self.stations]
+        """Per station: how long its water jet or spindle was on (ns, finished spells)."""
+        self._heads_since = [-1 for _ in self.stations]
         if isinstance(bus, LockstepBus):
             fast = bus.sender()
             for node in self._node_list:
@@ -228,8 +238,8 @@ class SimPlant:
         self.barrier_stuck: bool | None = None
         self.barrier_chatter_ns = 0
         self.outputs = 0
-        self._jet_bit = cell.io.outputs.water_jet
-        self._spindle_bit = cell.io.outputs.spindle
+        self._jet_bit = self.stations[0].water_jet
+        self._spindle_bit = self.stations[0].spindle
         self.exposures: list[ExposureEvent] = []
         self.on_exposure: list[Callable[[ExposureEvent], None]] = []
         self.on_outputs_changed: list[Callable[[int, int], None]] = []
@@ -422,6 +432,17 @@ class SimPlant:
         (dx, cx, ox), (dy, cy, oy), (dz, cz, oz) = self._tool_axes
         return (dx.position / cx + ox, dy.position / cy + oy, dz.position / cz + oz)
 
+    def station_tool_m(self, k: int) -> tuple[float, float, float]:
+        """Actual tool position of station ``k`` in M (axis + offset, mm)."""
+        (dx, cx, ox), (dy, cy, oy), (dz, cz, oz) = self._station_axes[k]
+        return (dx.position / cx + ox, dy.position / cy + oy, dz.position / cz + oz)
+
+    def station_heads(self, k: int) -> tuple[bool, bool]:
+        """(water jet on, spindle on) of station ``k``."""
+        jet, spindle = self._head_bits[k]
+        v = self.outputs
+        return (bool(v >> jet & 1), bool(v >> spindle & 1))
+
     def object_shift_mm(self, index: int) -> float:
         """X shift from object ``index``'s belt frame B to M now (p_M = p_B + shift X)."""
         return self.travel_mm - self.placed[index].d_mm
@@ -498,7 +519,15 @@ class SimPlant:
         before = self.outputs
         self.outputs = value
         t = self.t_ns
-        jet = self._bit(value, outs.water_jet)
+        for k, (jb, sb) in enumerate(self._head_bits):
+            on = self._bit(value, jb) or self._bit(value, sb)
+            since = self._heads_since[k]
+            if on and since < 0:
+                self._heads_since[k] = t
+            elif not on and since >= 0:
+                self.heads_on_ns[k] += t - since
+                self._heads_since[k] = -1
+        jet = any(self._bit(value, b) for b, _ in self._head_bits)
         if jet and self._jet_since is None:
             self._jet_since = t
         elif not jet and self._jet_since is not None:
@@ -653,6 +682,10 @@ class SimPlant:
             },
             "belt_drive": self.belt_drive.sm.state.value if self.belt_drive else None,
             "outputs": self.outputs,
+            "stations": [
+                {"name": st.name, "heads_on_s": round(self.heads_on_ns[k] / 1e9, 3)}
+                for k, st in enumerate(self.stations)
+            ],
             "exposures": len(self.exposures),
             "frames_tx": self.frames_tx,
             "frames_rx": self.frames_rx,

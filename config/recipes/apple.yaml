@@ -52,3 +52,6 @@ scheduling:
   margin_s: 0.05
   window_entry_margin_mm: 0.0
   window_exit_margin_mm: 20.0
+
+sorting:
+  divert: [uninspected, missed]   # what leaves the line is treated or diverted

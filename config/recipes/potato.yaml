@@ -6,6 +6,7 @@ product: potato
 belt:
   speed_mm_s: 500
   ramp_mm_s2: 500
+  min_speed_mm_s: 200     # `cellctl speed` (OPC UA MachSpeed) takes 200 up to speed_mm_s
 
 product_size:
   length_mm: [55, 90]
@@ -25,7 +26,7 @@ cameras:
 vision:
   classifier: svm
   model_file: config/models/potato_svm.skops
-  model_sha256: e72179db0cf48a508e5aa7aa7f033fdb09d29ba17b49598bbc1a5042cbca2fb4
+  model_sha256: e08ffe847e13f6f4ae939aea859febb3c6b84f5a0019110968c8d44d5db91203
   min_defect_diameter_mm: 3.0
   max_object_height_mm: 60.0
   timeout_s: 0.6
@@ -54,4 +55,6 @@ scheduling:
   window_exit_margin_mm: 20.0
 
 sorting:
-  divert: [uninspected]   # objects without a vision result go off the line at the diverter
+  # Objects without a vision result, and objects with a defect to treat left untreated,
+  # go off the line at the diverter: what leaves the line is treated or diverted.
+  divert: [uninspected, missed]

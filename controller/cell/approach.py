@@ -37,6 +37,9 @@ CORNER_EDGE_MM: Final = 25.0
 SELECT_EVERY_SCANS: Final = 4
 """In WAIT, look for work every 4th scan (Ruckig per candidate)."""
 
+STATION_TICKETS: Final = 16
+"""Plan tickets carry their station: ``ticket % STATION_TICKETS`` is its index."""
+
 MissFn = Callable[[DefectTask, MissReason, str], None]
 
 
@@ -73,14 +76,21 @@ class Approach:
         limits: AxisLimits,
         miss: MissFn,
         history: int | None = None,
+        station: int = 0,
+        last: bool = True,
     ) -> None:
+        """``station``: the index of its tool station (upstream first); ``last``: it is
+        the most downstream one, so what it cannot do is missed (else it stays
+        pending for the stations downstream)."""
         self.cell = cell
         self.gen = gen
         self.belt = belt
         self.planner = planner
         self.window = window
         self.limits = limits
-        self._miss = miss
+        self._miss_fn = miss
+        self.station = station
+        self.last = last
         self.active: DefectTask | None = None
         """The task being approached or treated."""
         self.corners: list[Vec3] = []
@@ -90,8 +100,17 @@ class Approach:
         self.retreat: tuple[float, Vec3] | None = None
         """(s0 of its frame, point) the tool backs out to after a treatment."""
         self.plan_ms: deque[float] = deque(maxlen=history)
-        self._ticket = 0
+        self._ticket = station
         self._prefix: list[Vec3] = []
+
+    def _miss(self, task: DefectTask, code: MissReason, reason: str) -> None:
+        """The task is given up here: missed at the last station, else left to the
+        stations downstream (never taken again by this one or one upstream)."""
+        if self.last:
+            self._miss_fn(task, code, reason)
+            return
+        task.status = TaskStatus.PENDING
+        task.passed = max(task.passed, self.station)
 
     def clear(self) -> None:
         """Drop the approach (hold, stop, abort): no active task, no plan, no corners."""
@@ -131,7 +150,8 @@ class Approach:
             return
         if state is CellState.WAIT and cycle % SELECT_EVERY_SCANS:
             return
-        pending = [t for t in tasks if t.status is TaskStatus.PENDING]
+        k = self.station
+        pending = [t for t in tasks if t.status is TaskStatus.PENDING and t.passed < k]
         if not pending:
             return
         dec = select(
@@ -142,6 +162,7 @@ class Approach:
             self.window,
             self.approach_time,
             recipe.scheduling.margin_s,
+            pass_on=not self.last,
         )
         for missed, code, reason in dec.missed:
             self._miss(missed, code, reason)
@@ -150,7 +171,7 @@ class Approach:
             return
         task.status = TaskStatus.ACTIVE
         self.active = task
-        self._ticket += 1
+        self._ticket += STATION_TICKETS
         start_b, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
         prefix: list[Vec3] = []
         if state is CellState.NEXT and self.retreat is not None:
@@ -185,10 +206,12 @@ class Approach:
         self.plan_wait = (self._ticket, task, t_s)
         self._prefix = prefix
 
-    def take_plans(self) -> None:
-        """The plans that arrived: the awaited one starts the corners (or is a miss)."""
-        for res in self.planner.poll():
-            self.plan_ms.append(res.plan_ms)
+    def take_plans(self, results: Iterable[PlanResult] | None = None) -> None:
+        """The plans that arrived (``results``: this station's, polled by the cell; None:
+        poll the planner): the awaited one starts the corners (or is a miss)."""
+        for res in self.planner.poll() if results is None else results:
+            if results is None:
+                self.plan_ms.append(res.plan_ms)
             if self.plan_wait is None or res.ticket != self.plan_wait[0]:
                 continue
             _, task, _ = self.plan_wait

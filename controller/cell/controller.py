@@ -34,11 +34,12 @@ once the cause is gone. A reset never resumes production by itself.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from typing import Any, Final, Protocol
 
-from controller.cell.approach import Approach, PlanService, retreat_point
+from controller.cell.approach import STATION_TICKETS, Approach, PlanService, retreat_point
 from controller.cell.events import (
     CellEvent,
     CellLog,
@@ -60,6 +61,7 @@ from controller.cell.statemachine import (
     TransitionLog,
     UnitMode,
 )
+from controller.cell.station import ToolStation
 from controller.cell.tracking import ObjectTracker, TrackedObject, TrackEvent, TrackingSettings
 from controller.cell.treating import (
     ActiveTreatment,
@@ -214,47 +216,48 @@ class CellController:
         self._suspend_cause = ""
         self.fault_code = ""
         self._estop_abort = False
-        self._sent: list[float] | None = None
         self._lost_now = 0
-        self._half_count = tuple(
-            counts_to_mm(0.5, cell.axes[n].counts_per_mm) for n in ("x", "y", "z")
-        )
+        names = cell.tool_stations[0].axes.names()
+        self._half_count = tuple(counts_to_mm(0.5, cell.axes[n].counts_per_mm) for n in names)
         self._regained = False
         self.setpoints_limited = 0
         self._pending_recipe: Recipe | None = None
         self._belt_cmd = 0.0
+        self.speed_mm_s = recipe.belt.speed_mm_s
+        """Production's belt speed setpoint (mm/s): the recipe's, or what
+        :meth:`request_speed` set since the recipe was applied."""
         self._startup_started_t = 0.0
         """When the current timed state (STARTING, RESETTING, ABORTING, CLEARING) began."""
-        self._treat: ActiveTreatment | None = None
         self._last_inputs: CellInputs | None = None
-        self._homed = False
         self._io_seen = False
-        self._retracting = False
 
-        lay = cell.layout
-        self.window = Window(
-            lay.window_start_x_mm + recipe.scheduling.window_entry_margin_mm,
-            lay.window_end_x_mm - recipe.scheduling.window_exit_margin_mm,
-        )
-        ax = [cell.axes[n] for n in ("x", "y", "z")]
-        self.limits = AxisLimits(
-            min_mm=tuple(a.min_mm + a.offset_mm for a in ax),  # type: ignore[arg-type]
-            max_mm=tuple(a.max_mm + a.offset_mm for a in ax),  # type: ignore[arg-type]
-            velocity=tuple(a.max_velocity_mm_s for a in ax),  # type: ignore[arg-type]
-            acceleration=tuple(a.max_acceleration_mm_s2 for a in ax),  # type: ignore[arg-type]
-            jerk=tuple(a.max_jerk_mm_s3 for a in ax),  # type: ignore[arg-type]
-        )
-        self.park_m = (
-            ax[0].park_mm + ax[0].offset_mm,
-            ax[1].park_mm + ax[1].offset_mm,
-            ax[2].park_mm + ax[2].offset_mm,
-        )
-        self.gen = TrajectoryGenerator(self.limits, self.period_s)
-        self.gen.safe_z_mm = cell.tool.clearance_z_mm
-        self.intake = Intake(cell, self.limits, self.log)
-        self.approach = Approach(
-            cell, self.gen, self.belt, planner, self.window, self.limits, self.intake.miss, history
-        )
+        margins = recipe.scheduling
+        cfgs = cell.tool_stations
+        self.stations: list[ToolStation] = [
+            ToolStation(
+                k,
+                st,
+                cell,
+                self.belt,
+                planner,
+                Window(
+                    st.window_start_x_mm + margins.window_entry_margin_mm,
+                    st.window_end_x_mm - margins.window_exit_margin_mm,
+                ),
+                self.period_s,
+                self._miss,
+                k == len(cfgs) - 1,
+                history,
+            )
+            for k, st in enumerate(cfgs)
+        ]
+        """The tool stations, upstream first; the first one's Execute state is the
+        cell's."""
+        first = self.stations[0]
+        for st in self.stations[1:]:
+            st.approach.plan_ms = first.approach.plan_ms
+        self.out.more = [st.o for st in self.stations[1:]]
+        self.intake = Intake(cell, first.limits, self.log)
         self.tracker = ObjectTracker(self._tracking_settings(recipe), self._on_track)
         self.sequencer = CameraSequencer(
             self._sequencer_settings(recipe), self.period_s, self._captured, self._capture_skipped
@@ -302,6 +305,33 @@ class CellController:
         self.log.t_s = value
 
     @property
+    def gen(self) -> TrajectoryGenerator:
+        """The first station's trajectory generator."""
+        return self.stations[0].gen
+
+    @property
+    def approach(self) -> Approach:
+        """The first station's approach."""
+        return self.stations[0].approach
+
+    @property
+    def window(self) -> Window:
+        """The first station's usable window."""
+        return self.stations[0].window
+
+    @property
+    def limits(self) -> AxisLimits:
+        """The first station's soft limits (M)."""
+        return self.stations[0].limits
+
+    @property
+    def park_m(self) -> tuple[float, float, float]:
+        return self.stations[0].park_m
+
+    def _miss(self, task: DefectTask, code: MissReason, reason: str) -> None:
+        self.intake.miss(task, code, reason)
+
+    @property
     def objects(self) -> dict[int, ObjectEntry]:
         """The objects in the cell, by object id."""
         return self.intake.objects
@@ -318,8 +348,14 @@ class CellController:
 
     @property
     def active_treatment(self) -> DefectTask | None:
-        """The defect being treated now (its goal says how), None between treatments."""
-        tr = self._treat
+        """The defect the first station treats now (its goal says how), None between
+        treatments."""
+        tr = self.stations[0].treat
+        return tr.task if tr is not None else None
+
+    def station_treatment(self, k: int) -> DefectTask | None:
+        """The defect station ``k`` treats now, None between treatments."""
+        tr = self.stations[k].treat
         return tr.task if tr is not None else None
 
     def request_start(self) -> str:
@@ -423,6 +459,30 @@ class CellController:
         self._jog_target = self.park_m
         return ""
 
+    def speed_range_mm_s(self) -> tuple[float, float]:
+        """The belt speed setpoints :meth:`request_speed` takes (mm/s): the recipe's
+        range (``belt.min_speed_mm_s``, ``belt.max_speed_mm_s``) within the cell's
+        ``belt.max_speed_mm_s``."""
+        lo, hi = self.recipe.belt.speed_range_mm_s()
+        cell_max = self.cell.belt.max_speed_mm_s
+        return min(lo, cell_max), min(hi, cell_max)
+
+    def request_speed(self, mm_s: float) -> str:
+        """Set production's belt speed (mm/s); the belt ramps to it at the recipe's
+        ``belt.ramp_mm_s2`` wherever it runs at speed (Starting, Execute, Unholding,
+        a starved Suspended). Refused outside :meth:`speed_range_mm_s` and while the
+        cell stops or aborts. A recipe applied later sets its own speed again."""
+        st = self.sm.state
+        if st in ABORT_STATES or st is CellState.STOPPING:
+            return f"cannot change the belt speed in state {st}"
+        if not math.isfinite(mm_s):
+            return "belt speed must be a finite number (mm/s)"
+        lo, hi = self.speed_range_mm_s()
+        if mm_s < lo or mm_s > hi:
+            return f"speed {mm_s:g} mm/s outside [{lo:g}, {hi:g}] (recipe {self.recipe.name})"
+        self.speed_mm_s = mm_s
+        return ""
+
     def request_recipe(self, recipe: Recipe) -> None:
         """Switch recipe at the next object boundary (already validated)."""
         self._pending_recipe = recipe
@@ -493,6 +553,7 @@ class CellController:
         old = self.recipe.name
         self.recipe = r
         self.recipes[r.name] = r
+        self.speed_mm_s = r.belt.speed_mm_s
         self.tracker.set_settings(self._tracking_settings(r))
         self.sequencer.set_settings(self._sequencer_settings(r))
         self.log.emit(
@@ -707,7 +768,7 @@ class CellController:
             return 0.0
         if self.mode is UnitMode.MANUAL:
             return min(self.cell.modes.cleaning_speed_mm_s, self.cell.belt.max_speed_mm_s)
-        return self.recipe.belt.speed_mm_s
+        return self.speed_mm_s
 
     def _target_belt_speed(self, state: CellState) -> float:
         if state in AT_SPEED_STATES:
@@ -724,7 +785,8 @@ class CellController:
         return i.belt_enabled and i.belt_v_mm_s >= BELT_AT_SPEED_FRACTION * speed
 
     def _startup_done(self) -> bool:
-        return self._inp.axes_enabled and self._homed and self._belt_at_speed()
+        homed = all(st.homed for st in self.stations)
+        return self._inp.axes_enabled and homed and self._belt_at_speed()
 
     def _blocked(self) -> bool:
         if self._inp.downstream_blocked and self.mode is UnitMode.PRODUCTION:
@@ -744,7 +806,7 @@ class CellController:
         return False
 
     def _suspended(self) -> bool:
-        return self.gen.finished and (
+        return all(st.gen.finished for st in self.stations) and (
             self._suspend_cause != "blocked" or abs(self._inp.belt_v_mm_s) < 1.0
         )
 
@@ -764,14 +826,14 @@ class CellController:
         return self.approach.active is None
 
     def _treatment_done(self) -> bool:
-        return self._treat is None
+        return self.stations[0].treat is None
 
     def _nothing_next(self) -> bool:
         return self.approach.idle
 
     def _stopped(self) -> bool:
         i = self._inp
-        return self.gen.finished and abs(i.belt_v_mm_s) < 1.0
+        return all(st.gen.finished for st in self.stations) and abs(i.belt_v_mm_s) < 1.0
 
     # ------------------------------------------------------------------ the scan
 
@@ -803,7 +865,7 @@ class CellController:
         self.tracker.scan(inp.light_barrier, inp.belt_s_mm, inp.belt_counts, self.recipe.name)
         lights = self.sequencer.scan(inp.t_s, inp.belt_s_mm, inp.belt_counts, self.belt.v_mm_s)
         self.intake.take_inspections(self.inspections.poll())
-        self.approach.take_plans()
+        self._take_plans()
         self.intake.update_window(self.belt.s_mm, self.cycle)
         prev = self.sm.state
         state = self.sm.step(inp.cycle, inp.t_s)
@@ -812,6 +874,11 @@ class CellController:
         self._act(state)
         out = self.out
         self._limit_setpoint(state, inp)
+        first = self.stations[0].o
+        out.tool_setpoint_m = first.setpoint_m
+        out.tool_velocity_m = first.velocity_m
+        out.water_jet = first.water_jet
+        out.spindle = first.spindle
         if state in ABORT_STATES:
             # Every actuator in its safe state: no trigger, laser and lights off.
             out.camera_trigger = out.laser = out.led = out.raking_led = False
@@ -889,18 +956,22 @@ class CellController:
         Whatever the generator did; a limited setpoint becomes the generator's state
         and is counted (``setpoints_limited``, a ``setpoint_limited`` event)."""
         out = self.out
-        sp = out.tool_setpoint_m
-        if (out.axes is not AxisCommand.ENABLE and out.axes is not AxisCommand.HALT) or (
-            self._sent is None
-        ):
-            self._sent = list(sp)
-            return
-        lim = self.limits
-        prev = self._sent
-        limited = False
         # The slots since the last setpoint sent: one, or more after lost scans.
         dt = (self._lost_now + 1) * self.period_s
         self._lost_now = 0
+        moving = out.axes is AxisCommand.ENABLE or out.axes is AxisCommand.HALT
+        for st in self.stations:
+            self._limit_station(st, state, dt, moving)
+
+    def _limit_station(self, st: ToolStation, state: CellState, dt: float, moving: bool) -> None:
+        o = st.o
+        sp = o.setpoint_m
+        if not moving or st.sent is None:
+            st.sent = list(sp)
+            return
+        lim = st.limits
+        prev = st.sent
+        limited = False
         for k in range(3):
             # Half a count of slack: the generator runs at the limit exactly, up to
             # rounding; an RPDO carries whole counts.
@@ -923,8 +994,8 @@ class CellController:
             # catches up with it at the axis's speed limit (feeding the held value
             # back into the generator's state made it re-plan from a state the drives
             # never had).
-            out.tool_velocity_m = [(sp[k] - prev[k]) / dt for k in range(3)]
-        self._sent = list(sp)
+            o.velocity_m = [(sp[k] - prev[k]) / dt for k in range(3)]
+        st.sent = list(sp)
 
     def _belt_estimate(self, inp: CellInputs) -> None:
         self.belt.s_mm = inp.belt_s_mm
@@ -954,24 +1025,27 @@ class CellController:
                 f"{lost} scans lost in a row (more than watchdog_sensitivity = {limit})",
             )
             return
-        tr = self._treat
-        if tr is not None and lost > MAX_LOST_SCANS_IN_TREATMENT:
-            task = tr.task
-            self.out.water_jet = False
-            self.out.spindle = False
-            self._treat = None
-            self.approach.active = None
-            self.intake.miss(
-                task,
-                MissReason.CYCLES_LOST,
-                f"cycles lost during treatment: {lost} scan(s) did not run",
-            )
-            self.gen.set_target_belt(task.s0_mm, task.goal.goal_mm)
-        elif tr is not None and tr.kind is Treatment.WATER_JET:
-            tr.step += lost  # the jet's path is indexed by scan
-        if self.sm.state in MOVING_STATES and (tr is None or tr.kind is not Treatment.WATER_JET):
-            for _ in range(lost):
-                self.gen.step(self.belt)
+        for st in self.stations:
+            tr = st.treat
+            if tr is not None and lost > MAX_LOST_SCANS_IN_TREATMENT:
+                task = tr.task
+                st.o.water_jet = False
+                st.o.spindle = False
+                st.treat = None
+                st.approach.active = None
+                self.intake.miss(
+                    task,
+                    MissReason.CYCLES_LOST,
+                    f"cycles lost during treatment: {lost} scan(s) did not run",
+                )
+                st.gen.set_target_belt(task.s0_mm, task.goal.goal_mm)
+            elif tr is not None and tr.kind is Treatment.WATER_JET:
+                tr.step += lost  # the jet's path is indexed by scan
+            if self.sm.state in MOVING_STATES and (
+                tr is None or tr.kind is not Treatment.WATER_JET
+            ):
+                for _ in range(lost):
+                    st.gen.step(self.belt)
         self._lost_now = lost
 
     def _belt_position_lost(self, why: str) -> None:
@@ -1021,26 +1095,27 @@ class CellController:
             self._set_fault("barrier_stuck", "light barrier stuck: objects cannot be tracked")
 
     def _enter(self, prev: CellState, state: CellState) -> None:
-        out = self.out
         if state in (CellState.ABORTING, CellState.STOPPING, CellState.HOLDING):
-            out.water_jet = False
-            out.spindle = False
-            active = self.approach.active
-            if active is not None:
-                reason, code = {
-                    CellState.ABORTING: ("abort", MissReason.INTERRUPTED_BY_ABORT),
-                    CellState.STOPPING: ("stop", MissReason.INTERRUPTED_BY_STOP),
-                    CellState.HOLDING: ("hold", MissReason.INTERRUPTED_BY_HOLD),
-                }[state]
-                self.intake.miss(active, code, f"interrupted by {reason}")
-            self.approach.clear()
-            self._treat = None
-            self._retracting = False
+            for st in self.stations:
+                st.o.water_jet = False
+                st.o.spindle = False
+                active = st.approach.active
+                if active is not None:
+                    reason, code = {
+                        CellState.ABORTING: ("abort", MissReason.INTERRUPTED_BY_ABORT),
+                        CellState.STOPPING: ("stop", MissReason.INTERRUPTED_BY_STOP),
+                        CellState.HOLDING: ("hold", MissReason.INTERRUPTED_BY_HOLD),
+                    }[state]
+                    self.intake.miss(active, code, f"interrupted by {reason}")
+                st.approach.clear()
+                st.treat = None
+                st.retracting = False
         if state in (CellState.ABORTING, CellState.STOPPING):
             for t in self.tasks:
                 if t.status is TaskStatus.PENDING:
                     self.intake.miss(t, MissReason.CELL_STOPPED, f"cell in {state}")
-            self.gen.brake()
+            for st in self.stations:
+                st.gen.brake()
         if state is CellState.ABORTING:
             self._startup_started_t = self.t_s
             # The e-stop's quick stop holds for the whole abort, even if the chain
@@ -1059,28 +1134,35 @@ class CellController:
             self.fault_text = ""
             self.fault_code = ""
         if state is CellState.STARTING:
-            self._homed = False
+            for st in self.stations:
+                st.homed = False
             self._jog_target = None
         if state in (CellState.HOLDING, CellState.SUSPENDING):
-            self._park()
+            for st in self.stations:
+                self._park(st)
         if state is CellState.WAIT:
-            self.approach.retreat = None
             if prev in (CellState.UNHOLDING, CellState.UNSUSPENDING):
                 self._last_object_t = self.t_s
-            self._park()
+            # From NEXT only the first station's Execute state changed; entering
+            # Execute, every station starts waiting.
+            for st in self.stations if prev not in EXECUTE else self.stations[:1]:
+                st.state = CellState.WAIT
+                st.approach.retreat = None
+                self._park(st)
 
-    def _park(self) -> None:
+    def _park(self, st: ToolStation) -> None:
         clearance = self.cell.tool.clearance_z_mm
-        if self.gen.frame is Frame.BELT and self.gen.position[2] < clearance - 1.0:
+        gen = st.gen
+        if gen.frame is Frame.BELT and gen.position[2] < clearance - 1.0:
             # Straight up first (from the retreat point), still moving with the object
             # just treated, so the way back to the park position passes above
             # everything on the belt.
-            s0 = self.gen.frame_s0
-            tgt = self.gen.target
-            self.gen.set_target_belt(s0, (tgt[0], tgt[1], clearance))
-            self._retracting = True
+            s0 = gen.frame_s0
+            tgt = gen.target
+            gen.set_target_belt(s0, (tgt[0], tgt[1], clearance))
+            st.retracting = True
         else:
-            self.gen.set_target_machine(self.park_m)
+            gen.set_target_machine(st.park_m)
 
     def _act(self, state: CellState) -> None:
         i = self._inp
@@ -1103,62 +1185,106 @@ class CellController:
             out.belt_enable = False
         resetting = state in (CellState.RESETTING, CellState.CLEARING)
         out.belt_fault_reset = resetting and i.belt_fault
+        stations = self.stations
+        tools = i.tools_m or (i.tool_m,)
         if state in DRIVES_OFF_STATES:
             out.axes = (
                 AxisCommand.FAULT_RESET if resetting and i.axes_fault else AxisCommand.DISABLE
             )
-            out.water_jet = out.spindle = False
-            self._hold_actual(i)
+            for k, st in enumerate(stations):
+                st.o.water_jet = st.o.spindle = False
+                self._hold_actual(st, tools[k])
             return
         if state is CellState.ABORTING:
-            out.water_jet = out.spindle = False
-            if estop:
-                # The drives stop on their own quick-stop ramp (0x605A, 0x6085).
-                out.axes = AxisCommand.QUICK_STOP
-                self._hold_actual(i)
-                return
-            if not i.axes_enabled:
+            for st in stations:
+                st.o.water_jet = st.o.spindle = False
+            if estop or not i.axes_enabled:
+                # estop: the drives stop on their own quick-stop ramp (0x605A, 0x6085).
                 # Never (re-)enable a drive while aborting: what is not operation
                 # enabled is disabled.
-                out.axes = AxisCommand.DISABLE
-                self._hold_actual(i)
+                out.axes = AxisCommand.QUICK_STOP if estop else AxisCommand.DISABLE
+                for k, st in enumerate(stations):
+                    self._hold_actual(st, tools[k])
                 return
             # Halt, with setpoints that brake from the commanded motion (not a jump to
             # the stale actual position) within the limits.
             out.axes = AxisCommand.HALT
-            self._step_motion(i)
+            for st in stations:
+                self._step_motion(st)
             return
         out.axes = AxisCommand.ENABLE
         if state is CellState.STARTING:
-            out.water_jet = out.spindle = False
-            if i.axes_enabled and not self._homed:
-                # Absolute encoders: take the actual position, then park (slowly when
-                # an axis starts outside its soft limits).
-                self.gen.reset(i.tool_m, self.belt)
-                self.gen.set_target_machine(self.park_m, self._start_speed_scale(i.tool_m))
-                self._homed = True
-            if self._homed:
-                self._step_motion(i)
-            else:
-                self._hold_actual(i)
+            for k, st in enumerate(stations):
+                st.o.water_jet = st.o.spindle = False
+                if i.axes_enabled and not st.homed:
+                    # Absolute encoders: take the actual position, then park (slowly
+                    # when an axis starts outside its soft limits).
+                    st.gen.reset(tools[k], self.belt)
+                    st.gen.set_target_machine(st.park_m, self._start_speed_scale(st, tools[k]))
+                    st.homed = True
+                if st.homed:
+                    self._step_motion(st)
+                else:
+                    self._hold_actual(st, tools[k])
             return
         if state is CellState.STOPPING:
-            self._step_motion(i)
+            for st in stations:
+                self._step_motion(st)
             return
         if state in EXECUTE and self.mode is not UnitMode.PRODUCTION:
-            out.water_jet = out.spindle = False
+            for st in stations:
+                st.o.water_jet = st.o.spindle = False
             if self.mode is UnitMode.MAINTENANCE and self._jog_target is not None:
                 tgt, self._jog_target = self._jog_target, None
                 self.gen.set_target_machine(tgt, self.cell.modes.jog_speed_fraction)
-            self._step_motion(i)
+            for st in stations:
+                self._step_motion(st)
             return
-        if self._retracting and state in (CellState.WAIT, CellState.HOLDING, CellState.SUSPENDING):
-            up = self.gen.position[2] >= self.cell.tool.clearance_z_mm - 0.5
-            if self.gen.finished or self.gen.held or up:
-                self._retracting = False
-                self.gen.set_target_machine(self.park_m)
+        for k, st in enumerate(stations):
+            sst: CellState = state
+            if k and state in EXECUTE:
+                sst = self._station_step(st)
+            self._act_station(st, sst)
+
+    def _station_step(self, st: ToolStation) -> CellState:
+        """One step of a further station's own Execute state (the cell's transitions
+        WAIT -> APPROACH -> PROCESS -> NEXT -> APPROACH or WAIT, on its own guards)."""
+        a = st.approach
+        now = st.state
+        new = now
+        if now is CellState.WAIT:
+            if a.ready:
+                new = CellState.APPROACH
+        elif now is CellState.APPROACH:
+            if a.arrived:
+                new = CellState.PROCESS
+            elif a.active is None:
+                new = CellState.NEXT
+        elif now is CellState.PROCESS:
+            if st.treat is None:
+                new = CellState.NEXT
+        elif now is CellState.NEXT:
+            if a.ready:
+                new = CellState.APPROACH
+            elif a.idle:
+                new = CellState.WAIT
+        if new is not now:
+            st.state = new
+            if new is CellState.WAIT:
+                a.retreat = None
+                self._park(st)
+        return new
+
+    def _act_station(self, st: ToolStation, state: CellState) -> None:
+        """What one station does in an Execute state, holding or suspending."""
+        if st.retracting and state in (CellState.WAIT, CellState.HOLDING, CellState.SUSPENDING):
+            gen = st.gen
+            up = gen.position[2] >= self.cell.tool.clearance_z_mm - 0.5
+            if gen.finished or gen.held or up:
+                st.retracting = False
+                gen.set_target_machine(st.park_m)
         elif state in (CellState.WAIT, CellState.NEXT):
-            self.approach.choose_and_plan(
+            st.approach.choose_and_plan(
                 state,
                 self.cycle,
                 self.t_s,
@@ -1168,38 +1294,55 @@ class CellController:
                 self.objects.values(),
             )
         elif state is CellState.APPROACH:
-            self.approach.follow()
+            st.approach.follow()
         elif state is CellState.PROCESS:
-            self._process()
-        self._step_motion(i)
+            self._process(st)
+        self._step_motion(st)
 
-    def _start_speed_scale(self, tool_m: tuple[float, float, float]) -> float:
-        lim = self.limits
+    def _take_plans(self) -> None:
+        """The plans that came back, each to the station that asked for it."""
+        results = self.planner.poll()
+        if not results:
+            return
+        stations = self.stations
+        for res in results:
+            self.plan_ms.append(res.plan_ms)
+        if len(stations) == 1:
+            stations[0].approach.take_plans(results)
+            return
+        for st in stations:
+            mine = [r for r in results if r.ticket % STATION_TICKETS == st.index]
+            if mine:
+                st.approach.take_plans(mine)
+
+    def _start_speed_scale(self, st: ToolStation, tool_m: tuple[float, float, float]) -> float:
+        lim = st.limits
         outside = any(not (lim.min_mm[k] <= tool_m[k] <= lim.max_mm[k]) for k in range(3))
         return OUTSIDE_LIMITS_SPEED_FRACTION if outside else 1.0
 
-    def _hold_actual(self, i: CellInputs) -> None:
-        self.gen.reset(i.tool_m, self.belt)
-        self.out.tool_setpoint_m = list(i.tool_m)
-        self.out.tool_velocity_m = [0.0, 0.0, 0.0]
+    def _hold_actual(self, st: ToolStation, tool_m: tuple[float, float, float]) -> None:
+        st.gen.reset(tool_m, self.belt)
+        st.o.setpoint_m = list(tool_m)
+        st.o.velocity_m = [0.0, 0.0, 0.0]
 
-    def _step_motion(self, i: CellInputs) -> None:
-        tr = self._treat
+    def _step_motion(self, st: ToolStation) -> None:
+        tr = st.treat
+        gen = st.gen
         if tr is not None and tr.point is not None:
             # A streamed path point (the water-jet spiral), exact, no generator.
-            p = self.gen.set_state_belt(tr.task.s0_mm, tr.point, tr.point_velocity, self.belt)
+            p = gen.set_state_belt(tr.task.s0_mm, tr.point, tr.point_velocity, self.belt)
             tr.point = None
         else:
-            errors = self.gen.errors
-            p = self.gen.step(self.belt)
-            if self.gen.errors != errors:
-                self._trajectory_error()
-        if self.gen.clamped:
+            errors = gen.errors
+            p = gen.step(self.belt)
+            if gen.errors != errors:
+                self._trajectory_error(st)
+        if gen.clamped:
             self.counters["setpoints_clamped"] += 1
-        self.out.tool_setpoint_m = p
-        self.out.tool_velocity_m = list(self.gen.velocity)
+        st.o.setpoint_m = p
+        st.o.velocity_m = list(gen.velocity)
 
-    def _trajectory_error(self) -> None:
+    def _trajectory_error(self, st: ToolStation) -> None:
         """Ruckig gave no position trajectory this scan (the generator came to rest
         relative to its frame instead): counted, and reported the first time and
         every thousandth."""
@@ -1207,57 +1350,74 @@ class CellController:
         if n == 1 or not n % 1000:
             self.log.emit(
                 EventKind.TRAJECTORY_ERROR,
-                self.gen.error or "no trajectory to the target",
+                st.gen.error or "no trajectory to the target",
                 count=n,
             )
 
     # ------------------------------------------------------------------ process
 
-    def _enter_process(self, task: DefectTask) -> None:
+    def _enter_process(self, st: ToolStation, task: DefectTask) -> None:
         tr = start_treatment(task, self.recipes[task.recipe], self.period_s)
-        self._treat = tr
+        st.treat = tr
         self.log.emit(
             EventKind.TREATMENT_STARTED, str(tr.kind), task.object_id, task.goal.defect_id
         )
 
-    def _process(self) -> None:
-        tr = self._treat
+    def _process(self, st: ToolStation) -> None:
+        tr = st.treat
         if tr is None:
-            active = self.approach.active
+            active = st.approach.active
             if active is not None:
-                self._enter_process(active)
-                tr = self._treat
+                self._enter_process(st, active)
+                tr = st.treat
             if tr is None:
                 return
         task = tr.task
         g = task.goal.goal_mm
-        out = self.out
+        out = st.o
         x_goal = task.frame.x_to_machine(g[0], self.belt.predicted())
-        if x_goal > self.cell.layout.window_end_x_mm:
+        if x_goal > st.window_end_mm:
             # The object is leaving the window: stop treating, hold relative to it.
             out.water_jet = False
             out.spindle = False
-            self._treat = None
-            self.approach.active = None
-            self.intake.miss(task, MissReason.WINDOW_ENDED, "window ended during treatment")
-            p, _ = self.gen.state_in(Frame.BELT, task.s0_mm)
-            self.gen.set_target_belt(task.s0_mm, (p[0], p[1], max(p[2], g[2])))
+            st.treat = None
+            st.approach.active = None
+            if st.last:
+                self.intake.miss(task, MissReason.WINDOW_ENDED, "window ended during treatment")
+            else:
+                task.status = TaskStatus.PENDING  # the stations downstream take it
+                task.passed = max(task.passed, st.index)
+            p, _ = st.gen.state_in(Frame.BELT, task.s0_mm)
+            st.gen.set_target_belt(task.s0_mm, (p[0], p[1], max(p[2], g[2])))
             return
-        if advance_treatment(tr, self.gen, out, self.period_s):
-            self._finish_treatment(tr)
+        if advance_treatment(tr, st.gen, out, self.period_s):
+            self._finish_treatment(st, tr)
 
-    def _finish_treatment(self, tr: ActiveTreatment) -> None:
+    def _finish_treatment(self, st: ToolStation, tr: ActiveTreatment) -> None:
         task = tr.task
         self.intake.treated(task)
-        self._treat = None
-        self.approach.active = None
+        st.treated += 1
+        st.treat = None
+        st.approach.active = None
         # Back out along the approach line to where the planner can start from, and
         # hold there relative to the object while the next defect is chosen.
         retreat = retreat_point(task.goal.goal_mm, task.goal.approach_dir)
-        self.gen.set_target_belt(task.s0_mm, retreat)
-        self.approach.retreat = (task.s0_mm, retreat)
+        st.gen.set_target_belt(task.s0_mm, retreat)
+        st.approach.retreat = (task.s0_mm, retreat)
 
     # ------------------------------------------------------------------ status
+
+    def station_names(self) -> list[str]:
+        """The tool stations, upstream first."""
+        return [st.name for st in self.stations]
+
+    def station_activity(self) -> list[tuple[bool, bool]]:
+        """Per station: (a defect being approached or treated, a treatment running)."""
+        return [(st.approach.active is not None, st.treat is not None) for st in self.stations]
+
+    def station_treated(self) -> list[int]:
+        """Per station: the defects it treated."""
+        return [st.treated for st in self.stations]
 
     def snapshot(self) -> dict[str, Any]:
         """A JSON-ready status for the control socket and metrics."""
@@ -1268,8 +1428,18 @@ class CellController:
             "recipe": self.recipe.name,
             "pending_recipe": self._pending_recipe.name if self._pending_recipe else None,
             "belt_mm_s": self.belt.v_mm_s,
+            "belt_set_mm_s": self.speed_mm_s,
             "objects_in_cell": len(self.objects),
             "active": list(self.approach.active.key) if self.approach.active else None,
+            "stations": [
+                {
+                    "name": st.name,
+                    "state": str(self.sm.state if k == 0 else st.state),
+                    "active": list(st.approach.active.key) if st.approach.active else None,
+                    "treated": st.treated,
+                }
+                for k, st in enumerate(self.stations)
+            ],
             "counters": dict(self.counters),
             "fault": self.fault_text,
             "pending_defects": sum(t.status is TaskStatus.PENDING for t in self.tasks),

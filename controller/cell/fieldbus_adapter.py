@@ -39,7 +39,13 @@ class InputAdapter:
     """FieldImage -> CellInputs, with the axis offsets of the cell file."""
 
     def __init__(self, cell: CellConfig) -> None:
-        self.offsets = tuple(cell.axes[n].offset_mm for n in TOOL_AXES)
+        stations = cell.tool_stations
+        self.tool_axes = stations[0].axes.names()
+        self.offsets = tuple(cell.axes[n].offset_mm for n in self.tool_axes)
+        self.more = tuple(
+            (st.axes.names(), tuple(cell.axes[n].offset_mm for n in st.axes.names()))
+            for st in stations[1:]
+        )
         ins = cell.io.inputs
         self.estop_bit = ins.estop_ok
         # Optional inputs: bit -1 (never set) where the cell file wires none.
@@ -53,8 +59,18 @@ class InputAdapter:
             self.t0_ns = img.t_ns
         axes = img.axes
         off = self.offsets
-        ax, ay, az = axes["x"], axes["y"], axes["z"]
+        nx, ny, nz = self.tool_axes
+        ax, ay, az = axes[nx], axes[ny], axes[nz]
         tool = (ax.position_mm + off[0], ay.position_mm + off[1], az.position_mm + off[2])
+        tools: tuple[tuple[float, float, float], ...] = (tool,)
+        for (mx, my, mz), o in self.more:
+            tools += (
+                (
+                    axes[mx].position_mm + o[0],
+                    axes[my].position_mm + o[1],
+                    axes[mz].position_mm + o[2],
+                ),
+            )
         faults = (
             tuple(CellFault(f.device, f.node_id, f.code, f.value, f.text) for f in img.faults)
             if img.faults
@@ -95,6 +111,7 @@ class InputAdapter:
             start_button=self.start_bit >= 0 and bool(raw >> self.start_bit & 1),
             stop_button=self.stop_bit >= 0 and bool(raw >> self.stop_bit & 1),
             downstream_blocked=self.blocked_bit >= 0 and bool(raw >> self.blocked_bit & 1),
+            tools_m=tools,
         )
         return inputs
 
@@ -103,18 +120,42 @@ class CommandBuilder:
     """CellOutputs -> FieldCommand (machine frame to axis coordinates)."""
 
     def __init__(self, cell: CellConfig) -> None:
-        self.offsets = tuple(cell.axes[n].offset_mm for n in TOOL_AXES)
+        stations = cell.tool_stations
+        self.tool_axes = stations[0].axes.names()
+        self.offsets = tuple(cell.axes[n].offset_mm for n in self.tool_axes)
+        self.more = tuple(
+            (st.axes.names(), tuple(cell.axes[n].offset_mm for n in st.axes.names()))
+            for st in stations[1:]
+        )
+        self.heads = bool(cell.stations)
+        """The stations' heads go out as ``Outputs.heads`` (a cell with ``stations``)."""
+        self.head_bits = tuple((1 << st.water_jet, 1 << st.spindle) for st in stations)
 
     def __call__(self, out: CellOutputs) -> FieldCommand:
         command = out.axes
         req = _REQUEST_BY_NAME[command._name_]
         sp = out.tool_setpoint_m
         off = self.offsets
+        nx, ny, nz = self.tool_axes
         axes = {
-            "x": _new_tuple(FieldAxisCommand, (sp[0] - off[0], req)),
-            "y": _new_tuple(FieldAxisCommand, (sp[1] - off[1], req)),
-            "z": _new_tuple(FieldAxisCommand, (sp[2] - off[2], req)),
+            nx: _new_tuple(FieldAxisCommand, (sp[0] - off[0], req)),
+            ny: _new_tuple(FieldAxisCommand, (sp[1] - off[1], req)),
+            nz: _new_tuple(FieldAxisCommand, (sp[2] - off[2], req)),
         }
+        heads = 0
+        jet, spindle = out.water_jet, out.spindle
+        if self.heads:
+            bits = self.head_bits
+            heads = (bits[0][0] if jet else 0) | (bits[0][1] if spindle else 0)
+            jet = spindle = False
+            for k, ((mx, my, mz), o) in enumerate(self.more):
+                st = out.more[k]
+                p = st.setpoint_m
+                axes[mx] = _new_tuple(FieldAxisCommand, (p[0] - o[0], req))
+                axes[my] = _new_tuple(FieldAxisCommand, (p[1] - o[1], req))
+                axes[mz] = _new_tuple(FieldAxisCommand, (p[2] - o[2], req))
+                b = bits[k + 1]
+                heads |= (b[0] if st.water_jet else 0) | (b[1] if st.spindle else 0)
         if command is AxisCommand.QUICK_STOP:
             belt_req = DriveRequest.QUICK_STOP
         elif out.belt_fault_reset:
@@ -130,9 +171,10 @@ class CommandBuilder:
                 out.laser,
                 out.led,
                 out.raking_led,
-                out.water_jet,
-                out.spindle,
+                jet,
+                spindle,
                 out.diverter,
+                heads,
             ),
         )
         return _new_tuple(

@@ -64,6 +64,18 @@ class CellInputs:
     start_button: bool = False
     stop_button: bool = False
     downstream_blocked: bool = False
+    tools_m: tuple[tuple[float, float, float], ...] = ()
+    """Every tool station's tool (M), upstream first; the first is ``tool_m``."""
+
+
+@dataclass
+class StationOutputs:
+    """What one further tool station (after the first) is given this scan."""
+
+    setpoint_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    velocity_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    water_jet: bool = False
+    spindle: bool = False
 
 
 @dataclass
@@ -85,3 +97,6 @@ class CellOutputs:
     water_jet: bool = False
     spindle: bool = False
     diverter: bool = False
+    more: list[StationOutputs] = field(default_factory=list)
+    """The stations after the first (whose tool is ``tool_setpoint_m``, its heads
+    ``water_jet`` and ``spindle``); every station takes the same ``axes`` command."""

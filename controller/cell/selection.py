@@ -50,6 +50,8 @@ class DefectTask:
     miss: MissReason | None = None
     """Why it was missed (``status`` MISSED); ``reason`` says it with the numbers."""
     treat_s: float = 0.0
+    passed: int = -1
+    """The most downstream tool station that gave it up (it is left to those below)."""
 
     @property
     def frame(self) -> BeltFrame:
@@ -86,8 +88,12 @@ def select(
     window: Window,
     approach_s: Callable[[DefectTask], float],
     margin_s: float,
+    pass_on: bool = False,
 ) -> Decision:
     """Pick the next task (or none) and list the tasks that can no longer be done.
+
+    ``pass_on``: a station with others downstream; what it cannot do any more is not
+    missed but left to them (skipped here).
 
     ``approach_s(task)`` is the time Ruckig needs to bring the tool straight to the
     goal from where it is (s); the path may be longer (``APPROACH_FACTOR``).
@@ -95,6 +101,8 @@ def select(
     """
     missed: list[tuple[DefectTask, MissReason, str]] = []
     ready: list[tuple[float, int, DefectTask]] = []
+    slack: dict[int, tuple[float, float, float]] = {}
+    """Per ready task (by seq): time to spare, time needed, approach time (s)."""
     fifo_head: DefectTask | None = None
     v = max(v_mm_s, 1e-6)
     for task in sorted(tasks, key=lambda t: t.seq):
@@ -103,6 +111,8 @@ def select(
         x_now = x_machine(task, s_mm)
         t_exit = (window.end_mm - x_now) / v
         t_enter = (window.start_mm - x_now) / v
+        if t_exit <= 0 and pass_on:
+            continue
         if t_exit <= 0:
             missed.append(
                 (
@@ -114,8 +124,12 @@ def select(
             continue
         t_app = approach_s(task)
         need = t_app * APPROACH_FACTOR + APPROACH_OVERHEAD_S + task.treat_s + margin_s
+        if not math.isfinite(t_app) and pass_on:
+            continue
         if not math.isfinite(t_app):
             missed.append((task, MissReason.NO_TRAJECTORY, "no trajectory to the goal"))
+            continue
+        if need > t_exit and pass_on:
             continue
         if need > t_exit:
             left_ms = t_exit * 1000
@@ -133,10 +147,30 @@ def select(
             fifo_head = task
         if is_ready:
             ready.append((t_exit, task.seq, task))
+            slack[task.seq] = (t_exit - need, need, t_app)
     if policy == "fifo":
         chosen = (
             fifo_head if fifo_head is not None and any(r[2] is fifo_head for r in ready) else None
         )
         return Decision(chosen, tuple(missed))
     ready.sort(key=lambda r: (r[0], r[1]))
+    if policy == "tour" and len(ready) > 1:
+        return Decision(_short_tour(ready, slack), tuple(missed))
     return Decision(ready[0][2] if ready else None, tuple(missed))
+
+
+def _short_tour(
+    ready: list[tuple[float, int, DefectTask]], slack: dict[int, tuple[float, float, float]]
+) -> DefectTask:
+    """The ready task nearest to the tool (shortest approach) that leaves the task with
+    the earliest deadline its time: it is done first only if the earliest still fits
+    after it (its whole need fits in the earliest one's spare time)."""
+    first = ready[0][2]
+    spare = slack[first.seq][0]
+    best = first
+    best_app = slack[first.seq][2]
+    for _t_exit, seq, task in ready[1:]:
+        _s, need, t_app = slack[seq]
+        if t_app < best_app and need <= spare:
+            best, best_app = task, t_app
+    return best

@@ -23,6 +23,9 @@ DIVERTER_MARGIN_MM: Final = 10.0
 after its trailing edge (belt travel)."""
 
 
+_UNDONE: Final = frozenset({TaskStatus.MISSED, TaskStatus.PENDING, TaskStatus.ACTIVE})
+
+
 class Diverter:
     """The booked openings of the diverter at ``x_mm`` (M; None: the cell has none)."""
 
@@ -48,7 +51,10 @@ class Diverter:
         why = []
         if DivertWhen.UNINSPECTED in when and inspected is not InspectionStatus.OK:
             why.append("uninspected")
-        if DivertWhen.MISSED in when and any(t.status is TaskStatus.MISSED for t in tasks):
+        # An object is sorted when its trailing edge has left the (last) working window,
+        # upstream of the gate: every defect it still has is missed by then (one still
+        # active cannot be finished outside the window either).
+        if DivertWhen.MISSED in when and any(t.status in _UNDONE for t in tasks):
             why.append("defect missed")
         if not why:
             return why

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from controller.cell.io import CellOutputs
+from controller.cell.io import StationOutputs
 from controller.cell.selection import DefectTask
 from controller.configuration.recipe import Recipe
 from controller.goals import Treatment
@@ -80,7 +80,7 @@ def start_treatment(task: DefectTask, recipe: Recipe, period_s: float) -> Active
 
 
 def advance_treatment(
-    tr: ActiveTreatment, gen: TrajectoryGenerator, out: CellOutputs, period_s: float
+    tr: ActiveTreatment, gen: TrajectoryGenerator, out: StationOutputs, period_s: float
 ) -> bool:
     """One scan of the program: the jet's next path point, or the mill's next phase,
     with the jet or the spindle on. True when the program is done (jet or spindle

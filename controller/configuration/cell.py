@@ -7,7 +7,9 @@ An axis position converts to M by ``machine = axis + offset_mm``.
 
 from __future__ import annotations
 
+import enum
 import ipaddress
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +23,8 @@ from controller.configuration.schema import (
     rule,
     safe_name,
 )
+from drivers.busload import LOAD_WARN
+from drivers.canopen.layout import estimate_bus_load
 from drivers.config import BusInterface, NodeRole
 
 # Physical bounds (docs/operations.md, "Bounds"): generous for a potato or apple line.
@@ -213,6 +217,45 @@ class ToolConfig:
 
 
 @dataclass(frozen=True)
+class StationAxes:
+    """The names (keys of ``axes``) of a station's gantry axes."""
+
+    x: str = field(metadata=rule(check=safe_name))
+    y: str = field(metadata=rule(check=safe_name))
+    z: str = field(metadata=rule(check=safe_name))
+
+    def names(self) -> tuple[str, str, str]:
+        return (self.x, self.y, self.z)
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """One tool station along the belt: a 3-axis gantry with its treatment heads and
+    its working window (machine frame M, mm). Its X travel reaches neither another
+    station's window nor its travel, so its tool never enters a neighbour's window
+    (neighbouring windows may touch; a travel beyond the window needs a gap)."""
+
+    name: str = field(metadata=rule(check=safe_name))
+    axes: StationAxes
+    window_start_x_mm: float = field(metadata=rule(gt=0, le=MAX_MACHINE_MM))
+    window_end_x_mm: float = field(metadata=rule(gt=0, le=MAX_MACHINE_MM))
+    water_jet: int = field(
+        metadata=rule(ge=0, le=15, doc="the I/O module's output bit of its water-jet valve")
+    )
+    spindle: int = field(
+        metadata=rule(ge=0, le=15, doc="the I/O module's output bit of its milling spindle")
+    )
+
+    def __post_init__(self) -> None:
+        if self.window_end_x_mm <= self.window_start_x_mm:
+            raise RuleError(
+                "window_end_x_mm",
+                self.window_end_x_mm,
+                f"must be > window_start_x_mm = {self.window_start_x_mm}",
+            )
+
+
+@dataclass(frozen=True)
 class IoInputs:
     """Bit numbers of the I/O module's digital inputs (0x6000 sub 1)."""
 
@@ -291,10 +334,32 @@ class IoConfig:
     inputs: IoInputs = field(default_factory=IoInputs)
 
 
+class CameraKind(enum.Enum):
+    """What a stereo module's cameras deliver in the LED exposures."""
+
+    COLOUR = "colour"
+    MONO = "mono"
+
+    def __str__(self) -> str:
+        return self.value
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     calibration_file: str = field(metadata=rule(check=path_text(empty=False)))
     trigger_delay_us: int = field(default=200, metadata=rule(ge=0, le=100_000))
+    module_kinds: tuple[CameraKind, ...] = field(
+        default=(),
+        metadata=rule(
+            check=lambda v: None if len(v) <= 16 else "must list at most 16 modules",
+            doc="per stereo module of the calibration, in its order: colour (BGR8) or mono "
+            "(Mono8) cameras; empty: every module colour",
+        ),
+    )
+
+    def kind_of_module(self, module: int) -> CameraKind:
+        """The camera kind of stereo module ``module`` (colour where not listed)."""
+        return self.module_kinds[module] if module < len(self.module_kinds) else CameraKind.COLOUR
 
 
 @dataclass(frozen=True)
@@ -394,6 +459,114 @@ class OpsConfig:
             doc="where the OPC UA server keeps its certificate; empty: next to the records",
         ),
     )
+    oee_period_s: float = field(
+        default=3600.0,
+        metadata=rule(
+            ge=10,
+            le=7 * 24 * 3600,
+            doc="the OEE figures (availability, performance, quality) cover the last this long",
+        ),
+    )
+
+
+HOST_RE = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9-]{0,62})(\.[A-Za-z0-9]([A-Za-z0-9-]{0,62}))*$")
+TOPIC_WORD_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+CLIENT_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{0,64}$")
+
+
+def _broker_host(value: str) -> str | None:
+    if value == "":
+        return None
+    if len(value) > 253 or not (HOST_RE.match(value) or _ip_address(value) is None):
+        return "must be a host name or an IP address (or empty: no broker)"
+    return None
+
+
+def _topic_prefix(value: str) -> str | None:
+    words = value.split("/")
+    if not value or len(value) > 128 or not all(TOPIC_WORD_RE.match(w) for w in words):
+        return (
+            "must be 1-128 characters: words of letters, digits, '_', '.' or '-' joined by '/'"
+            " (no '+', '#', leading, trailing or double '/')"
+        )
+    return None
+
+
+def _lane(value: str) -> str | None:
+    if value and not TOPIC_WORD_RE.match(value):
+        return "must be 1-64 letters, digits, '_', '.' or '-' (or empty: the cell's name)"
+    return None
+
+
+def _client_id(value: str) -> str | None:
+    if not CLIENT_ID_RE.match(value):
+        return "must be at most 64 letters, digits, '_', '.' or '-' (empty: cell-LANE)"
+    return None
+
+
+@dataclass(frozen=True)
+class MqttConfig:
+    """Publishing to a plant broker (``controller.ops.mqtt``): off while ``host`` is empty.
+
+    The operations process publishes per-object messages, state changes and counters
+    as JSON (QoS 1) under ``TOPIC_PREFIX/LANE/...``; what the broker has not
+    acknowledged waits in a store-and-forward queue on disk (``outbox_path``).
+    """
+
+    host: str = field(
+        default="", metadata=rule(check=_broker_host, doc="the broker; empty: no MQTT")
+    )
+    port: int = field(
+        default=1883, metadata=rule(ge=1, le=65535, doc="the broker's port (8883 with TLS)")
+    )
+    client_id: str = field(
+        default="",
+        metadata=rule(check=_client_id, doc="MQTT client id; empty: cell-LANE"),
+    )
+    lane: str = field(
+        default="",
+        metadata=rule(check=_lane, doc="this cell's name in the topics; empty: the cell's name"),
+    )
+    topic_prefix: str = field(
+        default="cells", metadata=rule(check=_topic_prefix, doc="topics are PREFIX/LANE/...")
+    )
+    credentials_file: str = field(
+        default="",
+        metadata=rule(
+            check=path_text(),
+            doc="a file of one line USER:PASSWORD (mode 0600); empty: no login",
+        ),
+    )
+    tls: bool = field(default=False, metadata=rule(doc="TLS to the broker"))
+    ca_file: str = field(
+        default="",
+        metadata=rule(check=path_text(), doc="TLS: the CA certificates; empty: the system's"),
+    )
+    cert_file: str = field(
+        default="", metadata=rule(check=path_text(), doc="TLS: a client certificate (PEM)")
+    )
+    key_file: str = field(
+        default="", metadata=rule(check=path_text(), doc="TLS: its private key (PEM)")
+    )
+    outbox_path: str = field(
+        default="",
+        metadata=rule(
+            check=path_text(),
+            doc="the store-and-forward queue (SQLite); empty: mqtt-outbox.sqlite next to"
+            " the records",
+        ),
+    )
+    outbox_max: int = field(
+        default=1_000_000,
+        metadata=rule(ge=100, le=100_000_000, doc="messages the queue holds at most"),
+    )
+    keepalive_s: int = field(
+        default=30, metadata=rule(ge=5, le=3600, doc="MQTT keep-alive interval")
+    )
+    counters_period_s: float = field(
+        default=10.0,
+        metadata=rule(ge=0.5, le=3600, doc="the counters message is published this often"),
+    )
 
 
 @dataclass(frozen=True)
@@ -436,6 +609,14 @@ class CellConfig:
     ops: OpsConfig = field(default_factory=OpsConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
     hmi: HmiConfig = field(default_factory=HmiConfig)
+    mqtt: MqttConfig = field(default_factory=MqttConfig)
+    stations: tuple[StationConfig, ...] = field(
+        default=(),
+        metadata=rule(
+            doc="tool stations along the belt, upstream first; empty: one gantry on axes"
+            " x, y, z with the layout's window and io.outputs.water_jet / spindle"
+        ),
+    )
     base_dir: str = field(
         default=".", metadata=rule(doc="directory relative paths resolve to", internal=True)
     )
@@ -454,6 +635,24 @@ class CellConfig:
     @property
     def axis_names(self) -> tuple[str, ...]:
         return tuple(self.axes)
+
+    @property
+    def tool_stations(self) -> tuple[StationConfig, ...]:
+        """The tool stations, upstream first (the one gantry of a cell without
+        ``stations``)."""
+        if self.stations:
+            return self.stations
+        lay, outs = self.layout, self.io.outputs
+        return (
+            StationConfig(
+                "gantry",
+                StationAxes("x", "y", "z"),
+                lay.window_start_x_mm,
+                lay.window_end_x_mm,
+                outs.water_jet,
+                outs.spindle,
+            ),
+        )
 
 
 AXIS_NAMES_ALLOWED = ("x", "y", "z", "tilt")
@@ -481,15 +680,18 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
     problems.extend(_option_problems(cell.bus.options))
     roles = {n.name: n.role for n in cell.nodes}
     for axis, a in cell.axes.items():
-        if axis not in AXIS_NAMES_ALLOWED:
+        if not cell.stations and axis not in AXIS_NAMES_ALLOWED:
             problems.append(
                 (f"axes.{axis}", axis, "must be one of " + ", ".join(AXIS_NAMES_ALLOWED))
             )
         if roles.get(a.node) != NodeRole.AXIS:
             problems.append((f"axes.{axis}.node", a.node, "must name a node with role axis"))
-    for need in ("x", "y", "z"):
-        if need not in cell.axes:
-            problems.append((f"axes.{need}", None, "missing required axis"))
+    if cell.stations:
+        problems.extend(_station_problems(cell))
+    else:
+        for need in ("x", "y", "z"):
+            if need not in cell.axes:
+                problems.append((f"axes.{need}", None, "missing required axis"))
     if roles.get(cell.belt.drive) != NodeRole.BELT_DRIVE:
         problems.append(("belt.drive", cell.belt.drive, "must name a node with role belt_drive"))
     if roles.get(cell.belt.encoder) != NodeRole.ENCODER:
@@ -502,13 +704,20 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
         problems.append(("io.inputs", in_bits, "bits must be distinct"))
     outs = cell.io.outputs
     owner: dict[int, str] = {}
-    for out_name, bit in outs.bits():
+    out_bits = [(f"io.outputs.{n}", b) for n, b in outs.bits()]
+    if cell.stations:
+        # The stations' heads replace io.outputs.water_jet / spindle.
+        out_bits = [(k, b) for k, b in out_bits if not k.endswith((".water_jet", ".spindle"))]
+        for i, st in enumerate(cell.stations):
+            out_bits.append((f"stations[{i}].water_jet", st.water_jet))
+            out_bits.append((f"stations[{i}].spindle", st.spindle))
+    for out_name, bit in out_bits:
         if bit in owner:
             problems.append(
                 (
-                    f"io.outputs.{out_name}",
+                    out_name,
                     bit,
-                    f"bit already used by io.outputs.{owner[bit]} (output bits must be distinct)",
+                    f"bit already used by {owner[bit]} (output bits must be distinct)",
                 )
             )
         else:
@@ -521,11 +730,113 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
                 "a diverter needs both layout.diverter_x_mm and io.outputs.diverter",
             )
         )
+    mq = cell.mqtt
+    if (mq.cert_file == "") != (mq.key_file == ""):
+        problems.append(
+            ("mqtt.key_file" if mq.cert_file else "mqtt.cert_file", "",
+             "a client certificate needs both mqtt.cert_file and mqtt.key_file")
+        )  # fmt: skip
+    for key in ("ca_file", "cert_file", "key_file"):
+        if getattr(mq, key) and not mq.tls:
+            problems.append((f"mqtt.{key}", getattr(mq, key), "needs mqtt.tls: true"))
+    if not problems:
+        bus_load = estimate_bus_load(_with_base(cell, str(base))).load
+        if bus_load >= LOAD_WARN:
+            problems.append(
+                (
+                    "cycle.period_us",
+                    cell.cycle.period_us,
+                    f"the worst-case load of bus {cell.bus.channel} would be {bus_load:.0%}"
+                    f" (must stay below {LOAD_WARN:.0%}): a longer cycle or fewer axes on it",
+                )
+            )
     cross_check(name, problems)
     return _with_base(cell, str(base))
 
 
 MAX_BUS_OPTIONS = 16
+
+
+def _station_problems(cell: CellConfig) -> list[tuple[str, Any, str]]:
+    """Stations: distinct names, their own existing axes, windows in belt order that
+    never overlap (neighbours may touch) inside the layout's window, and X travels
+    that reach neither another station's window nor its travel."""
+    problems: list[tuple[str, Any, str]] = []
+    lay = cell.layout
+    names: set[str] = set()
+    owner: dict[str, str] = {}
+    prev_end: float | None = None
+    for i, st in enumerate(cell.stations):
+        where = f"stations[{i}]"
+        if st.name in names:
+            problems.append((f"{where}.name", st.name, "must be unique"))
+        names.add(st.name)
+        for key, axis in zip(("x", "y", "z"), st.axes.names(), strict=True):
+            if axis not in cell.axes:
+                problems.append((f"{where}.axes.{key}", axis, "must name an axis of axes"))
+            elif axis in owner:
+                problems.append(
+                    (f"{where}.axes.{key}", axis, f"axis already used by {owner[axis]}")
+                )
+            else:
+                owner[axis] = f"{where}.axes.{key}"
+        if prev_end is not None and st.window_start_x_mm < prev_end:
+            problems.append(
+                (
+                    f"{where}.window_start_x_mm",
+                    st.window_start_x_mm,
+                    f"overlaps stations[{i - 1}]'s window (ends at {prev_end}): windows are"
+                    " listed upstream first and may touch, never overlap",
+                )
+            )
+        prev_end = st.window_end_x_mm
+        if st.window_start_x_mm < lay.window_start_x_mm:
+            problems.append(
+                (
+                    f"{where}.window_start_x_mm",
+                    st.window_start_x_mm,
+                    f"must be >= layout.window_start_x_mm = {lay.window_start_x_mm}",
+                )
+            )
+        if st.window_end_x_mm > lay.window_end_x_mm:
+            problems.append(
+                (
+                    f"{where}.window_end_x_mm",
+                    st.window_end_x_mm,
+                    f"must be <= layout.window_end_x_mm = {lay.window_end_x_mm}",
+                )
+            )
+    # X travels (M): none reaches into another station's window or another's travel.
+    travel: list[tuple[float, float] | None] = []
+    for st in cell.stations:
+        ax = cell.axes.get(st.axes.x)
+        travel.append(None if ax is None else (ax.min_mm + ax.offset_mm, ax.max_mm + ax.offset_mm))
+    for i, st in enumerate(cell.stations):
+        t = travel[i]
+        if t is None:
+            continue
+        ax = cell.axes[st.axes.x]
+        for j, other in enumerate(cell.stations):
+            if j == i:
+                continue
+            hits_window = t[0] < other.window_end_x_mm and t[1] > other.window_start_x_mm
+            u = travel[j]
+            hits_travel = u is not None and j > i and t[0] < u[1] and t[1] > u[0]
+            if hits_window or hits_travel:
+                what = "window" if hits_window else "X travel"
+                problems.append(
+                    (
+                        f"axes.{st.axes.x}.max_mm" if j > i else f"axes.{st.axes.x}.min_mm",
+                        ax.max_mm if j > i else ax.min_mm,
+                        f"the X travel of stations[{i}] ({t[0]:g}..{t[1]:g} mm in M) reaches"
+                        f" into stations[{j}]'s {what}: a tool never enters another station's"
+                        " window or travel",
+                    )
+                )
+    for axis in cell.axes:
+        if axis not in owner:
+            problems.append((f"axes.{axis}", axis, "belongs to no station (stations[].axes)"))
+    return problems
 
 
 def _option_problems(options: Mapping[str, Any]) -> list[tuple[str, Any, str]]:

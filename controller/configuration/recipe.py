@@ -38,8 +38,14 @@ class Classifier(enum.StrEnum):
 
 
 class SchedulingPolicy(enum.StrEnum):
+    """How a tool station picks its next defect (docs/operations.md, "Scheduling")."""
+
     EDF = "edf"
+    """Earliest deadline (end of the station's window) first."""
     FIFO = "fifo"
+    """Oldest defect first, waiting for it."""
+    TOUR = "tour"
+    """The shortest approach that leaves the earliest-deadline defect its time."""
 
 
 class DivertWhen(enum.StrEnum):
@@ -92,6 +98,30 @@ _range = _range_upto(MAX_PRODUCT_MM)
 class BeltSettings:
     speed_mm_s: float = field(metadata=rule(gt=0, le=MAX_BELT_SPEED_MM_S))
     ramp_mm_s2: float = field(default=500.0, metadata=rule(gt=0, le=20_000))
+    min_speed_mm_s: float | None = field(
+        default=None,
+        metadata=rule(
+            gt=0,
+            le=MAX_BELT_SPEED_MM_S,
+            doc="slowest belt speed setpoint an operator may set at run time"
+            " (default: a quarter of speed_mm_s)",
+        ),
+    )
+    max_speed_mm_s: float | None = field(
+        default=None,
+        metadata=rule(
+            gt=0,
+            le=MAX_BELT_SPEED_MM_S,
+            doc="fastest belt speed setpoint an operator may set at run time"
+            " (default: speed_mm_s, the speed the recipe was checked at)",
+        ),
+    )
+
+    def speed_range_mm_s(self) -> tuple[float, float]:
+        """The run-time belt speed setpoint's range (mm/s), before the cell's limit."""
+        lo = self.min_speed_mm_s if self.min_speed_mm_s is not None else self.speed_mm_s / 4.0
+        hi = self.max_speed_mm_s if self.max_speed_mm_s is not None else self.speed_mm_s
+        return lo, hi
 
 
 @dataclass(frozen=True)
@@ -250,6 +280,16 @@ def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
         )
     if recipe.vision.model_file and not recipe.vision.model_sha256:
         problems.append(("vision.model_sha256", "", "must pin the model file's sha256"))
+    belt = recipe.belt
+    lo, hi = belt.speed_range_mm_s()
+    if belt.min_speed_mm_s is not None and lo > belt.speed_mm_s:
+        problems.append(
+            ("belt.min_speed_mm_s", lo, f"must be <= belt.speed_mm_s = {belt.speed_mm_s:g}")
+        )
+    if belt.max_speed_mm_s is not None and hi < belt.speed_mm_s:
+        problems.append(
+            ("belt.max_speed_mm_s", hi, f"must be >= belt.speed_mm_s = {belt.speed_mm_s:g}")
+        )
     cross_check(name, problems)
     import dataclasses
 
@@ -276,7 +316,17 @@ def check_against_cell(recipe: Recipe, cell: CellConfig, display: str | None = N
                 f"must be <= belt.max_speed_mm_s = {cell.belt.max_speed_mm_s} of the cell",
             )
         )
-    travel = recipe.belt.speed_mm_s * recipe.cameras.frame_interval_s
+    fastest = recipe.belt.speed_range_mm_s()[1]
+    if recipe.belt.max_speed_mm_s is not None and fastest > cell.belt.max_speed_mm_s:
+        problems.append(
+            (
+                "belt.max_speed_mm_s",
+                fastest,
+                f"must be <= belt.max_speed_mm_s = {cell.belt.max_speed_mm_s} of the cell",
+            )
+        )
+    # The camera rule holds at the fastest speed the recipe may run at.
+    travel = max(recipe.belt.speed_mm_s, fastest) * recipe.cameras.frame_interval_s
     first = cell.layout.camera_x_mm + recipe.cameras.trigger_offset_mm
     if first <= 0:
         problems.append(

@@ -99,7 +99,8 @@ class BeltImage(NamedTuple):
     encoder_raw: int
     """The 32-bit count 0x6004 as received."""
     position_mm: float
-    """Belt travel since the first encoder sample (mm)."""
+    """Belt travel since the first encoder sample (mm) at the last SYNC sent: without a
+    sample this cycle, the last one extrapolated along the velocity (at most 4 cycles)."""
     velocity_mm_s: float
     """Belt velocity from the encoder (mean over the last 8 cycles)."""
     encoder_fresh: bool
@@ -179,6 +180,9 @@ class Outputs(NamedTuple):
     water_jet: bool = False
     spindle: bool = False
     diverter: bool = False
+    heads: int = 0
+    """Further output bits (0-15) already in place: the treatment heads of a cell with
+    several tool stations."""
 
 
 class FieldCommand(NamedTuple):

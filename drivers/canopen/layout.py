@@ -36,7 +36,12 @@ BELT_RPDO: Final = ((o.CONTROLWORD, 0), (o.TARGET_VELOCITY, 0))
 BELT_TPDO: Final = ((o.STATUSWORD, 0), (o.VELOCITY_ACTUAL_VALUE, 0))
 ENCODER_TPDO: Final = ((o.ENCODER_POSITION_VALUE, 0),)
 IO_TPDO: Final = ((o.DIGITAL_INPUTS_8, o.IO_FIRST_BLOCK),)
-IO_RPDO: Final = ((o.DIGITAL_OUTPUTS_8, o.IO_FIRST_BLOCK),)
+IO_RPDO: Final = (
+    (o.DIGITAL_OUTPUTS_8, o.IO_FIRST_BLOCK),
+    (o.DIGITAL_OUTPUTS_8, o.IO_SECOND_BLOCK),
+)
+"""Outputs 1-8 (lights, trigger, diverter, the first station's heads) and 9-16 (the
+further stations' treatment heads)."""
 
 REQUIRED: Final = {
     NodeRole.AXIS: (

@@ -28,10 +28,15 @@ OPERATOR_STEP: Final = {"ABORTED": "clear", "STOPPED": "reset", "IDLE": "start"}
 POLL_S: Final = 0.2
 
 
+LIVE_CELL: Final = "config/cell-one-gantry.yaml"
+"""The cell these benches run: the one-gantry layout their figures were taken on."""
+
+
 def cell_file(work: Path, *, metrics_port: int | None = None) -> Path:
-    """The shipped cell file in ``work/config``, its paths made absolute (and the
-    metrics port set, if given), beside fresh copies of the recipes and the models."""
-    text = (ROOT / "config/cell.yaml").read_text()
+    """The benches' cell file (:data:`LIVE_CELL`) in ``work/config``, its paths made
+    absolute (and the metrics port set, if given), beside fresh copies of the recipes
+    and the models."""
+    text = (ROOT / LIVE_CELL).read_text()
     text = text.replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
     text = text.replace("calibration_file: config/", f"calibration_file: {ROOT}/config/")
     if metrics_port is not None:

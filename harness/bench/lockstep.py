@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cell", default=str(ROOT / "config" / "cell.yaml"), help="cell file")
     parser.add_argument("--recipe", default=str(ROOT / "config" / "recipes" / "potato.yaml"))
     parser.add_argument("--objects", type=int, default=200)
     parser.add_argument("--seed", type=int, default=7)
@@ -48,6 +49,8 @@ def _one(args: argparse.Namespace, compiled: bool, out: Path) -> dict[str, Any]:
         "-m",
         "harness.cli",
         "simulate",
+        "--cell",
+        args.cell,
         "--recipe",
         args.recipe,
         "--objects",
@@ -123,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
             "gap_mm": list(args.gap_mm),
             "rounds": args.rounds,
             "recipe": args.recipe,
+            "cell": args.cell,
         },
         "machine": {
             "cpus": os.cpu_count(),

@@ -20,7 +20,7 @@ STALL_S = 0.3
 
 
 def test_drives_fault_on_a_stalled_controller_and_all_recover_after_reset(tmp_path: Path) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     lr = LockstepRun(cell, recipe, 6, 3, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
     seen: dict[str, float | str] = {}

@@ -44,7 +44,7 @@ PLANT = "plant"
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    return load_cell(ROOT / "config" / "cell.yaml")
+    return load_cell(ROOT / "config" / "cell-one-gantry.yaml")
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_open_guard_door_stops_the_cell_and_blocks_the_reset(tmp_path: Path) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     lr = LockstepRun(cell, recipe, 3, 2, tmp_path, write_files=False)
     seen: dict[str, object] = {}

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_transitions_faults_and_plan_times_are_bounded_by_the_history(tmp_path: Path) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     lr = LockstepRun(cell, recipe, 5, 3, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
     lr.ctrl = CellController(cell, recipe, lr.link, lr.planner, lr.link.on_capture, history=4)

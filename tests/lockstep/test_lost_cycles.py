@@ -25,7 +25,7 @@ MAX_GAPS = 12
 
 
 def _lockstep(tmp_path: Path, objects: int) -> LockstepRun:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     return LockstepRun(cell, recipe, objects, 5, tmp_path, gap_mm=(150.0, 300.0), write_files=False)
 

@@ -83,7 +83,7 @@ def test_a_missing_broken_or_foreign_build_is_refused_with_the_reason(tmp_path: 
 
 
 def _short_run(out: Path) -> tuple[str, dict]:  # type: ignore[type-arg]
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     res = LockstepRun(cell, recipe, 3, 5, out, gap_mm=(150.0, 300.0)).run()
     return res.trace_sha256, res.report

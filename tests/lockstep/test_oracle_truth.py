@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_inspections_match_the_json_truth_path(tmp_path: Path) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     lr = LockstepRun(cell, recipe, 4, 11, tmp_path, gap_mm=(150.0, 350.0), write_files=False)
     oracle = lr.oracle

@@ -31,7 +31,7 @@ HEARTBEAT_LOST = 0x8130
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    return load_cell(ROOT / "config" / "cell.yaml")
+    return load_cell(ROOT / "config" / "cell-one-gantry.yaml")
 
 
 @pytest.fixture(scope="module")

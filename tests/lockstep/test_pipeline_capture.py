@@ -40,7 +40,7 @@ def pipeline_run(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-u
     import controller.vision.pipeline as vp
 
     RecordingPipeline.bundles = []
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(vp, "VisionPipeline", RecordingPipeline)

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_recipe_change_mid_run(tmp_path: Path) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     potato = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     recipes = tmp_path / "recipes"
     recipes.mkdir()

@@ -27,7 +27,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, dict]
     """A short simulate (its own plots checked, then removed), then ``controller report``."""
     out = tmp_path_factory.mktemp("report") / "run"
     argv = ["simulate", "--objects", "6", "--seed", "1", "--vision", "oracle", "--quiet"]
-    argv += ["--cell", str(ROOT / "config/cell.yaml")]
+    argv += ["--cell", str(ROOT / "config/cell-one-gantry.yaml")]
     argv += ["--recipe", str(ROOT / "config/recipes/potato.yaml"), "--out", str(out)]
     assert main(argv) == 0
     written_by_simulate = {name: (out / name).is_file() for name in FILES}
@@ -117,7 +117,11 @@ def test_outcome_strip_has_one_entry_per_object_with_the_records_counts(run_dir)
             )
             assert why == ", ".join(sorted({r[0].split(":")[0] for r in codes}))
             assert why in [t.get_text() for t in ax.texts]
-    assert sum(k == "missed" for k, _ in outcomes.values()) >= 1  # seed 1: one infeasible
+    # seed 1: one infeasible; the shipped recipe diverts its object, with the reasons
+    assert sum(k in ("missed", "diverted") for k, _ in outcomes.values()) >= 1
+    for oid, (kind, why) in outcomes.items():
+        if kind == "diverted" and why:
+            assert why in [t.get_text() for t in ax.texts], (oid, why)
 
 
 def test_tracking_error_plot_has_the_target_and_the_reported_samples(run_dir) -> None:  # type: ignore[no-untyped-def]
@@ -222,11 +226,11 @@ def test_report_without_run_data_still_draws(run_dir, tmp_path: Path) -> None:  
     bare.mkdir()
     for name in (rp.RECORDS, rp.TRACE):
         shutil.copy(out / name, bare / name)
-    code = main(["report", str(bare), "--cell", str(ROOT / "config/cell.yaml")])
+    code = main(["report", str(bare), "--cell", str(ROOT / "config/cell-one-gantry.yaml")])
     assert code == 0
     page = (bare / rp.HTML).read_text()
     assert f"{rp.RUN_DATA} absent" in page
-    run = rp.load_run(bare, ROOT / "config/cell.yaml")
+    run = rp.load_run(bare, ROOT / "config/cell-one-gantry.yaml")
     assert not run.transitions_timed and run.transitions
 
 

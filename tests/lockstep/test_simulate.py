@@ -22,7 +22,7 @@ WALL_KEYS = ("wall_s", "realtime_factor", "plan_ms", "cycle", "compiled")
 
 @pytest.fixture(scope="module")
 def cell():  # type: ignore[no-untyped-def]
-    return load_cell(ROOT / "config" / "cell.yaml")
+    return load_cell(ROOT / "config" / "cell-one-gantry.yaml")
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,7 @@ def _flags(sc: Scenario) -> dict[int, tuple[str, set[str]]]:
 def test_the_diverter_pushes_off_uninspected_and_missed_objects_and_only_those(
     tmp_path: Path,
 ) -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     recipe = dataclasses.replace(
         recipe, sorting=SortingSettings((DivertWhen.UNINSPECTED, DivertWhen.MISSED))
@@ -75,7 +75,7 @@ def test_the_diverter_pushes_off_uninspected_and_missed_objects_and_only_those(
 
 
 def test_a_recipe_that_diverts_needs_a_cell_with_a_diverter() -> None:
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     bare = dataclasses.replace(
         cell,
         layout=dataclasses.replace(cell.layout, diverter_x_mm=None),
@@ -97,13 +97,45 @@ def test_a_recipe_that_diverts_needs_a_cell_with_a_diverter() -> None:
 def test_the_report_counts_decided_and_truly_diverted_objects(tmp_path: Path) -> None:
     from harness.simulate import LockstepRun
 
-    cell = load_cell(ROOT / "config" / "cell.yaml")
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
-    assert DivertWhen.UNINSPECTED in recipe.sorting.divert  # the shipped recipe diverts
+    # the shipped recipe diverts what was not inspected and what was not treated
+    assert set(recipe.sorting.divert) == {DivertWhen.UNINSPECTED, DivertWhen.MISSED}
+    recipe = dataclasses.replace(recipe, sorting=SortingSettings((DivertWhen.UNINSPECTED,)))
     lr = LockstepRun(cell, recipe, 6, 7, tmp_path, gap_mm=(150.0, 350.0), write_files=False)
     vision = FaultyVision(lr.ctrl.inspections)
     vision.crashed = {1, 3}
     lr.ctrl.inspections = vision
     rep = lr.run().report
     assert rep["objects_uninspected"] == 2
-    assert rep["objects_diverted"] == {"decided": 2, "truth": 2}
+    assert rep["objects_diverted"] == {
+        "decided": 2,
+        "truth": 2,
+        "by_reason": {"uninspected": 2},
+    }
+
+
+def test_with_the_shipped_recipe_what_leaves_the_line_is_treated_or_diverted(
+    tmp_path: Path,
+) -> None:
+    """Dense load: the one gantry cannot treat every defect; the objects it left a
+    defect on are diverted, none is shipped with one (sim_hw's truth). The same run
+    with a recipe that diverts only uninspected objects ships them."""
+    from harness.simulate import LockstepRun
+
+    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
+    recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
+    reports = []
+    for divert in (recipe.sorting.divert, (DivertWhen.UNINSPECTED,)):
+        r = dataclasses.replace(recipe, sorting=SortingSettings(divert))
+        lr = LockstepRun(cell, r, 12, 5, tmp_path, gap_mm=(40.0, 120.0), write_files=False)
+        reports.append(lr.run().report)
+    shipped, leaky = reports
+    d = shipped["defects"]
+    assert d["missed"] > 0 and d["removed"] < d["true"]
+    assert shipped["objects_shipped_defective"] == 0
+    assert shipped["objects_diverted"]["by_reason"].get("missed", 0) > 0
+    assert shipped["objects_shipped"] + shipped["objects_diverted"]["truth"] == 12
+    assert shipped["treatable_removed_pct"] == round(100.0 * d["removed"] / d["true"], 3)
+    assert leaky["objects_shipped_defective"] > 0
+    assert leaky["objects_diverted"]["truth"] == 0

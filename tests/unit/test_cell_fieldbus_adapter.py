@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
 from controller.cell.fieldbus_adapter import CommandBuilder, InputAdapter
-from controller.cell.io import AxisCommand, CellFault, CellInputs, CellOutputs
+from controller.cell.io import AxisCommand, CellFault, CellInputs, CellOutputs, StationOutputs
 from controller.configuration.cell import CellConfig, load_cell
 from drivers.canopen.cia402 import DriveRequest, DriveState
 from drivers.canopen.image import AxisCommand as FieldAxisCommand
@@ -25,10 +26,12 @@ from drivers.canopen.image import (
 )
 from harness.lockstep import LockstepRig
 
+ROOT = Path(__file__).resolve().parents[2]
+
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    return load_cell("config/cell.yaml")
+    return load_cell("config/cell-one-gantry.yaml")
 
 
 def _image(x_state: DriveState, belt_state: DriveState, faults: tuple[Fault, ...]) -> FieldImage:
@@ -87,6 +90,7 @@ def test_inputs_equal_the_dataclass_built_by_its_constructor(
         belt_fault=belt_state in fault_states,
         faults=tuple(CellFault(f.device, f.node_id, f.code, f.value, f.text) for f in faults),
         scheduler_faults=("scan: overrun_watchdog: 3 overruns",),
+        tools_m=((10.0 + off[0], -5.0 + off[1], 30.0 + off[2]),),
     )
     assert got == want
     assert repr(got) == repr(want)
@@ -166,3 +170,41 @@ def test_raking_led_bit_reaches_the_io_module(cell: CellConfig) -> None:
         (led | raking, True, True),
         (0, False, False),
     ]
+
+
+def test_a_cell_with_stations_drives_each_gantry_and_its_heads() -> None:
+    """The four-station cell: each station's setpoints go to its own axes (M to axis
+    coordinates by that axis's offset), its tool is read from them, and its water jet
+    and spindle are the output bits its station names."""
+    cell = load_cell(ROOT / "config" / "cell.yaml")
+    stations = cell.tool_stations
+    assert len(stations) == 4
+    out = CellOutputs(tool_setpoint_m=[500.0, 0.0, 80.0], axes=AxisCommand.ENABLE)
+    out.water_jet = True
+    out.more = [StationOutputs() for _ in stations[1:]]
+    out.more[1].setpoint_m = [2000.0, 10.0, 60.0]
+    out.more[1].spindle = True
+    got = CommandBuilder(cell)(out)
+    assert set(got.axes) == set(cell.axes)
+    third = stations[2].axes
+    for name, want in zip(third.names(), (2000.0, 10.0, 60.0), strict=True):
+        assert got.axes[name].target_mm == pytest.approx(want - cell.axes[name].offset_mm)
+    first = stations[0].axes
+    assert got.axes[first.x].target_mm == pytest.approx(500.0 - cell.axes[first.x].offset_mm)
+    assert got.outputs.heads == (1 << stations[0].water_jet) | (1 << stations[2].spindle)
+    assert not got.outputs.water_jet and not got.outputs.spindle
+    # Inputs: every station's tool in M.
+    axes = {
+        name: AxisImage(
+            name, 1, DriveState.OPERATION_ENABLED, True, False, 0x27, pos, 1.0, pos, 0.0, True, True
+        )
+        for name, pos in ((n, 10.0 * k) for k, n in enumerate(cell.axes))
+    }
+    belt = BeltImage(1234, 1234, 12.5, 499.0, True, DriveState.OPERATION_ENABLED, True, 500.0, True)
+    io = IoImage(True, True, True, 0b110, True, True)
+    img = FieldImage(2_000_000_000, 17, axes, belt, io, BusHealth(True, 9, 0, 0, ()), ())
+    inp = InputAdapter(cell)(img)
+    assert len(inp.tools_m) == 4 and inp.tools_m[0] == inp.tool_m
+    for st, tool in zip(stations, inp.tools_m, strict=True):
+        want = tuple(axes[n].position_mm + cell.axes[n].offset_mm for n in st.axes.names())
+        assert tool == pytest.approx(want)

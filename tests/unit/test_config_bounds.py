@@ -23,7 +23,7 @@ from controller.configuration.schema import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
 SHOWN = "config/recipes/potato.yaml"
-CELL_SHOWN = "config/cell.yaml"
+CELL_SHOWN = "config/cell-one-gantry.yaml"
 EDS_FILES = ("sim_axis.eds", "sim_belt_drive.eds", "sim_encoder.eds", "sim_io.eds")
 
 
@@ -198,7 +198,7 @@ def cell_messages(tmp_path: Path, edits: dict[str, Any]) -> list[str]:
     (cfg / "eds").mkdir(parents=True, exist_ok=True)
     for eds in EDS_FILES:
         (cfg / "eds" / eds).write_text("[FileInfo]\n")
-    data = yaml.safe_load((ROOT / "config" / "cell.yaml").read_text())
+    data = yaml.safe_load((ROOT / "config" / "cell-one-gantry.yaml").read_text())
     for k, v in edits.items():
         set_path(data, k, v)
     f = cfg / "cell.yaml"

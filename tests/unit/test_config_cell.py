@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import shutil
 from pathlib import Path
 from typing import Any
@@ -13,15 +14,15 @@ from controller.configuration.cell import CellConfig, load_cell
 from controller.configuration.schema import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
-SHOWN = "config/cell.yaml"
+SHOWN = "config/cell-one-gantry.yaml"
 EDS_FILES = ("sim_axis.eds", "sim_belt_drive.eds", "sim_encoder.eds", "sim_io.eds")
 
 
 def make_project(tmp_path: Path) -> Path:
-    """A copy of config/cell.yaml under tmp_path/config with dummy EDS files."""
+    """A copy of config/cell-one-gantry.yaml under tmp_path/config with dummy EDS files."""
     cfg = tmp_path / "config"
     (cfg / "eds").mkdir(parents=True)
-    shutil.copy(ROOT / "config" / "cell.yaml", cfg / "cell.yaml")
+    shutil.copy(ROOT / "config" / "cell-one-gantry.yaml", cfg / "cell-one-gantry.yaml")
     for eds in EDS_FILES:
         (cfg / "eds" / eds).write_text("[FileInfo]\n")
     return tmp_path
@@ -29,7 +30,7 @@ def make_project(tmp_path: Path) -> Path:
 
 @pytest.fixture
 def cell_file(tmp_path: Path) -> Path:
-    return make_project(tmp_path) / "config" / "cell.yaml"
+    return make_project(tmp_path) / "config" / "cell-one-gantry.yaml"
 
 
 def cell_data(cell_file: Path) -> dict[str, Any]:
@@ -173,3 +174,90 @@ def test_base_dir_cannot_be_set_from_the_file(cell_file: Path) -> None:
     msgs = messages(cell_file, data)
     assert len(msgs) == 1
     assert msgs[0].startswith(f"{SHOWN}: base_dir: unknown key (")
+
+
+def _stations_file(tmp_path: Path) -> Path:
+    project = make_project(tmp_path)
+    f = project / "config" / "cell.yaml"
+    shutil.copy(ROOT / "config" / "cell.yaml", f)
+    return f
+
+
+def test_the_shipped_cell_has_stations_in_belt_order_with_their_own_axes(tmp_path: Path) -> None:
+    cell = load_cell(_stations_file(tmp_path))
+    st = cell.tool_stations
+    assert [s.name for s in st] == ["station_1", "station_2", "station_3", "station_4"]
+    for a, b in itertools.pairwise(st):
+        assert a.window_end_x_mm <= b.window_start_x_mm
+    axes = [n for s in st for n in s.axes.names()]
+    assert sorted(axes) == sorted(cell.axes)
+    heads = [b for s in st for b in (s.water_jet, s.spindle)]
+    assert len(set(heads)) == len(heads)
+    assert cell.layout.diverter_x_mm is not None
+    assert cell.layout.diverter_x_mm > st[-1].window_end_x_mm
+    # The one-gantry layout is one implicit station on x, y, z.
+    one = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
+    (only,) = one.tool_stations
+    assert only.axes.names() == ("x", "y", "z")
+    assert (only.window_start_x_mm, only.window_end_x_mm) == (450.0, 1050.0)
+
+
+def test_overlapping_station_windows_are_refused_naming_the_key(tmp_path: Path) -> None:
+    f = _stations_file(tmp_path)
+    data = cell_data(f)
+    data["stations"][1]["window_start_x_mm"] = 1000.0  # station_1 ends at 1050
+    msgs = messages(f, data)
+    assert any(
+        m.startswith(f"{SHOWN}: stations[1].window_start_x_mm = 1000")
+        and "overlaps stations[0]" in m
+        for m in msgs
+    ), msgs
+
+
+def test_touching_windows_are_accepted_but_a_travel_into_the_neighbour_is_not(
+    tmp_path: Path,
+) -> None:
+    f = _stations_file(tmp_path)
+    data = cell_data(f)
+    data["stations"][1]["window_start_x_mm"] = 1050.0  # touches station_1's end
+    data["stations"][1]["window_end_x_mm"] = 1750.0
+    msgs = messages(f, data)
+    # station_1's X travel reaches 40 mm beyond 1050: into the neighbour's window now
+    assert any(
+        m.startswith(f"{SHOWN}: axes.x.max_mm") and "reaches into stations[1]'s window" in m
+        for m in msgs
+    ), msgs
+    data["axes"]["x"]["max_mm"] = 640.0  # travel 410..1050: ends where the neighbour starts
+    data["axes"]["x2"]["min_mm"] = 0.0
+    data["axes"]["x2"]["offset_mm"] = 1050.0
+    data["axes"]["x2"]["max_mm"] = 700.0
+    data["axes"]["x2"]["park_mm"] = 10.0
+    assert messages(f, data) == []
+
+
+def test_a_station_needs_axes_of_its_own(tmp_path: Path) -> None:
+    f = _stations_file(tmp_path)
+    data = cell_data(f)
+    data["stations"][2]["axes"]["y"] = "y2"
+    data["stations"][3]["axes"]["z"] = "z9"
+    data["stations"][0]["water_jet"] = 7
+    msgs = messages(f, data)
+    assert any("stations[2].axes.y = y2: axis already used by stations[1]" in m for m in msgs)
+    assert any("stations[3].axes.z = z9: must name an axis of axes" in m for m in msgs)
+    assert any("axes.y3 = y3: belongs to no station" in m for m in msgs)
+    assert any(
+        "stations[1].water_jet = 7: bit already used by stations[0].water_jet" in m for m in msgs
+    ), msgs
+
+
+def test_a_cycle_the_bus_cannot_carry_is_refused(tmp_path: Path) -> None:
+    f = _stations_file(tmp_path)
+    data = cell_data(f)
+    data["cycle"]["period_us"] = 4000  # twelve axes at 4 ms: 79 % of the bus
+    data["cycle"]["housekeeping_period_us"] = 100000
+    msgs = messages(f, data)
+    assert any(
+        m.startswith(f"{SHOWN}: cycle.period_us = 4000: the worst-case load of bus")
+        and "must stay below 60%" in m
+        for m in msgs
+    ), msgs

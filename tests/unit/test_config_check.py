@@ -22,7 +22,7 @@ def project(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     cfg = tmp_path / "config"
     (cfg / "eds").mkdir(parents=True)
     (cfg / "recipes").mkdir()
-    shutil.copy(ROOT / "config" / "cell.yaml", cfg / "cell.yaml")
+    shutil.copy(ROOT / "config" / "cell-one-gantry.yaml", cfg / "cell.yaml")
     for name in ("potato.yaml", "apple.yaml"):
         shutil.copy(ROOT / "config" / "recipes" / name, cfg / "recipes" / name)
     for eds in EDS_FILES:

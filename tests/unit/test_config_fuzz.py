@@ -24,7 +24,7 @@ from controller.configuration.schema import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
 POTATO = (ROOT / "config" / "recipes" / "potato.yaml").read_text()
-CELL = (ROOT / "config" / "cell.yaml").read_text()
+CELL = (ROOT / "config" / "cell-one-gantry.yaml").read_text()
 EXAMPLES = int(os.environ.get("CONFIG_FUZZ_EXAMPLES", "300"))
 FUZZ = settings(
     max_examples=EXAMPLES,

@@ -30,7 +30,7 @@ def make_project(tmp_path: Path, allow_outside: bool = False) -> Path:
     cfg = tmp_path / "config"
     (cfg / "eds").mkdir(parents=True)
     (cfg / "recipes").mkdir()
-    text = (ROOT / "config" / "cell.yaml").read_text()
+    text = (ROOT / "config" / "cell-one-gantry.yaml").read_text()
     assert "allow_models_outside: false" in text
     if allow_outside:
         text = text.replace("allow_models_outside: false", "allow_models_outside: true")

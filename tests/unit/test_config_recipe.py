@@ -28,7 +28,7 @@ def make_project(tmp_path: Path) -> Path:
     cfg = tmp_path / "config"
     (cfg / "eds").mkdir(parents=True)
     (cfg / "recipes").mkdir()
-    shutil.copy(ROOT / "config" / "cell.yaml", cfg / "cell.yaml")
+    shutil.copy(ROOT / "config" / "cell-one-gantry.yaml", cfg / "cell.yaml")
     for name in ("potato.yaml", "apple.yaml"):
         shutil.copy(ROOT / "config" / "recipes" / name, cfg / "recipes" / name)
     for eds in EDS_FILES:
@@ -171,7 +171,7 @@ FIELD_RULES: list[tuple[str, Any, str]] = [
         "planning.method = astar: must be one of complete, greedy, three_move",
     ),
     ("planning.timeout_s", 0, "planning.timeout_s = 0: must be > 0"),
-    ("scheduling.policy", "lifo", "scheduling.policy = lifo: must be one of edf, fifo"),
+    ("scheduling.policy", "lifo", "scheduling.policy = lifo: must be one of edf, fifo, tour"),
     ("scheduling.margin_s", -1, "scheduling.margin_s = -1: must be >= 0"),
     (
         "scheduling.window_exit_margin_mm",
@@ -230,7 +230,7 @@ def test_unknown_keys_name_the_known_ones(tmp_path: Path) -> None:
         f"{SHOWN}: colour: unknown key (known keys at (top level): belt, cameras, defects,"
         " name, planning, product, product_size, scheduling, sorting, treatment, vision)",
         f"{SHOWN}: belt.speeed_mm_s: unknown key (did you mean speed_mm_s? known keys at belt:"
-        " ramp_mm_s2, speed_mm_s)",
+        " max_speed_mm_s, min_speed_mm_s, ramp_mm_s2, speed_mm_s)",
     ]
 
 
@@ -335,8 +335,38 @@ def cell_messages(tmp_path: Path, cell: CellConfig, data: dict[str, Any]) -> lis
 def test_belt_speed_beyond_the_cell(tmp_path: Path, cell: CellConfig) -> None:
     data = potato()
     set_path(data, "belt.speed_mm_s", 700)
+    set_path(data, "belt.max_speed_mm_s", 700)
     assert cell_messages(tmp_path, cell, data) == [
-        f"{SHOWN}: belt.speed_mm_s = 700.0: must be <= belt.max_speed_mm_s = 600.0 of the cell"
+        f"{SHOWN}: belt.speed_mm_s = 700.0: must be <= belt.max_speed_mm_s = 600.0 of the cell",
+        f"{SHOWN}: belt.max_speed_mm_s = 700.0: must be <= belt.max_speed_mm_s = 600.0 of the cell",
+    ]
+
+
+def test_run_time_speed_range_around_the_recipe_speed(tmp_path: Path) -> None:
+    data = potato()
+    set_path(data, "belt.min_speed_mm_s", 550)
+    set_path(data, "belt.max_speed_mm_s", 450)
+    assert messages_for(tmp_path, data) == [
+        f"{SHOWN}: belt.min_speed_mm_s = 550.0: must be <= belt.speed_mm_s = 500",
+        f"{SHOWN}: belt.max_speed_mm_s = 450.0: must be >= belt.speed_mm_s = 500",
+    ]
+    del data["belt"]["min_speed_mm_s"], data["belt"]["max_speed_mm_s"]
+    f = tmp_path / "defaults.yaml"
+    f.write_text(yaml.safe_dump(data, sort_keys=False))
+    # Without the keys: down to a quarter of the recipe's speed, never above it.
+    assert load_recipe(f).belt.speed_range_mm_s() == (125.0, 500.0)
+
+
+def test_camera_rule_holds_at_the_fastest_run_time_speed(tmp_path: Path, cell: CellConfig) -> None:
+    data = potato()
+    set_path(data, "cameras.frame_interval_s", 0.35)
+    set_path(data, "belt.speed_mm_s", 250)
+    set_path(data, "belt.min_speed_mm_s", 100)
+    assert cell_messages(tmp_path, cell, data) == []  # 2 x 0.35 s x 500 mm/s: in the window
+    set_path(data, "belt.max_speed_mm_s", 600)
+    assert cell_messages(tmp_path, cell, data) == [
+        f"{SHOWN}: cameras.frame_interval_s = 0.35: the relief exposure (two frame intervals"
+        " after the first) would fall inside the working window"
     ]
 
 

@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_bus_load_of_the_cell_from_a_trace(tmp_path: Path) -> None:
     trace = tmp_path / "trace.log"
-    record_lockstep(str(ROOT / "config/cell.yaml"), trace, 0.4)
+    record_lockstep(str(ROOT / "config/cell-one-gantry.yaml"), trace, 0.4)
     result = measure(trace, 1_000_000)
     assert result["cycle_us"] == 2000.0
     assert result["frames_per_cycle_by_id"]["0x080"] == 1.0

@@ -50,7 +50,7 @@ STORM_FRAMES = int(os.environ.get("FUZZ_FRAMES", "30000"))
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    return load_cell(ROOT / "config" / "cell.yaml")
+    return load_cell(ROOT / "config" / "cell-one-gantry.yaml")
 
 
 class Rig:
@@ -188,7 +188,7 @@ def test_random_frame_storm_never_crashes(cell: CellConfig) -> None:
     print(f"\nFUZZ frames={rig.frames} cycles={rig.cycles}")
 
 
-_RIG = Rig(load_cell(ROOT / "config" / "cell.yaml"))
+_RIG = Rig(load_cell(ROOT / "config" / "cell-one-gantry.yaml"))
 """One master for every example: its state carries over, as on a long-running bus."""
 
 

@@ -32,7 +32,7 @@ SYNC_PERIOD_S = 0.01
 @pytest.fixture
 def rig(request: pytest.FixtureRequest) -> Iterator[tuple[SimPlant, canopen.Network, Path]]:
     channel = f"p402-{uuid.uuid4().hex[:8]}"
-    cell: CellConfig = load_cell(ROOT / "config/cell.yaml")
+    cell: CellConfig = load_cell(ROOT / "config/cell-one-gantry.yaml")
     cell = dataclasses.replace(cell, bus=BusConfig(BusInterface.VIRTUAL, channel))
     eds = ROOT / "config/eds/sim_axis.eds"
     overrides: dict[str, Path] = {}
@@ -113,7 +113,8 @@ def test_basenode402_walks_the_states(rig: tuple[SimPlant, canopen.Network, Path
 def test_canopen_sdo_reads_strings_segmented() -> None:
     channel = f"sdo-{uuid.uuid4().hex[:8]}"
     cell = dataclasses.replace(
-        load_cell(ROOT / "config/cell.yaml"), bus=BusConfig(BusInterface.VIRTUAL, channel)
+        load_cell(ROOT / "config/cell-one-gantry.yaml"),
+        bus=BusConfig(BusInterface.VIRTUAL, channel),
     )
     bus = open_bus(cell.bus)
     plant = SimPlant(cell, bus)

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    return load_cell(ROOT / "config/cell.yaml")
+    return load_cell(ROOT / "config/cell-one-gantry.yaml")
 
 
 def _run(cell: CellConfig, trace: Path, *, tick_always: bool) -> None:

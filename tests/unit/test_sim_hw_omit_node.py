@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    c = load_cell(ROOT / "config/cell.yaml")
+    c = load_cell(ROOT / "config/cell-one-gantry.yaml")
     return dataclasses.replace(c, bus=BusConfig(BusInterface.LOCKSTEP, "lockstep"))
 
 
@@ -35,7 +35,7 @@ def test_omitted_node_is_not_played(cell: CellConfig) -> None:
 def test_omitting_an_unknown_node_is_refused(cell: CellConfig) -> None:
     with pytest.raises(ValueError, match="axis_w"):
         SimPlant(cell, LockstepHub().connect("p"), omit_nodes=["axis_w"])
-    err = main(["--cell", str(ROOT / "config/cell.yaml"), "--omit-node", "axis_w"])
+    err = main(["--cell", str(ROOT / "config/cell-one-gantry.yaml"), "--omit-node", "axis_w"])
     assert err == 2
 
 

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    return load_cell(ROOT / "config/cell.yaml")
+    return load_cell(ROOT / "config/cell-one-gantry.yaml")
 
 
 def test_objects_placed_by_gap() -> None:
@@ -135,6 +135,7 @@ def test_exposures_record_the_lights_they_were_taken_with(cell: CellConfig, tmp_
         cycle(lights)
         cycle(Outputs())
     rig.close()
+    writer.close()
     events = rig.plant.exposures
     assert [(e.laser, e.led, e.raking) for e in events] == combos
     assert writer.written == len(combos)
