@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import math
 from array import array
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,6 +66,24 @@ class CycleLog:
         self._jet.append(jet)
         self._spindle.append(spindle)
         self._arrays = None
+
+    @classmethod
+    def from_arrays(
+        cls,
+        t_s: FloatArray,
+        s_true: FloatArray,
+        tool: FloatArray,
+        jet: BoolArray,
+        spindle: BoolArray,
+    ) -> CycleLog:
+        """A log of recorded columns (sim_hw's ``--truth-log`` of a real-time run)."""
+        log = cls()
+        log._t = array("d", np.asarray(t_s, dtype=np.float64).tolist())
+        log._s = array("d", np.asarray(s_true, dtype=np.float64).tolist())
+        log._xyz = array("d", np.asarray(tool, dtype=np.float64).reshape(-1).tolist())
+        log._jet = array("b", np.asarray(jet, dtype=np.int8).tolist())
+        log._spindle = array("b", np.asarray(spindle, dtype=np.int8).tolist())
+        return log
 
     def _built(self) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray, BoolArray]:
         if self._arrays is None:
@@ -238,3 +257,73 @@ def match_true_defect(
     if best_d > max_dist_mm:
         return -1, best_d
     return best, best_d
+
+
+@dataclass(frozen=True)
+class RealtimeRemoval:
+    """Removal by sim_hw's truth in a real-time run (:func:`realtime_removal`)."""
+
+    true_treatable: int
+    """True defects of the classes the recipe treats, large enough to be reported, on
+    objects that went all the way through the window."""
+    removed: int
+    removed_by_class: dict[str, int]
+    true_by_class: dict[str, int]
+    objects_passed: int
+    rows: int
+
+
+def realtime_removal(
+    truth_log: str | Path,
+    specs: Sequence[TuberSpec],
+    *,
+    beam_height_mm: float,
+    window_end_x_mm: float,
+    treatment_of: Callable[[str], str],
+    min_defect_diameter_mm: float,
+    jet_reach_mm: float,
+    mill_depth_mm: float,
+    tolerance_mm: float,
+) -> RealtimeRemoval:
+    """Which true defects the tool really removed, from sim_hw's ``--truth-log``.
+
+    ``treatment_of`` maps a defect class to ``"water_jet"``, ``"mill"`` or ``"ignore"``.
+    A lockstep run scores each treatment against the true defect it was meant for; a
+    real-time run has no such pairing, so here a true defect counts as removed when
+    the jet's footprint covered its disc (or the mill reached its depth on its axis,
+    the approach along the defect's normal) at any time the jet (spindle) was on.
+    """
+    data = np.load(Path(truth_log))
+    log = CycleLog.from_arrays(
+        data["t_s"], data["s_true"], data["tool"], data["jet"], data["spindle"]
+    )
+    d_mm = data["d_mm"]
+    travel = float(data["travel_mm"])
+    jet_on = log.jet
+    spindle_on = log.spindle
+    true_treatable = removed = passed = 0
+    removed_by: dict[str, int] = {}
+    true_by: dict[str, int] = {}
+    for i, spec in enumerate(specs[: len(d_mm)]):
+        if travel - float(d_mm[i]) <= window_end_x_mm + 50.0:
+            continue  # not all the way through the window
+        passed += 1
+        obj = TrueObject(spec, -float(d_mm[i]), beam_height_mm)
+        for dfc, p, n in spec.defects_in_b(beam_height_mm):
+            kind = treatment_of(dfc.defect_class)
+            if 2 * dfc.radius_mm < min_defect_diameter_mm or kind == "ignore":
+                continue
+            true_treatable += 1
+            true_by[dfc.defect_class] = true_by.get(dfc.defect_class, 0) + 1
+            centre = np.asarray(p, dtype=np.float64)
+            if kind == "water_jet":
+                ok = jet_removed(obj, centre, dfc.radius_mm, log, jet_on, jet_reach_mm)
+            else:
+                approach = -np.asarray(n, dtype=np.float64)
+                ok = mill_removed(
+                    obj, centre, approach, mill_depth_mm, tolerance_mm, log, spindle_on
+                )
+            if ok:
+                removed += 1
+                removed_by[dfc.defect_class] = removed_by.get(dfc.defect_class, 0) + 1
+    return RealtimeRemoval(true_treatable, removed, removed_by, true_by, passed, log.n)

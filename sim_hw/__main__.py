@@ -33,11 +33,13 @@ from sim_hw.control import ControlServer
 from sim_hw.machine import MachineFileError, load_machine, with_bus
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.plant import SimPlant
-from sim_hw.runner import run_realtime
+from sim_hw.runner import Stalls, run_realtime
+from sim_hw.truthlog import TruthLog
 
 THIRD_PARTY_EDS = Path("..") / "shared" / "data" / "eds" / "cia402_drive.eds"
 DEFAULT_GAP_MM = (40.0, 120.0)
 GC_GEN0_THRESHOLD = 700
+SWITCH_INTERVAL_S = 0.0005
 GC_GEN1_THRESHOLD = 10
 GC_GEN2_THRESHOLD = 1_000_000
 """Garbage collection thresholds under ``--rt-priority`` (Python's defaults: 700, 10, 10)."""
@@ -88,6 +90,12 @@ def main(argv: list[str] | None = None) -> int:
         "--camera-dir", help="write one file per camera exposure here (ground truth, oracle mode)"
     )
     p.add_argument("--gap-mm", type=float, nargs=2, default=DEFAULT_GAP_MM, metavar=("MIN", "MAX"))
+    p.add_argument(
+        "--truth-log",
+        metavar="FILE",
+        help="at exit write the true belt travel, tool position, jet and spindle of every"
+        " millisecond and the objects' placements to FILE (.npz, for scoring the run)",
+    )
     p.add_argument(
         "--cameras",
         choices=("none", "sim"),
@@ -176,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.rt_priority is not None:
         print(f"sim_hw: sched_fifo: {set_fifo(args.rt_priority)}", flush=True)
+        # The loop takes the interpreter lock back from sim_hw's other threads (camera
+        # server, exposure files) within half a millisecond, not the default 5 ms.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -192,10 +203,11 @@ def main(argv: list[str] | None = None) -> int:
         omit_nodes=args.omit_node,
     )
     control = ControlServer(args.control, plant) if args.control else None
+    truth_files = None
     if args.camera_dir:
         from sim_hw.cameras import TruthCameraWriter
 
-        TruthCameraWriter(plant, args.camera_dir, cell.layout.camera_x_mm)
+        truth_files = TruthCameraWriter(plant, args.camera_dir, cell.layout.camera_x_mm)
     cameras = None
     if args.cameras == "sim":
         from sim_hw.camserver import serve_cameras
@@ -232,11 +244,27 @@ def main(argv: list[str] | None = None) -> int:
         gc.collect()
         gc.freeze()
         gc.set_threshold(GC_GEN0_THRESHOLD, GC_GEN1_THRESHOLD, GC_GEN2_THRESHOLD)
+    stalls = Stalls()
+    truth_log = TruthLog(plant) if args.truth_log else None
     try:
-        run_realtime(plant, bus, control=control, stop=stop, duration_s=args.duration)
+        run_realtime(
+            plant,
+            bus,
+            control=control,
+            stop=stop,
+            duration_s=args.duration,
+            stalls=stalls,
+            on_tick=truth_log.tick if truth_log is not None else None,
+        )
     finally:
+        if truth_log is not None:
+            truth_log.save(args.truth_log)
+            print(f"sim_hw: truth log {truth_log.rows} rows in {args.truth_log}", flush=True)
+        print(f"sim_hw: stalls {json.dumps(stalls.summary())}", flush=True)
         if control is not None:
             control.close()
+        if truth_files is not None:
+            truth_files.close()
         if cameras is not None:
             cameras.close()
             print(f"sim_hw: cameras {json.dumps(cameras.summary())}", flush=True)

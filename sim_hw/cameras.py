@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 import os
+import queue
+import threading
 from pathlib import Path
 
 from sim_hw.objects import TuberSpec
@@ -25,6 +27,10 @@ class TruthCameraWriter:
 
     Keys: ``exposure_index``, ``t_ns``, ``encoder_count``, the lights at the exposure
     (``laser``, ``led``: the modules' LEDs, ``raking``: the raking LED) and ``truth``.
+    The truth (from the exposure's belt travel and the objects' placements) is worked
+    out and the file written by a thread of its own, so the field devices' loop never
+    waits for either.
+    :meth:`close` writes what is queued and ends the thread.
     """
 
     def __init__(self, plant: SimPlant, out_dir: str | Path, camera_x_mm: float) -> None:
@@ -33,24 +39,39 @@ class TruthCameraWriter:
         self.out.mkdir(parents=True, exist_ok=True)
         self.camera_x_mm = camera_x_mm
         self.written = 0
+        self._queue: queue.SimpleQueue[ExposureEvent | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._write_loop, name="truth-files", daemon=True)
+        self._thread.start()
         plant.on_exposure.append(self._on_exposure)
 
     def _on_exposure(self, ev: ExposureEvent) -> None:
-        truth = truth_in_view(self.plant, ev, self.camera_x_mm)
-        doc = {
-            "exposure_index": ev.index,
-            "t_ns": ev.t_ns,
-            "encoder_count": ev.encoder_count,
-            "laser": ev.laser,
-            "led": ev.led,
-            "raking": ev.raking,
-            "truth": truth,
-        }
-        final = self.out / f"exp_{ev.index:06d}.json"
-        tmp = self.out / f".exp_{ev.index:06d}.tmp"
-        tmp.write_text(json.dumps(doc), encoding="utf-8")
-        os.replace(tmp, final)
-        self.written += 1
+        # The truth depends only on the event (belt travel at the exposure) and the
+        # objects' placements: the writer thread works it out.
+        self._queue.put(ev)
+
+    def _write_loop(self) -> None:
+        while (ev := self._queue.get()) is not None:
+            doc = {
+                "exposure_index": ev.index,
+                "t_ns": ev.t_ns,
+                "encoder_count": ev.encoder_count,
+                "laser": ev.laser,
+                "led": ev.led,
+                "raking": ev.raking,
+                "truth": truth_in_view(self.plant, ev, self.camera_x_mm),
+            }
+            index = ev.index
+            final = self.out / f"exp_{index:06d}.json"
+            tmp = self.out / f".exp_{index:06d}.tmp"
+            tmp.write_text(json.dumps(doc), encoding="utf-8")
+            os.replace(tmp, final)
+            self.written += 1
+
+    def close(self) -> None:
+        """Write every queued exposure, then end the writer thread."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
 
 
 def render_capture(

@@ -45,7 +45,8 @@ class Scan:
             (lockstep). In real time the SYNC goes out when it really does (a late
             scan sends it late), and the master measures the encoder's travel and the
             belt velocity between real SYNCs; a SYNC sent more than half a period
-            late gives the cell its outputs' slot (``outputs_sent_late``).
+            late gives the cell its outputs' slot (``outputs_sent_late``); outputs a
+            whole period late or more are not sent (``CellMaster.skip_write``).
         before_update: called with the inputs before the cell sees them (the harness
             steps its operator and its vision stand-in's clock there).
     """
@@ -69,6 +70,8 @@ class Scan:
         self._before_update = before_update
         self._period_ns = cell.cycle.period_us * 1000
         self._half_period_ns = self._period_ns // 2
+        self.writes_skipped = 0
+        """Scans whose outputs were not sent (held up a period or more before the write)."""
 
     @property
     def t0_ns(self) -> int | None:
@@ -95,10 +98,17 @@ class Scan:
             master.write(self.builder(out), now_ns)
             return inputs
         sent_ns = clock()
+        if sent_ns - now_ns >= self._period_ns:
+            # Held up between the read and the write for a whole period or more: these
+            # outputs are for a slot that has passed and the drives went on along their
+            # last step meanwhile. Sent now they would step back; nothing goes out, and
+            # the next scan counts the slots lost and bridges them.
+            master.skip_write(now_ns)
+            self.writes_skipped += 1
+            return inputs
         master.write(self.builder(out), sent_ns)
         # A SYNC sent more than half a period into its slot reaches the drives nearer
         # to the next one: the cell's outputs took that slot, which is then no gap.
-        late = (sent_ns - now_ns + self._half_period_ns) // self._period_ns
-        if late > 0:
-            self.ctrl.outputs_sent_late(late)
+        if sent_ns - now_ns >= self._half_period_ns:
+            self.ctrl.outputs_sent_late(1)
         return inputs

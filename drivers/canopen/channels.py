@@ -130,6 +130,8 @@ class AxisChannel:
         self.controlword = 0
         self.command = AxisCommand(0.0, DriveRequest.DISABLE)
         self.demand = [0] * DEMAND_RING
+        self.last_target: int | None = None
+        """The target (counts) of the last RPDO sent in operation enabled (None: none)."""
         self.enabled_cycles = 0
         self.fe_active = False
         self.limit_active = False
@@ -301,10 +303,47 @@ class AxisChannel:
             else:
                 self.limit_active = False
             target = clamped
+            self.last_target = target
         else:
             target = self.position
+            self.last_target = None
         self.demand[cycle % DEMAND_RING] = target
         emit((self.cob_id, self.rpdo.pack(cw, target)))
+
+    def bridge(self, slots: int, emit: Emit) -> None:
+        """Before the first SYNC after ``slots`` slots without one: the target the drive
+        should take at that SYNC, one slot's step short of this cycle's.
+
+        Without it the drive takes the target still pending from before the gap (sent
+        for the slot after it): behind where the drive went on along its last step, so
+        its reference steps back, then forward by the whole gap in one period. Nothing
+        is emitted unless the axis is enabled, its command is a finite target and a
+        target was sent before the gap.
+        """
+        last = self.last_target
+        c = self.command
+        request = c.request
+        if (
+            last is None
+            or slots < 2
+            or self.state is not _OPERATION_ENABLED
+            or not (request is _ENABLE or request is _HALT)
+            or not math.isfinite(c.target_mm)
+        ):
+            return
+        target = mm_to_counts(c.target_mm, self.cfg.counts_per_mm)
+        if target < self.min_counts:
+            target = self.min_counts
+        if target > self.max_counts:
+            target = self.max_counts
+        pre = target - round((target - last) / slots)
+        emit((self.cob_id, self.rpdo.pack(self.controlword, pre)))
+
+    def write_skipped(self) -> None:
+        """No RPDO went out this cycle (its outputs were stale): the demands the drive
+        follows are not the ring's, so the following-error check waits until the
+        setpoint pipeline has refilled, as after a gap."""
+        self.enabled_cycles = 0
 
 
 class BeltChannel:
@@ -343,6 +382,8 @@ class BeltChannel:
         """The encoder reset: take its next count as the same position."""
         self.enc_sync_ns = 0
         self.sync_sent_ns = 0
+        self.sync_due_ns = 0
+        """The slot of the last SYNC sent, or of one that was due but not sent."""
         """Time of the last SYNC sent: the TPDOs read next answer it (ns)."""
         self.enc_history = [0] * _ENC_HISTORY
         self.enc_history_ns = [0] * _ENC_HISTORY
@@ -448,12 +489,22 @@ class BeltChannel:
             velocity = counts_to_mm(hist[i_new] - hist[i_old], cpm) / (span_ns / NS_PER_S)
         origin = self.enc_origin if self.enc_origin is not None else self.enc_unwrapped
         online = not (enode.hb_lost or enode.tpdo_missing or dnode.hb_lost or dnode.tpdo_missing)
+        position = counts_to_mm(self.enc_unwrapped - origin, cpm)
+        if not fresh and samples > 1:
+            # No sample answered the last SYNC (the encoder's TPDO is late): the belt
+            # went on meanwhile. Held, the travel would step back by a cycle's worth
+            # and forward again, and the belt-compensated setpoints with it.
+            age = (self.sync_due_ns - self.enc_sync_ns) / self.period_ns
+            if age > MAX_LATE_TPDO_CYCLES:
+                age = float(MAX_LATE_TPDO_CYCLES)
+            if age > 0.0:
+                position += velocity * age * self.period_ns / NS_PER_S
         return _new_tuple(
             BeltImage,
             (
                 self.enc_unwrapped,
                 self.enc_raw,
-                counts_to_mm(self.enc_unwrapped - origin, cpm),
+                position,
                 velocity,
                 fresh,
                 self.state,
@@ -489,7 +540,7 @@ class BeltChannel:
 
 
 class IoChannel:
-    """The CiA 401 I/O module: one input byte, one output byte.
+    """The CiA 401 I/O module: one input byte, two output bytes.
 
     Args:
         cell: the machine (the I/O section: which bit is which).
@@ -545,5 +596,6 @@ class IoChannel:
             | (b[4] if out.water_jet else 0)
             | (b[5] if out.spindle else 0)
             | (b[6] if out.diverter else 0)
+            | out.heads
         )
-        emit((self.cob_id, self.rpdo.pack(value)))
+        emit((self.cob_id, self.rpdo.pack(value & 0xFF, value >> 8 & 0xFF)))

@@ -11,6 +11,7 @@ Every cycle then:
     image = master.read(now_ns)      # TPDOs of the last SYNC, EMCY, heartbeats
     ...                              # cell logic
     master.write(command, now_ns)    # SYNC, then every RPDO; master heartbeat
+                                     # (or master.skip_write(now_ns): nothing)
 
 Neither call blocks, raises or performs SDO: every problem becomes a
 :class:`~drivers.canopen.image.Fault` in the next image.
@@ -308,6 +309,10 @@ class CellMaster:
         """Send SYNC, then every RPDO (axes, I/O, belt drive on its divider), and the
         master heartbeat when due. Never blocks or raises.
 
+        The first SYNC after slots without one (lost scans, or a skipped write) is
+        preceded by each enabled axis's target for that SYNC (:meth:`AxisChannel.bridge`),
+        so the drives do not take the target that was pending from before the gap.
+
         Axis targets are mm in axis coordinates; a target outside [min_mm, max_mm] is
         clamped and reported as a SOFT_LIMIT fault (once per excursion). While an axis
         is not operation enabled (or HALT is requested) its actual position is sent.
@@ -316,15 +321,24 @@ class CellMaster:
         link.now_ns = now_ns
         cycle = self.cycle
         belt = self.belt
+        last_sync_ns = belt.sync_sent_ns
         belt.sync_sent_ns = now_ns
+        belt.sync_due_ns = now_ns
         tx = self._tx
         emit = tx.append
-        emit((o.SYNC_COB_ID, b""))
         commands = cmd.axes
         for name, ax in self._axis_list:
             c = commands.get(name)
             if c is not None:
                 ax.command = c
+        if last_sync_ns:
+            slots = (now_ns - last_sync_ns + self.period_ns // 2) // self.period_ns
+            if slots >= 2:
+                # The first SYNC after a gap: each axis's target for it goes first.
+                for _name, ax in self._axis_list:
+                    ax.bridge(slots, emit)
+        emit((o.SYNC_COB_ID, b""))
+        for _name, ax in self._axis_list:
             ax.write(cycle, emit)
         self.io.write(cmd.outputs, emit)
         if cmd.belt is not None:
@@ -339,6 +353,16 @@ class CellMaster:
         startup = self.startup
         if startup.pending or startup.nmt_start:
             startup.send_pending(cycle)
+
+    def skip_write(self, now_ns: int) -> None:
+        """This cycle sends nothing: its outputs were computed for a slot that has
+        passed (the scan was held up between its read and its write). Sent now, the
+        drives would take setpoints behind where they went on along their last step;
+        the next cycle counts the slots lost and bridges them (:meth:`write`). The belt
+        image goes on from this slot, whose SYNC was due."""
+        self.belt.sync_due_ns = now_ns
+        for _name, ax in self._axis_list:
+            ax.write_skipped()
 
     # --- helpers for the cell --------------------------------------------------------------
 

@@ -13,8 +13,10 @@ deadline passed, i.e. vision latency), capture-to-goals latency p50 / p99 and it
 stages, defects seen / treated / missed from the production records, scans lost.
 Then the lockstep pipeline run of the same seed and gaps (``controller simulate
 --vision pipeline``, same process): its objects inspected, defects treated and
-removed of feasible. The real-time sim_hw records no removal truth, so the HIL side
-reports treated of seen, beside the lockstep's.
+removed of feasible. The real-time side is scored from sim_hw's truth log
+(``--truth-log``: belt, tool, jet and spindle every millisecond), a true defect removed
+when the jet covered it while on (``harness.scoring.realtime_removal``); feasible as
+the lockstep run counts it.
 
 Part 2, scan: the project's scheduler on the scan's CPU (SCHED_FIFO, the cell file's
 priority and CPU, spin tail) with the cycle bench's scan body, in slices that
@@ -38,10 +40,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from controller.ops.control import ControlClientError, request
 
 ROOT = Path(__file__).resolve().parents[2]
-CELL = ROOT / "config/cell.yaml"
+CELL = ROOT / "config/cell-one-gantry.yaml"
+"""The one-gantry layout the bench's figures were taken on."""
 RECIPE = ROOT / "config/recipes/potato.yaml"
 GAP_MM = (150.0, 350.0)
 EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
@@ -73,6 +78,7 @@ def _wait_log(path: Path, text: str, timeout_s: float) -> bool:
 
 def hil_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     from harness.bench.soak import Namespace
+    from harness.simulate import UNTREATABLE
 
     work.mkdir(parents=True, exist_ok=True)
     cell = work / "cell.yaml"
@@ -122,6 +128,8 @@ def hil_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 # Field devices do not stall: below the scan (80), above the rest.
                 "--rt-priority",
                 "70",
+                "--truth-log",
+                str(work / "truth.npz"),
             ],
             "sim_hw",
         )
@@ -191,6 +199,10 @@ def hil_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             rows = con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status").fetchall()
             defects = con.execute("SELECT outcome, COUNT(*) FROM defects GROUP BY 1").fetchall()
             faults = con.execute("SELECT text FROM events WHERE kind = 'fault'").fetchall()
+            untreatable = con.execute(
+                "SELECT COUNT(*) FROM defects WHERE outcome = 'missed' AND reason IN (?, ?, ?)",
+                sorted(str(r) for r in UNTREATABLE),
+            ).fetchone()[0]
         finally:
             con.close()
         d = dict(defects)
@@ -224,11 +236,52 @@ def hil_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         )
     finally:
         ns.close()
+    truth = work / "truth.npz"
+    if truth.exists() and "defects" in out:
+        out["removal_truth"] = _removal(args, truth, int(untreatable))
     log = work / "sim_hw.log"
     for line in log.read_text(errors="replace").splitlines() if log.exists() else []:
         if line.startswith("sim_hw: cameras {"):
             out["sim_cameras"] = json.loads(line.split(" ", 2)[2])
     return out
+
+
+def _removal(args: argparse.Namespace, truth: Path, untreatable: int) -> dict[str, Any]:
+    """Removed of feasible in the real-time run, by sim_hw's truth log: feasible are the
+    true treatable defects less those the cell recorded as out of reach (as the
+    lockstep run counts them)."""
+    from controller.configuration.cell import load_cell
+    from controller.configuration.recipe import load_recipe
+    from harness.scoring import realtime_removal
+    from sim_hw.objects import DefectMix, ProductRange, generate_objects
+
+    cell = load_cell(CELL)
+    rcp = load_recipe(RECIPE)
+    specs = generate_objects(
+        np.random.default_rng(args.seed), args.objects, ProductRange(), DefectMix(), GAP_MM
+    )
+    tol = rcp.treatment.tolerance_mm
+    r = realtime_removal(
+        truth,
+        specs,
+        beam_height_mm=cell.layout.light_barrier_height_mm,
+        window_end_x_mm=cell.layout.window_end_x_mm,
+        treatment_of=lambda c: str(rcp.treatment_of(c).value),
+        min_defect_diameter_mm=rcp.vision.min_defect_diameter_mm,
+        jet_reach_mm=rcp.treatment.water_jet.pitch_mm / 2.0 + tol,
+        mill_depth_mm=rcp.treatment.mill.depth_mm,
+        tolerance_mm=tol,
+    )
+    feasible = max(r.true_treatable - untreatable, 0)
+    return {
+        "objects_through_window": r.objects_passed,
+        "true_treatable": r.true_treatable,
+        "removed": r.removed,
+        "out_of_reach": untreatable,
+        "feasible": feasible,
+        "removed_of_feasible_pct": round(100.0 * r.removed / feasible, 1) if feasible else None,
+        "truth_rows": r.rows,
+    }
 
 
 def lockstep_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:

@@ -129,9 +129,13 @@ class HilNamespace:
         return proc
 
     def start_sim(
-        self, *extra: str, control: Path | None = None
+        self,
+        *extra: str,
+        control: Path | None = None,
+        cell: str = "config/cell-one-gantry.yaml",
     ) -> tuple[subprocess.Popen[str], Path]:
-        """Start ``python -m sim_hw`` on the namespace's bus; returns (process, control socket)."""
+        """Start ``python -m sim_hw`` on the namespace's bus with the cell file ``cell``;
+        returns (process, control socket)."""
         sock = control or self.workdir / "sim.sock"
         proc = self.spawn(
             [
@@ -139,7 +143,7 @@ class HilNamespace:
                 "-m",
                 "sim_hw",
                 "--cell",
-                str(ROOT / "config/cell.yaml"),
+                str(ROOT / cell),
                 *self.bus_args,
                 "--control",
                 str(sock),

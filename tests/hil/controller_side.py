@@ -1,6 +1,6 @@
 """Controller side of the HIL tests: CellMaster in real time on the cell's bus.
 
-    python tests/hil/controller_side.py --cell config/cell.yaml \\
+    python tests/hil/controller_side.py --cell config/cell-one-gantry.yaml \\
         --bus-interface udp_multicast --bus-channel 239.74.163.2 --scenario move --seconds 4
 
 Prints one JSON object per line: ``startup`` (report), ``enabled`` (all axes in
@@ -39,7 +39,7 @@ def emit(event: str, **fields: object) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--cell", default=str(ROOT / "config/cell.yaml"))
+    p.add_argument("--cell", default=str(ROOT / "config/cell-one-gantry.yaml"))
     p.add_argument("--bus-interface", required=True)
     p.add_argument("--bus-channel", required=True)
     p.add_argument("--scenario", choices=("hold", "move"), default="hold")

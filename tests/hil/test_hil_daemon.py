@@ -35,14 +35,14 @@ pytestmark = pytest.mark.hil
 EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
 
 
-def relaxed_cell(tmp: Path) -> Path:
-    """The cell file with supervision loose enough for a loaded 2-vCPU VM.
+def relaxed_cell(tmp: Path, source: str = "config/cell-one-gantry.yaml") -> Path:
+    """The cell file (``source``) with supervision loose enough for a loaded 2-vCPU VM.
 
     These tests check the sequence across processes, not the fault thresholds (the
     fault tests do, in lockstep and in tests/hil/test_hil_fieldbus.py): a stall of
     the machine must not turn them into e-stop tests.
     """
-    text = (ROOT / "config/cell.yaml").read_text()
+    text = (ROOT / source).read_text()
     for key, value in (
         ("watchdog_sensitivity", "50"),
         ("tpdo_missing_cycles", "50"),
@@ -65,7 +65,14 @@ def relaxed_cell(tmp: Path) -> Path:
 class Daemon:
     """``controller run`` in the namespace, its log lines collected in a thread."""
 
-    def __init__(self, hil: HilNamespace, tmp: Path, *extra: str, name: str = "controller") -> None:
+    def __init__(
+        self,
+        hil: HilNamespace,
+        tmp: Path,
+        *extra: str,
+        name: str = "controller",
+        cell: str = "config/cell-one-gantry.yaml",
+    ) -> None:
         self.sock = tmp / "ctl.sock"
         self.db = tmp / "production.sqlite"
         self.lines: list[dict[str, Any]] = []
@@ -76,7 +83,7 @@ class Daemon:
                 "harness.cli",
                 "run",
                 "--cell",
-                str(relaxed_cell(tmp)),
+                str(relaxed_cell(tmp, cell)),
                 "--recipe",
                 str(ROOT / "config/recipes/potato.yaml"),
                 *hil.bus_args,
@@ -242,6 +249,57 @@ def test_five_objects_in_real_time_then_sigterm_stops_within_a_second(
     rows = dict(con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status").fetchall())
     con.close()
     assert rows.get("done", 0) + rows.get("uninspected", 0) == 5, rows
+
+
+def test_the_daemon_runs_every_tool_station_of_the_shipped_cell(
+    hil: HilNamespace, tmp_path: Path
+) -> None:
+    """config/cell.yaml (four gantries, twelve axes on one bus, 6 ms cycle) in real
+    time: every station is started and parked, the dense objects are shared by more
+    than one station (sim_hw's own record of each station's jet and spindle), and
+    SIGTERM leaves every drive disabled."""
+    tmp = tmp_path / "stations"
+    tmp.mkdir(parents=True)
+    cam = tmp / "cam"
+    sim, sim_sock = hil.start_sim(
+        "--objects",
+        "10",
+        "--seed",
+        "3",
+        "--gap-mm",
+        "40",
+        "80",
+        "--camera-dir",
+        str(cam),
+        control=tmp / "sim.sock",
+        cell="config/cell.yaml",
+    )
+    d = Daemon(hil, tmp, "--vision", "oracle", "--camera-dir", str(cam), cell="config/cell.yaml")
+    d.wait_event("running", 30.0)
+    d.produce()
+    enabled = sim_status(sim_sock)["axes"]
+    assert len(enabled) == 12
+    assert all(a["state"] == "operation_enabled" for a in enabled.values()), enabled
+    deadline = time.monotonic() + 45.0
+    st: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        st = d.status()
+        if st.get("ok") and st["objects"]["triggered"] >= 10 and st["objects"]["in_flight"] == 0:
+            break
+        time.sleep(0.2)
+    log = [f"{e.get('event')}: {e.get('text')}" for e in d.lines if e.get("event") == "fault"]
+    assert st.get("ok") and st["objects"]["triggered"] == 10, (st, log)
+    assert st["state"] in EXECUTE, (st, log)
+    assert st["defects"]["treated"] >= 2, (st, log)
+    heads = sim_status(sim_sock)["stations"]
+    assert [h["name"] for h in heads] == ["station_1", "station_2", "station_3", "station_4"]
+    assert sum(h["heads_on_s"] > 0 for h in heads) >= 2, heads
+    hil.kill(d.proc, signal.SIGTERM)
+    assert d.proc.wait(timeout=5.0) == 0, hil.stderr("controller")
+    axes = sim_status(sim_sock)["axes"]
+    assert all(a["state"] != "operation_enabled" for a in axes.values()), axes
+    hil.kill(sim)
+    sim.wait(timeout=5.0)
 
 
 def raw_exchange(path: Path, payload: bytes) -> bytes:

@@ -36,6 +36,8 @@ def test_short_soak_handles_every_injected_fault_and_keeps_every_record(
             "harness.cli",
             "bench",
             "soak",
+            "--cell",
+            "config/cell-one-gantry.yaml",
             "--minutes",
             "0.5",
             "--fault-every-s",

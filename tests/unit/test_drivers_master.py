@@ -35,7 +35,7 @@ BELT_MM_S = 300.0
 
 @pytest.fixture(scope="module")
 def cell() -> CellConfig:
-    return load_cell(ROOT / "config/cell.yaml")
+    return load_cell(ROOT / "config/cell-one-gantry.yaml")
 
 
 def enable_command(image: FieldImage, belt_mm_s: float = BELT_MM_S) -> FieldCommand:
@@ -332,6 +332,72 @@ def test_encoder_wrap_is_unwrapped(cell: CellConfig) -> None:
     assert images[-1].belt.encoder_raw < start
     assert images[-1].belt.position_mm == pytest.approx(rig.plant.belt_travel_mm, abs=5.0)
     assert not all_faults(images)
+
+
+def test_belt_travel_goes_on_through_a_missing_encoder_sample(cell: CellConfig) -> None:
+    """A late encoder TPDO must not make the belt travel step back and forth: the
+    belt-compensated setpoints would jerk by a cycle's worth of belt each time."""
+    rig = started(cell)
+    step = BELT_MM_S * cell.cycle.period_us / 1e6
+    for drops in (1, 2):
+        rig.plant.drop_tpdos("belt_encoder", drops)
+        images = run(rig, 12)
+        assert sum(not img.belt.encoder_fresh for img in images) == drops
+        steps = [b.belt.position_mm - a.belt.position_mm for a, b in itertools.pairwise(images)]
+        assert max(abs(d - step) for d in steps) < 0.05 * step, steps
+    assert not all_faults(images)
+
+
+def _drive_reference_through_a_gap(
+    cell: CellConfig, lost: int, skipped_write: bool
+) -> tuple[list[float], list[FieldImage]]:
+    """Axis x moving at a constant 300 mm/s; ``lost`` slots without a scan (and with
+    ``skipped_write`` one more scan that read but sent nothing) in the middle. Returns
+    the drive's reference at every slot and the master's images."""
+    rig = started(cell)
+    period = cell.cycle.period_us / 1e6
+    img = rig.master.read(rig.now_ns)
+    x0 = img.axes["x"].position_mm
+    slot = 0
+
+    def command(image: FieldImage) -> FieldCommand:
+        cmd = enable_command(image)
+        axes = dict(cmd.axes)
+        axes["x"] = AxisCommand(x0 + 300.0 * period * slot, DriveRequest.ENABLE)
+        return FieldCommand(axes, cmd.belt, cmd.outputs)
+
+    rig.master.write(command(img), rig.now_ns)
+    drive = rig.plant.axes["x"]
+    reference: list[float] = []
+    images: list[FieldImage] = []
+    for k in range(1, 120):
+        rig.advance_cycle()
+        slot = k
+        reference.append(drive.reference)
+        if 60 <= k < 60 + lost:
+            continue  # a lost slot: no read, no SYNC
+        img = rig.master.read(rig.now_ns)
+        images.append(img)
+        if skipped_write and k == 60 + lost:
+            rig.master.skip_write(rig.now_ns)
+            continue
+        rig.master.write(command(img), rig.now_ns)
+    return reference, images
+
+
+@pytest.mark.parametrize(("lost", "skipped_write"), [(4, False), (1, False), (0, True), (3, True)])
+def test_the_drive_never_steps_back_after_a_gap(
+    cell: CellConfig, lost: int, skipped_write: bool
+) -> None:
+    """After slots without a SYNC the drive must not take the target that was pending
+    from before the gap (it went on along its last step meanwhile): its reference goes
+    on forward, within a slot's step of the steady motion."""
+    reference, images = _drive_reference_through_a_gap(cell, lost, skipped_write)
+    steps = [b - a for a, b in itertools.pairwise(reference[5:])]
+    step = 300.0 * cell.cycle.period_us / 1e6 * cell.axes["x"].counts_per_mm
+    assert min(steps) > 0.0, steps[50:70]
+    assert max(steps) < 1.6 * step, steps[50:70]
+    assert not [f for f in all_faults(images) if f.kind is FaultKind.FOLLOWING_ERROR]
 
 
 def test_light_barrier_and_exposures(cell: CellConfig) -> None:

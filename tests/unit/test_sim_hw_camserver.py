@@ -40,7 +40,7 @@ WAIT_S = 30.0
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[SimPlant, SimCameraServer]]:
-    cell = load_machine(ROOT / "config/cell.yaml")
+    cell = load_machine(ROOT / "config/cell-one-gantry.yaml")
     objs = generate_objects(np.random.default_rng(SEED), 3, ProductRange(), DefectMix(), (150, 350))
     plant = SimPlant(cell, LockstepHub().connect("plant"), objects=objs)
     server = serve_cameras(
@@ -194,7 +194,7 @@ def test_render_ahead_delivered_within_tolerance(
 
 
 def test_server_gone_is_a_clear_disconnect(tmp_path: Path) -> None:
-    cell = load_machine(ROOT / "config/cell.yaml")
+    cell = load_machine(ROOT / "config/cell-one-gantry.yaml")
     plant = SimPlant(cell, LockstepHub().connect("plant"))
     renderer_server = serve_cameras(
         plant, tmp_path, calibration=CALIBRATION, workers=1, seed=0, tolerance_counts=0
