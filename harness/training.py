@@ -8,25 +8,38 @@ ground truth, which the running cell never does.
   vision settings of a recipe, as the running cell takes them (so the scenes and the
   search box of training and benchmark are those of the recipe).
 * :func:`render_dataset` - renders seeded objects (with :data:`TRAINING_MIX`, richer
-  in relief defects than production), runs the pipeline without a classifier and
-  labels each candidate region with the class of the true defect it lies on (or
-  ``none``).
+  in relief defects than production; with ``randomise`` their appearance drawn by
+  ``sim_hw.scene.appearance.random_appearance``, half of them through monochrome
+  cameras: domain randomisation), runs the pipeline without a classifier on each
+  bundle with and without its relief exposure and labels each candidate region with
+  the class of the true defect it lies on (or ``none``), keyed by its view
+  (``controller.vision.classifier.view_key``).
+* :func:`fit_model` - one classifier per view of a dataset, as a model file holds them.
 * :func:`match_detections` - one-to-one matching of detections to true defects by
   distance in B.
 """
 
 from __future__ import annotations
 
+import collections
 import math
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controller.configuration.recipe import Recipe, load_recipe
-from controller.vision.classifier import NONE_CLASS, pinned_sha256
-from controller.vision.defects import Candidate
+from controller.vision.classifier import (
+    NONE_CLASS,
+    VIEW_KEYS,
+    feature_columns,
+    make_classifier,
+    pinned_sha256,
+    view_key,
+)
+from controller.vision.defects import FEATURE_NAMES, Candidate
 from controller.vision.pipeline import (
     DEFAULT_TREATMENTS,
     REPO_ROOT,
@@ -37,10 +50,13 @@ from controller.vision.pipeline import (
 from drivers.cameras.bundle import CaptureBundle
 from sim_hw.objects import DefectMix, ProductRange, TuberSpec, generate_objects
 from sim_hw.scene import CameraRig, GroundTruth, render_scene
+from sim_hw.scene.appearance import NOMINAL, Appearance, random_appearance
 
 FloatArray = NDArray[np.float64]
 
 MATCH_SLACK_MM = 2.0
+MIN_CLASS_SAMPLES = 5
+"""A class with fewer samples in a view is left out of that view's classifier."""
 
 
 def recipe_named(recipe: str | Recipe) -> Recipe:
@@ -91,16 +107,42 @@ TRAINING_MIX = DefectMix(
 
 
 def scenes(
-    recipe: str, n: int, seed: int, rig: CameraRig, mix: DefectMix | None = None
+    recipe: str,
+    n: int,
+    seed: int,
+    rig: CameraRig,
+    mix: DefectMix | None = None,
+    look: Callable[[int, np.random.Generator], Appearance] | None = None,
 ) -> Iterator[tuple[TuberSpec, CaptureBundle, GroundTruth]]:
     """``n`` seeded (tuber, bundle, ground truth) triples for ``recipe`` (its product
-    size; default defect mix: the production one of ``sim_hw.objects``)."""
+    size; default defect mix: the production one of ``sim_hw.objects``); ``look(i,
+    rng)`` gives object ``i``'s appearance (default: the nominal scene), drawn from its
+    own generator (seeded from ``seed`` and ``i``) so that the objects and their noise
+    do not depend on it."""
     rng = np.random.default_rng(seed)
     objs = generate_objects(rng, n, product_for(recipe), mix or DefectMix(), (30.0, 60.0))
     for i, obj in enumerate(objs):
         vel = float(rng.uniform(200.0, 500.0))
-        bundle, gt = render_scene(obj, i, rig, rng, velocity_mm_s=vel, recipe=recipe)
+        ap = NOMINAL if look is None else look(i, np.random.default_rng([seed, i, 77]))
+        bundle, gt = render_scene(obj, i, rig, rng, velocity_mm_s=vel, recipe=recipe, appearance=ap)
         yield obj, bundle, gt
+
+
+def training_look(i: int, rng: np.random.Generator) -> Appearance:
+    """Domain randomisation for training: objects alternate colour and mono cameras;
+    two in five keep the nominal look, the others :func:`random_appearance`."""
+    mono = i % 2 == 1
+    if rng.random() < 0.4:
+        return Appearance(mono=mono)
+    return random_appearance(rng, mono)
+
+
+def two_exposure(bundle: CaptureBundle) -> CaptureBundle:
+    """The bundle without its relief exposure (laser and LED only)."""
+    from dataclasses import replace
+
+    meta = replace(bundle.meta, relief_counts=None, relief_t_s=None)
+    return CaptureBundle(meta, bundle.pattern, bundle.led, ())
 
 
 def label_candidates(cands: list[Candidate], gt: GroundTruth) -> list[str]:
@@ -128,27 +170,72 @@ def label_candidates(cands: list[Candidate], gt: GroundTruth) -> list[str]:
 
 @dataclass
 class Dataset:
+    """Candidate features (all of :data:`FEATURE_NAMES`), labels and the view key of
+    each (:func:`controller.vision.classifier.view_key`)."""
+
     features: FloatArray
     labels: list[str]
     objects: int
     seed: int
+    views: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.views:
+            self.views = [VIEW_KEYS[0]] * len(self.labels)
 
 
-def render_dataset(recipe: str, n: int, seed: int, rig: CameraRig) -> Dataset:
+def pipelines_by_kind(recipe: str, rig: CameraRig) -> dict[str, VisionPipeline]:
+    """Pipelines without a classifier for all-colour and all-mono rigs."""
+    out = {}
+    for kind in ("colour", "mono"):
+        st = replace(settings_for(recipe), camera_kinds=(kind,) * len(rig.calibration.modules))
+        out[kind] = VisionPipeline(rig.calibration, st, None, load_model=False)
+    return out
+
+
+def render_dataset(
+    recipe: str, n: int, seed: int, rig: CameraRig, randomise: bool = False
+) -> Dataset:
     """Candidate features and labels from ``n`` rendered objects (the recipe's
-    product size and search box)."""
-    pipe = VisionPipeline(rig.calibration, settings_for(recipe), None, load_model=False)
+    product size and search box), each bundle analysed with and without its relief
+    exposure; ``randomise``: appearance by :func:`training_look` (domain
+    randomisation, half the objects mono), else the nominal colour scene."""
+    pipes = pipelines_by_kind(recipe, rig)
     feats: list[FloatArray] = []
     labels: list[str] = []
-    for _, bundle, gt in scenes(recipe, n, seed, rig, TRAINING_MIX):
-        try:
-            an = pipe.analyse(bundle)
-        except ValueError:
+    views: list[str] = []
+    look = training_look if randomise else None
+    for _, bundle, gt in scenes(recipe, n, seed, rig, TRAINING_MIX, look):
+        kind = bundle.led_kind(0)
+        for b, relief in ((bundle, True), (two_exposure(bundle), False)):
+            try:
+                an = pipes[kind].analyse(b)
+            except ValueError:
+                continue
+            feats += [c.features for c in an.candidates]
+            labels += label_candidates(an.candidates, gt)
+            views += [view_key(kind, relief)] * len(an.candidates)
+    x = np.stack(feats) if feats else np.zeros((0, len(FEATURE_NAMES)))
+    return Dataset(x, labels, n, seed, views)
+
+
+def fit_model(kind: str, ds: Dataset) -> dict[str, Any]:
+    """One ``kind`` (svm or knn) classifier per view of ``ds`` that has samples of at
+    least two classes, fitted on that view's features (:func:`feature_columns`)."""
+    model: dict[str, Any] = {}
+    views = np.array(ds.views)
+    y = np.array(ds.labels)
+    for key in VIEW_KEYS:
+        sel = views == key
+        # A class needs a few samples in a view (the SVM's calibration folds).
+        counts = collections.Counter(y[sel])
+        sel &= np.array([counts[v] >= MIN_CLASS_SAMPLES for v in y], dtype=bool)
+        if sel.sum() < 10 or len(set(y[sel])) < 2:
             continue
-        feats += [c.features for c in an.candidates]
-        labels += label_candidates(an.candidates, gt)
-    x = np.stack(feats) if feats else np.zeros((0, 1))
-    return Dataset(x, labels, n, seed)
+        clf = make_classifier(kind)
+        clf.fit(ds.features[sel][:, feature_columns(key)], list(y[sel]))
+        model[key] = clf
+    return model
 
 
 @dataclass

@@ -34,6 +34,9 @@ FrameSource`: the ``sim`` or ``aravis`` backend) and the pool:
   (:meth:`take_faults`: the operations process records it and stops the cell), its
   pending objects become uninspected naming the camera, and it is reopened every
   :data:`REOPEN_S` until it answers again.
+* **The last object.** :attr:`VisionService.last` keeps the LED images and the
+  inspection of the last object inspected in time (for the web HMI, which asks for
+  them drawn: :mod:`controller.ops.inspection_images`).
 * **Bundles on disk.** With :meth:`set_bundles` on, every bundle is written to
   ``bundle_dir`` (one folder per object) by a saver thread, while the folder holds
   less than ``quota_bytes``; beyond it bundles are skipped and counted.
@@ -45,6 +48,7 @@ own capture records.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import os
 import queue
@@ -64,6 +68,7 @@ from controller.cell.sequencer import CaptureRecord
 from controller.configuration.cell import CellConfig
 from controller.configuration.recipe import Recipe
 from controller.goals import InspectionStatus, ObjectInspection
+from controller.ops.inspection_images import LastInspection
 from controller.ops.logs import log_event
 from controller.vision.pipeline import VisionSettings
 from controller.vision.worker import WORKER_NICE, VisionWorker
@@ -158,6 +163,10 @@ def folder_bytes(folder: Path) -> int:
     return total
 
 
+BUNDLE_NAMES = 1024
+"""How many objects' bundle names the service remembers (for the records)."""
+
+
 class BundleSaver:
     """Writes bundles to ``folder`` in a thread, within ``quota_bytes`` (non-blocking
     :meth:`offer`; a full queue or a full quota skips the bundle and counts it)."""
@@ -171,15 +180,22 @@ class BundleSaver:
         self.skipped_busy = 0
         self.failed = 0
         self.last_error = ""
-        self._q: queue.Queue[CaptureBundle | None] = queue.Queue(maxsize=SAVE_QUEUE)
+        self._q: queue.Queue[tuple[CaptureBundle, str] | None] = queue.Queue(maxsize=SAVE_QUEUE)
         self._thread: threading.Thread | None = None
 
-    def offer(self, bundle: CaptureBundle) -> bool:
+    @staticmethod
+    def name_of(bundle: CaptureBundle) -> str:
+        """The folder name a bundle is saved as: ``UTCSTAMP-oOBJECT-RECIPE``."""
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+        return f"{stamp}-o{bundle.meta.object_id:06d}-{bundle.meta.recipe}"
+
+    def offer(self, bundle: CaptureBundle, name: str = "") -> bool:
+        """Queue ``bundle`` to be saved as ``name`` (default :meth:`name_of`)."""
         if self._thread is None:
             self._thread = threading.Thread(target=self._run, name="bundle-saver", daemon=True)
             self._thread.start()
         try:
-            self._q.put_nowait(bundle)
+            self._q.put_nowait((bundle, name or self.name_of(bundle)))
         except queue.Full:
             self.skipped_busy += 1
             return False
@@ -188,12 +204,12 @@ class BundleSaver:
     def _run(self) -> None:
         _ordinary_thread()
         while True:
-            bundle = self._q.get()
-            if bundle is None:
+            item = self._q.get()
+            if item is None:
                 return
-            self._save(bundle)
+            self._save(*item)
 
-    def _save(self, bundle: CaptureBundle) -> None:
+    def _save(self, bundle: CaptureBundle, name: str = "") -> None:
         if self.used_bytes < 0:
             self.used_bytes = folder_bytes(self.folder)
         # A bundle's PNGs are about the size of its raw pixels at compression 1.
@@ -201,8 +217,7 @@ class BundleSaver:
         if self.used_bytes + estimate > self.quota_bytes:
             self.skipped_quota += 1
             return
-        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        path = self.folder / f"{stamp}-o{bundle.meta.object_id:06d}-{bundle.meta.recipe}"
+        path = self.folder / (name or self.name_of(bundle))
         try:
             save_bundle(bundle, path)
         except (BundleError, OSError) as exc:
@@ -267,6 +282,8 @@ class _Job:
     """Per camera, the images taken so far."""
     stage: str = "waiting for frames"
     bundle: CaptureBundle | None = None
+    kept: tuple[BundleMeta, tuple[Any, ...]] | None = None
+    """The bundle's meta and LED images, kept for :attr:`VisionService.last`."""
     worker: int = -1
     bundled_ns: int = 0
     submitted_ns: int = 0
@@ -280,10 +297,30 @@ CAMERA_SETTINGS: Final = CameraSettings(
 )
 
 
-def parse_cameras(spec: str, settings: CameraSettings = CAMERA_SETTINGS) -> list[Opener]:
+def camera_kinds(cell: CellConfig) -> tuple[str, ...]:
+    """Per camera of the cell's calibration, ``colour`` or ``mono``: its module's
+    ``cameras.module_kinds`` entry (colour where none is given); empty when every
+    module is colour."""
+    from drivers.cameras.model import Calibration
+
+    if all(str(k) == "colour" for k in cell.cameras.module_kinds):
+        return ()
+    calib = Calibration.load(cell.resolve(cell.cameras.calibration_file))
+    kinds = ["colour"] * len(calib.cameras)
+    for m, mod in enumerate(calib.modules):
+        for cam in (mod.left, mod.right):
+            kinds[cam] = str(cell.cameras.kind_of_module(m))
+    return tuple(kinds)
+
+
+def parse_cameras(
+    spec: str, settings: CameraSettings = CAMERA_SETTINGS, kinds: Sequence[str] = ()
+) -> list[Opener]:
     """``sim:DIR`` (sim_hw's ``DIR/cam0.sock`` ... one per camera of the calibration)
     or ``aravis:ID,ID,...`` (camera 0 first) as one opener per camera; each opener
-    opens and configures its camera (a :class:`CameraError` names it).
+    opens and configures its camera (a :class:`CameraError` names it): BGR8, or Mono8
+    for a camera whose entry in ``kinds`` (per camera, :func:`camera_kinds`) is
+    ``mono``.
 
     Raises:
         ValueError: the spec is malformed.
@@ -300,7 +337,7 @@ def parse_cameras(spec: str, settings: CameraSettings = CAMERA_SETTINGS) -> list
 
         def sim(i: int) -> FrameSource:
             src = SimCameraSource(folder / f"cam{i}.sock")
-            return _configured(src, settings)
+            return _configured(src, _settings_of(settings, kinds, i))
 
         return [_bind(sim, i) for i in range(count)]
     if kind == "aravis":
@@ -311,13 +348,18 @@ def parse_cameras(spec: str, settings: CameraSettings = CAMERA_SETTINGS) -> list
         def aravis(i: int) -> FrameSource:
             from drivers.cameras.aravis import AravisSource
 
-            return _configured(AravisSource(ids[i]), settings)
+            return _configured(AravisSource(ids[i]), _settings_of(settings, kinds, i))
 
         return [_bind(aravis, i) for i in range(len(ids))]
     raise ValueError(f"unknown camera backend {kind!r} (sim or aravis)")
 
 
 Opener = Callable[[], FrameSource]
+
+
+def _settings_of(settings: CameraSettings, kinds: Sequence[str], i: int) -> CameraSettings:
+    mono = i < len(kinds) and kinds[i] == "mono"
+    return dataclasses.replace(settings, pixel_format=PixelFormat.MONO8) if mono else settings
 
 
 def _bind(fn: Callable[[int], FrameSource], i: int) -> Opener:
@@ -356,6 +398,8 @@ class VisionService:
         self.cell = cell
         self.recipes = recipes
         self.calibration = str(cell.resolve(cell.cameras.calibration_file))
+        self.camera_kinds = camera_kinds(cell)
+        """Per camera ``colour`` or ``mono`` (empty: all colour)."""
         self.hang_s = hang_s
         self.image_size = image_size
         self.clock = clock
@@ -364,8 +408,13 @@ class VisionService:
         self.cameras = [_CameraLink(f"cam{i}", op) for i, op in enumerate(openers)]
         self.saver = BundleSaver(bundle_dir or cell.ops.bundle_dir, quota_bytes)
         self.bundles_on = False
+        self.last = LastInspection(self.calibration)
+        """The last object inspected in time: its LED images and its inspection."""
         self._in: deque[tuple[CaptureRecord, int, tuple[int, int, int], int]] = deque()
         self._out: deque[ObjectInspection] = deque()
+        self._bundle_names: dict[int, str] = {}
+        """Object id -> the folder its bundle was queued to be saved as (the latest
+        BUNDLE_NAMES objects)."""
         self._faults: deque[tuple[str, str]] = deque()
         self._jobs: deque[_Job] = deque()
         """Captures waiting for their frames, in trigger order."""
@@ -405,6 +454,10 @@ class VisionService:
         """A capture request from the scan, with its deadline and its three trigger
         times on this process's ``time.monotonic_ns``."""
         self._in.append((cap, deadline_ns, trigger_ns, self.clock()))
+
+    def bundle_name(self, object_id: int) -> str:
+        """The folder the object's bundle was queued to be saved as (``""``: none)."""
+        return self._bundle_names.get(object_id, "")
 
     def poll(self) -> list[ObjectInspection]:
         out: list[ObjectInspection] = []
@@ -501,7 +554,9 @@ class VisionService:
     def _new_worker(self, recipe: Recipe) -> VisionWorker:
         return VisionWorker(
             self.calibration,
-            VisionSettings.from_recipe(recipe),
+            VisionSettings.from_recipe(
+                recipe, camera_kinds=tuple(str(k) for k in self.cell.cameras.module_kinds)
+            ),
             max_pending=4,
             timeout_s=3600.0,  # the deadlines are this service's
             kill_after_s=self.hang_s,
@@ -657,8 +712,20 @@ class VisionService:
             return
         try:
             pats = tuple(_grey(imgs[0]) for imgs in job.frames)
-            leds = tuple(_colour(imgs[1]) for imgs in job.frames)
-            reliefs = tuple(_colour(imgs[2]) for imgs in job.frames)
+            # A monochrome camera's LED images stay grey (the pipeline checks them
+            # against the cell's camera kinds).
+            mono = [
+                ci < len(self.camera_kinds) and self.camera_kinds[ci] == "mono"
+                for ci in range(len(job.frames))
+            ]
+            leds = tuple(
+                _grey(imgs[1]) if mono[ci] else _colour(imgs[1])
+                for ci, imgs in enumerate(job.frames)
+            )
+            reliefs = tuple(
+                _grey(imgs[2]) if mono[ci] else _colour(imgs[2])
+                for ci, imgs in enumerate(job.frames)
+            )
             meta = bundle_meta(job.cap, self.cell.belt.encoder_counts_per_mm, len(self.cameras))
             bundle = CaptureBundle(meta, pats, leds, reliefs)
             bundle.validate(self.image_size)
@@ -667,10 +734,15 @@ class VisionService:
             return
         job.frames = []
         job.bundle = bundle
+        job.kept = (meta, leds)
         job.bundled_ns = self.clock()
         job.stage = "queued for a worker"
         if self.bundles_on:
-            self.saver.offer(bundle)
+            name = self.saver.name_of(bundle)
+            if self.saver.offer(bundle, name):
+                self._bundle_names[job.cap.object_id] = name
+                while len(self._bundle_names) > BUNDLE_NAMES:
+                    del self._bundle_names[next(iter(self._bundle_names))]
         self._queued.append(job)
 
     def _workers_for(self, recipe_name: str) -> list[VisionWorker]:
@@ -777,6 +849,9 @@ class VisionService:
             self.counts["inspected"] += 1
             self.latency_ms.append((now - job.captured_ns) / 1e6)
             self._out.append(res)
+            if job.kept is not None:
+                self.last.set(job.kept[0], job.kept[1], res)
+            job.kept = None
             return
         self._give_up(job, res.reason or "vision gave no result", key=_key(res.reason))
 

@@ -11,7 +11,8 @@ Modules (all positions in mm; results in the object's belt frame B):
   surface, star-shaped ray casting; :mod:`~controller.vision.dots` - the laser dots
   triangulated one by one and their relief.
 * :mod:`~controller.vision.defects`, :mod:`~controller.vision.classifier` - candidate
-  regions, features, SVM / KNN model files pinned by SHA-256.
+  regions, features, specular highlights, SVM / KNN model files pinned by SHA-256
+  (one classifier per camera kind and exposure set).
 * :mod:`~controller.vision.pipeline` - ``VisionSettings``, ``VisionPipeline``.
 * :mod:`~controller.vision.worker` - ``VisionWorker`` (the pipeline in a process).
 * :mod:`~controller.vision.inspect_cli` - the pipeline on saved bundles.
@@ -19,5 +20,6 @@ Modules (all positions in mm; results in the object's belt frame B):
   documents as inspections).
 
 Training on rendered scenes wires vision to the simulated plant and so lives in the
-harness (:mod:`harness.training`, :mod:`harness.train_cli`).
+harness (:mod:`harness.training`, :mod:`harness.train_cli`; labelled captures:
+:mod:`harness.labels`; the robustness suite: :mod:`harness.bench.vision_robust`).
 """

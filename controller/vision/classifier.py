@@ -1,9 +1,14 @@
 """Defect classifiers (SVM or KNN) stored as skops files pinned by their SHA-256.
 
-A model file holds a scikit-learn ``Pipeline`` (``StandardScaler`` then an RBF ``SVC``
-with sigmoid-calibrated probabilities, or a ``NeighborhoodComponentsAnalysis`` metric
-and a ``KNeighborsClassifier``) trained on the features of
-:mod:`controller.vision.defects`. Its classes are the defect classes plus ``none``
+A model file holds a dict from a view key (:func:`view_key`: the camera kind,
+``colour`` or ``mono``, and whether the bundle has the relief exposure) to a
+scikit-learn ``Pipeline`` (``StandardScaler`` then an RBF ``SVC`` with
+sigmoid-calibrated probabilities, or a ``NeighborhoodComponentsAnalysis`` metric and a
+``KNeighborsClassifier``) trained on that view's features of
+:mod:`controller.vision.defects` (:func:`feature_columns`: no colour features from a
+monochrome camera, no relief-exposure features without the relief exposure). A file
+holding a single ``Pipeline`` is the model of colour views with the relief exposure
+alone. Its classes are the defect classes plus ``none``
 (a candidate region that is skin, not a defect). Next to it, ``<file>.sha256`` holds
 the hex digest that the recipe pins; :func:`load_classifier` refuses a file whose
 digest differs from the pinned one, and loads only the scikit-learn types it expects.
@@ -23,6 +28,37 @@ from numpy.typing import NDArray
 
 NONE_CLASS = "none"
 KINDS = ("svm", "knn")
+VIEW_KEYS = ("colour/relief", "colour/no_relief", "mono/relief", "mono/no_relief")
+"""The views a model file can hold a classifier for (see :func:`view_key`)."""
+
+
+def view_key(camera_kind: str, relief: bool) -> str:
+    """The key of the classifier for candidates of a ``camera_kind`` (``colour`` or
+    ``mono``) view, from a bundle with (``relief``) or without the relief exposure."""
+    return f"{camera_kind}/{'relief' if relief else 'no_relief'}"
+
+
+def feature_columns(key: str) -> NDArray[np.intp]:
+    """Indices into :data:`~controller.vision.defects.FEATURE_NAMES` that the
+    classifier of view ``key`` takes: without the colour features for ``mono``, without
+    the relief exposure's for ``no_relief``."""
+    from controller.vision.defects import COLOUR_FEATURES, FEATURE_NAMES, RELIEF_FEATURES
+
+    kind, _, rel = key.partition("/")
+    drop: set[str] = set()
+    if kind == "mono":
+        drop |= set(COLOUR_FEATURES)
+    if rel == "no_relief":
+        drop |= set(RELIEF_FEATURES)
+    return np.array([i for i, n in enumerate(FEATURE_NAMES) if n not in drop], dtype=np.intp)
+
+
+def classifier_for(model: Any, key: str) -> Any | None:
+    """The classifier of view ``key`` in a loaded model (a dict of them, or a single
+    classifier: colour views with the relief exposure), None where it has none."""
+    if isinstance(model, dict):
+        return model.get(key)
+    return model if key == VIEW_KEYS[0] else None
 
 
 class ClassifierError(Exception):
@@ -47,7 +83,7 @@ def make_classifier(kind: str) -> Any:
     from sklearn.svm import SVC
 
     if kind == "svm":
-        svc = SVC(C=10.0, gamma="scale", class_weight="balanced")
+        svc = SVC(C=10.0, gamma="scale")
         est: Any = CalibratedClassifierCV(svc, method="sigmoid", cv=3, ensemble=False)
         return Pipeline([("scale", StandardScaler()), ("clf", est)])
     if kind == "knn":
@@ -266,16 +302,30 @@ def verify_model(path: str | Path, sha256: str) -> None:
 
 
 def check_model(model: Any, path: str | Path) -> None:
-    """Refuse a model that cannot classify the pipeline's candidates: it must give
-    class probabilities, know the ``none`` class, and take exactly the features of
-    :data:`controller.vision.defects.FEATURE_NAMES` (a model trained on another
-    feature set would fail on every object, or worse, misread them).
+    """Refuse a model that cannot classify the pipeline's candidates: each classifier
+    (one, or a dict of them by :data:`VIEW_KEYS`) must give class probabilities, know
+    the ``none`` class, and take exactly the features of its view
+    (:func:`feature_columns`; a model trained on another feature set would fail on
+    every object, or worse, misread them).
 
     Raises:
-        ClassifierError: naming the file and what does not fit.
+        ClassifierError: naming the file (and view) and what does not fit.
     """
+    if isinstance(model, dict):
+        if not model:
+            raise ClassifierError(f"{path}: holds no classifier")
+        for key, sub in model.items():
+            if key not in VIEW_KEYS:
+                raise ClassifierError(f"{path}: view {key!r} is not one of {', '.join(VIEW_KEYS)}")
+            _check_one(sub, f"{path} [{key}]", key)
+        return
+    _check_one(model, str(path), VIEW_KEYS[0])
+
+
+def _check_one(model: Any, path: str, key: str) -> None:
     from controller.vision.defects import FEATURE_NAMES
 
+    cols = feature_columns(key)
     if not hasattr(model, "predict_proba") or not hasattr(model, "classes_"):
         raise ClassifierError(f"{path}: not a fitted classifier with class probabilities")
     classes = {str(c) for c in model.classes_}
@@ -284,10 +334,11 @@ def check_model(model: Any, path: str | Path) -> None:
             f"{path}: classes {sorted(classes)} lack {NONE_CLASS!r} (skin regions)"
         )
     n_in = getattr(model, "n_features_in_", None)
-    if n_in is not None and int(n_in) != len(FEATURE_NAMES):
+    if n_in is not None and int(n_in) != cols.size:
+        names = [FEATURE_NAMES[i] for i in cols]
         raise ClassifierError(
             f"{path}: trained on {int(n_in)} features, the pipeline gives "
-            f"{len(FEATURE_NAMES)} ({', '.join(FEATURE_NAMES)}); retrain it with "
+            f"{cols.size} ({', '.join(names)}); retrain it with "
             "`controller vision train`"
         )
 

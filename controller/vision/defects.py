@@ -72,6 +72,25 @@ FEATURE_NAMES = (
     "bump_lobe_strong",
 )
 
+COLOUR_FEATURES = ("da", "db")
+"""Features a monochrome camera cannot give (its classifiers go without them)."""
+RELIEF_FEATURES = ("bump_z", "bump_sigma_px", "bump_lobe_weak", "bump_lobe_strong")
+"""Features of the relief exposure (a two-exposure bundle's classifiers go without)."""
+
+# Specular highlights (the LEDs' mirror images in a glossy skin): saturated pixels (all
+# channels), and
+# pixels far brighter than the skin around them and low in chroma, grown by
+# HIGHLIGHT_GROW_PX; where the relief exposure is there, a highlight of the raking LED is
+# also one whose LED / relief ratio is far above the ratio around it (it is absent from
+# the relief frame). They are taken out of the skin before any candidate is sought or scored.
+HIGHLIGHT_SATURATED_DN = 250
+HIGHLIGHT_BRIGHT = 0.45
+"""Relative brightness over the local skin (L, see :func:`residuals`) of a highlight."""
+HIGHLIGHT_RATIO = 1.5
+"""LED / relief ratio over the local ratio (a normalized blur) of a raking LED's
+highlight (which is also brighter than the skin around it by half HIGHLIGHT_BRIGHT)."""
+HIGHLIGHT_GROW_PX = 2
+
 STRONG_SIGMA = 4.0
 WEAK_SIGMA = 2.5
 BACKGROUND_SIGMA_PX = 8.0
@@ -179,7 +198,14 @@ def find_candidates(
             the bump response is zero and seeds no candidate.
         toward_light: (2,) unit image direction towards the raking LED (upstream).
     """
+    if led_bgr.ndim == 2:  # a monochrome camera: grey as colour (no chroma)
+        led_bgr = np.asarray(cv2.cvtColor(led_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
+    if relief_bgr is not None and relief_bgr.ndim == 2:
+        relief_bgr = np.asarray(cv2.cvtColor(relief_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    if inner.sum() < 50:
+        return []
+    inner = inner & ~highlights(led_bgr, relief_bgr, inner)
     if inner.sum() < 50:
         return []
     res, z = residuals(led_bgr, inner)
@@ -289,6 +315,41 @@ def find_candidates(
     if relief_bgr is not None:
         out += _bump_candidates(view, np.asarray(edge, dtype=np.float32), taken, min_area_px)
     return out
+
+
+def highlights(
+    led_bgr: NDArray[np.uint8], relief_bgr: NDArray[np.uint8] | None, inner: NDArray[np.bool_]
+) -> NDArray[np.bool_]:
+    """Specular highlights over ``inner`` of a registered LED view (see
+    ``HIGHLIGHT_*``): saturated, or much brighter than the skin around them with
+    little chroma, or (with the relief image) lit far more by the raking LED than the
+    rest of the view; grown by ``HIGHLIGHT_GROW_PX``."""
+    f = led_bgr.astype(np.float32)
+    top = f.max(axis=2)
+    # Every channel clipped: white (one channel of bright skin clips on its own).
+    sat = f.min(axis=2) >= HIGHLIGHT_SATURATED_DN
+    lum = f.mean(axis=2)
+    w = inner.astype(np.float32)
+    med = float(np.median(lum[inner])) if np.any(inner) else 0.0
+    # The local skin: a normalized blur of the pixels not far above the view's median.
+    wk = (w * (lum < 1.5 * med + 10.0)).astype(np.float32)
+    bg = _norm_blur(lum, wk, 6.0)
+    chroma = (top - f.min(axis=2)) / np.maximum(top, 1.0)
+    skin_chroma = float(np.median(chroma[inner])) if np.any(inner) else 0.0
+    bright = (lum > (1.0 + HIGHLIGHT_BRIGHT) * np.maximum(bg, 8.0)) & (
+        chroma < 0.6 * skin_chroma + 0.02
+    )
+    spec = sat | bright
+    if relief_bgr is not None:
+        r = relief_bgr.astype(np.float32).mean(axis=2)
+        ratio = ((lum + 3.0) / (r + 3.0)).astype(np.float32)
+        local = _norm_blur(ratio, wk, 6.0)
+        spec |= (ratio > HIGHLIGHT_RATIO * local) & (lum > (1.0 + HIGHLIGHT_BRIGHT / 2) * bg)
+    spec &= inner
+    if not np.any(spec):
+        return spec
+    g = 2 * HIGHLIGHT_GROW_PX + 1
+    return np.asarray(cv2.dilate(spec.astype(np.uint8), np.ones((g, g), np.uint8)) > 0) & inner
 
 
 @dataclass

@@ -11,7 +11,10 @@ Per bundle:
    (:mod:`controller.vision.stereo`); triangulate into B.
 2. The object region by contour in the module's LED image, brought onto the
    rectified view (first at a mean height, then point by point); stereo points
-   outside it are dropped (the belt's laser grid is ambiguous).
+   outside it are dropped (the belt's laser grid is ambiguous). Colour cameras: by
+   colour saturation; monochrome ones (``VisionSettings.camera_kinds``, the cell
+   file's ``cameras.module_kinds``): by brightness above the belt's. A bundle whose
+   LED images are not of the cell's kind is refused.
 3. Both modules' points merged in B; closed surface with the unseen parts filled
    and normals (:mod:`controller.vision.model3d`).
 4. Dense B points per pixel (holes filled), the LED image re-registered with them;
@@ -19,10 +22,13 @@ Per bundle:
    triangulated one by one, each dot's height above a quadric through its neighbours
    (relief, far finer than the SGBM field; :mod:`controller.vision.dots`); the relief
    image (raking LED off) registered the same way, its ratio to the LED image the
-   raking LED's shading alone (the bump response); candidate regions from the LED
+   raking LED's shading alone (the bump response); specular highlights masked
+   (:func:`controller.vision.defects.highlights`); candidate regions from the LED
    contrast, the dot relief and the bump response, and their features
-   (:mod:`controller.vision.defects`); SVM or KNN
-   (:mod:`controller.vision.classifier`); the two modules' detections of one defect
+   (:mod:`controller.vision.defects`); SVM or KNN, the classifier of the view's
+   camera kind and exposures (:func:`controller.vision.classifier.view_key`: a
+   two-exposure bundle, without the relief image, is classified without the bump
+   response's features); the two modules' detections of one defect
    merged; centroid (colour defects on the closed surface, relief defects on the
    measured one - a bump's from its shading, the brightness slope under the raking
    LED, not from its region - then moved along the normal by a share of their size -
@@ -66,10 +72,15 @@ if TYPE_CHECKING:
 
 from controller.vision.classifier import (
     NONE_CLASS,
+    VIEW_KEYS,
+    ClassifierError,
+    classifier_for,
+    feature_columns,
     load_classifier,
     pinned_sha256,
     predict,
     resolve_model_path,
+    view_key,
 )
 from controller.vision.defects import Candidate, find_candidates
 from controller.vision.dots import (
@@ -82,7 +93,7 @@ from controller.vision.dots import (
 from controller.vision.model3d import SurfaceModel, fit_surface
 from controller.vision.stereo import ModuleResult, SearchBox, StereoModuleRig
 from controller.vision.surface import row_dot, row_norm
-from drivers.cameras.bundle import BundleError, CaptureBundle
+from drivers.cameras.bundle import CAMERA_KINDS, COLOUR, MONO, BundleError, CaptureBundle
 from drivers.cameras.model import Calibration
 
 FloatArray = NDArray[np.float64]
@@ -98,6 +109,8 @@ DEFAULT_TREATMENTS: dict[str, str] = {
 }
 REPO_ROOT = Path(__file__).resolve().parents[2]
 MASK_REF_HEIGHT_MM = 25.0
+# Grey object mask: the belt's brightness plus this many robust spreads of it.
+MONO_BELT_SPREADS = 5.0
 # Measured points further than this from the closed surface are not trusted (mm).
 MAX_DEVIATION_MM = 3.0
 # Points within this radial distance of the closed surface are taken as agreeing with it
@@ -180,6 +193,8 @@ class VisionSettings:
         l_offset_mm: goal standoff from the surface along the treatment direction.
         voxel_mm: the planner's voxel size; ``l_offset_mm`` must exceed sqrt(3) x it.
         treatments: class name -> ``water_jet`` | ``mill`` | ``ignore``.
+        camera_kinds: per stereo module, ``colour`` or ``mono`` (the cell file's
+            ``cameras.module_kinds``); empty: every module colour.
     """
 
     classifier: str = "svm"
@@ -192,8 +207,14 @@ class VisionSettings:
     l_offset_mm: float = 10.0
     voxel_mm: float = 4.0
     treatments: Mapping[str, str] = field(default_factory=lambda: dict(DEFAULT_TREATMENTS))
+    camera_kinds: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        for i, kind in enumerate(self.camera_kinds):
+            if kind not in CAMERA_KINDS:
+                raise ValueError(
+                    f"cameras.module_kinds[{i}] = {kind!r}: must be {' or '.join(CAMERA_KINDS)}"
+                )
         if self.classifier not in ("svm", "knn"):
             raise ValueError(f"vision.classifier = {self.classifier!r}: must be svm or knn")
         for name, val in (
@@ -219,6 +240,10 @@ class VisionSettings:
     def model_path(self) -> Path:
         return resolve_model_path(self.model_file)
 
+    def kind_of_module(self, module: int) -> str:
+        """``colour`` or ``mono``: the cameras of stereo module ``module``."""
+        return self.camera_kinds[module] if module < len(self.camera_kinds) else COLOUR
+
     def treatment_of(self, defect_class: str) -> Treatment:
         """What the tool does to ``defect_class``; a class not named is ignored."""
         return Treatment(self.treatments.get(defect_class, Treatment.IGNORE.value))
@@ -232,12 +257,14 @@ class VisionSettings:
         model_file: str | None = None,
         model_sha256: str | None = None,
         treatments: Mapping[str, str] | None = None,
+        camera_kinds: tuple[str, ...] = (),
     ) -> VisionSettings:
         """The vision settings of a recipe, the one mapping from a recipe to them:
         classifier and model, smallest defect, search box (height from ``vision``,
         length the longest product plus :data:`SEARCH_LENGTH_MARGIN_MM`), goal
         standoff, voxel and the treatment of each class. The keywords replace the
-        recipe's classifier, model or treatments (benchmarks, training)."""
+        recipe's classifier, model or treatments (benchmarks, training);
+        ``camera_kinds`` are the cell file's (``cameras.module_kinds``)."""
         v = recipe.vision
         return cls(
             classifier=v.classifier.value if classifier is None else classifier,
@@ -253,6 +280,7 @@ class VisionSettings:
                 if treatments is None
                 else treatments
             ),
+            camera_kinds=tuple(str(k) for k in camera_kinds),
         )
 
 
@@ -309,9 +337,23 @@ class VisionPipeline:
     ) -> None:
         self.calibration = calibration
         self.settings = settings
+        n_mod = len(calibration.modules)
+        if settings.camera_kinds and len(settings.camera_kinds) != n_mod:
+            raise ValueError(
+                f"cameras.module_kinds lists {len(settings.camera_kinds)} modules, the "
+                f"calibration has {n_mod}: give one kind (colour or mono) per module"
+            )
         if classifier is None and load_model:
             classifier = load_classifier(settings.model_path(), settings.model_sha256)
         self.classifier = classifier
+        if classifier is not None:
+            for m in range(n_mod):
+                key = view_key(settings.kind_of_module(m), True)
+                if classifier_for(classifier, key) is None:
+                    raise ClassifierError(
+                        f"{settings.model_file}: no classifier for {key} views (module {m} "
+                        "of the cell file); retrain it with `controller vision train`"
+                    )
         self.modules = [StereoModuleRig(calibration, m) for m in range(len(calibration.modules))]
         # One-time costs paid here rather than by the first object (~80 ms on the
         # reference VM): the disparity bounds of the search height, and OpenCV's
@@ -377,14 +419,11 @@ class VisionPipeline:
             raise BundleError(
                 f"bundle has {bundle.meta.camera_count} cameras, calibration {len(cams)}"
             )
-        if not bundle.meta.has_relief:
-            raise BundleError(
-                "bundle has no relief exposure (meta.json relief, cam*_relief.png): "
-                "the bump features need the LED images with and without the raking LED"
-            )
+        self.check_camera_kinds(bundle)
+        has_relief = bundle.meta.has_relief
         pat = bundle.meta.pattern_travel_mm
         led = bundle.meta.led_travel_mm
-        relief = bundle.meta.relief_travel_mm
+        relief = bundle.meta.relief_travel_mm if has_relief else led
         results: list[ModuleResult] = []
         masks: list[NDArray[np.bool_]] = []
         levels: list[float] = []
@@ -396,7 +435,7 @@ class VisionPipeline:
             x0, y0, x1, y1 = rig.window(self.box, pat)
             plane = self._plane_points(rig, x0, y0, x1 - x0, y1 - y0, pat, MASK_REF_HEIGHT_MM, 2)
             reg = self._register(rig, bundle.led[mod.left], plane, led)
-            mask_half, level = _object_mask(reg)
+            mask_half, level = _object_mask(reg, mono=reg.ndim == 2)
             mask_c = (
                 cv2.resize(
                     mask_half.astype(np.uint8),
@@ -459,7 +498,7 @@ class VisionPipeline:
                 res,
                 mask,
                 level,
-                (bundle.led[mod.left], bundle.relief[mod.left]),
+                (bundle.led[mod.left], bundle.relief[mod.left] if has_relief else None),
                 model,
                 pat,
                 (led, relief),
@@ -468,9 +507,28 @@ class VisionPipeline:
             dots.append(dr)
         tm["defects"] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
-        detections = self._classify_and_merge(candidates, model)
+        detections = self._classify_and_merge(candidates, model, has_relief)
         tm["classify"] = (time.perf_counter() - t) * 1e3
         return Analysis(model, points, results, candidates, detections, tm, dots)
+
+    def check_camera_kinds(self, bundle: CaptureBundle) -> None:
+        """Refuse a bundle whose LED images are not of the cell's camera kinds.
+
+        Raises:
+            BundleError: naming the image, what it holds and what the cell file says.
+        """
+        for m, mod in enumerate(self.calibration.modules):
+            want = self.settings.kind_of_module(m)
+            for cam in (mod.left, mod.right):
+                if cam >= len(bundle.led):
+                    continue
+                got = bundle.led_kind(cam)
+                if got != want:
+                    what = "grey (Mono8)" if got == MONO else "colour (BGR8)"
+                    raise BundleError(
+                        f"cam{cam}_led.png is {what} but the cell file gives module {m} "
+                        f"{want} cameras (cameras.module_kinds[{m}] = {want})"
+                    )
 
     # --- steps --------------------------------------------------------------------
 
@@ -512,13 +570,14 @@ class VisionPipeline:
         res: ModuleResult,
         mask0: NDArray[np.bool_],
         level: float,
-        images: tuple[NDArray[np.uint8], NDArray[np.uint8]],
+        images: tuple[NDArray[np.uint8], NDArray[np.uint8] | None],
         model: SurfaceModel,
         pat: float,
         travel: tuple[float, float],
     ) -> tuple[list[Candidate], DotRelief]:
         """Candidates of one module: ``images`` its left camera's LED and relief
-        images, ``travel`` the belt travel (mm) at those two exposures."""
+        images (None: a two-exposure bundle), ``travel`` the belt travel (mm) at those
+        two exposures."""
         led_img, relief_img = images
         led, relief = travel
         h, w = res.disparity.shape
@@ -567,8 +626,10 @@ class VisionPipeline:
         off_obj = ~on_obj
         reg_pts[off_obj] = rig.belt_points_b(res.x0, res.y0, w, h, pat, where=off_obj)
         reg = self._register(rig, led_img, reg_pts, led)
-        reg_relief = self._register(rig, relief_img, reg_pts, relief)
-        mask = _object_mask(reg, level)[0] & on_obj
+        reg_relief = (
+            None if relief_img is None else self._register(rig, relief_img, reg_pts, relief)
+        )
+        mask = _object_mask(reg, level, mono=reg.ndim == 2)[0] & on_obj
         pts[~mask] = np.nan
         dev_img = np.where(good & mask.reshape(-1), dev, np.nan).reshape(h, w).astype(np.float32)
         # Normals, view directions and pixel footprints (NaN off the mask).
@@ -659,12 +720,45 @@ class VisionPipeline:
         pts = rig.rect_pixels_to_b(lx + res.x0, ly + res.y0, d, pat)
         return dot_relief(lx, ly, d, pts, model)
 
-    def _classify_and_merge(self, cands: list[Candidate], model: SurfaceModel) -> list[Detection]:
+    def classify(
+        self, cands: list[Candidate], relief: bool
+    ) -> tuple[list[str], NDArray[np.float64]]:
+        """Class names and (N, classes) probabilities of candidates, each by the
+        classifier of its view (its module's camera kind, and ``relief``: whether the
+        bundle has the relief exposure) on that view's features.
+
+        Raises:
+            ValueError: the model has no classifier for a view the cell has.
+        """
+        assert self.classifier is not None
+        keys = [view_key(self.settings.kind_of_module(c.module), relief) for c in cands]
+        subs: dict[str, Any] = {}
+        for key in dict.fromkeys(keys):
+            sub = classifier_for(self.classifier, key)
+            if sub is None:
+                raise ValueError(
+                    f"model {self.settings.model_file} has no classifier for {key} views "
+                    "(retrain it with `controller vision train`)"
+                )
+            subs[key] = sub
+        classes = sorted({str(c) for sub in subs.values() for c in sub.classes_})
+        proba = np.zeros((len(cands), len(classes)))
+        for key, sub in subs.items():
+            rows = [i for i, k in enumerate(keys) if k == key]
+            feats = np.stack([cands[i].features for i in rows])
+            if key != VIEW_KEYS[0]:  # all features for colour views with the relief image
+                feats = feats[:, feature_columns(key)]
+            _, p = predict(sub, feats)
+            cols = [classes.index(str(c)) for c in sub.classes_]
+            proba[np.ix_(rows, cols)] = p
+        return classes, proba
+
+    def _classify_and_merge(
+        self, cands: list[Candidate], model: SurfaceModel, relief: bool = True
+    ) -> list[Detection]:
         if not cands or self.classifier is None:
             return []
-        feats = np.stack([c.features for c in cands])
-        _, proba = predict(self.classifier, feats)
-        classes = [str(c) for c in self.classifier.classes_]
+        classes, proba = self.classify(cands, relief)
         shift = np.array([PRIOR_SHIFT.get(c, 1.0) for c in classes])
         proba = proba * shift[None, :]
         proba /= np.maximum(proba.sum(axis=1, keepdims=True), 1e-12)
@@ -842,15 +936,35 @@ def _v3(v: FloatArray) -> tuple[float, float, float]:
 
 
 def _object_mask(
-    reg_bgr: NDArray[np.uint8], level: float | None = None
+    reg_bgr: NDArray[np.uint8], level: float | None = None, mono: bool = False
 ) -> tuple[NDArray[np.bool_], float]:
     """The object in a registered LED window, by contour.
 
-    The belt is dark and grey, skin (and its defects) coloured: threshold the colour
-    saturation (Otsu over the window unless ``level`` is given), together with the
-    brightness above twice the belt's, close small gaps, fill the largest outer
-    contour. Returns (mask, saturation threshold used).
+    Colour (BGR): the belt is dark and grey, skin (and its defects) coloured:
+    threshold the colour saturation (Otsu over the window unless ``level`` is given),
+    together with the brightness above twice the belt's. Grey (``mono``, or a 2-D
+    image): threshold the brightness (Otsu over the window unless ``level`` is given:
+    pass the level of the wide window for a tight one, whose pixels are mostly skin).
+    Then close small gaps, fill the largest outer contour. Returns (mask, threshold
+    used: saturation for colour, brightness for grey).
     """
+    if mono or reg_bgr.ndim == 2:
+        grey = reg_bgr if reg_bgr.ndim == 2 else cv2.cvtColor(reg_bgr, cv2.COLOR_BGR2GRAY)
+        grey_b = np.asarray(cv2.GaussianBlur(grey, (5, 5), 1.2), np.uint8)
+        if level is None:
+            # Otsu splits belt from lit skin; the skin's shaded flanks near the belt
+            # are darker than that split, so the level is the belt's brightness plus
+            # MONO_BELT_SPREADS robust spreads of it (its texture), no higher than Otsu.
+            otsu, _ = cv2.threshold(grey_b, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+            belt = grey_b[grey_b <= otsu].astype(np.float64)
+            if belt.size:
+                med = float(np.median(belt))
+                mad = 1.4826 * float(np.median(np.abs(belt - med)))
+                level = min(float(otsu), med + MONO_BELT_SPREADS * max(mad, 1.0))
+            else:
+                level = float(otsu)
+        th_g = (grey_b > max(level, 12.0)).astype(np.uint8) * 255
+        return _largest_filled(th_g), float(level)
     hsv = cv2.cvtColor(cv2.GaussianBlur(reg_bgr, (5, 5), 1.2), cv2.COLOR_BGR2HSV)
     sat = hsv[..., 1]
     val = hsv[..., 2]
@@ -859,10 +973,15 @@ def _object_mask(
         level = float(otsu)
     belt_v = float(np.median(val[sat <= level])) if np.any(sat <= level) else 0.0
     th0 = (((sat > level) & (val > 12)) | (val > 2.0 * belt_v + 20.0)).astype(np.uint8) * 255
+    return _largest_filled(th0), float(level)
+
+
+def _largest_filled(th0: NDArray[np.uint8]) -> NDArray[np.bool_]:
+    """``th0`` (0 / 255) closed by a 5 px square, its largest outer contour filled."""
     th = np.asarray(cv2.morphologyEx(th0, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)), np.uint8)
     contours, _ = cv2.findContours(th, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    out = np.zeros(sat.shape, np.uint8)
+    out = np.zeros(th0.shape, np.uint8)
     if contours:
         big = max(contours, key=cv2.contourArea)
         cv2.drawContours(out, [big], -1, 255, thickness=cv2.FILLED)
-    return np.asarray(out > 0), float(level)
+    return np.asarray(out > 0)

@@ -4,8 +4,10 @@ A bundle is a folder with ``cam0_pattern.png``, ``cam0_led.png``, ... ``cam3_led
 optionally ``cam0_relief.png`` ... ``cam3_relief.png``, and ``meta.json``. Pattern
 images (laser grid on, LEDs off) are 8-bit grey; LED images (the modules' LEDs and the
 raking LED on, laser off) and relief images (the modules' LEDs only: the raking LED
-off) are 8-bit BGR. All are ``width x height`` of the calibration (752 x 582 for the
-paper's cameras). The ratio of an LED image to its relief image is the raking LED's
+off) are 8-bit BGR from a colour camera or 8-bit grey (Mono8) from a monochrome one;
+one camera's LED and relief images are of one kind (:meth:`CaptureBundle.led_kind`).
+All are ``width x height`` of the calibration (752 x 582 for the paper's cameras).
+The ratio of an LED image to its relief image is the raking LED's
 shading alone, the skin's colour cancelled (:mod:`controller.vision.defects`).
 
 ``meta.json``::
@@ -45,6 +47,10 @@ from drivers.units import counts_to_mm
 IMAGE_SIZE = (752, 582)  # width, height in px
 CAMERA_COUNT = 4
 META_FILE = "meta.json"
+MONO = "mono"
+COLOUR = "colour"
+CAMERA_KINDS = (COLOUR, MONO)
+"""What a camera's LED images are: ``colour`` (BGR8) or ``mono`` (Mono8, grey)."""
 
 
 class BundleError(Exception):
@@ -169,15 +175,19 @@ class CaptureBundle:
     Attributes:
         meta: encoder counts and times (see :class:`BundleMeta`).
         pattern: per camera the grey laser-grid image (H, W) uint8.
-        led: per camera the BGR LED image (H, W, 3) uint8.
-        relief: per camera the BGR relief image (H, W, 3) uint8 (raking LED off);
-            empty when the bundle has no relief exposure.
+        led: per camera the LED image, BGR (H, W, 3) or grey (H, W) uint8.
+        relief: per camera the relief image (raking LED off), of the same kind as its
+            LED image; empty when the bundle has no relief exposure.
     """
 
     meta: BundleMeta
     pattern: tuple[NDArray[np.uint8], ...]
     led: tuple[NDArray[np.uint8], ...]
     relief: tuple[NDArray[np.uint8], ...] = ()
+
+    def led_kind(self, cam: int) -> str:
+        """``mono`` when camera ``cam``'s LED image is grey (H, W), else ``colour``."""
+        return MONO if self.led[cam].ndim == 2 else COLOUR
 
     def validate(self, size: tuple[int, int] = IMAGE_SIZE) -> None:
         """Check image count, dtype and size.
@@ -199,16 +209,18 @@ class CaptureBundle:
             )
         w, h = size
         for i in range(n):
-            views = [("pattern", self.pattern[i], 1), ("led", self.led[i], 3)]
+            ch_led = 1 if self.led[i].ndim == 2 else 3
+            views = [("pattern", self.pattern[i], 1), ("led", self.led[i], ch_led)]
             if want_relief:
-                views.append(("relief", self.relief[i], 3))
+                views.append(("relief", self.relief[i], ch_led))
             for kind, img, ch in views:
                 name = f"cam{i}_{kind}.png"
                 if img.dtype != np.uint8:
                     raise BundleError(f"{name}: dtype {img.dtype}, expected uint8")
                 want = (h, w) if ch == 1 else (h, w, 3)
                 if img.shape != want:
-                    raise BundleError(f"{name}: shape {img.shape}, expected {want}")
+                    like = f" (as cam{i}_led.png)" if kind == "relief" else ""
+                    raise BundleError(f"{name}: shape {img.shape}, expected {want}{like}")
 
 
 def save_bundle(bundle: CaptureBundle, folder: str | Path) -> Path:
@@ -247,9 +259,10 @@ def load_bundle(folder: str | Path, size: tuple[int, int] = IMAGE_SIZE) -> Captu
     pats: list[NDArray[np.uint8]] = []
     leds: list[NDArray[np.uint8]] = []
     reliefs: list[NDArray[np.uint8]] = []
-    kinds = [("pattern", cv2.IMREAD_GRAYSCALE, pats), ("led", cv2.IMREAD_COLOR, leds)]
+    # LED and relief images as stored: grey PNGs (a monochrome camera's) stay grey.
+    kinds = [("pattern", cv2.IMREAD_GRAYSCALE, pats), ("led", cv2.IMREAD_UNCHANGED, leds)]
     if meta.has_relief:
-        kinds.append(("relief", cv2.IMREAD_COLOR, reliefs))
+        kinds.append(("relief", cv2.IMREAD_UNCHANGED, reliefs))
     for i in range(meta.camera_count):
         for kind, flag, out in kinds:
             p = d / f"cam{i}_{kind}.png"
@@ -258,6 +271,12 @@ def load_bundle(folder: str | Path, size: tuple[int, int] = IMAGE_SIZE) -> Captu
             img = cv2.imread(str(p), flag)
             if img is None:
                 raise BundleError(f"{p}: unreadable PNG")
+            if img.dtype != np.uint8:
+                raise BundleError(f"{p}: {img.dtype} pixels, expected 8 bit")
+            if img.ndim == 3 and img.shape[2] == 4:
+                img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+            elif img.ndim == 3 and img.shape[2] != 3:
+                raise BundleError(f"{p}: {img.shape[2]} channels, expected 1 or 3")
             out.append(np.asarray(img, dtype=np.uint8))
     bundle = CaptureBundle(meta, tuple(pats), tuple(leds), tuple(reliefs))
     try:

@@ -42,7 +42,8 @@ from numpy.typing import NDArray
 from drivers.cameras.bundle import BundleMeta, CaptureBundle
 from drivers.cameras.model import CameraModel
 from sim_hw.objects import TuberSpec
-from sim_hw.scene.rig import CameraRig, Projector
+from sim_hw.scene.appearance import MONO_WEIGHTS_BGR, NOMINAL, Appearance
+from sim_hw.scene.rig import CameraRig, Light, Projector
 
 FloatArray = NDArray[np.float64]
 
@@ -162,15 +163,27 @@ class _Texture:
     grain: NDArray[np.float32]
     base: FloatArray
     spots: tuple[tuple[FloatArray, FloatArray, float], ...]
+    blotches: tuple[tuple[FloatArray, float, float], ...] = ()
+    """The second style's cellular patches: (unit direction, angular radius (rad),
+    darkening)."""
 
 
 class TuberModel:
     """A tuber tabulated for rendering: radius, normals and albedo on a spherical grid
     of its body frame."""
 
-    def __init__(self, tuber: TuberSpec, beam_height_mm: float, palette: str = "potato") -> None:
+    def __init__(
+        self,
+        tuber: TuberSpec,
+        beam_height_mm: float,
+        palette: str = "potato",
+        appearance: Appearance = NOMINAL,
+    ) -> None:
         self.tuber = tuber
+        self.look = appearance
         self.skin = PALETTES.get(palette, SKIN_BGR)
+        if appearance.skin_gain != 1.0 or appearance.skin_tint != (1.0, 1.0, 1.0):
+            self.skin = self.skin * appearance.skin_gain * np.asarray(appearance.skin_tint)
         self.centre_b = tuber.centre_b(beam_height_mm)
         self.rot = tuber.rotation
         flat = _grid_directions_flat()
@@ -232,7 +245,12 @@ class TuberModel:
             waves.append((k, 2 * math.pi / lam, float(rng.uniform(0, 2 * math.pi))))
         grain = rng.normal(0.0, 1.0, (GRID_ROWS, GRID_COLS)).astype(np.float32)
         grain = cv2.GaussianBlur(grain, (0, 0), 0.8).reshape(-1) * 0.06
+        if self.look.grain != 1.0:
+            grain = grain * np.float32(self.look.grain)
         tint = rng.normal(0.0, 0.03, 3)
+        # The second style's draws come from their own generator (the nominal draws
+        # stay as they were).
+        style_rng = np.random.default_rng(self.tuber.texture_seed + 7919)
         labels = np.full(flat.shape[0], -1, np.int16)
         spots = []
         for idx, dfc in enumerate(self.tuber.defects):
@@ -249,14 +267,21 @@ class TuberModel:
                 else np.arange(flat.shape[0])
             )
             arc = np.arccos(np.clip(cos_arc[near], -1.0, 1.0)) * nominal
-            w = 1.0 / (1.0 + np.exp((arc - dfc.radius_mm) / 0.3))
+            edge: float | FloatArray = dfc.radius_mm
+            if self.look.spot_shape == "ragged" and dfc.defect_class in DEFECT_COLOURS:
+                edge = dfc.radius_mm * _ragged(flat[near], d, style_rng)
+            w = 1.0 / (1.0 + np.exp((arc - edge) / 0.3))
             labels[near[w > 0.5]] = idx
-            if dfc.defect_class in DEFECT_COLOURS:
+            bruise = dfc.defect_class != "dent" or self.look.dent_bruise
+            if dfc.defect_class in DEFECT_COLOURS and bruise:
                 target, strength = DEFECT_COLOURS[dfc.defect_class]
+                if self.look.spot_strength != 1.0:
+                    strength = min(strength * self.look.spot_strength, 0.97)
                 weight = np.zeros(flat.shape[0])
                 weight[near] = w
                 spots.append((weight, np.asarray(target), strength))
-        texture = _Texture(tuple(waves), grain, self.skin * (1.0 + tint), tuple(spots))
+        blotches = _blotches(style_rng) if self.look.texture == "blotch" else ()
+        texture = _Texture(tuple(waves), grain, self.skin * (1.0 + tint), tuple(spots), blotches)
         return texture, labels.reshape(GRID_ROWS, GRID_COLS)
 
     def _skin_albedo(self, nodes: NDArray[np.int64]) -> FloatArray:
@@ -268,12 +293,22 @@ class TuberModel:
             np.float64
         )
         mott = np.zeros(nodes.shape[0])
-        for k, wavenumber, phase in tex.waves:
-            x = _rows_at(pts, k)
-            x *= wavenumber
-            x += phase
-            mott += np.cos(x, out=x)
-        mott *= 0.055 / math.sqrt(14 / 2)
+        if not tex.blotches:
+            for k, wavenumber, phase in tex.waves:
+                x = _rows_at(pts, k)
+                x *= wavenumber
+                x += phase
+                mott += np.cos(x, out=x)
+            mott *= 0.055 / math.sqrt(14 / 2)
+        else:
+            # Cellular skin: overlapping darker patches with soft edges and lenticels.
+            dirs = _grid_directions_flat()[nodes]
+            for centre, ang, dark in tex.blotches:
+                cosd = np.clip(_rows_at(dirs, centre), -1.0, 1.0)
+                a = np.arccos(cosd) / ang
+                mott -= dark * np.exp(-(a**4))
+        if self.look.mottling != 1.0:
+            mott *= self.look.mottling
         shade = (1.0 + mott + tex.grain[nodes])[:, None]
         albedo = tex.base[None, :] * shade
         for weight, target, strength in tex.spots:
@@ -937,9 +972,12 @@ def render_views(
     belt_s_pattern_mm: float,
     rng: np.random.Generator,
     relief_travel_mm: float | None = None,
+    look: Appearance = NOMINAL,
 ) -> tuple[list[NDArray[np.uint8]], list[NDArray[np.uint8]], list[NDArray[np.uint8]]]:
-    """Pattern (grey), LED (BGR) and, with ``relief_travel_mm``, relief (BGR) images
-    of all cameras (the relief list is empty without it)."""
+    """Pattern (grey), LED (BGR, grey with ``look.mono``) and, with
+    ``relief_travel_mm``, relief (as the LED) images of all cameras (the relief list
+    is empty without it); ``look``'s sensor knobs (blur, noise on every exposure; gain,
+    white balance, gamma and mono on the LED and relief ones)."""
     out_imgs: dict[str, list[NDArray[np.uint8]]] = {"pattern": [], "led": [], "relief": []}
     exposures = [("pattern", pattern_travel_mm), ("led", led_travel_mm)]
     if relief_travel_mm is not None:
@@ -966,17 +1004,65 @@ def render_views(
         x0, x1, y0, y1 = window
         hits = next(cast) if x1 > x0 and y1 > y0 else None
         belt_s = belt_s_pattern_mm + (travel - pattern_travel_mm)
-        img = _render_one(rig, ci, belt_s, kind, shadows, hits, window)
-        blurred = cv2.GaussianBlur(img, (0, 0), PSF_SIGMA_PX)
+        img = _render_one(rig, ci, belt_s, kind, shadows, hits, window, look)
+        sensor = kind != "pattern" and not look.sensor_nominal
+        if sensor:
+            img = _sensor_in(img, look)
+        blur = PSF_SIGMA_PX if look.blur_px == PSF_SIGMA_PX else look.blur_px
+        blurred = cv2.GaussianBlur(img, (0, 0), blur) if blur > 0 else img.copy()
         if img.shape not in noise:
             noise[img.shape] = (np.empty(img.shape), np.empty(img.shape, np.float32))
         z64, z32 = noise[img.shape]
         rng.standard_normal(out=z64)
-        np.multiply(z64, SENSOR_NOISE_DN, out=z32, casting="unsafe")
+        np.multiply(
+            z64,
+            SENSOR_NOISE_DN if look.noise_dn == SENSOR_NOISE_DN else look.noise_dn,
+            out=z32,
+            casting="unsafe",
+        )
         noisy = np.add(blurred, z32, out=z32)
+        if sensor and look.gamma != 1.0:
+            np.clip(noisy, 0.0, 255.0, out=noisy)
+            noisy = (255.0 * (noisy / 255.0) ** (1.0 / look.gamma)).astype(np.float32)
         np.rint(noisy, out=noisy)
         out_imgs[kind].append(np.clip(noisy, 0, 255, out=noisy).astype(np.uint8))
     return out_imgs["pattern"], out_imgs["led"], out_imgs["relief"]
+
+
+def _sensor_in(img: NDArray[np.float32], look: Appearance) -> NDArray[np.float32]:
+    """The light a colour (BGR) exposure puts on the sensor, through its gain and white
+    balance; a monochrome sensor's single channel (before optics blur and noise)."""
+    wb = np.asarray(look.white_balance, np.float32) * np.float32(look.gain)
+    out = img * wb[None, None, :]
+    if look.mono:
+        w = np.asarray(MONO_WEIGHTS_BGR, np.float32)
+        out = out[..., 0] * w[0] + out[..., 1] * w[1] + out[..., 2] * w[2]
+    return np.asarray(out, dtype=np.float32)
+
+
+def _ragged(dirs: FloatArray, centre: FloatArray, rng: np.random.Generator) -> FloatArray:
+    """Edge radius factor (0.6 .. 1.4) of a ragged spot at the directions ``dirs``
+    around its ``centre``: a few lobes in the azimuth about it."""
+    a = np.cross(centre, [0.0, 0.0, 1.0] if abs(centre[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(centre, a)
+    phi = np.arctan2(dirs @ b, dirs @ a)
+    f = np.ones(dirs.shape[0])
+    for k in (2, 3, 5):
+        f += rng.uniform(0.06, 0.16) * np.cos(k * phi + rng.uniform(0, 2 * math.pi))
+    return np.asarray(np.clip(f, 0.6, 1.4), dtype=np.float64)
+
+
+def _blotches(rng: np.random.Generator) -> tuple[tuple[FloatArray, float, float], ...]:
+    """The second style's patches: 40 soft darker cells of 3-12 mm (on a ~30 mm
+    radius) and 60 lenticels of ~0.8 mm."""
+    out = []
+    for n, lo, hi, dk in ((40, 0.10, 0.40, (0.04, 0.14)), (60, 0.02, 0.035, (0.10, 0.25))):
+        for _ in range(n):
+            v = rng.normal(size=3)
+            v /= np.linalg.norm(v)
+            out.append((v, float(rng.uniform(lo, hi)), float(rng.uniform(*dk))))
+    return tuple(out)
 
 
 @dataclass
@@ -1135,6 +1221,7 @@ def _render_one(
     shadows: list[_ShadowMap],
     hits: _Hits | None,
     window: tuple[int, int, int, int],
+    look: Appearance = NOMINAL,
 ) -> NDArray[np.float32]:
     """One exposure (``kind``) of camera ``ci`` before blur and noise (DN, float32):
     the belt, and the tuber where ``hits`` (cast in ``window``) hit it."""
@@ -1164,7 +1251,9 @@ def _render_one(
     # The channels one by one (the same float32 products as broadcasting over BGR).
     img3 = cv2.merge([shaded * tint[0], shaded * tint[1], shaded * tint[2]])
     if hits is not None:
-        img3[y0:y1, x0:x1][hits.mask] = _led_on_tuber(rig, hits, kind == "relief")
+        img3[y0:y1, x0:x1][hits.mask] = _led_on_tuber(
+            rig, hits, kind == "relief", look, rig.cameras[ci].centre_m
+        )
     return np.asarray(img3, dtype=np.float32)
 
 
@@ -1183,18 +1272,50 @@ def _pattern_on_tuber(
     return (val * 255.0).astype(np.float32)
 
 
-def _led_on_tuber(rig: CameraRig, hits: _Hits, relief: bool) -> NDArray[np.float32]:
+def _lights(rig: CameraRig, look: Appearance) -> list[Light]:
+    """The rig's LEDs with the appearance's powers and raking LED offset."""
+    if look.led_power == 1.0 and look.raking_power == 1.0 and look.raking_offset_mm == (0, 0, 0):
+        return list(rig.leds)
+    out = []
+    for led in rig.leds:
+        if led.raking:
+            pos = led.position_m + np.asarray(look.raking_offset_mm)
+            out.append(Light(pos, led.weight * look.raking_power, True))
+        else:
+            out.append(Light(led.position_m, led.weight * look.led_power, False))
+    return out
+
+
+def _led_on_tuber(
+    rig: CameraRig,
+    hits: _Hits,
+    relief: bool,
+    look: Appearance = NOMINAL,
+    camera_m: FloatArray | None = None,
+) -> NDArray[np.float32]:
     """LED (or, ``relief``, relief: without the raking LED) exposure (DN, BGR) of the
-    hit pixels: ambient plus Lambert shading of the LEDs on the albedo."""
+    hit pixels: ambient plus Lambert shading of the LEDs on the albedo, and with a
+    glossy skin (``look.specular``) each LED's white Blinn-Phong highlight."""
     p_m, n_m, alb = hits.points, hits.normals, hits.albedo
     shade = np.full(p_m.shape[0], rig.led_ambient)
-    for led in rig.leds:
+    gloss = np.zeros(p_m.shape[0]) if look.specular > 0 and camera_m is not None else None
+    if gloss is not None:
+        vx, vy, vz = _unit_towards(np.asarray(camera_m), p_m)
+    for led in _lights(rig, look):
         if led.raking and relief:
             continue
-        shade += led.weight * np.maximum(_dot_rows(n_m, *_unit_towards(led.position_m, p_m)), 0.0)
+        lx, ly, lz = _unit_towards(led.position_m, p_m)
+        shade += led.weight * np.maximum(_dot_rows(n_m, lx, ly, lz), 0.0)
+        if gloss is not None:
+            hx, hy, hz = lx + vx, ly + vy, lz + vz
+            hn = np.maximum(np.sqrt(hx * hx + hy * hy + hz * hz), 1e-9)
+            cos_h = np.maximum(_dot_rows(n_m, hx / hn, hy / hn, hz / hn), 0.0)
+            gloss += led.weight * cos_h**look.shininess
     out = np.empty(alb.shape, np.float32)
     for c in range(3):
         out[:, c] = alb[:, c] * shade * (1.25 * 255.0)
+    if gloss is not None:
+        out += (gloss * look.specular * 4.0 * 255.0).astype(np.float32)[:, None]
     return out
 
 
@@ -1213,6 +1334,7 @@ def render_bundle(
     pattern_t_s: float = 0.0,
     recipe: str = "potato",
     relief_counts: int | None = None,
+    appearance: Appearance = NOMINAL,
 ) -> tuple[CaptureBundle, GroundTruth]:
     """Render one capture bundle and its ground truth.
 
@@ -1231,11 +1353,14 @@ def render_bundle(
             apple's red skin, the others a potato's.
         relief_counts: encoder at the relief exposure (raking LED off); None: the
             bundle has no relief exposure.
+        appearance: skin, defects, gloss, lights and sensor
+            (:class:`~sim_hw.scene.appearance.Appearance`; default the nominal scene).
 
     Returns:
         The bundle (images + meta) and the ground truth in B.
     """
-    model = TuberModel(tuber, beam_height_mm, "apple" if recipe.startswith("apple") else "potato")
+    palette = "apple" if recipe.startswith("apple") else "potato"
+    model = TuberModel(tuber, beam_height_mm, palette, appearance)
     pat_mm = (pattern_counts - s0_counts) / counts_per_mm
     led_mm = (led_counts - s0_counts) / counts_per_mm
     dt = (led_mm - pat_mm) / velocity_mm_s if velocity_mm_s > 0 else 1.0 / 49.0
@@ -1246,7 +1371,7 @@ def render_bundle(
             (relief_mm - pat_mm) / velocity_mm_s if velocity_mm_s > 0 else 2.0 / 49.0
         )
     pats, leds, reliefs = render_views(
-        model, rig, pat_mm, led_mm, pattern_counts / counts_per_mm, rng, relief_mm
+        model, rig, pat_mm, led_mm, pattern_counts / counts_per_mm, rng, relief_mm, appearance
     )
     meta = BundleMeta(
         object_id=object_id,
@@ -1277,6 +1402,7 @@ def render_scene(
     beam_height_mm: float = 10.0,
     recipe: str = "potato",
     relief: bool = True,
+    appearance: Appearance = NOMINAL,
 ) -> tuple[CaptureBundle, GroundTruth]:
     """Convenience: trigger the exposures when the tuber's centre is under the cameras.
 
@@ -1302,4 +1428,5 @@ def render_scene(
         velocity_mm_s=velocity_mm_s,
         recipe=recipe,
         relief_counts=led + step if relief else None,
+        appearance=appearance,
     )

@@ -117,7 +117,7 @@ def receive(
 
 def main() -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--cell", default=str(ROOT / "config/cell.yaml"))
+    p.add_argument("--cell", default=str(ROOT / "config/cell-one-gantry.yaml"))
     p.add_argument("--bus-interface", required=True)
     p.add_argument("--bus-channel", required=True)
     p.add_argument("--camera-socket", required=True)

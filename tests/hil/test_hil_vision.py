@@ -77,6 +77,10 @@ def slow_recipe(tmp: Path) -> Path:
     timing tests (the timing is measured by ``controller bench pipeline``)."""
     text = (ROOT / "config/recipes/potato.yaml").read_text()
     text = re.sub(r"\n(\s*)speed_mm_s:\s*[0-9.]+", rf"\n\1speed_mm_s: {BELT_MM_S}", text, count=1)
+    # and the lowest speed `cellctl speed` may set, not above the belt's own
+    text = re.sub(
+        r"\n(\s*)min_speed_mm_s:\s*[0-9.]+", rf"\n\1min_speed_mm_s: {BELT_MM_S / 2}", text, count=1
+    )
     text = text.replace("model_file: config/", f"model_file: {ROOT}/config/")
     out = tmp / "potato_slow.yaml"
     out.write_text(text)

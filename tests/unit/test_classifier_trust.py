@@ -124,4 +124,5 @@ def test_the_allowed_types_are_those_of_the_shipped_models() -> None:
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
 def test_shipped_models_load(path: Path) -> None:
     model = load_classifier(path, pinned_sha256(path))
-    assert "none" in {str(c) for c in model.classes_}
+    for clf in model.values() if isinstance(model, dict) else (model,):
+        assert "none" in {str(c) for c in clf.classes_}

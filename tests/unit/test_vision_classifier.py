@@ -10,7 +10,9 @@ import pytest
 
 from controller.vision.classifier import (
     NONE_CLASS,
+    VIEW_KEYS,
     ClassifierError,
+    feature_columns,
     file_sha256,
     load_classifier,
     make_classifier,
@@ -28,9 +30,17 @@ def test_shipped_models_load_with_their_pin(name: str) -> None:
     pin = pinned_sha256(path)
     assert pin == file_sha256(path)
     model = load_classifier(path, pin)
-    classes = {str(c) for c in model.classes_}
-    assert NONE_CLASS in classes
-    assert {"dark_spot", "greening", "dent"} <= classes
+    # The potato models: one classifier per view (colour and mono cameras, with and
+    # without the relief exposure), each on its view's features; the apple models
+    # hold the colour classifier of three-exposure bundles alone.
+    views = model if isinstance(model, dict) else {VIEW_KEYS[0]: model}
+    assert set(views) == (set(VIEW_KEYS) if name.startswith("potato") else {VIEW_KEYS[0]})
+    for key, clf in views.items():
+        classes = {str(c) for c in clf.classes_}
+        assert NONE_CLASS in classes
+        assert {"dark_spot", "dent"} <= classes, key
+        assert clf.n_features_in_ == feature_columns(key).size
+    assert feature_columns("mono/no_relief").size == len(FEATURE_NAMES) - 6
 
 
 def test_wrong_checksum_refused(tmp_path: Path) -> None:

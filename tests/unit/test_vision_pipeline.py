@@ -204,18 +204,22 @@ def test_bad_bundle_is_uninspected(
     assert res2.status is InspectionStatus.UNINSPECTED
 
 
-def test_bundle_without_relief_exposure_is_uninspected(
+def test_bundle_without_relief_exposure_is_inspected(
     pipe: VisionPipeline, spotted: tuple[CaptureBundle, GroundTruth]
 ) -> None:
-    """A two-exposure bundle (a camera sequence without the relief exposure) cannot
-    give the bump features: the object is uninspected, and the reason says why."""
-    bundle = spotted[0]
+    """A two-exposure bundle (laser and LED, no relief exposure) is inspected with the
+    cues that remain: both colour defects found where they are."""
+    bundle, gt = spotted
     two = CaptureBundle(
         replace(bundle.meta, relief_counts=None, relief_t_s=None), bundle.pattern, bundle.led
     )
     res = pipe.inspect(two)
-    assert res.status is InspectionStatus.UNINSPECTED
-    assert "no relief exposure" in res.reason and "raking LED" in res.reason
+    assert res.status is InspectionStatus.OK, res.reason
+    got = sorted(g.defect_class for g in res.goals)
+    assert got == ["dark_spot", "greening"]
+    for g in res.goals:
+        truth = next(d for d in gt.defects if d.defect_class == g.defect_class)
+        assert math.dist(g.surface_mm, truth.centre_b) < 2.5
 
 
 def test_settings_validation() -> None:

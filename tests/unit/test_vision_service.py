@@ -15,6 +15,7 @@ from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from controller.goals import InspectionStatus, ObjectInspection
 from controller.ops.vision_service import (
+    CAMERA_SETTINGS,
     BundleSaver,
     VisionService,
     deadline_s,
@@ -109,7 +110,7 @@ class Clock:
 
 @pytest.fixture
 def rig(tmp_path: Path) -> Any:
-    cell = load_cell(ROOT / "config/cell.yaml")
+    cell = load_cell(ROOT / "config/cell-one-gantry.yaml")
     recipe = load_recipe(ROOT / "config/recipes/potato.yaml")
     sources = [FakeSource(f"cam{i}") for i in range(4)]
     workers: list[FakeWorker] = []
@@ -309,3 +310,48 @@ def test_failed_frame_is_named(rig: Any) -> None:
     svc.step()
     (res,) = svc.poll()
     assert res.reason == "camera cam0: failed: render late", res.reason
+
+
+def test_mono_module_cameras_are_mono8_and_their_led_images_stay_grey(tmp_path: Path) -> None:
+    """``cameras.module_kinds: [mono, colour]``: module 0's cameras (0 and 1) are set to
+    Mono8 and their LED and relief images reach the worker grey; module 1's in BGR."""
+    import dataclasses
+
+    from controller.configuration.cell import CameraKind
+    from drivers.cameras.interface import PixelFormat
+
+    base = load_cell(ROOT / "config/cell.yaml")
+    cams = dataclasses.replace(base.cameras, module_kinds=(CameraKind.MONO, CameraKind.COLOUR))
+    cell = dataclasses.replace(base, cameras=cams)
+    recipe = load_recipe(ROOT / "config/recipes/potato.yaml")
+    sources = [FakeSource(f"cam{i}") for i in range(4)]
+    workers: list[FakeWorker] = []
+    clock = Clock()
+    svc = VisionService(
+        cell,
+        recipe,
+        lambda name: recipe,
+        [(lambda s=s: s) for s in sources],
+        workers=1,
+        bundle_dir=tmp_path / "bundles",
+        worker_factory=lambda _r: workers.append(FakeWorker()) or workers[-1],
+        clock=clock,
+    )
+    assert svc.camera_kinds == ("mono", "mono", "colour", "colour")
+    svc.open_cameras()
+    svc._pool = [FakeWorker()]
+    submit(svc, clock, 1)
+    clock.ns += 50 * MS
+    for i, s in enumerate(sources):
+        for v in (10, 20, 30):
+            s.frame(v, shape=(H, W) if i < 2 else (H, W, 3))
+    svc.step()
+    ((oid, b),) = svc._pool[0].got
+    assert oid == 1
+    assert [b.led_kind(i) for i in range(4)] == ["mono", "mono", "colour", "colour"]
+    assert b.relief[0].ndim == 2 and b.relief[3].ndim == 3
+    # What the daemon's camera openers configure.
+    from controller.ops.vision_service import _settings_of
+
+    fmts = [_settings_of(CAMERA_SETTINGS, svc.camera_kinds, i).pixel_format for i in range(4)]
+    assert fmts == [PixelFormat.MONO8, PixelFormat.MONO8, PixelFormat.BGR8, PixelFormat.BGR8]
