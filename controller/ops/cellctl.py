@@ -5,9 +5,12 @@ Usage::
     cellctl [--socket PATH] [--timeout S] status [--json]
     cellctl start | stop | reset [--json]
     cellctl recipe load NAME [--json]
+    cellctl speed MM_S [--json]
     cellctl bundles on|off [--json]
     cellctl alarms [--json]
     cellctl ack ID|CODE|all [--json]
+    cellctl lot|shift|operator VALUE [--json]     ("" clears it)
+    cellctl set lot=VALUE [shift=VALUE] [operator=VALUE] [--json]
 
 The socket defaults to ``$CELL_CONTROLLER_SOCKET`` or
 ``/run/cell-controller/control.sock``. Exit codes: 0 ok, 1 the controller refused
@@ -26,7 +29,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, TextIO
 
 from controller.ops.alarms import describe
-from controller.ops.control import TOO_MANY_CLIENTS, ControlClientError, request
+from controller.ops.control import CONTEXT_KEYS, TOO_MANY_CLIENTS, ControlClientError, request
 
 DEFAULT_SOCKET = "/run/cell-controller/control.sock"
 SOCKET_ENV = "CELL_CONTROLLER_SOCKET"
@@ -78,6 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     jog.add_argument("axis", choices=("x", "y", "z"))
     jog.add_argument("mm", type=float)
     sub.add_parser("home", parents=[common], help="maintenance: to the park position, slowly")
+    speed = sub.add_parser(
+        "speed", parents=[common], help="production's belt speed setpoint (mm/s), ramped"
+    )
+    speed.add_argument("mm_s", type=float)
     recipe = sub.add_parser("recipe", help="recipe commands")
     recipe_sub = recipe.add_subparsers(dest="recipe_command", metavar="SUBCOMMAND", required=True)
     load = recipe_sub.add_parser(
@@ -91,6 +98,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ack = sub.add_parser("ack", parents=[common], help="acknowledge an alarm (or all)")
     ack.add_argument("alarm", help="the alarm's number or code (cellctl alarms), or all")
+    for key, what in (
+        ("lot", "the lot (batch)"),
+        ("shift", "the shift"),
+        ("operator", "the operator"),
+    ):
+        p = sub.add_parser(key, parents=[common], help=f"set {what} of the objects from now on")
+        p.add_argument("value", help='the value ("" clears it; at most 64 printable characters)')
+    setp = sub.add_parser(
+        "set", parents=[common], help="set lot, shift and/or operator: KEY=VALUE ..."
+    )
+    setp.add_argument("pairs", nargs="+", metavar="KEY=VALUE", help="lot=, shift=, operator=")
     return parser
 
 
@@ -106,7 +124,27 @@ def payload_of(args: argparse.Namespace) -> dict[str, Any]:
         return {"cmd": "jog", "axis": args.axis, "mm": args.mm}
     if args.command == "ack":
         return {"cmd": "ack", "alarm": args.alarm}
+    if args.command == "speed":
+        return {"cmd": "speed", "mm_s": args.mm_s}
+    if args.command in CONTEXT_KEYS:
+        return {"cmd": "set", args.command: args.value}
+    if args.command == "set":
+        out: dict[str, Any] = {"cmd": "set"}
+        for pair in args.pairs:
+            key, eq, value = pair.partition("=")
+            if not eq or key not in CONTEXT_KEYS:
+                raise UsageError(
+                    f"set: {pair!r}: must be KEY=VALUE, KEY one of lot, shift, operator"
+                )
+            if key in out:
+                raise UsageError(f"set: {key} given twice")
+            out[key] = value
+        return out
     return {"cmd": args.command}
+
+
+class UsageError(ValueError):
+    """A command line argparse accepts but the command does not."""
 
 
 def format_alarms(reply: Mapping[str, Any]) -> str:
@@ -163,10 +201,15 @@ def main(
         return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
     as_json = getattr(args, "json", False)
     try:
+        payload = payload_of(args)
+    except UsageError as exc:
+        print(f"cellctl: {exc}", file=stderr)
+        return EXIT_USAGE
+    try:
         timeout = args.timeout
         if timeout is None:
             timeout = RECIPE_TIMEOUT_S if args.command == "recipe" else DEFAULT_TIMEOUT_S
-        reply = request(args.socket, payload_of(args), timeout_s=timeout)
+        reply = request(args.socket, payload, timeout_s=timeout)
     except ControlClientError as exc:
         print(f"cellctl: {exc}", file=stderr)
         return EXIT_NO_DAEMON

@@ -6,9 +6,13 @@ no TCP port) and sends one JSON object per line; each gets one JSON reply line::
     {"cmd": "status"}                         -> {"ok": true, "state": "running", ...}
     {"cmd": "start"} / {"cmd": "stop"} / {"cmd": "reset"}
     {"cmd": "recipe_load", "name": "apple"}
+    {"cmd": "speed", "mm_s": 300}             (production's belt speed setpoint)
     {"cmd": "bundles", "on": true}
     {"cmd": "alarms"}                         -> {"ok": true, "alarms": [...], ...}
     {"cmd": "ack", "alarm": "1002"}           (a number, a code, or "all")
+    {"cmd": "last_inspection"}                -> the last inspected object's LED images
+                                                 (JPEG, base64) with its detections drawn
+    {"cmd": "set", "lot": "L42", "shift": "B", "operator": "alice"}   (any of the three)
     anything wrong                            -> {"ok": false, "error": "..."}
 
 A request may carry an ``"id"`` (string or integer) that the reply echoes, and a
@@ -54,6 +58,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from controller.ops.records import context_problem
 from controller.ops.snapshot import SnapshotBox
 
 log = logging.getLogger(__name__)
@@ -83,12 +88,17 @@ class CommandName(enum.StrEnum):
     MODE = "mode"
     JOG = "jog"
     HOME = "home"
+    SPEED = "speed"
     RECIPE_LOAD = "recipe_load"
     BUNDLES = "bundles"
     ALARMS = "alarms"
     ACK = "ack"
+    LAST_INSPECTION = "last_inspection"
+    SET = "set"
 
 
+CONTEXT_KEYS = ("lot", "shift", "operator")
+"""The quality context ``set`` takes (any of them, at least one)."""
 # The fields each command takes besides "cmd" and "id": name -> JSON type.
 _FIELDS: dict[CommandName, dict[str, type]] = {
     CommandName.STATUS: {},
@@ -102,10 +112,13 @@ _FIELDS: dict[CommandName, dict[str, type]] = {
     CommandName.MODE: {"mode": str},
     CommandName.JOG: {"axis": str, "mm": float},
     CommandName.HOME: {},
+    CommandName.SPEED: {"mm_s": float},
     CommandName.RECIPE_LOAD: {"name": str},
     CommandName.BUNDLES: {"on": bool},
     CommandName.ALARMS: {},
     CommandName.ACK: {"alarm": str},
+    CommandName.LAST_INSPECTION: {},
+    CommandName.SET: {},  # optional fields: CONTEXT_KEYS
 }
 ALARM_NAME_RE = re.compile(r"^[a-z0-9_]{1,32}$")
 
@@ -120,12 +133,15 @@ class Command:
         on: the switch for ``bundles``.
         mode: the unit mode for ``mode`` (``production``, ``maintenance``, ``manual``).
         axis, mm: the axis and its target (axis coordinates, mm) for ``jog``.
+        mm_s: production's belt speed setpoint (mm/s) for ``speed``.
         alarm: the alarm's number or code for ``ack``, or ``all``.
         request_id: the client's ``id``, echoed in the reply.
         user: who gives the command (the optional ``"user"`` of any request, e.g. the
             HMI's logged-in user), recorded with it.
         view: ``status`` with ``"view": true``: the reply holds the belt view the web
             HMI draws (objects, classes, state timeline) too.
+        context: ``set``: the (key, value) pairs of the quality context to set (lot,
+            shift, operator; an empty value clears one).
     """
 
     name: CommandName
@@ -138,6 +154,8 @@ class Command:
     alarm: str | None = None
     user: str | None = None
     view: bool = False
+    mm_s: float | None = None
+    context: tuple[tuple[str, str], ...] = ()
 
 
 USER_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.@-]{0,31}$")
@@ -200,6 +218,8 @@ def parse_request(line: bytes) -> Command:
     for key in data:
         if key in ("cmd", "id", "user") or key in fields:
             continue
+        if name is CommandName.SET and key in CONTEXT_KEYS:
+            continue
         if not (key == "view" and name is CommandName.STATUS):
             raise RequestError(f"unknown field {str(key)[:40]!r} for {name.value}", rid)
     view = data.get("view", False)
@@ -229,6 +249,21 @@ def parse_request(line: bytes) -> Command:
         if not ALARM_NAME_RE.match(alarm):
             raise RequestError("ack needs an alarm number, code or 'all'", rid)
         return Command(name, alarm=alarm, request_id=rid, user=user)
+    if name is CommandName.SET:
+        pairs: list[tuple[str, str]] = []
+        for key in CONTEXT_KEYS:
+            if key not in data:
+                continue
+            value = data[key]
+            if not isinstance(value, str):
+                raise RequestError(f"set needs {key!r} as a string", rid)
+            problem = context_problem(value)
+            if problem is not None:
+                raise RequestError(f"set {key}: {problem}", rid)
+            pairs.append((key, value))
+        if not pairs:
+            raise RequestError(f"set needs at least one of {', '.join(CONTEXT_KEYS)}", rid)
+        return Command(name, request_id=rid, user=user, context=tuple(pairs))
     if name is CommandName.MODE:
         mode = str(data["mode"]).lower()
         if mode not in UNIT_MODES:
@@ -241,6 +276,8 @@ def parse_request(line: bytes) -> Command:
         if axis not in ("x", "y", "z"):
             raise RequestError(f"unknown axis {axis[:10]!r} (one of x, y, z)", rid)
         return Command(name, axis=axis, mm=float(data["mm"]), request_id=rid, user=user)
+    if name is CommandName.SPEED:
+        return Command(name, mm_s=float(data["mm_s"]), request_id=rid, user=user)
     return Command(name, request_id=rid, user=user, view=view)
 
 
@@ -358,12 +395,15 @@ class CellHandler:
         snapshots: SnapshotBox,
         timeout_s: float = 1.0,
         on_command: Callable[[Command, Mapping[str, Any]], None] | None = None,
+        last_inspection: Callable[[], Mapping[str, Any]] | None = None,
     ) -> None:
         self.commands = commands
         self.snapshots = snapshots
         self.timeout_s = timeout_s
         self.on_command = on_command
-        """Called with every command but ``status`` and its reply (to record it)."""
+        """Called with every command but the reads and its reply (to record it)."""
+        self.last_inspection = last_inspection
+        """Answers ``last_inspection`` in the server's thread (the cell is not asked)."""
 
     def __call__(self, command: Command) -> Mapping[str, Any]:
         if command.name is CommandName.STATUS:
@@ -384,6 +424,10 @@ class CellHandler:
                 "active": alarms.get("active", 0),
                 "unacknowledged": alarms.get("unacknowledged", 0),
             }
+        if command.name is CommandName.LAST_INSPECTION:
+            if self.last_inspection is None:
+                return error_reply("no camera images here")
+            return self.last_inspection()
         reply = self._execute(command)
         if self.on_command is not None:
             self.on_command(command, reply)

@@ -11,8 +11,10 @@ Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
     Status/StateCurrent         Int32    PackML state number (Stopped 2, Execute 6, ...)
     Status/StateCurrentName     String   its name, and the cell's own state in brackets
     Status/UnitModeCurrent      Int32    1 production, 2 maintenance, 3 manual
-    Status/MachSpeed            Double   the belt speed the recipe sets, mm/s
-    Status/CurMachSpeed         Double   the belt speed now, mm/s
+    Status/MachSpeed            Double   the belt speed setpoint, mm/s
+    Status/CurMachSpeed         Double   the belt speed now (measured), mm/s
+    Status/Parameter            PackMLDescriptorDataType[]  (ID, Name, Unit, Value):
+                                         :data:`PARAMETERS`
     Status/RecipeCurrent        String
     Admin/ProdProcessedCount    Int32    objects that left the cell (done + uninspected)
     Admin/ProdDefectiveCount    Int32    of those, uninspected or with a missed defect
@@ -23,17 +25,27 @@ Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
     Admin/Alarm/ID, Value, Message, Category, State, DateTime   arrays, one entry per
                                          alarm (Value: OPC UA severity 1-1000,
                                          Category: the alarm's code)
+    Admin/WarningExtent, Admin/Warning/...   the same for the warnings (2001-2999)
+    Admin/OEE/Availability, Performance, Quality, OEE   Double (0-1; NaN: nothing to
+                                         divide by), PlannedTime, RunTime, Period (s)
     Admin/AcknowledgeAlarm(ID: String) -> (Ok: Boolean, Text: String)
-    Command/CntrlCmd            Int32    the command (PackML numbers), written by a user
-    Command/CmdChangeRequest    Boolean  written true by a user: CntrlCmd is executed,
-                                         then it is false again and CmdResult says how
-    Command/CmdResult           String   ``ok: STATE`` or ``refused: REASON``
+    Command/UnitMode            Int32    | what a user wrote of these since the last
+    Command/RecipeName          String   | request is taken when CmdChangeRequest is
+    Command/MachSpeed           Double   | set true, in this order (CntrlCmd: PackML
+    Command/Parameter           PackMLDescriptorDataType[]  | numbers); unwritten,
+    Command/CntrlCmd            Int32    | they follow Status
+    Command/CmdChangeRequest    Boolean  written true by a user: the values are taken,
+                                         CmdResult is emptied, the request is false
+                                         again, and CmdResult says how
+    Command/CmdResult           String   ``ok: TEXT`` or ``refused: REASON`` per value
+                                         taken, joined by ``; ``
     Command/Execute(CntrlCmd: Int32) -> (Ok: Boolean, Text: String)
     Command/SetUnitMode(UnitMode: Int32) -> (Ok, Text)    1 production, 2 maintenance, 3 manual
     Command/LoadRecipe(Name: String) -> (Ok, Text)        as ``cellctl recipe load NAME``
+    Command/SetMachSpeed(MachSpeed: Double) -> (Ok, Text) as ``cellctl speed MM_S``
 
 Security. Anonymous clients read and subscribe only: a write or a method call is
-refused (``BadUserAccessDenied``) on every endpoint; only the two command variables
+refused (``BadUserAccessDenied``) on every endpoint; only the command variables
 are writable at all. Commands and acknowledgements
 need a user of the users' file (``ops.opcua_users``: ``name:pbkdf2_sha256$rounds$salt$hash``
 lines, :func:`hash_password`) on the Basic256Sha256 Sign&Encrypt endpoint, whose
@@ -46,9 +58,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
+import dataclasses
 import hashlib
 import hmac
 import logging
+import math
 import os
 import secrets
 import socket
@@ -60,6 +75,8 @@ from pathlib import Path
 from typing import Any, Final
 
 from asyncua import Server, ua
+from asyncua.common.callback import CallbackType, ServerItemCallback
+from asyncua.common.structures104 import load_custom_struct, new_struct, new_struct_field
 from asyncua.crypto import cert_gen
 from asyncua.crypto.permission_rules import USER_TYPES, SimpleRoleRuleset, User, UserRole
 from asyncua.crypto.security_policies import SecurityPolicyNone
@@ -87,7 +104,20 @@ CNTRL_CMD: Final[dict[int, CommandName]] = {
 UNIT_MODES: Final[dict[int, str]] = {1: "production", 2: "maintenance", 3: "manual"}
 """PackML unit mode numbers (``UnitModeCurrent``) and cellctl's names."""
 PBKDF2_ROUNDS: Final = 200_000
+PARAMETERS: Final[tuple[tuple[int, str, str, bool], ...]] = (
+    (1, "BeltSpeedSetpoint", "mm/s", True),
+    (2, "CaptureBundles", "", True),
+    (3, "BeltSpeedMin", "mm/s", False),
+    (4, "BeltSpeedMax", "mm/s", False),
+)
+"""``Status.Parameter`` / ``Command.Parameter``: (ID, Name, Unit, writable). 1: the
+belt speed setpoint (as ``MachSpeed``, ``cellctl speed``); 2: capture bundles, 1 on
+0 off (``cellctl bundles``); 3, 4: the setpoint's range under the running recipe."""
+WARNING_IDS: Final = range(2000, 3000)
+"""Alarm numbers that are warnings (``Admin.Warning``); the others are ``Admin.Alarm``."""
 
+_BY: contextvars.ContextVar[str | None] = contextvars.ContextVar("opcua_user", default=None)
+"""The user whose change request is being taken (recorded with its commands)."""
 _WRITE: Final = ua.NodeId(ua.Int32(ua.ObjectIds.WriteRequest_Encoding_DefaultBinary))
 _CALL: Final = ua.NodeId(ua.Int32(ua.ObjectIds.CallRequest_Encoding_DefaultBinary))
 _READ_ONLY: Final = frozenset(ua.NodeId(ua.Int32(t)) for t in USER_TYPES) - {_WRITE, _CALL}
@@ -217,6 +247,12 @@ class OpcUaServer:
         self._nodes: dict[str, Any] = {}
         self._command_task: asyncio.Task[None] | None = None
         self._last: dict[str, Any] = {}
+        self._written: set[str] = set()
+        """Command values a client wrote since the last change request."""
+        self._taking = False
+        self._request_user: str | None = None
+        self._command_keys: dict[Any, str] = {}
+        self._descriptor: Any = None
         self.updates = 0
 
     # -- life cycle (the operations loop's thread) -----------------------------------
@@ -315,14 +351,28 @@ class OpcUaServer:
         await server.load_private_key(str(key))
 
     async def _build(self, server: Server, idx: int) -> None:
+        descriptor, _ = await new_struct(
+            server,
+            idx,
+            "PackMLDescriptorDataType",
+            [
+                new_struct_field("ID", ua.VariantType.Int32),
+                new_struct_field("Name", ua.VariantType.String),
+                new_struct_field("Unit", ua.VariantType.String),
+                new_struct_field("Value", ua.VariantType.Float),
+            ],
+        )
+        self._descriptor = await load_custom_struct(descriptor)
         cell = await server.nodes.objects.add_object(idx, self.name)
         status = await cell.add_object(idx, "Status")
         admin = await cell.add_object(idx, "Admin")
         alarm = await admin.add_object(idx, "Alarm")
+        warning = await admin.add_object(idx, "Warning")
         classes = await admin.add_object(idx, "DefectClass")
+        oee = await admin.add_object(idx, "OEE")
         command = await cell.add_object(idx, "Command")
         vt = ua.VariantType
-        spec: tuple[tuple[Any, str, Any, ua.VariantType], ...] = (
+        spec: list[tuple[Any, str, Any, ua.VariantType]] = [
             (status, "StateCurrent", 0, vt.Int32),
             (status, "StateCurrentName", "", vt.String),
             (status, "UnitModeCurrent", 0, vt.Int32),
@@ -337,34 +387,78 @@ class OpcUaServer:
             (admin, "DefectsIgnored", 0, vt.Int32),
             (admin, "ProdDivertedCount", 0, vt.Int32),
             (admin, "AlarmExtent", 0, vt.Int32),
+            (admin, "WarningExtent", 0, vt.Int32),
             (classes, "Name", [], vt.String),
             (classes, "Treated", [], vt.Int32),
             (classes, "Missed", [], vt.Int32),
             (classes, "Ignored", [], vt.Int32),
-            (alarm, "ID", [], vt.Int32),
-            (alarm, "Value", [], vt.Int32),
-            (alarm, "Message", [], vt.String),
-            (alarm, "Category", [], vt.String),
-            (alarm, "State", [], vt.String),
-            (alarm, "DateTime", [], vt.DateTime),
+            (oee, "Availability", math.nan, vt.Double),
+            (oee, "Performance", math.nan, vt.Double),
+            (oee, "Quality", math.nan, vt.Double),
+            (oee, "OEE", math.nan, vt.Double),
+            (oee, "PlannedTime", 0.0, vt.Double),
+            (oee, "RunTime", 0.0, vt.Double),
+            (oee, "Period", 0.0, vt.Double),
+            (command, "UnitMode", 0, vt.Int32),
+            (command, "RecipeName", "", vt.String),
+            (command, "MachSpeed", 0.0, vt.Double),
             (command, "CntrlCmd", 0, vt.Int32),
             (command, "CmdChangeRequest", False, vt.Boolean),
             (command, "CmdResult", "", vt.String),
-        )
+        ]
+        for group in (alarm, warning):
+            spec += [
+                (group, "ID", [], vt.Int32),
+                (group, "Value", [], vt.Int32),
+                (group, "Message", [], vt.String),
+                (group, "Category", [], vt.String),
+                (group, "State", [], vt.String),
+                (group, "DateTime", [], vt.DateTime),
+            ]
+        prefix = {
+            alarm: "Alarm.",
+            warning: "Warning.",
+            classes: "DefectClass.",
+            oee: "OEE.",
+            command: "Command.",
+        }
         for parent, name, value, kind in spec:
-            key = {alarm: "Alarm.", classes: "DefectClass."}.get(parent, "") + name
+            key = prefix.get(parent, "") + name
             self._nodes[key] = await parent.add_variable(idx, name, ua.Variant(value, kind))
-        # PackML's handshake: a user writes CntrlCmd, then CmdChangeRequest = true
-        for key in ("CntrlCmd", "CmdChangeRequest"):
-            await self._nodes[key].set_writable()
-        i32, text, ok = vt.Int32, vt.String, vt.Boolean
+        for parent, key in ((status, "Parameter"), (command, "Command.Parameter")):
+            self._nodes[key] = await parent.add_variable(
+                idx,
+                "Parameter",
+                ua.Variant(self._parameters({}), vt.ExtensionObject),
+                datatype=descriptor.nodeid,
+            )
+        # PackML's handshake: a user writes the command values, then CmdChangeRequest
+        for name in (*COMMAND_VALUES, "CmdChangeRequest"):
+            await self._nodes[f"Command.{name}"].set_writable()
+        self._command_keys = {self._nodes[f"Command.{k}"].nodeid: k for k in COMMAND_VALUES}
+        server.subscribe_server_callback(CallbackType.PostWrite, self._written_by_client)
+        i32, text, ok, dbl = vt.Int32, vt.String, vt.Boolean, vt.Double
         await command.add_method(idx, "Execute", self._execute, [i32], [ok, text])
         await command.add_method(idx, "SetUnitMode", self._unit_mode, [i32], [ok, text])
         await command.add_method(idx, "LoadRecipe", self._load_recipe, [text], [ok, text])
+        await command.add_method(idx, "SetMachSpeed", self._mach_speed, [dbl], [ok, text])
         await admin.add_method(idx, "AcknowledgeAlarm", self._acknowledge, [text], [ok, text])
 
+    def _parameters(self, snap: Mapping[str, Any]) -> list[Any]:
+        """``Status.Parameter`` of a snapshot: :data:`PARAMETERS` with their values."""
+        belt = snap.get("belt") or {}
+        lo, hi = ([*list(belt.get("range_mm_s") or []), 0.0, 0.0])[:2]
+        values = {
+            1: float(belt.get("set_mm_s", 0.0)),
+            2: 1.0 if snap.get("bundles") else 0.0,
+            3: float(lo),
+            4: float(hi),
+        }
+        return [self._descriptor(i, name, unit, values[i]) for i, name, unit, _ in PARAMETERS]
+
     async def _set(self, key: str, value: Any, kind: ua.VariantType) -> None:
-        if self._last.get(key) == value:
+        last = self._last.get(key, self)
+        if last == value or (isinstance(value, float) and math.isnan(value) and last != last):
             return
         self._last[key] = value
         await self._nodes[key].write_value(ua.Variant(value, kind))
@@ -384,10 +478,24 @@ class OpcUaServer:
             f"{snap.get('packml_state', '')} ({snap.get('state', '')})",
             vt.String,
         )
-        await self._set("UnitModeCurrent", int(snap.get("unit_mode_number", 0)), vt.Int32)
-        await self._set("MachSpeed", float(belt.get("set_mm_s", 0.0)), vt.Double)
+        mode = int(snap.get("unit_mode_number", 0))
+        speed = float(belt.get("set_mm_s", 0.0))
+        recipe = str(snap.get("recipe", ""))
+        await self._set("UnitModeCurrent", mode, vt.Int32)
+        await self._set("MachSpeed", speed, vt.Double)
         await self._set("CurMachSpeed", float(belt.get("v_mm_s", 0.0)), vt.Double)
-        await self._set("RecipeCurrent", str(snap.get("recipe", "")), vt.String)
+        await self._set("RecipeCurrent", recipe, vt.String)
+        parameters = self._parameters(snap)
+        await self._set("Parameter", parameters, vt.ExtensionObject)
+        # The command values follow the status until a user writes them.
+        for key, value, kind in (
+            ("UnitMode", mode, vt.Int32),
+            ("MachSpeed", speed, vt.Double),
+            ("RecipeName", recipe, vt.String),
+            ("Parameter", parameters, vt.ExtensionObject),
+        ):
+            if key not in self._written and not self._taking:
+                await self._set(f"Command.{key}", value, kind)
         production = snap.get("production", {})
         await self._set("ProdProcessedCount", int(production.get("processed", 0)), vt.Int32)
         await self._set("ProdDefectiveCount", int(production.get("defective", 0)), vt.Int32)
@@ -406,34 +514,120 @@ class OpcUaServer:
         ):
             await self._set(name, int(defects.get(key, 0)), vt.Int32)
         shown = list((snap.get("alarms") or {}).get("shown", []))
-        await self._set("AlarmExtent", len(shown), vt.Int32)
-        await self._set("Alarm.ID", [int(a["id"]) for a in shown], vt.Int32)
-        await self._set("Alarm.Value", [_severity(a) for a in shown], vt.Int32)
-        await self._set("Alarm.Message", [str(a["message"]) for a in shown], vt.String)
-        await self._set("Alarm.Category", [str(a["code"]) for a in shown], vt.String)
-        await self._set("Alarm.State", [str(a["state"]) for a in shown], vt.String)
-        times = [datetime.fromtimestamp(float(a["raised_at_s"]), UTC) for a in shown]
-        await self._set("Alarm.DateTime", times, vt.DateTime)
+        warnings = [a for a in shown if int(a["id"]) in WARNING_IDS]
+        alarms = [a for a in shown if int(a["id"]) not in WARNING_IDS]
+        for group, items in (("Alarm", alarms), ("Warning", warnings)):
+            await self._set(f"{group}Extent", len(items), vt.Int32)
+            await self._set(f"{group}.ID", [int(a["id"]) for a in items], vt.Int32)
+            await self._set(f"{group}.Value", [_severity(a) for a in items], vt.Int32)
+            await self._set(f"{group}.Message", [str(a["message"]) for a in items], vt.String)
+            await self._set(f"{group}.Category", [str(a["code"]) for a in items], vt.String)
+            await self._set(f"{group}.State", [str(a["state"]) for a in items], vt.String)
+            times = [datetime.fromtimestamp(float(a["raised_at_s"]), UTC) for a in items]
+            await self._set(f"{group}.DateTime", times, vt.DateTime)
+        oee = snap.get("oee") or {}
+        for key, name in (
+            ("availability", "Availability"),
+            ("performance", "Performance"),
+            ("quality", "Quality"),
+            ("oee", "OEE"),
+            ("planned_s", "PlannedTime"),
+            ("run_s", "RunTime"),
+            ("period_s", "Period"),
+        ):
+            term = oee.get(key)
+            await self._set(f"OEE.{name}", math.nan if term is None else float(term), vt.Double)
 
     # -- commands (a user on the encrypted endpoint) -------------------------------------
 
+    def _written_by_client(self, event: ServerItemCallback, dispatcher: Any) -> None:
+        """After every write: which command values a client wrote (even the value they
+        had), so that a change request takes exactly those."""
+        if not event.is_external:
+            return
+        results = list(event.response_params or [])
+        request = self._nodes["Command.CmdChangeRequest"].nodeid
+        for i, wv in enumerate(event.request_params.NodesToWrite):
+            if i < len(results) and not results[i].is_good():
+                continue
+            key = self._command_keys.get(wv.NodeId)
+            if key is not None:
+                self._written.add(key)
+            elif wv.NodeId == request:
+                self._request_user = getattr(event.user, "name", None)
+
     async def _handshake(self) -> None:
-        """A ``CmdChangeRequest`` written true: its ``CntrlCmd`` is executed (in a task,
-        the variables go on following the snapshot), the request set back to false and
-        the answer put in ``CmdResult`` (``ok: STATE`` or ``refused: REASON``)."""
+        """A ``CmdChangeRequest`` written true: the command values a user wrote since
+        the last request are taken (in a task, the variables go on following the
+        snapshot) in the order UnitMode, RecipeName, MachSpeed, Parameter, CntrlCmd;
+        the request is set back to false and the answers put in ``CmdResult``."""
         if self._command_task is not None and not self._command_task.done():
             return
-        if not await self._nodes["CmdChangeRequest"].read_value():
+        if not await self._nodes["Command.CmdChangeRequest"].read_value():
             return
-        number = int(await self._nodes["CntrlCmd"].read_value())
-        await self._nodes["CmdChangeRequest"].write_value(ua.Variant(False, ua.VariantType.Boolean))
+        written, self._written = self._written, set()
+        values = {k: await self._nodes[f"Command.{k}"].read_value() for k in written}
+        self._taking = True
+        # CmdResult empty first, then the request false: a client that sees the request
+        # false reads either nothing yet or this request's answer.
+        await self._nodes["Command.CmdResult"].write_value(ua.Variant("", ua.VariantType.String))
+        change = self._nodes["Command.CmdChangeRequest"]
+        await change.write_value(ua.Variant(False, ua.VariantType.Boolean))
+
+        user = self._request_user
 
         async def run() -> None:
-            ok, text = await self._command(number)
-            result = f"{'ok' if ok else 'refused'}: {text}"
-            await self._nodes["CmdResult"].write_value(ua.Variant(result, ua.VariantType.String))
+            _BY.set(user)
+            try:
+                answers = await self._take(values)
+            finally:
+                self._taking = False
+                for k in values:  # what a user wrote goes: the value follows Status again
+                    self._last.pop(f"Command.{k}", None)
+            if not answers:
+                answers = [(False, "no command value was written before CmdChangeRequest")]
+            result = "; ".join(f"{'ok' if ok else 'refused'}: {text}" for ok, text in answers)
+            answer = ua.Variant(result, ua.VariantType.String)
+            await self._nodes["Command.CmdResult"].write_value(answer)
 
         self._command_task = asyncio.create_task(run())
+
+    async def _take(self, values: Mapping[str, Any]) -> list[tuple[bool, str]]:
+        answers: list[tuple[bool, str]] = []
+        if "UnitMode" in values:
+            answers.append(await self._set_mode(int(values["UnitMode"])))
+        if "RecipeName" in values:
+            answers.append(await self._recipe(str(values["RecipeName"] or "")))
+        if "MachSpeed" in values:
+            answers.append(await self._speed(float(values["MachSpeed"])))
+        if "Parameter" in values:
+            answers.extend(await self._set_parameters(values["Parameter"] or []))
+        if "CntrlCmd" in values:
+            answers.append(await self._command(int(values["CntrlCmd"])))
+        return answers
+
+    async def _set_parameters(self, entries: list[Any]) -> list[tuple[bool, str]]:
+        """The ``Command.Parameter`` entries whose value differs from the status's."""
+        now = {p.ID: p.Value for p in self._parameters(self.source() or {})}
+        known = {i: (name, writable) for i, name, _, writable in PARAMETERS}
+        answers: list[tuple[bool, str]] = []
+        for entry in entries:
+            pid, value = int(getattr(entry, "ID", -1)), float(getattr(entry, "Value", 0.0))
+            if pid not in known:
+                answers.append((False, f"Parameter {pid} is not a parameter of this cell"))
+                continue
+            if math.isclose(value, now[pid], rel_tol=1e-6, abs_tol=1e-6):
+                continue
+            name, writable = known[pid]
+            if not writable:
+                answers.append((False, f"Parameter {pid} {name} is read-only"))
+            elif pid == 1:
+                answers.append(await self._speed(value))
+            else:
+                reply = await self._ask(Command(CommandName.BUNDLES, on=value != 0.0))
+                ok = bool(reply.get("ok"))
+                answers.append((ok, f"{name} {'on' if value else 'off'}" if ok else _text(reply)))
+        return answers
 
     async def _command(self, number: int) -> tuple[bool, str]:
         name = CNTRL_CMD.get(number)
@@ -442,28 +636,45 @@ class OpcUaServer:
         reply = await self._ask(Command(name))
         return bool(reply.get("ok")), _text(reply)
 
+    async def _set_mode(self, number: int) -> tuple[bool, str]:
+        name = UNIT_MODES.get(number)
+        if name is None:
+            return False, f"UnitMode {number} is not a mode of this cell"
+        reply = await self._ask(Command(CommandName.MODE, mode=name))
+        return bool(reply.get("ok")), _text(reply)
+
+    async def _speed(self, mm_s: float) -> tuple[bool, str]:
+        if not math.isfinite(mm_s):
+            return False, "MachSpeed must be a finite number (mm/s)"
+        reply = await self._ask(Command(CommandName.SPEED, mm_s=mm_s))
+        if reply.get("ok"):
+            return True, f"MachSpeed {mm_s:g} mm/s ({_text(reply)})"
+        return False, _text(reply)
+
+    async def _recipe(self, recipe: str) -> tuple[bool, str]:
+        if not RECIPE_NAME_RE.match(recipe) or ".." in recipe:
+            return False, "recipe name must be 1-64 letters, digits, '_', '.' or '-'"
+        reply = await self._ask(Command(CommandName.RECIPE_LOAD, recipe=recipe))
+        if not reply.get("ok") and reply.get("errors"):
+            return False, f"{reply.get('error')}: " + "; ".join(reply["errors"])
+        return bool(reply.get("ok")), _text(reply)
+
     async def _execute(self, parent: Any, cmd: ua.Variant) -> list[ua.Variant]:
         number = int(cmd.Value)
         ok, text = await self._command(number)
         if ok:
-            await self._nodes["CntrlCmd"].write_value(ua.Variant(number, ua.VariantType.Int32))
+            cntrl = self._nodes["Command.CntrlCmd"]
+            await cntrl.write_value(ua.Variant(number, ua.VariantType.Int32))
         return _answer(ok, text)
 
     async def _unit_mode(self, parent: Any, mode: ua.Variant) -> list[ua.Variant]:
-        name = UNIT_MODES.get(int(mode.Value))
-        if name is None:
-            return _answer(False, f"UnitMode {int(mode.Value)} is not a mode of this cell")
-        reply = await self._ask(Command(CommandName.MODE, mode=name))
-        return _answer(bool(reply.get("ok")), _text(reply))
+        return _answer(*await self._set_mode(int(mode.Value)))
 
     async def _load_recipe(self, parent: Any, name: ua.Variant) -> list[ua.Variant]:
-        recipe = str(name.Value or "")
-        if not RECIPE_NAME_RE.match(recipe) or ".." in recipe:
-            return _answer(False, "recipe name must be 1-64 letters, digits, '_', '.' or '-'")
-        reply = await self._ask(Command(CommandName.RECIPE_LOAD, recipe=recipe))
-        if not reply.get("ok") and reply.get("errors"):
-            return _answer(False, f"{reply.get('error')}: " + "; ".join(reply["errors"]))
-        return _answer(bool(reply.get("ok")), _text(reply))
+        return _answer(*await self._recipe(str(name.Value or "")))
+
+    async def _mach_speed(self, parent: Any, mm_s: ua.Variant) -> list[ua.Variant]:
+        return _answer(*await self._speed(float(mm_s.Value)))
 
     async def _acknowledge(self, parent: Any, which: ua.Variant) -> list[ua.Variant]:
         alarm = str(which.Value or "").strip().lower()
@@ -475,11 +686,18 @@ class OpcUaServer:
     async def _ask(self, command: Command) -> Mapping[str, Any]:
         loop = asyncio.get_running_loop()
         t0 = time.monotonic()
+        user = _BY.get()
+        if user:  # recorded with the command: "start by operator@opcua: accepted"
+            command = dataclasses.replace(command, user=f"{user[:24]}@opcua")
         reply = await loop.run_in_executor(None, self.handler, command)
         log.info(
             "OPC UA command %s: %s (%.3f s)", command.name, reply.get("ok"), time.monotonic() - t0
         )
         return reply
+
+
+COMMAND_VALUES: Final = ("UnitMode", "RecipeName", "MachSpeed", "Parameter", "CntrlCmd")
+"""The ``Command`` values a change request takes, in this order."""
 
 
 def _severity(alarm: Mapping[str, Any]) -> int:

@@ -309,6 +309,8 @@ class ScanSide:
             err = c.request_jog(axis, cmd.value)
         elif code == cc.HOME:
             err = c.request_home()
+        elif code == cc.SPEED:
+            err = c.request_speed(cmd.value)
         elif code == cc.RECIPE:
             recipe = self._recipes.pop(cmd.recipe_generation, None)
             if recipe is None or recipe.name != cmd.recipe:
@@ -339,6 +341,18 @@ class ScanSide:
         counters["commands"] = self.commands_taken
         snap = c.snapshot()
         active = snap["active"]
+        inp = c.last_inputs
+        out = c.out
+        # Every tool station, upstream first: its tool where the drives report it (M,
+        # mm), treating while its jet or spindle is on.
+        tools = ((inp.tools_m or (inp.tool_m,)) if inp is not None else ((0.0, 0.0, 0.0),))[
+            : rec.MAX_STATIONS
+        ]
+        heads = [out.water_jet or out.spindle] + [o.water_jet or o.spindle for o in out.more]
+        stations = tuple(
+            rec.StationStatus(t[0], t[1], t[2], k < len(heads) and bool(heads[k]))
+            for k, t in enumerate(tools)
+        )
         pending = snap["pending_recipe"]
         return rec.StatusRecord(
             state=PACKML[c.sm.state],
@@ -349,6 +363,7 @@ class ScanSide:
             published_ns=time.monotonic_ns(),
             belt_mm_s=c.belt.v_mm_s,
             belt_s_mm=c.belt.s_mm,
+            belt_set_mm_s=c.speed_mm_s,
             period_us=self.cell.cycle.period_us,
             lost_cycles=int(scan.get("lost_cycles") or 0),
             overruns=int(scan.get("overruns") or 0),
@@ -369,6 +384,7 @@ class ScanSide:
             fault_code=FAULT_CODES.index(c.fault_code) if c.fault_code in FAULT_CODES else 0,
             fault_text=c.fault_text,
             counters=counters,
+            stations=stations,
         )
 
     def close_blocks(self) -> None:

@@ -38,7 +38,7 @@ MY_GROUP = grp.getgrgid(os.getgid()).gr_name
 
 KNOWN = (
     "(one of status, start, stop, reset, clear, hold, unhold, abort, mode, jog, home,"
-    " recipe_load, bundles, alarms, ack)"
+    " speed, recipe_load, bundles, alarms, ack, last_inspection, set)"
 )
 
 
@@ -147,6 +147,7 @@ class Client:
             Command(CommandName.RECIPE_LOAD, recipe="apple"),
         ),
         (b'{"cmd": "bundles", "on": false}', Command(CommandName.BUNDLES, on=False)),
+        (b'{"cmd": "speed", "mm_s": 320}', Command(CommandName.SPEED, mm_s=320.0)),
     ],
 )
 def test_parse_good_requests(line: bytes, command: Command) -> None:
@@ -188,6 +189,9 @@ def test_parse_good_requests(line: bytes, command: Command) -> None:
         ),
         (b'{"cmd": "bundles", "on": "yes"}', "bundles needs 'on' (bool)"),
         (b'{"cmd": "bundles", "on": 1}', "bundles needs 'on' (bool)"),
+        (b'{"cmd": "speed"}', "speed needs 'mm_s' (float)"),
+        (b'{"cmd": "speed", "mm_s": "fast"}', "speed needs 'mm_s' (float)"),
+        (b'{"cmd": "speed", "mm_s": 1e999}', "speed needs a finite 'mm_s'"),
         (b'{"cmd": "status", "id": [1]}', "id must be a string or an integer"),
         (b"[" * 100_000, None),
     ],

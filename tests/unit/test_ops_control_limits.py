@@ -188,10 +188,10 @@ def test_the_deadline_is_a_cell_file_option(tmp_path: Path) -> None:
     from controller.configuration.schema import ConfigError
 
     root = Path(__file__).resolve().parents[2]
-    assert load_cell(root / "config" / "cell.yaml").ops.request_deadline_s == 2.0
+    assert load_cell(root / "config" / "cell-one-gantry.yaml").ops.request_deadline_s == 2.0
     cfg = tmp_path / "config"
     cfg.mkdir()
-    text = (root / "config" / "cell.yaml").read_text()
+    text = (root / "config" / "cell-one-gantry.yaml").read_text()
     text = text.replace("eds: config/eds/", f"eds: {root}/config/eds/")
     (cfg / "cell.yaml").write_text(
         text.replace("request_deadline_s: 2.0", "request_deadline_s: 0.5")

@@ -5,6 +5,7 @@ refused and reported."""
 from __future__ import annotations
 
 import asyncio
+import math
 import socket
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -32,7 +33,19 @@ SNAPSHOT: dict[str, Any] = {
     "packml_state_number": 6,
     "unit_mode_number": 1,
     "recipe": "potato",
-    "belt": {"v_mm_s": 199.5, "s_mm": 1000.0, "set_mm_s": 200.0},
+    "belt": {"v_mm_s": 199.5, "s_mm": 1000.0, "set_mm_s": 200.0, "range_mm_s": [50.0, 500.0]},
+    "bundles": False,
+    "oee": {
+        "availability": 0.8,
+        "performance": 0.875,
+        "quality": None,
+        "oee": None,
+        "planned_s": 100.0,
+        "run_s": 80.0,
+        "processed": 0,
+        "good": 0,
+        "period_s": 3600.0,
+    },
     "production": {"processed": 7, "defective": 2, "diverted": 1},
     "defect_classes": {
         "dent": {"treated": 1, "missed": 1, "ignored": 0},
@@ -41,6 +54,14 @@ SNAPSHOT: dict[str, Any] = {
     "defects": {"seen": 9, "treated": 6, "missed": 1, "ignored": 2},
     "alarms": {
         "shown": [
+            {
+                "id": 1002,
+                "code": "guard_open",
+                "severity": "high",
+                "state": "unack_active",
+                "message": "guard door open",
+                "raised_at_s": 1_766_000_100.0,
+            },
             {
                 "id": 2001,
                 "code": "cycles_lost",
@@ -76,6 +97,13 @@ class FakeCell:
             return {"ok": True, "recipe": command.recipe, "applies": "from the next object"}
         if command.name is CommandName.MODE:
             return {"ok": True, "state": f"mode {command.mode}"}
+        if command.name is CommandName.SPEED:
+            assert command.mm_s is not None
+            if command.mm_s > 500.0:
+                return {"ok": False, "error": f"speed {command.mm_s:g} mm/s outside [50, 500]"}
+            return {"ok": True, "state": "EXECUTE"}
+        if command.name is CommandName.BUNDLES:
+            return {"ok": True, "bundles": command.on}
         if command.name is CommandName.ACK:
             return {"ok": True, "acknowledged": [{"id": 2001, "state": "normal"}]}
         return {"ok": True, "state": "IDLE"}
@@ -145,13 +173,41 @@ def test_anonymous_reads_the_packtags_and_may_not_write_or_command(
             assert await (await node(c, "Admin", "ProdProcessedCount")).read_value() == 7
             assert await (await node(c, "Admin", "ProdDefectiveCount")).read_value() == 2
             assert await (await node(c, "Admin", "AlarmExtent")).read_value() == 1
+            assert await (await node(c, "Admin", "WarningExtent")).read_value() == 1
             assert await (await node(c, "Admin", "ProdDivertedCount")).read_value() == 1
             names = await (await node(c, "Admin", "DefectClass", "Name")).read_value()
             assert names == ["dark_spot", "dent"]
             missed = await (await node(c, "Admin", "DefectClass", "Missed")).read_value()
             assert missed == [0, 1]
-            assert await (await node(c, "Admin", "Alarm", "ID")).read_value() == [2001]
-            assert await (await node(c, "Admin", "Alarm", "Value")).read_value() == [500]
+            assert await (await node(c, "Admin", "Alarm", "ID")).read_value() == [1002]
+            assert await (await node(c, "Admin", "Alarm", "Value")).read_value() == [800]
+            assert await (await node(c, "Admin", "Warning", "ID")).read_value() == [2001]
+            assert await (await node(c, "Admin", "Warning", "Value")).read_value() == [500]
+            msg = await (await node(c, "Admin", "Warning", "Message")).read_value()
+            assert msg == ["3 scan(s) did not run"]
+            when = await (await node(c, "Admin", "Warning", "DateTime")).read_value()
+            assert when[0].timestamp() == 1_766_000_000.0
+            # OEE: a term with nothing to divide by is NaN
+            assert await (await node(c, "Admin", "OEE", "Availability")).read_value() == 0.8
+            assert await (await node(c, "Admin", "OEE", "Performance")).read_value() == 0.875
+            assert math.isnan(await (await node(c, "Admin", "OEE", "Quality")).read_value())
+            assert await (await node(c, "Admin", "OEE", "Period")).read_value() == 3600.0
+            # Status.Parameter: PackMLDescriptorDataType (ID, Name, Unit, Value)
+            await c.load_data_type_definitions()
+            params = await (await node(c, "Status", "Parameter")).read_value()
+            assert [(p.ID, p.Name, p.Unit, p.Value) for p in params] == [
+                (1, "BeltSpeedSetpoint", "mm/s", 200.0),
+                (2, "CaptureBundles", "", 0.0),
+                (3, "BeltSpeedMin", "mm/s", 50.0),
+                (4, "BeltSpeedMax", "mm/s", 500.0),
+            ]
+            # the command values follow the status until a user writes them
+            assert await (await node(c, "Command", "MachSpeed")).read_value() == 200.0
+            assert await (await node(c, "Command", "RecipeName")).read_value() == "potato"
+            for name in ("MachSpeed", "UnitMode", "Parameter", "CntrlCmd", "CmdChangeRequest"):
+                with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                    value = await (await node(c, "Command", name)).read_data_value()
+                    await (await node(c, "Command", name)).write_value(value.Value)
             state = await node(c, "Status", "StateCurrent")
             with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
                 await state.write_value(ua.Variant(2, ua.VariantType.Int32))
@@ -272,3 +328,99 @@ def test_users_file(tmp_path: Path) -> None:
         load_users(f)
     with pytest.raises(UsersFileError, match="cannot read"):
         load_users(tmp_path / "none")
+
+
+def test_a_change_request_takes_the_values_written_since_the_last(
+    server: tuple[OpcUaServer, FakeCell, list[str]], tmp_path: Path
+) -> None:
+    """PackML's Command tags: MachSpeed, UnitMode, RecipeName, Parameter and CntrlCmd
+    written by a user are taken when CmdChangeRequest is set true (in that order), each
+    as the cellctl command would be, with its refusal word for word."""
+    srv, cell, _ = server
+
+    async def go() -> None:
+        c = await secure(srv.endpoint, tmp_path, "operator", "s3cret")
+        async with c:
+            await c.load_data_type_definitions()
+            i32, dbl, b = ua.VariantType.Int32, ua.VariantType.Double, ua.VariantType.Boolean
+            change = await node(c, "Command", "CmdChangeRequest")
+            result = await node(c, "Command", "CmdResult")
+
+            async def request() -> str:
+                await change.write_value(ua.Variant(True, b))
+                for _ in range(100):
+                    if not await change.read_value():
+                        got = str(await result.read_value())
+                        if got:
+                            return got
+                    await asyncio.sleep(0.05)
+                raise AssertionError("no answer in CmdResult")
+
+            speed = await node(c, "Command", "MachSpeed")
+            cntrl = await node(c, "Command", "CntrlCmd")
+            await speed.write_value(ua.Variant(320.0, dbl))
+            await cntrl.write_value(ua.Variant(1, i32))
+            assert await request() == "ok: MachSpeed 320 mm/s (EXECUTE); ok: IDLE"
+            # the same value written again is a new command
+            await cntrl.write_value(ua.Variant(1, i32))
+            assert await request() == "ok: IDLE"
+            await speed.write_value(ua.Variant(900.0, dbl))
+            assert await request() == "refused: speed 900 mm/s outside [50, 500]"
+            for _ in range(50):  # refused: the command value follows the status again
+                if await speed.read_value() == 200.0:
+                    break
+                await asyncio.sleep(0.05)
+            assert await speed.read_value() == 200.0
+            assert await request() == (
+                "refused: no command value was written before CmdChangeRequest"
+            )
+            await (await node(c, "Command", "UnitMode")).write_value(ua.Variant(7, i32))
+            await (await node(c, "Command", "RecipeName")).write_value(
+                ua.Variant("broken", ua.VariantType.String)
+            )
+            assert await request() == (
+                "refused: UnitMode 7 is not a mode of this cell; "
+                "refused: recipe refused: belt.speed_mm_s = -3"
+            )
+            # Parameters: the entries that differ from Status.Parameter are taken
+            params = await (await node(c, "Status", "Parameter")).read_value()
+            by_id = {p.ID: p for p in params}
+            by_id[1].Value = 250.0
+            by_id[2].Value = 1.0
+            by_id[3].Value = 10.0
+            extra = ua.PackMLDescriptorDataType(9, "Nothing", "", 1.0)  # type: ignore[attr-defined]
+            command_params = await node(c, "Command", "Parameter")
+            await command_params.write_value(
+                ua.Variant([*by_id.values(), extra], ua.VariantType.ExtensionObject)
+            )
+            assert await request() == (
+                "ok: MachSpeed 250 mm/s (EXECUTE); ok: CaptureBundles on; "
+                "refused: Parameter 3 BeltSpeedMin is read-only; "
+                "refused: Parameter 9 is not a parameter of this cell"
+            )
+            method = await node(c, "Command", "SetMachSpeed")
+            cmd = await node(c, "Command")
+            assert await cmd.call_method(method, ua.Variant(300.0, dbl)) == [
+                True,
+                "MachSpeed 300 mm/s (EXECUTE)",
+            ]
+            assert await cmd.call_method(method, ua.Variant(600.0, dbl)) == [
+                False,
+                "speed 600 mm/s outside [50, 500]",
+            ]
+
+    asyncio.run(go())
+    taken = [(x.name.value, x.mm_s, x.mode, x.recipe, x.on) for x in cell.seen]
+    # who asked is recorded with the command: the user of the request, not of a method call
+    assert [x.user for x in cell.seen] == [*["operator@opcua"] * 7, None, None]
+    assert taken == [
+        ("speed", 320.0, None, None, None),
+        ("reset", None, None, None, None),
+        ("reset", None, None, None, None),
+        ("speed", 900.0, None, None, None),
+        ("recipe_load", None, None, "broken", None),
+        ("speed", 250.0, None, None, None),
+        ("bundles", None, None, None, True),
+        ("speed", 300.0, None, None, None),
+        ("speed", 600.0, None, None, None),
+    ]
