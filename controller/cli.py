@@ -38,6 +38,11 @@ COMMANDS: tuple[Command, ...] = (
         "add a user of the web HMI, or change a password",
     ),
     (("hmi", "serve"), "controller.hmi.server", "serve the web HMI (controller run starts it)"),
+    (
+        ("plant",),
+        "controller.ops.plant",
+        "subscribe to the cells' MQTT messages into a plant database; the line report",
+    ),
 )
 
 

@@ -44,7 +44,7 @@ import threading
 import time
 import types
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from multiprocessing.process import BaseProcess
 from pathlib import Path
@@ -80,6 +80,17 @@ from controller.ops.control import (
 )
 from controller.ops.logs import log_event, setup_logging
 from controller.ops.metrics import LOCALHOST, MetricsServer, start_metrics
+from controller.ops.mqtt import (
+    PAYLOAD_SCHEMA,
+    MqttConfigError,
+    MqttPublisher,
+    MqttSettings,
+    Outbox,
+    OutboxError,
+    outbox_path_of,
+    reconcile,
+    settings_from_cell,
+)
 from controller.ops.notify import (
     Notifier,
     StatusLine,
@@ -87,13 +98,22 @@ from controller.ops.notify import (
     cell_status,
     watchdog_interval_s,
 )
+from controller.ops.oee import OeeCounter
 from controller.ops.recipe_change import load_for_change
-from controller.ops.records import EventRecord, ObjectReason, RecordsError, RecordWriter
+from controller.ops.records import (
+    EventRecord,
+    ObjectReason,
+    Record,
+    RecordsError,
+    RecordWriter,
+    latest_context,
+)
 from controller.ops.records_bridge import RecordsBridge
 from controller.ops.scan_process import AXES, MODE_CODE, ScanSpec, scan_main
 from controller.ops.snapshot import SnapshotBox
 from controller.ops.vision_service import (
     VisionService,
+    camera_kinds,
     deadline_s,
     parse_cameras,
 )
@@ -140,6 +160,7 @@ COMMAND_CODES: Final[dict[CommandName, rec.CommandCode]] = {
     CommandName.MODE: rec.CommandCode.SET_MODE,
     CommandName.JOG: rec.CommandCode.JOG,
     CommandName.HOME: rec.CommandCode.HOME,
+    CommandName.SPEED: rec.CommandCode.SPEED,
 }
 
 
@@ -422,13 +443,25 @@ class Daemon:
         self.args = args
         self.stop_event = threading.Event()
         records_path = Path(args.records or cell.ops.records_path)
+        self.mqtt: MqttPublisher | None = None
+        mqtt_settings: MqttSettings | None = None
+        if cell.mqtt.host:
+            try:
+                mqtt_settings = settings_from_cell(cell)
+            except MqttConfigError as exc:  # before the bus is opened
+                raise StartupRefusedError(f"{args.cell}: {exc}") from None
         try:
             self.writer = RecordWriter(
-                records_path, recipe=recipe.name, queue_size=cell.ops.records_queue
+                records_path,
+                recipe=recipe.name,
+                queue_size=cell.ops.records_queue,
+                on_commit=self._records_committed,
             )
         except (RecordsError, OSError) as exc:  # before the bus is opened
             raise StartupRefusedError(f"{exc}") from None
         self.interrupted = self.writer.mark_interrupted()
+        if mqtt_settings is not None:
+            self._open_mqtt(mqtt_settings, records_path)
         self.recipes: dict[str, Recipe] = {recipe.name: recipe}
         self.vision = "none"
         self.service: VisionService | None = None
@@ -447,9 +480,15 @@ class Daemon:
         self.bridge = RecordsBridge(
             self.writer.put, tag="oracle" if self.vision == "oracle" else ""
         )
+        try:
+            # The lot, shift and operator stay what they were last set to.
+            for key, value in latest_context(records_path).items():
+                self.bridge.set_context(key, value, record=False)
+        except (RecordsError, ValueError) as exc:
+            log_event(log, logging.WARNING, "quality_context_lost", text=str(exc))
         if self.vision == "pipeline":
             try:
-                openers = parse_cameras(args.cameras)
+                openers = parse_cameras(args.cameras, kinds=camera_kinds(cell))
                 self.service = VisionService(
                     cell,
                     recipe,
@@ -473,7 +512,12 @@ class Daemon:
         self.commands = CommandQueue()
         self.snapshots = SnapshotBox()
         socket_path = args.socket or cell.ops.socket_path
-        self.handler = CellHandler(self.commands, self.snapshots, on_command=self._record_command)
+        self.handler = CellHandler(
+            self.commands,
+            self.snapshots,
+            on_command=self._record_command,
+            last_inspection=self._last_inspection,
+        )
         self.control = ControlServer(
             socket_path,
             cell.ops.socket_group,
@@ -485,6 +529,7 @@ class Daemon:
         self.notifier = Notifier.from_env()
         self.pinger = WatchdogPinger(self.notifier, watchdog_interval_s())
         self.alarms = AlarmManager(self.writer.put, on_change=_log_alarm)
+        self.oee = OeeCounter(cell.ops.oee_period_s)
         self.status_line = StatusLine(self.notifier)
         self.metrics: MetricsServer | None = None
         self.view = CellView()
@@ -503,6 +548,50 @@ class Daemon:
 
     def _recipe_named(self, name: str) -> Recipe:
         return self.recipes.get(name, self.recipe)
+
+    # -- MQTT -------------------------------------------------------------------------
+
+    def _open_mqtt(self, settings: MqttSettings, records_path: Path) -> None:
+        """The outbox and the publisher (not connected yet); what the previous run left
+        unqueued (objects it closed or a kill left) is queued now."""
+        path = outbox_path_of(self.cell, records_path)
+        try:
+            outbox = Outbox(path, settings.outbox_max)
+        except OutboxError as exc:
+            self.writer.close(2.0)
+            raise StartupRefusedError(f"mqtt.outbox_path: {exc}") from None
+        run_id = self.writer.run_id
+        self.mqtt = MqttPublisher(settings, outbox, lambda: run_id, self._mqtt_counters)
+        if run_id > 1:
+            queued = reconcile(records_path, run_id - 1, settings, outbox)
+            if queued:
+                log_event(log, logging.INFO, "mqtt_reconciled", run=run_id - 1, objects=queued)
+        outbox.prune_ledger(run_id - 1)
+
+    def _records_committed(self, records: Sequence[Record]) -> None:
+        """From the records writer's thread: committed records -> the MQTT queue."""
+        if self.mqtt is not None:
+            self.mqtt.on_commit(records)
+
+    def _mqtt_counters(self) -> dict[str, Any] | None:
+        """The counters message (the publisher's thread, every counters_period_s)."""
+        snap = self.snapshots.latest()
+        if not snap or self.mqtt is None:
+            return None
+        return {
+            "schema": PAYLOAD_SCHEMA,
+            "lane": self.mqtt.settings.lane,
+            "run": self.writer.run_id,
+            "time_s": time.time(),
+            "state": snap.get("state"),
+            "packml": snap.get("packml_state"),
+            "recipe": snap.get("recipe"),
+            "objects": snap.get("objects"),
+            "defects": snap.get("defects"),
+            "defect_classes": snap.get("defect_classes"),
+            "production": snap.get("production"),
+            "quality": snap.get("quality"),
+        }
 
     # -- the scan process -----------------------------------------------------------
 
@@ -557,6 +646,8 @@ class Daemon:
         if st is not None:
             t0 = st.published_ns - int(st.t_s * NS_PER_S)
             self._t0_ns = t0 if self._t0_ns is None else min(self._t0_ns, t0)
+            rated = self._speed_range(st.recipe)[1]
+            self.oee.sample(st.t_s, st.state, st.mode, st.belt_s_mm, rated)
         if self.service is not None and st is not None:
             self._pipeline_step()
         if self.link is not None and st is not None:
@@ -630,6 +721,9 @@ class Daemon:
             pass
         self.view.feed(ev)
         self.bridge.feed((ev,))
+        if ev.kind == EventKind.LEFT_WINDOW:
+            d = dict(ev.data)
+            self.oee.object_left(ev.t_s, d.get("status") == "ok" and int(d.get("missed", 0)) == 0)
         self.alarms.on_event(ev.kind, str(dict(ev.data).get("code", "")), ev.text, ev.t_s)
 
     def _alarms_round(self, st: rec.StatusRecord | None) -> None:
@@ -679,9 +773,20 @@ class Daemon:
             else:
                 pending.reply({"ok": True, "bundles": self.bundles, "note": "no vision pipeline"})
             return
+        if name is CommandName.SET:
+            try:
+                for key, text in cmd.context:
+                    self.bridge.set_context(key, text)
+            except ValueError as exc:
+                pending.reply({"ok": False, "error": str(exc)})
+                return
+            for key, text in cmd.context:
+                log_event(log, logging.INFO, f"{key}_set", value=text)
+            pending.reply({"ok": True, "quality": dict(self.bridge.context)})
+            return
         if name is CommandName.ACK:
             try:
-                acked = self.alarms.acknowledge(str(cmd.alarm), by="the control socket")
+                acked = self.alarms.acknowledge(str(cmd.alarm), by=cmd.user or "the control socket")
             except AckError as exc:
                 pending.reply({"ok": False, "error": str(exc)})
                 return
@@ -705,6 +810,8 @@ class Daemon:
         elif name is CommandName.JOG:
             arg = AXES.index(str(cmd.axis))
             value = float(cmd.mm or 0.0)
+        elif name is CommandName.SPEED:
+            value = float(cmd.mm_s or 0.0)
         self._send(pending, rec.CommandRecord(int(code), rid, arg, value=value))
 
     def _load_recipe(self, pending: PendingCommand, name: str) -> None:
@@ -749,14 +856,33 @@ class Daemon:
         text = f"{command.name.value} by {command.user or 'an unnamed client'}: {outcome}"
         self.writer.put(EventRecord(time.time(), "command", text[:400]))
 
+    def _last_inspection(self) -> Mapping[str, Any]:
+        """``last_inspection`` (control-socket thread): the last inspected object's
+        LED images with its detections drawn (:mod:`controller.ops.inspection_images`)."""
+        if self.service is None:
+            return {
+                "ok": False,
+                "error": f"no camera images with --vision {self.vision} (only with pipeline)",
+            }
+        return self.service.last.reply()
+
     def _send_inspection(self, insp: ObjectInspection) -> None:
         self.view.inspection(insp)
+        bundle = self.service.bundle_name(insp.object_id) if self.service is not None else ""
+        self.bridge.inspection(insp, bundle)
         surface = None
         if insp.surface_mm is not None and len(insp.surface_mm):
             surface = self.blocks.surface.put(insp.surface_mm)
         msg = rec.InspectionMessage(dataclasses.replace(insp, surface_mm=None), surface)
         if not self.blocks.inspections.put_record(rec.INSPECTION, msg):
             log_event(log, logging.WARNING, "inspection_dropped", object=insp.object_id)
+
+    def _speed_range(self, recipe: str) -> tuple[float, float]:
+        """The belt speed setpoints ``speed`` takes under ``recipe`` (as the cell's
+        ``CellController.speed_range_mm_s``)."""
+        lo, hi = self._recipe_named(recipe).belt.speed_range_mm_s()
+        top = self.cell.belt.max_speed_mm_s
+        return min(lo, top), min(hi, top)
 
     def _snapshot(self) -> dict[str, Any]:
         st = self.status
@@ -795,7 +921,8 @@ class Daemon:
             "belt": {
                 "v_mm_s": round(st.belt_mm_s, 1),
                 "s_mm": round(st.belt_s_mm, 1),
-                "set_mm_s": self._recipe_named(st.recipe).belt.speed_mm_s,
+                "set_mm_s": st.belt_set_mm_s,
+                "range_mm_s": list(self._speed_range(st.recipe)),
             },
             "production": {
                 "processed": self.bridge.done + self.bridge.left_uninspected,
@@ -834,11 +961,28 @@ class Daemon:
                 "commands_dropped": self.blocks.commands.dropped,
             },
             "alarms": self.alarms.snapshot(),
+            "oee": self.oee.figures(),
+            "quality": dict(self.bridge.context),
+            "mqtt": self.mqtt.stats().as_dict() if self.mqtt is not None else None,
             "bundles": self.bundles,
             "vision_service": self.service.stats() if self.service is not None else None,
-            "view": self.view.snapshot(
-                st.belt_s_mm, st.substate, (st.active_object, st.active_defect)
-            ),
+            "stations": [
+                {
+                    "x_mm": round(t.x_mm, 2),
+                    "y_mm": round(t.y_mm, 2),
+                    "z_mm": round(t.z_mm, 2),
+                    "treating": t.treating,
+                }
+                for t in st.stations
+            ],
+            "view": {
+                **self.view.snapshot(
+                    st.belt_s_mm, st.substate, (st.active_object, st.active_defect)
+                ),
+                "last_inspection": (
+                    self.service.last.summary() if self.service is not None else None
+                ),
+            },
             "scan_pid": self.scan.pid if self.scan is not None else None,
             "uptime_s": time.monotonic() - self.started_mono,
         }
@@ -857,6 +1001,8 @@ class Daemon:
             self.metrics = start_metrics(self.cell.ops.metrics_port, self.snapshots.latest)
         if self.cell.ops.opcua_port:
             self._start_opcua(records_path=Path(self.writer.path))
+        if self.mqtt is not None:
+            self.mqtt.start()
         self.notifier.ready("cell controller running")
         log_event(log, logging.INFO, "ops_running", recipe=self.recipe.name)
         deadline = time.monotonic() + self.args.duration if self.args.duration else None
@@ -975,6 +1121,10 @@ class Daemon:
         if self.opcua is not None:
             self.opcua.stop()
         self.writer.close(2.0)
+        if self.mqtt is not None:
+            # The objects the writer closed as interrupted, then a last chance to send.
+            reconcile(self.writer.path, self.writer.run_id, self.mqtt.settings, self.mqtt.outbox)
+            self.mqtt.stop(flush_s=0.5)
         self.blocks.close()
 
 

@@ -31,6 +31,14 @@ Exposed (all prefixed ``cell_``; times in seconds)::
     cell_alarms_unacknowledged                gauge   alarms waiting for an acknowledgement
     cell_alarms_raised_total                  counter
     cell_alarm{id,code,severity,state}        gauge   1 per alarm not normal
+    cell_oee_ratio{term}                      gauge   availability, performance, quality,
+                                                      oee over ops.oee_period_s
+    cell_belt_speed_mm_per_second{kind}       gauge   setpoint, measured
+    cell_mqtt_connected                       gauge   1 while connected to the plant broker
+    cell_mqtt_queued                          gauge   messages waiting for the broker's PUBACK
+    cell_mqtt_oldest_queued_seconds           gauge   age of the oldest of them
+    cell_mqtt_published_total                 counter messages the broker acknowledged
+    cell_mqtt_dropped_total                   counter messages the full queue refused
 """
 
 from __future__ import annotations
@@ -160,6 +168,40 @@ class SnapshotCollector(Collector):
         )
         yield from self._counter(
             "cell_alarms_raised", "alarms raised", snap, "alarms", "raised_total"
+        )
+        yield from self._labelled(
+            GaugeMetricFamily(
+                "cell_oee_ratio",
+                "OEE terms (0-1) over the last ops.oee_period_s (absent: nothing to divide by)",
+                labels=["term"],
+            ),
+            {k: _get(snap, "oee", k) for k in ("availability", "performance", "quality", "oee")},
+        )
+        yield from self._labelled(
+            GaugeMetricFamily(
+                "cell_belt_speed_mm_per_second", "belt speed setpoint and measured", labels=["kind"]
+            ),
+            {"setpoint": _get(snap, "belt", "set_mm_s"), "measured": _get(snap, "belt", "v_mm_s")},
+        )
+        yield from self._gauge(
+            "cell_mqtt_connected", "1 while connected to the plant broker", snap, "mqtt",
+            "connected",
+        )  # fmt: skip
+        yield from self._gauge(
+            "cell_mqtt_queued", "messages waiting for the broker's PUBACK", snap, "mqtt", "queued"
+        )
+        yield from self._gauge(
+            "cell_mqtt_oldest_queued_seconds",
+            "age of the oldest message waiting for the broker",
+            snap,
+            "mqtt",
+            "oldest_queued_s",
+        )
+        yield from self._counter(
+            "cell_mqtt_published", "messages the broker acknowledged", snap, "mqtt", "published"
+        )
+        yield from self._counter(
+            "cell_mqtt_dropped", "messages the full MQTT queue refused", snap, "mqtt", "dropped"
         )
         shown = _get(snap, "alarms", "shown")
         if isinstance(shown, (list, tuple)):

@@ -38,9 +38,10 @@ two together::
     runs(run_id, started_at_s, pid, recipe, ended_at_s, clean_stop, dropped)
     objects(run_id, object_id, recipe, status, triggered_at_mm, latch_counts,
             triggered_at_s, length_mm, flags, defects_seen, defects_treated,
-            defects_missed, left_at_s, reason, detail)
+            defects_missed, left_at_s, reason, detail, lot, shift, operator)
     defects(run_id, object_id, defect_id, class, treatment, x_mm, y_mm, z_mm,
-            outcome, reason, detail, time_s, scan_t_s)
+            outcome, reason, detail, time_s, scan_t_s, radius_mm, area_mm2,
+            confidence, source, bundle)
     recipe_changes(id, run_id, time_s, old_recipe, new_recipe, accepted,
                    first_object_id, text)
     events(id, run_id, time_s, kind, code, text, object_id)
@@ -55,7 +56,9 @@ Versions. Schema 1 (before the reason codes) is migrated in place when a writer
 opens it: its free-text reasons move to ``detail`` with the code ``legacy``, its
 ``defects.time_s`` (then seconds on the scan's clock) moves to ``scan_t_s`` and
 ``time_s`` becomes the run's start plus that (Unix seconds, as close as the run's
-start-up lets it be), ``events.kind = 'info'`` becomes ``stopped``. A file of a newer
+start-up lets it be), ``events.kind = 'info'`` becomes ``stopped``. Schema 2 gains the
+quality context of each object (``lot``, ``shift``, ``operator``: empty in old rows) and
+each defect's size, confidence, source and bundle (null or empty in old rows). A file of a newer
 schema than this program's is refused with a message that says so.
 
 Clean ends. :meth:`RecordWriter.close` closes every object of its run still
@@ -85,7 +88,7 @@ from controller.cell.events import MissReason, UninspectedReason
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 class ObjectStatus(enum.StrEnum):
@@ -149,11 +152,38 @@ EVENT_KINDS: Final[tuple[str, ...]] = (
     "scan_died",
     "stopped",
     "opcua_login_refused",
+    "lot_set",
+    "shift_set",
+    "operator_set",
 )
 """Every ``events.kind`` the daemon and the lockstep rig write (docs/operations.md
 lists the same, a test holds them together): the cell's events by their
 :class:`~controller.cell.events.EventKind` name, then the records' own alarm and
-``alarm_cleared`` (the disk), ``scan_died`` and ``stopped`` (the end of a run)."""
+``alarm_cleared`` (the disk), ``scan_died`` and ``stopped`` (the end of a run),
+``opcua_login_refused``, and ``lot_set``, ``shift_set``, ``operator_set`` (the quality
+context an operator set: the new value is the event's ``text``)."""
+
+CONTEXT_KINDS: Final[dict[str, str]] = {
+    "lot": "lot_set",
+    "shift": "shift_set",
+    "operator": "operator_set",
+}
+"""The quality context an operator sets (``cellctl lot|shift|operator``) -> the event
+kind that records it."""
+
+
+CONTEXT_MAX_CHARS = 64
+"""The longest lot, shift or operator value."""
+
+
+def context_problem(value: str) -> str | None:
+    """Why ``value`` cannot be a lot, shift or operator (``None``: it can): at most 64
+    printable characters without surrounding blanks (empty clears it)."""
+    if len(value) > CONTEXT_MAX_CHARS:
+        return f"must be at most {CONTEXT_MAX_CHARS} characters"
+    if not value.isprintable() or value.strip() != value:
+        return "must be printable, without surrounding blanks"
+    return None
 
 
 class DefectOutcome(enum.StrEnum):
@@ -182,6 +212,8 @@ class ObjectRecord:
         reason: why it is uninspected or interrupted, a code of
             :data:`OBJECT_REASONS`, else empty.
         detail: the same for a person, with its numbers.
+        lot, shift, operator: the quality context set by command when the object was
+            triggered (``""``: none set).
     """
 
     object_id: int
@@ -198,6 +230,9 @@ class ObjectRecord:
     left_at_s: float | None = None
     reason: str = ""
     detail: str = ""
+    lot: str = ""
+    shift: str = ""
+    operator: str = ""
 
 
 @dataclass(frozen=True)
@@ -216,6 +251,12 @@ class DefectRecord:
         time_s: wall-clock time of the outcome, Unix seconds.
         detail: the reason for a person, with its numbers.
         scan_t_s: the scan's clock at the outcome (seconds since the scan started).
+        radius_mm, area_mm2: the defect region's size (equivalent disc radius, area on
+            the surface), ``None`` when the inspection did not say.
+        confidence: the classifier's confidence in its class, [0, 1] (``None``: unknown).
+        source: where the result came from (``pipeline``, ``oracle``).
+        bundle: the capture bundle the result came from: its folder name in
+            ``ops.bundle_dir`` when it was saved, else ``""``.
     """
 
     object_id: int
@@ -230,6 +271,11 @@ class DefectRecord:
     time_s: float = 0.0
     detail: str = ""
     scan_t_s: float | None = None
+    radius_mm: float | None = None
+    area_mm2: float | None = None
+    confidence: float | None = None
+    source: str = ""
+    bundle: str = ""
 
 
 @dataclass(frozen=True)
@@ -353,6 +399,9 @@ CREATE TABLE IF NOT EXISTS objects (
     left_at_s REAL,
     reason TEXT NOT NULL DEFAULT '',
     detail TEXT NOT NULL DEFAULT '',
+    lot TEXT NOT NULL DEFAULT '',
+    shift TEXT NOT NULL DEFAULT '',
+    operator TEXT NOT NULL DEFAULT '',
     PRIMARY KEY (run_id, object_id)
 );
 CREATE INDEX IF NOT EXISTS objects_status ON objects (status);
@@ -370,6 +419,11 @@ CREATE TABLE IF NOT EXISTS defects (
     detail TEXT NOT NULL DEFAULT '',
     time_s REAL NOT NULL,
     scan_t_s REAL,
+    radius_mm REAL,
+    area_mm2 REAL,
+    confidence REAL,
+    source TEXT NOT NULL DEFAULT '',
+    bundle TEXT NOT NULL DEFAULT '',
     PRIMARY KEY (run_id, object_id, defect_id)
 );
 CREATE TABLE IF NOT EXISTS recipe_changes (
@@ -423,29 +477,44 @@ ALTER TABLE events ADD COLUMN object_id INTEGER;
 UPDATE events SET kind = 'stopped' WHERE kind = 'info';
 """
 
+_MIGRATE_2_TO_3 = """
+ALTER TABLE objects ADD COLUMN lot TEXT NOT NULL DEFAULT '';
+ALTER TABLE objects ADD COLUMN shift TEXT NOT NULL DEFAULT '';
+ALTER TABLE objects ADD COLUMN operator TEXT NOT NULL DEFAULT '';
+ALTER TABLE defects ADD COLUMN radius_mm REAL;
+ALTER TABLE defects ADD COLUMN area_mm2 REAL;
+ALTER TABLE defects ADD COLUMN confidence REAL;
+ALTER TABLE defects ADD COLUMN source TEXT NOT NULL DEFAULT '';
+ALTER TABLE defects ADD COLUMN bundle TEXT NOT NULL DEFAULT '';
+"""
+
 _UPSERT_OBJECT = """
 INSERT INTO objects (run_id, object_id, recipe, status, triggered_at_mm, latch_counts,
     triggered_at_s, length_mm, flags, defects_seen, defects_treated, defects_missed,
-    left_at_s, reason, detail)
-VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+    left_at_s, reason, detail, lot, shift, operator)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
 ON CONFLICT (run_id, object_id) DO UPDATE SET
     recipe = excluded.recipe, status = excluded.status,
     triggered_at_mm = excluded.triggered_at_mm, latch_counts = excluded.latch_counts,
     triggered_at_s = excluded.triggered_at_s, length_mm = excluded.length_mm,
     flags = excluded.flags, defects_seen = excluded.defects_seen,
     defects_treated = excluded.defects_treated, defects_missed = excluded.defects_missed,
-    left_at_s = excluded.left_at_s, reason = excluded.reason, detail = excluded.detail
+    left_at_s = excluded.left_at_s, reason = excluded.reason, detail = excluded.detail,
+    lot = excluded.lot, shift = excluded.shift, operator = excluded.operator
 """
 
 _UPSERT_DEFECT = """
 INSERT INTO defects (run_id, object_id, defect_id, class, treatment, x_mm, y_mm, z_mm,
-    outcome, reason, detail, time_s, scan_t_s)
-VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+    outcome, reason, detail, time_s, scan_t_s, radius_mm, area_mm2, confidence, source,
+    bundle)
+VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
 ON CONFLICT (run_id, object_id, defect_id) DO UPDATE SET
     class = excluded.class, treatment = excluded.treatment, x_mm = excluded.x_mm,
     y_mm = excluded.y_mm, z_mm = excluded.z_mm, outcome = excluded.outcome,
     reason = excluded.reason, detail = excluded.detail, time_s = excluded.time_s,
-    scan_t_s = excluded.scan_t_s
+    scan_t_s = excluded.scan_t_s, radius_mm = excluded.radius_mm,
+    area_mm2 = excluded.area_mm2, confidence = excluded.confidence,
+    source = excluded.source, bundle = excluded.bundle
 """
 
 
@@ -482,10 +551,12 @@ def connect(
         conn.execute("BEGIN IMMEDIATE")
         # Read again inside the write lock: another process may have migrated meanwhile.
         version = conn.execute("PRAGMA user_version").fetchone()[0]
-        if version == 1:
-            for statement in _MIGRATE_1_TO_2.split(";"):
+        migrations = {1: _MIGRATE_1_TO_2, 2: _MIGRATE_2_TO_3}
+        while 0 < version < SCHEMA_VERSION:
+            for statement in migrations[version].split(";"):
                 if statement.strip():
                     conn.execute(statement)
+            version += 1
         for statement in _SCHEMA.split(";"):
             if statement.strip():
                 conn.execute(statement)
@@ -498,6 +569,31 @@ def connect(
         conn.close()
         raise
     return conn
+
+
+def latest_context(path: str | Path) -> dict[str, str]:
+    """The quality context (lot, shift, operator) last set in the records at ``path``
+    (any run): ``{"lot": ..., "shift": ..., "operator": ...}``, ``""`` for one never set.
+
+    Raises :class:`RecordsError` when the database cannot be read.
+    """
+    out = dict.fromkeys(CONTEXT_KINDS, "")
+    try:
+        conn = sqlite3.connect(f"file:{Path(path)}?mode=ro", uri=True, timeout=5.0)
+    except sqlite3.Error as exc:
+        raise RecordsError(f"{path}: cannot read the records: {exc}") from None
+    try:
+        for key, kind in CONTEXT_KINDS.items():
+            row = conn.execute(
+                "SELECT text FROM events WHERE kind = ? ORDER BY id DESC LIMIT 1", (kind,)
+            ).fetchone()
+            if row is not None:
+                out[key] = str(row[0])
+    except sqlite3.Error as exc:
+        raise RecordsError(f"{path}: cannot read the records: {exc}") from None
+    finally:
+        conn.close()
+    return out
 
 
 def integrity_check(path: str | Path) -> str:
@@ -896,6 +992,9 @@ class RecordWriter:
                     None if r.left_at_s is None else float(r.left_at_s),
                     r.reason,
                     r.detail,
+                    r.lot,
+                    r.shift,
+                    r.operator,
                 ),
             )
         elif isinstance(r, DefectRecord):
@@ -915,6 +1014,11 @@ class RecordWriter:
                     r.detail,
                     float(r.time_s),
                     None if r.scan_t_s is None else float(r.scan_t_s),
+                    None if r.radius_mm is None else float(r.radius_mm),
+                    None if r.area_mm2 is None else float(r.area_mm2),
+                    None if r.confidence is None else float(r.confidence),
+                    r.source,
+                    r.bundle,
                 ),
             )
         elif isinstance(r, RecipeChangeRecord):

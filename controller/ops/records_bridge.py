@@ -12,6 +12,12 @@ Codes and text. A missed defect's row takes the event's reason code
 (:class:`~controller.cell.events.UninspectedReason`); an event row its fault code
 (``estop``, ...) or reason code as ``code``. Times on the rows are wall-clock Unix
 seconds from ``wall``; a defect also keeps the scan's clock (``scan_t_s``).
+
+Quality records. :meth:`RecordsBridge.set_context` sets the lot, shift or operator
+(recorded as a ``lot_set``/``shift_set``/``operator_set`` event); each object row
+carries the context of the moment it was triggered. :meth:`RecordsBridge.inspection`
+is given every inspection the cell is sent, so that each defect row carries its size,
+the classifier's confidence, the result's source and the bundle it came from.
 """
 
 from __future__ import annotations
@@ -21,8 +27,10 @@ import time
 from collections.abc import Callable, Iterable
 
 from controller.cell.events import EventKind
+from controller.goals import ObjectInspection
 from controller.ipc.records import EventLike
 from controller.ops.records import (
+    CONTEXT_KINDS,
     EVENT_KINDS,
     DefectOutcome,
     DefectReason,
@@ -32,6 +40,7 @@ from controller.ops.records import (
     ObjectStatus,
     RecipeChangeRecord,
     Record,
+    context_problem,
 )
 
 _OUTCOME: dict[str, DefectOutcome] = {
@@ -56,10 +65,11 @@ _LOGGED: frozenset[str] = frozenset(
         EventKind.DIVERTED,
     }
 )
-_DIVERT_CODES: dict[str, str] = {"uninspected": "uninspected", "defect missed": "missed"}
+DIVERT_CODES: dict[str, str] = {"uninspected": "uninspected", "defect missed": "missed"}
 """The diverter's reasons (``controller.cell.sorting``) as the recipe's
 ``sorting.divert`` codes."""
 assert frozenset(EVENT_KINDS) >= _LOGGED
+_CONTEXT_EVENTS: frozenset[str] = frozenset(CONTEXT_KINDS.values())
 
 
 def reason_of(ev: EventLike) -> str:
@@ -85,6 +95,11 @@ class RecordsBridge:
         every event's text."""
         self._wall = wall
         self._triggered_at: dict[int, float] = {}
+        self.context: dict[str, str] = dict.fromkeys(CONTEXT_KINDS, "")
+        """The lot, shift and operator now (see :meth:`set_context`)."""
+        self._context_of: dict[int, dict[str, str]] = {}
+        self._goals: dict[tuple[int, int], tuple[float, float, float]] = {}
+        self._source: dict[int, tuple[str, str]] = {}
         self._uninspected: dict[int, str] = {}
         self.records = 0
         self.rejected = 0
@@ -98,6 +113,35 @@ class RecordsBridge:
         """Objects that left uninspected or with a missed defect."""
         self.by_class: dict[str, dict[str, int]] = {}
         """Defect outcomes per class: {class: {treated, missed, ignored}}."""
+
+    def set_context(self, key: str, value: str, *, record: bool = True) -> None:
+        """Set the lot, shift or operator (``key``) for the objects triggered from now
+        on; recorded as an event unless ``record`` is false (restored at a start).
+
+        Raises ``ValueError`` for an unknown key or a value :func:`context_problem`
+        refuses.
+        """
+        if key not in CONTEXT_KINDS:
+            raise ValueError(f"unknown quality context {key!r} (one of {', '.join(CONTEXT_KINDS)})")
+        problem = context_problem(value)
+        if problem is not None:
+            raise ValueError(f"{key} {value[:80]!r}: {problem}")
+        self.context[key] = value
+        if record:
+            self._send(EventRecord(self._wall(), CONTEXT_KINDS[key], value))
+
+    def inspection(self, insp: ObjectInspection, bundle: str = "") -> None:
+        """An inspection the cell was sent: its defects' size and confidence, its
+        source and ``bundle`` (the saved bundle's folder name, ``""`` when none) go
+        into the rows of those defects."""
+        self._source[insp.object_id] = (insp.source, bundle)
+        for g in insp.goals:
+            self._goals[(insp.object_id, g.defect_id)] = (g.radius_mm, g.area_mm2, g.score)
+
+    def _forget(self, object_id: int) -> None:
+        self._source.pop(object_id, None)
+        for key in [k for k in self._goals if k[0] == object_id]:
+            del self._goals[key]
 
     def _send(self, rec: Record) -> None:
         if self.tag:
@@ -113,7 +157,8 @@ class RecordsBridge:
         if isinstance(rec, DefectRecord):
             # The reason stays a code (GROUP BY reason); the text for a person says it.
             return dataclasses.replace(rec, detail=f"{mark} {rec.detail}".rstrip())
-        if isinstance(rec, EventRecord):
+        if isinstance(rec, EventRecord) and rec.kind not in _CONTEXT_EVENTS:
+            # (A quality context event's text is the value itself.)
             return dataclasses.replace(rec, text=f"{mark} {rec.text}".rstrip())
         if isinstance(rec, RecipeChangeRecord):
             return dataclasses.replace(rec, text=f"{mark} {rec.text}".rstrip())
@@ -125,6 +170,8 @@ class RecordsBridge:
             if ev.kind == EventKind.TRIGGERED:
                 now = self._wall()
                 self._triggered_at[ev.object_id] = now
+                ctx = dict(self.context)
+                self._context_of[ev.object_id] = ctx
                 self._send(
                     ObjectRecord(
                         object_id=ev.object_id,
@@ -134,6 +181,9 @@ class RecordsBridge:
                         latch_counts=int(d.get("s0_counts", 0)),
                         triggered_at_s=now,
                         flags=tuple(f for f in str(d.get("flags", "")).split(",") if f),
+                        lot=ctx["lot"],
+                        shift=ctx["shift"],
+                        operator=ctx["operator"],
                     )
                 )
             elif ev.kind == EventKind.LEFT_WINDOW:
@@ -147,6 +197,8 @@ class RecordsBridge:
                 if status is not ObjectStatus.DONE or int(d.get("missed", 0)) > 0:
                     self.defective += 1
                 length = float(d.get("length_mm", -1.0))
+                ctx = self._context_of.pop(ev.object_id, dict(self.context))
+                self._forget(ev.object_id)
                 self._send(
                     ObjectRecord(
                         object_id=ev.object_id,
@@ -163,6 +215,9 @@ class RecordsBridge:
                         left_at_s=self._wall(),
                         reason=code,
                         detail=ev.text,
+                        lot=ctx["lot"],
+                        shift=ctx["shift"],
+                        operator=ctx["operator"],
                     )
                 )
             elif ev.kind == EventKind.GOALS_RECEIVED:
@@ -179,6 +234,8 @@ class RecordsBridge:
                     why = DefectReason.CLASS_IGNORED.value
                 else:
                     why = ""
+                size = self._goals.pop((ev.object_id, ev.defect_id), None)
+                source, bundle = self._source.get(ev.object_id, ("", ""))
                 self._send(
                     DefectRecord(
                         object_id=ev.object_id,
@@ -193,6 +250,11 @@ class RecordsBridge:
                         time_s=self._wall(),
                         detail=ev.text,
                         scan_t_s=ev.t_s,
+                        radius_mm=None if size is None else size[0],
+                        area_mm2=None if size is None else size[1],
+                        confidence=None if size is None else size[2],
+                        source=source,
+                        bundle=bundle,
                     )
                 )
             elif ev.kind == EventKind.RECIPE_CHANGED:
@@ -218,7 +280,7 @@ class RecordsBridge:
                 code = str(given) if given is not None else reason_of(ev)
                 if ev.kind == EventKind.DIVERTED:
                     parts = [p.strip() for p in ev.text.split(",") if p.strip()]
-                    code = ",".join(_DIVERT_CODES.get(p, p) for p in parts)
+                    code = ",".join(DIVERT_CODES.get(p, p) for p in parts)
                 about = ev.kind in (EventKind.UNINSPECTED, EventKind.DIVERTED)
                 self._send(
                     EventRecord(

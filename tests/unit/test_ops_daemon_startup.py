@@ -44,7 +44,7 @@ def bus_calls(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[Any]]:
 def project(tmp_path: Path, edits: dict[str, str] | None = None) -> Path:
     cfg = tmp_path / "config"
     shutil.copytree(ROOT / "config" / "eds", cfg / "eds")
-    text = (ROOT / "config" / "cell.yaml").read_text()
+    text = (ROOT / "config" / "cell-one-gantry.yaml").read_text()
     for old, new in (edits or {}).items():
         assert old in text
         text = text.replace(old, new)
@@ -235,9 +235,24 @@ def test_model_that_does_not_load(
     cell = project(tmp_path)
     recipe = tmp_path / "potato.yaml"
     text = (ROOT / "config" / "recipes" / "potato.yaml").read_text()
-    recipe.write_text(text.replace("model_sha256: e7", "model_sha256: f7"))
+    pin = text.split("model_sha256: ", 1)[1][:64]
+    wrong = ("1" if pin[0] == "0" else "0") + pin[1:]
+    recipe.write_text(text.replace(pin, wrong))
     assert daemon.run(args_for(tmp_path, cell, recipe=recipe)) == 2
     err = capsys.readouterr().err
     assert f"{recipe}: vision.model_sha256 = " in err
     assert "differs from the pinned" in err
+    assert bus_calls == []
+
+
+def test_mqtt_credentials_not_readable(
+    tmp_path: Path, bus_calls: list[Any], capsys: pytest.CaptureFixture[str]
+) -> None:
+    cell = project(tmp_path)
+    with cell.open("a") as f:
+        f.write("\nmqtt:\n  host: 127.0.0.1\n  credentials_file: config/mqtt.cred\n")
+    assert daemon.run(args_for(tmp_path, cell)) == 2
+    err = capsys.readouterr().err
+    assert "mqtt.credentials_file = config/mqtt.cred: cannot read the credentials" in err, err
+    assert "Traceback" not in err
     assert bus_calls == []

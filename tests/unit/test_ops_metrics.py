@@ -31,6 +31,8 @@ SNAPSHOT: dict[str, Any] = {
     "queues": {"records": 4, "vision": 1, "commands": 0},
     "records": {"written": 40, "dropped": 0, "alarm": False},
     "bundles": True,
+    "belt": {"v_mm_s": 299.5, "s_mm": 1000.0, "set_mm_s": 300.0},
+    "oee": {"availability": 0.8, "performance": 0.875, "quality": None, "oee": None},
 }
 
 
@@ -70,6 +72,11 @@ def test_endpoint_serves_the_snapshot() -> None:
         assert m[("cell_records_written_total", ())] == 40
         assert m[("cell_records_alarm", ())] == 0.0
         assert m[("cell_bundles_enabled", ())] == 1.0
+        assert m[("cell_oee_ratio", (("term", "availability"),))] == 0.8
+        assert m[("cell_oee_ratio", (("term", "performance"),))] == 0.875
+        assert ("cell_oee_ratio", (("term", "quality"),)) not in m  # no object yet
+        assert m[("cell_belt_speed_mm_per_second", (("kind", "setpoint"),))] == 300.0
+        assert m[("cell_belt_speed_mm_per_second", (("kind", "measured"),))] == 299.5
         # A new snapshot shows at the next scrape.
         box.publish({**SNAPSHOT, "state": "fault", "records": {"alarm": True}})
         m = scrape(server.port)

@@ -192,7 +192,7 @@ def test_newer_schema_is_refused(tmp_path: Path) -> None:
     conn = sqlite3.connect(str(db))
     conn.execute("PRAGMA user_version = 99")
     conn.close()
-    with pytest.raises(RecordsError, match="schema version 99, newer than this program's 2"):
+    with pytest.raises(RecordsError, match="schema version 99, newer than this program's 3"):
         RecordWriter(db)
 
 

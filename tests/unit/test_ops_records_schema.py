@@ -221,3 +221,32 @@ def test_a_schema_1_file_is_migrated_in_place(tmp_path: Path) -> None:
         ("stopped", "", "stopped in state STOPPED")
     ]
     assert rows(db, "SELECT count(*) FROM runs") == [(2,)]
+
+
+def test_a_schema_2_file_gains_the_quality_columns(tmp_path: Path) -> None:
+    """A file of schema 2 (before the quality records) keeps its rows and gains the
+    columns of the lot, shift, operator and of each defect's size and source."""
+    db = tmp_path / "v2.sqlite"
+    conn = sqlite3.connect(str(db))
+    conn.executescript(SCHEMA_1)
+    conn.close()
+    RecordWriter(db).close()  # 1 -> 3; now strip it back to what schema 2 had
+    conn = sqlite3.connect(str(db))
+    for table, cols in (
+        ("objects", ("lot", "shift", "operator")),
+        ("defects", ("radius_mm", "area_mm2", "confidence", "source", "bundle")),
+    ):
+        for col in cols:
+            conn.execute(f"ALTER TABLE {table} DROP COLUMN {col}")
+    conn.execute("PRAGMA user_version = 2")
+    conn.commit()
+    conn.close()
+    RecordWriter(db).close()
+    assert rows(db, "PRAGMA user_version") == [(SCHEMA_VERSION,)]
+    assert rows(db, "SELECT object_id, reason, lot, shift, operator FROM objects"
+                " WHERE run_id = 1 ORDER BY 1") == [
+        (1, "legacy", "", "", ""), (2, "daemon_died", "", "", "")
+    ]  # fmt: skip
+    assert rows(db, "SELECT radius_mm, area_mm2, confidence, source, bundle FROM defects") == [
+        (None, None, None, "", "")
+    ]

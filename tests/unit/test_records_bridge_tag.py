@@ -38,3 +38,12 @@ def test_the_pipeline_s_records_are_untouched() -> None:
     rows = feed("")
     assert all("oracle" not in r.flags for r in rows if isinstance(r, ObjectRecord))
     assert [r.text for r in rows if isinstance(r, RowEvent)] == ["estop"]
+
+
+def test_a_quality_context_event_keeps_its_value_as_text() -> None:
+    """The lot an operator set is not the oracle's: its event's text is the value,
+    which a restart reads back."""
+    rows: list[Record] = []
+    bridge = RecordsBridge(lambda r: rows.append(r) or True, wall=lambda: 1.0, tag="oracle")
+    bridge.set_context("lot", "L7")
+    assert [(r.kind, r.text) for r in rows if isinstance(r, RowEvent)] == [("lot_set", "L7")]

@@ -1,0 +1,684 @@
+"""``controller plant``: the plant's subscriber and its line report.
+
+It subscribes to the messages every cell (a *lane* of the line) publishes to the
+plant broker (:mod:`controller.ops.mqtt`; docs/operations.md, "MQTT"), stores them in a
+plant database and prints the line report per lane and in total: objects, defects
+per class, defects removed, objects diverted, and OEE.
+
+Idempotent. QoS 1 delivers at least once: a cell that lost its connection before the
+PUBACK, or restarted with messages on its queue, sends them again. Every row has its
+key (an object: lane, run, object id; a defect: and its defect id; a state change:
+lane, run, time and state), inserted with ``ON CONFLICT DO NOTHING``: a message that
+comes twice is stored once and counted as a duplicate. The subscriber's session is
+persistent (``clean_session`` false, a fixed client id) and each message is committed
+before paho acknowledges it, so neither a restart of the subscriber nor one of the
+broker (with its persistence on) loses a message.
+
+The database is SQLite (``--db FILE``, the default ``plant.sqlite``). Its schema is
+plain SQL that PostgreSQL takes as well (``DOUBLE PRECISION``, ``ON CONFLICT``), but
+no PostgreSQL driver is shipped: a ``postgresql://`` URL is refused with that message.
+
+OEE, per lane (the total adds the times and counts of the lanes up):
+
+* availability = time in Execute / planned time; planned time is every state but
+  Stopped and Idle (the cell was meant to produce: Held, Suspended, Aborted, Clearing
+  and the transitional states count as lost time). A state lasts until the lane's
+  next state change, the last one until the newest time the lane reported (an object
+  that left, a state change or a counters message).
+* performance = objects processed (left the cell: ``done`` or ``uninspected``) /
+  (time in Execute x the nominal rate, ``--nominal-per-min``, 60 objects/min unless
+  told). Above 1 means faster than nominal.
+* quality = good / processed; good: inspected (``done``), no defect missed, not
+  diverted.
+* OEE = availability x performance x quality.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sqlite3
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+log = logging.getLogger("controller.plant")
+
+DEFAULT_NOMINAL_PER_MIN: Final = 60.0
+NOT_PLANNED: Final = frozenset({"Stopped", "Idle"})
+"""PackML states in which the line is not meant to produce."""
+EXECUTE: Final = "Execute"
+LEAVES: Final = ("object", "state", "counters")
+
+PLANT_SCHEMA: Final = """
+CREATE TABLE IF NOT EXISTS lanes (
+    lane TEXT PRIMARY KEY,
+    last_seen_s DOUBLE PRECISION,
+    counters TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE IF NOT EXISTS objects (
+    lane TEXT NOT NULL,
+    run INTEGER NOT NULL,
+    object_id INTEGER NOT NULL,
+    recipe TEXT NOT NULL,
+    result TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    lot TEXT NOT NULL,
+    shift TEXT NOT NULL,
+    operator TEXT NOT NULL,
+    triggered_at_s DOUBLE PRECISION NOT NULL,
+    left_at_s DOUBLE PRECISION,
+    length_mm DOUBLE PRECISION,
+    flags TEXT NOT NULL,
+    diverted INTEGER NOT NULL,
+    defects_seen INTEGER NOT NULL,
+    defects_treated INTEGER NOT NULL,
+    defects_missed INTEGER NOT NULL,
+    received_at_s DOUBLE PRECISION NOT NULL,
+    PRIMARY KEY (lane, run, object_id)
+);
+CREATE TABLE IF NOT EXISTS defects (
+    lane TEXT NOT NULL,
+    run INTEGER NOT NULL,
+    object_id INTEGER NOT NULL,
+    defect_id INTEGER NOT NULL,
+    class TEXT NOT NULL,
+    treatment TEXT NOT NULL,
+    outcome TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    radius_mm DOUBLE PRECISION,
+    area_mm2 DOUBLE PRECISION,
+    confidence DOUBLE PRECISION,
+    x_mm DOUBLE PRECISION NOT NULL,
+    y_mm DOUBLE PRECISION NOT NULL,
+    z_mm DOUBLE PRECISION NOT NULL,
+    source TEXT NOT NULL,
+    bundle TEXT NOT NULL,
+    PRIMARY KEY (lane, run, object_id, defect_id)
+);
+CREATE TABLE IF NOT EXISTS states (
+    lane TEXT NOT NULL,
+    run INTEGER NOT NULL,
+    time_s DOUBLE PRECISION NOT NULL,
+    state TEXT NOT NULL,
+    packml TEXT NOT NULL,
+    previous TEXT NOT NULL,
+    reason TEXT NOT NULL,
+    PRIMARY KEY (lane, run, time_s, state)
+);
+CREATE TABLE IF NOT EXISTS receipts (
+    lane TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    stored INTEGER NOT NULL DEFAULT 0,
+    duplicates INTEGER NOT NULL DEFAULT 0,
+    PRIMARY KEY (lane, kind)
+);
+"""
+
+
+class PlantError(RuntimeError):
+    """The plant database cannot be opened (or is a kind this program cannot write)."""
+
+
+class MessageError(ValueError):
+    """A message that is not what the cells publish (stored nowhere, counted)."""
+
+
+def _lane_of(topic: str) -> tuple[str, str]:
+    parts = topic.split("/")
+    if len(parts) < 3:
+        raise MessageError(f"topic {topic!r}: not PREFIX/LANE/LEAF")
+    return parts[-2], parts[-1]
+
+
+class PlantStore:
+    """The plant database (SQLite). :meth:`take` stores one message, once."""
+
+    def __init__(self, url: str | Path) -> None:
+        text = str(url)
+        if text.startswith(("postgresql:", "postgres:")):
+            raise PlantError(
+                f"{text.split('@')[-1]}: PostgreSQL is not supported by this build (no"
+                " PostgreSQL driver is installed); the schema is plain SQL that PostgreSQL"
+                " takes (controller.ops.plant.PLANT_SCHEMA), use --db FILE for SQLite"
+            )
+        path = Path(text.removeprefix("sqlite:///"))
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            # Used by one thread at a time: paho's network thread while it
+            # receives, the caller's for the report.
+            self.conn = sqlite3.connect(
+                str(path), timeout=10.0, isolation_level=None, check_same_thread=False
+            )
+            self.conn.execute("PRAGMA journal_mode=WAL")
+            self.conn.execute("PRAGMA synchronous=FULL")
+            self.conn.executescript(PLANT_SCHEMA)
+        except (OSError, sqlite3.Error) as exc:
+            raise PlantError(f"{path}: cannot open the plant database: {exc}") from None
+        self.path = path
+        self.refused = 0
+        self.stored = 0
+        self.duplicates = 0
+
+    def close(self) -> None:
+        self.conn.close()
+
+    # -- storing ----------------------------------------------------------------------
+
+    def take(self, topic: str, payload: bytes, now_s: float | None = None) -> str:
+        """Store one message; ``stored``, ``duplicate`` or ``ignored`` (a leaf this
+        program does not store). Raises :class:`MessageError` for a malformed one."""
+        lane, leaf = _lane_of(topic)
+        if leaf not in LEAVES:
+            return "ignored"
+        try:
+            msg = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise MessageError(f"{topic}: not JSON: {exc}") from None
+        if not isinstance(msg, dict):
+            raise MessageError(f"{topic}: not a JSON object")
+        if str(msg.get("lane", lane)) != lane:
+            raise MessageError(f"{topic}: lane {msg.get('lane')!r} differs from the topic's")
+        now = time.time() if now_s is None else now_s
+        c = self.conn
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            if leaf == "object":
+                new = self._object(lane, msg, now)
+                seen = float(msg.get("left_at_s") or msg["triggered_at_s"])
+            elif leaf == "state":
+                new = self._state(lane, msg)
+                seen = float(msg["time_s"])
+            else:
+                c.execute(
+                    "INSERT INTO lanes (lane, last_seen_s, counters) VALUES (?, ?, ?)"
+                    " ON CONFLICT (lane) DO UPDATE SET counters = excluded.counters",
+                    (lane, float(msg.get("time_s") or 0.0), json.dumps(msg)),
+                )
+                new = True
+                seen = float(msg.get("time_s") or 0.0)
+            c.execute(
+                "INSERT INTO lanes (lane, last_seen_s) VALUES (?, ?) ON CONFLICT (lane) DO"
+                " UPDATE SET last_seen_s = max(coalesce(lanes.last_seen_s, 0),"
+                " excluded.last_seen_s)",
+                (lane, seen),
+            )
+            c.execute(
+                "INSERT INTO receipts (lane, kind, stored, duplicates) VALUES (?, ?, ?, ?)"
+                " ON CONFLICT (lane, kind) DO UPDATE SET stored = receipts.stored +"
+                " excluded.stored, duplicates = receipts.duplicates + excluded.duplicates",
+                (lane, leaf, 1 if new else 0, 0 if new else 1),
+            )
+            c.execute("COMMIT")
+        except (KeyError, TypeError, ValueError) as exc:
+            c.execute("ROLLBACK")
+            raise MessageError(f"{topic}: missing or wrong field: {exc}") from None
+        except sqlite3.Error:
+            if c.in_transaction:
+                c.execute("ROLLBACK")
+            raise
+        if new:
+            self.stored += 1
+        else:
+            self.duplicates += 1
+        return "stored" if new else "duplicate"
+
+    def _object(self, lane: str, m: Mapping[str, Any], now: float) -> bool:
+        run, oid = int(m["run"]), int(m["object_id"])
+        cur = self.conn.execute(
+            "INSERT INTO objects (lane, run, object_id, recipe, result, reason, lot, shift,"
+            " operator, triggered_at_s, left_at_s, length_mm, flags, diverted, defects_seen,"
+            " defects_treated, defects_missed, received_at_s)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+            " ON CONFLICT (lane, run, object_id) DO NOTHING",
+            (
+                lane,
+                run,
+                oid,
+                str(m["recipe"]),
+                str(m["result"]),
+                str(m.get("reason") or ""),
+                str(m.get("lot") or ""),
+                str(m.get("shift") or ""),
+                str(m.get("operator") or ""),
+                float(m["triggered_at_s"]),
+                _opt(m.get("left_at_s")),
+                _opt(m.get("length_mm")),
+                ",".join(str(f) for f in m.get("flags") or ()),
+                1 if m.get("diverted") else 0,
+                int(m.get("defects_seen") or 0),
+                int(m.get("defects_treated") or 0),
+                int(m.get("defects_missed") or 0),
+                now,
+            ),
+        )
+        if cur.rowcount != 1:
+            return False
+        for d in m.get("defects") or ():
+            self.conn.execute(
+                "INSERT INTO defects (lane, run, object_id, defect_id, class, treatment,"
+                " outcome, reason, radius_mm, area_mm2, confidence, x_mm, y_mm, z_mm, source,"
+                " bundle) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                " ON CONFLICT (lane, run, object_id, defect_id) DO NOTHING",
+                (
+                    lane,
+                    run,
+                    oid,
+                    int(d["defect_id"]),
+                    str(d["class"]),
+                    str(d["treatment"]),
+                    str(d["outcome"]),
+                    str(d.get("reason") or ""),
+                    _opt(d.get("radius_mm")),
+                    _opt(d.get("area_mm2")),
+                    _opt(d.get("confidence")),
+                    float(d["x_mm"]),
+                    float(d["y_mm"]),
+                    float(d["z_mm"]),
+                    str(d.get("source") or ""),
+                    str(d.get("bundle") or ""),
+                ),
+            )
+        return True
+
+    def _state(self, lane: str, m: Mapping[str, Any]) -> bool:
+        cur = self.conn.execute(
+            "INSERT INTO states (lane, run, time_s, state, packml, previous, reason)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (lane, run, time_s, state) DO NOTHING",
+            (
+                lane,
+                int(m["run"]),
+                float(m["time_s"]),
+                str(m["state"]),
+                str(m.get("packml") or m["state"]),
+                str(m.get("previous") or ""),
+                str(m.get("reason") or ""),
+            ),
+        )
+        return cur.rowcount == 1
+
+    # -- the report --------------------------------------------------------------------
+
+    def report(self, nominal_per_min: Mapping[str, float] | None = None) -> dict[str, Any]:
+        """The line report: ``{"lanes": {LANE: figures}, "total": figures}`` (see the
+        module doc for the OEE). ``nominal_per_min`` maps a lane (or ``"*"``, every
+        lane) to its nominal objects per minute."""
+        nominal = dict(nominal_per_min or {})
+        default = nominal.get("*", DEFAULT_NOMINAL_PER_MIN)
+        c = self.conn
+        lanes = [str(r[0]) for r in c.execute("SELECT lane FROM lanes ORDER BY lane")]
+        out: dict[str, Any] = {}
+        for lane in lanes:
+            out[lane] = self._lane_figures(lane, nominal.get(lane, default))
+        return {"lanes": out, "total": _total(list(out.values()))}
+
+    def _lane_figures(self, lane: str, nominal_per_min: float) -> dict[str, Any]:
+        c = self.conn
+        by_result = {
+            str(r): int(n)
+            for r, n in c.execute(
+                "SELECT result, count(*) FROM objects WHERE lane = ? GROUP BY 1", (lane,)
+            )
+        }
+        (good,) = c.execute(
+            "SELECT count(*) FROM objects WHERE lane = ? AND result = 'done'"
+            " AND defects_missed = 0 AND diverted = 0",
+            (lane,),
+        ).fetchone()
+        (diverted,) = c.execute(
+            "SELECT count(*) FROM objects WHERE lane = ? AND diverted = 1", (lane,)
+        ).fetchone()
+        classes: dict[str, dict[str, int]] = {}
+        for cls, outcome, n in c.execute(
+            "SELECT class, outcome, count(*) FROM defects WHERE lane = ? GROUP BY 1, 2", (lane,)
+        ):
+            row = classes.setdefault(
+                str(cls), {"defects": 0, "treated": 0, "missed": 0, "ignored": 0}
+            )
+            row["defects"] += int(n)
+            row[str(outcome)] = row.get(str(outcome), 0) + int(n)
+        removed = sum(v.get("treated", 0) for v in classes.values())
+        (last_seen,) = c.execute("SELECT last_seen_s FROM lanes WHERE lane = ?", (lane,)).fetchone()
+        states = c.execute(
+            "SELECT time_s, packml FROM states WHERE lane = ? ORDER BY time_s, run", (lane,)
+        ).fetchall()
+        execute_s, planned_s = state_times(
+            [(float(t), str(p)) for t, p in states], float(last_seen or 0.0)
+        )
+        processed = by_result.get("done", 0) + by_result.get("uninspected", 0)
+        (dups,) = c.execute(
+            "SELECT coalesce(sum(duplicates), 0) FROM receipts WHERE lane = ?", (lane,)
+        ).fetchone()
+        return {
+            "objects": sum(by_result.values()),
+            "by_result": by_result,
+            "processed": processed,
+            "good": int(good),
+            "defects": sum(v["defects"] for v in classes.values()),
+            "defect_classes": classes,
+            "removed": removed,
+            "diverted": int(diverted),
+            "execute_s": round(execute_s, 6),
+            "planned_s": round(planned_s, 6),
+            "nominal_per_min": nominal_per_min,
+            "duplicates": int(dups),
+            **oee(execute_s, planned_s, processed, int(good), nominal_per_min),
+        }
+
+
+def _opt(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+def state_times(states: Sequence[tuple[float, str]], end_s: float) -> tuple[float, float]:
+    """(seconds in Execute, planned seconds) from state changes ``(time, PackML state)``
+    in time order; the last state lasts until ``end_s``."""
+    execute = planned = 0.0
+    for i, (t, packml) in enumerate(states):
+        t_next = states[i + 1][0] if i + 1 < len(states) else max(end_s, t)
+        d = max(0.0, t_next - t)
+        if packml not in NOT_PLANNED:
+            planned += d
+        if packml == EXECUTE:
+            execute += d
+    return execute, planned
+
+
+def oee(
+    execute_s: float, planned_s: float, processed: int, good: int, nominal_per_min: float
+) -> dict[str, float | None]:
+    """Availability, performance, quality and their product (``None`` where the
+    denominator is zero)."""
+    availability = execute_s / planned_s if planned_s > 0 else None
+    expected = execute_s * nominal_per_min / 60.0
+    performance = processed / expected if expected > 0 else None
+    quality = good / processed if processed > 0 else None
+    parts = (availability, performance, quality)
+    product = None
+    if all(p is not None for p in parts):
+        product = float(availability or 0.0) * float(performance or 0.0) * float(quality or 0.0)
+    return {
+        "availability": _r(availability),
+        "performance": _r(performance),
+        "quality": _r(quality),
+        "oee": _r(product),
+    }
+
+
+def _r(v: float | None) -> float | None:
+    return None if v is None else round(v, 4)
+
+
+def _total(lanes: list[dict[str, Any]]) -> dict[str, Any]:
+    classes: dict[str, dict[str, int]] = {}
+    by_result: dict[str, int] = {}
+    for f in lanes:
+        for cls, row in f["defect_classes"].items():
+            tot = classes.setdefault(cls, {})
+            for k, v in row.items():
+                tot[k] = tot.get(k, 0) + v
+        for k, v in f["by_result"].items():
+            by_result[k] = by_result.get(k, 0) + v
+    s = {
+        k: sum(f[k] for f in lanes)
+        for k in ("objects", "processed", "good", "defects", "removed", "diverted", "duplicates")
+    }
+    execute_s = sum(f["execute_s"] for f in lanes)
+    planned_s = sum(f["planned_s"] for f in lanes)
+    expected = sum(f["execute_s"] * f["nominal_per_min"] / 60.0 for f in lanes)
+    figures = oee(execute_s, planned_s, s["processed"], s["good"], 60.0)
+    figures["performance"] = _r(s["processed"] / expected) if expected > 0 else None
+    parts = (figures["availability"], figures["performance"], figures["quality"])
+    figures["oee"] = (
+        _r(float(parts[0] or 0) * float(parts[1] or 0) * float(parts[2] or 0))
+        if all(p is not None for p in parts)
+        else None
+    )
+    return {
+        **s,
+        "by_result": by_result,
+        "defect_classes": classes,
+        "execute_s": round(execute_s, 3),
+        "planned_s": round(planned_s, 3),
+        **figures,
+    }
+
+
+def format_report(report: Mapping[str, Any]) -> str:
+    """The line report as a text table: one column per lane and the total."""
+    lanes = dict(report["lanes"])
+    cols = [*lanes, "total"]
+    figures = [*lanes.values(), report["total"]]
+    classes = sorted({c for f in figures for c in f["defect_classes"]})
+
+    def pct(v: Any) -> str:
+        return "-" if v is None else f"{100.0 * float(v):.1f} %"
+
+    rows: list[tuple[str, list[str]]] = [
+        ("objects", [str(f["objects"]) for f in figures]),
+        ("processed", [str(f["processed"]) for f in figures]),
+        ("good", [str(f["good"]) for f in figures]),
+        ("defects", [str(f["defects"]) for f in figures]),
+    ]
+    for cls in classes:
+        rows.append(
+            (f"  {cls}", [str(f["defect_classes"].get(cls, {}).get("defects", 0)) for f in figures])
+        )
+    rows += [
+        ("removed (defects treated)", [str(f["removed"]) for f in figures]),
+        ("diverted (objects)", [str(f["diverted"]) for f in figures]),
+        ("time in Execute", [f"{f['execute_s']:.1f} s" for f in figures]),
+        ("planned time", [f"{f['planned_s']:.1f} s" for f in figures]),
+        ("availability", [pct(f["availability"]) for f in figures]),
+        ("performance", [pct(f["performance"]) for f in figures]),
+        ("quality", [pct(f["quality"]) for f in figures]),
+        ("OEE", [pct(f["oee"]) for f in figures]),
+        ("duplicates received", [str(f["duplicates"]) for f in figures]),
+    ]
+    width0 = max(len(r[0]) for r in rows)
+    widths = [max(len(c), *(len(r[1][i]) for r in rows)) for i, c in enumerate(cols)]
+    head = " " * width0 + "  " + "  ".join(c.rjust(w) for c, w in zip(cols, widths, strict=True))
+    lines = [head]
+    for name, vals in rows:
+        cells = "  ".join(v.rjust(w) for v, w in zip(vals, widths, strict=True))
+        lines.append(f"{name:<{width0}}  {cells}")
+    return "\n".join(lines)
+
+
+# -- the subscriber ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BrokerSettings:
+    host: str
+    port: int
+    prefix: str = "cells"
+    client_id: str = "plant-subscriber"
+    username: str = ""
+    password: str = ""
+    tls: bool = False
+    ca_file: str = ""
+
+
+class Subscriber:
+    """Subscribes to ``PREFIX/+/object|state|counters`` (QoS 1, persistent session) and
+    stores every message in ``store`` before it is acknowledged."""
+
+    def __init__(self, settings: BrokerSettings, store: PlantStore) -> None:
+        import paho.mqtt.client as mqtt
+
+        self.settings = settings
+        self.store = store
+        self.last_message = time.monotonic()
+        self.connected = threading.Event()
+        self.stopping = False
+        client = mqtt.Client(
+            mqtt.CallbackAPIVersion.VERSION2,
+            client_id=settings.client_id,
+            clean_session=False,
+            protocol=mqtt.MQTTv311,
+        )
+        if settings.username:
+            client.username_pw_set(settings.username, settings.password or None)
+        if settings.tls:
+            client.tls_set(ca_certs=settings.ca_file or None)
+        client.reconnect_delay_set(min_delay=1, max_delay=5)
+        client.on_connect = self._on_connect
+        client.on_message = self._on_message
+        client.on_disconnect = self._on_disconnect
+        self.client = client
+
+    def _on_connect(self, client: Any, userdata: Any, flags: Any, reason: Any, props: Any) -> None:
+        if getattr(reason, "is_failure", False):
+            log.warning("plant: broker refused the connection: %s", reason)
+            return
+        client.subscribe([(f"{self.settings.prefix}/+/{leaf}", 1) for leaf in LEAVES])
+        self.connected.set()
+        log.info("plant: connected to %s:%d", self.settings.host, self.settings.port)
+
+    def _on_disconnect(
+        self, client: Any, userdata: Any, flags: Any, reason: Any, props: Any
+    ) -> None:
+        self.connected.clear()
+        if not self.stopping:
+            log.warning("plant: disconnected (%s); reconnecting", reason)
+
+    def _on_message(self, client: Any, userdata: Any, message: Any) -> None:
+        self.last_message = time.monotonic()
+        try:
+            self.store.take(message.topic, bytes(message.payload))
+        except MessageError as exc:
+            self.store.refused += 1
+            log.warning("plant: message refused: %s", exc)
+
+    def run(
+        self,
+        stop: threading.Event,
+        duration_s: float | None = None,
+        idle_s: float | None = None,
+    ) -> None:
+        """Receive until ``stop`` is set, ``duration_s`` passed, or no message came for
+        ``idle_s`` (after the first connection)."""
+        self.client.connect_async(self.settings.host, self.settings.port, keepalive=30)
+        self.client.loop_start()
+        t0 = time.monotonic()
+        self.last_message = t0
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if duration_s is not None and now - t0 >= duration_s:
+                    break
+                if idle_s is not None and now - self.last_message >= idle_s:
+                    break
+                stop.wait(0.05)
+        finally:
+            self.stopping = True
+            self.client.disconnect()
+            self.client.loop_stop()
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit():
+        return text, 1883
+    return host.strip("[]"), int(port)
+
+
+def _nominal(values: Sequence[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for v in values:
+        lane, sep, rate = v.rpartition("=")
+        try:
+            r = float(rate)
+        except ValueError:
+            raise SystemExit(f"controller plant: --nominal-per-min {v!r}: not a number") from None
+        if not r > 0:
+            raise SystemExit(f"controller plant: --nominal-per-min {v!r}: must be > 0")
+        out[lane if sep else "*"] = r
+    return out
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--broker", default="127.0.0.1:1883", help="the plant broker HOST[:PORT] (1883)"
+    )
+    parser.add_argument("--prefix", default="cells", help="the cells' mqtt.topic_prefix")
+    parser.add_argument("--db", default="plant.sqlite", help="the plant database (SQLite file)")
+    parser.add_argument(
+        "--client-id",
+        default="plant-subscriber",
+        help="the subscriber's client id (its session on the broker is kept)",
+    )
+    parser.add_argument("--credentials", help="a file of one line USER:PASSWORD")
+    parser.add_argument("--tls", action="store_true", help="TLS to the broker")
+    parser.add_argument("--ca-file", default="", help="TLS: the CA certificates")
+    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument(
+        "--until-idle", type=float, help="stop when no message came for this many seconds"
+    )
+    parser.add_argument(
+        "--nominal-per-min",
+        action="append",
+        default=[],
+        metavar="[LANE=]N",
+        help=f"nominal objects per minute, of every lane or of LANE (default"
+        f" {DEFAULT_NOMINAL_PER_MIN:g})",
+    )
+    parser.add_argument(
+        "--report-only", action="store_true", help="print the report of --db, subscribe to nothing"
+    )
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    nominal = _nominal(args.nominal_per_min)
+    try:
+        store = PlantStore(args.db)
+    except PlantError as exc:
+        print(f"controller plant: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if not args.report_only:
+            user, password = "", ""
+            if args.credentials:
+                from controller.ops.mqtt import MqttConfigError, read_credentials
+
+                try:
+                    user, password = read_credentials(args.credentials, "--credentials")
+                except MqttConfigError as exc:
+                    print(f"controller plant: {exc}", file=sys.stderr)
+                    return 2
+            host, port = _host_port(args.broker)
+            settings = BrokerSettings(
+                host, port, args.prefix, args.client_id, user, password, args.tls, args.ca_file
+            )
+            stop = threading.Event()
+
+            def on_signal(signum: int, frame: object) -> None:
+                stop.set()
+
+            signal.signal(signal.SIGTERM, on_signal)
+            signal.signal(signal.SIGINT, on_signal)
+            sub = Subscriber(settings, store)
+            sub.run(stop, args.duration, args.until_idle)
+            log.info(
+                "plant: %d message(s) stored, %d duplicate(s), %d refused",
+                store.stored,
+                store.duplicates,
+                store.refused,
+            )
+        report = store.report(nominal)
+    finally:
+        store.close()
+    if args.json:
+        print(json.dumps(report, indent=2, sort_keys=True))
+    else:
+        print(format_report(report))
+    return 0
