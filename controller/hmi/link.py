@@ -100,6 +100,8 @@ class StatusPoller:
         self._cond = threading.Condition()
         self._seq = 0
         self._latest: bytes = b'{"ok":false,"error":"no status yet"}'
+        self.latest_reply: dict[str, Any] = {}
+        """The latest status as a mapping (replaced, never changed)."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="hmi-poller", daemon=True)
 
@@ -135,6 +137,7 @@ class StatusPoller:
             with self._cond:
                 self._seq += 1
                 self._latest = data
+                self.latest_reply = reply
                 self._cond.notify_all()
             next_t += self.period_s
             now = time.monotonic()

@@ -10,9 +10,12 @@ does. The scan process never sees it.
 ``GET /api/layout``         the machine as the page draws it, the recipes, who is logged in
 ``GET /api/status``         the latest status (as ``cellctl status --json``)
 ``GET /api/events``         Server-Sent Events: every new status (20 Hz)
+``GET /api/last-inspection``  the last inspected object's LED images (JPEG, base64)
+                            with its detections drawn, as the daemon draws them
 ``POST /api/login``         ``{"user", "password"}`` -> a login cookie
 ``POST /api/logout``
-``POST /api/command``       ``{"cmd": "start" | ... , "mode"?, "name"?}``; needs a login
+``POST /api/command``       ``{"cmd": "start" | ... , "mode"?, "name"?, "alarm"?}``;
+                            needs a login (``ack`` with ``alarm``: a number, code or ``all``)
 ==========================  ============================================================
 
 Reads need no login; every write does (401 without a login, 403 from another
@@ -44,6 +47,7 @@ from controller.configuration.cell import CellConfig, load_cell
 from controller.configuration.schema import ConfigError
 from controller.hmi.link import RECIPE_TIMEOUT_S, ControlLink, StatusPoller
 from controller.hmi.users import Credential, UsersFileError, check_login, load_users
+from controller.hmi.view import CLASS_COLOURS
 
 log = logging.getLogger("controller.hmi")
 
@@ -58,7 +62,18 @@ MAX_BODY = 4096
 MAX_STREAMS = 32
 """Live pages served at once; more get 503 (each is one thread of this process)."""
 COOKIE = "hmi_login"
-COMMANDS = ("start", "stop", "hold", "unhold", "reset", "clear", "abort", "mode", "recipe_load")
+COMMANDS = (
+    "start",
+    "stop",
+    "hold",
+    "unhold",
+    "reset",
+    "clear",
+    "abort",
+    "mode",
+    "recipe_load",
+    "ack",
+)
 LOGIN_FAIL_DELAY_S = 0.5
 LOGIN_FAILS = 5
 LOGIN_LOCK_S = 60.0
@@ -88,6 +103,9 @@ class Hmi:
         self._fails: dict[str, list[float]] = {}
         self._lock = threading.Lock()
         self.streams = 0
+        self._images: tuple[int, bytes] | None = None
+        """The last ``last_inspection`` reply the daemon gave: (object id, JSON)."""
+        self._images_lock = threading.Lock()
 
     def locked_out(self, address: str) -> bool:
         now = time.monotonic()
@@ -126,6 +144,21 @@ class Hmi:
                 return None
             return s.user
 
+    def last_inspection(self) -> bytes:
+        """The daemon's ``last_inspection`` reply; asked again only when the status
+        names another object (every page shares one copy)."""
+        view = self.poller.latest_reply.get("view") or {}
+        want = (view.get("last_inspection") or {}).get("object_id")
+        with self._images_lock:
+            if self._images is not None and want is not None and self._images[0] == want:
+                return self._images[1]
+            reply = self.link.call({"cmd": "last_inspection"}, timeout_s=10.0)
+            data = json.dumps(reply, separators=(",", ":")).encode()
+            oid = reply.get("object_id")
+            if reply.get("ok") and isinstance(oid, int):
+                self._images = (oid, data)
+            return data
+
     def layout(self) -> dict[str, Any]:
         c = self.cell
         lay = c.layout
@@ -144,9 +177,33 @@ class Hmi:
                 for name, a in c.axes.items()
             },
             "tool_radius_mm": c.tool.radius_mm,
+            "stations": stations_layout(c),
+            "class_colours": dict(CLASS_COLOURS),
             "recipes": recipes,
             "logins": bool(self.users),
         }
+
+
+def stations_layout(cell: CellConfig) -> list[dict[str, Any]]:
+    """Each tool station as the page draws it: its working window (machine X) and its
+    tool's reach (X and Y, machine frame, mm), upstream first. The status's
+    ``stations`` has the tools' positions in the same order."""
+    out: list[dict[str, Any]] = []
+    for st in cell.tool_stations:
+        reach = {}
+        for key, name in zip(("x", "y", "z"), st.axes.names(), strict=True):
+            a = cell.axes[name]
+            reach[key] = [a.min_mm + a.offset_mm, a.max_mm + a.offset_mm]
+        out.append(
+            {
+                "name": st.name,
+                "window_start_x_mm": st.window_start_x_mm,
+                "window_end_x_mm": st.window_end_x_mm,
+                "reach_mm": reach,
+                "tool_radius_mm": cell.tool.radius_mm,
+            }
+        )
+    return out
 
 
 def _cookie(header: str | None) -> str | None:
@@ -234,6 +291,8 @@ class Handler(http.server.BaseHTTPRequestHandler):
             self._send(HTTPStatus.OK, data)
         elif path == "/api/events":
             self._stream()
+        elif path == "/api/last-inspection":
+            self._send(HTTPStatus.OK, self.hmi.last_inspection())
         else:
             self._json(HTTPStatus.NOT_FOUND, {"ok": False, "error": "not found"})
 
@@ -376,6 +435,8 @@ class Handler(http.server.BaseHTTPRequestHandler):
         elif cmd == "recipe_load":
             payload["name"] = data.get("name")
             timeout_s = RECIPE_TIMEOUT_S
+        elif cmd == "ack":
+            payload["alarm"] = str(data.get("alarm", ""))
         reply = self.hmi.link.call(payload, timeout_s=timeout_s)
         if isinstance(reply.get("errors"), list):
             reply["fields"] = recipe_errors([str(e) for e in reply["errors"]])

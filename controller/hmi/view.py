@@ -29,6 +29,23 @@ MAX_OBJECTS = 64
 KEEP_AFTER_LEFT_MM = 400.0
 """An object that left the window stays on the view this far of belt travel."""
 OUTCOMES = ("treated", "missed", "ignored")
+CLASS_COLOURS: dict[str, str] = {
+    "dark_spot": "#7c3aed",
+    "greening": "#16a34a",
+    "dent": "#2563eb",
+    "bump": "#ea580c",
+}
+"""The colour of each defect class of the shipped recipes, on the page and in the
+drawn camera images alike; other classes take one of :data:`PALETTE` by name."""
+PALETTE = ("#db2777", "#0891b2", "#ca8a04", "#4b5563", "#65a30d", "#9333ea")
+
+
+def class_colour(name: str) -> str:
+    """``#rrggbb`` of a defect class (the same on every call and in every process)."""
+    known = CLASS_COLOURS.get(name)
+    if known is not None:
+        return known
+    return PALETTE[sum(name.encode()) % len(PALETTE)]
 
 
 @dataclass
@@ -65,6 +82,13 @@ class CellView:
         self._timeline: deque[tuple[float, str, str]] = deque(maxlen=MAX_TIMELINE)
         self.classes: dict[str, dict[str, int]] = {}
         self.diverted = 0
+        self.left = 0
+        """Objects that left the working window."""
+        self.shipped_untreated = 0
+        """Objects that left undiverted with a defect the vision found and the tool
+        did not treat (missed): shipped with a known untreated defect."""
+        self.shipped_uninspected = 0
+        """Objects that left undiverted without an inspection (their defects unknown)."""
         self._active: tuple[int, int] | None = None
 
     # -- in ----------------------------------------------------------------------------
@@ -121,11 +145,24 @@ class CellView:
             obj.flags.add("diverted")
             self.diverted += 1
         elif kind == "left_window":
+            self._shipped(obj, d)
             obj.status = "left" if obj.status != "uninspected" else obj.status
             obj.left_at_s_mm = ev.s_mm
             length = float(d.get("length_mm", -1.0))
             if length > 0:
                 obj.length_mm = length
+
+    def _shipped(self, obj: _Object, d: Mapping[str, Any]) -> None:
+        """Count an object leaving the window by what is known of it (its event's
+        flags and outcome counts, as the records take them)."""
+        self.left += 1
+        flags = set(str(d.get("flags", "")).split(",")) | obj.flags
+        if "diverted" in flags:
+            return
+        if str(d.get("status", "")) != "ok":
+            self.shipped_uninspected += 1
+        elif int(d.get("missed", 0) or 0) > 0:
+            self.shipped_untreated += 1
 
     def inspection(self, insp: ObjectInspection) -> None:
         """The goals of an inspection as the object's pending defects."""
@@ -195,6 +232,9 @@ class CellView:
             "objects": objects,
             "classes": {k: dict(v) for k, v in sorted(self.classes.items())},
             "diverted": self.diverted,
+            "left": self.left,
+            "shipped_untreated": self.shipped_untreated,
+            "shipped_uninspected": self.shipped_uninspected,
             "timeline": [
                 {"t_s": round(t, 3), "state": s, "reason": r} for t, s, r in self._timeline
             ],

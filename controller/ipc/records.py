@@ -46,7 +46,7 @@ from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Tre
 from controller.ipc.arena import SurfaceRef
 from controller.ipc.errors import RecordError
 
-SCHEMA_VERSION: Final = 3
+SCHEMA_VERSION: Final = 5
 """The record schema of this module; rings and blocks carry it (bump on any layout change)."""
 
 TAG_STATUS: Final = 1
@@ -156,6 +156,20 @@ RECIPE_NAME_BYTES: Final = 32
 FAULT_TEXT_BYTES: Final = 96
 STATUS_HEALTHY: Final = 0x02
 STATUS_BUNDLES: Final = 0x04
+MAX_STATIONS: Final = 4
+"""Tool stations the status carries (a cell with more is refused by its check)."""
+STATION_TREATING: Final = 0x01
+
+
+@dataclass(frozen=True)
+class StationStatus:
+    """One tool station in the status: its tool's actual position in the machine
+    frame M (mm) and whether it is treating (jet or spindle on)."""
+
+    x_mm: float = 0.0
+    y_mm: float = 0.0
+    z_mm: float = 0.0
+    treating: bool = False
 
 
 @dataclass(frozen=True)
@@ -168,6 +182,8 @@ class StatusRecord:
         cycle: scans run; t_s: scan time (s); published_ns: the scan clock at
             publication (``time.monotonic_ns()``).
         belt_mm_s, belt_s_mm: belt velocity (mm/s) and travel (mm).
+        belt_set_mm_s: production's belt speed setpoint (mm/s): the recipe's or the
+            last ``SPEED`` command's.
         period_us, lost_cycles, overruns: the scan task's period and slips.
         exec_*_us, lateness_*_us: the scan task's execution time and lateness (us).
         healthy: the scheduler's health; bundles: capture bundles are saved.
@@ -178,6 +194,8 @@ class StatusRecord:
         last_request_id: the last command the scan took.
         fault_code, fault_text: the active fault (0 / "" for none; text <= 96 bytes).
         counters: by name, see :data:`STATUS_COUNTERS` (others are not carried).
+        stations: the tool stations, station 0 first (at most :data:`MAX_STATIONS`;
+            packing more raises ``ValueError``).
         text_truncated: set by the decoder when a text was cut.
     """
 
@@ -189,6 +207,7 @@ class StatusRecord:
     published_ns: int = 0
     belt_mm_s: float = 0.0
     belt_s_mm: float = 0.0
+    belt_set_mm_s: float = 0.0
     period_us: int = 0
     lost_cycles: int = 0
     overruns: int = 0
@@ -210,24 +229,29 @@ class StatusRecord:
     fault_code: int = 0
     fault_text: str = ""
     counters: Mapping[str, int] = field(default_factory=dict)
+    stations: tuple[StationStatus, ...] = ()
     text_truncated: bool = False
 
 
+_NO_STATION: Final = (0.0, 0.0, 0.0, 0)
+
+
 class StatusCodec:
-    """:class:`StatusRecord` <-> 436 bytes."""
+    """:class:`StatusRecord` <-> 545 bytes."""
 
     tag = TAG_STATUS
     _st = struct.Struct(
         "<BBBB"  # tag, flags, state, mode
         f"{SUBSTATE_BYTES}s"
         "qdq"  # cycle, t_s, published_ns
-        "dd"  # belt
+        "ddd"  # belt: velocity, travel, setpoint
         "Iqq"  # period_us, lost_cycles, overruns
         "ddddd"  # exec mean/max, lateness mean/p99/max
         "HHqi"  # objects_in_cell, pending_defects, active_object, active_defect
         f"{RECIPE_NAME_BYTES}s{RECIPE_NAME_BYTES}sII"  # recipe, pending, generation, last id
         f"I{FAULT_TEXT_BYTES}s"  # fault code, text
         f"{MAX_COUNTERS}q"
+        "B" + "dddB" * MAX_STATIONS  # stations in use  # per station: tool x, y, z (M, mm), flags
     )
     size = _st.size
 
@@ -242,6 +266,15 @@ class StatusCodec:
             | (STATUS_BUNDLES if r.bundles else 0)
         )
         c = r.counters
+        if len(r.stations) > MAX_STATIONS:
+            raise ValueError(
+                f"status record: {len(r.stations)} stations, at most {MAX_STATIONS} fit"
+            )
+        stations: list[float | int] = []
+        for s in r.stations:
+            stations += (s.x_mm, s.y_mm, s.z_mm, STATION_TREATING if s.treating else 0)
+        for _ in range(MAX_STATIONS - len(r.stations)):
+            stations += _NO_STATION
         self._st.pack_into(
             buf,
             offset,
@@ -255,6 +288,7 @@ class StatusCodec:
             r.published_ns,
             r.belt_mm_s,
             r.belt_s_mm,
+            r.belt_set_mm_s,
             r.period_us,
             r.lost_cycles,
             r.overruns,
@@ -275,6 +309,8 @@ class StatusCodec:
             fault,
             *[c.get(n, 0) for n in STATUS_COUNTERS],
             *_ZERO_COUNTERS,
+            len(r.stations),
+            *stations,
         )
         return self.size
 
@@ -282,7 +318,15 @@ class StatusCodec:
         _check(buf, TAG_STATUS, self._st, "status record")
         v = self._st.unpack_from(buf, 0)
         flags = v[1]
-        counters = dict(zip(STATUS_COUNTERS, v[28 : 28 + len(STATUS_COUNTERS)], strict=True))
+        counters = dict(zip(STATUS_COUNTERS, v[29 : 29 + len(STATUS_COUNTERS)], strict=True))
+        k = 29 + MAX_COUNTERS
+        n_stations = v[k]
+        if n_stations > MAX_STATIONS:
+            raise RecordError(f"status record: {n_stations} stations, at most {MAX_STATIONS}")
+        stations = tuple(
+            StationStatus(v[j], v[j + 1], v[j + 2], bool(v[j + 3] & STATION_TREATING))
+            for j in range(k + 1, k + 1 + 4 * n_stations, 4)
+        )
         return StatusRecord(
             state=v[2],
             mode=v[3],
@@ -292,27 +336,29 @@ class StatusCodec:
             published_ns=v[7],
             belt_mm_s=v[8],
             belt_s_mm=v[9],
-            period_us=v[10],
-            lost_cycles=v[11],
-            overruns=v[12],
-            exec_mean_us=v[13],
-            exec_max_us=v[14],
-            lateness_mean_us=v[15],
-            lateness_p99_us=v[16],
-            lateness_max_us=v[17],
+            belt_set_mm_s=v[10],
+            period_us=v[11],
+            lost_cycles=v[12],
+            overruns=v[13],
+            exec_mean_us=v[14],
+            exec_max_us=v[15],
+            lateness_mean_us=v[16],
+            lateness_p99_us=v[17],
+            lateness_max_us=v[18],
             healthy=bool(flags & STATUS_HEALTHY),
             bundles=bool(flags & STATUS_BUNDLES),
-            objects_in_cell=v[18],
-            pending_defects=v[19],
-            active_object=v[20],
-            active_defect=v[21],
-            recipe=_text(v[22]),
-            pending_recipe=_text(v[23]),
-            recipe_generation=v[24],
-            last_request_id=v[25],
-            fault_code=v[26],
-            fault_text=_text(v[27]),
+            objects_in_cell=v[19],
+            pending_defects=v[20],
+            active_object=v[21],
+            active_defect=v[22],
+            recipe=_text(v[23]),
+            pending_recipe=_text(v[24]),
+            recipe_generation=v[25],
+            last_request_id=v[26],
+            fault_code=v[27],
+            fault_text=_text(v[28]),
             counters=counters,
+            stations=stations,
             text_truncated=bool(flags & FLAG_TRUNCATED),
         )
 
@@ -346,6 +392,9 @@ class CommandCode(enum.IntEnum):
     JOG = 35
     """Maintenance: ``arg`` the axis (0 x, 1 y, 2 z), ``value`` its target (axis mm)."""
     HOME = 36
+    SPEED = 37
+    """``value``: production's belt speed setpoint (mm/s); refused outside the
+    recipe's and the cell's range."""
     SHUTDOWN = 40
     """The daemon ends: stop the cell, leave the drives and nodes in a defined state,
     end the scan process."""
@@ -362,7 +411,7 @@ class CommandRecord:
         arg: the mode for SET_MODE, 1/0 for BUNDLES, else 0.
         recipe: recipe name for RECIPE (<= 32 bytes, never cut).
         recipe_generation: the recipe record's generation for RECIPE.
-        value: a number the command takes (JOG: the target, axis mm).
+        value: a number the command takes (JOG: the target, axis mm; SPEED: mm/s).
     """
 
     code: int

@@ -6,7 +6,9 @@ from the page reach the cell and the page shows the new state; live values chang
 as objects pass (at 10 Hz or more); a bad recipe shows its errors next to the
 field; Hold and Stop. Every step leaves a screenshot in ``<tmp_path>/screens``
 (``pytest --basetemp DIR`` keeps them where you want them). The records hold every
-command the page gave, with the user's name.
+command the page gave, with the user's name. With the vision pipeline on sim_hw's
+cameras: the tool's position on the belt view, the last object's images with its
+detections, alarms acknowledged from the page after a login.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Any
 import pytest
 
 from controller.hmi.users import set_password
-from tests.hil import test_hil_daemon
+from tests.hil import test_hil_daemon, test_hil_vision
 from tests.hil.conftest import PYTHON, ROOT, HilNamespace
 from tests.hil.test_hil_daemon import Daemon, relaxed_cell
 
@@ -41,8 +43,8 @@ def _browser_missing() -> str | None:
     return None
 
 
-def _cell_with_hmi(tmp: Path) -> Path:
-    cell = relaxed_cell(tmp)
+def _cell_with_hmi(tmp: Path, source: str = "config/cell-one-gantry.yaml") -> Path:
+    cell = relaxed_cell(tmp, source)
     users = tmp / "hmi-users"
     if not users.exists():
         set_password(users, USER, PASSWORD)
@@ -197,3 +199,81 @@ def test_five_open_pages_cost_the_scan_no_cycles(
     assert all(p["received_hz"] >= 10.0 for p in result["pages"]), result
     # One run on a shared machine: a few lost scans either way are noise of the host.
     assert lost_b <= lost_a + 3, ab
+
+
+@pytest.mark.timeout(900)  # sim_hw renders the objects first; then a browser walk
+def test_tools_alarms_and_the_last_object_at_the_web_hmi(
+    hil: HilNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the vision pipeline on sim_hw's cameras: the tool moves on the belt view
+    while it treats; the last object's LED images come with its detections drawn; an
+    alarm of the plant is refused an acknowledgement without a login and acknowledged
+    after it, "Acknowledge all" too; the records name the user."""
+    missing = _browser_missing()
+    if missing:
+        pytest.skip(missing)
+    monkeypatch.setattr(test_hil_daemon, "relaxed_cell", _cell_with_hmi)
+    monkeypatch.setattr(test_hil_vision, "relaxed_cell", _cell_with_hmi)
+    _sim, sim_sock, d = test_hil_vision.start(hil, tmp_path, objects=16, seed=3)
+    screens = tmp_path / "screens"
+    browser = hil.spawn(
+        [
+            PYTHON,
+            "-m",
+            "tests.hil.hmi_vision_browser",
+            f"http://127.0.0.1:{HMI_PORT}/",
+            str(screens),
+            USER,
+            PASSWORD,
+            str(d.sock),
+            str(sim_sock),
+        ],
+        name="browser",
+        rt_priority=None,
+    )
+    steps: dict[str, dict[str, Any]] = {}
+    assert browser.stdout is not None
+    for line in browser.stdout:
+        step = json.loads(line)
+        steps[step["step"]] = step
+        if not step["ok"] or step["step"] == "done":
+            break
+    browser.wait(timeout=30.0)
+    (tmp_path / "steps.json").write_text(json.dumps(steps, indent=1))
+    print(f"screenshots: {screens}")
+    failed = steps.get("failed")
+    assert failed is None, (failed, hil.stderr("browser")[-3000:], hil.stderr("controller")[-3000:])
+
+    loaded = steps["loaded"]
+    assert loaded["user"] == "" and loaded["state"] == "STOPPED", loaded  # reads, no login
+    tool = steps["tool_moves"]
+    lo, hi = tool["treating_x_mm"]
+    assert hi - lo >= 5.0 and tool["treating_samples"] >= 5, tool
+    assert tool["ring_cx_px"][1] > tool["ring_cx_px"][0], tool  # drawn where it is
+    images = steps["images"]
+    assert max(images["drawn"]) >= 1 and len(images["drawn"]) == 4, images
+    assert images["defects"] and f"object #{images['object_id']}" in images["title"], images
+    assert steps["alarm"]["row"] == "unack_active", steps["alarm"]
+    refused = steps["ack_refused"]
+    assert "log in" in refused["message"] and refused["row"] == "unack_active", refused
+    assert steps["acked"]["row"] == "ack_active", steps["acked"]
+    assert steps["cleared"]["state"] == "STOPPED" and steps["cleared"]["row"] == ""
+    assert steps["acked_all"]["row"] == "ack_active", steps["acked_all"]
+    for step in steps.values():
+        assert Path(step["shot"]).stat().st_size > 10_000, step
+
+    # The acknowledgements are in the records with the user; the refused one never
+    # reached the daemon.
+    con = sqlite3.connect(d.db)
+    acks = con.execute(
+        "SELECT alarm_id, text FROM alarms WHERE action = 'acknowledged' ORDER BY id"
+    ).fetchall()
+    commands = [
+        r[0]
+        for r in con.execute("SELECT text FROM events WHERE kind = 'command' ORDER BY rowid")
+        if str(r[0]).startswith("ack ")
+    ]
+    con.close()
+    assert (1002, "by operator") in acks and (1009, "by operator") in acks, acks
+    assert all(text == "by operator" for _, text in acks), acks
+    assert commands == ["ack by operator: accepted", "ack by operator: accepted"], commands

@@ -7,6 +7,7 @@ from __future__ import annotations
 import http.client
 import json
 import threading
+import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -154,17 +155,48 @@ def test_view_follows_objects_and_outcomes() -> None:
     assert view.snapshot(1700.0)["objects"] == []  # gone from the view after it left
 
 
+def test_view_counts_what_was_shipped_with_a_known_untreated_defect() -> None:
+    view = CellView(wall=lambda: 0.0)
+
+    def left(oid: int, status: str, missed: int, flags: str = "") -> None:
+        view.feed(Ev("triggered", oid, data=(("s0_mm", 10.0 * oid), ("flags", ""))))
+        if "diverted" in flags:
+            view.feed(Ev("diverted", oid, text="defect missed"))
+        data = (("status", status), ("missed", missed), ("treated", 1), ("flags", flags))
+        view.feed(Ev("left_window", oid, s_mm=900.0, data=data))
+
+    left(1, "ok", 0)  # clean, or every defect removed
+    left(2, "ok", 1)  # a defect missed, not diverted: shipped with it
+    left(3, "ok", 2, "diverted")  # missed but diverted
+    left(4, "uninspected", 0)  # nothing known of its defects
+    left(5, "uninspected", 0, "diverted")
+    snap = view.snapshot(1000.0)
+    assert (snap["left"], snap["diverted"]) == (5, 2)
+    assert snap["shipped_untreated"] == 1 and snap["shipped_uninspected"] == 1
+
+
 # -- the server against a stand-in control socket ---------------------------------------
 
 
 class FakeCell:
     def __init__(self) -> None:
         self.commands: list[Command] = []
+        self.inspected: int | None = None
+        self.image_requests = 0
 
     def __call__(self, command: Command) -> Mapping[str, Any]:
         if command.name.value == "status":
-            return {"ok": True, "state": "STOPPED", "packml_state": "Stopped", "view": {}}
+            last = None if self.inspected is None else {"object_id": self.inspected}
+            view = {"last_inspection": last}
+            return {"ok": True, "state": "STOPPED", "packml_state": "Stopped", "view": view}
+        if command.name.value == "last_inspection":
+            self.image_requests += 1
+            if self.inspected is None:
+                return {"ok": False, "error": "no object inspected yet"}
+            return {"ok": True, "object_id": self.inspected, "cameras": [], "defects": []}
         self.commands.append(command)
+        if command.name.value == "ack":
+            return {"ok": True, "acknowledged": [{"id": 1002, "code": "guard_open"}]}
         if command.name.value == "recipe_load":
             return {
                 "ok": False,
@@ -204,7 +236,7 @@ def served(tmp_path: Path) -> Iterator[Served]:
     sock = tmp_path / "ctl.sock"
     control = ControlServer(sock, "", fake)
     control.start()
-    cell = load_cell(ROOT / "config/cell.yaml")
+    cell = load_cell(ROOT / "config/cell-one-gantry.yaml")
     link = ControlLink(sock)
     hmi = Hmi(cell, link, load_users(users_file), 3600.0)
     server = make_server(hmi, "127.0.0.1", 0)
@@ -227,6 +259,10 @@ def test_reads_need_no_login(served: Served) -> None:
     status, data, _ = served.call("GET", "/api/layout")
     assert status == 200 and data["user"] is None and data["logins"] is True
     assert data["window_start_x_mm"] == 450.0 and "potato" in data["recipes"]
+    (station,) = data["stations"]
+    assert station["window_start_x_mm"] == 450.0 and station["window_end_x_mm"] == 1050.0
+    assert set(station["reach_mm"]) == {"x", "y", "z"}
+    assert data["class_colours"]["dark_spot"].startswith("#")
     status, data, _ = served.call("GET", "/api/status")
     assert status == 200 and data["state"] == "STOPPED"
     status, _, _ = served.call("GET", "/static/../server.py")
@@ -282,3 +318,43 @@ def test_wrong_logins_lock_the_address_out(served: Served) -> None:
         assert status == 401
     status, data, _ = served.call("POST", "/api/login", {"user": "alice", "password": "pw"}, origin)
     assert status == 429 and "too many wrong logins" in data["error"]
+
+
+def _login(served: Served) -> dict[str, str]:
+    origin = {"Origin": f"http://127.0.0.1:{served.port}"}
+    _, _, resp = served.call("POST", "/api/login", {"user": "alice", "password": "pw"}, origin)
+    return {**origin, "Cookie": resp.getheader("Set-Cookie", "").split(";")[0]}
+
+
+def test_acknowledging_an_alarm_needs_a_login_and_carries_the_user(served: Served) -> None:
+    origin = {"Origin": f"http://127.0.0.1:{served.port}"}
+    status, data, _ = served.call("POST", "/api/command", {"cmd": "ack", "alarm": "1002"}, origin)
+    assert status == 401 and "log in" in data["error"]
+    assert served.cell.commands == []
+    headers = _login(served)
+    for which in ("1002", "all"):
+        status, data, _ = served.call(
+            "POST", "/api/command", {"cmd": "ack", "alarm": which}, headers
+        )
+        assert status == 200 and data["ok"], data
+    assert [(c.name.value, c.alarm, c.user) for c in served.cell.commands] == [
+        ("ack", "1002", "alice"),
+        ("ack", "all", "alice"),
+    ]
+
+
+def test_the_last_inspection_is_asked_once_per_object(served: Served) -> None:
+    status, data, _ = served.call("GET", "/api/last-inspection")
+    assert status == 200 and not data["ok"] and "no object" in data["error"]
+    served.cell.inspected = 5
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:  # until the poller's status names object 5
+        _, st, _ = served.call("GET", "/api/status")
+        if (st["view"].get("last_inspection") or {}).get("object_id") == 5:
+            break
+        time.sleep(0.02)
+    asked = served.cell.image_requests
+    for _ in range(3):  # three pages
+        status, data, _ = served.call("GET", "/api/last-inspection")
+        assert status == 200 and data["ok"] and data["object_id"] == 5
+    assert served.cell.image_requests == asked + 1

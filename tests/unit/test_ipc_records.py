@@ -88,8 +88,28 @@ def test_status_round_trip_at_the_limits() -> None:
         fault_code=0x8130,
         fault_text="drive 3: following error",
         counters={name: i * 1000 for i, name in enumerate(rec.STATUS_COUNTERS)},
+        stations=tuple(
+            rec.StationStatus(500.0 + i, -120.5 * i, 80.25, i % 2 == 1)
+            for i in range(rec.MAX_STATIONS)
+        ),
     )
     assert _roundtrip(STATUS, r) == r
+    one = StatusRecord(stations=(rec.StationStatus(612.5, -3.0, 41.0, True),))
+    back = _roundtrip(STATUS, one)
+    assert isinstance(back, StatusRecord) and back.stations == one.stations
+    none = _roundtrip(STATUS, StatusRecord())
+    assert isinstance(none, StatusRecord) and none.stations == ()
+
+
+def test_status_refuses_more_stations_than_its_layout_holds() -> None:
+    r = StatusRecord(stations=(rec.StationStatus(),) * (rec.MAX_STATIONS + 1))
+    with pytest.raises(ValueError, match="5 stations, at most 4 fit"):
+        STATUS.pack_into(bytearray(STATUS.size), 0, r)
+    buf = bytearray(STATUS.size)
+    STATUS.pack_into(buf, 0, StatusRecord())
+    buf[STATUS.size - 1 - 25 * rec.MAX_STATIONS] = rec.MAX_STATIONS + 1  # the count
+    with pytest.raises(RecordError, match="5 stations, at most 4"):
+        STATUS.unpack(bytes(buf))
 
 
 def test_status_cuts_an_over_long_fault_text_and_drops_unknown_counters() -> None:
@@ -283,7 +303,7 @@ def test_records_through_a_ring_slot_sized_for_them() -> None:
     try:
         assert w.put_record(EVENT, _Event("chatter", 1.0, 2.0, text="barrier"))
         assert w.put_record(REPLY, CommandReply(3, CommandCode.STOP, ReplyResult.OK))
-        with pytest.raises(RecordError, match="StatusCodec records of 436 bytes"):
+        with pytest.raises(RecordError, match="StatusCodec records of 545 bytes"):
             w.put_record(STATUS, StatusRecord())
         first, second = decode(r.poll()), decode(r.poll())
         assert isinstance(first, EventRecord) and first.kind == "chatter"

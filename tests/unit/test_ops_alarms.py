@@ -4,6 +4,7 @@ the history in the records, status, metrics and systemd's STATUS= line."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import re
 import socket
@@ -19,6 +20,7 @@ import pytest
 
 from controller.cell.controller import FAULT_CODES
 from controller.cell.events import CellEvent, EventKind
+from controller.configuration.recipe import BeltSettings
 from controller.ipc import records as rec
 from controller.ops import cellctl
 from controller.ops import daemon as daemon_mod
@@ -35,6 +37,7 @@ from controller.ops.control import (
 )
 from controller.ops.metrics import SnapshotCollector
 from controller.ops.notify import Notifier, StatusLine, cell_status
+from controller.ops.oee import OeeCounter
 from controller.ops.records import AlarmRecord, RecordWriter
 from controller.ops.records_bridge import RecordsBridge
 from controller.ops.snapshot import SnapshotBox
@@ -229,9 +232,12 @@ def ops_side(tmp_path: Path, notify_path: str) -> Any:
     d.scan = None
     d.started_mono = time.monotonic()
     d.interrupted = 0
+    d.mqtt = None
     d._request_id = 0
     d.recipes = {}
-    d.recipe = SimpleNamespace(name="potato", belt=SimpleNamespace(speed_mm_s=200.0))
+    d.recipe = SimpleNamespace(name="potato", belt=BeltSettings(speed_mm_s=200.0))
+    d.cell = SimpleNamespace(belt=SimpleNamespace(max_speed_mm_s=600.0))
+    d.oee = OeeCounter(3600.0)
     return d
 
 
@@ -306,6 +312,32 @@ def test_systemd_status_follows_the_state_and_the_alarm(
         (1002, "guard_open", "high", "acknowledged", "ack_active"),
         (1002, "guard_open", "high", "cleared", "normal"),
     ]
+    con.close()
+
+
+def test_an_acknowledgement_is_recorded_with_its_user_and_the_status_has_the_tools(
+    tmp_path: Path, listener: tuple[socket.socket, str]
+) -> None:
+    d = ops_side(tmp_path, listener[1])
+    d._take(from_ring(CellEvent(EventKind.FAULT, 2.0, 0.0, text="guard door open",
+                                data=(("code", "guard_open"),))))  # fmt: skip
+    st = dataclasses.replace(
+        status(rec.PackMLState.ABORTED, "ABORTED", 2.5, "guard_open", "guard door open"),
+        stations=(rec.StationStatus(612.345, -20.0, 85.5, True),),
+    )
+    d.status = st
+    d._alarms_round(st)
+    for user in ("alice", None):
+        pending = PendingCommand(Command(CommandName.ACK, alarm="all", user=user))
+        d._command(pending)
+        assert pending.wait(1.0) is not None
+    snap = d._snapshot()
+    assert snap["stations"] == [{"x_mm": 612.35, "y_mm": -20.0, "z_mm": 85.5, "treating": True}]
+    assert snap["alarms"]["shown"][0]["state"] == "ack_active"
+    assert d.writer.close(5.0)
+    con = sqlite3.connect(tmp_path / "p.sqlite")
+    got = con.execute("SELECT action, text FROM alarms WHERE action = 'acknowledged'")
+    assert got.fetchall() == [("acknowledged", "by alice")]  # the second had nothing to do
     con.close()
 
 

@@ -31,7 +31,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture
 def sides() -> Iterator[tuple[Blocks, ScanSide]]:
-    cell = with_bus(load_cell(ROOT / "config/cell.yaml"), "virtual", f"exchange-{os.getpid()}")
+    cell = with_bus(
+        load_cell(ROOT / "config/cell-one-gantry.yaml"), "virtual", f"exchange-{os.getpid()}"
+    )
     recipe = load_recipe(ROOT / "config/recipes/potato.yaml")
     blocks = Blocks.create(f"test{os.getpid()}")
     bus = open_bus(cell.bus)
@@ -139,3 +141,30 @@ def test_a_full_event_ring_drops_and_counts_and_the_scan_goes_on(
     kept = len(blocks.events.drain(1 << 16))
     assert kept + side.events.dropped == 3000
     assert side.ctrl.sm.state is CellState.STOPPED
+
+
+def test_a_speed_command_sets_the_belt_setpoint_or_is_refused_with_its_reason(
+    sides: tuple[Blocks, ScanSide],
+) -> None:
+    blocks, side = sides
+    speed = int(rec.CommandCode.SPEED)
+    for rid, mm_s in enumerate((320.0, 900.0, 100.0), start=1):
+        assert blocks.commands.put_record(rec.COMMAND, rec.CommandRecord(speed, rid, value=mm_s))
+    side.exchange()
+    got = replies(blocks)
+    assert [(r.request_id, r.result) for r in got] == [
+        (1, rec.ReplyResult.OK),
+        (2, rec.ReplyResult.REFUSED),
+        (3, rec.ReplyResult.REFUSED),
+    ]
+    assert got[1].text == "speed 900 mm/s outside [200, 500] (recipe potato)"
+    assert got[2].text == "speed 100 mm/s outside [200, 500] (recipe potato)"
+    st = rec.STATUS.unpack(blocks.status.read() or b"")
+    assert st.belt_set_mm_s == 320.0 and side.ctrl.speed_mm_s == 320.0
+    # Not while the cell aborts (nor stops): the reason names the state.
+    side.ctrl.request_abort()
+    side.ctrl.sm.state = CellState.ABORTED
+    assert blocks.commands.put_record(rec.COMMAND, rec.CommandRecord(speed, 4, value=300.0))
+    side.exchange()
+    assert [r.text for r in replies(blocks)] == ["cannot change the belt speed in state ABORTED"]
+    assert side.ctrl.speed_mm_s == 320.0

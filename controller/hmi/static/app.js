@@ -19,7 +19,10 @@ window.hmi = { updates: 0, last: null, firstUpdateMs: null };
 
 function packmlOf(sub) { return EXECUTE_SUBSTATES.includes(sub) ? "EXECUTE" : sub; }
 function colourOfClass(name) {
-  if (!(name in classColour)) classColour[name] = PALETTE[Object.keys(classColour).length % PALETTE.length];
+  if (!(name in classColour)) {
+    const fixed = layout && layout.class_colours ? layout.class_colours[name] : null;
+    classColour[name] = fixed || PALETTE[Object.keys(classColour).length % PALETTE.length];
+  }
   return classColour[name];
 }
 function el(tag, attrs, parent) {
@@ -72,17 +75,17 @@ function drawBeltStatic() {
   svg.setAttribute("viewBox", `0 0 1200 ${g.h}`);
   svg.innerHTML = "";
   el("rect", { x: 0, y: g.top, width: 1200, height: g.w * g.k, fill: "#e5e7eb" }, svg);
-  // the tool's reach (x and y axes), the working window, barrier, cameras, diverter
-  const ax = layout.axes.x, ay = layout.axes.y;
-  if (ax && ay) {
-    const rx0 = ax.min_mm + ax.offset_mm, rx1 = ax.max_mm + ax.offset_mm;
-    const ry0 = ay.min_mm + ay.offset_mm, ry1 = ay.max_mm + ay.offset_mm;
-    el("rect", { x: g.X(rx0), y: g.Y(ry1), width: (rx1 - rx0) * g.k, height: (ry1 - ry0) * g.k,
-      fill: "none", stroke: "#6b7280", "stroke-dasharray": "2 4" }, svg);
-  }
-  el("rect", { x: g.X(layout.window_start_x_mm), y: g.top, width: (layout.window_end_x_mm - layout.window_start_x_mm) * g.k,
-    height: g.w * g.k, fill: "#bfdbfe", opacity: 0.45, stroke: "#3b82f6" }, svg);
-  text(svg, g.X(layout.window_start_x_mm) + 4, g.top - 8, "working window (tool)", { fill: "#1d4ed8" });
+  // each station's working window and its tool's reach (x and y axes); barrier, cameras, diverter
+  stationsOf(layout).forEach((s, i) => {
+    const rx = s.reach_mm.x, ry = s.reach_mm.y;
+    if (rx && ry) {
+      el("rect", { x: g.X(rx[0]), y: g.Y(ry[1]), width: (rx[1] - rx[0]) * g.k, height: (ry[1] - ry[0]) * g.k,
+        fill: "none", stroke: "#6b7280", "stroke-dasharray": "2 4", class: "reach", "data-station": i }, svg);
+    }
+    el("rect", { x: g.X(s.window_start_x_mm), y: g.top, width: (s.window_end_x_mm - s.window_start_x_mm) * g.k,
+      height: g.w * g.k, fill: "#bfdbfe", opacity: 0.45, stroke: "#3b82f6", class: "window", "data-station": i }, svg);
+    text(svg, g.X(s.window_start_x_mm) + 4, g.top - 8, `working window, tool ${i + 1}`, { fill: "#1d4ed8" });
+  });
   const mark = (x, colour, label, dash, before) => {
     el("line", { x1: g.X(x), x2: g.X(x), y1: g.top - 4, y2: g.top + g.w * g.k + 4, stroke: colour, "stroke-width": 2,
       "stroke-dasharray": dash || "" }, svg);
@@ -97,6 +100,53 @@ function drawBeltStatic() {
     text(svg, g.X(x) - 8, g.h - 5, String(x), { "font-size": 11, fill: "#6b7280" });
   }
   el("g", { id: "belt-objects" }, svg);
+  el("g", { id: "belt-tools" }, svg);
+}
+function stationsOf(lay) {
+  if (lay.stations && lay.stations.length) return lay.stations;
+  return [{ window_start_x_mm: lay.window_start_x_mm, window_end_x_mm: lay.window_end_x_mm, reach_mm: {},
+    tool_radius_mm: lay.tool_radius_mm }];
+}
+// Each station's tool where its drives report it (machine X, Y; Z as text), red while treating.
+function drawTools(st) {
+  const g = beltScale, layer = $("belt-tools");
+  if (!g || !layer) return;
+  const tools = st.stations || [];
+  const lays = stationsOf(layout);
+  while (layer.children.length > tools.length) layer.lastChild.remove();
+  tools.forEach((t, i) => {
+    let grp = layer.children[i];
+    if (!grp) {
+      grp = el("g", { class: "tool", "data-station": i }, layer);
+      el("circle", { class: "tool-ring" }, grp);
+      el("path", { class: "tool-cross" }, grp);
+      const tx = el("text", { class: "tool-label", "font-size": 12 }, grp);
+      tx.textContent = "";
+      el("title", {}, grp);
+    }
+    const x = g.X(t.x_mm), y = g.Y(t.y_mm);
+    const r = Math.max(7, ((lays[i] || lays[0]).tool_radius_mm || 3) * g.k);
+    const treating = !!t.treating;
+    grp.setAttribute("class", treating ? "tool treating" : "tool");
+    grp.setAttribute("data-x", t.x_mm.toFixed(1));
+    grp.setAttribute("data-y", t.y_mm.toFixed(1));
+    const ring = grp.children[0], cross = grp.children[1], label = grp.children[2];
+    ring.setAttribute("cx", x); ring.setAttribute("cy", y); ring.setAttribute("r", r);
+    ring.setAttribute("fill", treating ? "#dc2626" : "#111827");
+    ring.setAttribute("fill-opacity", treating ? 0.55 : 0.15);
+    ring.setAttribute("stroke", treating ? "#dc2626" : "#111827");
+    ring.setAttribute("stroke-width", 2.5);
+    cross.setAttribute("d", `M${x - r - 5} ${y}H${x + r + 5}M${x} ${y - r - 5}V${y + r + 5}`);
+    cross.setAttribute("stroke", treating ? "#dc2626" : "#111827");
+    cross.setAttribute("stroke-width", 1.5);
+    label.setAttribute("x", x + r + 6);
+    label.setAttribute("y", y + r + 14);  // below: the objects' ids are above them
+    label.setAttribute("fill", treating ? "#b91c1c" : "#111827");
+    label.setAttribute("font-weight", 600);
+    label.textContent = `tool ${i + 1}${treating ? " treating" : ""} · z ${t.z_mm.toFixed(0)} mm`;
+    grp.children[3].textContent = `tool ${i + 1}: x ${t.x_mm.toFixed(1)}, y ${t.y_mm.toFixed(1)}, z ${t.z_mm.toFixed(1)} mm (machine frame)${treating ? ", treating" : ""}`;
+  });
+  setText("stations", tools.map((t, i) => `tool ${i + 1}: x ${t.x_mm.toFixed(1)}  y ${t.y_mm.toFixed(1)}  z ${t.z_mm.toFixed(1)} mm${t.treating ? "  (treating)" : ""}`).join("   ·   ") || "no tool position in the status");
 }
 function drawObjects(view, st) {
   const g = beltScale;
@@ -138,7 +188,8 @@ function drawBeltLegend() {
   items.push(["#fff", "#facc15", "being treated"], ["#fff", "#059669", "removed"],
     ["#fff", "#dc2626", "missed (×)"], ["#9ca3af", null, "ignored by the recipe"],
     ["#d6b48a", null, "object"], ["#fde68a", null, "uninspected object"], ["#fdba74", null, "diverted object"],
-    [null, null, "dashed box: the tool's reach (the tool's own position is not in the status)"]);
+    ["#111827", null, "tool (where its drives are)"], ["#dc2626", null, "tool treating"],
+    [null, null, "dashed box: the tool's reach"]);
   setLegend("belt-legend", items);
 }
 
@@ -210,6 +261,9 @@ function show(st) {
   setText("c-missed", d.missed ?? "-");
   setText("c-ignored", d.ignored ?? "-");
   setText("c-diverted", v.diverted ?? "-");
+  setText("c-left", v.left ?? "-");
+  setText("c-shipped-untreated", v.shipped_untreated ?? "-");
+  setText("c-shipped-uninspected", v.shipped_uninspected ?? "-");
   setText("c-belt", st.belt ? `${fmt(st.belt.v_mm_s, 0)} mm/s, ${fmt(st.belt.s_mm / 1000, 2)} m` : "-");
   setText("s-period", c.period_us ? `${c.period_us} µs` : "-");
   setText("s-lateness", `${fmt(c.lateness_mean_us, 0)} / ${fmt(c.lateness_p99_us, 0)} / ${fmt(c.lateness_max_us, 0)} µs`);
@@ -223,8 +277,11 @@ function show(st) {
   const now = performance.now();
   if (layout) {
     drawObjects(v, st);
+    drawTools(st);
     drawBeltLegend();
   }
+  drawAlarms(st.alarms || {});
+  lastInspection(st, v.last_inspection);
   if (v.timeline && now - lastTimelineMs > 500) {
     lastTimelineMs = now;
     drawTimeline(v);
@@ -258,6 +315,123 @@ function drawClasses(classes) {
     rows.push(tr);
   }
   tbody.replaceChildren(...rows);
+}
+
+// -- alarms ------------------------------------------------------------------------------
+const ALARM_STATES = {
+  unack_active: "active, unacknowledged", ack_active: "active, acknowledged",
+  unack_cleared: "cleared, unacknowledged", normal: "normal",
+};
+// Rows are kept per alarm and updated in place: a button never moves or vanishes
+// under the operator's pointer because another alarm's count went up.
+function drawAlarms(alarms) {
+  const shown = alarms.shown || [];
+  setText("alarm-summary", shown.length
+    ? `${alarms.active || 0} active, ${alarms.unacknowledged || 0} to acknowledge`
+    : "none");
+  $("alarms-panel").classList.toggle("alarming", (alarms.unacknowledged || 0) > 0);
+  const tbody = $("alarms").tBodies[0];
+  const keep = new Set(shown.map((a) => String(a.id)));
+  for (const tr of [...tbody.rows]) if (!keep.has(tr.dataset.alarm || "")) tr.remove();
+  let prev = null;
+  for (const a of shown) {
+    let tr = tbody.querySelector(`tr.alarm[data-alarm="${a.id}"]`);
+    if (!tr) tr = alarmRow(a.id);
+    const want = prev ? prev.nextSibling : tbody.firstChild;
+    if (tr !== want) tbody.insertBefore(tr, want);
+    prev = tr;
+    const cls = `alarm ${a.state} ${a.severity}`;
+    if (tr.className !== cls) tr.className = cls;
+    tr.dataset.state = a.state;
+    const texts = [String(a.id), a.code, a.severity, a.message, ALARM_STATES[a.state] || a.state,
+      a.raised_at_s ? new Date(a.raised_at_s * 1000).toLocaleTimeString() : "-", String(a.count)];
+    texts.forEach((t, i) => { if (tr.cells[i].textContent !== t) tr.cells[i].textContent = t; });
+    tr.cells[2].className = `sev ${a.severity}`;
+    tr.cells[7].firstChild.hidden = !!a.acknowledged;
+  }
+  if (!shown.length) {
+    const tr = document.createElement("tr");
+    const td = document.createElement("td");
+    td.colSpan = 8;
+    td.className = "sub";
+    td.textContent = "no alarm";
+    tr.appendChild(td);
+    tbody.appendChild(tr);
+  }
+}
+function alarmRow(id) {
+  const tr = document.createElement("tr");
+  tr.dataset.alarm = id;
+  for (let i = 0; i < 8; i++) tr.appendChild(document.createElement("td"));
+  tr.cells[4].className = "alarm-state";
+  const b = document.createElement("button");
+  b.type = "button";
+  b.className = "ack";
+  b.textContent = "Acknowledge";
+  b.dataset.alarm = id;
+  b.addEventListener("click", () => acknowledge(String(id)));
+  tr.cells[7].appendChild(b);
+  return tr;
+}
+async function acknowledge(which) {
+  const label = which === "all" ? "acknowledge all" : `acknowledge ${which}`;
+  message("alarm-message", true, `${label}: sent…`);
+  const r = await post("/api/command", { cmd: "ack", alarm: which });
+  if (r.httpStatus === 401) setUser(null);
+  if (r.ok) {
+    const ids = (r.acknowledged || []).map((a) => `${a.id} ${a.code}`).join(", ");
+    message("alarm-message", true, `${label}: acknowledged ${ids}`);
+  } else message("alarm-message", false, `${label}: ${r.error || "refused"}`);
+}
+
+// -- the last inspected object --------------------------------------------------------------
+let inspectionShown = null, inspectionBusy = false, inspectionTried = 0;
+function lastInspection(st, summary) {
+  if (st.vision && st.vision !== "pipeline") {
+    setText("inspection-title", `no camera images: the vision is "${st.vision}" (images come with the pipeline)`);
+    return;
+  }
+  if (!summary) return;
+  const now = performance.now();
+  if (summary.object_id === inspectionShown || inspectionBusy || now - inspectionTried < 1000) return;
+  inspectionBusy = true;
+  inspectionTried = now;
+  fetch("/api/last-inspection", { credentials: "same-origin" })
+    .then((r) => r.json())
+    .then(showInspection)
+    .catch((e) => console.error(e))
+    .finally(() => { inspectionBusy = false; });
+}
+function showInspection(r) {
+  if (!r.ok) { setText("inspection-title", r.error || "no images"); return; }
+  inspectionShown = r.object_id;
+  window.hmi.inspection = { object_id: r.object_id, cameras: r.cameras.map((c) => ({ name: c.name, drawn: c.drawn })),
+    defects: r.defects.length };
+  const when = new Date(r.inspected_at_s * 1000).toLocaleTimeString();
+  setText("inspection-title", `object #${r.object_id} (${r.recipe}), inspected ${when}, ${r.defects.length} defect${r.defects.length === 1 ? "" : "s"} to treat`);
+  const box = $("inspection-images");
+  box.replaceChildren(...r.cameras.map((c) => {
+    const fig = document.createElement("figure");
+    const img = document.createElement("img");
+    img.src = `data:image/jpeg;base64,${c.jpeg_b64}`;
+    img.width = c.width;
+    img.height = c.height;
+    img.alt = `${c.name}: LED image of object ${r.object_id}`;
+    img.dataset.drawn = c.drawn.length;
+    img.className = "inspection";
+    const cap = document.createElement("figcaption");
+    cap.textContent = `camera ${c.camera} (${c.name}): ${c.drawn.length ? `defect${c.drawn.length === 1 ? "" : "s"} ${c.drawn.map((d) => `#${d}`).join(", ")}` : "no defect in view"}`;
+    fig.append(img, cap);
+    return fig;
+  }));
+  const ul = $("inspection-defects");
+  ul.replaceChildren(...(r.defects.length ? r.defects : [null]).map((d) => {
+    const li = document.createElement("li");
+    if (!d) { li.textContent = "no defect found that the recipe treats; white: the object's outline"; return li; }
+    classColour[d.class] = classColour[d.class] || d.colour;
+    li.append(swatch(d.colour), `#${d.id} ${d.class}: ${d.treatment}, r ${d.radius_mm} mm, score ${d.score}`);
+    return li;
+  }));
 }
 
 let rateCount = 0;
@@ -347,6 +521,7 @@ function wire() {
     else message("login-message", false, r.error || "login refused");
   });
   $("logout-button").addEventListener("click", async () => { await post("/api/logout", {}); setUser(null); });
+  $("ack-all").addEventListener("click", () => acknowledge("all"));
 }
 
 async function init() {
