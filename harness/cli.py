@@ -17,6 +17,11 @@ from controller.cli import main as _main
 
 HARNESS_COMMANDS: tuple[Command, ...] = (
     (("simulate",), "harness.simulate", "a whole production run in lockstep with sim_hw"),
+    (
+        ("capacity",),
+        "harness.capacity",
+        "predicted removal rate of a cell and recipe; belt speed or stations for a target",
+    ),
     (("report",), "harness.report", "redraw a run's plots and report page from its folder"),
     (("vision", "train"), "harness.train_cli", "train the defect classifiers"),
     (("native", "build"), "harness.native_build", "compile the cycle's modules (mypyc)"),
@@ -30,9 +35,19 @@ HARNESS_COMMANDS: tuple[Command, ...] = (
     (("bench", "bus"), "harness.bench.bus", "bus load of the cell from a recorded trace"),
     (("bench", "plan"), "harness.bench.plan", "complete planner vs the paper's greedy planner"),
     (("bench", "vision"), "harness.bench.vision", "vision accuracy and latency, SVM vs KNN"),
+    (
+        ("bench", "vision-robust"),
+        "harness.bench.vision_robust",
+        "vision accuracy per appearance family (held-out seeds)",
+    ),
     (("bench", "soak"), "harness.bench.soak", "real-time soak with injected faults"),
     (("bench", "flood"), "harness.bench.flood", "the scan under floods of the operations side"),
     (("bench", "hog"), "harness.bench.hog", "lost scans provoked; no setpoint step too large"),
+    (
+        ("bench", "opcua"),
+        "harness.bench.opcua",
+        "the scan's lost cycles with and without an OPC UA client at 10 Hz",
+    ),
     (
         ("bench", "pipeline"),
         "harness.bench.pipeline",
