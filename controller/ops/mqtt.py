@@ -195,10 +195,16 @@ def defect_payload(d: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def object_payload(
-    lane: str, run: int, o: Mapping[str, Any], defects: Sequence[Mapping[str, Any]]
+    lane: str,
+    run: int,
+    o: Mapping[str, Any],
+    defects: Sequence[Mapping[str, Any]],
+    divert_reasons: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """The message of one object, from its ``objects`` row and ``defects`` rows."""
+    """The message of one object, from its ``objects`` row and ``defects`` rows, and
+    why it was diverted (the codes of its ``diverted`` event, ``DivertWhen`` values)."""
     flags = [f for f in str(o.get("flags") or "").split(",") if f]
+    diverted = "diverted" in flags
     return {
         "schema": PAYLOAD_SCHEMA,
         "lane": lane,
@@ -214,7 +220,8 @@ def object_payload(
         "left_at_s": _clean(o.get("left_at_s")),
         "length_mm": _clean(o.get("length_mm")),
         "flags": flags,
-        "diverted": "diverted" in flags,
+        "diverted": diverted,
+        "divert_reasons": list(dict.fromkeys(divert_reasons)) if diverted else [],
         "defects_seen": int(o.get("defects_seen") or 0),
         "defects_treated": int(o.get("defects_treated") or 0),
         "defects_missed": int(o.get("defects_missed") or 0),
@@ -259,6 +266,11 @@ def _defect_row(r: DefectRecord) -> dict[str, Any]:
     }
 
 
+def _codes(code: str) -> list[str]:
+    """A ``diverted`` event's codes (``uninspected,missed``) as a list."""
+    return [c.strip() for c in code.split(",") if c.strip()]
+
+
 def state_payload(lane: str, run: int, ev: EventRecord) -> dict[str, Any] | None:
     """A ``transition`` event (``SOURCE -> TARGET: reason``) as a state message."""
     head, _, reason = ev.text.partition(": ")
@@ -294,6 +306,9 @@ class MessageMaker:
         self.settings = settings
         self.run_id = run_id
         self._defects: dict[int, list[dict[str, Any]]] = {}
+        self._diverted: dict[int, list[str]] = {}
+        """Object id -> the codes of its ``diverted`` event (it comes before the
+        object's final row)."""
 
     def messages(self, records: Sequence[Record]) -> list[Message]:
         s = self.settings
@@ -306,8 +321,11 @@ class MessageMaker:
                 rows.append(_defect_row(r))
             elif isinstance(r, ObjectRecord) and r.status is not ObjectStatus.IN_FLIGHT:
                 defects = self._defects.pop(r.object_id, [])
-                payload = object_payload(s.lane, run, _object_row(r), defects)
+                reasons = self._diverted.pop(r.object_id, [])
+                payload = object_payload(s.lane, run, _object_row(r), defects, reasons)
                 out.append((s.topic("object"), encode(payload), (run, r.object_id)))
+            elif isinstance(r, EventRecord) and r.kind == "diverted" and r.object_id is not None:
+                self._diverted.setdefault(r.object_id, []).extend(_codes(r.code))
             elif isinstance(r, EventRecord) and r.kind == "transition":
                 sp = state_payload(s.lane, run, r)
                 if sp is not None:
@@ -477,7 +495,13 @@ def reconcile(records_path: str | Path, run_id: int, settings: MqttSettings, out
                 "SELECT * FROM defects WHERE run_id = ? AND object_id = ?",
                 (run_id, o["object_id"]),
             ).fetchall()
-            payload = object_payload(settings.lane, run_id, o, [dict(d) for d in defects])
+            diverts = conn.execute(
+                "SELECT code FROM events WHERE run_id = ? AND kind = 'diverted'"
+                " AND object_id = ? ORDER BY id",
+                (run_id, o["object_id"]),
+            ).fetchall()
+            reasons = [c for (code,) in diverts for c in _codes(str(code or ""))]
+            payload = object_payload(settings.lane, run_id, o, [dict(d) for d in defects], reasons)
             messages.append(
                 (settings.topic("object"), encode(payload), (run_id, int(o["object_id"])))
             )

@@ -14,9 +14,20 @@ persistent (``clean_session`` false, a fixed client id) and each message is comm
 before paho acknowledges it, so neither a restart of the subscriber nor one of the
 broker (with its persistence on) loses a message.
 
-The database is SQLite (``--db FILE``, the default ``plant.sqlite``). Its schema is
-plain SQL that PostgreSQL takes as well (``DOUBLE PRECISION``, ``ON CONFLICT``), but
-no PostgreSQL driver is shipped: a ``postgresql://`` URL is refused with that message.
+The database is SQLite (``--db FILE``, the default ``plant.sqlite``) or PostgreSQL
+(``--db postgresql://USER@HOST[:PORT]/DATABASE``, psycopg 3). Both take the same schema
+text (:data:`PLANT_SCHEMA`: ``DOUBLE PRECISION``, ``ON CONFLICT``), the same statements
+and the same report queries; what differs (the parameter marker, how a transaction
+begins, SQLite's pragmas) is in :class:`_Sqlite` and :class:`_Postgres` alone. A
+PostgreSQL server that cannot be reached, a wrong password or a database that does not
+exist is one :class:`PlantError` line naming the user, host, port and database, never
+the password.
+
+Diverted objects per reason: an object message's ``divert_reasons`` (the codes of the
+recipe's ``sorting.divert``, :data:`DIVERT_REASONS`, as the records' ``diverted`` event
+holds them) is stored in ``diverts``, one row per object and reason; the report counts
+the diverted objects of each reason (an object diverted for two reasons counts in
+both, and once in ``diverted``).
 
 OEE, per lane (the total adds the times and counts of the lanes up):
 
@@ -36,6 +47,7 @@ OEE, per lane (the total adds the times and counts of the lanes up):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import signal
@@ -43,10 +55,12 @@ import sqlite3
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
+
+from controller.configuration.recipe import DivertWhen
 
 log = logging.getLogger("controller.plant")
 
@@ -55,6 +69,10 @@ NOT_PLANNED: Final = frozenset({"Stopped", "Idle"})
 """PackML states in which the line is not meant to produce."""
 EXECUTE: Final = "Execute"
 LEAVES: Final = ("object", "state", "counters")
+DIVERT_REASONS: Final[tuple[str, ...]] = tuple(w.value for w in DivertWhen)
+"""The stable codes of why an object was diverted (``sorting.divert``), in report order."""
+POSTGRES_CONNECT_TIMEOUT_S: Final = 10
+"""How long a PostgreSQL connection may take unless the URL says (``connect_timeout``)."""
 
 PLANT_SCHEMA: Final = """
 CREATE TABLE IF NOT EXISTS lanes (
@@ -82,6 +100,13 @@ CREATE TABLE IF NOT EXISTS objects (
     defects_missed INTEGER NOT NULL,
     received_at_s DOUBLE PRECISION NOT NULL,
     PRIMARY KEY (lane, run, object_id)
+);
+CREATE TABLE IF NOT EXISTS diverts (
+    lane TEXT NOT NULL,
+    run INTEGER NOT NULL,
+    object_id INTEGER NOT NULL,
+    reason TEXT NOT NULL,
+    PRIMARY KEY (lane, run, object_id, reason)
 );
 CREATE TABLE IF NOT EXISTS defects (
     lane TEXT NOT NULL,
@@ -137,18 +162,10 @@ def _lane_of(topic: str) -> tuple[str, str]:
     return parts[-2], parts[-1]
 
 
-class PlantStore:
-    """The plant database (SQLite). :meth:`take` stores one message, once."""
+class _Sqlite:
+    """SQLite: ``?`` markers, ``BEGIN IMMEDIATE``, WAL and ``synchronous=FULL``."""
 
-    def __init__(self, url: str | Path) -> None:
-        text = str(url)
-        if text.startswith(("postgresql:", "postgres:")):
-            raise PlantError(
-                f"{text.split('@')[-1]}: PostgreSQL is not supported by this build (no"
-                " PostgreSQL driver is installed); the schema is plain SQL that PostgreSQL"
-                " takes (controller.ops.plant.PLANT_SCHEMA), use --db FILE for SQLite"
-            )
-        path = Path(text.removeprefix("sqlite:///"))
+    def __init__(self, path: Path) -> None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             # Used by one thread at a time: paho's network thread while it
@@ -161,13 +178,115 @@ class PlantStore:
             self.conn.executescript(PLANT_SCHEMA)
         except (OSError, sqlite3.Error) as exc:
             raise PlantError(f"{path}: cannot open the plant database: {exc}") from None
-        self.path = path
+        self.where = str(path)
+
+    def execute(self, sql: str, params: Sequence[Any] = ()) -> Any:
+        return self.conn.execute(sql, params)
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        self.conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+        except BaseException:
+            if self.conn.in_transaction:
+                self.conn.execute("ROLLBACK")
+            raise
+        self.conn.execute("COMMIT")
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class _Postgres:
+    """PostgreSQL through psycopg 3: the statements' ``?`` become ``%s``; autocommit,
+    and psycopg's ``transaction()`` (BEGIN ... COMMIT, ROLLBACK on an exception)."""
+
+    def __init__(self, url: str) -> None:
+        import psycopg
+        from psycopg.conninfo import conninfo_to_dict, make_conninfo
+
+        shown = _without_password(url)
+        try:
+            params = conninfo_to_dict(url)
+        except psycopg.Error as exc:
+            # libpq may quote the whole URL in its message
+            text = _one_line(exc).replace(url, shown)
+            raise PlantError(f"{shown}: not a PostgreSQL URL: {text}") from None
+        password = str(params.get("password") or "")
+        user = params.get("user") or "(the login user)"
+        host = params.get("host") or "(the default socket)"
+        database = params.get("dbname") or user
+        self.where = (
+            f"PostgreSQL database {database!r} on {host}:{params.get('port') or 5432}"
+            f" as user {user!r}"
+        )
+        if "connect_timeout" not in params:
+            url = make_conninfo(url, connect_timeout=POSTGRES_CONNECT_TIMEOUT_S)
+        try:
+            self.conn = psycopg.connect(url, autocommit=True)
+        except psycopg.Error as exc:
+            text = _one_line(exc).replace(password, "***") if password else _one_line(exc)
+            raise PlantError(f"{self.where}: cannot connect: {text}") from None
+        try:
+            self.conn.execute(PLANT_SCHEMA)
+        except psycopg.Error as exc:
+            self.conn.close()
+            raise PlantError(
+                f"{self.where}: cannot create the plant tables: {_one_line(exc)}"
+            ) from None
+
+    def execute(self, sql: str, params: Sequence[Any] = ()) -> Any:
+        return self.conn.execute(sql.replace("?", "%s"), params)
+
+    @contextlib.contextmanager
+    def transaction(self) -> Iterator[None]:
+        with self.conn.transaction():
+            yield
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _without_password(url: str) -> str:
+    """``url`` with the password of its user part and of a ``password=`` parameter out."""
+    head, sep, rest = url.partition("://")
+    if sep:
+        auth, at, tail = rest.rpartition("@")
+        if at and "/" not in auth:
+            rest = f"{auth.partition(':')[0]}@{tail}"
+    text = f"{head}{sep}{rest}"
+    parts = [
+        "password=***" if p.startswith("password=") else p
+        for p in text.replace("?", "&").split("&")
+    ]
+    if len(parts) == 1:
+        return text
+    return parts[0] + "?" + "&".join(parts[1:])
+
+
+class PlantStore:
+    """The plant database (SQLite, or PostgreSQL by URL). :meth:`take` stores one
+    message, once."""
+
+    def __init__(self, url: str | Path) -> None:
+        text = str(url)
+        if text.startswith(("postgresql:", "postgres:")):
+            self._db: _Sqlite | _Postgres = _Postgres(text)
+        else:
+            self._db = _Sqlite(Path(text.removeprefix("sqlite:///")))
+        self.where = self._db.where
+        """The database for a person (a path, or PostgreSQL's database, host and user)."""
         self.refused = 0
         self.stored = 0
         self.duplicates = 0
 
     def close(self) -> None:
-        self.conn.close()
+        self._db.close()
 
     # -- storing ----------------------------------------------------------------------
 
@@ -186,43 +305,38 @@ class PlantStore:
         if str(msg.get("lane", lane)) != lane:
             raise MessageError(f"{topic}: lane {msg.get('lane')!r} differs from the topic's")
         now = time.time() if now_s is None else now_s
-        c = self.conn
+        db = self._db
         try:
-            c.execute("BEGIN IMMEDIATE")
-            if leaf == "object":
-                new = self._object(lane, msg, now)
-                seen = float(msg.get("left_at_s") or msg["triggered_at_s"])
-            elif leaf == "state":
-                new = self._state(lane, msg)
-                seen = float(msg["time_s"])
-            else:
-                c.execute(
-                    "INSERT INTO lanes (lane, last_seen_s, counters) VALUES (?, ?, ?)"
-                    " ON CONFLICT (lane) DO UPDATE SET counters = excluded.counters",
-                    (lane, float(msg.get("time_s") or 0.0), json.dumps(msg)),
+            with db.transaction():
+                if leaf == "object":
+                    new = self._object(lane, msg, now)
+                    seen = float(msg.get("left_at_s") or msg["triggered_at_s"])
+                elif leaf == "state":
+                    new = self._state(lane, msg)
+                    seen = float(msg["time_s"])
+                else:
+                    db.execute(
+                        "INSERT INTO lanes (lane, last_seen_s, counters) VALUES (?, ?, ?)"
+                        " ON CONFLICT (lane) DO UPDATE SET counters = excluded.counters",
+                        (lane, float(msg.get("time_s") or 0.0), json.dumps(msg)),
+                    )
+                    new = True
+                    seen = float(msg.get("time_s") or 0.0)
+                db.execute(
+                    "INSERT INTO lanes (lane, last_seen_s) VALUES (?, ?) ON CONFLICT (lane) DO"
+                    " UPDATE SET last_seen_s = CASE WHEN excluded.last_seen_s >"
+                    " coalesce(lanes.last_seen_s, 0) THEN excluded.last_seen_s"
+                    " ELSE coalesce(lanes.last_seen_s, 0) END",
+                    (lane, seen),
                 )
-                new = True
-                seen = float(msg.get("time_s") or 0.0)
-            c.execute(
-                "INSERT INTO lanes (lane, last_seen_s) VALUES (?, ?) ON CONFLICT (lane) DO"
-                " UPDATE SET last_seen_s = max(coalesce(lanes.last_seen_s, 0),"
-                " excluded.last_seen_s)",
-                (lane, seen),
-            )
-            c.execute(
-                "INSERT INTO receipts (lane, kind, stored, duplicates) VALUES (?, ?, ?, ?)"
-                " ON CONFLICT (lane, kind) DO UPDATE SET stored = receipts.stored +"
-                " excluded.stored, duplicates = receipts.duplicates + excluded.duplicates",
-                (lane, leaf, 1 if new else 0, 0 if new else 1),
-            )
-            c.execute("COMMIT")
+                db.execute(
+                    "INSERT INTO receipts (lane, kind, stored, duplicates) VALUES (?, ?, ?, ?)"
+                    " ON CONFLICT (lane, kind) DO UPDATE SET stored = receipts.stored +"
+                    " excluded.stored, duplicates = receipts.duplicates + excluded.duplicates",
+                    (lane, leaf, 1 if new else 0, 0 if new else 1),
+                )
         except (KeyError, TypeError, ValueError) as exc:
-            c.execute("ROLLBACK")
             raise MessageError(f"{topic}: missing or wrong field: {exc}") from None
-        except sqlite3.Error:
-            if c.in_transaction:
-                c.execute("ROLLBACK")
-            raise
         if new:
             self.stored += 1
         else:
@@ -231,7 +345,10 @@ class PlantStore:
 
     def _object(self, lane: str, m: Mapping[str, Any], now: float) -> bool:
         run, oid = int(m["run"]), int(m["object_id"])
-        cur = self.conn.execute(
+        reasons = m.get("divert_reasons") or []
+        if not isinstance(reasons, list) or not all(isinstance(r, str) and r for r in reasons):
+            raise TypeError("divert_reasons must be a list of reason codes")
+        cur = self._db.execute(
             "INSERT INTO objects (lane, run, object_id, recipe, result, reason, lot, shift,"
             " operator, triggered_at_s, left_at_s, length_mm, flags, diverted, defects_seen,"
             " defects_treated, defects_missed, received_at_s)"
@@ -260,8 +377,15 @@ class PlantStore:
         )
         if cur.rowcount != 1:
             return False
+        if m.get("diverted"):
+            for reason in dict.fromkeys(reasons):
+                self._db.execute(
+                    "INSERT INTO diverts (lane, run, object_id, reason) VALUES (?, ?, ?, ?)"
+                    " ON CONFLICT (lane, run, object_id, reason) DO NOTHING",
+                    (lane, run, oid, reason),
+                )
         for d in m.get("defects") or ():
-            self.conn.execute(
+            self._db.execute(
                 "INSERT INTO defects (lane, run, object_id, defect_id, class, treatment,"
                 " outcome, reason, radius_mm, area_mm2, confidence, x_mm, y_mm, z_mm, source,"
                 " bundle) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
@@ -288,7 +412,7 @@ class PlantStore:
         return True
 
     def _state(self, lane: str, m: Mapping[str, Any]) -> bool:
-        cur = self.conn.execute(
+        cur = self._db.execute(
             "INSERT INTO states (lane, run, time_s, state, packml, previous, reason)"
             " VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (lane, run, time_s, state) DO NOTHING",
             (
@@ -311,15 +435,15 @@ class PlantStore:
         lane) to its nominal objects per minute."""
         nominal = dict(nominal_per_min or {})
         default = nominal.get("*", DEFAULT_NOMINAL_PER_MIN)
-        c = self.conn
-        lanes = [str(r[0]) for r in c.execute("SELECT lane FROM lanes ORDER BY lane")]
+        # sorted here: PostgreSQL's collation need not order text as SQLite does
+        lanes = sorted(str(r[0]) for r in self._db.execute("SELECT lane FROM lanes"))
         out: dict[str, Any] = {}
         for lane in lanes:
             out[lane] = self._lane_figures(lane, nominal.get(lane, default))
         return {"lanes": out, "total": _total(list(out.values()))}
 
     def _lane_figures(self, lane: str, nominal_per_min: float) -> dict[str, Any]:
-        c = self.conn
+        c = self._db
         by_result = {
             str(r): int(n)
             for r, n in c.execute(
@@ -334,6 +458,11 @@ class PlantStore:
         (diverted,) = c.execute(
             "SELECT count(*) FROM objects WHERE lane = ? AND diverted = 1", (lane,)
         ).fetchone()
+        by_reason = dict.fromkeys(DIVERT_REASONS, 0)
+        for reason, n in sorted(
+            c.execute("SELECT reason, count(*) FROM diverts WHERE lane = ? GROUP BY 1", (lane,))
+        ):
+            by_reason[str(reason)] = int(n)
         classes: dict[str, dict[str, int]] = {}
         for cls, outcome, n in c.execute(
             "SELECT class, outcome, count(*) FROM defects WHERE lane = ? GROUP BY 1, 2", (lane,)
@@ -364,6 +493,7 @@ class PlantStore:
             "defect_classes": classes,
             "removed": removed,
             "diverted": int(diverted),
+            "diverted_by_reason": by_reason,
             "execute_s": round(execute_s, 6),
             "planned_s": round(planned_s, 6),
             "nominal_per_min": nominal_per_min,
@@ -418,7 +548,10 @@ def _r(v: float | None) -> float | None:
 def _total(lanes: list[dict[str, Any]]) -> dict[str, Any]:
     classes: dict[str, dict[str, int]] = {}
     by_result: dict[str, int] = {}
+    by_reason = dict.fromkeys(DIVERT_REASONS, 0)
     for f in lanes:
+        for reason, n in f["diverted_by_reason"].items():
+            by_reason[reason] = by_reason.get(reason, 0) + n
         for cls, row in f["defect_classes"].items():
             tot = classes.setdefault(cls, {})
             for k, v in row.items():
@@ -444,6 +577,7 @@ def _total(lanes: list[dict[str, Any]]) -> dict[str, Any]:
         **s,
         "by_result": by_result,
         "defect_classes": classes,
+        "diverted_by_reason": by_reason,
         "execute_s": round(execute_s, 3),
         "planned_s": round(planned_s, 3),
         **figures,
@@ -456,6 +590,9 @@ def format_report(report: Mapping[str, Any]) -> str:
     cols = [*lanes, "total"]
     figures = [*lanes.values(), report["total"]]
     classes = sorted({c for f in figures for c in f["defect_classes"]})
+    reasons = list(DIVERT_REASONS) + sorted(
+        {r for f in figures for r in f["diverted_by_reason"]} - set(DIVERT_REASONS)
+    )
 
     def pct(v: Any) -> str:
         return "-" if v is None else f"{100.0 * float(v):.1f} %"
@@ -473,6 +610,10 @@ def format_report(report: Mapping[str, Any]) -> str:
     rows += [
         ("removed (defects treated)", [str(f["removed"]) for f in figures]),
         ("diverted (objects)", [str(f["diverted"]) for f in figures]),
+        *(
+            (f"  {reason}", [str(f["diverted_by_reason"].get(reason, 0)) for f in figures])
+            for reason in reasons
+        ),
         ("time in Execute", [f"{f['execute_s']:.1f} s" for f in figures]),
         ("planned time", [f"{f['planned_s']:.1f} s" for f in figures]),
         ("availability", [pct(f["availability"]) for f in figures]),
@@ -609,7 +750,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--broker", default="127.0.0.1:1883", help="the plant broker HOST[:PORT] (1883)"
     )
     parser.add_argument("--prefix", default="cells", help="the cells' mqtt.topic_prefix")
-    parser.add_argument("--db", default="plant.sqlite", help="the plant database (SQLite file)")
+    parser.add_argument(
+        "--db",
+        default="plant.sqlite",
+        help="the plant database: a SQLite file, or postgresql://USER@HOST[:PORT]/DATABASE"
+        " (a password in the URL, or in ~/.pgpass or PGPASSWORD)",
+    )
     parser.add_argument(
         "--client-id",
         default="plant-subscriber",

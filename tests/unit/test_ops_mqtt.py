@@ -5,6 +5,7 @@ tests/lockstep/test_mqtt_lanes.py and tests/hil/test_hil_mqtt.py."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 import sqlite3
@@ -18,7 +19,7 @@ from controller.cell.events import CellEvent, EventKind, MissReason
 from controller.configuration.cell import load_cell
 from controller.configuration.schema import ConfigError
 from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Treatment
-from controller.ops import cellctl
+from controller.ops import cellctl, plant
 from controller.ops.control import CommandName, RequestError, parse_request
 from controller.ops.mqtt import (
     MessageMaker,
@@ -28,7 +29,7 @@ from controller.ops.mqtt import (
     reconcile,
     settings_from_cell,
 )
-from controller.ops.plant import PlantStore, format_report, oee, state_times
+from controller.ops.plant import PlantError, PlantStore, format_report, oee, state_times
 from controller.ops.records import (
     DefectOutcome,
     DefectRecord,
@@ -39,6 +40,7 @@ from controller.ops.records import (
     latest_context,
 )
 from controller.ops.records_bridge import RecordsBridge
+from tests.mqtt_broker import free_port
 from tests.unit.test_config_cell import SHOWN, cell_data, make_project
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -120,6 +122,7 @@ def test_an_object_message_has_the_documented_fields_and_its_defects() -> None:
             DefectRecord(3, 1, "dark_spot", "water_jet", 4.0, 5.0, 6.0, DefectOutcome.MISSED,
                          "infeasible", 101.5, "needs 1016 ms"),
             EventRecord(101.7, "transition", "WAIT -> APPROACH: defect 3/0"),
+            EventRecord(101.9, "diverted", "defect missed", "missed", 3),
             ObjectRecord(3, "potato", ObjectStatus.DONE, 10.0, 1000, 100.0, 80.0,
                          ("diverted",), 2, 1, 1, 102.0, lot="L1", shift="B", operator="ann"),
         ]
@@ -133,6 +136,7 @@ def test_an_object_message_has_the_documented_fields_and_its_defects() -> None:
     )
     assert (obj["lane"], obj["run"], obj["object_id"], obj["result"]) == ("a", 7, 3, "done")
     assert (obj["lot"], obj["shift"], obj["operator"], obj["diverted"]) == ("L1", "B", "ann", True)
+    assert obj["divert_reasons"] == ["missed"]  # the code of its diverted event
     d0, d1 = obj["defects"]
     assert (d0["class"], d0["radius_mm"], d0["area_mm2"], d0["confidence"]) == (
         "dent", 2.5, 19.6, 0.8
@@ -170,16 +174,24 @@ def test_reconcile_queues_the_objects_a_run_closed_without_a_message(tmp_path: P
         w.put(DefectRecord(2, 0, "dent", "mill", 1, 2, 3, DefectOutcome.MISSED, "cell_stopped",
                            102.0, radius_mm=1.5))  # fmt: skip
         w.put(ObjectRecord(2, "potato", ObjectStatus.IN_FLIGHT, 0.0, 0, 100.5))
+        # object 3 left diverted, committed, but its message was never queued (a kill)
+        w.put(EventRecord(103.0, "diverted", "uninspected, defect missed", "uninspected,missed",
+                          3))  # fmt: skip
+        w.put(ObjectRecord(3, "potato", ObjectStatus.UNINSPECTED, 0.0, 0, 101.0,
+                           flags=("diverted",), left_at_s=103.1))  # fmt: skip
         run = w.run_id
     box = Outbox(tmp_path / "o.sqlite")
     box.put([("cells/a/object", b"{}", (run, 1))])  # object 1's message went out live
-    assert reconcile(db, run, SETTINGS, box) == 1  # object 2: closed as interrupted
-    payload = json.loads(box.after(0, 10)[-1][2])
+    assert reconcile(db, run, SETTINGS, box) == 2  # object 2: closed as interrupted; 3
+    sent = {p["object_id"]: p for p in (json.loads(m[2]) for m in box.after(0, 10)[1:])}
+    payload = sent[2]
     assert (payload["object_id"], payload["result"], payload["reason"]) == (
         2, "interrupted", "daemon_stopped"
     )  # fmt: skip
     assert payload["defects"][0]["reason"] == "cell_stopped"
     assert payload["defects"][0]["radius_mm"] == 1.5
+    assert (payload["diverted"], payload["divert_reasons"]) == (False, [])
+    assert (sent[3]["diverted"], sent[3]["divert_reasons"]) == (True, ["uninspected", "missed"])
     assert reconcile(db, run, SETTINGS, box) == 0  # never twice
     box.close()
 
@@ -291,8 +303,10 @@ def test_the_plant_stores_each_message_once_and_reports_per_lane_and_total(
     # QoS 1 redelivery: the same messages again are stored once.
     assert store.take("cells/a/object", _object_msg("a", 3)) == "duplicate"
     assert store.take("cells/a/state", _state_msg("a", 1001.0, "Execute")) == "duplicate"
-    store.take("cells/b/object", _object_msg("b", 6, diverted=True, result="uninspected",
-                                             defects=[], defects_treated=0))  # fmt: skip
+    diverted_6 = _object_msg("b", 6, diverted=True, result="uninspected", defects=[],
+                             defects_treated=0, divert_reasons=["uninspected"])  # fmt: skip
+    assert store.take("cells/b/object", diverted_6) == "stored"
+    assert store.take("cells/b/object", diverted_6) == "duplicate"
     store.take("cells/b/state", _state_msg("b", 1011.0, "Held"))
     store.take("cells/b/state", _state_msg("b", 1013.0, "Stopped"))
     rep = store.report({"*": 60.0})
@@ -301,6 +315,9 @@ def test_the_plant_stores_each_message_once_and_reports_per_lane_and_total(
         5, 5, 5, 0, 2
     )  # fmt: skip
     assert (b["objects"], b["processed"], b["good"], b["diverted"]) == (6, 6, 5, 1)
+    assert b["diverted_by_reason"] == {"uninspected": 1, "missed": 0}  # once, not twice
+    assert a["diverted_by_reason"] == {"uninspected": 0, "missed": 0}
+    assert total["diverted_by_reason"] == {"uninspected": 1, "missed": 0}
     assert total["objects"] == 11 and total["defect_classes"]["dent"]["treated"] == 10
     # a: Starting 1 s, Execute until its last object left (1007): 6 s
     assert (a["execute_s"], a["planned_s"]) == (6.0, 7.0)
@@ -312,8 +329,16 @@ def test_the_plant_stores_each_message_once_and_reports_per_lane_and_total(
     assert total["availability"] == round(16 / 20, 4)
     with pytest.raises(ValueError, match="lane 'b' differs"):
         store.take("cells/a/object", _object_msg("b", 9))
+    with pytest.raises(ValueError, match="divert_reasons must be a list"):
+        store.take("cells/a/object", _object_msg("a", 9, diverted=True, divert_reasons="missed"))
+    assert store.report()["lanes"]["a"]["objects"] == 5  # the refused one is not stored
     text = format_report(rep)
     assert "OEE" in text and "total" in text and "dent" in text
+    lines = text.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("diverted (objects)"))
+    assert lines[at].split()[-3:] == ["0", "1", "1"]  # a, b, total
+    assert lines[at + 1].split() == ["uninspected", "0", "1", "1"]
+    assert lines[at + 2].split() == ["missed", "0", "0", "0"]
     store.close()
 
 
@@ -326,9 +351,32 @@ def test_oee_arithmetic() -> None:
     assert oee(0.0, 0.0, 0, 0, 60.0)["oee"] is None
 
 
-def test_a_postgresql_url_is_refused_with_the_reason(tmp_path: Path) -> None:
-    with pytest.raises(RuntimeError, match="PostgreSQL is not supported"):
-        PlantStore("postgresql://plant:secret@db.plant.local/line")
+def test_a_postgresql_server_that_is_not_there_is_named_without_the_password(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """(A real server, and a wrong password, in tests/unit/test_ops_plant_postgres.py.)"""
+    port = free_port()  # nothing listens there
+    url = f"postgresql://plant:s3cr3t-pw@127.0.0.1:{port}/line1"
+    with pytest.raises(PlantError) as err:
+        PlantStore(url)
+    text = str(err.value)
+    assert f"PostgreSQL database 'line1' on 127.0.0.1:{port} as user 'plant'" in text
+    assert "Connection refused" in text and "s3cr3t" not in text and "\n" not in text
+    for bad in (
+        "postgresql://plant:s3cr3t-pw@[::1/line1",
+        "postgresql://plant@h/x?password=s3cr3t&x=1",
+    ):
+        with pytest.raises(PlantError) as err:
+            PlantStore(bad)
+        assert "not a PostgreSQL URL" in str(err.value) and "s3cr3t" not in str(err.value)
+    # the command: one line on stderr, exit code 2, nothing on stdout
+    parser = argparse.ArgumentParser()
+    plant.configure(parser)
+    assert plant.run(parser.parse_args(["--db", url, "--report-only"])) == 2
+    out, errors = capsys.readouterr()
+    assert out == ""
+    assert errors.count("\n") == 1 and errors.startswith("controller plant: PostgreSQL database")
+    assert "s3cr3t" not in errors
 
 
 def test_the_mqtt_status_is_in_the_metrics() -> None:
