@@ -20,6 +20,10 @@ Address space (namespace :data:`NAMESPACE`, under ``Objects/<cell name>``)::
     Admin/ProdDefectiveCount    Int32    of those, uninspected or with a missed defect
     Admin/DefectsSeen, DefectsTreated, DefectsMissed, DefectsIgnored   Int32
     Admin/ProdDivertedCount     Int32    objects the diverter pushed off the line
+    Admin/DivertReason/Name, Count   arrays: the diverted objects per reason, one entry
+                                         per code of :data:`DIVERT_REASONS` in that order
+                                         (then any other code, sorted); empty while the
+                                         snapshot has no ``production.diverted_by_reason``
     Admin/DefectClass/Name, Treated, Missed, Ignored   arrays, one entry per class
     Admin/AlarmExtent           Int32    alarms shown (active or unacknowledged)
     Admin/Alarm/ID, Value, Message, Category, State, DateTime   arrays, one entry per
@@ -83,6 +87,7 @@ from asyncua.crypto.security_policies import SecurityPolicyNone
 from asyncua.server.user_managers import UserManager
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
+from controller.configuration.recipe import DivertWhen
 from controller.ops.control import RECIPE_NAME_RE, Command, CommandName
 
 log = logging.getLogger("controller.opcua")
@@ -113,6 +118,9 @@ PARAMETERS: Final[tuple[tuple[int, str, str, bool], ...]] = (
 """``Status.Parameter`` / ``Command.Parameter``: (ID, Name, Unit, writable). 1: the
 belt speed setpoint (as ``MachSpeed``, ``cellctl speed``); 2: capture bundles, 1 on
 0 off (``cellctl bundles``); 3, 4: the setpoint's range under the running recipe."""
+DIVERT_REASONS: Final[tuple[str, ...]] = tuple(w.value for w in DivertWhen)
+"""``Admin.DivertReason.Name``: the recipe's ``sorting.divert`` codes, always all of them
+and in this order, so that an index means the same reason on every cell."""
 WARNING_IDS: Final = range(2000, 3000)
 """Alarm numbers that are warnings (``Admin.Warning``); the others are ``Admin.Alarm``."""
 
@@ -369,6 +377,7 @@ class OpcUaServer:
         alarm = await admin.add_object(idx, "Alarm")
         warning = await admin.add_object(idx, "Warning")
         classes = await admin.add_object(idx, "DefectClass")
+        diverts = await admin.add_object(idx, "DivertReason")
         oee = await admin.add_object(idx, "OEE")
         command = await cell.add_object(idx, "Command")
         vt = ua.VariantType
@@ -392,6 +401,8 @@ class OpcUaServer:
             (classes, "Treated", [], vt.Int32),
             (classes, "Missed", [], vt.Int32),
             (classes, "Ignored", [], vt.Int32),
+            (diverts, "Name", [], vt.String),
+            (diverts, "Count", [], vt.Int32),
             (oee, "Availability", math.nan, vt.Double),
             (oee, "Performance", math.nan, vt.Double),
             (oee, "Quality", math.nan, vt.Double),
@@ -419,6 +430,7 @@ class OpcUaServer:
             alarm: "Alarm.",
             warning: "Warning.",
             classes: "DefectClass.",
+            diverts: "DivertReason.",
             oee: "OEE.",
             command: "Command.",
         }
@@ -500,6 +512,9 @@ class OpcUaServer:
         await self._set("ProdProcessedCount", int(production.get("processed", 0)), vt.Int32)
         await self._set("ProdDefectiveCount", int(production.get("defective", 0)), vt.Int32)
         await self._set("ProdDivertedCount", int(production.get("diverted", 0)), vt.Int32)
+        names, counts = divert_reasons(production)
+        await self._set("DivertReason.Name", names, vt.String)
+        await self._set("DivertReason.Count", counts, vt.Int32)
         per_class = dict(snap.get("defect_classes") or {})
         names = sorted(per_class)
         await self._set("DefectClass.Name", names, vt.String)
@@ -698,6 +713,17 @@ class OpcUaServer:
 
 COMMAND_VALUES: Final = ("UnitMode", "RecipeName", "MachSpeed", "Parameter", "CntrlCmd")
 """The ``Command`` values a change request takes, in this order."""
+
+
+def divert_reasons(production: Mapping[str, Any]) -> tuple[list[str], list[int]]:
+    """``Admin.DivertReason``'s names and counts from the snapshot's ``production``
+    block: every code of :data:`DIVERT_REASONS` (0 when none), then any other code
+    given, sorted; both empty when the block has no ``diverted_by_reason``."""
+    given = production.get("diverted_by_reason")
+    if not isinstance(given, Mapping):
+        return [], []
+    names = [*DIVERT_REASONS, *sorted(str(k) for k in given if k not in DIVERT_REASONS)]
+    return names, [int(given.get(n, 0)) for n in names]
 
 
 def _severity(alarm: Mapping[str, Any]) -> int:

@@ -23,6 +23,7 @@ from controller.ops.opcua import (
     OpcUaServer,
     UsersFileError,
     check_password,
+    divert_reasons,
     hash_password,
     load_users,
 )
@@ -46,7 +47,12 @@ SNAPSHOT: dict[str, Any] = {
         "good": 0,
         "period_s": 3600.0,
     },
-    "production": {"processed": 7, "defective": 2, "diverted": 1},
+    "production": {
+        "processed": 7,
+        "defective": 2,
+        "diverted": 3,
+        "diverted_by_reason": {"missed": 2, "uninspected": 1, "too_long": 1},
+    },
     "defect_classes": {
         "dent": {"treated": 1, "missed": 1, "ignored": 0},
         "dark_spot": {"treated": 5, "missed": 0, "ignored": 2},
@@ -174,7 +180,12 @@ def test_anonymous_reads_the_packtags_and_may_not_write_or_command(
             assert await (await node(c, "Admin", "ProdDefectiveCount")).read_value() == 2
             assert await (await node(c, "Admin", "AlarmExtent")).read_value() == 1
             assert await (await node(c, "Admin", "WarningExtent")).read_value() == 1
-            assert await (await node(c, "Admin", "ProdDivertedCount")).read_value() == 1
+            assert await (await node(c, "Admin", "ProdDivertedCount")).read_value() == 3
+            # per reason: the recipe's codes always, in their order, then any other
+            reasons = await (await node(c, "Admin", "DivertReason", "Name")).read_value()
+            assert reasons == ["uninspected", "missed", "too_long"]
+            counts = await (await node(c, "Admin", "DivertReason", "Count")).read_value()
+            assert counts == [1, 2, 1]
             names = await (await node(c, "Admin", "DefectClass", "Name")).read_value()
             assert names == ["dark_spot", "dent"]
             missed = await (await node(c, "Admin", "DefectClass", "Missed")).read_value()
@@ -424,3 +435,11 @@ def test_a_change_request_takes_the_values_written_since_the_last(
         ("speed", 300.0, None, None, None),
         ("speed", 600.0, None, None, None),
     ]
+
+
+def test_diverted_counts_per_reason_have_a_fixed_order_and_are_empty_when_unknown() -> None:
+    assert divert_reasons({"diverted": 4}) == ([], [])  # no breakdown: no entries, no zeros
+    assert divert_reasons({"diverted_by_reason": {}}) == (["uninspected", "missed"], [0, 0])
+    assert divert_reasons({"diverted_by_reason": {"missed": 5}}) == (
+        ["uninspected", "missed"], [0, 5]
+    )  # fmt: skip
