@@ -179,6 +179,7 @@ class _Sqlite:
         except (OSError, sqlite3.Error) as exc:
             raise PlantError(f"{path}: cannot open the plant database: {exc}") from None
         self.where = str(path)
+        self.errors: tuple[type[Exception], ...] = (sqlite3.Error,)
 
     def execute(self, sql: str, params: Sequence[Any] = ()) -> Any:
         return self.conn.execute(sql, params)
@@ -223,6 +224,7 @@ class _Postgres:
         )
         if "connect_timeout" not in params:
             url = make_conninfo(url, connect_timeout=POSTGRES_CONNECT_TIMEOUT_S)
+        self.errors: tuple[type[Exception], ...] = (psycopg.Error,)
         try:
             self.conn = psycopg.connect(url, autocommit=True)
         except psycopg.Error as exc:
@@ -281,6 +283,8 @@ class PlantStore:
             self._db = _Sqlite(Path(text.removeprefix("sqlite:///")))
         self.where = self._db.where
         """The database for a person (a path, or PostgreSQL's database, host and user)."""
+        self.errors = self._db.errors
+        """What the database raises when it cannot store (disk full, connection lost)."""
         self.refused = 0
         self.stored = 0
         self.duplicates = 0
@@ -649,7 +653,12 @@ class BrokerSettings:
 
 class Subscriber:
     """Subscribes to ``PREFIX/+/object|state|counters`` (QoS 1, persistent session) and
-    stores every message in ``store`` before it is acknowledged."""
+    stores every message in ``store`` before it is acknowledged.
+
+    A message the database cannot store (its server went away, its disk is full) is
+    not acknowledged: the subscriber stops receiving (``failed`` says why) and the
+    broker keeps that message and the ones after it in the session for the next
+    start."""
 
     def __init__(self, settings: BrokerSettings, store: PlantStore) -> None:
         import paho.mqtt.client as mqtt
@@ -659,6 +668,8 @@ class Subscriber:
         self.last_message = time.monotonic()
         self.connected = threading.Event()
         self.stopping = False
+        self.failed = ""
+        """Why the database could not store a message (``""``: it stored them all)."""
         client = mqtt.Client(
             mqtt.CallbackAPIVersion.VERSION2,
             client_id=settings.client_id,
@@ -670,6 +681,7 @@ class Subscriber:
         if settings.tls:
             client.tls_set(ca_certs=settings.ca_file or None)
         client.reconnect_delay_set(min_delay=1, max_delay=5)
+        client.manual_ack_set(True)  # acknowledged once stored (or refused for good)
         client.on_connect = self._on_connect
         client.on_message = self._on_message
         client.on_disconnect = self._on_disconnect
@@ -692,11 +704,18 @@ class Subscriber:
 
     def _on_message(self, client: Any, userdata: Any, message: Any) -> None:
         self.last_message = time.monotonic()
+        if self.failed:
+            return  # not acknowledged: the broker sends it again next time
         try:
             self.store.take(message.topic, bytes(message.payload))
         except MessageError as exc:
             self.store.refused += 1
             log.warning("plant: message refused: %s", exc)
+        except self.store.errors as exc:
+            self.failed = _one_line(exc)
+            log.error("plant: %s: cannot store a message: %s", self.store.where, self.failed)
+            return
+        client.ack(message.mid, message.qos)
 
     def run(
         self,
@@ -711,7 +730,7 @@ class Subscriber:
         t0 = time.monotonic()
         self.last_message = t0
         try:
-            while not stop.is_set():
+            while not stop.is_set() and not self.failed:
                 now = time.monotonic()
                 if duration_s is not None and now - t0 >= duration_s:
                     break
@@ -820,6 +839,13 @@ def run(args: argparse.Namespace) -> int:
                 store.duplicates,
                 store.refused,
             )
+            if sub.failed:
+                print(
+                    f"controller plant: {store.where}: cannot store: {sub.failed}; stopped"
+                    " (the broker keeps what was not stored for the next start)",
+                    file=sys.stderr,
+                )
+                return 1
         report = store.report(nominal)
     finally:
         store.close()

@@ -137,6 +137,50 @@ def test_the_subscriber_into_postgresql_gives_the_line_report_of_sqlite(
     assert rows == (16, 14, 6, 6)
 
 
+def test_a_lost_database_connection_stops_the_subscriber_and_loses_no_message(
+    tmp_path: Path, postgres: Postgres
+) -> None:
+    need_mosquitto()
+    url = postgres.create_database("plant_outage")
+    msgs = [("cells/a/object", _object_msg("a", oid)) for oid in range(1, 21)]
+    with Mosquitto(tmp_path / "broker") as broker:
+        settings = BrokerSettings("127.0.0.1", broker.port, client_id="plant-outage")
+        store = PlantStore(url)
+        sub = Subscriber(settings, store)
+        thread = threading.Thread(target=sub.run, args=(threading.Event(),), daemon=True)
+        thread.start()
+        assert sub.connected.wait(10.0)
+        publish(broker.port, msgs[:10])
+        wait_for(lambda: store.stored == 10, 30.0, "the first 10 objects")
+        # The server ends the subscriber's connection (as a restart of the server does).
+        with psycopg.connect(postgres.url(), autocommit=True) as admin:
+            admin.execute(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity"
+                " WHERE datname = %s AND pid <> pg_backend_pid()",
+                ("plant_outage",),
+            )
+        publish(broker.port, msgs[10:])
+        thread.join(30.0)
+        assert not thread.is_alive(), "the subscriber went on without its database"
+        assert "terminating connection" in sub.failed, sub.failed
+        assert store.stored == 10
+        store.close()
+        # The next start: the broker sends again what was not acknowledged, and the rest.
+        again = PlantStore(url)
+        stop = threading.Event()
+        sub2 = Subscriber(settings, again)
+        thread = threading.Thread(target=sub2.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            wait_for(lambda: again.stored >= 10, 30.0, "the other 10 objects")
+        finally:
+            stop.set()
+            thread.join(10.0)
+    assert (again.stored, again.duplicates, sub2.failed) == (10, 0, "")
+    assert again.report()["lanes"]["a"]["objects"] == 20
+    again.close()
+
+
 def test_a_wrong_password_is_refused_with_the_database_named(
     postgres: Postgres, capsys: pytest.CaptureFixture[str]
 ) -> None:
