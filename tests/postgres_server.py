@@ -94,6 +94,15 @@ class Postgres:
         )
 
     def start(self) -> Postgres:
+        """initdb and pg_ctl start; on a failure the folder is removed and the error
+        raised with the server's words."""
+        try:
+            return self._start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def _start(self) -> Postgres:
         pwfile = self.root / "pw"
         pwfile.write_text(self.password + "\n")
         if self._user is not None:
@@ -118,7 +127,6 @@ class Postgres:
         )  # fmt: skip
         text = self.log.read_text(errors="replace") if self.log.exists() else ""
         if done.returncode != 0:
-            self.stop()
             raise RuntimeError(f"PostgreSQL did not start: {done.stderr[-1000:]} {text[-2000:]}")
         self.pid = int((self.data / "postmaster.pid").read_text().split()[0])
         return self
@@ -149,7 +157,11 @@ class Postgres:
 
     def stop(self) -> None:
         """End the server and remove its folder (data, socket, log)."""
-        if self.data.is_dir() and (self.data / "postmaster.pid").exists():
+        pidfile = self.data / "postmaster.pid"
+        if self.pid is None and pidfile.exists():  # a start that failed half-way
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                self.pid = int(pidfile.read_text().split()[0])
+        if pidfile.exists():
             with contextlib.suppress(subprocess.TimeoutExpired):
                 self._run(str(self.bindir / "pg_ctl"), "stop", "-D", str(self.data), "-m",
                           "fast", "-w", "-t", "30")  # fmt: skip
