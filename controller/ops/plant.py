@@ -204,10 +204,12 @@ class _Postgres:
     and psycopg's ``transaction()`` (BEGIN ... COMMIT, ROLLBACK on an exception)."""
 
     def __init__(self, url: str) -> None:
-        import psycopg
-        from psycopg.conninfo import conninfo_to_dict, make_conninfo
-
         shown = _without_password(url)
+        try:
+            import psycopg
+            from psycopg.conninfo import conninfo_to_dict, make_conninfo
+        except ImportError as exc:  # a dependency of the package; not there: say so
+            raise PlantError(f"{shown}: PostgreSQL needs psycopg ({exc})") from None
         try:
             params = conninfo_to_dict(url)
         except psycopg.Error as exc:
