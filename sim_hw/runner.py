@@ -39,20 +39,30 @@ class Stalls:
     devices sent nothing (a loaded machine, or another thread of sim_hw holding the
     interpreter lock)."""
 
+    PARTS: Final = ("wait", "frames", "tick")
+    """Where a long turn spent its time: ``wait``, waking from the bus's receive later
+    than its timeout (the process was not scheduled, or another thread held the
+    interpreter lock); ``frames``, handling the frames that had arrived; ``tick``, the
+    physics and the control server."""
+
     def __init__(self) -> None:
         self.count = 0
         self.max_ms = 0.0
-        self.worst: list[tuple[float, float, str]] = []  # (ms, s since start, UTC time)
-        self.last_long: list[tuple[float, float, str]] = []
+        self.by_part: dict[str, int] = dict.fromkeys(self.PARTS, 0)
+        """Long turns by the part that took most of them."""
+        self.worst: list[tuple[float, float, str, str]] = []
+        """The 5 longest: (ms, s since start, UTC time, part)."""
+        self.last_long: list[tuple[float, float, str, str]] = []
         """The last 20 stalls of 10 ms or more, oldest first."""
 
-    def note(self, gap_ns: int, t_ns: int) -> None:
+    def note(self, gap_ns: int, t_ns: int, part: str = "wait") -> None:
         self.count += 1
+        self.by_part[part] = self.by_part.get(part, 0) + 1
         ms = gap_ns / 1e6
         self.max_ms = max(self.max_ms, ms)
         now = time.time()
         wall = time.strftime("%H:%M:%S", time.gmtime(now)) + f"{now % 1:.3f}"[1:]
-        entry = (round(ms, 1), round(t_ns / NS_PER_S, 3), wall)
+        entry = (round(ms, 1), round(t_ns / NS_PER_S, 3), wall, part)
         self.worst.append(entry)
         self.worst.sort(reverse=True)
         del self.worst[5:]
@@ -65,6 +75,7 @@ class Stalls:
             "over_ms": STALL_NS / 1e6,
             "count": self.count,
             "max_ms": round(self.max_ms, 1),
+            "by_part": dict(self.by_part),
             "worst_ms_at_s_utc": self.worst,
             "last_over_10_ms": self.last_long,
         }
@@ -91,17 +102,20 @@ def run_realtime(
     next_tick = t0
     plant.advance_to(0)
     last = t0
+    parts = [0, 0, 0]  # this turn's ns in: waiting past the timeout, frames, tick
     while stop is None or not stop.is_set():
         now = time.monotonic_ns()
         if stalls is not None:
             # a turn waits at most one tick in recv; beyond that the loop did not run
             if now - last > TICK_NS + STALL_NS:
-                stalls.note(now - last - TICK_NS, now - t0)
+                stalls.note(now - last - TICK_NS, now - t0, Stalls.PARTS[parts.index(max(parts))])
             last = now
         if end is not None and now >= end:
             break
-        timeout = max(0.0, (next_tick - now) / NS_PER_S)
-        msg = bus.recv(timeout)
+        timeout_ns = max(0, next_tick - now)
+        msg = bus.recv(timeout_ns / NS_PER_S)
+        t_woke = time.monotonic_ns()
+        parts[0] = t_woke - now - (timeout_ns if msg is None else 0)
         backlog = 0
         while msg is not None:
             # Every frame that waited (this process was held up) is processed at its
@@ -115,6 +129,7 @@ def run_realtime(
             backlog += 1
             msg = bus.recv(0.0) if backlog < MAX_BACKLOG else None
         now = time.monotonic_ns()
+        parts[1] = now - t_woke
         t = max(now - t0, plant.t_ns)
         if now >= next_tick:
             plant.advance_to(t)
@@ -125,3 +140,4 @@ def run_realtime(
                 on_tick()
             if control is not None:
                 control.poll()
+        parts[2] = time.monotonic_ns() - now
