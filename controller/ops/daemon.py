@@ -928,6 +928,7 @@ class Daemon:
                 "processed": self.bridge.done + self.bridge.left_uninspected,
                 "defective": self.bridge.defective,
                 "diverted": c.get("diverted", 0),
+                "diverted_by_reason": dict(self.bridge.diverted_by_reason),
             },
             "defect_classes": {k: dict(v) for k, v in self.bridge.by_class.items()},
             "objects": {

@@ -113,6 +113,8 @@ class RecordsBridge:
         """Objects that left uninspected or with a missed defect."""
         self.by_class: dict[str, dict[str, int]] = {}
         """Defect outcomes per class: {class: {treated, missed, ignored}}."""
+        self.diverted_by_reason: dict[str, int] = {}
+        """Diverted objects per reason code (``uninspected``, ``missed``) since the start."""
 
     def set_context(self, key: str, value: str, *, record: bool = True) -> None:
         """Set the lot, shift or operator (``key``) for the objects triggered from now
@@ -280,7 +282,10 @@ class RecordsBridge:
                 code = str(given) if given is not None else reason_of(ev)
                 if ev.kind == EventKind.DIVERTED:
                     parts = [p.strip() for p in ev.text.split(",") if p.strip()]
-                    code = ",".join(DIVERT_CODES.get(p, p) for p in parts)
+                    codes = [DIVERT_CODES.get(p, p) for p in parts]
+                    code = ",".join(codes)
+                    for why in dict.fromkeys(codes):
+                        self.diverted_by_reason[why] = self.diverted_by_reason.get(why, 0) + 1
                 about = ev.kind in (EventKind.UNINSPECTED, EventKind.DIVERTED)
                 self._send(
                     EventRecord(

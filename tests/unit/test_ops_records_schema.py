@@ -250,3 +250,19 @@ def test_a_schema_2_file_gains_the_quality_columns(tmp_path: Path) -> None:
     assert rows(db, "SELECT radius_mm, area_mm2, confidence, source, bundle FROM defects") == [
         (None, None, None, "", "")
     ]
+
+
+def test_diverted_objects_are_counted_per_reason(tmp_path: Path) -> None:
+    """What OPC UA's Admin/DivertReason and the counters message report: an object
+    diverted for both reasons counts under each, once."""
+    with RecordWriter(tmp_path / "p.sqlite", recipe="potato") as w:
+        bridge = RecordsBridge(w.put, wall=lambda: WALL)
+        bridge.feed(
+            (
+                ev(EventKind.DIVERTED, 1.0, 1, text="uninspected"),
+                ev(EventKind.DIVERTED, 2.0, 2, text="missed"),
+                ev(EventKind.DIVERTED, 3.0, 3, text="uninspected, missed"),
+            )
+        )
+        assert w.flush(10.0)
+    assert bridge.diverted_by_reason == {"uninspected": 2, "missed": 2}
