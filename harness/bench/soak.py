@@ -17,6 +17,9 @@ reset and started until it is back in WAIT (handled). The report:
   faults nobody injected (the cell's own; recorded, then reset like the others);
 * ``records``: objects seen by the cell, object rows written (must be equal),
   rows still in flight when the daemon stopped, records dropped;
+* ``machine_pauses``: the times every CPU of the machine stopped at once
+  (:mod:`harness.bench.pauses`; a virtual machine whose host stops it), and for each
+  fault nobody injected, whether it came at one (``not_injected_at``);
 * ``rss_kib``: the daemon's resident memory at start (cell in WAIT), after a warm-up
   (``WARM_UP_S`` or a quarter of the run) and at the end, and the growth in percent.
 
@@ -45,6 +48,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from controller.ops.control import ControlClientError, request
+from harness.bench.pauses import PauseProbe, at_pause, utc
 from sim_hw.control import send_command
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -219,6 +223,9 @@ class Soak:
         self.tally = Tally()
         self.last_status: dict[str, Any] = {}
         self.spontaneous: list[str] = []
+        self.spontaneous_at: list[float] = []
+        """When each fault nobody injected was seen (Unix time)."""
+        self.probe = PauseProbe(workdir)
         self.transport = "udp_multicast"
 
     def status(self) -> dict[str, Any]:
@@ -381,6 +388,7 @@ class Soak:
                     self.spontaneous.append(str(self.last_status.get("faults", {}).get("active")))
                 raise RuntimeError(f"the cell did not reach WAIT (state {self.state()!r})")
             rss0 = rss_kib(daemon.pid)
+            self.probe.start()
             rss_warm = 0
             t_warm = time.monotonic() + min(WARM_UP_S, seconds / 4.0)
             t_end = time.monotonic() + seconds
@@ -392,6 +400,7 @@ class Soak:
                 if st in ABORT_STATES:
                     # Not injected: a fault of the cell itself; record it and recover.
                     self.spontaneous.append(str(self.last_status.get("faults", {}).get("active")))
+                    self.spontaneous_at.append(time.time())
                     self.recover()
                 elif time.monotonic() >= next_fault and st in RUNNING:
                     self.one_fault(self.next_fault_kind())
@@ -408,8 +417,32 @@ class Soak:
             except subprocess.TimeoutExpired:
                 code = -1
         finally:
+            if self.probe.procs:
+                self.probe.stop()
             ns.close()
         return self.report(final, (rss0, rss_warm or rss1, rss1), code)
+
+    def _spontaneous_faults(self, con: sqlite3.Connection) -> list[dict[str, Any]]:
+        """The faults nobody injected, each at its recorded time, and the machine pause
+        it came at (``None``: the cell's own)."""
+        faults = con.execute(
+            "SELECT time_s, text FROM events WHERE kind = 'fault' ORDER BY time_s"
+        ).fetchall()
+        out = []
+        for seen in self.spontaneous_at:
+            before = [(t, text) for t, text in faults if t <= seen + 0.05]
+            if not before:
+                continue
+            t, text = before[-1]
+            pause = at_pause(t, self.probe.pauses)
+            out.append(
+                {
+                    "utc": utc(t),
+                    "text": text,
+                    "at_machine_pause_ms": round(pause.ms, 1) if pause is not None else None,
+                }
+            )
+        return out
 
     def report(
         self, final: dict[str, Any], rss: tuple[int, int, int], exit_code: int
@@ -418,6 +451,7 @@ class Soak:
         rows: dict[str, int] = {}
         with contextlib.closing(sqlite3.connect(self.db)) as con:
             rows = dict(con.execute("SELECT status, COUNT(*) FROM objects GROUP BY status"))
+            spontaneous = self._spontaneous_faults(con)
         cyc = final.get("cycle", {})
         objs = final.get("objects", {})
         seen = int(objs.get("triggered", 0))
@@ -440,7 +474,12 @@ class Soak:
                 },
                 "unhandled": t.unhandled,
                 "not_injected": self.spontaneous,
+                "not_injected_at": spontaneous,
+                "not_injected_at_machine_pauses": sum(
+                    1 for f in spontaneous if f["at_machine_pause_ms"] is not None
+                ),
             },
+            "machine_pauses": self.probe.report(),
             "records": {
                 "objects_seen": seen,
                 "object_rows": written,
