@@ -251,9 +251,9 @@ def frame_port(bus: can.BusABC) -> FramePort:
     return PolledPort(bus)
 
 
-_Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool, bool]
-"""A lockstep batch in the trace: (time prefix, frames, received, hub frames or pairs,
-tallied)."""
+_Batch = tuple[str, list[Frame] | list[tuple[int, bytes]], bool, bool, bool, list[int]]
+"""A lockstep batch in the trace: (time and channel prefix, frames, received, hub frames
+or pairs, tallied, the tally slots of its channel)."""
 _EXT: Final = 65
 """Tally slot offset of extended-identifier frames: slots 0..64 are standard frames by
 data length (up to CAN FD's 64 bytes), 65..129 extended ones."""
@@ -290,9 +290,13 @@ class TraceRecorder:
     Timestamps are ``(t_ns - start_ns)`` formatted from integers, so the file depends
     only on the frames and the times given, never on the wall clock.
 
+    The batch calls (:meth:`record_frames`, :meth:`record_sent`) take the channel of
+    their frames: one trace holds several buses, each line naming its bus, and the
+    bits are tallied per channel (:meth:`tally`).
+
     Args:
         path: file to write (truncated).
-        channel: channel name written on each line.
+        channel: channel name written on each line (unless a call names another).
         start_ns: time that becomes 0.000000 in the file.
     """
 
@@ -304,6 +308,9 @@ class TraceRecorder:
         self._file: IO[str] | None = open(self.path, "w", encoding="ascii", buffering=1 << 16)  # noqa: SIM115
         self._last_t_ns = -1
         self._prefix = ""
+        self._time_text = ""
+        self._prefixes: dict[str, str] = {}
+        """Prefixes of the other channels at the current time."""
         self._ids: dict[int, str] = {}
         self._hex: dict[bytes, str] = {}
         self._pending: list[str | _Batch] = []
@@ -314,6 +321,8 @@ class TraceRecorder:
         self._tally_now = False
         self._slots = [0] * (2 * _EXT)
         """Frames tallied per slot: data length (standard) or ``_EXT`` + length."""
+        self._channel_slots: dict[str, list[int]] = {channel: self._slots}
+        """The same per channel."""
         self._tally_first_ns: int | None = None
         self._tally_last_ns: int | None = None
 
@@ -323,16 +332,22 @@ class TraceRecorder:
         self._tally_from_ns = t_ns
         self._tally_now = self._last_t_ns >= t_ns
 
-    def tally(self) -> BusTally:
+    def tally(self, channel: str | None = None) -> BusTally:
         """Worst-case bits (error frames as extended frames without data, remote frames
         as frames without data) of the frames tallied since :meth:`tally_from`; what
         :func:`drivers.busload.frame_bits_worst` gives for each line of the file
-        (checked line by line in ``tests/unit/test_simulate_busload.py``)."""
+        (checked line by line in ``tests/unit/test_simulate_busload.py``). ``channel``:
+        only the lines of that channel (None: all)."""
         self._spill()
         bits = 0
-        for slot, count in enumerate(self._slots):
-            if count:
-                bits += count * frame_bits_worst(slot % _EXT, extended=slot >= _EXT)
+        if channel is None:
+            tables = list(self._channel_slots.values())
+        else:
+            tables = [self._channel_slots.get(channel, [])]
+        for table in tables:
+            for slot, count in enumerate(table):
+                if count:
+                    bits += count * frame_bits_worst(slot % _EXT, extended=slot >= _EXT)
         return BusTally(
             bits, self._file_time(self._tally_first_ns), self._file_time(self._tally_last_ns)
         )
@@ -348,7 +363,27 @@ class TraceRecorder:
         if self._tally_from_ns is not None and t_ns >= self._tally_from_ns:
             self._tally_now = True
         sec, usec = divmod((t_ns - self.start_ns) // NS_PER_US, 1_000_000)
-        self._prefix = f"({sec}.{usec:06d}) {self.channel} "
+        self._time_text = f"({sec}.{usec:06d}) "
+        self._prefix = f"{self._time_text}{self.channel} "
+        if self._prefixes:
+            self._prefixes.clear()
+
+    def _prefix_of(self, channel: str | None) -> str:
+        """The line prefix (time and channel) of ``channel`` now (None: the trace's)."""
+        if channel is None or channel == self.channel:
+            return self._prefix
+        prefix = self._prefixes.get(channel)
+        if prefix is None:
+            prefix = self._prefixes[channel] = f"{self._time_text}{channel} "
+        return prefix
+
+    def _slots_of(self, channel: str | None) -> list[int]:
+        if channel is None:
+            return self._slots
+        slots = self._channel_slots.get(channel)
+        if slots is None:
+            slots = self._channel_slots[channel] = [0] * (2 * _EXT)
+        return slots
 
     def _ident(self, key: int, extended: bool = False) -> str:
         ident = self._ids.get(key)
@@ -399,9 +434,12 @@ class TraceRecorder:
         ident = self._ids.get(arbitration_id) or self._ident(arbitration_id)
         self._append(f"{self._prefix}{ident}{data.hex().upper()}{' R' if rx else ' T'}\n")
 
-    def record_frames(self, frames: list[Frame], t_ns: int, rx: bool) -> None:
-        """:meth:`record` for lockstep hub frames seen at ``t_ns`` (ns); ``frames`` is
-        kept (not copied) until the lines are written: the caller must not change it."""
+    def record_frames(
+        self, frames: list[Frame], t_ns: int, rx: bool, channel: str | None = None
+    ) -> None:
+        """:meth:`record` for lockstep hub frames seen at ``t_ns`` (ns) on ``channel``
+        (None: the trace's); ``frames`` is kept (not copied) until the lines are
+        written: the caller must not change it."""
         if self._file is None:
             return
         if t_ns != self._last_t_ns:
@@ -410,13 +448,25 @@ class TraceRecorder:
         self.frames += n
         if self._tally_now and n:
             self._tallied(t_ns)
-        self._pending.append((self._prefix, frames, rx, True, self._tally_now))
+        self._pending.append(
+            (
+                self._prefix_of(channel),
+                frames,
+                rx,
+                True,
+                self._tally_now,
+                self._slots_of(channel),
+            )
+        )
         self._pending_lines += n
         if self._pending_lines >= TRACE_BATCH_LINES:
             self._spill()
 
-    def record_sent(self, sent: list[tuple[int, bytes]], t_ns: int) -> None:
-        """:meth:`record_data` for classical data frames ``(id, data)`` sent at ``t_ns``."""
+    def record_sent(
+        self, sent: list[tuple[int, bytes]], t_ns: int, channel: str | None = None
+    ) -> None:
+        """:meth:`record_data` for classical data frames ``(id, data)`` sent at ``t_ns``
+        on ``channel`` (None: the trace's)."""
         if self._file is None:
             return
         if t_ns != self._last_t_ns:
@@ -425,7 +475,16 @@ class TraceRecorder:
         self.frames += n
         if self._tally_now and n:
             self._tallied(t_ns)
-        self._pending.append((self._prefix, sent.copy(), False, False, self._tally_now))
+        self._pending.append(
+            (
+                self._prefix_of(channel),
+                sent.copy(),
+                False,
+                False,
+                self._tally_now,
+                self._slots_of(channel),
+            )
+        )
         self._pending_lines += n
         if self._pending_lines >= TRACE_BATCH_LINES:
             self._spill()
@@ -445,7 +504,6 @@ class TraceRecorder:
     def _format_pending(self) -> list[str]:
         out: list[str] = []
         ids = self._ids
-        slots = self._slots
         # Payloads repeat (SYNC, heartbeats, statuswords, outputs, axes at rest): their
         # hex text is kept, up to a bound.
         hexes = self._hex
@@ -455,7 +513,7 @@ class TraceRecorder:
             if isinstance(item, str):
                 out.append(item)
                 continue
-            prefix, batch, rx, hub_frames, tallied = item
+            prefix, batch, rx, hub_frames, tallied, slots = item
             end = " R\n" if rx else " T\n"
             if hub_frames:
                 for _, arbitration_id, data, _, full in batch:  # type: ignore[misc]

@@ -10,6 +10,7 @@ two enumerations are the drivers' own; the configuration uses them.
 from __future__ import annotations
 
 import enum
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
@@ -30,8 +31,11 @@ class NodeRole(enum.StrEnum):
 
 
 class BusSettings(Protocol):
-    """A python-can bus: ``interface`` and ``channel`` plus extra keyword ``options``."""
+    """A python-can bus: ``interface`` and ``channel`` plus extra keyword ``options``;
+    ``name`` is how the nodes, faults and the trace name it (empty: its channel)."""
 
+    @property
+    def name(self) -> str: ...
     @property
     def interface(self) -> BusInterface: ...
     @property
@@ -77,6 +81,10 @@ class NodeSettings(Protocol):
     def role(self) -> NodeRole: ...
     @property
     def eds(self) -> str: ...
+    @property
+    def bus(self) -> str:
+        """The name of the bus the node is on (empty: the first bus)."""
+        ...
 
 
 class AxisSettings(Protocol):
@@ -163,10 +171,14 @@ class IoSettings(Protocol):
 
 
 class FieldbusSettings(Protocol):
-    """The whole field bus of a cell: the bus, its cycle, the master and the nodes."""
+    """The whole field bus of a cell: its buses, the cycle, the master and the nodes.
+
+    ``all_buses`` lists every bus (one for a cell of one bus), ``bus`` is the first."""
 
     @property
     def bus(self) -> BusSettings: ...
+    @property
+    def all_buses(self) -> Sequence[BusSettings]: ...
     @property
     def cycle(self) -> CycleSettings: ...
     @property
@@ -183,3 +195,50 @@ class FieldbusSettings(Protocol):
     def resolve(self, relative: str) -> Path:
         """A path of the description made absolute (EDS files)."""
         ...
+
+
+def bus_label(bus: BusSettings) -> str:
+    """How faults and the trace name a bus: its name, or its channel if it has none."""
+    return bus.name or bus.channel
+
+
+def node_bus_index(cell: FieldbusSettings, node: NodeSettings) -> int:
+    """The position in ``cell.all_buses`` of the bus ``node`` is on (an empty or unknown
+    name: the first bus; the cell file's check refuses unknown names)."""
+    if node.bus:
+        for k, b in enumerate(cell.all_buses):
+            if b.name == node.bus:
+                return k
+    return 0
+
+
+def bus_channels(channel: str | None, count: int) -> list[str | None]:
+    """A command line's ``--bus-channel`` for a cell of ``count`` buses: a comma-separated
+    list of one channel per bus, in the order of ``buses``; or one channel for the first
+    bus, the others' following it (the last number of a udp_multicast group or a
+    ``vcan0``-style name counting up: 239.74.163.2 -> 239.74.163.3, vcan0 -> vcan1).
+
+    Raises:
+        ValueError: a list of another length, or a channel without a number to count on.
+    """
+    if not channel:
+        return [None] * count
+    parts = [c.strip() for c in channel.split(",")]
+    if len(parts) > 1:
+        if len(parts) != count:
+            raise ValueError(
+                f"--bus-channel {channel}: {len(parts)} channels for a cell of {count} buses"
+            )
+        return list(parts)
+    m = re.fullmatch(r"(.*?)(\d+)", channel)
+    if count > 1 and m is None:
+        raise ValueError(
+            f"--bus-channel {channel}: the cell has {count} buses: give one channel per bus"
+            " (comma-separated) or one ending in a number"
+        )
+    if m is None:
+        return [channel]
+    head, number = m.group(1), int(m.group(2))
+    if head.endswith(".") and number + count - 1 > 255:
+        raise ValueError(f"--bus-channel {channel}: {count} groups from it pass .255")
+    return [f"{head}{number + k}" for k in range(count)]

@@ -3,7 +3,7 @@
 Real field devices are set up from the machine's drawing, not from the controller's
 configuration: the drives know their node ids, the I/O module its wiring, the belt
 its encoder. sim_hw does the same. It reads the keys of the cell file that describe
-the plant (the bus, the nodes and their EDS files, the axes' scaling and offsets,
+the plant (the bus or buses, the nodes and their EDS files and buses, the axes' scaling and offsets,
 the belt's scaling, the I/O wiring, where the light barrier, the cameras and the
 diverter are) with its own code, into its own objects, and ignores the rest (the
 controller checks the whole file strictly). A missing or malformed key is an error
@@ -24,7 +24,14 @@ from typing import Any, Protocol
 
 import yaml
 
-from drivers.config import BusInterface, IoSettings, NodeRole, NodeSettings
+from drivers.config import (
+    BusInterface,
+    BusSettings,
+    IoSettings,
+    NodeRole,
+    NodeSettings,
+    bus_channels,
+)
 
 
 class MachineFileError(ValueError):
@@ -93,6 +100,8 @@ class PlantSettings(Protocol):
     """What the simulated plant needs of the machine."""
 
     @property
+    def all_buses(self) -> Sequence[BusSettings]: ...
+    @property
     def nodes(self) -> Sequence[NodeSettings]: ...
     @property
     def axes(self) -> Mapping[str, PlantAxis]: ...
@@ -117,6 +126,7 @@ class Bus:
     bitrate: int = 1_000_000
     fd: bool = False
     options: Mapping[str, Any] = field(default_factory=dict)
+    name: str = ""
 
 
 @dataclass(frozen=True)
@@ -125,6 +135,8 @@ class Node:
     node_id: int
     role: NodeRole
     eds: str
+    bus: str = ""
+    """The name of its bus (empty: the first)."""
 
 
 @dataclass(frozen=True)
@@ -202,7 +214,8 @@ class Io:
 class Machine:
     """The plant as the cell file draws it."""
 
-    bus: Bus
+    buses: tuple[Bus, ...]
+    """Every bus (the one ``bus`` of a cell of one bus)."""
     nodes: tuple[Node, ...]
     axes: Mapping[str, Axis]
     belt: Belt
@@ -215,6 +228,15 @@ class Machine:
     def resolve(self, relative: str) -> Path:
         p = Path(relative)
         return p if p.is_absolute() else Path(self.base_dir) / p
+
+    @property
+    def bus(self) -> Bus:
+        """The first bus."""
+        return self.buses[0]
+
+    @property
+    def all_buses(self) -> tuple[Bus, ...]:
+        return self.buses
 
     @property
     def tool_stations(self) -> tuple[Station, ...]:
@@ -288,19 +310,17 @@ def load_machine(path: str | Path) -> Machine:
         raise MachineFileError(f"{path}: cannot read: {exc}") from exc
     if not isinstance(doc, Mapping):
         raise MachineFileError(f"{path}: must be a mapping")
-    bus_doc = r.section(doc, "bus", "")
-    try:
-        interface = BusInterface(r.value(bus_doc, "interface", "bus.", str))
-    except ValueError as exc:
-        raise MachineFileError(f"{path}: bus.interface: {exc}") from exc
-    opts = r.section(bus_doc, "options", "bus.")
-    bus = Bus(
-        interface,
-        r.value(bus_doc, "channel", "bus.", str),
-        r.value(bus_doc, "bitrate", "bus.", int, 1_000_000),
-        r.value(bus_doc, "fd", "bus.", bool, False),
-        dict(opts),
-    )
+    buses_doc = doc.get("buses")
+    if buses_doc is not None:
+        if not isinstance(buses_doc, list) or not buses_doc:
+            raise MachineFileError(f"{path}: buses must be a non-empty list")
+        buses = []
+        for b_i, bd in enumerate(buses_doc):
+            if not isinstance(bd, Mapping):
+                raise MachineFileError(f"{path}: buses[{b_i}] must be a mapping")
+            buses.append(_bus(r, path, bd, f"buses[{b_i}]."))
+    else:
+        buses = [_bus(r, path, r.section(doc, "bus", ""), "bus.")]
     nodes_doc = doc.get("nodes")
     if not isinstance(nodes_doc, list) or not nodes_doc:
         raise MachineFileError(f"{path}: nodes must be a non-empty list")
@@ -319,8 +339,15 @@ def load_machine(path: str | Path) -> Machine:
                 r.value(nd, "node_id", where, int),
                 role,
                 r.value(nd, "eds", where, str),
+                r.value(nd, "bus", where, str, ""),
             )
         )
+    bus_names = [b.name for b in buses]
+    for j, nd_read in enumerate(nodes):
+        if nd_read.bus and nd_read.bus not in bus_names:
+            raise MachineFileError(
+                f"{path}: nodes[{j}].bus = {nd_read.bus!r}: not a bus of the cell"
+            )
     axes_doc = r.section(doc, "axes", "")
     axes = {
         str(name): r.fill(Axis, r.section(axes_doc, name, "axes."), f"axes.{name}.")
@@ -355,7 +382,7 @@ def load_machine(path: str | Path) -> Machine:
         )
     return Machine(
         stations=tuple(stations),
-        bus=bus,
+        buses=tuple(buses),
         nodes=tuple(nodes),
         axes=axes,
         belt=r.fill(Belt, r.section(doc, "belt", ""), "belt."),
@@ -366,13 +393,38 @@ def load_machine(path: str | Path) -> Machine:
     )
 
 
+def _bus(r: _Reader, path: str | Path, bus_doc: Mapping[str, Any], where: str) -> Bus:
+    try:
+        interface = BusInterface(r.value(bus_doc, "interface", where, str))
+    except ValueError as exc:
+        raise MachineFileError(f"{path}: {where}interface: {exc}") from exc
+    opts = r.section(bus_doc, "options", where)
+    return Bus(
+        interface,
+        r.value(bus_doc, "channel", where, str),
+        r.value(bus_doc, "bitrate", where, int, 1_000_000),
+        r.value(bus_doc, "fd", where, bool, False),
+        dict(opts),
+        r.value(bus_doc, "name", where, str, ""),
+    )
+
+
 def with_bus(machine: Machine, interface: str | None, channel: str | None) -> Machine:
-    """The machine with its bus interface and/or channel replaced (command line)."""
+    """The machine with its buses' interface and/or channels replaced (command line;
+    several buses: :func:`drivers.config.bus_channels`).
+
+    Raises:
+        ValueError: ``channel`` does not give a channel for every bus.
+    """
     if not interface and not channel:
         return machine
-    bus = dataclasses.replace(
-        machine.bus,
-        interface=BusInterface(interface) if interface else machine.bus.interface,
-        channel=channel or machine.bus.channel,
+    channels = bus_channels(channel, len(machine.buses))
+    buses = tuple(
+        dataclasses.replace(
+            b,
+            interface=BusInterface(interface) if interface else b.interface,
+            channel=ch or b.channel,
+        )
+        for b, ch in zip(machine.buses, channels, strict=True)
     )
-    return dataclasses.replace(machine, bus=bus)
+    return dataclasses.replace(machine, buses=buses)

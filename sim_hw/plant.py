@@ -1,5 +1,8 @@
-"""The simulated plant: every field device of the cell on one bus, with the physics of
+"""The simulated plant: every field device of the cell on its bus, with the physics of
 the belt, the objects on it and the gantry axes.
+
+A cell of several buses has one plant on all of them: each node sends on its own bus
+and hears only the frames of its bus (a SYNC on one bus steps only that bus's nodes).
 
 :class:`SimPlant` runs two ways:
 
@@ -121,7 +124,8 @@ class SimPlant:
     Args:
         cell: the machine.
         bus: the plant's bus endpoint (a lockstep endpoint, or python-can bus in the
-            separate process).
+            separate process), or one per bus of the cell in the order of its
+            ``all_buses``.
         objects: tubers in belt order (from :func:`sim_hw.objects.generate_objects`).
         axis_eds: per node name, an EDS to load instead of the cell's (e.g. the
             third-party drive description).
@@ -140,7 +144,7 @@ class SimPlant:
     def __init__(
         self,
         cell: PlantSettings,
-        bus: can.BusABC,
+        bus: can.BusABC | Sequence[can.BusABC],
         *,
         objects: Sequence[TuberSpec] = (),
         axis_eds: dict[str, Path] | None = None,
@@ -158,11 +162,25 @@ class SimPlant:
         self.omitted = frozenset(omit_nodes)
         """Node names the plant does not play."""
         self.cell = cell
-        self.bus = bus
+        buses = [bus] if isinstance(bus, can.BusABC) else list(bus)
+        if len(buses) != len(cell.all_buses):
+            raise ValueError(
+                f"the cell has {len(cell.all_buses)} buses, the plant was given {len(buses)}"
+            )
+        self.buses = buses
+        """Every bus, in the order of the cell's ``all_buses``."""
+        self.bus = buses[0]
         self.t_ns = start_ns
         self._boot_at_ns = start_ns + boot_delay_ns
         self._booted = False
-        self._lockstep = isinstance(bus, LockstepBus)
+        self._lockstep = all(isinstance(b, LockstepBus) for b in buses)
+        bus_names = [b.name for b in cell.all_buses]
+        self.node_bus: dict[str, int] = {
+            n.name: bus_names.index(n.bus) if n.bus in bus_names and n.bus else 0
+            for n in cell.nodes
+        }
+        """Node name -> the position of its bus in :attr:`buses`."""
+        senders = [self._sender(k) for k in range(len(buses))]
         self.frames_tx = 0
         self.frames_rx = 0
         self.nodes: dict[str, SimNode] = {}
@@ -178,6 +196,7 @@ class SimPlant:
             if n.name in self.omitted:
                 continue
             eds = Eds(overrides.get(n.name, cell.resolve(n.eds)), n.node_id)
+            send = senders[self.node_bus[n.name]]
             node: SimNode
             if n.role is NodeRole.AXIS:
                 axis_name, acfg = axis_of_node[n.name]
@@ -187,19 +206,17 @@ class SimPlant:
                     acfg.max_velocity_mm_s * cpm * DRIVE_MARGIN,
                     acfg.max_acceleration_mm_s2 * cpm * DRIVE_MARGIN,
                 )
-                drive = AxisDrive(n.name, n.node_id, eds, self._send, dyn, acfg.park_mm * cpm)
+                drive = AxisDrive(n.name, n.node_id, eds, send, dyn, acfg.park_mm * cpm)
                 self.axes[axis_name] = drive
                 node = drive
             elif n.role is NodeRole.BELT_DRIVE:
-                self.belt_drive = BeltDrive(n.name, n.node_id, eds, self._send)
+                self.belt_drive = BeltDrive(n.name, n.node_id, eds, send)
                 node = self.belt_drive
             elif n.role is NodeRole.ENCODER:
-                self.encoder = Encoder(n.name, n.node_id, eds, self._send, self._true_count)
+                self.encoder = Encoder(n.name, n.node_id, eds, send, self._true_count)
                 node = self.encoder
             else:
-                self.io = IoModule(
-                    n.name, n.node_id, eds, self._send, self._inputs, self._on_outputs
-                )
+                self.io = IoModule(n.name, n.node_id, eds, send, self._inputs, self._on_outputs)
                 node = self.io
             self.nodes[n.name] = node
         self._node_list = list(self.nodes.values())
@@ -220,11 +237,14 @@ class SimPlant:
         self.heads_on_ns = [0 for _ in self.stations]
         """Per station: how long its water jet or spindle was on (ns, finished spells)."""
         self._heads_since = [-1 for _ in self.stations]
-        if isinstance(bus, LockstepBus):
-            fast = bus.sender()
-            for node in self._node_list:
-                node._send_frame = fast
+        if self._lockstep:
+            fast = [b.sender() for b in buses if isinstance(b, LockstepBus)]
+            for name, node in self.nodes.items():
+                node._send_frame = fast[self.node_bus[name]]
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        """The handlers of each COB-ID on the first bus."""
+        self._bus_routes: list[dict[int, list[Callable[[bytes, int], None]]]] = [{} for _ in buses]
+        """The same per bus."""
         self._routes_dirty = True
         for node in self._node_list:
             node.on_routes_changed = self._mark_routes
@@ -256,24 +276,40 @@ class SimPlant:
 
     # --- bus ------------------------------------------------------------------------------
 
+    def _sender(self, k: int) -> Callable[[int, bytes], None]:
+        """What the nodes of bus ``k`` send with (``send(cob_id, data)``)."""
+        bus = self.buses[k]
+
+        def send(cob_id: int, data: bytes) -> None:
+            self.frames_tx += 1
+            if isinstance(bus, LockstepBus):
+                bus.send_data(cob_id, data)
+                return
+            with contextlib.suppress(can.CanError, OSError):
+                bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+        return send
+
     def _send(self, cob_id: int, data: bytes) -> None:
-        self.frames_tx += 1
-        if self._lockstep:
-            self.bus.send_data(cob_id, data)  # type: ignore[attr-defined]
-            return
-        with contextlib.suppress(can.CanError, OSError):
-            self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        """Send on the first bus."""
+        self._sender(0)(cob_id, data)
 
     def _mark_routes(self) -> None:
         self._routes_dirty = True
 
     def _rebuild_routes(self) -> None:
-        routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        per_bus: list[dict[int, list[Callable[[bytes, int], None]]]] = [{} for _ in self.buses]
+        node_bus = self.node_bus
+        for name, node in self.nodes.items():
+            routes = per_bus[node_bus[name]]
 
-        def add(cob: int, fn: Callable[[bytes, int], None]) -> None:
-            routes.setdefault(cob, []).append(fn)
+            def add(
+                cob: int,
+                fn: Callable[[bytes, int], None],
+                routes: dict[int, list[Callable[[bytes, int], None]]] = routes,
+            ) -> None:
+                routes.setdefault(cob, []).append(fn)
 
-        for node in self._node_list:
             add(o.NMT_COB_ID, node.handle_nmt)
             add(node.sync_cob_id, self._sync_handler(node))
             add(o.SDO_RX_BASE + node.node_id, self._sdo_handler(node))
@@ -281,7 +317,8 @@ class SimPlant:
                 add(cob, self._rpdo_handler(node, cob))
             for nid in node.consumed_nodes():
                 add(o.HEARTBEAT_BASE + nid, self._hb_handler(node, nid))
-        self._routes = routes
+        self._bus_routes = per_bus
+        self._routes = per_bus[0]
         self._routes_dirty = False
 
     @staticmethod
@@ -300,31 +337,71 @@ class SimPlant:
     def _hb_handler(node: SimNode, nid: int) -> Callable[[bytes, int], None]:
         return lambda data, t: node.handle_heartbeat(nid, data, t)
 
-    def handle_frame(self, msg: can.Message, t_ns: int) -> None:
-        """Process one received frame at plant time ``t_ns`` (>= the plant's time)."""
+    def handle_frame(self, msg: can.Message, t_ns: int, bus: int = 0) -> None:
+        """Process one received frame of bus ``bus`` at plant time ``t_ns`` (>= the
+        plant's time)."""
         if msg.is_error_frame or msg.is_remote_frame:
             self.frames_rx += 1
             return
         self.handle_data(
-            msg.arbitration_id, msg.data if type(msg.data) is bytes else bytes(msg.data), t_ns
+            msg.arbitration_id,
+            msg.data if type(msg.data) is bytes else bytes(msg.data),
+            t_ns,
+            bus,
         )
 
-    def handle_data(self, cob_id: int, data: bytes, t_ns: int) -> None:
-        """Process one received classical data frame at plant time ``t_ns``."""
+    def handle_data(self, cob_id: int, data: bytes, t_ns: int, bus: int = 0) -> None:
+        """Process one received classical data frame of bus ``bus`` at plant time ``t_ns``."""
         self.frames_rx += 1
         if self._routes_dirty:
             self._rebuild_routes()
-        handlers = self._routes.get(cob_id)
+        handlers = self._bus_routes[bus].get(cob_id)
         if handlers is None:
             return
         for h in handlers:
             h(data, t_ns)
 
     def step(self, now_ns: int) -> None:
-        """Lockstep: process the frames received so far at their times, advance to ``now_ns``."""
-        bus = self.bus
-        if self._lockstep:
-            queue = bus.queue  # type: ignore[attr-defined]
+        """Lockstep: process the frames received so far at their times, advance to
+        ``now_ns``. With several buses, bus after bus up to each frame's time: the
+        frames of all buses are taken in the order of their times."""
+        if len(self.buses) == 1:
+            self._step_bus(0, now_ns)
+        elif self._lockstep:
+            self._step_merged(now_ns)
+        else:
+            for k in range(len(self.buses)):
+                self._step_bus(k, now_ns)
+        self.advance_to(now_ns)
+
+    def _step_merged(self, now_ns: int) -> None:
+        """The lockstep queues of several buses, oldest frame first (ties: the first
+        bus first)."""
+        queues = [b.queue for b in self.buses if isinstance(b, LockstepBus)]
+        while True:
+            k = -1
+            t_min = 0
+            for j, q in enumerate(queues):
+                if q and (k < 0 or q[0][0] < t_min):
+                    k, t_min = j, q[0][0]
+            if k < 0:
+                return
+            t, cob, data, _, full = queues[k].popleft()
+            if t < self.t_ns:
+                t = self.t_ns
+            if t > now_ns:
+                t = now_ns
+            if t > self.t_ns:
+                self.advance_to(t)
+            if full is None:
+                self.handle_data(cob, data, t, k)
+            else:
+                self.handle_frame(full, t, k)
+
+    def _step_bus(self, k: int, now_ns: int) -> None:
+        bus = self.buses[k]
+        if isinstance(bus, LockstepBus):
+            queue = bus.queue
             while queue:
                 t, cob, data, _, full = queue.popleft()
                 if t < self.t_ns:
@@ -338,20 +415,19 @@ class SimPlant:
                     self.frames_rx += 1
                     if self._routes_dirty:
                         self._rebuild_routes()
-                    handlers = self._routes.get(cob)
+                    handlers = self._bus_routes[k].get(cob)
                     if handlers is not None:
                         for h in handlers:
                             h(data, t)
                 else:
-                    self.handle_frame(full, t)
+                    self.handle_frame(full, t, k)
         else:
             while True:
                 received = bus.recv(0.0)
                 if received is None:
                     break
                 self.advance_to(now_ns)
-                self.handle_frame(received, now_ns)
-        self.advance_to(now_ns)
+                self.handle_frame(received, now_ns, k)
 
     def advance_to(self, t_ns: int) -> None:
         """Physics and timers up to ``t_ns`` (steps of at most 2 ms)."""
@@ -652,12 +728,13 @@ class SimPlant:
         else:
             self.wired_inputs &= ~(1 << bit)
 
-    def send_error_frames(self, count: int = 1) -> None:
-        """Put ``count`` error frames on the bus now."""
+    def send_error_frames(self, count: int = 1, bus: int = 0) -> None:
+        """Put ``count`` error frames on bus ``bus`` (its position in :attr:`buses`) now."""
+        target = self.buses[bus]
         for _ in range(count):
             self.frames_tx += 1
             with contextlib.suppress(can.CanError, OSError):
-                self.bus.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
+                target.send(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
 
     def power_cycle_node(self, node: str) -> None:
         """Reset a node as if it lost power: defaults, boot-up, PRE-OPERATIONAL."""

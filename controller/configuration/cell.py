@@ -25,7 +25,7 @@ from controller.configuration.schema import (
 )
 from drivers.busload import LOAD_WARN
 from drivers.canopen.layout import estimate_bus_load
-from drivers.config import BusInterface, NodeRole
+from drivers.config import BusInterface, NodeRole, bus_channels, bus_label, node_bus_index
 
 # Physical bounds (docs/operations.md, "Bounds"): generous for a potato or apple line.
 MAX_MACHINE_MM = 10_000.0
@@ -41,6 +41,10 @@ def _channel(value: str) -> str | None:
     if not value or len(value) > 64 or not all(c.isalnum() or c in "._:-/" for c in value):
         return "must be 1-64 letters, digits, '.', '_', ':', '-' or '/'"
     return None
+
+
+def _bus_name(value: str) -> str | None:
+    return None if value == "" else safe_name(value)
 
 
 def _group(value: str) -> str | None:
@@ -68,13 +72,24 @@ def _cpus(value: tuple[int, ...]) -> str | None:
 
 @dataclass(frozen=True)
 class BusConfig:
-    """python-can bus: ``interface`` and ``channel`` plus extra keyword ``options``."""
+    """python-can bus: ``interface`` and ``channel`` plus extra keyword ``options``.
+
+    ``name`` is what the nodes' ``bus`` key, the faults and the trace call it (needed
+    in ``buses``; empty for the one ``bus``: its channel names it)."""
 
     interface: BusInterface
     channel: str = field(metadata=rule(check=_channel))
     bitrate: int = field(default=1_000_000, metadata=rule(gt=0, le=8_000_000))
     fd: bool = False
     options: Mapping[str, Any] = field(default_factory=dict)
+    name: str = field(
+        default="",
+        metadata=rule(check=_bus_name, doc="the bus's name (nodes[].bus); empty: its channel"),
+    )
+
+
+_NO_BUS = BusConfig(BusInterface.VIRTUAL, "")
+"""``bus`` when the cell file gives ``buses`` instead (replaced by the first of them)."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +137,13 @@ class NodeConfig:
     node_id: int = field(metadata=rule(ge=1, le=127))
     role: NodeRole
     eds: str = field(metadata=rule(check=path_text(empty=False)))
+    bus: str = field(
+        default="",
+        metadata=rule(
+            check=_bus_name,
+            doc="the name of the bus (buses[].name) the node is on; empty: the first bus",
+        ),
+    )
 
 
 @dataclass(frozen=True)
@@ -595,7 +617,6 @@ class CellConfig:
     """The whole machine description (``config/cell.yaml``)."""
 
     name: str = field(metadata=rule(check=safe_name))
-    bus: BusConfig
     cycle: CycleConfig
     master: MasterConfig
     nodes: tuple[NodeConfig, ...]
@@ -617,9 +638,38 @@ class CellConfig:
             " x, y, z with the layout's window and io.outputs.water_jet / spindle"
         ),
     )
+    bus: BusConfig = field(
+        default_factory=lambda: _NO_BUS,
+        metadata=rule(doc="the one CAN bus of the cell (or buses: several)"),
+    )
+    buses: tuple[BusConfig, ...] = field(
+        default=(),
+        metadata=rule(
+            doc="several CAN buses, each with its name, one python-can channel each (instead"
+            " of bus); every node names its bus"
+        ),
+    )
     base_dir: str = field(
         default=".", metadata=rule(doc="directory relative paths resolve to", internal=True)
     )
+
+    def __post_init__(self) -> None:
+        if not self.buses:
+            if self.bus is _NO_BUS:
+                raise RuleError("bus", None, "missing: bus (one bus) or buses (several)")
+            return
+        if self.bus is not _NO_BUS and self.bus != self.buses[0]:
+            raise RuleError("buses", None, "give either bus (one bus) or buses, not both")
+        object.__setattr__(self, "bus", self.buses[0])
+
+    @property
+    def all_buses(self) -> tuple[BusConfig, ...]:
+        """Every bus of the cell: ``buses``, or the one ``bus``."""
+        return self.buses or (self.bus,)
+
+    def nodes_on(self, bus: int) -> tuple[NodeConfig, ...]:
+        """The nodes on the ``bus``-th bus of :attr:`all_buses`."""
+        return tuple(n for n in self.nodes if node_bus_index(self, n) == bus)
 
     def node(self, name: str) -> NodeConfig:
         for n in self.nodes:
@@ -677,7 +727,7 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
         eds = Path(n.eds)  # relative to the project root, never to the working directory
         if not (eds if eds.is_absolute() else base / eds).is_file():
             problems.append((f"nodes[{i}].eds", n.eds, "file not found"))
-    problems.extend(_option_problems(cell.bus.options))
+    problems.extend(_bus_problems(cell))
     roles = {n.name: n.role for n in cell.nodes}
     for axis, a in cell.axes.items():
         if not cell.stations and axis not in AXIS_NAMES_ALLOWED:
@@ -740,16 +790,19 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
         if getattr(mq, key) and not mq.tls:
             problems.append((f"mqtt.{key}", getattr(mq, key), "needs mqtt.tls: true"))
     if not problems:
-        bus_load = estimate_bus_load(_with_base(cell, str(base))).load
-        if bus_load >= LOAD_WARN:
-            problems.append(
-                (
-                    "cycle.period_us",
-                    cell.cycle.period_us,
-                    f"the worst-case load of bus {cell.bus.channel} would be {bus_load:.0%}"
-                    f" (must stay below {LOAD_WARN:.0%}): a longer cycle or fewer axes on it",
+        based = _with_base(cell, str(base))
+        for k, b in enumerate(cell.all_buses):
+            bus_load = estimate_bus_load(based, k).load
+            if bus_load >= LOAD_WARN:
+                problems.append(
+                    (
+                        "cycle.period_us",
+                        cell.cycle.period_us,
+                        f"the worst-case load of bus {bus_label(b)} would be {bus_load:.0%}"
+                        f" (must stay below {LOAD_WARN:.0%}): a longer cycle, fewer axes on"
+                        " it or another bus",
+                    )
                 )
-            )
     cross_check(name, problems)
     return _with_base(cell, str(base))
 
@@ -839,28 +892,79 @@ def _station_problems(cell: CellConfig) -> list[tuple[str, Any, str]]:
     return problems
 
 
-def _option_problems(options: Mapping[str, Any]) -> list[tuple[str, Any, str]]:
+def _bus_problems(cell: CellConfig) -> list[tuple[str, Any, str]]:
+    """The buses: each with its options; with several, each named (names distinct), on a
+    channel of its own, and carrying at least one node; every node on a bus that exists."""
+    problems: list[tuple[str, Any, str]] = []
+    if not cell.buses:
+        problems.extend(_option_problems(cell.bus.options, "bus"))
+        name = cell.bus.name
+        for i, n in enumerate(cell.nodes):
+            if n.bus and n.bus != name:
+                problems.append(
+                    (
+                        f"nodes[{i}].bus",
+                        n.bus,
+                        f"must name the cell's bus ({name or 'unnamed: leave bus out'})",
+                    )
+                )
+        return problems
+    names = [b.name for b in cell.buses]
+    seen: dict[tuple[str, str], int] = {}
+    for k, b in enumerate(cell.buses):
+        where = f"buses[{k}]"
+        problems.extend(_option_problems(b.options, where))
+        if not b.name:
+            problems.append((f"{where}.name", "", "must be given (the nodes name their bus)"))
+        elif names.count(b.name) > 1:
+            problems.append((f"{where}.name", b.name, "must be unique"))
+        key = (str(b.interface), b.channel)
+        if key in seen:
+            problems.append(
+                (
+                    f"{where}.channel",
+                    b.channel,
+                    f"already the channel of buses[{seen[key]}] (one python-can channel per bus)",
+                )
+            )
+        else:
+            seen[key] = k
+    known = ", ".join(n for n in names if n)
+    for i, n in enumerate(cell.nodes):
+        if not n.bus and len(cell.buses) > 1:
+            problems.append((f"nodes[{i}].bus", None, f"missing: one of the buses {known}"))
+        elif n.bus and n.bus not in names:
+            problems.append((f"nodes[{i}].bus", n.bus, f"unknown bus (buses: {known})"))
+    for k, b in enumerate(cell.buses):
+        if b.name and not cell.nodes_on(k) and names.count(b.name) == 1:
+            problems.append((f"buses[{k}]", b.name, "no node is on this bus (nodes[].bus)"))
+    return problems
+
+
+def _option_problems(options: Mapping[str, Any], where: str) -> list[tuple[str, Any, str]]:
     """``bus.options`` go to python-can as keyword arguments: a few named scalars."""
     problems: list[tuple[str, Any, str]] = []
     if len(options) > MAX_BUS_OPTIONS:
-        problems.append(("bus.options", None, f"must hold at most {MAX_BUS_OPTIONS} options"))
+        problems.append((f"{where}.options", None, f"must hold at most {MAX_BUS_OPTIONS} options"))
         return problems
     for key, value in options.items():
         if safe_name(key) is not None:
-            problems.append(("bus.options", key, "option names must be 1-64 letters, digits, '_'"))
+            problems.append(
+                (f"{where}.options", key, "option names must be 1-64 letters, digits, '_'")
+            )
         elif isinstance(value, bool) or value is None:
             continue
         elif isinstance(value, (int, float)):
             if not -1e9 <= value <= 1e9:  # also refuses nan
-                problems.append((f"bus.options.{key}", value, "must be within -1e9..1e9"))
+                problems.append((f"{where}.options.{key}", value, "must be within -1e9..1e9"))
         elif isinstance(value, str):
             if len(value) > 256 or not value.isprintable():
                 problems.append(
-                    (f"bus.options.{key}", value, "must be at most 256 printable characters")
+                    (f"{where}.options.{key}", value, "must be at most 256 printable characters")
                 )
         else:
             problems.append(
-                (f"bus.options.{key}", value, "must be a string, number, true/false or null")
+                (f"{where}.options.{key}", value, "must be a string, number, true/false or null")
             )
     return problems
 
@@ -881,14 +985,21 @@ def _project_root(cell_file: Path) -> Path:
 
 
 def with_bus(cell: CellConfig, interface: str | None, channel: str | None) -> CellConfig:
-    """The cell with its bus interface and/or channel replaced (command-line overrides)."""
+    """The cell with its buses' interface and/or channels replaced (command-line
+    overrides; several buses: :func:`bus_channels`)."""
     import dataclasses
 
     if not interface and not channel:
         return cell
-    bus = dataclasses.replace(
-        cell.bus,
-        interface=BusInterface(interface) if interface else cell.bus.interface,
-        channel=channel or cell.bus.channel,
+    channels = bus_channels(channel, len(cell.all_buses))
+    new = tuple(
+        dataclasses.replace(
+            b,
+            interface=BusInterface(interface) if interface else b.interface,
+            channel=ch or b.channel,
+        )
+        for b, ch in zip(cell.all_buses, channels, strict=True)
     )
-    return dataclasses.replace(cell, bus=bus)
+    if cell.buses:
+        return dataclasses.replace(cell, bus=new[0], buses=new)
+    return dataclasses.replace(cell, bus=new[0])

@@ -21,7 +21,7 @@ from mypy_extensions import mypyc_attr
 from drivers.busload import frame_bits_worst
 from drivers.canopen import objects as o
 from drivers.canopen.eds import Eds, EdsError, ObjectInfo
-from drivers.config import FieldbusSettings, NodeRole, NodeSettings
+from drivers.config import FieldbusSettings, NodeRole, NodeSettings, node_bus_index
 
 US_PER_S: Final = 1_000_000
 INTERPOLATION_MANTISSA_MAX: Final = 255
@@ -120,6 +120,8 @@ class Node:
 
     cfg: NodeSettings
     eds: Eds
+    bus: int = 0
+    """Its bus: the position in the cell's ``all_buses``."""
     last_hb_ns: int = -1
     nmt_state: int = -1
     booted: bool = False
@@ -236,7 +238,7 @@ def load_nodes(cell: FieldbusSettings) -> dict[str, Node]:
             eds = Eds(cell.resolve(n.eds), n.node_id)
         except EdsError as exc:
             raise StartupError(n.name, n.node_id, "EDS", str(exc)) from exc
-        nodes[n.name] = Node(n, eds)
+        nodes[n.name] = Node(n, eds, node_bus_index(cell, n))
     check_eds(nodes)
     lay_out_pdos(cell, nodes)
     return nodes
@@ -253,9 +255,12 @@ def interpolation_period(period_us: int) -> tuple[int, int]:
     return mantissa, exponent
 
 
-def estimate_bus_load(cell: FieldbusSettings) -> BusLoadEstimate:
-    """Worst-case load of the configured cyclic traffic (SYNC, PDOs, heartbeats)."""
+def estimate_bus_load(cell: FieldbusSettings, bus: int = 0) -> BusLoadEstimate:
+    """Worst-case load of the configured cyclic traffic (SYNC, PDOs, heartbeats) on the
+    ``bus``-th bus of ``cell.all_buses``: its nodes' PDOs and heartbeats, its SYNC and
+    the master's heartbeat on it, at its bit rate."""
     period_us = cell.cycle.period_us
+    nodes = [n for n in cell.nodes if node_bus_index(cell, n) == bus]
     dlc = {
         NodeRole.AXIS: ((6, 1), (6, 1)),
         NodeRole.BELT_DRIVE: (
@@ -267,13 +272,18 @@ def estimate_bus_load(cell: FieldbusSettings) -> BusLoadEstimate:
     }
     bits = float(frame_bits_worst(0))
     frames = 1.0
-    for node in cell.nodes:
+    for node in nodes:
         for length, every in dlc[node.role]:
             bits += frame_bits_worst(length) / every
             frames += 1.0 / every
     cycles_per_slave_hb = cell.master.slave_heartbeat_ms * 1000 / period_us
     cycles_per_master_hb = cell.master.heartbeat_ms * 1000 / period_us
     hb = frame_bits_worst(1)
-    bits += len(cell.nodes) * hb / cycles_per_slave_hb + hb / cycles_per_master_hb
-    frames += len(cell.nodes) / cycles_per_slave_hb + 1 / cycles_per_master_hb
-    return BusLoadEstimate(bits, frames, period_us, cell.bus.bitrate)
+    bits += len(nodes) * hb / cycles_per_slave_hb + hb / cycles_per_master_hb
+    frames += len(nodes) / cycles_per_slave_hb + 1 / cycles_per_master_hb
+    return BusLoadEstimate(bits, frames, period_us, cell.all_buses[bus].bitrate)
+
+
+def estimate_bus_loads(cell: FieldbusSettings) -> list[BusLoadEstimate]:
+    """:func:`estimate_bus_load` of every bus of the cell, in the order of ``all_buses``."""
+    return [estimate_bus_load(cell, k) for k in range(len(cell.all_buses))]

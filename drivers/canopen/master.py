@@ -32,7 +32,7 @@ The master is thin; its parts are:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Final
 
 import can
@@ -81,7 +81,7 @@ from drivers.canopen.supervision import (
     FAULT_CODE_PDO_TIMEOUT,
     Supervision,
 )
-from drivers.config import FieldbusSettings
+from drivers.config import FieldbusSettings, bus_label
 from drivers.units import NS_PER_MS, NS_PER_US
 
 __all__ = [
@@ -125,8 +125,10 @@ class CellMaster:
 
     Args:
         cell: the machine (``config/cell.yaml``).
-        bus: an open python-can bus (see :func:`drivers.bus.open_bus`); the master is
-            its only user from construction on.
+        bus: an open python-can bus (see :func:`drivers.bus.open_bus`), or one per bus
+            of the cell in the order of its ``all_buses``; the master is their only
+            user from construction on. Every cycle reads every bus, sends one SYNC on
+            each (back to back) and each node's RPDO on its own bus.
         trace: records every frame sent and received, timestamped with the times
             given to the master.
         dead_cycles: cycles from a CSP setpoint written to the position read that
@@ -142,13 +144,19 @@ class CellMaster:
     def __init__(
         self,
         cell: FieldbusSettings,
-        bus: can.BusABC,
+        bus: can.BusABC | Sequence[can.BusABC],
         *,
         trace: TraceRecorder | None = None,
         dead_cycles: int = CSP_DEAD_CYCLES,
     ) -> None:
         self.cell = cell
-        self.bus = bus
+        buses = [bus] if isinstance(bus, can.BusABC) else list(bus)
+        if len(buses) != len(cell.all_buses):
+            raise ValueError(
+                f"the cell has {len(cell.all_buses)} buses, the master was given {len(buses)}"
+            )
+        self.buses = buses
+        self.bus = buses[0]
         self.trace = trace
         self.dead_cycles = dead_cycles
         self.period_ns = cell.cycle.period_us * NS_PER_US
@@ -156,7 +164,9 @@ class CellMaster:
         self.nodes: dict[str, Node] = load_nodes(cell)
         """Every node by name: settings, EDS, PDOs and supervision state."""
         self._node_list = list(self.nodes.values())
-        link = self.link = Link(bus, trace)
+        link = self.link = Link(buses, trace, [bus_label(b) for b in cell.all_buses])
+        for node in self._node_list:
+            link.place(node)
         self.supervision = Supervision(cell, link, self._node_list)
         self.startup = Startup(cell, link, self.nodes, self.supervision, self.period_ns)
         self.supervision.on_reset = self.startup.begin_reconfig
@@ -274,13 +284,16 @@ class CellMaster:
         self.cycle += 1
         cycle = self.cycle
         link.error_frames_cycle = 0
+        errors_bus = link.error_frames_bus
+        for k in range(link.n_buses):
+            errors_bus[k] = 0
         n = link.pump()
         startup = self.startup
         pending = startup.pending
         if pending:
             startup.advance(cycle)
         supervision = self.supervision
-        supervision.check_bus(n)
+        supervision.check_bus(link.received)
         lost = supervision.check_nodes(cycle, now_ns, pending)
         axes = {}
         for name, ax in self._axis_list:

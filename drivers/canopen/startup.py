@@ -45,7 +45,7 @@ from drivers.canopen.sdo import (
     upload_request,
 )
 from drivers.canopen.supervision import FAULT_CODE_NODE_RESET, Supervision
-from drivers.config import FieldbusSettings, NodeRole
+from drivers.config import FieldbusSettings, NodeRole, bus_label
 from drivers.units import NS_PER_S, mm_to_counts
 
 BOOT_LISTEN_S: Final = 0.1
@@ -91,10 +91,13 @@ class StartupReport:
 
     nodes: tuple[NodeReport, ...]
     bus_load: BusLoadEstimate
+    """The estimate of the most loaded bus."""
     warnings: tuple[str, ...]
     started_ns: int
     finished_ns: int
     sdo_transfers: int
+    bus_loads: tuple[BusLoadEstimate, ...] = ()
+    """The estimate of every bus, in the order of the cell's ``all_buses``."""
 
 
 @dataclass
@@ -165,20 +168,25 @@ class Startup:
         started = now_ns_fn()
         self.supervision.operational = False
         warnings: list[str] = []
-        estimate = estimate_bus_load(self.cell)
-        if estimate.load > LOAD_REFUSE:
-            raise StartupError(
-                BUS_DEVICE,
-                0,
-                "bus",
-                f"estimated worst-case bus load {estimate.load:.0%} exceeds {LOAD_REFUSE:.0%}"
-                f" ({estimate.bits_per_cycle:.0f} bits per {estimate.period_us} us"
-                f" at {estimate.bitrate} bit/s)",
-            )
-        if estimate.load > LOAD_WARN:
-            warnings.append(
-                f"estimated worst-case bus load {estimate.load:.0%} above {LOAD_WARN:.0%}"
-            )
+        buses = self.cell.all_buses
+        estimates = tuple(estimate_bus_load(self.cell, k) for k in range(len(buses)))
+        for b, est in zip(buses, estimates, strict=True):
+            # One bus: the messages as they always read; several: each names its bus.
+            on = f" on bus {bus_label(b)}" if len(buses) > 1 else ""
+            if est.load > LOAD_REFUSE:
+                raise StartupError(
+                    BUS_DEVICE,
+                    0,
+                    "bus",
+                    f"estimated worst-case bus load{on} {est.load:.0%} exceeds"
+                    f" {LOAD_REFUSE:.0%} ({est.bits_per_cycle:.0f} bits per {est.period_us} us"
+                    f" at {est.bitrate} bit/s)",
+                )
+            if est.load > LOAD_WARN:
+                warnings.append(
+                    f"estimated worst-case bus load{on} {est.load:.0%} above {LOAD_WARN:.0%}"
+                )
+        estimate = max(estimates, key=lambda e: e.load)
         self._wait_boot(now_ns_fn, wait_fn)
         reports = []
         for node in self.nodes.values():
@@ -206,7 +214,13 @@ class Startup:
             wait_fn(SDO_POLL_S)
         self.start_cyclic()
         return StartupReport(
-            tuple(reports), estimate, tuple(warnings), started, now_ns_fn(), self.sdo_count
+            tuple(reports),
+            estimate,
+            tuple(warnings),
+            started,
+            now_ns_fn(),
+            self.sdo_count,
+            estimates,
         )
 
     def _nmt(self, cmd: o.NmtCommand, node_id: int, now_ns_fn: NowFn) -> None:

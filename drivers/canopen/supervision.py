@@ -4,7 +4,8 @@
 by the master's :class:`~drivers.canopen.link.Link`), and each cycle checks what
 arrived: a heartbeat older than the consumer time, a TPDO missing for
 ``tpdo_missing_cycles`` of its periods, a bus silent for as long, error frames. Each
-becomes a :class:`~drivers.canopen.image.Fault` once (until it clears). A boot-up while
+becomes a :class:`~drivers.canopen.image.Fault` once (until it clears). Every bus of a
+cell of several is supervised on its own, and the faults name it. A boot-up while
 the cell is operational is a NODE_RESET fault and is handed to :attr:`on_reset` (the
 start-up configures the node again).
 """
@@ -51,7 +52,11 @@ class Supervision:
         self.on_reset: Callable[[Node], None] = _ignore_reset
         """Called with a node that sent a boot-up while operational."""
         self.silent_cycles = 0
-        self._silent_reported = False
+        """Cycles in a row with nothing received, on the bus silent the longest."""
+        n_buses = link.n_buses
+        self.bus_silent_cycles: list[int] = [0] * n_buses
+        """The same per bus."""
+        self._silent_reported: list[bool] = [False] * n_buses
         for node in nodes:
             nid = node.node_id
             link.route(o.HEARTBEAT_BASE + nid, node, self.on_heartbeat)
@@ -72,7 +77,8 @@ class Supervision:
                     node.node_id,
                     FAULT_CODE_NODE_RESET,
                     0.0,
-                    "unexpected boot-up: the node reset and lost its configuration",
+                    "unexpected boot-up: the node reset and lost its configuration"
+                    + self.link.on_bus[node.bus],
                     FaultKind.NODE_RESET,
                 )
                 self.on_reset(node)
@@ -105,41 +111,53 @@ class Supervision:
             node.hb_lost = False
             node.last_hb_ns = max(node.last_hb_ns, now_ns)
         self.silent_cycles = 0
-        self._silent_reported = False
+        for k in range(len(self.bus_silent_cycles)):
+            self.bus_silent_cycles[k] = 0
+            self._silent_reported[k] = False
 
     def restart(self, node: Node, cycle: int) -> None:
         """``node`` was configured again: its TPDO is supervised from scratch."""
         node.tpdo_seen_cycle = cycle
         node.tpdo_fresh = False
 
-    def check_bus(self, received: int) -> None:
-        """This cycle's frames: ``received`` of them, and the error frames counted."""
+    def check_bus(self, received: list[int]) -> None:
+        """This cycle's frames: ``received[k]`` of them on bus k, and the error frames
+        counted on each."""
         link = self.link
-        if received == 0:
-            self.silent_cycles += 1
-            if self.silent_cycles >= self.tpdo_missing_cycles and not self._silent_reported:
-                self._silent_reported = True
+        silent = self.bus_silent_cycles
+        reported = self._silent_reported
+        errors_bus = link.error_frames_bus
+        longest = 0
+        for k in range(len(silent)):
+            if received[k] == 0:
+                cycles = silent[k] = silent[k] + 1
+                if cycles >= self.tpdo_missing_cycles and not reported[k]:
+                    reported[k] = True
+                    link.fault(
+                        BUS_DEVICE,
+                        0,
+                        FAULT_CODE_BUS,
+                        float(cycles),
+                        f"bus silent for {cycles} cycles{link.on_bus[k]}",
+                        FaultKind.BUS_SILENT,
+                    )
+                if cycles > longest:
+                    longest = cycles
+            else:
+                silent[k] = 0
+                reported[k] = False
+            errors = errors_bus[k]
+            if errors:
                 link.fault(
                     BUS_DEVICE,
                     0,
                     FAULT_CODE_BUS,
-                    float(self.silent_cycles),
-                    f"bus silent for {self.silent_cycles} cycles",
-                    FaultKind.BUS_SILENT,
+                    float(errors),
+                    f"{errors} error frame(s) on the bus"
+                    + (f" {link.names[k]}" if link.n_buses > 1 else ""),
+                    FaultKind.BUS_ERROR,
                 )
-        else:
-            self.silent_cycles = 0
-            self._silent_reported = False
-        errors = link.error_frames_cycle
-        if errors:
-            link.fault(
-                BUS_DEVICE,
-                0,
-                FAULT_CODE_BUS,
-                float(errors),
-                f"{errors} error frame(s) on the bus",
-                FaultKind.BUS_ERROR,
-            )
+        self.silent_cycles = longest
 
     def check_nodes(self, cycle: int, now_ns: int, reconfiguring: Container[str]) -> list[str]:
         """Heartbeats and TPDOs of every node this cycle; the nodes lost (no heartbeat,
@@ -174,7 +192,8 @@ class Supervision:
                 node.node_id,
                 o.EMCY_HEARTBEAT_ERROR,
                 (now_ns - node.last_hb_ns) / NS_PER_MS,
-                f"heartbeat lost (none for more than {self.consumer_ns / NS_PER_MS:.0f} ms)",
+                f"heartbeat lost (none for more than {self.consumer_ns / NS_PER_MS:.0f} ms)"
+                + self.link.on_bus[node.bus],
                 FaultKind.HEARTBEAT_LOST,
             )
         pdo = node.tpdo
@@ -195,6 +214,7 @@ class Supervision:
                     node.node_id,
                     FAULT_CODE_PDO_TIMEOUT,
                     float(missed),
-                    f"TPDO 0x{pdo.cob_id:03X} missing for {missed} cycles",
+                    f"TPDO 0x{pdo.cob_id:03X} missing for {missed} cycles"
+                    + self.link.on_bus[node.bus],
                     FaultKind.TPDO_MISSING,
                 )
