@@ -4,18 +4,21 @@
 # belt surface under the light barrier. Axis positions convert by machine = axis + offset_mm.
 name: potato-cell-stations
 
-bus:
-  # socketcan on can0/vcan0 on a real controller; udp_multicast across processes inside a
-  # private network namespace only; virtual or lockstep inside one process.
-  interface: socketcan
-  channel: can0
-  bitrate: 1000000
+# Four CAN buses, one python-can channel each: 12 axes, the belt, its encoder and the I/O
+# module on one bus would load it 150 % at 2 ms, so each station's gantry has a bus of its
+# own and the belt drive, encoder and I/O module share the first. Worst-case load at 2 ms
+# (`controller bench bus`): can0 51 %, can1-can3 38 % each (each below 60 %).
+# socketcan on can0../vcan0.. on a real controller; udp_multicast across processes inside
+# a private network namespace only; virtual or lockstep inside one process.
+buses:
+  - {name: can0, interface: socketcan, channel: can0, bitrate: 1000000}
+  - {name: can1, interface: socketcan, channel: can1, bitrate: 1000000}
+  - {name: can2, interface: socketcan, channel: can2, bitrate: 1000000}
+  - {name: can3, interface: socketcan, channel: can3, bitrate: 1000000}
 
 cycle:
-  # 12 axes, the belt, its encoder and the I/O module on one bus: at 6 ms the worst-case
-  # load is 53 % (`controller bench bus`; at 2 ms it would be 150 %).
-  period_us: 6000
-  housekeeping_period_us: 120000
+  period_us: 2000
+  housekeeping_period_us: 100000
   watchdog_sensitivity: 5
   realtime:
     fifo_priority: 80
@@ -33,21 +36,21 @@ master:
   tpdo_missing_cycles: 5     # cycles without a TPDO before the node is lost (10 ms at 2 ms)
 
 nodes:
-  - {name: axis_x, node_id: 1, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_y, node_id: 2, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_z, node_id: 3, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_x2, node_id: 4, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_y2, node_id: 5, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_z2, node_id: 6, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_x3, node_id: 7, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_y3, node_id: 8, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_z3, node_id: 9, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_x4, node_id: 20, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_y4, node_id: 21, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: axis_z4, node_id: 22, role: axis, eds: config/eds/sim_axis.eds}
-  - {name: belt_drive, node_id: 10, role: belt_drive, eds: config/eds/sim_belt_drive.eds}
-  - {name: belt_encoder, node_id: 11, role: encoder, eds: config/eds/sim_encoder.eds}
-  - {name: io, node_id: 12, role: io, eds: config/eds/sim_io.eds}
+  - {name: axis_x, node_id: 1, role: axis, eds: config/eds/sim_axis.eds, bus: can0}
+  - {name: axis_y, node_id: 2, role: axis, eds: config/eds/sim_axis.eds, bus: can0}
+  - {name: axis_z, node_id: 3, role: axis, eds: config/eds/sim_axis.eds, bus: can0}
+  - {name: axis_x2, node_id: 4, role: axis, eds: config/eds/sim_axis.eds, bus: can1}
+  - {name: axis_y2, node_id: 5, role: axis, eds: config/eds/sim_axis.eds, bus: can1}
+  - {name: axis_z2, node_id: 6, role: axis, eds: config/eds/sim_axis.eds, bus: can1}
+  - {name: axis_x3, node_id: 7, role: axis, eds: config/eds/sim_axis.eds, bus: can2}
+  - {name: axis_y3, node_id: 8, role: axis, eds: config/eds/sim_axis.eds, bus: can2}
+  - {name: axis_z3, node_id: 9, role: axis, eds: config/eds/sim_axis.eds, bus: can2}
+  - {name: axis_x4, node_id: 20, role: axis, eds: config/eds/sim_axis.eds, bus: can3}
+  - {name: axis_y4, node_id: 21, role: axis, eds: config/eds/sim_axis.eds, bus: can3}
+  - {name: axis_z4, node_id: 22, role: axis, eds: config/eds/sim_axis.eds, bus: can3}
+  - {name: belt_drive, node_id: 10, role: belt_drive, eds: config/eds/sim_belt_drive.eds, bus: can0}
+  - {name: belt_encoder, node_id: 11, role: encoder, eds: config/eds/sim_encoder.eds, bus: can0}
+  - {name: io, node_id: 12, role: io, eds: config/eds/sim_io.eds, bus: can0}
 
 axes:
   x:

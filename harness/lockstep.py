@@ -16,7 +16,7 @@ bus on another. It is the smallest harness for tests and benchmarks; the cell's
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from controller.configuration.cell import BusConfig, BusInterface, CellConfig
@@ -28,11 +28,47 @@ from sim_hw.objects import TuberSpec
 from sim_hw.plant import SimPlant
 
 
-class LockstepRig:
-    """Master + plant on a lockstep hub with a virtual clock.
+def lockstep_cell(cell: CellConfig) -> CellConfig:
+    """``cell`` with every bus a lockstep bus (channel ``lockstep``, or the bus's name
+    when the cell has several)."""
+    if not cell.buses:
+        return dataclasses.replace(cell, bus=BusConfig(BusInterface.LOCKSTEP, "lockstep"))
+    buses = tuple(
+        dataclasses.replace(b, interface=BusInterface.LOCKSTEP, channel=b.name, options={})
+        for b in cell.buses
+    )
+    return dataclasses.replace(cell, bus=buses[0], buses=buses)
+
+
+class LockstepBuses:
+    """One :class:`~drivers.lockstep.LockstepHub` per bus of a cell, each with the plant's
+    endpoint and the master's.
 
     Args:
-        cell: the machine; its bus section is replaced by a lockstep bus.
+        cell: the machine (a cell of :func:`lockstep_cell`).
+        now_ns: the virtual time the hubs stamp frames with.
+    """
+
+    def __init__(self, cell: CellConfig, now_ns: Callable[[], int]) -> None:
+        self.hubs = [LockstepHub(now_ns) for _ in cell.all_buses]
+        self.plant = [hub.connect("plant") for hub in self.hubs]
+        """The plant's endpoint of each bus."""
+        self.master = [
+            open_bus(b, hub=hub) if b.interface is BusInterface.LOCKSTEP else hub.connect("master")
+            for b, hub in zip(cell.all_buses, self.hubs, strict=True)
+        ]
+        """The master's endpoint of each bus."""
+
+    def shutdown(self) -> None:
+        for bus in (*self.master, *self.plant):
+            bus.shutdown()
+
+
+class LockstepRig:
+    """Master + plant on a lockstep hub per bus with a virtual clock.
+
+    Args:
+        cell: the machine; its buses are replaced by lockstep buses.
         objects: tubers for the plant.
         trace_path: record every frame the master sends and receives there.
         axis_eds: per node name, an EDS the simulated device loads instead.
@@ -50,22 +86,23 @@ class LockstepRig:
         encoder_initial_count: int = 0,
         boot_delay_ns: int = 0,
     ) -> None:
-        self.cell = dataclasses.replace(cell, bus=BusConfig(BusInterface.LOCKSTEP, "lockstep"))
+        self.cell = lockstep_cell(cell)
         self.now_ns = 0
         self.period_ns = cell.cycle.period_us * NS_PER_US
-        self.hub = LockstepHub(self._now)
-        self.plant_bus = self.hub.connect("plant")
+        self.buses = LockstepBuses(self.cell, self._now)
+        self.hub = self.buses.hubs[0]
+        self.plant_bus = self.buses.plant[0]
         self.plant = SimPlant(
             self.cell,
-            self.plant_bus,
+            self.buses.plant,
             objects=objects,
             axis_eds=axis_eds,
             encoder_initial_count=encoder_initial_count,
             boot_delay_ns=boot_delay_ns,
         )
         self.trace = TraceRecorder(trace_path) if trace_path is not None else None
-        self.master_bus = open_bus(self.cell.bus, hub=self.hub)
-        self.master = CellMaster(self.cell, self.master_bus, trace=self.trace)
+        self.master_bus = self.buses.master[0]
+        self.master = CellMaster(self.cell, self.buses.master, trace=self.trace)
 
     def _now(self) -> int:
         return self.now_ns
@@ -88,5 +125,4 @@ class LockstepRig:
         """Close the trace file and the endpoints."""
         if self.trace is not None:
             self.trace.close()
-        self.master_bus.shutdown()
-        self.plant_bus.shutdown()
+        self.buses.shutdown()

@@ -720,6 +720,14 @@ def draw_object_outcomes(run: Run) -> Figure:
     return fig
 
 
+def _bus_load_text(rep: dict[str, Any]) -> str:
+    """The worst-case bus load, per bus when the cell has several."""
+    per_bus = rep.get("bus_load_pct_per_bus") or {}
+    if len(per_bus) > 1:
+        return ", ".join(f"{name} {load} %" for name, load in per_bus.items())
+    return f"{rep.get('bus_load_pct')} %"
+
+
 def _rect(x: float, y: float, w: float, h: float, colour: str, edge: str = "none") -> Any:
     from matplotlib.patches import Rectangle
 
@@ -991,7 +999,7 @@ def _numbers(run: Run) -> list[tuple[str, str]]:
                                     f" target {run.target_mm:g}"),
             ("cycles", f"{cyc.get('cycles')} of {cyc.get('period_us')} us, {cyc.get('lost')} lost,"
                        f" {cyc.get('overruns')} overruns (virtual clock)"),
-            ("bus load", f"{rep.get('bus_load_pct')} %"),
+            ("bus load", _bus_load_text(rep)),
             ("run", f"{rep.get('sim_duration_s')} s simulated in {rep.get('wall_s')} s"
                     f" (x{rep.get('realtime_factor')}), start-up {rep.get('startup_s')} s,"
                     f" compiled {rep.get('compiled')}"),

@@ -59,8 +59,9 @@ from controller.runtime.scheduler import Scheduler, SchedulerConfig, TaskContext
 from drivers import native
 from drivers.bus import TraceRecorder
 from drivers.canopen.master import CellMaster, StartupError
-from drivers.lockstep import LockstepHub
+from drivers.config import bus_label
 from drivers.units import NS_PER_S
+from harness.lockstep import LockstepBuses
 from harness.oracle import OracleVision
 from harness.report import HTML, PLOTS, RUN_DATA_FORMAT, ReportError, cell_params, write_report
 from harness.scoring import (
@@ -362,13 +363,15 @@ class LockstepRun:
         product = ProductRange(ps.length_mm, ps.width_mm, ps.height_mm)
         self.specs = generate_objects(rng, objects, product, DefectMix(), gap_mm)
         self.clock = VirtualClock()
-        self.hub = LockstepHub(now_ns=self.clock.now_ns)
-        plant_bus = self.hub.connect("plant")
-        master_bus = self.hub.connect("master")
+        self.buses = LockstepBuses(cell, self.clock.now_ns)
+        """One lockstep hub per bus of the cell."""
+        self.hub = self.buses.hubs[0]
         out.mkdir(parents=True, exist_ok=True)
         self.trace = TraceRecorder(out / "trace.log") if write_files else None
-        self.plant = SimPlant(cell, plant_bus, objects=self.specs, boot_delay_ns=BOOT_DELAY_NS)
-        self.master = CellMaster(cell, master_bus, trace=self.trace)
+        self.plant = SimPlant(
+            cell, self.buses.plant, objects=self.specs, boot_delay_ns=BOOT_DELAY_NS
+        )
+        self.master = CellMaster(cell, self.buses.master, trace=self.trace)
         self.oracle: OracleVision | PipelineVision
         if vision == "pipeline":
             self.oracle = PipelineVision(self.plant, recipe, cell, seed)
@@ -768,7 +771,8 @@ class LockstepRun:
         scan_stats: Any = tasks_stats.get("scan", {})
         exec_arr = np.asarray(self.exec_us) if self.exec_us else np.zeros(1)
         c = self.ctrl.counters
-        bus_bits = self._bus_load()
+        bus_loads = self._bus_loads()
+        bus_bits = max((v for v in bus_loads.values() if v is not None), default=None)
         report: dict[str, Any] = {
             "seed": self.seed,
             "recipe": rcp.name,
@@ -842,6 +846,7 @@ class LockstepRun:
                 else 0,
             },
             "bus_load_pct": bus_bits,
+            "bus_load_pct_per_bus": bus_loads,
             "vision_latency_ms": {
                 "mode": self.vision,
                 "virtual_ms": self.oracle.latency_s * 1000.0,
@@ -896,13 +901,18 @@ class LockstepRun:
         """Per controller object id: controller belt frame minus true belt frame (X, mm)."""
         return dict(self.oracle.shifts)
 
-    def _bus_load(self) -> float | None:
-        """Worst-case bus load (%, with full bit stuffing) over the cyclic phase of the
-        trace, tallied by the trace recorder as it wrote the frames."""
+    def _bus_loads(self) -> dict[str, float | None]:
+        """Worst-case load (%, with full bit stuffing) of each bus, by its name, over the
+        cyclic phase of the trace, tallied by the trace recorder as it wrote the frames
+        (``bus_load_pct`` is the highest)."""
         if self.trace is None:
-            return None
-        load = self.trace.tally().load_pct(self.cell.bus.bitrate)
-        return None if load is None else _r(load)
+            return {}
+        buses = self.cell.all_buses
+        loads: dict[str, float | None] = {}
+        for b, channel in zip(buses, self.master.link.trace_channels, strict=True):
+            load = self.trace.tally(channel).load_pct(b.bitrate)
+            loads[bus_label(b)] = None if load is None else _r(load)
+        return loads
 
 
 def _as_treated(tr: TreatmentTrace) -> Any:
