@@ -654,13 +654,10 @@ class CellConfig:
     )
 
     def __post_init__(self) -> None:
-        if not self.buses:
-            if self.bus is _NO_BUS:
-                raise RuleError("bus", None, "missing: bus (one bus) or buses (several)")
-            return
-        if self.bus is not _NO_BUS and self.bus != self.buses[0]:
-            raise RuleError("buses", None, "give either bus (one bus) or buses, not both")
-        object.__setattr__(self, "bus", self.buses[0])
+        # ``bus`` is the first of ``buses`` (load_cell refuses a file that gives both, or
+        # neither).
+        if self.buses and self.bus is _NO_BUS:
+            object.__setattr__(self, "bus", self.buses[0])
 
     @property
     def all_buses(self) -> tuple[BusConfig, ...]:
@@ -727,7 +724,12 @@ def load_cell(path: str | Path, display: str | None = None) -> CellConfig:
         eds = Path(n.eds)  # relative to the project root, never to the working directory
         if not (eds if eds.is_absolute() else base / eds).is_file():
             problems.append((f"nodes[{i}].eds", n.eds, "file not found"))
-    problems.extend(_bus_problems(cell))
+    if cell.bus is _NO_BUS:
+        problems.append(("bus", None, "missing: bus (one bus) or buses (several)"))
+    elif cell.buses and cell.bus != cell.buses[0]:
+        problems.append(("buses", None, "give either bus (one bus) or buses, not both"))
+    else:
+        problems.extend(_bus_problems(cell))
     roles = {n.name: n.role for n in cell.nodes}
     for axis, a in cell.axes.items():
         if not cell.stations and axis not in AXIS_NAMES_ALLOWED:
@@ -915,7 +917,7 @@ def _bus_problems(cell: CellConfig) -> list[tuple[str, Any, str]]:
         where = f"buses[{k}]"
         problems.extend(_option_problems(b.options, where))
         if not b.name:
-            problems.append((f"{where}.name", "", "must be given (the nodes name their bus)"))
+            problems.append((f"{where}.name", None, "must be given (the nodes name their bus)"))
         elif names.count(b.name) > 1:
             problems.append((f"{where}.name", b.name, "must be unique"))
         key = (str(b.interface), b.channel)
