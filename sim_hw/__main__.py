@@ -1,9 +1,14 @@
-"""``python -m sim_hw``: every field device of the cell, in real time, on the cell's bus.
+"""``python -m sim_hw``: every field device of the cell, in real time, on the cell's buses.
 
     python -m sim_hw --cell config/cell.yaml \\
         [--bus-interface udp_multicast --bus-channel 239.74.163.2] \\
         [--objects N --seed S] [--third-party-eds] [--control /tmp/sim.sock] \\
         [--omit-node NAME ...] [--cameras sim --camera-socket DIR [--camera-workers N]]
+
+A cell of several buses is played on all of them by the one loop (one python-can bus
+each). ``--bus-channel`` then gives one channel per bus, comma-separated, or the first
+bus's, the others counting up from its last number (``239.74.163.2`` for four buses:
+groups .2 to .5; ``vcan0``: vcan0 to vcan3).
 
 ``--third-party-eds`` makes every axis drive load ``../shared/data/eds/cia402_drive.eds``
 (relative to the project root) instead of ``config/eds/sim_axis.eds``. ``--control``
@@ -25,6 +30,7 @@ import sys
 import threading
 from pathlib import Path
 
+import can
 import numpy as np
 
 from drivers.bus import BusOpenError, open_bus
@@ -65,7 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--bus-interface", choices=[b.value for b in BusInterface if b.value != "lockstep"]
     )
-    p.add_argument("--bus-channel")
+    p.add_argument(
+        "--bus-channel",
+        help="several buses: one channel per bus (comma-separated), or the first bus's,"
+        " the others counting up from its last number",
+    )
     p.add_argument("--objects", type=int, default=0, help="number of tubers on the belt")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--third-party-eds", action="store_true")
@@ -177,10 +187,14 @@ def main(argv: list[str] | None = None) -> int:
         DefectMix(),
         tuple(args.gap_mm),
     )
+    buses: list[can.BusABC] = []
     try:
-        bus = open_bus(cell.bus)
+        for b in cell.all_buses:
+            buses.append(open_bus(b))
     except BusOpenError as exc:
         print(f"sim_hw: {exc}", file=sys.stderr)
+        for opened in buses:
+            opened.shutdown()
         return 2
     if args.rt_priority is not None:
         print(f"sim_hw: sched_fifo: {set_fifo(args.rt_priority)}", flush=True)
@@ -196,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     plant = SimPlant(
         cell,
-        bus,
+        buses,
         objects=objects,
         axis_eds=axis_eds,
         encoder_initial_count=args.encoder_initial_count,
@@ -229,15 +243,14 @@ def main(argv: list[str] | None = None) -> int:
             )
         except OSError as exc:
             print(f"sim_hw: --camera-socket {args.camera_socket}: {exc}", file=sys.stderr)
-            bus.shutdown()
+            for opened in buses:
+                opened.shutdown()
             return 2
     if cameras is not None and control is not None:
         control.extra["camera"] = cameras.command
     omitted = f" (omitted: {', '.join(sorted(plant.omitted))})" if plant.omitted else ""
-    print(
-        f"sim_hw: {len(plant.nodes)} nodes on {cell.bus.interface} {cell.bus.channel}{omitted}",
-        flush=True,
-    )
+    on = ", ".join(f"{b.interface} {b.channel}" for b in cell.all_buses)
+    print(f"sim_hw: {len(plant.nodes)} nodes on {on}{omitted}", flush=True)
     if args.rt_priority is not None:
         # No full collection in the loop: what exists now is never scanned again, and
         # the oldest generation is collected only after a million younger ones.
@@ -249,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run_realtime(
             plant,
-            bus,
+            buses,
             control=control,
             stop=stop,
             duration_s=args.duration,
@@ -268,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
         if cameras is not None:
             cameras.close()
             print(f"sim_hw: cameras {json.dumps(cameras.summary())}", flush=True)
-        bus.shutdown()
+        for opened in buses:
+            opened.shutdown()
     return 0
 
 

@@ -183,6 +183,8 @@ class SimPlant:
         senders = [self._sender(k) for k in range(len(buses))]
         self.frames_tx = 0
         self.frames_rx = 0
+        self.frames_rx_bus = [0] * len(buses)
+        """Frames received on each bus."""
         self.nodes: dict[str, SimNode] = {}
         self.axes: dict[str, AxisDrive] = {}
         self.travel_mm = 0.0
@@ -353,6 +355,7 @@ class SimPlant:
     def handle_data(self, cob_id: int, data: bytes, t_ns: int, bus: int = 0) -> None:
         """Process one received classical data frame of bus ``bus`` at plant time ``t_ns``."""
         self.frames_rx += 1
+        self.frames_rx_bus[bus] += 1
         if self._routes_dirty:
             self._rebuild_routes()
         handlers = self._bus_routes[bus].get(cob_id)
@@ -413,6 +416,7 @@ class SimPlant:
                 if full is None:
                     # handle_data() inlined.
                     self.frames_rx += 1
+                    self.frames_rx_bus[k] += 1
                     if self._routes_dirty:
                         self._rebuild_routes()
                     handlers = self._bus_routes[k].get(cob)
@@ -766,4 +770,5 @@ class SimPlant:
             "exposures": len(self.exposures),
             "frames_tx": self.frames_tx,
             "frames_rx": self.frames_rx,
+            "frames_rx_per_bus": list(self.frames_rx_bus),
         }

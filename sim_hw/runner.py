@@ -6,9 +6,10 @@ thread (``stop`` event) against a python-can ``virtual`` bus.
 
 from __future__ import annotations
 
+import select
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Final
 
 import can
@@ -24,6 +25,9 @@ MAX_BACKLOG: Final = 2000
 """Frames processed in one go before the plant ticks (a flood cannot starve it)."""
 MAX_FRAME_AGE_NS: Final = 1_000_000_000
 """Receive timestamps older than this are not trusted (clock steps)."""
+POLL_NS: Final = 200_000
+"""With several buses of which one has no file descriptor: how long the loop waits
+between two looks at the buses."""
 
 
 def frame_age_ns(msg: can.Message) -> int:
@@ -70,9 +74,18 @@ class Stalls:
         }
 
 
+def _fileno(bus: can.BusABC) -> int:
+    """The bus's file descriptor, or -1 if it has none."""
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError, ValueError):
+        return -1
+    return fd if isinstance(fd, int) and fd >= 0 else -1
+
+
 def run_realtime(
     plant: SimPlant,
-    bus: can.BusABC,
+    bus: can.BusABC | Sequence[can.BusABC],
     *,
     control: ControlServer | None = None,
     stop: threading.Event | None = None,
@@ -80,12 +93,22 @@ def run_realtime(
     stalls: Stalls | None = None,
     on_tick: Callable[[], None] | None = None,
 ) -> None:
-    """Serve the bus in real time until ``stop`` is set or ``duration_s`` has passed.
+    """Serve the bus (or every bus of a list, in the order of the cell's ``all_buses``)
+    in real time until ``stop`` is set or ``duration_s`` has passed.
 
     The plant's time line is ``time.monotonic_ns()`` minus the start time. A frame is
     processed at the time the kernel received it (its receive timestamp), so a stall
     of this process delays the answers but not the physics.
     """
+    one: can.BusABC
+    if isinstance(bus, (list, tuple)):
+        buses = list(bus)
+        if len(buses) > 1:
+            _run_buses(plant, buses, control, stop, duration_s, stalls, on_tick)
+            return
+        one = buses[0]
+    else:
+        one = bus  # type: ignore[assignment]  # a bus, or anything with its recv()
     t0 = time.monotonic_ns()
     end = t0 + int(duration_s * NS_PER_S) if duration_s is not None else None
     next_tick = t0
@@ -101,7 +124,7 @@ def run_realtime(
         if end is not None and now >= end:
             break
         timeout = max(0.0, (next_tick - now) / NS_PER_S)
-        msg = bus.recv(timeout)
+        msg = one.recv(timeout)
         backlog = 0
         while msg is not None:
             # Every frame that waited (this process was held up) is processed at its
@@ -113,7 +136,7 @@ def run_realtime(
             plant.advance_to(t_rx)
             plant.handle_frame(msg, t_rx)
             backlog += 1
-            msg = bus.recv(0.0) if backlog < MAX_BACKLOG else None
+            msg = one.recv(0.0) if backlog < MAX_BACKLOG else None
         now = time.monotonic_ns()
         t = max(now - t0, plant.t_ns)
         if now >= next_tick:
@@ -125,3 +148,70 @@ def run_realtime(
                 on_tick()
             if control is not None:
                 control.poll()
+
+
+def _run_buses(
+    plant: SimPlant,
+    buses: list[can.BusABC],
+    control: ControlServer | None,
+    stop: threading.Event | None,
+    duration_s: float | None,
+    stalls: Stalls | None,
+    on_tick: Callable[[], None] | None,
+) -> None:
+    """:func:`run_realtime` over several buses."""
+    fds = [_fileno(b) for b in buses]
+    selectable = all(fd >= 0 for fd in fds)
+    t0 = time.monotonic_ns()
+    end = t0 + int(duration_s * NS_PER_S) if duration_s is not None else None
+    next_tick = t0
+    plant.advance_to(0)
+    last = t0
+    ready: list[tuple[int, int, can.Message]] = []
+    while stop is None or not stop.is_set():
+        now = time.monotonic_ns()
+        if stalls is not None:
+            if now - last > TICK_NS + STALL_NS:
+                stalls.note(now - last - TICK_NS, now - t0)
+            last = now
+        if end is not None and now >= end:
+            break
+        wait_ns = max(0, next_tick - now)
+        if selectable:
+            readable, _, _ = select.select(fds, [], [], wait_ns / NS_PER_S)
+            looks = [k for k, fd in enumerate(fds) if fd in readable]
+        else:
+            looks = list(range(len(buses)))
+        # Every frame every bus holds, oldest first across the buses (each at its own
+        # receive time, as one bus's backlog is: see run_realtime).
+        for k in looks:
+            b = buses[k]
+            msg = b.recv(0.0)
+            while msg is not None and len(ready) < MAX_BACKLOG:
+                now = time.monotonic_ns()
+                ready.append((now - t0 - frame_age_ns(msg), k, msg))
+                msg = b.recv(0.0) if len(ready) < MAX_BACKLOG else None
+        if ready:
+            ready.sort(key=_received_at)
+            for t_rx, k, msg in ready:
+                t = max(t_rx, plant.t_ns)
+                plant.advance_to(t)
+                plant.handle_frame(msg, t, k)
+            ready.clear()
+        elif not selectable:
+            time.sleep(min(wait_ns, POLL_NS) / NS_PER_S)
+        now = time.monotonic_ns()
+        t = max(now - t0, plant.t_ns)
+        if now >= next_tick:
+            plant.advance_to(t)
+            next_tick += TICK_NS
+            if next_tick <= now:
+                next_tick = now + TICK_NS
+            if on_tick is not None:
+                on_tick()
+            if control is not None:
+                control.poll()
+
+
+def _received_at(item: tuple[int, int, can.Message]) -> tuple[int, int]:
+    return item[0], item[1]

@@ -1134,7 +1134,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--bus-interface", choices=[b.value for b in BusInterface if b.value != "lockstep"]
     )
-    parser.add_argument("--bus-channel", help="override the cell file's bus channel")
+    parser.add_argument(
+        "--bus-channel",
+        help="override the cell file's bus channel; several buses: one channel per bus"
+        " (comma-separated), or the first one's, the others counting up from its last"
+        " number (239.74.163.2 -> .3, .4 ...; vcan0 -> vcan1 ...)",
+    )
     parser.add_argument("--socket", help="control socket path (default: ops.socket_path)")
     parser.add_argument("--records", help="production records database (default: ops.records_path)")
     parser.add_argument("--trace", help="record every CAN frame to this canutils .log file")
@@ -1176,7 +1181,11 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return EXIT_CONFIG
-    cell = with_bus(cell, args.bus_interface, args.bus_channel)
+    try:
+        cell = with_bus(cell, args.bus_interface, args.bus_channel)
+    except ValueError as exc:
+        print(f"controller: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     # Nothing below touches the bus until every check that needs none has passed, and
     # never while another controller runs (it would reset and configure its nodes).
     try:

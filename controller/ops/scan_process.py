@@ -41,6 +41,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -155,7 +156,11 @@ class ScanSide:
     """The scan process's parts: the master, the cell, the scheduler and the rings."""
 
     def __init__(
-        self, spec: ScanSpec, bus: Any, master: CellMaster, trace: TraceRecorder | None
+        self,
+        spec: ScanSpec,
+        buses: Sequence[Any],
+        master: CellMaster,
+        trace: TraceRecorder | None,
     ) -> None:
         self.spec = spec
         cell = spec.cell
@@ -169,7 +174,8 @@ class ScanSide:
         self.inspections_in = RingReader.attach(b["inspections"], schema)
         self.status = LatestWriter.attach(b["status"], schema)
         self.surfaces = SurfaceReader.attach(b["surface"], schema)
-        self.bus = bus
+        self.buses = list(buses)
+        """The cell's python-can buses (the master's), closed when the scan stops."""
         self.master = master
         self.trace = trace
         self.stop_event = threading.Event()
@@ -440,7 +446,8 @@ class ScanSide:
         self.exchange()
         if self.trace is not None:
             self.trace.close()
-        self.bus.shutdown()
+        for bus in self.buses:
+            bus.shutdown()
         self.close_blocks()
         log_event(
             log,
@@ -464,19 +471,24 @@ def scan_main(spec: ScanSpec) -> None:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     cell = spec.cell
+    buses: list[Any] = []
     try:
-        bus = open_bus(cell.bus)
+        for b in cell.all_buses:  # one python-can bus per bus of the cell
+            buses.append(open_bus(b))
     except BusOpenError as exc:
         print(f"controller: {exc}", file=sys.stderr, flush=True)
+        for opened in buses:
+            opened.shutdown()
         sys.exit(EXIT_BUS)
     trace = TraceRecorder(spec.trace, start_ns=time.monotonic_ns()) if spec.trace else None
-    master = CellMaster(cell, bus, trace=trace)
+    master = CellMaster(cell, buses, trace=trace)
     try:
         report = master.start_up(time.monotonic_ns, time.sleep)
     except StartupError as exc:
         log_event(log, logging.ERROR, "startup_failed", text=str(exc))
         print(f"controller: start-up failed: {exc}", file=sys.stderr, flush=True)
-        bus.shutdown()
+        for opened in buses:
+            opened.shutdown()
         sys.exit(EXIT_STARTUP)
     log_event(
         log,
@@ -484,11 +496,11 @@ def scan_main(spec: ScanSpec) -> None:
         "startup",
         nodes=len(report.nodes),
         sdo=report.sdo_transfers,
-        bus_load=f"{report.bus_load.load:.0%}",
+        bus_load=", ".join(f"{e.load:.0%}" for e in report.bus_loads or (report.bus_load,)),
         seconds=f"{(report.finished_ns - report.started_ns) / NS_PER_S:.3f}",
     )
     for w in report.warnings:
         log_event(log, logging.WARNING, "startup_warning", text=w)
-    side = ScanSide(spec, bus, master, trace)
+    side = ScanSide(spec, buses, master, trace)
     side.stop_event = stop
     sys.exit(side.run())

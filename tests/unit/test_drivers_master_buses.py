@@ -5,6 +5,8 @@ supervision per bus with the bus named in the fault."""
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,6 +22,7 @@ from drivers.canopen.image import FaultKind, FieldImage
 from drivers.canopen.master import CellMaster
 from drivers.units import NS_PER_S
 from sim_hw.plant import SimPlant
+from sim_hw.runner import run_realtime
 from tests.unit.test_drivers_master import enable_command
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -156,3 +159,28 @@ def test_the_master_needs_one_bus_per_bus_of_the_cell(tmp_path: Path) -> None:
             SimPlant(cell, bus)
     finally:
         bus.shutdown()
+
+
+def test_sim_hw_real_time_loop_serves_every_bus(tmp_path: Path) -> None:
+    """sim_hw's loop in its thread, the master starting up against it in real time: every
+    node answers on its own bus (python-can virtual buses have no file descriptor, so the
+    loop polls them in turn)."""
+    cell = two_bus_cell(tmp_path)
+    plant_buses = [open_bus(b) for b in cell.all_buses]
+    master_buses = [open_bus(b) for b in cell.all_buses]
+    plant = SimPlant(cell, plant_buses)
+    stop = threading.Event()
+    loop = threading.Thread(target=run_realtime, args=(plant, plant_buses), kwargs={"stop": stop})
+    loop.start()
+    try:
+        master = CellMaster(cell, master_buses)
+        report = master.start_up(time.monotonic_ns, time.sleep)
+        assert {n.name for n in report.nodes} == {n.name for n in cell.nodes}
+        assert len(report.bus_loads) == 2
+        assert all(n > 0 for n in plant.status()["frames_rx_per_bus"])  # type: ignore[union-attr]
+    finally:
+        stop.set()
+        loop.join(timeout=5.0)
+        for bus in (*plant_buses, *master_buses):
+            bus.shutdown()
+    assert not loop.is_alive()

@@ -38,7 +38,7 @@ def sides() -> Iterator[tuple[Blocks, ScanSide]]:
     blocks = Blocks.create(f"test{os.getpid()}")
     bus = open_bus(cell.bus)
     spec = ScanSpec(cell, recipe, blocks.names, "oracle", None, "kv", os.getppid())
-    side = ScanSide(spec, bus, CellMaster(cell, bus), None)
+    side = ScanSide(spec, [bus], CellMaster(cell, bus), None)
     try:
         yield blocks, side
     finally:
