@@ -7,9 +7,12 @@
 in the canutils ``.log`` format that ``can.LogReader`` reads, with timestamps from
 the time it is given (virtual time in lockstep, so equal seeds give equal files).
 
-On ``udp_multicast`` every datagram sent to the group comes back to every socket of
-the host, the sender's own included (multicast loopback: the other processes on the
-same host receive through it, so it cannot be switched off). :func:`open_bus` drops
+On ``udp_multicast`` a socket hears only the group it joined (:func:`open_bus` clears
+Linux's ``IP_MULTICAST_ALL``: python-can binds every bus to the same port on every
+address, so without it each bus of a cell of several would hear the others' groups
+too). Every datagram sent to the group comes back to every socket of the host, the
+sender's own included (multicast loopback: the other processes on the same host
+receive through it, so it cannot be switched off). :func:`open_bus` drops
 those echoes of the bus's own frames (:class:`OwnEcho`), so a frame is seen once: as
 sent by its sender, as received by the others, as on a CAN bus (socketcan does not
 deliver a socket's own frames to it either).
@@ -41,6 +44,10 @@ HEX_CACHE_MAX: Final = 4096
 """Payload texts kept between batches (cleared beyond)."""
 ECHO_PENDING_MAX: Final = 4096
 """Sent datagrams remembered until their echo comes back (the oldest are forgotten)."""
+IP_MULTICAST_ALL: Final = 49
+IPV6_MULTICAST_ALL: Final = 29
+"""Linux socket options (``linux/in.h``, ``linux/in6.h``): 0 = receive only the groups
+this socket joined."""
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +123,27 @@ class OwnEcho:
         self.inner.shutdown()
 
 
+def _own_group_only(bus: can.BusABC) -> None:
+    """The udp_multicast bus's socket receives its own group only (not every group some
+    socket of the host joined on its port)."""
+    inner = getattr(bus, "_multicast", None)
+    sock = getattr(inner, "_socket", None)
+    if not isinstance(sock, socket.socket):
+        log.warning(
+            "udp_multicast bus: python-can %s has no socket to restrict to its group: with"
+            " several groups on one port each bus hears them all",
+            can.__version__,
+        )
+        return
+    try:
+        if sock.family == socket.AF_INET6:
+            sock.setsockopt(socket.IPPROTO_IPV6, IPV6_MULTICAST_ALL, 0)
+        else:
+            sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+    except OSError as exc:
+        log.warning("udp_multicast bus: cannot restrict the socket to its group: %s", exc)
+
+
 def _drop_own_echoes(bus: can.BusABC) -> can.BusABC:
     inner = getattr(bus, "_multicast", None)
     if inner is None or not callable(getattr(inner, "recv", None)):
@@ -172,6 +200,8 @@ def open_bus(
         opened = can.Bus(interface=str(bus.interface), channel=bus.channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise BusOpenError(f"{bus.interface} bus {bus.channel}: cannot open: {exc}") from exc
+    if multicast:
+        _own_group_only(opened)
     if multicast and not receive_own_messages:
         return _drop_own_echoes(opened)
     return opened

@@ -60,3 +60,42 @@ def test_own_frames_are_not_received_again(hil: HilNamespace, tmp_path: Path) ->
     lines = trace.read_text().splitlines()
     assert sum(line.endswith(" T") for line in lines) == 20
     assert sum(line.endswith(" R") for line in lines) == 10
+
+
+GROUPS_SCRIPT = """
+import json, sys, time
+import can
+from controller.configuration.cell import BusConfig, BusInterface
+from drivers.bus import open_bus
+
+groups = sys.argv[1:]
+# Two processes' ends of each bus: a sender and a listener per group, all on one port.
+senders = [open_bus(BusConfig(BusInterface.UDP_MULTICAST, g)) for g in groups]
+listeners = [open_bus(BusConfig(BusInterface.UDP_MULTICAST, g)) for g in groups]
+for k, bus in enumerate(senders):
+    bus.send(can.Message(arbitration_id=0x100 + k, data=b"", is_extended_id=False))
+heard = [[] for _ in groups]
+deadline = time.monotonic() + 0.5
+while time.monotonic() < deadline:
+    for k, bus in enumerate(listeners):
+        m = bus.recv(0.0)
+        if m is not None:
+            heard[k].append(m.arbitration_id)
+    time.sleep(0.001)
+for bus in senders + listeners:
+    bus.shutdown()
+print(json.dumps(heard))
+"""
+
+
+def test_each_bus_hears_only_its_own_group(hil: HilNamespace, tmp_path: Path) -> None:
+    """A cell of several buses on the namespace's groups (239.74.163.2, .3, .4): python-can
+    binds them all to one port, yet no bus hears another's frames."""
+    base = MULTICAST_GROUP.rsplit(".", 1)[0]
+    groups = [f"{base}.{2 + k}" for k in range(3)]
+    proc = hil.spawn([PYTHON, "-c", GROUPS_SCRIPT, *groups], name="groups", rt_priority=None)
+    assert proc.stdout is not None
+    out, _ = proc.communicate(timeout=20)
+    assert proc.returncode == 0, hil.stderr("groups")
+    heard = json.loads(out.strip().splitlines()[-1])
+    assert heard == [[0x100], [0x101], [0x102]]
