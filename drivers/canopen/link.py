@@ -88,7 +88,11 @@ class Link:
         """COB-ID -> bus of the frames addressed to one node (RPDOs, SDO requests)."""
         self._node_bus: dict[int, int] = {}
         """Node id -> its bus (NMT commands to it)."""
-        self._out: list[list[tuple[int, bytes]]] = [[] for _ in self.ports]
+        self._pre: list[list[tuple[int, bytes]]] = [[] for _ in self.ports]
+        """Per bus, the frames of a batch up to and including its SYNC."""
+        self._post: list[list[tuple[int, bytes]]] = [[] for _ in self.ports]
+        """Per bus, the frames of a batch after its SYNC."""
+        self._synced: list[bool] = [False] * self.n_buses
 
     def place(self, node: Node) -> None:
         """``node`` is on bus ``node.bus``: the frames addressed to it go there."""
@@ -196,32 +200,32 @@ class Link:
         if self.n_buses == 1:
             self._send_port(0, frames)
             return
-        out = self._out
+        pre, post = self._pre, self._post
+        synced = self._synced
         tx_bus = self._tx_bus
+        n_buses = self.n_buses
         for frame in frames:
             cob = frame[0]
             k = tx_bus.get(cob, -1)
             if k < 0 and cob == o.NMT_COB_ID and len(frame[1]) > 1 and frame[1][1]:
                 k = self._node_bus.get(frame[1][1], -1)
             if k >= 0:
-                out[k].append(frame)
-            else:
-                for lst in out:
-                    lst.append(frame)
-        cuts = [0] * self.n_buses
-        for k, lst in enumerate(out):
-            for i, frame in enumerate(lst):
-                if frame[0] == o.SYNC_COB_ID:
-                    cuts[k] = i + 1
-                    break
-        for k, lst in enumerate(out):
-            if cuts[k]:
-                self._send_port(k, lst[: cuts[k]])
-        for k, lst in enumerate(out):
-            rest = lst[cuts[k] :] if cuts[k] else lst
-            if rest:
-                self._send_port(k, rest)
-            lst.clear()
+                (post[k] if synced[k] else pre[k]).append(frame)
+                continue
+            for j in range(n_buses):
+                (post[j] if synced[j] else pre[j]).append(frame)
+                if cob == o.SYNC_COB_ID:
+                    synced[j] = True
+        # Each bus up to its SYNC, bus after bus (the SYNCs back to back), then the rest.
+        for j in range(n_buses):
+            if pre[j]:
+                self._send_port(j, pre[j])
+                pre[j].clear()
+        for j in range(n_buses):
+            if post[j]:
+                self._send_port(j, post[j])
+                post[j].clear()
+            synced[j] = False
 
     def _send_port(self, k: int, frames: list[tuple[int, bytes]]) -> None:
         failed = self.ports[k].send_batch(frames)
