@@ -7,6 +7,11 @@ The load is the bits on the wire between the first and the last SYNC of the trac
 (the cyclic phase; start-up SDO traffic comes before the first SYNC) divided by that
 time and the bit rate. Bits are counted twice: with the stuff bits each frame really
 needs (exact CRC-15 and stuffing) and with worst-case stuffing. Prints one JSON object.
+
+A trace of a cell of several buses names each frame's bus in its channel column: every
+bus is measured on its own (``buses``: the figures of each, at its bit rate from the
+cell file), and the top level gives the highest load and whether every bus meets the
+target.
 """
 
 from __future__ import annotations
@@ -88,11 +93,22 @@ def record_lockstep(cell_path: str, trace: Path, seconds: float) -> float:
     return cycles * cell.cycle.period_us / 1e6 / wall
 
 
-def measure(trace: Path, bitrate: int) -> dict[str, Any]:
-    """Load figures of the cyclic part of ``trace``."""
+def trace_channels(trace: Path) -> list[str]:
+    """The channels of ``trace``'s lines, in the order they first appear."""
+    seen: dict[str, None] = {}
+    for msg in can.LogReader(str(trace)):
+        seen.setdefault(str(msg.channel), None)
+    return list(seen)
+
+
+def measure(trace: Path, bitrate: int, channel: str | None = None) -> dict[str, Any]:
+    """Load figures of the cyclic part of ``trace`` (only the lines of ``channel``, if
+    given)."""
     syncs: list[float] = []
     frames: list[tuple[float, int, int, int]] = []  # (t, id, exact bits, worst bits)
     for msg in can.LogReader(str(trace)):
+        if channel is not None and str(msg.channel) != channel:
+            continue
         if msg.is_error_frame:
             frames.append((msg.timestamp, -1, ERROR_FRAME_BITS, ERROR_FRAME_BITS))
             continue
@@ -132,25 +148,46 @@ def measure(trace: Path, bitrate: int) -> dict[str, Any]:
     }
 
 
-def run(args: argparse.Namespace) -> int:
-    bitrate = args.bitrate
-    if bitrate is None:
-        from controller.configuration.cell import load_cell
+def measure_buses(trace: Path, bitrates: dict[str, int], default: int) -> dict[str, Any]:
+    """:func:`measure` of ``trace``; of each of its channels when it has several (the
+    bit rate of each from ``bitrates`` by name, else ``default``)."""
+    channels = trace_channels(trace)
+    if len(channels) <= 1:
+        return measure(trace, bitrates.get(channels[0], default) if channels else default)
+    per_bus = {c: measure(trace, bitrates.get(c, default), c) for c in channels}
+    for figures in per_bus.values():
+        del figures["trace"]
+    worst = max(f["load_worst_case_stuffing"] for f in per_bus.values())
+    return {
+        "trace": str(trace),
+        "buses": per_bus,
+        "load_exact": max(f["load_exact"] for f in per_bus.values()),
+        "load_worst_case_stuffing": worst,
+        "target_load": LOAD_WARN,
+        "meets_target": all(f["meets_target"] for f in per_bus.values()),
+    }
 
-        bitrate = load_cell(args.cell).bus.bitrate
+
+def run(args: argparse.Namespace) -> int:
+    from controller.configuration.cell import load_cell
+    from drivers.config import bus_label
+
+    buses = load_cell(args.cell).all_buses
+    bitrates = {bus_label(b): args.bitrate or b.bitrate for b in buses}
+    default = args.bitrate or buses[0].bitrate
     if args.trace:
         trace = Path(args.trace)
-        result = measure(trace, bitrate)
+        result = measure_buses(trace, bitrates, default)
     else:
         if args.record:
             trace = Path(args.record)
             speed = record_lockstep(args.cell, trace, args.seconds)
-            result = measure(trace, bitrate)
+            result = measure_buses(trace, bitrates, default)
         else:
             with tempfile.TemporaryDirectory() as tmp:
                 trace = Path(tmp) / "trace.log"
                 speed = record_lockstep(args.cell, trace, args.seconds)
-                result = measure(trace, bitrate)
+                result = measure_buses(trace, bitrates, default)
                 result["trace"] = "(temporary lockstep recording)"
         result["lockstep_x_realtime"] = round(speed, 1)
     print(json.dumps(result, indent=2))
