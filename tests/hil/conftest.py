@@ -5,7 +5,9 @@ The ``hil`` fixture starts a long-lived holder process in a new network namespac
 command given to :meth:`HilNamespace.spawn` inside the SAME namespace through
 ``nsenter --net=/proc/PID/ns/net``. Where ``ip link add vcan0 type vcan`` works in
 that namespace the bus is SocketCAN ``vcan0``, else python-can ``udp_multicast`` on
-:data:`MULTICAST_GROUP`, which cannot leave the namespace. On teardown every spawned
+:data:`MULTICAST_GROUP`, which cannot leave the namespace. A cell of several buses
+takes the next ones from there (``--bus-channel`` counts up: vcan1 ... or the groups
+239.74.163.3 ...; :data:`VCAN_COUNT` vcan interfaces are made). On teardown every spawned
 process group and the holder are terminated, then killed, whatever the test outcome.
 
 Reuse: ``hil.spawn(argv, name=...)`` starts any command (e.g. ``controller run``);
@@ -32,6 +34,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 PYTHON = sys.executable
 MULTICAST_GROUP = "239.74.163.2"
+VCAN_COUNT = 4
+"""vcan0 .. vcan3: enough for the buses of config/cell.yaml."""
 NS_SETUP = "ip link set lo up && ip route add 239.0.0.0/8 dev lo"
 READY_TIMEOUT_S = 5.0
 TERM_GRACE_S = 3.0
@@ -80,7 +84,12 @@ class HilNamespace:
             check=False,
         )
         if vcan.returncode == 0:
-            subprocess.run(self._enter(["ip", "link", "set", "vcan0", "up"]), check=True)
+            for k in range(1, VCAN_COUNT):
+                subprocess.run(
+                    self._enter(["ip", "link", "add", f"vcan{k}", "type", "vcan"]), check=True
+                )
+            for k in range(VCAN_COUNT):
+                subprocess.run(self._enter(["ip", "link", "set", f"vcan{k}", "up"]), check=True)
             self.interface, self.channel = "socketcan", "vcan0"
         else:
             self.interface, self.channel = "udp_multicast", MULTICAST_GROUP
@@ -94,7 +103,8 @@ class HilNamespace:
 
     @property
     def bus_args(self) -> list[str]:
-        """Command-line options naming the namespace's bus."""
+        """Command-line options naming the namespace's bus (the first of several: the
+        others follow it, :func:`drivers.config.bus_channels`)."""
         return ["--bus-interface", self.interface, "--bus-channel", self.channel]
 
     def spawn(

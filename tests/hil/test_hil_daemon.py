@@ -254,10 +254,12 @@ def test_five_objects_in_real_time_then_sigterm_stops_within_a_second(
 def test_the_daemon_runs_every_tool_station_of_the_shipped_cell(
     hil: HilNamespace, tmp_path: Path
 ) -> None:
-    """config/cell.yaml (four gantries, twelve axes on one bus, 6 ms cycle) in real
-    time: every station is started and parked, the dense objects are shared by more
-    than one station (sim_hw's own record of each station's jet and spindle), and
-    SIGTERM leaves every drive disabled."""
+    """config/cell.yaml (four gantries, twelve axes on four buses, 2 ms cycle) in real
+    time, sim_hw and the daemon each with one python-can bus per bus of the cell (the
+    namespace's udp_multicast groups 239.74.163.2 to .5, or vcan0 to vcan3): every
+    station is started and parked, every bus carries its nodes' traffic, the dense
+    objects are shared by more than one station (sim_hw's own record of each station's
+    jet and spindle), and SIGTERM leaves every drive disabled."""
     tmp = tmp_path / "stations"
     tmp.mkdir(parents=True)
     cam = tmp / "cam"
@@ -277,9 +279,12 @@ def test_the_daemon_runs_every_tool_station_of_the_shipped_cell(
     d = Daemon(hil, tmp, "--vision", "oracle", "--camera-dir", str(cam), cell="config/cell.yaml")
     d.wait_event("running", 30.0)
     d.produce()
-    enabled = sim_status(sim_sock)["axes"]
+    status = sim_status(sim_sock)
+    enabled = status["axes"]
     assert len(enabled) == 12
     assert all(a["state"] == "operation_enabled" for a in enabled.values()), enabled
+    per_bus = status["frames_rx_per_bus"]
+    assert len(per_bus) == 4 and all(n > 0 for n in per_bus), per_bus
     deadline = time.monotonic() + 45.0
     st: dict[str, Any] = {}
     while time.monotonic() < deadline:
