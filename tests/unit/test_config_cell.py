@@ -253,7 +253,11 @@ def test_a_station_needs_axes_of_its_own(tmp_path: Path) -> None:
 def test_a_cycle_the_bus_cannot_carry_is_refused(tmp_path: Path) -> None:
     f = _stations_file(tmp_path)
     data = cell_data(f)
-    data["cycle"]["period_us"] = 4000  # twelve axes at 4 ms: 79 % of the bus
+    # every node on the first bus: twelve axes at 4 ms load it 79 %
+    data["buses"] = data["buses"][:1]
+    for node in data["nodes"]:
+        node["bus"] = data["buses"][0]["name"]
+    data["cycle"]["period_us"] = 4000
     data["cycle"]["housekeeping_period_us"] = 100000
     msgs = messages(f, data)
     assert any(
