@@ -196,11 +196,6 @@ def main(argv: list[str] | None = None) -> int:
         for opened in buses:
             opened.shutdown()
         return 2
-    if args.rt_priority is not None:
-        print(f"sim_hw: sched_fifo: {set_fifo(args.rt_priority)}", flush=True)
-        # The loop takes the interpreter lock back from sim_hw's other threads (camera
-        # server, exposure files) within half a millisecond, not the default 5 ms.
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -243,11 +238,20 @@ def main(argv: list[str] | None = None) -> int:
             )
         except OSError as exc:
             print(f"sim_hw: --camera-socket {args.camera_socket}: {exc}", file=sys.stderr)
+            if truth_files is not None:
+                truth_files.close()
             for opened in buses:
                 opened.shutdown()
             return 2
     if cameras is not None and control is not None:
         control.extra["camera"] = cameras.command
+    if args.rt_priority is not None:
+        # After the helper processes (exposure files, camera workers) have started:
+        # they must not inherit the loop's real-time priority.
+        print(f"sim_hw: sched_fifo: {set_fifo(args.rt_priority)}", flush=True)
+        # The loop takes the interpreter lock back from sim_hw's other threads (camera
+        # server) within half a millisecond, not the default 5 ms.
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
     omitted = f" (omitted: {', '.join(sorted(plant.omitted))})" if plant.omitted else ""
     on = ", ".join(f"{b.interface} {b.channel}" for b in cell.all_buses)
     print(f"sim_hw: {len(plant.nodes)} nodes on {on}{omitted}", flush=True)
@@ -277,7 +281,13 @@ def main(argv: list[str] | None = None) -> int:
         if control is not None:
             control.close()
         if truth_files is not None:
-            truth_files.close()
+            problem = truth_files.close()
+            print(
+                f"sim_hw: exposure files {truth_files.sent} sent,"
+                f" {truth_files.dropped} dropped (writer behind)"
+                + (f"; {problem}" if problem else ""),
+                flush=True,
+            )
         if cameras is not None:
             cameras.close()
             print(f"sim_hw: cameras {json.dumps(cameras.summary())}", flush=True)

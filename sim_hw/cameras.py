@@ -11,15 +11,22 @@ controller pairs them with its own capture records in trigger order.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import multiprocessing
 import os
-import queue
-import threading
+import signal
+import struct
 from pathlib import Path
 
 from sim_hw.objects import TuberSpec
 from sim_hw.plant import ExposureEvent, SimPlant
-from sim_hw.truth import truth_in_view
+from sim_hw.truth import PlacedScene, truth_in_view
+
+EVENT = struct.Struct("<qqq???d")
+"""One exposure on the pipe to the writer process: index, t_ns, encoder count, laser,
+LEDs, raking LED, belt travel (mm). 35 bytes, so a write is atomic (PIPE_BUF)."""
+CLOSE_TIMEOUT_S = 30.0
 
 
 class TruthCameraWriter:
@@ -28,50 +35,120 @@ class TruthCameraWriter:
     Keys: ``exposure_index``, ``t_ns``, ``encoder_count``, the lights at the exposure
     (``laser``, ``led``: the modules' LEDs, ``raking``: the raking LED) and ``truth``.
     The truth (from the exposure's belt travel and the objects' placements) is worked
-    out and the file written by a thread of its own, so the field devices' loop never
-    waits for either.
-    :meth:`close` writes what is queued and ends the thread.
+    out and the file written by a process of its own: the field devices' loop only
+    writes the exposure's 35 bytes to a pipe that never blocks it, and shares no
+    interpreter lock with the long numpy and JSON calls a truth takes (1500 surface
+    points: milliseconds in one call, during which a thread of the loop's process
+    could not run). An exposure that finds the pipe full (the writer 1,800 exposures
+    behind) is counted in ``dropped`` and has no file.
+    :meth:`close` lets the writer finish what is queued and waits for it.
     """
 
     def __init__(self, plant: SimPlant, out_dir: str | Path, camera_x_mm: float) -> None:
-        self.plant = plant
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.camera_x_mm = camera_x_mm
-        self.written = 0
-        self._queue: queue.SimpleQueue[ExposureEvent | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._write_loop, name="truth-files", daemon=True)
-        self._thread.start()
+        self.sent = 0
+        self.dropped = 0
+        ctx = multiprocessing.get_context("spawn")
+        reader, writer = ctx.Pipe(duplex=False)
+        scene = PlacedScene(list(plant.placed), plant.beam_height_mm)
+        self._proc = ctx.Process(
+            target=_write_loop,
+            args=(reader, scene, str(self.out), camera_x_mm),
+            name="truth-files",
+            daemon=True,
+        )
+        self._proc.start()
+        reader.close()
+        self._conn = writer
+        self._fd: int | None = writer.fileno()
+        os.set_blocking(self._fd, False)
         plant.on_exposure.append(self._on_exposure)
 
     def _on_exposure(self, ev: ExposureEvent) -> None:
-        # The truth depends only on the event (belt travel at the exposure) and the
-        # objects' placements: the writer thread works it out.
-        self._queue.put(ev)
+        if self._fd is None:
+            return
+        rec = EVENT.pack(
+            ev.index, ev.t_ns, ev.encoder_count, ev.laser, ev.led, ev.raking, ev.belt_travel_mm
+        )
+        try:
+            os.write(self._fd, rec)
+        except (BlockingIOError, BrokenPipeError):
+            self.dropped += 1
+        else:
+            self.sent += 1
 
-    def _write_loop(self) -> None:
-        while (ev := self._queue.get()) is not None:
+    @property
+    def written(self) -> int:
+        """Exposure files in the folder so far."""
+        return sum(1 for _ in self.out.glob("exp_*.json"))
+
+    @property
+    def failed(self) -> str | None:
+        """Why the writer process ended before its pipe did (None: it has not)."""
+        code = self._proc.exitcode
+        if code is None or (code == 0 and self._fd is None):
+            return None
+        return f"the exposure-file writer exited with code {code}"
+
+    def close(self) -> str | None:
+        """End the pipe; the writer writes every exposure sent, then exits. Returns
+        what went wrong with the writer (None: every exposure sent was written)."""
+        if self._fd is None:
+            return self.failed
+        self._fd = None
+        self._conn.close()
+        self._proc.join(CLOSE_TIMEOUT_S)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(1.0)
+            return f"the exposure-file writer did not finish within {CLOSE_TIMEOUT_S:.0f} s"
+        return self.failed
+
+
+def _write_loop(conn: object, scene: PlacedScene, out_dir: str, camera_x_mm: float) -> None:
+    """The writer process: one file per exposure record, until the pipe ends."""
+    # Ended by its pipe only (sim_hw closes it, or it ends with sim_hw): a SIGTERM or
+    # Ctrl-C to sim_hw's process group would lose the exposures still in the pipe.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Never at the loop's real-time priority (a child inherits it), never before it.
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        os.nice(5)
+    fd = conn.fileno()  # type: ignore[attr-defined]
+    out = Path(out_dir)
+    buf = b""
+    while chunk := os.read(fd, 64 * EVENT.size):
+        buf += chunk
+        n = len(buf) // EVENT.size
+        for k in range(n):
+            index, t_ns, count, laser, led, raking, travel = EVENT.unpack_from(buf, k * EVENT.size)
+            ev = ExposureEvent(
+                index=index,
+                t_ns=t_ns,
+                laser=laser,
+                led=led,
+                raking=raking,
+                belt_travel_mm=travel,
+                encoder_count=count,
+            )
             doc = {
-                "exposure_index": ev.index,
-                "t_ns": ev.t_ns,
-                "encoder_count": ev.encoder_count,
-                "laser": ev.laser,
-                "led": ev.led,
-                "raking": ev.raking,
-                "truth": truth_in_view(self.plant, ev, self.camera_x_mm),
+                "exposure_index": index,
+                "t_ns": t_ns,
+                "encoder_count": count,
+                "laser": laser,
+                "led": led,
+                "raking": raking,
+                "truth": truth_in_view(scene, ev, camera_x_mm),
             }
-            index = ev.index
-            final = self.out / f"exp_{index:06d}.json"
-            tmp = self.out / f".exp_{index:06d}.tmp"
+            final = out / f"exp_{index:06d}.json"
+            tmp = out / f".exp_{index:06d}.tmp"
             tmp.write_text(json.dumps(doc), encoding="utf-8")
             os.replace(tmp, final)
-            self.written += 1
-
-    def close(self) -> None:
-        """Write every queued exposure, then end the writer thread."""
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join()
+        buf = buf[n * EVENT.size :]
 
 
 def render_capture(

@@ -33,7 +33,7 @@ import functools
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
+from typing import Any, Final
 
 import can
 import numpy as np
@@ -91,6 +91,11 @@ class PlacedObject:
     d_mm: float
     beam_length_mm: float
     centre_b: tuple[float, float, float]
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # Pickled by its constructor: a compiled frozen dataclass cannot take its
+        # fields back one by one (sim_hw's exposure-file process gets these).
+        return (PlacedObject, (self.spec, self.d_mm, self.beam_length_mm, self.centre_b))
 
 
 def place_objects(objects: Sequence[TuberSpec], beam_height_mm: float) -> list[PlacedObject]:
@@ -476,6 +481,11 @@ class SimPlant:
         self._next_at_diverter = k
 
     # --- physics accessors --------------------------------------------------------------------
+
+    @property
+    def beam_height_mm(self) -> float:
+        """Height of the light barrier's beam above the belt (mm)."""
+        return self.cell.layout.light_barrier_height_mm
 
     @property
     def belt_travel_mm(self) -> float:

@@ -10,18 +10,40 @@ as images do; only the oracle stand-in and the scoring of a run read it.
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
 from sim_hw.objects import sphere_directions
-from sim_hw.plant import ExposureEvent, SimPlant
+from sim_hw.plant import ExposureEvent, PlacedObject, SimPlant
 
 IN_VIEW_TOLERANCE_MM = 40.0
 SURFACE_SAMPLES = 1500
 
 
-def truth_in_view(plant: SimPlant, ev: ExposureEvent, camera_x_mm: float) -> dict[str, Any] | None:
+class Scene(Protocol):
+    """What the truth of an exposure is worked out from: the objects as placed on
+    the belt and the light barrier's height (a :class:`SimPlant`, or a
+    :class:`PlacedScene` in a process of its own)."""
+
+    @property
+    def placed(self) -> Sequence[PlacedObject]: ...
+
+    @property
+    def beam_height_mm(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class PlacedScene:
+    """The objects' placements and the beam height, without the plant."""
+
+    placed: Sequence[PlacedObject]
+    beam_height_mm: float
+
+
+def truth_in_view(plant: Scene, ev: ExposureEvent, camera_x_mm: float) -> dict[str, Any] | None:
     """Ground truth of the object in front of the cameras at exposure ``ev``, in M (mm).
 
     JSON-ready: ``object_index``, ``belt_travel_mm``, ``defects`` (class, surface
@@ -35,7 +57,7 @@ def truth_in_view(plant: SimPlant, ev: ExposureEvent, camera_x_mm: float) -> dic
 
 
 def truth_arrays_in_view(
-    plant: SimPlant, ev: ExposureEvent, camera_x_mm: float
+    plant: Scene, ev: ExposureEvent, camera_x_mm: float
 ) -> dict[str, Any] | None:
     """:func:`truth_in_view` with the surface points as an (N, 3) array (same values)."""
     best, best_d = -1, math.inf
@@ -48,7 +70,7 @@ def truth_arrays_in_view(
     placed = plant.placed[best]
     spec = placed.spec
     shift = ev.belt_travel_mm - placed.d_mm  # true belt frame -> M at the exposure
-    beam = plant.cell.layout.light_barrier_height_mm
+    beam = plant.beam_height_mm
     defects = []
     for dfc, pt, nv in spec.defects_in_b(beam):
         defects.append(
