@@ -77,15 +77,29 @@ COLOUR_FEATURES = ("da", "db")
 RELIEF_FEATURES = ("bump_z", "bump_sigma_px", "bump_lobe_weak", "bump_lobe_strong")
 """Features of the relief exposure (a two-exposure bundle's classifiers go without)."""
 
-# Specular highlights (the LEDs' mirror images in a glossy skin): saturated pixels (all
-# channels), and
-# pixels far brighter than the skin around them and low in chroma, grown by
-# HIGHLIGHT_GROW_PX; where the relief exposure is there, a highlight of the raking LED is
-# also one whose LED / relief ratio is far above the ratio around it (it is absent from
-# the relief frame). They are taken out of the skin before any candidate is sought or scored.
+# Specular highlights (the LEDs' mirror images in a glossy skin; see :func:`highlights`):
+# saturated pixels (all channels); pixels brighter than the local skin in every channel
+# with the white excess of gloss (in colour), or far brighter; in the LED and the relief
+# exposure; where the relief exposure is there, a highlight of the raking LED is also one
+# whose LED / relief ratio is far above the ratio around it (it is absent from the relief
+# frame). Grown by HIGHLIGHT_GROW_PX, they are taken out of the skin before any
+# candidate is sought or scored.
 HIGHLIGHT_SATURATED_DN = 250
 HIGHLIGHT_BRIGHT = 0.45
-"""Relative brightness over the local skin (L, see :func:`residuals`) of a highlight."""
+"""Relative brightness over the local skin of a highlight in grey (no colour to tell
+gloss by)."""
+HIGHLIGHT_WHITE_RISE = 0.1
+"""Least rise (natural log) of the blue channel over the local skin's of a white
+highlight."""
+HIGHLIGHT_WHITE = 1.4
+"""Least ratio of the blue channel's log rise to the red one's of a white highlight
+(gloss adds the same light to every channel, so the skin's darkest channel, blue, rises
+most; shading and the skin's own texture raise all alike)."""
+HIGHLIGHT_WHITE_GREEN = 1.08
+"""Least ratio of the green channel's log rise to the red one's of a white highlight."""
+HIGHLIGHT_WHITE_CLIPPED = 1.2
+"""The same against the green channel's rise, where red clips."""
+HIGHLIGHT_SKIN_SIGMA_PX = 6.0
 HIGHLIGHT_RATIO = 1.5
 """LED / relief ratio over the local ratio (a normalized blur) of a raking LED's
 highlight (which is also brighter than the skin around it by half HIGHLIGHT_BRIGHT)."""
@@ -198,16 +212,17 @@ def find_candidates(
             the bump response is zero and seeds no candidate.
         toward_light: (2,) unit image direction towards the raking LED (upstream).
     """
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    if inner.sum() < 50:
+        return []
+    # Highlights first, in the images as the camera gave them (grey: brightness only).
+    inner = inner & ~highlights(led_bgr, relief_bgr, inner)
+    if inner.sum() < 50:
+        return []
     if led_bgr.ndim == 2:  # a monochrome camera: grey as colour (no chroma)
         led_bgr = np.asarray(cv2.cvtColor(led_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
     if relief_bgr is not None and relief_bgr.ndim == 2:
         relief_bgr = np.asarray(cv2.cvtColor(relief_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
-    inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    if inner.sum() < 50:
-        return []
-    inner = inner & ~highlights(led_bgr, relief_bgr, inner)
-    if inner.sum() < 50:
-        return []
     res, z = residuals(led_bgr, inner)
     if relief_mm is None or relief_z is None or dot_cover is None:
         relief_mm = np.zeros(mask.shape, np.float32)
@@ -321,35 +336,82 @@ def highlights(
     led_bgr: NDArray[np.uint8], relief_bgr: NDArray[np.uint8] | None, inner: NDArray[np.bool_]
 ) -> NDArray[np.bool_]:
     """Specular highlights over ``inner`` of a registered LED view (see
-    ``HIGHLIGHT_*``): saturated, or much brighter than the skin around them with
-    little chroma, or (with the relief image) lit far more by the raking LED than the
-    rest of the view; grown by ``HIGHLIGHT_GROW_PX``."""
-    f = led_bgr.astype(np.float32)
-    top = f.max(axis=2)
-    # Every channel clipped: white (one channel of bright skin clips on its own).
-    sat = f.min(axis=2) >= HIGHLIGHT_SATURATED_DN
-    lum = f.mean(axis=2)
-    w = inner.astype(np.float32)
-    med = float(np.median(lum[inner])) if np.any(inner) else 0.0
-    # The local skin: a normalized blur of the pixels not far above the view's median.
-    wk = (w * (lum < 1.5 * med + 10.0)).astype(np.float32)
-    bg = _norm_blur(lum, wk, 6.0)
-    chroma = (top - f.min(axis=2)) / np.maximum(top, 1.0)
-    skin_chroma = float(np.median(chroma[inner])) if np.any(inner) else 0.0
-    bright = (lum > (1.0 + HIGHLIGHT_BRIGHT) * np.maximum(bg, 8.0)) & (
-        chroma < 0.6 * skin_chroma + 0.02
-    )
-    spec = sat | bright
+    ``HIGHLIGHT_*``): in the LED image and, where given, in the relief image (the
+    modules' LEDs light both, 1/49 s apart, so their highlights sit elsewhere on the
+    skin in each), and the raking LED's (in the LED image only: far above the LED /
+    relief ratio around them); grown by ``HIGHLIGHT_GROW_PX``."""
+    spec = _frame_highlights(led_bgr, inner)
     if relief_bgr is not None:
-        r = relief_bgr.astype(np.float32).mean(axis=2)
+        spec |= _frame_highlights(relief_bgr, inner)
+        lum = _lum(led_bgr)
+        r = _lum(relief_bgr)
         ratio = ((lum + 3.0) / (r + 3.0)).astype(np.float32)
-        local = _norm_blur(ratio, wk, 6.0)
+        wk = (inner & ~spec).astype(np.float32)
+        local = _norm_blur(ratio, wk, HIGHLIGHT_SKIN_SIGMA_PX)
+        bg = _norm_blur(lum, wk, HIGHLIGHT_SKIN_SIGMA_PX)
         spec |= (ratio > HIGHLIGHT_RATIO * local) & (lum > (1.0 + HIGHLIGHT_BRIGHT / 2) * bg)
     spec &= inner
     if not np.any(spec):
         return spec
     g = 2 * HIGHLIGHT_GROW_PX + 1
     return np.asarray(cv2.dilate(spec.astype(np.uint8), np.ones((g, g), np.uint8)) > 0) & inner
+
+
+def _lum(img: NDArray[np.uint8]) -> NDArray[np.float32]:
+    f = img.astype(np.float32)
+    return f if f.ndim == 2 else np.asarray(f.mean(axis=2), np.float32)
+
+
+def _frame_highlights(img: NDArray[np.uint8], inner: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Highlights of one exposure (colour BGR or grey) over ``inner``, not grown.
+
+    Against the local skin (a normalized blur of the pixels not far from the view's
+    median brightness, nor whiter than its skin, nor already taken as highlights; two
+    passes), per channel in log space (so gain, exposure, white balance and the skin's
+    albedo cancel, and gamma only scales): saturated (every channel), or in colour
+    brighter with the white excess of gloss: the blue channel (the skin's darkest)
+    rising by more than HIGHLIGHT_WHITE_RISE and HIGHLIGHT_WHITE times the red one's
+    (where red clips, HIGHLIGHT_WHITE_CLIPPED times the green one's; where green
+    clips too, bright skin can look the same: not taken); a lit flank rises alike in
+    every channel, greening falls in red. In grey: far brighter (HIGHLIGHT_BRIGHT), the only cue."""
+    f = img.astype(np.float32)
+    grey = f.ndim == 2
+    if grey:
+        sat = f >= HIGHLIGHT_SATURATED_DN
+        chans = [f]
+    else:
+        sat = f.min(axis=2) >= HIGHLIGHT_SATURATED_DN
+        chans = [np.ascontiguousarray(f[..., c]) for c in range(3)]
+    # Rises of the pixel's neighbourhood (sensor noise alone rises by chance).
+    chans = [np.asarray(cv2.GaussianBlur(c, (0, 0), 1.0), np.float32) for c in chans]
+    lum = _lum(img)
+    if not np.any(inner):
+        return sat & inner
+    med = float(np.median(lum[inner]))
+    skin = inner & (lum < 1.5 * med + 10.0) & (lum > 0.4 * med) & ~sat
+    if not grey:
+        white = np.log((chans[0] + 3.0) / (chans[2] + 3.0))
+        skin &= white < float(np.median(white[inner])) + HIGHLIGHT_WHITE_RISE
+        clip_r = f[..., 2] >= HIGHLIGHT_SATURATED_DN
+        clip_g = f[..., 1] >= HIGHLIGHT_SATURATED_DN
+    spec = sat & inner
+    for _ in range(2):
+        wk = (skin & ~spec).astype(np.float32)
+        rise = [
+            np.log((c + 3.0) / (_norm_blur(c, wk, HIGHLIGHT_SKIN_SIGMA_PX) + 3.0)) for c in chans
+        ]
+        if grey:
+            found = rise[0] > math.log1p(HIGHLIGHT_BRIGHT)
+        else:
+            rb, rg, rr = rise
+            ref = np.where(clip_r, rg, rr)
+            k = np.where(clip_r, np.float32(HIGHLIGHT_WHITE_CLIPPED), np.float32(HIGHLIGHT_WHITE))
+            found = (ref > 0.0) & (rb > HIGHLIGHT_WHITE_RISE) & (rb > k * ref) & ~clip_g
+            # ... and green, the middle channel, rising between them (a bruise's blue
+            # can rise on a dark skin, green and red not).
+            found &= clip_r | (rg > HIGHLIGHT_WHITE_GREEN * rr)
+        spec = (sat | found) & inner
+    return spec
 
 
 @dataclass

@@ -197,3 +197,121 @@ def test_bump_lobes_near_the_silhouette_read_what_is_seen() -> None:
     none = np.zeros((h, w), bool)
     none[20, 30] = True
     assert lobes(none) == (0.0, 0.0)
+
+
+# --- specular highlights and the skin's own colour ----------------------------------------
+
+
+SKIN = np.array([0.40, 0.60, 0.76])  # BGR albedo of a potato skin
+
+
+def _colour_view(
+    gloss: float = 0.0,
+    patch: tuple[float, float, float] | None = None,
+    skin: np.ndarray = SKIN,
+    wb: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    gamma: float = 1.0,
+    gloss_at: tuple[int, int] = (60, 60),
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A lit colour view (BGR uint8) of an ellipsoid cap, 180 px square: Lambert shading
+    on a mottled ``skin`` albedo, a white additive highlight of peak ``gloss`` (share of
+    full scale) at ``gloss_at``, optionally a patch of albedo ``patch`` at (110, 110)
+    (radius 10 px), then white balance ``wb`` and gamma encoding; and the object mask
+    and the patch's pixels."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    size = 180
+    gy, gx = np.mgrid[0:size, 0:size].astype(np.float64)
+    u, v = (gx - size / 2) / 2.0, (gy - size / 2) / 2.0
+    q = 1.0 - (u / 40.0) ** 2 - (v / 32.0) ** 2
+    mask = q > 0.02
+    shade = 0.25 + 0.75 * np.sqrt(np.clip(q, 0.0, None))
+    mott = cv2.GaussianBlur(rng.normal(size=(size, size)), (0, 0), 6.0)
+    alb = skin[None, None, :] * (1.0 + 0.1 * mott / mott.std())[..., None]
+    spot = (gx - 110) ** 2 + (gy - 110) ** 2 <= 10**2
+    if patch is not None:
+        alb[spot] = np.asarray(patch)
+    lin = alb * shade[..., None] * 300.0
+    hy, hx = gloss_at
+    lin += (gloss * 255.0 * np.exp(-((gx - hx) ** 2 + (gy - hy) ** 2) / (2.0 * 6.0**2)))[..., None]
+    lin = lin * np.asarray(wb)[None, None, :] + rng.normal(0.0, 1.5, lin.shape)
+    lin = 255.0 * (np.clip(lin, 0.0, 255.0) / 255.0) ** (1.0 / gamma)
+    img = np.where(mask[..., None], lin, 30.0)
+    return np.clip(img, 0, 255).astype(np.uint8), mask, spot
+
+
+def _inner(mask: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+
+
+def _near(shape: tuple[int, ...], cy: int, cx: int, r: float) -> np.ndarray:
+    gy, gx = np.mgrid[0 : shape[0], 0 : shape[1]]
+    return (gx - cx) ** 2 + (gy - cy) ** 2 <= r * r
+
+
+@pytest.mark.parametrize(
+    ("wb", "gamma"),
+    [((1.0, 1.0, 1.0), 1.0), ((1.3, 1.0, 0.75), 1.0), ((0.8, 1.0, 1.25), 2.2), ((1, 1, 1), 0.7)],
+)
+def test_a_white_highlight_is_masked_and_a_green_patch_is_not(
+    wb: tuple[float, float, float], gamma: float
+) -> None:
+    """Gloss adds the LEDs' white light: its faint tail (not saturated) is found by the
+    blue channel rising more than green, green more than red, against the local skin,
+    under any white balance and gamma; greening (green up, red down) is kept."""
+    from controller.vision.defects import highlights
+
+    img, mask, spot = _colour_view(gloss=0.25, patch=(0.30, 0.60, 0.40), wb=wb, gamma=gamma)
+    found = highlights(img, None, _inner(mask))
+    core = _near(img.shape, 60, 60, 5.0)
+    assert found[core].mean() > 0.95
+    assert not np.any(found & spot)
+    # Nothing far from the highlight (the matte skin, its mottling, the shading).
+    assert not np.any(found & ~_near(img.shape, 60, 60, 22.0))
+
+
+def test_no_highlight_on_matte_skin_dark_or_bright() -> None:
+    from controller.vision.defects import highlights
+
+    for skin in (SKIN, 0.55 * SKIN, np.minimum(1.35 * SKIN, 1.0)):
+        img, mask, _ = _colour_view(skin=skin, patch=(0.07, 0.10, 0.15))
+        assert not np.any(highlights(img, None, _inner(mask)))
+
+
+def test_a_bruise_brighter_than_a_dark_skin_is_not_a_highlight() -> None:
+    """On a dark skin a bruise's colour is bluer and brighter than the skin: blue rises,
+    but green does not rise more than red, as gloss would make it."""
+    from controller.vision.defects import highlights
+
+    img, mask, spot = _colour_view(skin=0.55 * SKIN, patch=(0.40, 0.33, 0.44))
+    assert not np.any(highlights(img, None, _inner(mask)) & spot)
+
+
+def test_a_highlight_of_the_relief_exposure_is_masked_too() -> None:
+    """The modules' LEDs light both exposures, 1/49 s apart: their highlights sit at
+    different places on the skin in each, and both are taken out."""
+    from controller.vision.defects import highlights
+
+    led, mask, _ = _colour_view(gloss=0.3, gloss_at=(60, 60))
+    rel, _, _ = _colour_view(gloss=0.3, gloss_at=(60, 80), seed=1)
+    found = highlights(led, rel, _inner(mask))
+    assert found[_near(led.shape, 60, 60, 4.0)].all()
+    assert found[_near(led.shape, 60, 80, 4.0)].all()
+
+
+def test_grey_highlights_by_brightness() -> None:
+    import cv2
+
+    from controller.vision.defects import highlights
+
+    img, mask, spot = _colour_view(gloss=0.6, patch=(0.07, 0.10, 0.15))
+    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    found = highlights(grey, None, _inner(mask))
+    assert found[_near(img.shape, 60, 60, 4.0)].all()
+    assert not np.any(found & spot)
+    plain, _, _ = _colour_view(patch=(0.07, 0.10, 0.15))
+    assert not np.any(highlights(cv2.cvtColor(plain, cv2.COLOR_BGR2GRAY), None, _inner(mask)))
