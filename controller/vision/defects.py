@@ -105,6 +105,12 @@ HIGHLIGHT_RATIO = 1.5
 highlight (which is also brighter than the skin around it by half HIGHLIGHT_BRIGHT)."""
 HIGHLIGHT_GROW_PX = 2
 
+# A colour view's skin (the median of its object pixels clear of highlights, per
+# channel; nominal scenes of development seed 611, DN): its chromaticity is what a
+# view's skin is brought to before its contrast is taken (:func:`skin_normalised`),
+# the classifiers having learnt the contrast of defects against this skin.
+SKIN_BGR = (87.0, 124.0, 168.0)
+
 STRONG_SIGMA = 4.0
 WEAK_SIGMA = 2.5
 BACKGROUND_SIGMA_PX = 8.0
@@ -219,8 +225,12 @@ def find_candidates(
     inner = inner & ~highlights(led_bgr, relief_bgr, inner)
     if inner.sum() < 50:
         return []
+    raw_led = led_bgr
     if led_bgr.ndim == 2:  # a monochrome camera: grey as colour (no chroma)
         led_bgr = np.asarray(cv2.cvtColor(led_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
+        raw_led = led_bgr
+    else:
+        led_bgr = skin_normalised(led_bgr, inner)
     if relief_bgr is not None and relief_bgr.ndim == 2:
         relief_bgr = np.asarray(cv2.cvtColor(relief_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
     res, z = residuals(led_bgr, inner)
@@ -231,7 +241,7 @@ def find_candidates(
     z = np.sqrt(z * z + np.where(inner, relief_z, 0.0) ** 2).astype(np.float32)
     if relief_bgr is not None:
         toward = np.array([-1.0, 0.0]) if toward_light is None else toward_light
-        bump = bump_response(led_bgr, relief_bgr, inner, toward)
+        bump = bump_response(raw_led, relief_bgr, inner, toward)
     else:
         bump = BumpResponse.none(mask.shape)
     # Seeds away from the silhouette, where shading and the belt blur the colours.
@@ -355,6 +365,23 @@ def highlights(
         return spec
     g = 2 * HIGHLIGHT_GROW_PX + 1
     return np.asarray(cv2.dilate(spec.astype(np.uint8), np.ones((g, g), np.uint8)) > 0) & inner
+
+
+def skin_normalised(led_bgr: NDArray[np.uint8], inner: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    """A colour view with its skin's chromaticity brought to ``SKIN_BGR``'s: blue and
+    red scaled so that the median of ``inner``'s pixels has the blue / green and red /
+    green ratios of ``SKIN_BGR`` (green, the brightness, as it is; rounded,
+    saturated). The contrast of a spot against the skin, per channel a ratio, stays as
+    it is, while white balance and the skin's tint cancel (and with them the shift
+    they give the spots' Lab colour differences, which the classifiers learnt on the
+    nominal skin)."""
+    sub = led_bgr[inner]
+    if sub.shape[0] < 50:
+        return led_bgr
+    med = np.maximum(np.median(sub, axis=0).astype(np.float64), 1.0)
+    gains = np.asarray(SKIN_BGR, np.float64) / med
+    gains /= gains[1]
+    return np.asarray(cv2.transform(led_bgr, np.diag(gains).astype(np.float32)), np.uint8)
 
 
 def _lum(img: NDArray[np.uint8]) -> NDArray[np.float32]:

@@ -9,10 +9,11 @@ Per bundle:
 1. Per stereo module: rectify the laser images, SGBM with the disparity range bounded
    by the region of B an object can occupy, per-pixel height bounds, speckle filter
    (:mod:`controller.vision.stereo`); triangulate into B.
-2. The object region by contour in the module's LED image, brought onto the
-   rectified view (first at a mean height, then point by point); stereo points
-   outside it are dropped (the belt's laser grid is ambiguous). Colour cameras: by
-   colour saturation; monochrome ones (``VisionSettings.camera_kinds``, the cell
+2. Colour cameras: the LED and relief images white-balanced by the belt, grey
+   (:func:`belt_white_balance`). The object region by contour in the module's LED
+   image, brought onto the rectified view (first at a mean height, then point by
+   point); stereo points outside it are dropped (the belt's laser grid is
+   ambiguous). Colour cameras: by colour saturation (and brightness); monochrome ones (``VisionSettings.camera_kinds``, the cell
    file's ``cameras.module_kinds``): by brightness above the belt's. A bundle whose
    LED images are not of the cell's kind is refused.
 3. Both modules' points merged in B; closed surface with the unseen parts filled
@@ -23,7 +24,9 @@ Per bundle:
    (relief, far finer than the SGBM field; :mod:`controller.vision.dots`); the relief
    image (raking LED off) registered the same way, its ratio to the LED image the
    raking LED's shading alone (the bump response); specular highlights masked
-   (:func:`controller.vision.defects.highlights`); candidate regions from the LED
+   (:func:`controller.vision.defects.highlights`); a colour view's skin brought to
+   the nominal skin's chromaticity (:func:`controller.vision.defects.skin_normalised`);
+   candidate regions from the LED
    contrast, the dot relief and the bump response, and their features
    (:mod:`controller.vision.defects`); SVM or KNN, the classifier of the view's
    camera kind and exposures (:func:`controller.vision.classifier.view_key`: a
@@ -174,6 +177,15 @@ PEAK_CENTROID = frozenset({"bump"})
 # ``training.label_candidates``: 7 of its 15 false detections on development seed 3,
 # 1 of 6 on seed 7, no true defect lost on either).
 DENT_RIM_SHARE = 1.0
+# The belt is the colour cameras' white reference: its colour (B, G, R over G, the
+# median of the darker half of nominal LED images, which is belt) is what a colour
+# LED or relief image is brought back to, channel by channel, before anything else
+# (white balance; the object mask thresholds colour saturation, and a tinted belt is
+# saturated). Brightness (G) is left as it is.
+BELT_BGR_OVER_G = (1.05, 1.0, 0.95)
+# Colour object mask: the saturation level is at least this many robust spreads above
+# the belt's saturation (see _object_mask).
+BELT_SAT_SPREADS = 5.0
 
 
 @dataclass(frozen=True)
@@ -428,13 +440,20 @@ class VisionPipeline:
         masks: list[NDArray[np.bool_]] = []
         levels: list[float] = []
         pts_all: list[FloatArray] = []
+        leds: dict[int, NDArray[np.uint8]] = {}
+        reliefs: dict[int, NDArray[np.uint8]] = {}
+        for mod in self.calibration.modules:
+            gains = belt_white_balance(bundle.led[mod.left])
+            leds[mod.left] = _balanced(bundle.led[mod.left], gains)
+            if has_relief:
+                reliefs[mod.left] = _balanced(bundle.relief[mod.left], gains)
         for rig in self.modules:
             mod = self.calibration.modules[rig.module]
             # Object region first: the LED image brought onto the rectified window at a
             # mean height (same camera, so a height error moves it by well under 2 px).
             x0, y0, x1, y1 = rig.window(self.box, pat)
             plane = self._plane_points(rig, x0, y0, x1 - x0, y1 - y0, pat, MASK_REF_HEIGHT_MM, 2)
-            reg = self._register(rig, bundle.led[mod.left], plane, led)
+            reg = self._register(rig, leds[mod.left], plane, led)
             mask_half, level = _object_mask(reg, mono=reg.ndim == 2)
             mask_c = (
                 cv2.resize(
@@ -498,7 +517,7 @@ class VisionPipeline:
                 res,
                 mask,
                 level,
-                (bundle.led[mod.left], bundle.relief[mod.left] if has_relief else None),
+                (leds[mod.left], reliefs.get(mod.left)),
                 model,
                 pat,
                 (led, relief),
@@ -935,13 +954,37 @@ def _v3(v: FloatArray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
+def belt_white_balance(img: NDArray[np.uint8]) -> FloatArray | None:
+    """Per-channel gains (B, G, R; G's 1) that give the belt in a colour LED image
+    its colour (``BELT_BGR_OVER_G``); None for a grey image. The belt: the darker half
+    of the image's pixels (every 4th row and column), by their median per channel."""
+    if img.ndim == 2:
+        return None
+    sub = img[::4, ::4].reshape(-1, 3)
+    s = sub.astype(np.int32).sum(axis=1)
+    dark = sub[s <= np.median(s)].astype(np.float64)
+    if dark.shape[0] < 100:
+        return None
+    med = np.maximum(np.median(dark, axis=0), 1.0)
+    return np.asarray(BELT_BGR_OVER_G, np.float64) * med[1] / med
+
+
+def _balanced(img: NDArray[np.uint8], gains: FloatArray | None) -> NDArray[np.uint8]:
+    """``img`` with its channels scaled by ``gains`` (rounded, saturated); as it is
+    for None or gains within 2 % of one."""
+    if gains is None or np.all(np.abs(gains - 1.0) < 0.02):
+        return img
+    return np.asarray(cv2.transform(img, np.diag(gains).astype(np.float32)), np.uint8)
+
+
 def _object_mask(
     reg_bgr: NDArray[np.uint8], level: float | None = None, mono: bool = False
 ) -> tuple[NDArray[np.bool_], float]:
     """The object in a registered LED window, by contour.
 
     Colour (BGR): the belt is dark and grey, skin (and its defects) coloured:
-    threshold the colour saturation (Otsu over the window unless ``level`` is given),
+    threshold the colour saturation (Otsu over the window, and at least
+    ``BELT_SAT_SPREADS`` robust spreads above the belt's, unless ``level`` is given),
     together with the brightness above twice the belt's. Grey (``mono``, or a 2-D
     image): threshold the brightness (Otsu over the window unless ``level`` is given:
     pass the level of the wide window for a tight one, whose pixels are mostly skin).
@@ -968,10 +1011,23 @@ def _object_mask(
     hsv = cv2.cvtColor(cv2.GaussianBlur(reg_bgr, (5, 5), 1.2), cv2.COLOR_BGR2HSV)
     sat = hsv[..., 1]
     val = hsv[..., 2]
+    # The belt: the pixels darker than the brightness's Otsu split.
+    otsu_v, _ = cv2.threshold(val, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    belt = val <= otsu_v
     if level is None:
         otsu, _ = cv2.threshold(sat, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         level = float(otsu)
-    belt_v = float(np.median(val[sat <= level])) if np.any(sat <= level) else 0.0
+        # A skin about as grey as the belt (a pale or tinted one) leaves Otsu splitting
+        # the belt's own saturation: the level is at least BELT_SAT_SPREADS robust
+        # spreads above the belt's saturation, and the brightness cue below finds
+        # that skin.
+        belt_s = sat[belt].astype(np.float64)
+        if belt_s.size:
+            med = float(np.median(belt_s))
+            mad = 1.4826 * float(np.median(np.abs(belt_s - med)))
+            level = max(level, med + BELT_SAT_SPREADS * max(mad, 1.0))
+    dim = belt & (sat <= level)
+    belt_v = float(np.median(val[dim])) if np.any(dim) else 0.0
     th0 = (((sat > level) & (val > 12)) | (val > 2.0 * belt_v + 20.0)).astype(np.uint8) * 255
     return _largest_filled(th0), float(level)
 

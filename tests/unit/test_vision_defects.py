@@ -315,3 +315,25 @@ def test_grey_highlights_by_brightness() -> None:
     assert not np.any(found & spot)
     plain, _, _ = _colour_view(patch=(0.07, 0.10, 0.15))
     assert not np.any(highlights(cv2.cvtColor(plain, cv2.COLOR_BGR2GRAY), None, _inner(mask)))
+
+
+def test_skin_normalised_contrast_does_not_depend_on_white_balance_or_tint() -> None:
+    """The residuals of a dark spot against the skin, after the skin's chromaticity is
+    brought to the classifiers' skin, are nearly the same under a strong white balance
+    and on a tinted skin as on the nominal one."""
+    from controller.vision.defects import residuals, skin_normalised
+
+    ref, mask, spot = _colour_view(patch=(0.07, 0.10, 0.15))
+    inner = _inner(mask)
+    want = residuals(skin_normalised(ref, inner), inner)[0][spot].mean(axis=0)
+    # The spot's albedo is the same share of the skin's, per channel.
+    for tint, wb in ((np.ones(3), (1.3, 1.0, 0.75)), (np.array([1.2, 1.0, 0.9]), (1, 1, 1))):
+        patch = tuple(tint * np.array([0.07, 0.10, 0.15]))
+        img, _, _ = _colour_view(patch=patch, skin=tint * SKIN, wb=wb)  # type: ignore[arg-type]
+        got = residuals(skin_normalised(img, inner), inner)[0][spot].mean(axis=0)
+        raw = residuals(img, inner)[0][spot].mean(axis=0)
+        # dL (a share of the skin's L) within 0.05, da and db within 2 Lab units;
+        # closer than without the normalisation.
+        assert abs(got[0] - want[0]) < 0.05
+        assert np.all(np.abs(got[1:3] - want[1:3]) < 2.0)
+        assert np.abs(got[1:3] - want[1:3]).sum() < np.abs(raw[1:3] - want[1:3]).sum()

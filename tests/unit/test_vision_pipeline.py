@@ -347,3 +347,41 @@ def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
         cand((29.0, 0.0, 20.0), (1.0, 0.0, 20.0)),  # centroid on the dent: a dent
     ]
     assert label_candidates(cands, gt) == ["bump", "none", "none", "none", "dent"]
+
+
+def test_colour_defects_found_under_a_strong_white_balance(rig: CameraRig) -> None:
+    """A white balance far off the nominal one tints the belt and the skin; the belt,
+    grey, brings the images back before the object is cut out, and the skin's own
+    colour is the reference of the spots' contrast: both colour defects found where
+    they are, nothing else."""
+    from sim_hw.scene.appearance import Appearance
+
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"))
+    defects = (
+        DefectSpec("dark_spot", (0.0, 0.0, 1.0), 5.0),
+        DefectSpec("greening", _unit((0.45, -0.55, 0.7)), 4.0),
+    )
+    look = Appearance(white_balance=(1.3, 1.0, 0.75))
+    bundle, gt = render_scene(_tuber(defects), 1, rig, np.random.default_rng(11), appearance=look)
+    res = pipe.inspect(bundle)
+    assert res.status is InspectionStatus.OK, res.reason
+    assert sorted(g.defect_class for g in res.goals) == ["dark_spot", "greening"]
+    for g in res.goals:
+        truth = next(d for d in gt.defects if d.defect_class == g.defect_class)
+        assert math.dist(g.surface_mm, truth.centre_b) < 2.0
+
+
+def test_glossy_defect_free_object_has_no_goals(rig: CameraRig) -> None:
+    """A glossy skin's highlights (saturated, moving between the exposures, the raking
+    LED's absent from the relief one) are masked before any candidate is scored."""
+    from sim_hw.scene.appearance import Appearance
+
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"))
+    look = Appearance(specular=0.8)
+    for seed in (5, 6):
+        bundle, _ = render_scene(
+            _tuber((), seed), 2, rig, np.random.default_rng(seed), appearance=look
+        )
+        res = pipe.inspect(bundle)
+        assert res.status is InspectionStatus.OK
+        assert res.goals == ()
