@@ -357,8 +357,13 @@ def highlights(
         r = _lum(relief_bgr)
         ratio = ((lum + 3.0) / (r + 3.0)).astype(np.float32)
         wk = (inner & ~spec).astype(np.float32)
-        local = _norm_blur(ratio, wk, HIGHLIGHT_SKIN_SIGMA_PX)
-        bg = _norm_blur(lum, wk, HIGHLIGHT_SKIN_SIGMA_PX)
+        # Normalized blurs of the ratio and the brightness (the weight's blur once).
+        den = np.maximum(cv2.GaussianBlur(wk, (0, 0), HIGHLIGHT_SKIN_SIGMA_PX), 1e-4)
+        both = (
+            cv2.GaussianBlur(np.dstack([ratio * wk, lum * wk]), (0, 0), HIGHLIGHT_SKIN_SIGMA_PX)
+            / den[..., None]
+        )
+        local, bg = both[..., 0], both[..., 1]
         spec |= (ratio > HIGHLIGHT_RATIO * local) & (lum > (1.0 + HIGHLIGHT_BRIGHT / 2) * bg)
     spec &= inner
     if not np.any(spec):
@@ -385,8 +390,11 @@ def skin_normalised(led_bgr: NDArray[np.uint8], inner: NDArray[np.bool_]) -> NDA
 
 
 def _lum(img: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """The mean of the channels (float32; a grey image as it is)."""
+    if img.ndim == 2:
+        return img.astype(np.float32)
     f = img.astype(np.float32)
-    return f if f.ndim == 2 else np.asarray(f.mean(axis=2), np.float32)
+    return np.asarray((f[..., 0] + f[..., 1] + f[..., 2]) / np.float32(3.0), np.float32)
 
 
 def _frame_highlights(img: NDArray[np.uint8], inner: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -403,41 +411,44 @@ def _frame_highlights(img: NDArray[np.uint8], inner: NDArray[np.bool_]) -> NDArr
     every channel, greening falls in red. In grey: far brighter (HIGHLIGHT_BRIGHT), the only cue."""
     f = img.astype(np.float32)
     grey = f.ndim == 2
-    if grey:
-        sat = f >= HIGHLIGHT_SATURATED_DN
-        chans = [f]
-    else:
-        sat = f.min(axis=2) >= HIGHLIGHT_SATURATED_DN
-        chans = [np.ascontiguousarray(f[..., c]) for c in range(3)]
-    # Rises of the pixel's neighbourhood (sensor noise alone rises by chance).
-    chans = [np.asarray(cv2.GaussianBlur(c, (0, 0), 1.0), np.float32) for c in chans]
+    low = img if grey else np.minimum(np.minimum(img[..., 0], img[..., 1]), img[..., 2])
+    sat = low >= HIGHLIGHT_SATURATED_DN
     lum = _lum(img)
     if not np.any(inner):
         return sat & inner
+    # Rises of the pixel's neighbourhood (sensor noise alone rises by chance); all
+    # channels in one (h, w[, 3]) array, in log space.
+    fb = np.asarray(cv2.GaussianBlur(f, (0, 0), 1.0), np.float32)
+    log_fb = np.log(fb + np.float32(3.0))
     med = float(np.median(lum[inner]))
     skin = inner & (lum < 1.5 * med + 10.0) & (lum > 0.4 * med) & ~sat
     if not grey:
-        white = np.log((chans[0] + 3.0) / (chans[2] + 3.0))
+        white = log_fb[..., 0] - log_fb[..., 2]
         skin &= white < float(np.median(white[inner])) + HIGHLIGHT_WHITE_RISE
-        clip_r = f[..., 2] >= HIGHLIGHT_SATURATED_DN
-        clip_g = f[..., 1] >= HIGHLIGHT_SATURATED_DN
+        clip_r = img[..., 2] >= HIGHLIGHT_SATURATED_DN
+        clip_g = img[..., 1] >= HIGHLIGHT_SATURATED_DN
     spec = sat & inner
+    sig = HIGHLIGHT_SKIN_SIGMA_PX
     for _ in range(2):
         wk = (skin & ~spec).astype(np.float32)
-        rise = [
-            np.log((c + 3.0) / (_norm_blur(c, wk, HIGHLIGHT_SKIN_SIGMA_PX) + 3.0)) for c in chans
-        ]
+        den = np.maximum(cv2.GaussianBlur(wk, (0, 0), sig), np.float32(1e-4))
+        num = cv2.GaussianBlur(fb * (wk if grey else wk[..., None]), (0, 0), sig)
+        bg = num / (den if grey else den[..., None])
+        rise = log_fb - np.log(bg + np.float32(3.0))
         if grey:
-            found = rise[0] > math.log1p(HIGHLIGHT_BRIGHT)
+            found = rise > math.log1p(HIGHLIGHT_BRIGHT)
         else:
-            rb, rg, rr = rise
+            rb, rg, rr = (rise[..., c] for c in range(3))
             ref = np.where(clip_r, rg, rr)
             k = np.where(clip_r, np.float32(HIGHLIGHT_WHITE_CLIPPED), np.float32(HIGHLIGHT_WHITE))
             found = (ref > 0.0) & (rb > HIGHLIGHT_WHITE_RISE) & (rb > k * ref) & ~clip_g
             # ... and green, the middle channel, rising between them (a bruise's blue
             # can rise on a dark skin, green and red not).
             found &= clip_r | (rg > HIGHLIGHT_WHITE_GREEN * rr)
-        spec = (sat | found) & inner
+        new = (sat | found) & inner
+        if np.array_equal(new, spec):  # the skin is what it was: so is the next pass
+            break
+        spec = new
     return spec
 
 

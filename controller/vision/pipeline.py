@@ -13,9 +13,10 @@ Per bundle:
    (:func:`belt_white_balance`). The object region by contour in the module's LED
    image, brought onto the rectified view (first at a mean height, then point by
    point); stereo points outside it are dropped (the belt's laser grid is
-   ambiguous). Colour cameras: by colour saturation (and brightness); monochrome ones (``VisionSettings.camera_kinds``, the cell
-   file's ``cameras.module_kinds``): by brightness above the belt's. A bundle whose
-   LED images are not of the cell's kind is refused.
+   ambiguous). Colour cameras: by colour saturation (and brightness); monochrome
+   ones (``VisionSettings.camera_kinds``, the cell file's ``cameras.module_kinds``):
+   by brightness above the belt's. A bundle whose LED images are not of the cell's
+   kind is refused.
 3. Both modules' points merged in B; closed surface with the unseen parts filled
    and normals (:mod:`controller.vision.model3d`).
 4. Dense B points per pixel (holes filled), the LED image re-registered with them;
@@ -440,20 +441,16 @@ class VisionPipeline:
         masks: list[NDArray[np.bool_]] = []
         levels: list[float] = []
         pts_all: list[FloatArray] = []
-        leds: dict[int, NDArray[np.uint8]] = {}
-        reliefs: dict[int, NDArray[np.uint8]] = {}
-        for mod in self.calibration.modules:
-            gains = belt_white_balance(bundle.led[mod.left])
-            leds[mod.left] = _balanced(bundle.led[mod.left], gains)
-            if has_relief:
-                reliefs[mod.left] = _balanced(bundle.relief[mod.left], gains)
+        # Each module's white balance (applied to the registered windows: the
+        # resampling is linear, so it is the same as on the whole images).
+        gains = [belt_white_balance(bundle.led[mod.left]) for mod in self.calibration.modules]
         for rig in self.modules:
             mod = self.calibration.modules[rig.module]
             # Object region first: the LED image brought onto the rectified window at a
             # mean height (same camera, so a height error moves it by well under 2 px).
             x0, y0, x1, y1 = rig.window(self.box, pat)
             plane = self._plane_points(rig, x0, y0, x1 - x0, y1 - y0, pat, MASK_REF_HEIGHT_MM, 2)
-            reg = self._register(rig, leds[mod.left], plane, led)
+            reg = self._register(rig, bundle.led[mod.left], plane, led, gains[rig.module])
             mask_half, level = _object_mask(reg, mono=reg.ndim == 2)
             mask_c = (
                 cv2.resize(
@@ -517,10 +514,11 @@ class VisionPipeline:
                 res,
                 mask,
                 level,
-                (leds[mod.left], reliefs.get(mod.left)),
+                (bundle.led[mod.left], bundle.relief[mod.left] if has_relief else None),
                 model,
                 pat,
                 (led, relief),
+                gains[rig.module],
             )
             candidates += cands
             dots.append(dr)
@@ -571,17 +569,21 @@ class VisionPipeline:
         return np.asarray(p, dtype=np.float64)
 
     def _register(
-        self, rig: StereoModuleRig, led_img: NDArray[np.uint8], points_b: FloatArray, led: float
+        self,
+        rig: StereoModuleRig,
+        led_img: NDArray[np.uint8],
+        points_b: FloatArray,
+        led: float,
+        gains: FloatArray | None = None,
     ) -> NDArray[np.uint8]:
         """The LED image resampled at the pixels of the rectified window whose B points
-        are ``points_b`` (h, w, 3): undoes the belt travel between the exposures."""
+        are ``points_b`` (h, w, 3): undoes the belt travel between the exposures; its
+        channels scaled by ``gains`` (white balance, see :func:`belt_white_balance`)."""
         qy = np.ascontiguousarray(points_b[..., 1])
         qz = np.ascontiguousarray(points_b[..., 2])
         u, v = rig.left.project_xyz(points_b[..., 0] + led, qy, qz)
-        return np.asarray(
-            cv2.remap(led_img, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR),
-            dtype=np.uint8,
-        )
+        out = cv2.remap(led_img, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR)
+        return _balanced(np.asarray(out, dtype=np.uint8), gains)
 
     def _module_defects(
         self,
@@ -593,10 +595,11 @@ class VisionPipeline:
         model: SurfaceModel,
         pat: float,
         travel: tuple[float, float],
+        gains: FloatArray | None = None,
     ) -> tuple[list[Candidate], DotRelief]:
         """Candidates of one module: ``images`` its left camera's LED and relief
         images (None: a two-exposure bundle), ``travel`` the belt travel (mm) at those
-        two exposures."""
+        two exposures, ``gains`` their white balance."""
         led_img, relief_img = images
         led, relief = travel
         h, w = res.disparity.shape
@@ -644,9 +647,9 @@ class VisionPipeline:
         reg_pts = pts.copy()
         off_obj = ~on_obj
         reg_pts[off_obj] = rig.belt_points_b(res.x0, res.y0, w, h, pat, where=off_obj)
-        reg = self._register(rig, led_img, reg_pts, led)
+        reg = self._register(rig, led_img, reg_pts, led, gains)
         reg_relief = (
-            None if relief_img is None else self._register(rig, relief_img, reg_pts, relief)
+            None if relief_img is None else self._register(rig, relief_img, reg_pts, relief, gains)
         )
         mask = _object_mask(reg, level, mono=reg.ndim == 2)[0] & on_obj
         pts[~mask] = np.nan
@@ -1013,7 +1016,7 @@ def _object_mask(
     val = hsv[..., 2]
     # The belt: the pixels darker than the brightness's Otsu split.
     otsu_v, _ = cv2.threshold(val, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    belt = val <= otsu_v
+    on_belt = val <= otsu_v
     if level is None:
         otsu, _ = cv2.threshold(sat, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         level = float(otsu)
@@ -1021,12 +1024,12 @@ def _object_mask(
         # the belt's own saturation: the level is at least BELT_SAT_SPREADS robust
         # spreads above the belt's saturation, and the brightness cue below finds
         # that skin.
-        belt_s = sat[belt].astype(np.float64)
+        belt_s = sat[on_belt].astype(np.float64)
         if belt_s.size:
             med = float(np.median(belt_s))
             mad = 1.4826 * float(np.median(np.abs(belt_s - med)))
             level = max(level, med + BELT_SAT_SPREADS * max(mad, 1.0))
-    dim = belt & (sat <= level)
+    dim = on_belt & (sat <= level)
     belt_v = float(np.median(val[dim])) if np.any(dim) else 0.0
     th0 = (((sat > level) & (val > 12)) | (val > 2.0 * belt_v + 20.0)).astype(np.uint8) * 255
     return _largest_filled(th0), float(level)
