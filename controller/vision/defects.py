@@ -77,19 +77,39 @@ COLOUR_FEATURES = ("da", "db")
 RELIEF_FEATURES = ("bump_z", "bump_sigma_px", "bump_lobe_weak", "bump_lobe_strong")
 """Features of the relief exposure (a two-exposure bundle's classifiers go without)."""
 
-# Specular highlights (the LEDs' mirror images in a glossy skin): saturated pixels (all
-# channels), and
-# pixels far brighter than the skin around them and low in chroma, grown by
-# HIGHLIGHT_GROW_PX; where the relief exposure is there, a highlight of the raking LED is
-# also one whose LED / relief ratio is far above the ratio around it (it is absent from
-# the relief frame). They are taken out of the skin before any candidate is sought or scored.
+# Specular highlights (the LEDs' mirror images in a glossy skin; see :func:`highlights`):
+# saturated pixels (all channels); pixels brighter than the local skin in every channel
+# with the white excess of gloss (in colour), or far brighter; in the LED and the relief
+# exposure; where the relief exposure is there, a highlight of the raking LED is also one
+# whose LED / relief ratio is far above the ratio around it (it is absent from the relief
+# frame). Grown by HIGHLIGHT_GROW_PX, they are taken out of the skin before any
+# candidate is sought or scored.
 HIGHLIGHT_SATURATED_DN = 250
 HIGHLIGHT_BRIGHT = 0.45
-"""Relative brightness over the local skin (L, see :func:`residuals`) of a highlight."""
+"""Relative brightness over the local skin of a highlight in grey (no colour to tell
+gloss by)."""
+HIGHLIGHT_WHITE_RISE = 0.1
+"""Least rise (natural log) of the blue channel over the local skin's of a white
+highlight."""
+HIGHLIGHT_WHITE = 1.4
+"""Least ratio of the blue channel's log rise to the red one's of a white highlight
+(gloss adds the same light to every channel, so the skin's darkest channel, blue, rises
+most; shading and the skin's own texture raise all alike)."""
+HIGHLIGHT_WHITE_GREEN = 1.08
+"""Least ratio of the green channel's log rise to the red one's of a white highlight."""
+HIGHLIGHT_WHITE_CLIPPED = 1.2
+"""The same against the green channel's rise, where red clips."""
+HIGHLIGHT_SKIN_SIGMA_PX = 6.0
 HIGHLIGHT_RATIO = 1.5
 """LED / relief ratio over the local ratio (a normalized blur) of a raking LED's
 highlight (which is also brighter than the skin around it by half HIGHLIGHT_BRIGHT)."""
 HIGHLIGHT_GROW_PX = 2
+
+# A colour view's skin (the median of its object pixels clear of highlights, per
+# channel; nominal scenes of development seed 611, DN): its chromaticity is what a
+# view's skin is brought to before its contrast is taken (:func:`skin_normalised`),
+# the classifiers having learnt the contrast of defects against this skin.
+SKIN_BGR = (87.0, 124.0, 168.0)
 
 STRONG_SIGMA = 4.0
 WEAK_SIGMA = 2.5
@@ -198,16 +218,21 @@ def find_candidates(
             the bump response is zero and seeds no candidate.
         toward_light: (2,) unit image direction towards the raking LED (upstream).
     """
-    if led_bgr.ndim == 2:  # a monochrome camera: grey as colour (no chroma)
-        led_bgr = np.asarray(cv2.cvtColor(led_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
-    if relief_bgr is not None and relief_bgr.ndim == 2:
-        relief_bgr = np.asarray(cv2.cvtColor(relief_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     if inner.sum() < 50:
         return []
+    # Highlights first, in the images as the camera gave them (grey: brightness only).
     inner = inner & ~highlights(led_bgr, relief_bgr, inner)
     if inner.sum() < 50:
         return []
+    raw_led = led_bgr
+    if led_bgr.ndim == 2:  # a monochrome camera: grey as colour (no chroma)
+        led_bgr = np.asarray(cv2.cvtColor(led_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
+        raw_led = led_bgr
+    else:
+        led_bgr = skin_normalised(led_bgr, inner)
+    if relief_bgr is not None and relief_bgr.ndim == 2:
+        relief_bgr = np.asarray(cv2.cvtColor(relief_bgr, cv2.COLOR_GRAY2BGR), np.uint8)
     res, z = residuals(led_bgr, inner)
     if relief_mm is None or relief_z is None or dot_cover is None:
         relief_mm = np.zeros(mask.shape, np.float32)
@@ -216,7 +241,7 @@ def find_candidates(
     z = np.sqrt(z * z + np.where(inner, relief_z, 0.0) ** 2).astype(np.float32)
     if relief_bgr is not None:
         toward = np.array([-1.0, 0.0]) if toward_light is None else toward_light
-        bump = bump_response(led_bgr, relief_bgr, inner, toward)
+        bump = bump_response(raw_led, relief_bgr, inner, toward)
     else:
         bump = BumpResponse.none(mask.shape)
     # Seeds away from the silhouette, where shading and the belt blur the colours.
@@ -321,35 +346,110 @@ def highlights(
     led_bgr: NDArray[np.uint8], relief_bgr: NDArray[np.uint8] | None, inner: NDArray[np.bool_]
 ) -> NDArray[np.bool_]:
     """Specular highlights over ``inner`` of a registered LED view (see
-    ``HIGHLIGHT_*``): saturated, or much brighter than the skin around them with
-    little chroma, or (with the relief image) lit far more by the raking LED than the
-    rest of the view; grown by ``HIGHLIGHT_GROW_PX``."""
-    f = led_bgr.astype(np.float32)
-    top = f.max(axis=2)
-    # Every channel clipped: white (one channel of bright skin clips on its own).
-    sat = f.min(axis=2) >= HIGHLIGHT_SATURATED_DN
-    lum = f.mean(axis=2)
-    w = inner.astype(np.float32)
-    med = float(np.median(lum[inner])) if np.any(inner) else 0.0
-    # The local skin: a normalized blur of the pixels not far above the view's median.
-    wk = (w * (lum < 1.5 * med + 10.0)).astype(np.float32)
-    bg = _norm_blur(lum, wk, 6.0)
-    chroma = (top - f.min(axis=2)) / np.maximum(top, 1.0)
-    skin_chroma = float(np.median(chroma[inner])) if np.any(inner) else 0.0
-    bright = (lum > (1.0 + HIGHLIGHT_BRIGHT) * np.maximum(bg, 8.0)) & (
-        chroma < 0.6 * skin_chroma + 0.02
-    )
-    spec = sat | bright
+    ``HIGHLIGHT_*``): in the LED image and, where given, in the relief image (the
+    modules' LEDs light both, 1/49 s apart, so their highlights sit elsewhere on the
+    skin in each), and the raking LED's (in the LED image only: far above the LED /
+    relief ratio around them); grown by ``HIGHLIGHT_GROW_PX``."""
+    spec = _frame_highlights(led_bgr, inner)
     if relief_bgr is not None:
-        r = relief_bgr.astype(np.float32).mean(axis=2)
+        spec |= _frame_highlights(relief_bgr, inner)
+        lum = _lum(led_bgr)
+        r = _lum(relief_bgr)
         ratio = ((lum + 3.0) / (r + 3.0)).astype(np.float32)
-        local = _norm_blur(ratio, wk, 6.0)
+        wk = (inner & ~spec).astype(np.float32)
+        # Normalized blurs of the ratio and the brightness (the weight's blur once).
+        den = np.maximum(cv2.GaussianBlur(wk, (0, 0), HIGHLIGHT_SKIN_SIGMA_PX), 1e-4)
+        both = (
+            cv2.GaussianBlur(np.dstack([ratio * wk, lum * wk]), (0, 0), HIGHLIGHT_SKIN_SIGMA_PX)
+            / den[..., None]
+        )
+        local, bg = both[..., 0], both[..., 1]
         spec |= (ratio > HIGHLIGHT_RATIO * local) & (lum > (1.0 + HIGHLIGHT_BRIGHT / 2) * bg)
     spec &= inner
     if not np.any(spec):
         return spec
     g = 2 * HIGHLIGHT_GROW_PX + 1
     return np.asarray(cv2.dilate(spec.astype(np.uint8), np.ones((g, g), np.uint8)) > 0) & inner
+
+
+def skin_normalised(led_bgr: NDArray[np.uint8], inner: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    """A colour view with its skin's chromaticity brought to ``SKIN_BGR``'s: blue and
+    red scaled so that the median of ``inner``'s pixels has the blue / green and red /
+    green ratios of ``SKIN_BGR`` (green, the brightness, as it is; rounded,
+    saturated). The contrast of a spot against the skin, per channel a ratio, stays as
+    it is, while white balance and the skin's tint cancel (and with them the shift
+    they give the spots' Lab colour differences, which the classifiers learnt on the
+    nominal skin)."""
+    sub = led_bgr[inner]
+    if sub.shape[0] < 50:
+        return led_bgr
+    med = np.maximum(np.median(sub, axis=0).astype(np.float64), 1.0)
+    gains = np.asarray(SKIN_BGR, np.float64) / med
+    gains /= gains[1]
+    return np.asarray(cv2.transform(led_bgr, np.diag(gains).astype(np.float32)), np.uint8)
+
+
+def _lum(img: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """The mean of the channels (float32; a grey image as it is)."""
+    if img.ndim == 2:
+        return img.astype(np.float32)
+    f = img.astype(np.float32)
+    return np.asarray((f[..., 0] + f[..., 1] + f[..., 2]) / np.float32(3.0), np.float32)
+
+
+def _frame_highlights(img: NDArray[np.uint8], inner: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Highlights of one exposure (colour BGR or grey) over ``inner``, not grown.
+
+    Against the local skin (a normalized blur of the pixels not far from the view's
+    median brightness, nor whiter than its skin, nor already taken as highlights; two
+    passes), per channel in log space (so gain, exposure, white balance and the skin's
+    albedo cancel, and gamma only scales): saturated (every channel), or in colour
+    brighter with the white excess of gloss: the blue channel (the skin's darkest)
+    rising by more than HIGHLIGHT_WHITE_RISE and HIGHLIGHT_WHITE times the red one's
+    (where red clips, HIGHLIGHT_WHITE_CLIPPED times the green one's; where green
+    clips too, bright skin can look the same: not taken); a lit flank rises alike in
+    every channel, greening falls in red. In grey: far brighter (HIGHLIGHT_BRIGHT), the only cue."""
+    f = img.astype(np.float32)
+    grey = f.ndim == 2
+    low = img if grey else np.minimum(np.minimum(img[..., 0], img[..., 1]), img[..., 2])
+    sat = low >= HIGHLIGHT_SATURATED_DN
+    lum = _lum(img)
+    if not np.any(inner):
+        return sat & inner
+    # Rises of the pixel's neighbourhood (sensor noise alone rises by chance); all
+    # channels in one (h, w[, 3]) array, in log space.
+    fb = np.asarray(cv2.GaussianBlur(f, (0, 0), 1.0), np.float32)
+    log_fb = np.log(fb + np.float32(3.0))
+    med = float(np.median(lum[inner]))
+    skin = inner & (lum < 1.5 * med + 10.0) & (lum > 0.4 * med) & ~sat
+    if not grey:
+        white = log_fb[..., 0] - log_fb[..., 2]
+        skin &= white < float(np.median(white[inner])) + HIGHLIGHT_WHITE_RISE
+        clip_r = img[..., 2] >= HIGHLIGHT_SATURATED_DN
+        clip_g = img[..., 1] >= HIGHLIGHT_SATURATED_DN
+    spec = sat & inner
+    sig = HIGHLIGHT_SKIN_SIGMA_PX
+    for _ in range(2):
+        wk = (skin & ~spec).astype(np.float32)
+        den = np.maximum(cv2.GaussianBlur(wk, (0, 0), sig), np.float32(1e-4))
+        num = cv2.GaussianBlur(fb * (wk if grey else wk[..., None]), (0, 0), sig)
+        bg = num / (den if grey else den[..., None])
+        rise = log_fb - np.log(bg + np.float32(3.0))
+        if grey:
+            found = rise > math.log1p(HIGHLIGHT_BRIGHT)
+        else:
+            rb, rg, rr = (rise[..., c] for c in range(3))
+            ref = np.where(clip_r, rg, rr)
+            k = np.where(clip_r, np.float32(HIGHLIGHT_WHITE_CLIPPED), np.float32(HIGHLIGHT_WHITE))
+            found = (ref > 0.0) & (rb > HIGHLIGHT_WHITE_RISE) & (rb > k * ref) & ~clip_g
+            # ... and green, the middle channel, rising between them (a bruise's blue
+            # can rise on a dark skin, green and red not).
+            found &= clip_r | (rg > HIGHLIGHT_WHITE_GREEN * rr)
+        new = (sat | found) & inner
+        if np.array_equal(new, spec):  # the skin is what it was: so is the next pass
+            break
+        spec = new
+    return spec
 
 
 @dataclass

@@ -9,12 +9,14 @@ Per bundle:
 1. Per stereo module: rectify the laser images, SGBM with the disparity range bounded
    by the region of B an object can occupy, per-pixel height bounds, speckle filter
    (:mod:`controller.vision.stereo`); triangulate into B.
-2. The object region by contour in the module's LED image, brought onto the
-   rectified view (first at a mean height, then point by point); stereo points
-   outside it are dropped (the belt's laser grid is ambiguous). Colour cameras: by
-   colour saturation; monochrome ones (``VisionSettings.camera_kinds``, the cell
-   file's ``cameras.module_kinds``): by brightness above the belt's. A bundle whose
-   LED images are not of the cell's kind is refused.
+2. Colour cameras: the LED and relief images white-balanced by the belt, grey
+   (:func:`belt_white_balance`). The object region by contour in the module's LED
+   image, brought onto the rectified view (first at a mean height, then point by
+   point); stereo points outside it are dropped (the belt's laser grid is
+   ambiguous). Colour cameras: by colour saturation (and brightness); monochrome
+   ones (``VisionSettings.camera_kinds``, the cell file's ``cameras.module_kinds``):
+   by brightness above the belt's. A bundle whose LED images are not of the cell's
+   kind is refused.
 3. Both modules' points merged in B; closed surface with the unseen parts filled
    and normals (:mod:`controller.vision.model3d`).
 4. Dense B points per pixel (holes filled), the LED image re-registered with them;
@@ -23,7 +25,9 @@ Per bundle:
    (relief, far finer than the SGBM field; :mod:`controller.vision.dots`); the relief
    image (raking LED off) registered the same way, its ratio to the LED image the
    raking LED's shading alone (the bump response); specular highlights masked
-   (:func:`controller.vision.defects.highlights`); candidate regions from the LED
+   (:func:`controller.vision.defects.highlights`); a colour view's skin brought to
+   the nominal skin's chromaticity (:func:`controller.vision.defects.skin_normalised`);
+   candidate regions from the LED
    contrast, the dot relief and the bump response, and their features
    (:mod:`controller.vision.defects`); SVM or KNN, the classifier of the view's
    camera kind and exposures (:func:`controller.vision.classifier.view_key`: a
@@ -174,6 +178,15 @@ PEAK_CENTROID = frozenset({"bump"})
 # ``training.label_candidates``: 7 of its 15 false detections on development seed 3,
 # 1 of 6 on seed 7, no true defect lost on either).
 DENT_RIM_SHARE = 1.0
+# The belt is the colour cameras' white reference: its colour (B, G, R over G, the
+# median of the darker half of nominal LED images, which is belt) is what a colour
+# LED or relief image is brought back to, channel by channel, before anything else
+# (white balance; the object mask thresholds colour saturation, and a tinted belt is
+# saturated). Brightness (G) is left as it is.
+BELT_BGR_OVER_G = (1.05, 1.0, 0.95)
+# Colour object mask: the saturation level is at least this many robust spreads above
+# the belt's saturation (see _object_mask).
+BELT_SAT_SPREADS = 5.0
 
 
 @dataclass(frozen=True)
@@ -428,13 +441,16 @@ class VisionPipeline:
         masks: list[NDArray[np.bool_]] = []
         levels: list[float] = []
         pts_all: list[FloatArray] = []
+        # Each module's white balance (applied to the registered windows: the
+        # resampling is linear, so it is the same as on the whole images).
+        gains = [belt_white_balance(bundle.led[mod.left]) for mod in self.calibration.modules]
         for rig in self.modules:
             mod = self.calibration.modules[rig.module]
             # Object region first: the LED image brought onto the rectified window at a
             # mean height (same camera, so a height error moves it by well under 2 px).
             x0, y0, x1, y1 = rig.window(self.box, pat)
             plane = self._plane_points(rig, x0, y0, x1 - x0, y1 - y0, pat, MASK_REF_HEIGHT_MM, 2)
-            reg = self._register(rig, bundle.led[mod.left], plane, led)
+            reg = self._register(rig, bundle.led[mod.left], plane, led, gains[rig.module])
             mask_half, level = _object_mask(reg, mono=reg.ndim == 2)
             mask_c = (
                 cv2.resize(
@@ -502,6 +518,7 @@ class VisionPipeline:
                 model,
                 pat,
                 (led, relief),
+                gains[rig.module],
             )
             candidates += cands
             dots.append(dr)
@@ -552,17 +569,21 @@ class VisionPipeline:
         return np.asarray(p, dtype=np.float64)
 
     def _register(
-        self, rig: StereoModuleRig, led_img: NDArray[np.uint8], points_b: FloatArray, led: float
+        self,
+        rig: StereoModuleRig,
+        led_img: NDArray[np.uint8],
+        points_b: FloatArray,
+        led: float,
+        gains: FloatArray | None = None,
     ) -> NDArray[np.uint8]:
         """The LED image resampled at the pixels of the rectified window whose B points
-        are ``points_b`` (h, w, 3): undoes the belt travel between the exposures."""
+        are ``points_b`` (h, w, 3): undoes the belt travel between the exposures; its
+        channels scaled by ``gains`` (white balance, see :func:`belt_white_balance`)."""
         qy = np.ascontiguousarray(points_b[..., 1])
         qz = np.ascontiguousarray(points_b[..., 2])
         u, v = rig.left.project_xyz(points_b[..., 0] + led, qy, qz)
-        return np.asarray(
-            cv2.remap(led_img, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR),
-            dtype=np.uint8,
-        )
+        out = cv2.remap(led_img, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR)
+        return _balanced(np.asarray(out, dtype=np.uint8), gains)
 
     def _module_defects(
         self,
@@ -574,10 +595,11 @@ class VisionPipeline:
         model: SurfaceModel,
         pat: float,
         travel: tuple[float, float],
+        gains: FloatArray | None = None,
     ) -> tuple[list[Candidate], DotRelief]:
         """Candidates of one module: ``images`` its left camera's LED and relief
         images (None: a two-exposure bundle), ``travel`` the belt travel (mm) at those
-        two exposures."""
+        two exposures, ``gains`` their white balance."""
         led_img, relief_img = images
         led, relief = travel
         h, w = res.disparity.shape
@@ -625,9 +647,9 @@ class VisionPipeline:
         reg_pts = pts.copy()
         off_obj = ~on_obj
         reg_pts[off_obj] = rig.belt_points_b(res.x0, res.y0, w, h, pat, where=off_obj)
-        reg = self._register(rig, led_img, reg_pts, led)
+        reg = self._register(rig, led_img, reg_pts, led, gains)
         reg_relief = (
-            None if relief_img is None else self._register(rig, relief_img, reg_pts, relief)
+            None if relief_img is None else self._register(rig, relief_img, reg_pts, relief, gains)
         )
         mask = _object_mask(reg, level, mono=reg.ndim == 2)[0] & on_obj
         pts[~mask] = np.nan
@@ -935,13 +957,37 @@ def _v3(v: FloatArray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
+def belt_white_balance(img: NDArray[np.uint8]) -> FloatArray | None:
+    """Per-channel gains (B, G, R; G's 1) that give the belt in a colour LED image
+    its colour (``BELT_BGR_OVER_G``); None for a grey image. The belt: the darker half
+    of the image's pixels (every 4th row and column), by their median per channel."""
+    if img.ndim == 2:
+        return None
+    sub = img[::4, ::4].reshape(-1, 3)
+    s = sub.astype(np.int32).sum(axis=1)
+    dark = sub[s <= np.median(s)].astype(np.float64)
+    if dark.shape[0] < 100:
+        return None
+    med = np.maximum(np.median(dark, axis=0), 1.0)
+    return np.asarray(BELT_BGR_OVER_G, np.float64) * med[1] / med
+
+
+def _balanced(img: NDArray[np.uint8], gains: FloatArray | None) -> NDArray[np.uint8]:
+    """``img`` with its channels scaled by ``gains`` (rounded, saturated); as it is
+    for None or gains within 2 % of one."""
+    if gains is None or np.all(np.abs(gains - 1.0) < 0.02):
+        return img
+    return np.asarray(cv2.transform(img, np.diag(gains).astype(np.float32)), np.uint8)
+
+
 def _object_mask(
     reg_bgr: NDArray[np.uint8], level: float | None = None, mono: bool = False
 ) -> tuple[NDArray[np.bool_], float]:
     """The object in a registered LED window, by contour.
 
     Colour (BGR): the belt is dark and grey, skin (and its defects) coloured:
-    threshold the colour saturation (Otsu over the window unless ``level`` is given),
+    threshold the colour saturation (Otsu over the window, and at least
+    ``BELT_SAT_SPREADS`` robust spreads above the belt's, unless ``level`` is given),
     together with the brightness above twice the belt's. Grey (``mono``, or a 2-D
     image): threshold the brightness (Otsu over the window unless ``level`` is given:
     pass the level of the wide window for a tight one, whose pixels are mostly skin).
@@ -968,10 +1014,23 @@ def _object_mask(
     hsv = cv2.cvtColor(cv2.GaussianBlur(reg_bgr, (5, 5), 1.2), cv2.COLOR_BGR2HSV)
     sat = hsv[..., 1]
     val = hsv[..., 2]
+    # The belt: the pixels darker than the brightness's Otsu split.
+    otsu_v, _ = cv2.threshold(val, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    on_belt = val <= otsu_v
     if level is None:
         otsu, _ = cv2.threshold(sat, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
         level = float(otsu)
-    belt_v = float(np.median(val[sat <= level])) if np.any(sat <= level) else 0.0
+        # A skin about as grey as the belt (a pale or tinted one) leaves Otsu splitting
+        # the belt's own saturation: the level is at least BELT_SAT_SPREADS robust
+        # spreads above the belt's saturation, and the brightness cue below finds
+        # that skin.
+        belt_s = sat[on_belt].astype(np.float64)
+        if belt_s.size:
+            med = float(np.median(belt_s))
+            mad = 1.4826 * float(np.median(np.abs(belt_s - med)))
+            level = max(level, med + BELT_SAT_SPREADS * max(mad, 1.0))
+    dim = on_belt & (sat <= level)
+    belt_v = float(np.median(val[dim])) if np.any(dim) else 0.0
     th0 = (((sat > level) & (val > 12)) | (val > 2.0 * belt_v + 20.0)).astype(np.uint8) * 255
     return _largest_filled(th0), float(level)
 
