@@ -5,9 +5,11 @@
 name: potato-cell-stations
 
 # Four CAN buses, one python-can channel each: 12 axes, the belt, its encoder and the I/O
-# module on one bus would load it 150 % at 2 ms, so each station's gantry has a bus of its
-# own and the belt drive, encoder and I/O module share the first. Worst-case load at 2 ms
-# (`controller bench bus`): can0 51 %, can1-can3 38 % each (each below 60 %).
+# module on one bus would load it 79 % at 4 ms (150 % at 2 ms), so each station's gantry
+# has a bus of its own and the belt drive, encoder and I/O module share the first.
+# Worst-case load (`controller bench bus`): at 4 ms can0 26 %, can1-can3 19 % each; the
+# buses could carry 2 ms (51 %, 38 %), but the scan of twelve axes could not, in real time
+# on a 2-core controller with sim_hw beside it (docs/benchmarks.md, "Tool stations").
 # socketcan on can0../vcan0.. on a real controller; udp_multicast across processes inside
 # a private network namespace only; virtual or lockstep inside one process.
 buses:
@@ -17,7 +19,7 @@ buses:
   - {name: can3, interface: socketcan, channel: can3, bitrate: 1000000}
 
 cycle:
-  period_us: 2000
+  period_us: 4000
   housekeeping_period_us: 100000
   watchdog_sensitivity: 5
   realtime:

@@ -254,7 +254,7 @@ def test_five_objects_in_real_time_then_sigterm_stops_within_a_second(
 def test_the_daemon_runs_every_tool_station_of_the_shipped_cell(
     hil: HilNamespace, tmp_path: Path
 ) -> None:
-    """config/cell.yaml (four gantries, twelve axes on four buses, 2 ms cycle) in real
+    """config/cell.yaml (four gantries, twelve axes on four buses, 4 ms cycle) in real
     time, sim_hw and the daemon each with one python-can bus per bus of the cell (the
     namespace's udp_multicast groups 239.74.163.2 to .5, or vcan0 to vcan3): every
     station is started and parked, every bus carries its nodes' traffic, the dense

@@ -1,4 +1,4 @@
-"""The shipped cell on its four CAN buses at the 2 ms cycle, in lockstep.
+"""The shipped cell on its four CAN buses at its 4 ms cycle, in lockstep.
 
 config/cell.yaml puts each station's gantry on a bus of its own (the belt drive, the
 encoder and the I/O module share the first): one SYNC per bus every cycle, each node's
@@ -38,8 +38,7 @@ def run10(
     return lr, lr.run()
 
 
-def test_the_shipped_cell_runs_at_2_ms_on_several_buses(cell: CellConfig) -> None:
-    assert cell.cycle.period_us == 2000
+def test_the_shipped_cell_puts_each_gantry_on_a_bus_of_its_own(cell: CellConfig) -> None:
     assert len(cell.all_buses) > 1
     stations = {st.name: {cell.axes[a].node for a in st.axes.names()} for st in cell.tool_stations}
     bus_of = {n.name: n.bus for n in cell.nodes}

@@ -134,14 +134,14 @@ def test_the_load_check_names_the_overloaded_bus(cell_file: Path) -> None:
     assert "line" not in msgs[0]
 
 
-def test_the_shipped_cell_keeps_every_bus_below_60_percent_at_2_ms() -> None:
+def test_the_shipped_cell_keeps_every_bus_below_60_percent() -> None:
     cell = load_cell(ROOT / "config" / "cell.yaml")
-    assert cell.cycle.period_us == 2000
+    period_s = cell.cycle.period_us * 1e-6
     loads = estimate_bus_loads(cell)
     assert len(loads) == len(cell.all_buses) > 1
     assert all(e.load < 0.6 for e in loads), [e.load for e in loads]
-    # On one bus the same nodes would be far beyond it.
-    assert sum(e.bits_per_cycle for e in loads) / (2000e-6 * 1_000_000) > 1.0
+    # On one bus the same nodes would be beyond it.
+    assert sum(e.bits_per_cycle for e in loads) / (period_s * 1_000_000) > 0.6
 
 
 def test_channels_for_every_bus_from_the_command_line() -> None:

@@ -27,7 +27,7 @@ def test_each_bus_of_the_shipped_cell_measured_on_its_own(tmp_path: Path) -> Non
     buses = result["buses"]
     assert sorted(buses) == ["can0", "can1", "can2", "can3"]
     for figures in buses.values():
-        assert figures["cycle_us"] == 2000.0
+        assert figures["cycle_us"] == 4000.0  # the shipped cycle
         assert figures["frames_per_cycle_by_id"]["0x080"] == 1.0  # one SYNC per bus
         assert figures["meets_target"]
     # The first bus carries the belt, encoder and I/O module besides its gantry.
