@@ -153,16 +153,7 @@ def run_realtime(
             msg = one.recv(0.0) if backlog < MAX_BACKLOG else None
         now = time.monotonic_ns()
         parts[1] = now - t_woke
-        t = max(now - t0, plant.t_ns)
-        if now >= next_tick:
-            plant.advance_to(t)
-            next_tick += TICK_NS
-            if next_tick <= now:
-                next_tick = now + TICK_NS
-            if on_tick is not None:
-                on_tick()
-            if control is not None:
-                control.poll()
+        next_tick = _tick(plant, now, t0, next_tick, on_tick, control)
         parts[2] = time.monotonic_ns() - now
 
 
@@ -217,16 +208,30 @@ def _run_buses(
         elif not selectable:
             time.sleep(min(wait_ns, POLL_NS) / NS_PER_S)
         now = time.monotonic_ns()
-        t = max(now - t0, plant.t_ns)
-        if now >= next_tick:
-            plant.advance_to(t)
-            next_tick += TICK_NS
-            if next_tick <= now:
-                next_tick = now + TICK_NS
-            if on_tick is not None:
-                on_tick()
-            if control is not None:
-                control.poll()
+        next_tick = _tick(plant, now, t0, next_tick, on_tick, control)
+
+
+def _tick(
+    plant: SimPlant,
+    now: int,
+    t0: int,
+    next_tick: int,
+    on_tick: Callable[[], None] | None,
+    control: ControlServer | None,
+) -> int:
+    """When the tick is due: the plant on to ``now`` and the tick's work. Returns the
+    next tick's time (never in the past: ticks a stall skipped are not made up)."""
+    if now < next_tick:
+        return next_tick
+    plant.advance_to(max(now - t0, plant.t_ns))
+    next_tick += TICK_NS
+    if next_tick <= now:
+        next_tick = now + TICK_NS
+    if on_tick is not None:
+        on_tick()
+    if control is not None:
+        control.poll()
+    return next_tick
 
 
 def _received_at(item: tuple[int, int, can.Message]) -> tuple[int, int]:

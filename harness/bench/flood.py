@@ -40,7 +40,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from harness.bench.live import ControlSocket, cell_file, daemon_command, sim_hw_command
+from harness.bench.live import (
+    ControlSocket,
+    ScanWindow,
+    cell_file,
+    daemon_command,
+    sim_hw_command,
+)
 from harness.bench.soak import Namespace, _cannot_run, rss_kib
 
 METRICS_PORT = 9464
@@ -54,31 +60,21 @@ LOADS = ("socket", "scrape", "idle", "big_recipe", "nested")
 
 
 @dataclass
-class Window:
-    name: str
-    seconds: float = 0.0
-    lost_cycles: int = 0
-    overruns: int = 0
-    faults: int = 0
-    states: set[str] = field(default_factory=set)
+class Window(ScanWindow):
     max_ping_gap_s: float = 0.0
     pings: int = 0
     rss_kib: dict[str, int] = field(default_factory=dict)
     load: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "seconds": round(self.seconds, 2),
-            "lost_cycles": self.lost_cycles,
-            "overruns": self.overruns,
-            "faults": self.faults,
-            "states": sorted(self.states),
-            "max_ping_gap_s": round(self.max_ping_gap_s, 3),
-            "pings": self.pings,
-            "rss_kib": self.rss_kib,
-            "load": self.load,
-        }
+        out = super().as_dict()
+        out.update(
+            max_ping_gap_s=round(self.max_ping_gap_s, 3),
+            pings=self.pings,
+            rss_kib=self.rss_kib,
+            load=self.load,
+        )
+        return out
 
 
 class PingListener:

@@ -15,6 +15,7 @@ import shutil
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
@@ -152,3 +153,25 @@ class ControlSocket:
                 raise RuntimeError(f"the cell did not produce: {self.last}")
             self.operator_step(state)
             time.sleep(poll_s)
+
+
+@dataclass
+class ScanWindow:
+    """What the scan did in one window of an A/B bench (from the daemon's status)."""
+
+    name: str
+    seconds: float = 0.0
+    lost_cycles: int = 0
+    overruns: int = 0
+    faults: int = 0
+    states: set[str] = field(default_factory=set)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "seconds": round(self.seconds, 2),
+            "lost_cycles": self.lost_cycles,
+            "overruns": self.overruns,
+            "faults": self.faults,
+            "states": sorted(self.states),
+        }

@@ -26,13 +26,19 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
 from controller.ops.opcua import hash_password
 from harness.bench.flood import _off_scan_core
-from harness.bench.live import ControlSocket, cell_file, daemon_command, sim_hw_command
+from harness.bench.live import (
+    ControlSocket,
+    ScanWindow,
+    cell_file,
+    daemon_command,
+    sim_hw_command,
+)
 from harness.bench.soak import Namespace, _cannot_run
 
 OPCUA_PORT: Final = 48402
@@ -41,27 +47,14 @@ CELL_NAME: Final = "potato-cell-sim"
 
 
 @dataclass
-class Window:
-    name: str
-    seconds: float = 0.0
-    lost_cycles: int = 0
-    overruns: int = 0
-    faults: int = 0
-    states: set[str] = field(default_factory=set)
+class Window(ScanWindow):
     reads: int = 0
     recoveries: int = 0
     """Status polls that found the cell out of production (a Clear, Reset or Start sent)."""
 
     def as_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "name": self.name,
-            "seconds": round(self.seconds, 2),
-            "lost_cycles": self.lost_cycles,
-            "overruns": self.overruns,
-            "faults": self.faults,
-            "states": sorted(self.states),
-            "recovery_steps": self.recoveries,
-        }
+        out = super().as_dict()
+        out["recovery_steps"] = self.recoveries
         if self.name == "client":
             out["reads"] = self.reads
             out["reads_per_s"] = round(self.reads / self.seconds, 2) if self.seconds else 0.0

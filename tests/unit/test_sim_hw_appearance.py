@@ -8,24 +8,12 @@ import pytest
 
 from controller.vision.defects import highlights
 from drivers.cameras.bundle import CaptureBundle
-from sim_hw.objects import DefectSpec, TuberSpec
+from sim_hw.objects import DefectSpec
 from sim_hw.scene import CameraRig, render_scene
 from sim_hw.scene.appearance import AXES, Appearance, random_appearance, second_style
+from tests.scenes import sample_tuber
 
 SPOT = (DefectSpec("dark_spot", (0.0, 0.0, 1.0), 5.0),)
-
-
-def _tuber(seed: int = 3) -> TuberSpec:
-    return TuberSpec(
-        object_index=0,
-        semi_axes_mm=(36.0, 27.0, 21.0),
-        deform=(0.03, -0.01, 0.01, 1.0, 0.01),
-        yaw_deg=12.0,
-        y_mm=-6.0,
-        gap_before_mm=40.0,
-        defects=SPOT,
-        texture_seed=seed,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +23,7 @@ def rig() -> CameraRig:
 
 def _render(rig: CameraRig, ap: Appearance | None = None) -> CaptureBundle:
     kw = {} if ap is None else {"appearance": ap}
-    return render_scene(_tuber(), 1, rig, np.random.default_rng(2), **kw)[0]
+    return render_scene(sample_tuber(SPOT), 1, rig, np.random.default_rng(2), **kw)[0]
 
 
 @pytest.fixture(scope="module")

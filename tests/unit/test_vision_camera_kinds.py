@@ -19,23 +19,11 @@ from controller.vision.pipeline import (
 )
 from drivers.cameras.bundle import BundleError, CaptureBundle, load_bundle, save_bundle
 from harness.training import two_exposure
-from sim_hw.objects import DefectSpec, TuberSpec
+from sim_hw.objects import DefectSpec
 from sim_hw.scene import CameraRig, GroundTruth, render_scene
 from sim_hw.scene.appearance import Appearance
+from tests.scenes import sample_tuber
 from tests.unit.test_config_cell import cell_data, make_project, messages
-
-
-def _tuber(defects: tuple[DefectSpec, ...], seed: int = 3) -> TuberSpec:
-    return TuberSpec(
-        object_index=0,
-        semi_axes_mm=(36.0, 27.0, 21.0),
-        deform=(0.03, -0.01, 0.01, 1.0, 0.01),
-        yaw_deg=12.0,
-        y_mm=-6.0,
-        gap_before_mm=40.0,
-        defects=defects,
-        texture_seed=seed,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +42,7 @@ SPOT = (DefectSpec("dark_spot", (0.0, 0.0, 1.0), 5.0),)
 @pytest.fixture(scope="module")
 def mono_scene(rig: CameraRig) -> tuple[CaptureBundle, GroundTruth]:
     return render_scene(
-        _tuber(SPOT), 1, rig, np.random.default_rng(11), appearance=Appearance(mono=True)
+        sample_tuber(SPOT), 1, rig, np.random.default_rng(11), appearance=Appearance(mono=True)
     )
 
 
@@ -97,9 +85,9 @@ def test_relief_of_another_kind_than_its_led_image_is_refused(
 def test_object_mask_on_grey_images(rig: CameraRig) -> None:
     """The defect stage's mask of a tight window around the object: on grey images as
     on colour (it thresholded colour saturation, so on grey it came out empty)."""
-    colour, _ = render_scene(_tuber(SPOT), 1, rig, np.random.default_rng(11))
+    colour, _ = render_scene(sample_tuber(SPOT), 1, rig, np.random.default_rng(11))
     mono, _ = render_scene(
-        _tuber(SPOT), 1, rig, np.random.default_rng(11), appearance=Appearance(mono=True)
+        sample_tuber(SPOT), 1, rig, np.random.default_rng(11), appearance=Appearance(mono=True)
     )
     c_full, _ = _object_mask(colour.led[0])
     m_full, level = _object_mask(mono.led[0], mono=True)
@@ -121,7 +109,7 @@ def test_capture_of_the_wrong_camera_kind_is_refused(
     assert res.status is InspectionStatus.UNINSPECTED
     assert "cam0_led.png is grey (Mono8)" in res.reason
     assert "cameras.module_kinds[0] = colour" in res.reason
-    colour, _ = render_scene(_tuber(SPOT), 1, rig, np.random.default_rng(11))
+    colour, _ = render_scene(sample_tuber(SPOT), 1, rig, np.random.default_rng(11))
     res = _pipe(rig, "mono").inspect(colour)
     assert res.status is InspectionStatus.UNINSPECTED
     assert "cam0_led.png is colour (BGR8)" in res.reason
@@ -151,7 +139,7 @@ def test_two_exposure_bundle_inspected_with_the_cues_left(rig: CameraRig, kind: 
     """Laser and LED only (no relief exposure): inspected, the spot found, the object's
     centroid and size measured (not the [0, 0, 0] of an uninspected object)."""
     bundle, gt = render_scene(
-        _tuber(SPOT),
+        sample_tuber(SPOT),
         1,
         rig,
         np.random.default_rng(11),

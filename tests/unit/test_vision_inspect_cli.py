@@ -14,25 +14,13 @@ import yaml
 
 from drivers.cameras.bundle import save_bundle
 from harness.training import two_exposure
-from sim_hw.objects import DefectSpec, TuberSpec
+from sim_hw.objects import DefectSpec
 from sim_hw.scene import CameraRig, render_scene
 from sim_hw.scene.appearance import Appearance
+from tests.scenes import sample_tuber
 
 ROOT = Path(__file__).resolve().parents[2]
 CALIB = ROOT / "config" / "calibration" / "sim_rig.yaml"
-
-
-def _tuber(defects: tuple[DefectSpec, ...], seed: int = 3) -> TuberSpec:
-    return TuberSpec(
-        object_index=0,
-        semi_axes_mm=(36.0, 27.0, 21.0),
-        deform=(0.03, -0.01, 0.01, 1.0, 0.01),
-        yaw_deg=12.0,
-        y_mm=-6.0,
-        gap_before_mm=40.0,
-        defects=defects,
-        texture_seed=seed,
-    )
 
 
 def _unit(v: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -50,13 +38,17 @@ def bundles(tmp_path_factory: pytest.TempPathFactory) -> Path:
         DefectSpec("dark_spot", (0.0, 0.0, 1.0), 5.0),
         DefectSpec("bump", _unit((-0.55, -0.2, 0.8)), 6.0, 2.4),
     )
-    a, _ = render_scene(_tuber(defects), 1, rig, np.random.default_rng(4))
-    b, _ = render_scene(_tuber(()), 2, rig, np.random.default_rng(5))
+    a, _ = render_scene(sample_tuber(defects), 1, rig, np.random.default_rng(4))
+    b, _ = render_scene(sample_tuber(()), 2, rig, np.random.default_rng(5))
     save_bundle(a, root / "set" / "a")
     save_bundle(b, root / "set" / "b")
     save_bundle(two_exposure(a), root / "set" / "c")
     m, _ = render_scene(
-        _tuber(defects[:1]), 3, rig, np.random.default_rng(6), appearance=Appearance(mono=True)
+        sample_tuber(defects[:1]),
+        3,
+        rig,
+        np.random.default_rng(6),
+        appearance=Appearance(mono=True),
     )
     save_bundle(m, root / "mono")
     return root

@@ -15,24 +15,12 @@ from controller.vision.pipeline import VisionPipeline, VisionSettings, default_s
 from drivers.cameras.bundle import CaptureBundle
 from sim_hw.objects import DefectMix, DefectSpec, ProductRange, TuberSpec, generate_objects
 from sim_hw.scene import CameraRig, GroundTruth, render_scene
+from tests.scenes import sample_tuber
 
 
 def _unit(v: tuple[float, float, float]) -> tuple[float, float, float]:
     n = math.sqrt(sum(x * x for x in v))
     return (v[0] / n, v[1] / n, v[2] / n)
-
-
-def _tuber(defects: tuple[DefectSpec, ...], seed: int = 3) -> TuberSpec:
-    return TuberSpec(
-        object_index=0,
-        semi_axes_mm=(36.0, 27.0, 21.0),
-        deform=(0.03, -0.01, 0.01, 1.0, 0.01),
-        yaw_deg=12.0,
-        y_mm=-6.0,
-        gap_before_mm=40.0,
-        defects=defects,
-        texture_seed=seed,
-    )
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +39,7 @@ def spotted(rig: CameraRig) -> tuple[CaptureBundle, GroundTruth]:
         DefectSpec("dark_spot", (0.0, 0.0, 1.0), 5.0),
         DefectSpec("greening", _unit((0.45, -0.55, 0.7)), 4.0),
     )
-    return render_scene(_tuber(defects), 1, rig, np.random.default_rng(11))
+    return render_scene(sample_tuber(defects), 1, rig, np.random.default_rng(11))
 
 
 def test_reconstruction_accuracy(
@@ -113,7 +101,7 @@ def test_relief_defects_located_at_their_true_centre(
         DefectSpec("bump", _unit((0.3, -0.5, 0.8)), 6.0, 2.4),
         DefectSpec("dent", _unit((0.1, 0.5, 0.8)), 5.5, -2.0),
     )
-    bundle, gt = render_scene(_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
+    bundle, gt = render_scene(sample_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
     res = pipe.inspect(bundle)
     assert res.status is InspectionStatus.OK
     for d, bound in zip(gt.defects, (3.0, 1.5), strict=True):
@@ -133,7 +121,7 @@ def test_single_view_bump_located_by_its_response_peak(
     # scenes; the point where the bump response peaks (the shading's slope towards the
     # raking LED, largest at the top), lifted by the relief offset, 1.3-1.9 mm.
     defects = (DefectSpec("bump", _unit((-0.1, 0.8, 0.55)), 6.0, 2.4),)
-    bundle, gt = render_scene(_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
+    bundle, gt = render_scene(sample_tuber(defects, seed), 1, rig, np.random.default_rng(seed))
     an = pipe.analyse(bundle)
     bumps = [d for d in an.detections if d.defect_class == "bump"]
     assert len(bumps) == 1
@@ -181,7 +169,7 @@ def test_ignored_class_gets_no_goal(
 
 def test_defect_free_object_has_no_goals(rig: CameraRig, pipe: VisionPipeline) -> None:
     for seed in (5, 6):
-        bundle, _ = render_scene(_tuber((), seed), 2, rig, np.random.default_rng(seed))
+        bundle, _ = render_scene(sample_tuber((), seed), 2, rig, np.random.default_rng(seed))
         res = pipe.inspect(bundle)
         assert res.status is InspectionStatus.OK
         assert res.goals == ()
@@ -313,7 +301,7 @@ def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
     up = (0.0, 0.0, 1.0)
     gt = GroundTruth(
         0,
-        _tuber(()),
+        sample_tuber(()),
         30.0,
         (0.0, 0.0, 0.0),
         (
@@ -362,7 +350,9 @@ def test_colour_defects_found_under_a_strong_white_balance(rig: CameraRig) -> No
         DefectSpec("greening", _unit((0.45, -0.55, 0.7)), 4.0),
     )
     look = Appearance(white_balance=(1.3, 1.0, 0.75))
-    bundle, gt = render_scene(_tuber(defects), 1, rig, np.random.default_rng(11), appearance=look)
+    bundle, gt = render_scene(
+        sample_tuber(defects), 1, rig, np.random.default_rng(11), appearance=look
+    )
     res = pipe.inspect(bundle)
     assert res.status is InspectionStatus.OK, res.reason
     assert sorted(g.defect_class for g in res.goals) == ["dark_spot", "greening"]
@@ -380,7 +370,7 @@ def test_glossy_defect_free_object_has_no_goals(rig: CameraRig) -> None:
     look = Appearance(specular=0.8)
     for seed in (5, 6):
         bundle, _ = render_scene(
-            _tuber((), seed), 2, rig, np.random.default_rng(seed), appearance=look
+            sample_tuber((), seed), 2, rig, np.random.default_rng(seed), appearance=look
         )
         res = pipe.inspect(bundle)
         assert res.status is InspectionStatus.OK
