@@ -669,6 +669,7 @@ class Subscriber:
         self.store = store
         self.last_message = time.monotonic()
         self.connected = threading.Event()
+        """Set once the broker has taken the subscription (cleared on a disconnect)."""
         self.stopping = False
         self.failed = ""
         """Why the database could not store a message (``""``: it stored them all)."""
@@ -685,6 +686,7 @@ class Subscriber:
         client.reconnect_delay_set(min_delay=1, max_delay=5)
         client.manual_ack_set(True)  # acknowledged once stored (or refused for good)
         client.on_connect = self._on_connect
+        client.on_subscribe = self._on_subscribe
         client.on_message = self._on_message
         client.on_disconnect = self._on_disconnect
         self.client = client
@@ -694,8 +696,16 @@ class Subscriber:
             log.warning("plant: broker refused the connection: %s", reason)
             return
         client.subscribe([(f"{self.settings.prefix}/+/{leaf}", 1) for leaf in LEAVES])
-        self.connected.set()
         log.info("plant: connected to %s:%d", self.settings.host, self.settings.port)
+
+    def _on_subscribe(self, client: Any, userdata: Any, mid: Any, reasons: Any, props: Any) -> None:
+        # Receiving from here on: a message published before the broker took the
+        # subscription would not reach this session.
+        failed = [r for r in reasons if getattr(r, "is_failure", False)]
+        if failed:
+            log.warning("plant: broker refused the subscription: %s", failed[0])
+            return
+        self.connected.set()
 
     def _on_disconnect(
         self, client: Any, userdata: Any, flags: Any, reason: Any, props: Any
