@@ -31,17 +31,13 @@ stations (at the belt speed) reach the target.
 from __future__ import annotations
 
 import argparse
-import heapq
 import json
-import math
 import sys
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from controller.cell.approach import SELECT_EVERY_SCANS
-from controller.cell.selection import APPROACH_FACTOR, APPROACH_OVERHEAD_S
+from controller.cell.capacity import Defect, StationWindow, approach_s, serve
 from controller.configuration.cell import CellConfig, load_cell
 from controller.configuration.recipe import Recipe, load_recipe
 from controller.configuration.schema import ConfigError
@@ -49,52 +45,6 @@ from controller.goals import Treatment
 from controller.motion.treatment import jet_duration_s, mill_duration_s
 from sim_hw.objects import DefectMix, ProductRange, generate_objects
 from sim_hw.plant import place_objects
-
-TYPICAL_GOAL_Z_MM = 45.0
-"""Height of a typical goal above the belt (mid-height of a tuber, plus the standoff)."""
-TYPICAL_ACROSS_MM = 50.0
-"""A typical move across the belt and along it between defects (mm)."""
-
-
-@dataclass(frozen=True)
-class StationWindow:
-    start_mm: float
-    end_mm: float
-    approach_s: float
-
-
-@dataclass(frozen=True)
-class Defect:
-    x0_mm: float
-    """Its X in M when the belt travel is 0 (it moves downstream at the belt speed)."""
-    treat_s: float
-
-
-def move_s(d_mm: float, v: float, a: float, j: float) -> float:
-    """Time of a move over ``d_mm`` from rest to rest (s): the trapezoid of ``v`` and
-    ``a``, plus ``a / j`` for the jerk-limited corners."""
-    d = abs(d_mm)
-    if d <= 0.0:
-        return 0.0
-    t = d / v + v / a if d >= v * v / a else 2.0 * math.sqrt(d / a)
-    return t + a / j
-
-
-def approach_s(cell: CellConfig, station: int) -> float:
-    """The approach of a typical defect at ``station`` (s): up to the clearance height,
-    across, down to the goal, one move after the other, plus the cell's selection and
-    planning overhead."""
-    st = cell.tool_stations[station]
-    ax = {k: cell.axes[n] for k, n in zip("xyz", st.axes.names(), strict=True)}
-    z = ax["z"]
-    dz = max(cell.tool.clearance_z_mm - TYPICAL_GOAL_Z_MM, 0.0)
-    t_z = move_s(dz, z.max_velocity_mm_s, z.max_acceleration_mm_s2, z.max_jerk_mm_s3)
-    y = ax["y"]
-    t_xy = move_s(
-        TYPICAL_ACROSS_MM, y.max_velocity_mm_s, y.max_acceleration_mm_s2, y.max_jerk_mm_s3
-    )
-    period_s = cell.cycle.period_us / 1e6
-    return 2.0 * t_z + t_xy + SELECT_EVERY_SCANS * period_s / 2.0 + APPROACH_OVERHEAD_S
 
 
 def windows(cell: CellConfig, recipe: Recipe, stations: int | None) -> list[StationWindow]:
@@ -160,47 +110,19 @@ def sample_defects(
 def predict(
     defects: list[Defect], wins: list[StationWindow], v_mm_s: float, margin_s: float
 ) -> dict[str, Any]:
-    """Stations in series, each EDF with what the one upstream could not do."""
-    left = list(range(len(defects)))
-    per: list[dict[str, Any]] = []
-    for w in wins:
-        # (release, deadline, service, index): in the window from release to deadline
-        jobs = sorted(
-            ((w.start_mm - defects[i].x0_mm) / v_mm_s, (w.end_mm - defects[i].x0_mm) / v_mm_s, i)
-            for i in left
-        )
-        t = 0.0
-        busy = 0.0
-        k = 0
-        ready: list[tuple[float, float, int]] = []
-        done: set[int] = set()
-        while k < len(jobs) or ready:
-            if not ready and k < len(jobs) and jobs[k][0] - w.approach_s > t:
-                t = jobs[k][0] - w.approach_s
-            # released: the tool reaches the goal when (or after) it enters the window
-            while k < len(jobs) and jobs[k][0] - w.approach_s <= t:
-                r, d, i = jobs[k]
-                heapq.heappush(ready, (d, r, i))
-                k += 1
-            if not ready:
-                continue
-            d, r, i = heapq.heappop(ready)
-            need = w.approach_s * APPROACH_FACTOR + defects[i].treat_s + margin_s
-            if t + need > d:
-                continue  # cannot finish it here any more: for the next station
-            service = w.approach_s + defects[i].treat_s
-            t = max(t, r - w.approach_s) + service
-            busy += service
-            done.add(i)
-        left = [i for i in left if i not in done]
-        per.append({"treated": len(done), "busy_s": round(busy, 3)})
+    """Stations in series, each EDF with what the one upstream could not do
+    (:func:`controller.cell.capacity.serve`)."""
+    res = serve(defects, wins, v_mm_s, margin_s)
     total = len(defects)
-    treated = total - len(left)
+    treated = res.count
     return {
         "defects": total,
         "treated": treated,
         "removed_pct": round(100.0 * treated / total, 2) if total else None,
-        "stations": per,
+        "stations": [
+            {"treated": len(t), "busy_s": round(b, 3)}
+            for t, b in zip(res.treated, res.busy_s, strict=True)
+        ],
     }
 
 

@@ -29,6 +29,8 @@ from drivers.native import FORMAT, GROUP, MANIFEST, ROOT
 
 MODULES: Final = (
     "controller/cell/approach.py",
+    "controller/cell/belt_speed.py",
+    "controller/cell/capacity.py",
     "controller/cell/controller.py",
     "controller/cell/events.py",
     "controller/cell/fieldbus_adapter.py",

@@ -858,6 +858,7 @@ class LockstepRun:
             },
             "plan_ms": _pcts(list(self.ctrl.plan_ms)),
             "belt_speed_mm_s": v,
+            "belt": self._belt_report(v),
             "startup_s": _r(startup_s),
             "startup_warnings": list(warnings),
             "state_transitions": len(self.ctrl.transitions),
@@ -870,6 +871,26 @@ class LockstepRun:
             "records": self.bridge.records if self.bridge else 0,
         }
         return report
+
+    def _belt_report(self, v: float) -> dict[str, Any]:
+        """The belt over the production (first to last object through the light
+        barrier): its mean speed, objects per minute, and what the adaptive belt speed
+        did (``belt.adaptive``)."""
+        trig = [ev for ev in self.events if ev.kind == EventKind.TRIGGERED]
+        pol = self.ctrl.belt_policy
+        out: dict[str, Any] = {
+            "adaptive": pol is not None,
+            "setpoint_mm_s": v,
+            "slowest_target_mm_s": pol.slowest_mm_s if pol is not None else v,
+            "speed_changes": self.ctrl.counters["belt_speed_changes"],
+            "mean_mm_s": None,
+            "objects_per_min": None,
+        }
+        if len(trig) >= 2 and trig[-1].t_s > trig[0].t_s:
+            dt = trig[-1].t_s - trig[0].t_s
+            out["mean_mm_s"] = _r((trig[-1].s_mm - trig[0].s_mm) / dt)
+            out["objects_per_min"] = _r(60.0 * (len(trig) - 1) / dt)
+        return out
 
     def _station_report(self, errors: list[list[np.ndarray]]) -> list[dict[str, Any]]:
         """Per station: its name, the share of the Execute time it was busy

@@ -40,6 +40,8 @@ from collections.abc import Callable
 from typing import Any, Final, Protocol
 
 from controller.cell.approach import STATION_TICKETS, Approach, PlanService, retreat_point
+from controller.cell.belt_speed import BeltSpeedPolicy
+from controller.cell.capacity import Defect, StationWindow, approach_s
 from controller.cell.events import (
     CellEvent,
     CellLog,
@@ -49,7 +51,7 @@ from controller.cell.events import (
 )
 from controller.cell.intake import Intake, ObjectEntry
 from controller.cell.io import AxisCommand, CellFault, CellInputs, CellOutputs
-from controller.cell.selection import DefectTask, TaskStatus, Window
+from controller.cell.selection import DefectTask, TaskStatus, Window, x_machine
 from controller.cell.sequencer import CameraSequencer, CaptureRecord, SequencerSettings
 from controller.cell.statemachine import (
     ABORTABLE,
@@ -264,8 +266,20 @@ class CellController:
         )
         self.sm = StateMachine(CellState.STOPPED, self._table(), self._on_transition)
         self.transitions: deque[TransitionLog] = deque(maxlen=history)
+        self._station_approach_s = [approach_s(cell, k) for k in range(len(self.stations))]
+        self.belt_policy: BeltSpeedPolicy | None = self._belt_policy(recipe)
+        """The adaptive belt speed (the recipe's ``belt.adaptive``), or None."""
 
     # ------------------------------------------------------------------ settings
+
+    def _belt_policy(self, r: Recipe) -> BeltSpeedPolicy | None:
+        if r.belt.adaptive is None:
+            return None
+        wins = [
+            StationWindow(st.window.start_mm, st.window.end_mm, self._station_approach_s[k])
+            for k, st in enumerate(self.stations)
+        ]
+        return BeltSpeedPolicy(r.belt.adaptive, wins, r.scheduling.margin_s, self.period_s)
 
     def _tracking_settings(self, r: Recipe) -> TrackingSettings:
         p = r.product_size
@@ -554,6 +568,7 @@ class CellController:
         self.recipe = r
         self.recipes[r.name] = r
         self.speed_mm_s = r.belt.speed_mm_s
+        self.belt_policy = self._belt_policy(r)
         self.tracker.set_settings(self._tracking_settings(r))
         self.sequencer.set_settings(self._sequencer_settings(r))
         self.log.emit(
@@ -768,7 +783,38 @@ class CellController:
             return 0.0
         if self.mode is UnitMode.MANUAL:
             return min(self.cell.modes.cleaning_speed_mm_s, self.cell.belt.max_speed_mm_s)
-        return self.speed_mm_s
+        return self.belt_target_mm_s
+
+    @property
+    def belt_target_mm_s(self) -> float:
+        """Production's belt speed now (mm/s): the setpoint (:attr:`speed_mm_s`), or
+        what the adaptive belt speed chose below it."""
+        pol = self.belt_policy
+        if pol is None:
+            return self.speed_mm_s
+        return min(self.speed_mm_s, pol.chosen_mm_s)
+
+    def _adapt_belt(self, pol: BeltSpeedPolicy) -> None:
+        """Let the belt-speed policy judge the known defect tasks (every ``every_s``)."""
+        s_mm = self.belt.s_mm
+        defects = [
+            Defect(x_machine(t, s_mm), t.treat_s, t.passed + 1)
+            for t in self.tasks
+            if t.status is TaskStatus.PENDING and t.treat_s > 0.0
+        ]
+        free: list[float] = []
+        for k, st in enumerate(self.stations):
+            task = st.approach.active
+            if task is None:
+                free.append(0.0)
+            elif st.treat is not None:
+                free.append(task.treat_s)
+            else:
+                free.append(self._station_approach_s[k] + task.treat_s)
+        before = pol.chosen_mm_s
+        after = pol.decide(self.t_s, defects, free, self.speed_mm_s)
+        if after != before:
+            self.counters["belt_speed_changes"] += 1
 
     def _target_belt_speed(self, state: CellState) -> float:
         if state in AT_SPEED_STATES:
@@ -871,6 +917,14 @@ class CellController:
         state = self.sm.step(inp.cycle, inp.t_s)
         if self.sm.changed:
             self._enter(prev, state)
+        pol = self.belt_policy
+        if (
+            pol is not None
+            and state in EXECUTE
+            and self.mode is UnitMode.PRODUCTION
+            and self.cycle % pol.every_scans == 0
+        ):
+            self._adapt_belt(pol)
         self._act(state)
         out = self.out
         self._limit_setpoint(state, inp)
@@ -1429,6 +1483,7 @@ class CellController:
             "pending_recipe": self._pending_recipe.name if self._pending_recipe else None,
             "belt_mm_s": self.belt.v_mm_s,
             "belt_set_mm_s": self.speed_mm_s,
+            "belt_target_mm_s": self.belt_target_mm_s,
             "objects_in_cell": len(self.objects),
             "active": list(self.approach.active.key) if self.approach.active else None,
             "stations": [

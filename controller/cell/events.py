@@ -136,6 +136,7 @@ class CellLog:
             "diverted": 0,
             "trajectory_errors": 0,
             "setpoints_clamped": 0,
+            "belt_speed_changes": 0,
         }
         """The cell's counters (the status carries those ``STATUS_COUNTERS`` names)."""
         self.t_s = 0.0

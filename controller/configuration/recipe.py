@@ -95,6 +95,36 @@ _range = _range_upto(MAX_PRODUCT_MM)
 
 
 @dataclass(frozen=True)
+class AdaptiveSpeedSettings:
+    """The belt-speed policy (docs/operations.md, "Adaptive belt speed"): the scan slows
+    the belt while the tool stations cannot finish the defects they know of at the
+    current speed, and speeds it up again when they can."""
+
+    min_mm_s: float = field(
+        metadata=rule(gt=0, le=MAX_BELT_SPEED_MM_S, doc="slowest speed the policy sets")
+    )
+    max_mm_s: float = field(
+        metadata=rule(
+            gt=0,
+            le=MAX_BELT_SPEED_MM_S,
+            doc="fastest speed the policy sets (an operator's lower setpoint caps it)",
+        )
+    )
+    step_mm_s: float = field(
+        default=25.0, metadata=rule(gt=0, le=500, doc="the speeds it chooses from, mm/s apart")
+    )
+    hold_s: float = field(
+        default=1.0,
+        metadata=rule(
+            ge=0, le=MAX_TIME_S, doc="time after a change before the belt may speed up (s)"
+        ),
+    )
+    every_s: float = field(
+        default=0.1, metadata=rule(gt=0, le=MAX_TIME_S, doc="how often it decides (s)")
+    )
+
+
+@dataclass(frozen=True)
 class BeltSettings:
     speed_mm_s: float = field(metadata=rule(gt=0, le=MAX_BELT_SPEED_MM_S))
     ramp_mm_s2: float = field(default=500.0, metadata=rule(gt=0, le=20_000))
@@ -115,6 +145,10 @@ class BeltSettings:
             doc="fastest belt speed setpoint an operator may set at run time"
             " (default: speed_mm_s, the speed the recipe was checked at)",
         ),
+    )
+    adaptive: AdaptiveSpeedSettings | None = field(
+        default=None,
+        metadata=rule(doc="the belt-speed policy; absent: the belt runs at the setpoint"),
     )
 
     def speed_range_mm_s(self) -> tuple[float, float]:
@@ -290,6 +324,28 @@ def load_recipe(path: str | Path, display: str | None = None) -> Recipe:
         problems.append(
             ("belt.max_speed_mm_s", hi, f"must be >= belt.speed_mm_s = {belt.speed_mm_s:g}")
         )
+    ad = belt.adaptive
+    if ad is not None:
+        if ad.min_mm_s >= ad.max_mm_s:
+            problems.append(
+                ("belt.adaptive.min_mm_s", ad.min_mm_s, f"must be < max_mm_s = {ad.max_mm_s:g}")
+            )
+        if ad.min_mm_s < lo:
+            problems.append(
+                (
+                    "belt.adaptive.min_mm_s",
+                    ad.min_mm_s,
+                    f"must be >= the run-time range's minimum {lo:g} (belt.min_speed_mm_s)",
+                )
+            )
+        if ad.max_mm_s > hi:
+            problems.append(
+                (
+                    "belt.adaptive.max_mm_s",
+                    ad.max_mm_s,
+                    f"must be <= the run-time range's maximum {hi:g} (belt.max_speed_mm_s)",
+                )
+            )
     cross_check(name, problems)
     import dataclasses
 

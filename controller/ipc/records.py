@@ -46,7 +46,7 @@ from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Tre
 from controller.ipc.arena import SurfaceRef
 from controller.ipc.errors import RecordError
 
-SCHEMA_VERSION: Final = 5
+SCHEMA_VERSION: Final = 6
 """The record schema of this module; rings and blocks carry it (bump on any layout change)."""
 
 TAG_STATUS: Final = 1
@@ -147,6 +147,7 @@ STATUS_COUNTERS: Final[tuple[str, ...]] = (
     "commands",
     "faults",
     "setpoints_limited",
+    "belt_speed_changes",
 )
 """The cell counters the status carries, in slot order (append-only; at most 16).
 Counters not named here are not carried."""
@@ -183,7 +184,8 @@ class StatusRecord:
             publication (``time.monotonic_ns()``).
         belt_mm_s, belt_s_mm: belt velocity (mm/s) and travel (mm).
         belt_set_mm_s: production's belt speed setpoint (mm/s): the recipe's or the
-            last ``SPEED`` command's.
+            last ``SPEED`` command's; belt_target_mm_s: where the belt is going now
+            (the setpoint, or the adaptive belt speed's choice below it).
         period_us, lost_cycles, overruns: the scan task's period and slips.
         exec_*_us, lateness_*_us: the scan task's execution time and lateness (us).
         healthy: the scheduler's health; bundles: capture bundles are saved.
@@ -208,6 +210,7 @@ class StatusRecord:
     belt_mm_s: float = 0.0
     belt_s_mm: float = 0.0
     belt_set_mm_s: float = 0.0
+    belt_target_mm_s: float = 0.0
     period_us: int = 0
     lost_cycles: int = 0
     overruns: int = 0
@@ -237,14 +240,14 @@ _NO_STATION: Final = (0.0, 0.0, 0.0, 0)
 
 
 class StatusCodec:
-    """:class:`StatusRecord` <-> 545 bytes."""
+    """:class:`StatusRecord` <-> 553 bytes."""
 
     tag = TAG_STATUS
     _st = struct.Struct(
         "<BBBB"  # tag, flags, state, mode
         f"{SUBSTATE_BYTES}s"
         "qdq"  # cycle, t_s, published_ns
-        "ddd"  # belt: velocity, travel, setpoint
+        "dddd"  # belt: velocity, travel, setpoint, target
         "Iqq"  # period_us, lost_cycles, overruns
         "ddddd"  # exec mean/max, lateness mean/p99/max
         "HHqi"  # objects_in_cell, pending_defects, active_object, active_defect
@@ -289,6 +292,7 @@ class StatusCodec:
             r.belt_mm_s,
             r.belt_s_mm,
             r.belt_set_mm_s,
+            r.belt_target_mm_s,
             r.period_us,
             r.lost_cycles,
             r.overruns,
@@ -318,8 +322,8 @@ class StatusCodec:
         _check(buf, TAG_STATUS, self._st, "status record")
         v = self._st.unpack_from(buf, 0)
         flags = v[1]
-        counters = dict(zip(STATUS_COUNTERS, v[29 : 29 + len(STATUS_COUNTERS)], strict=True))
-        k = 29 + MAX_COUNTERS
+        counters = dict(zip(STATUS_COUNTERS, v[30 : 30 + len(STATUS_COUNTERS)], strict=True))
+        k = 30 + MAX_COUNTERS
         n_stations = v[k]
         if n_stations > MAX_STATIONS:
             raise RecordError(f"status record: {n_stations} stations, at most {MAX_STATIONS}")
@@ -337,26 +341,27 @@ class StatusCodec:
             belt_mm_s=v[8],
             belt_s_mm=v[9],
             belt_set_mm_s=v[10],
-            period_us=v[11],
-            lost_cycles=v[12],
-            overruns=v[13],
-            exec_mean_us=v[14],
-            exec_max_us=v[15],
-            lateness_mean_us=v[16],
-            lateness_p99_us=v[17],
-            lateness_max_us=v[18],
+            belt_target_mm_s=v[11],
+            period_us=v[12],
+            lost_cycles=v[13],
+            overruns=v[14],
+            exec_mean_us=v[15],
+            exec_max_us=v[16],
+            lateness_mean_us=v[17],
+            lateness_p99_us=v[18],
+            lateness_max_us=v[19],
             healthy=bool(flags & STATUS_HEALTHY),
             bundles=bool(flags & STATUS_BUNDLES),
-            objects_in_cell=v[19],
-            pending_defects=v[20],
-            active_object=v[21],
-            active_defect=v[22],
-            recipe=_text(v[23]),
-            pending_recipe=_text(v[24]),
-            recipe_generation=v[25],
-            last_request_id=v[26],
-            fault_code=v[27],
-            fault_text=_text(v[28]),
+            objects_in_cell=v[20],
+            pending_defects=v[21],
+            active_object=v[22],
+            active_defect=v[23],
+            recipe=_text(v[24]),
+            pending_recipe=_text(v[25]),
+            recipe_generation=v[26],
+            last_request_id=v[27],
+            fault_code=v[28],
+            fault_text=_text(v[29]),
             counters=counters,
             stations=stations,
             text_truncated=bool(flags & FLAG_TRUNCATED),

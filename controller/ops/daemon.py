@@ -922,6 +922,8 @@ class Daemon:
                 "v_mm_s": round(st.belt_mm_s, 1),
                 "s_mm": round(st.belt_s_mm, 1),
                 "set_mm_s": st.belt_set_mm_s,
+                "target_mm_s": st.belt_target_mm_s,
+                "speed_changes": c.get("belt_speed_changes", 0),
                 "range_mm_s": list(self._speed_range(st.recipe)),
             },
             "production": {

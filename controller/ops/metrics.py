@@ -179,9 +179,15 @@ class SnapshotCollector(Collector):
         )
         yield from self._labelled(
             GaugeMetricFamily(
-                "cell_belt_speed_mm_per_second", "belt speed setpoint and measured", labels=["kind"]
+                "cell_belt_speed_mm_per_second",
+                "belt speed setpoint, target (the adaptive belt speed's) and measured",
+                labels=["kind"],
             ),
-            {"setpoint": _get(snap, "belt", "set_mm_s"), "measured": _get(snap, "belt", "v_mm_s")},
+            {
+                "setpoint": _get(snap, "belt", "set_mm_s"),
+                "target": _get(snap, "belt", "target_mm_s"),
+                "measured": _get(snap, "belt", "v_mm_s"),
+            },
         )
         yield from self._gauge(
             "cell_mqtt_connected", "1 while connected to the plant broker", snap, "mqtt",

@@ -370,6 +370,7 @@ class ScanSide:
             belt_mm_s=c.belt.v_mm_s,
             belt_s_mm=c.belt.s_mm,
             belt_set_mm_s=c.speed_mm_s,
+            belt_target_mm_s=c.belt_target_mm_s,
             period_us=self.cell.cycle.period_us,
             lost_cycles=int(scan.get("lost_cycles") or 0),
             overruns=int(scan.get("overruns") or 0),

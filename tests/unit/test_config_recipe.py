@@ -230,7 +230,7 @@ def test_unknown_keys_name_the_known_ones(tmp_path: Path) -> None:
         f"{SHOWN}: colour: unknown key (known keys at (top level): belt, cameras, defects,"
         " name, planning, product, product_size, scheduling, sorting, treatment, vision)",
         f"{SHOWN}: belt.speeed_mm_s: unknown key (did you mean speed_mm_s? known keys at belt:"
-        " max_speed_mm_s, min_speed_mm_s, ramp_mm_s2, speed_mm_s)",
+        " adaptive, max_speed_mm_s, min_speed_mm_s, ramp_mm_s2, speed_mm_s)",
     ]
 
 
@@ -409,3 +409,50 @@ def test_model_file_must_exist(tmp_path: Path, cell: CellConfig) -> None:
     assert cell_messages(tmp_path, cell, data) == [
         f"{SHOWN}: vision.model_file = models/none.skops: file not found"
     ]
+
+
+ADAPTIVE_RULES = [
+    (
+        {"min_mm_s": 300, "max_mm_s": 300},
+        "belt.adaptive.min_mm_s = 300.0: must be < max_mm_s = 300",
+    ),
+    (
+        {"min_mm_s": 100, "max_mm_s": 500},
+        "belt.adaptive.min_mm_s = 100.0: must be >= the run-time range's minimum 200"
+        " (belt.min_speed_mm_s)",
+    ),
+    (
+        {"min_mm_s": 200, "max_mm_s": 600},
+        "belt.adaptive.max_mm_s = 600.0: must be <= the run-time range's maximum 500"
+        " (belt.max_speed_mm_s)",
+    ),
+    (
+        {"min_mm_s": 200, "max_mm_s": 500, "step_mm_s": 0},
+        "belt.adaptive.step_mm_s = 0: must be > 0",
+    ),
+    ({"min_mm_s": 200, "max_mm_s": 500, "every_s": 0}, "belt.adaptive.every_s = 0: must be > 0"),
+]
+
+
+@pytest.mark.parametrize(("adaptive", "expected"), ADAPTIVE_RULES)
+def test_adaptive_belt_rules(tmp_path: Path, adaptive: dict[str, Any], expected: str) -> None:
+    data = potato()
+    data["belt"]["adaptive"] = adaptive
+    assert messages_for(tmp_path, data) == [f"{SHOWN}: {expected}"]
+
+
+def test_adaptive_belt_loads_with_defaults(tmp_path: Path) -> None:
+    data = potato()
+    data["belt"]["adaptive"] = {"min_mm_s": 250, "max_mm_s": 450}
+    f = tmp_path / "recipe.yaml"
+    f.write_text(yaml.safe_dump(data, sort_keys=False))
+    ad = load_recipe(f).belt.adaptive
+    assert ad is not None
+    assert (ad.min_mm_s, ad.max_mm_s, ad.step_mm_s, ad.hold_s, ad.every_s) == (
+        250.0,
+        450.0,
+        25.0,
+        1.0,
+        0.1,
+    )
+    assert load_recipe(ROOT / "config" / "recipes" / "potato.yaml").belt.adaptive is None

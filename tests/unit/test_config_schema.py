@@ -50,7 +50,7 @@ BROKEN: list[tuple[str, str, list[str]]] = [
         edit("ramp_mm_s2: 500", "ramp_mm_s: 500"),
         [
             "belt.ramp_mm_s: unknown key (did you mean ramp_mm_s2? known keys at belt:"
-            " max_speed_mm_s, min_speed_mm_s, ramp_mm_s2, speed_mm_s)"
+            " adaptive, max_speed_mm_s, min_speed_mm_s, ramp_mm_s2, speed_mm_s)"
         ],
     ),
     (

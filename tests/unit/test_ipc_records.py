@@ -303,7 +303,7 @@ def test_records_through_a_ring_slot_sized_for_them() -> None:
     try:
         assert w.put_record(EVENT, _Event("chatter", 1.0, 2.0, text="barrier"))
         assert w.put_record(REPLY, CommandReply(3, CommandCode.STOP, ReplyResult.OK))
-        with pytest.raises(RecordError, match="StatusCodec records of 545 bytes"):
+        with pytest.raises(RecordError, match="StatusCodec records of 553 bytes"):
             w.put_record(STATUS, StatusRecord())
         first, second = decode(r.poll()), decode(r.poll())
         assert isinstance(first, EventRecord) and first.kind == "chatter"
