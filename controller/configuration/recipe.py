@@ -114,7 +114,7 @@ class AdaptiveSpeedSettings:
         default=25.0, metadata=rule(gt=0, le=500, doc="the speeds it chooses from, mm/s apart")
     )
     hold_s: float = field(
-        default=1.0,
+        default=2.0,
         metadata=rule(
             ge=0, le=MAX_TIME_S, doc="time after a change before the belt may speed up (s)"
         ),

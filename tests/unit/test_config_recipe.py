@@ -452,7 +452,7 @@ def test_adaptive_belt_loads_with_defaults(tmp_path: Path) -> None:
         250.0,
         450.0,
         25.0,
-        1.0,
+        2.0,
         0.1,
     )
     assert load_recipe(ROOT / "config" / "recipes" / "potato.yaml").belt.adaptive is None
