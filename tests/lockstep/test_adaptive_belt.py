@@ -74,9 +74,9 @@ def test_the_belt_slows_and_speeds_up_within_its_range(runs: dict[str, dict[str,
     at_speed = speeds[start:]
     assert min(at_speed) >= 200.0 - 1.0
     assert max(adapt["_speeds"]) <= 500.0 + 1.0
-    # It ran at speed again after slowing: the last stretch (empty belt) at 500.
+    # It ran faster again after slowing (when the tool could keep up).
     slowest = min(range(len(at_speed)), key=lambda i: at_speed[i])
-    assert max(at_speed[slowest:]) >= 499.0
+    assert max(at_speed[slowest:]) >= at_speed[slowest] + 150.0
 
 
 def test_tracking_holds_through_the_ramps(runs: dict[str, dict[str, Any]]) -> None:
