@@ -45,8 +45,8 @@ import numpy as np
 from controller.ops.control import ControlClientError, request
 
 ROOT = Path(__file__).resolve().parents[2]
-CELL = ROOT / "config/cell-one-gantry.yaml"
-"""The one-gantry layout the bench's figures were taken on."""
+CELL = ROOT / "config/cell.yaml"
+"""The shipped cell (``--cell`` takes another, e.g. config/cell-one-gantry.yaml)."""
 RECIPE = ROOT / "config/recipes/potato.yaml"
 GAP_MM = (150.0, 350.0)
 EXECUTE = ("WAIT", "APPROACH", "PROCESS", "NEXT")
@@ -82,7 +82,7 @@ def hil_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
 
     work.mkdir(parents=True, exist_ok=True)
     cell = work / "cell.yaml"
-    text = CELL.read_text().replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
+    text = Path(args.cell).read_text().replace("eds: config/eds/", f"eds: {ROOT}/config/eds/")
     if args.limits == "relaxed":
         # As the HIL tests: a stall of the shared machine must not end the run in an
         # abort (the figures here are the vision's, not the supervision's).
@@ -255,7 +255,7 @@ def _removal(args: argparse.Namespace, truth: Path, untreatable: int) -> dict[st
     from harness.scoring import realtime_removal
     from sim_hw.objects import DefectMix, ProductRange, generate_objects
 
-    cell = load_cell(CELL)
+    cell = load_cell(args.cell)
     rcp = load_recipe(RECIPE)
     specs = generate_objects(
         np.random.default_rng(args.seed), args.objects, ProductRange(), DefectMix(), GAP_MM
@@ -291,7 +291,7 @@ def lockstep_part(args: argparse.Namespace, work: Path) -> dict[str, Any]:
 
     t0 = time.monotonic()
     run = LockstepRun(
-        load_cell(CELL),
+        load_cell(args.cell),
         load_recipe(RECIPE),
         args.objects,
         args.seed,
@@ -366,7 +366,7 @@ def scan_part(args: argparse.Namespace) -> dict[str, Any]:
     from controller.runtime.stats import TaskStats
     from harness.bench.cycle import BenchSettings, CanScanBody, run_scheduler_slice
 
-    cell = load_cell(CELL)
+    cell = load_cell(args.cell)
     rt = cell.cycle.realtime
     scan_cpus = tuple(c for c in rt.cpu_affinity if c < (os.cpu_count() or 1))
     settings = BenchSettings(
@@ -439,6 +439,7 @@ def scan_part(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cell", default=str(CELL), help="cell file (default: the shipped)")
     parser.add_argument("--objects", type=int, default=60)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--render-workers", type=int, default=2)
@@ -465,6 +466,7 @@ def run(args: argparse.Namespace) -> int:
     result: dict[str, Any] = {
         "objects": args.objects,
         "seed": args.seed,
+        "cell": str(args.cell),
         "gap_mm": list(GAP_MM),
         "cpus": os.cpu_count(),
         "load_avg_at_start": [round(x, 2) for x in os.getloadavg()],
