@@ -294,13 +294,20 @@ def realtime_removal(
     the approach along the defect's normal) at any time the jet (spindle) was on.
     """
     data = np.load(Path(truth_log))
-    log = CycleLog.from_arrays(
-        data["t_s"], data["s_true"], data["tool"], data["jet"], data["spindle"]
-    )
+    if "tools" in data:  # every station
+        tools, jets, spindles = data["tools"], data["jets"], data["spindles"]
+    else:  # a file of one tool
+        tools, jets, spindles = (
+            data["tool"][:, None, :],
+            data["jet"][:, None],
+            data["spindle"][:, None],
+        )
+    logs = [
+        CycleLog.from_arrays(data["t_s"], data["s_true"], tools[:, k], jets[:, k], spindles[:, k])
+        for k in range(tools.shape[1])
+    ]
     d_mm = data["d_mm"]
     travel = float(data["travel_mm"])
-    jet_on = log.jet
-    spindle_on = log.spindle
     true_treatable = removed = passed = 0
     removed_by: dict[str, int] = {}
     true_by: dict[str, int] = {}
@@ -316,14 +323,19 @@ def realtime_removal(
             true_treatable += 1
             true_by[dfc.defect_class] = true_by.get(dfc.defect_class, 0) + 1
             centre = np.asarray(p, dtype=np.float64)
-            if kind == "water_jet":
-                ok = jet_removed(obj, centre, dfc.radius_mm, log, jet_on, jet_reach_mm)
-            else:
-                approach = -np.asarray(n, dtype=np.float64)
-                ok = mill_removed(
-                    obj, centre, approach, mill_depth_mm, tolerance_mm, log, spindle_on
-                )
+            approach = -np.asarray(n, dtype=np.float64)
+            ok = False
+            for log in logs:  # removed by any station
+                if kind == "water_jet":
+                    ok = jet_removed(obj, centre, dfc.radius_mm, log, log.jet, jet_reach_mm)
+                else:
+                    ok = mill_removed(
+                        obj, centre, approach, mill_depth_mm, tolerance_mm, log, log.spindle
+                    )
+                if ok:
+                    break
             if ok:
                 removed += 1
                 removed_by[dfc.defect_class] = removed_by.get(dfc.defect_class, 0) + 1
+    log = logs[0]
     return RealtimeRemoval(true_treatable, removed, removed_by, true_by, passed, log.n)

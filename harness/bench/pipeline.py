@@ -14,9 +14,9 @@ stages, defects seen / treated / missed from the production records, scans lost.
 Then the lockstep pipeline run of the same seed and gaps (``controller simulate
 --vision pipeline``, same process): its objects inspected, defects treated and
 removed of feasible. The real-time side is scored from sim_hw's truth log
-(``--truth-log``: belt, tool, jet and spindle every millisecond), a true defect removed
-when the jet covered it while on (``harness.scoring.realtime_removal``); feasible as
-the lockstep run counts it.
+(``--truth-log``: belt and every station's tool, jet and spindle every millisecond), a
+true defect removed when a station's jet covered it while on
+(``harness.scoring.realtime_removal``); feasible as the lockstep run counts it.
 
 Part 2, scan: the project's scheduler on the scan's CPU (SCHED_FIFO, the cell file's
 priority and CPU, spin tail) with the cycle bench's scan body, in slices that

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from controller.configuration.cell import load_cell
 from controller.configuration.recipe import load_recipe
 from harness.scoring import realtime_removal
@@ -14,9 +16,12 @@ from sim_hw.truthlog import TruthLog
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_truth_log_scores_the_run_as_the_lockstep_run_does(tmp_path: Path) -> None:
-    # the truth log records one tool (the first station): the one-gantry cell
-    cell = load_cell(ROOT / "config" / "cell-one-gantry.yaml")
+@pytest.mark.parametrize("cell_file", ["cell-one-gantry.yaml", "cell.yaml"])
+def test_truth_log_scores_the_run_as_the_lockstep_run_does(
+    tmp_path: Path, cell_file: str
+) -> None:
+    # the truth log records every station's tool: one gantry, and the shipped four
+    cell = load_cell(ROOT / "config" / cell_file)
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
     run = LockstepRun(cell, recipe, 12, 21, tmp_path, gap_mm=(150.0, 350.0), write_files=False)
     log = TruthLog(run.plant)
