@@ -171,6 +171,15 @@ SAME_VIEW_MERGE_SHARE = 0.5
 # of all defects from 1.41 and 1.57 mm (shading centroid, shifted upstream 0.10 r) to
 # 1.25 and 1.48 mm.
 PEAK_CENTROID = frozenset({"bump"})
+# A group of candidates (seen by both modules) can chain a region beside the defect
+# to it: the defect's rim or a patch of skin, which its own classifier calls ``none``
+# or ``bump`` (probability of the group's class under 0.01) - on development seeds 3-6
+# (240 rendered objects) 4 of 114 dent detections held such members, 3.6-5.3 mm off the
+# true centre, and the group's centroid ended 1.2-2.8 mm off where the members of the
+# class alone were 0.1-1.1 mm off. A detection is located (and sized) by its members
+# of at least this share of its best member's probability of its class, each weighted
+# by that probability.
+MEMBER_SUPPORT = 0.2
 # A dent's downstream rim faces the raking LED and its bump response can look like a
 # bump's. A bump detection seen by a module that also sees a dent detection scoring at
 # least as high, closer to it than DENT_RIM_SHARE x the sum of their equivalent radii,
@@ -823,10 +832,13 @@ class VisionPipeline:
                 continue
             # The centroid leans harder to the module that sees the defect squarely
             # (weights view_cos^4): a grazing view's region is foreshortened, shifted.
-            cw = wts * wts
+            # Each member counts by its own probability of the class too: a group can
+            # hold a region beside the defect that its classifier does not take for it
+            # (see MEMBER_SUPPORT), which is not where the defect is.
+            cw = wts * wts * _support(proba[members, k])
             cents = np.stack([_centroid_of(cands[i], cls) for i in members])
             cen = (cents * cw[:, None]).sum(0) / cw.sum()
-            best = members[int(np.argmax(wts))]
+            best = members[int(np.argmax(cw))]
             area = cands[best].area_mm2
             if 2.0 * math.sqrt(area / math.pi) < min_d:
                 continue
@@ -894,6 +906,16 @@ class VisionPipeline:
             size_mm=_v3(hi_p - lo_p),
             surface_mm=surface,
         )
+
+
+def _support(p: FloatArray) -> FloatArray:
+    """Weights of a group's members in its location and size from their own
+    probabilities ``p`` of the group's class: ``p`` itself, members under
+    ``MEMBER_SUPPORT`` of the best member's left out (all of them where none is sure)."""
+    top = float(p.max())
+    if top <= 0.0:
+        return np.ones_like(p)
+    return np.where(p >= MEMBER_SUPPORT * top, p, 0.0)
 
 
 def _dent_rim(det: Detection, dets: list[Detection]) -> bool:

@@ -290,6 +290,28 @@ def test_a_dent_rim_seen_as_a_bump_is_dropped(rig: CameraRig) -> None:
     assert sorted(x.defect_class for x in dets) == ["bump", "dent"]
 
 
+def test_a_member_not_of_the_detections_class_does_not_move_it(rig: CameraRig) -> None:
+    # A dent seen by both modules, 0.5 mm apart, and beside it in module 1 a region
+    # its classifier calls none, 3 mm off: it chains into the group (within the
+    # cross-view merge distance of module 0's dent), but the detection stays where the
+    # two dent regions put it, with their size.
+    model = _cap_model()
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+
+    def cand(module: int, cls: int, x_mm: float, r_mm: float = 2.5) -> Candidate:
+        c = _cap_candidate(module, cls, _unit((x_mm / 20.0, 0.0, 1.0)))
+        c.area_mm2 = math.pi * r_mm**2
+        return c
+
+    dent, none = 2, 4
+    pair = [cand(0, dent, 0.0), cand(1, dent, 0.5)]
+    (ref,) = pipe._classify_and_merge(pair, model)
+    (got,) = pipe._classify_and_merge([*pair, cand(1, none, 3.0, r_mm=4.0)], model)
+    assert got.defect_class == "dent" and len(got.candidates) == 3
+    assert float(np.linalg.norm(got.centroid_b - ref.centroid_b)) < 1e-6
+    assert got.area_mm2 == pytest.approx(ref.area_mm2)
+
+
 def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
     # Training labels: a region holding one flank of a bump has its centroid off the
     # bump, but the pipeline locates a bump detection at the response's peak, so where
