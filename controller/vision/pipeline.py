@@ -143,6 +143,16 @@ RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.15}
 # wall (same fit). A bump's response peak needs no such shift: it lies on the top,
 # the shading's slope towards the light being largest there.
 UPSTREAM_SHIFT: dict[str, float] = {"dent": -0.10}
+# The LED lights the object from above: on a flank, a dent's inner wall on the up-slope
+# side faces away from it and is darker than the one below, and the dent's region
+# leans up the slope, the more the steeper the flank. The true centre lies this share
+# of the measured radius times sin^2 of the slope down the slope (along the surface)
+# from the centroid. On development seeds 3-6 (240 rendered objects, 114 dents) the
+# error up the slope was +0.57 mm on average where sin(slope) > 0.8, about 0 under 0.6;
+# this share took the dents' lateral error p90 from 1.05 to 1.01 mm, and its RMS from
+# 1.23 to 1.20 mm on seeds 3-4 and 1.05 to 0.96 mm on seeds 5-6 fitted apart (0.10-0.16
+# did as well on each). Colour defects have no inner wall and show no such lean.
+DOWNSLOPE_SHIFT: dict[str, float] = {"dent": 0.12}
 # A detection made by one module alone needs at least this score (after the prior
 # shift). On development seeds 3 and 7 (120 objects, production mix) all 12 of the
 # SVM's false detections were single-view, 10 of them bumps scoring 0.62-0.64; of its
@@ -862,6 +872,12 @@ class VisionPipeline:
             ntx = float(np.linalg.norm(tx))
             if up_shift and ntx > 0.2:
                 cen = cen - up_shift * r_meas * tx / ntx
+            # ... and the overhead LED shades a dent's up-slope inner wall: on a flank
+            # its region leans up the slope (see DOWNSLOPE_SHIFT).
+            down = DOWNSLOPE_SHIFT.get(cls, 0.0)
+            if down:
+                tz = np.array([0.0, 0.0, 1.0]) - nrm[2] * nrm
+                cen = cen - down * r_meas * float(np.linalg.norm(tz)) * tz
             dets.append(
                 Detection(cls, float(pr[k]), cen, nrm, float(area), [cands[i] for i in members])
             )

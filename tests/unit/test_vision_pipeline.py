@@ -312,6 +312,38 @@ def test_a_member_not_of_the_detections_class_does_not_move_it(rig: CameraRig) -
     assert got.area_mm2 == pytest.approx(ref.area_mm2)
 
 
+def test_a_dent_on_a_flank_is_located_down_the_slope(
+    rig: CameraRig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The overhead LED shades a dent's up-slope inner wall and its region leans up the
+    # slope: the detection is moved down it, along the surface, by
+    # DOWNSLOPE_SHIFT x radius x sin^2(slope); on the top it is not moved.
+    import controller.vision.pipeline as pl
+
+    model = _cap_model()
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+    dent = 2
+    share = pl.DOWNSLOPE_SHIFT["dent"]
+    assert share > 0.0
+
+    def located(u: tuple[float, float, float], shift: float) -> np.ndarray:
+        monkeypatch.setitem(pl.DOWNSLOPE_SHIFT, "dent", shift)
+        (det,) = pipe._classify_and_merge([_cap_candidate(0, dent, u)], model)
+        return np.asarray(det.centroid_b)
+
+    flank = _unit((0.0, 0.8, 0.6))
+    moved = located(flank, share) - located(flank, 0.0)
+    n = np.asarray(model.normal_at(np.asarray([_CAP_CENTRE + 20.0 * np.array(flank)]))[0])
+    tz = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    sin_slope = float(np.linalg.norm(tz))
+    assert sin_slope > 0.7
+    down = -tz / sin_slope
+    assert float(moved @ down) == pytest.approx(share * 2.5 * sin_slope**2, rel=0.05)
+    assert float(np.linalg.norm(moved - (moved @ down) * down)) < 1e-6
+    top = located((0.0, 0.0, 1.0), share) - located((0.0, 0.0, 1.0), 0.0)
+    assert float(np.linalg.norm(top)) < 0.02
+
+
 def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
     # Training labels: a region holding one flank of a bump has its centroid off the
     # bump, but the pipeline locates a bump detection at the response's peak, so where
