@@ -131,12 +131,24 @@ PRIOR_SHIFT: dict[str, float] = {
     "dent": 0.30 * 1.5 / (0.25 * 2.0),
     "bump": 0.15 * 1.5 / (0.30 * 2.0),
 }
-# Relief defects: the true centre lies this share of the measured radius along the
-# outward normal from the measured surface (fitted on 170 training-seed scenes: the
-# measured surface is 0.12 r above a dent's bottom; 0.15 r below a bump's top: on
+# Bumps: the true centre lies this share of the measured radius along the outward
+# normal from the measured surface (fitted on 170 training-seed scenes: the measured
+# surface is 0.15 r below a bump's top; dents: see DENT_DEPTH_SHARE): on
 # development seeds 3 and 7 its point at the bump response's peak - see
 # PEAK_CENTROID - lies 0.56-0.72 mm inside the true top, mean radius ~4.5 mm).
-RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.15}
+RELIEF_OFFSET: dict[str, float] = {"bump": 0.15}
+# A dent's bottom lies below the measured surface by what the stereo's smoothing took
+# off its depth: a dent is about Gaussian (sigma ~ r / 2, depth a share of r), and a
+# smoothing of width w keeps sigma^2 / (sigma^2 + w^2) of it, so the goal goes
+# DENT_DEPTH_SHARE x r x w^2 / (sigma^2 + w^2) below the measured surface, with
+# w = STEREO_SMOOTHING_MM: a wide dent is measured deep enough, a narrow one not (a
+# fixed -0.12 r left the bottom 0.16-0.20 mm above the true one for measured radii of
+# 3-4.5 mm and 0.16-0.26 mm below it over 6 mm, alike on development seeds 3-4 and
+# 5-6). Fitted on 113 rendered dents of seeds 3-6 (w 2.75-3.75 mm, share 0.19-0.23 on
+# each half; the RMS depth error on the other half fell from 0.49 to 0.47 mm and from
+# 0.53 to 0.52 mm).
+DENT_DEPTH_SHARE = 0.22
+STEREO_SMOOTHING_MM = 3.0
 # Dents located partly by their shading under the raking LED (upstream, -X): the true
 # centre lies this share of the measured radius upstream along the surface of the
 # centroid (negative: downstream). A dent's region leans to its dark upstream inner
@@ -860,11 +872,13 @@ class VisionPipeline:
             if cls in ON_CLOSED_SURFACE:
                 cen = cen + CLOSED_SURFACE_LIFT_MM * nrm
             # Stereo smooths relief: the measured surface lies above a dent's bottom and
-            # below a bump's top, by a share of the defect's size.
+            # below a bump's top.
             r_meas = math.sqrt(area / math.pi)
             off = RELIEF_OFFSET.get(cls, 0.0)
             if off:
                 cen = cen + off * r_meas * nrm
+            if cls == "dent":
+                cen = cen - dent_depth_below_measured(r_meas) * nrm
             # The shaded flank of a relief defect pulls its region downstream (bump)
             # or upstream (dent) of the centre.
             up_shift = UPSTREAM_SHIFT.get(cls, 0.0)
@@ -922,6 +936,13 @@ class VisionPipeline:
             size_mm=_v3(hi_p - lo_p),
             surface_mm=surface,
         )
+
+
+def dent_depth_below_measured(r_mm: float) -> float:
+    """How far (mm) a dent of measured radius ``r_mm`` has its bottom below the
+    measured surface (see ``DENT_DEPTH_SHARE``)."""
+    w2 = STEREO_SMOOTHING_MM**2
+    return DENT_DEPTH_SHARE * r_mm * w2 / (0.25 * r_mm * r_mm + w2)
 
 
 def _support(p: FloatArray) -> FloatArray:

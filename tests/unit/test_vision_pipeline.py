@@ -344,6 +344,33 @@ def test_a_dent_on_a_flank_is_located_down_the_slope(
     assert float(np.linalg.norm(top)) < 0.02
 
 
+def test_a_dents_goal_lies_below_the_measured_surface_by_what_stereo_smoothed_off(
+    rig: CameraRig,
+) -> None:
+    # Stereo keeps sigma^2 / (sigma^2 + w^2) of a Gaussian dent's depth: the goal of a
+    # dent goes below its region's measured point along the normal, deeper for a wider
+    # dent up to a few mm of radius, by a share of its radius that falls as the dent
+    # widens (a wide dent is measured nearly as deep as it is).
+    from controller.vision.pipeline import dent_depth_below_measured
+
+    model = _cap_model()
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+    dent = 2
+    depths = []
+    for r in (2.0, 3.5, 5.0, 7.0):
+        c = _cap_candidate(0, dent, (0.0, 0.0, 1.0))
+        c.area_mm2 = math.pi * r * r
+        (det,) = pipe._classify_and_merge([c], model)
+        n = np.asarray(det.normal_b)
+        depth = float((c.centroid_b - det.centroid_b) @ n)
+        assert depth == pytest.approx(dent_depth_below_measured(r), abs=0.02)
+        depths.append((r, depth))
+    assert depths[0][1] < depths[1][1] < depths[2][1]
+    shares = [d / r for r, d in depths]
+    assert shares[0] > shares[1] > shares[2] > shares[3]
+    assert 0.0 < depths[0][1] < 1.0 and depths[-1][1] < 0.15 * depths[-1][0]
+
+
 def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
     # Training labels: a region holding one flank of a bump has its centroid off the
     # bump, but the pipeline locates a bump detection at the response's peak, so where
