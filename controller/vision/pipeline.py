@@ -131,18 +131,40 @@ PRIOR_SHIFT: dict[str, float] = {
     "dent": 0.30 * 1.5 / (0.25 * 2.0),
     "bump": 0.15 * 1.5 / (0.30 * 2.0),
 }
-# Relief defects: the true centre lies this share of the measured radius along the
-# outward normal from the measured surface (fitted on 170 training-seed scenes: the
-# measured surface is 0.12 r above a dent's bottom; 0.15 r below a bump's top: on
+# Bumps: the true centre lies this share of the measured radius along the outward
+# normal from the measured surface (fitted on 170 training-seed scenes: the measured
+# surface is 0.15 r below a bump's top; dents: see DENT_DEPTH_SHARE): on
 # development seeds 3 and 7 its point at the bump response's peak - see
 # PEAK_CENTROID - lies 0.56-0.72 mm inside the true top, mean radius ~4.5 mm).
-RELIEF_OFFSET: dict[str, float] = {"dent": -0.12, "bump": 0.15}
+RELIEF_OFFSET: dict[str, float] = {"bump": 0.15}
+# A dent's bottom lies below the measured surface by what the stereo's smoothing took
+# off its depth: a dent is about Gaussian (sigma ~ r / 2, depth a share of r), and a
+# smoothing of width w keeps sigma^2 / (sigma^2 + w^2) of it, so the goal goes
+# DENT_DEPTH_SHARE x r x w^2 / (sigma^2 + w^2) below the measured surface, with
+# w = STEREO_SMOOTHING_MM: a wide dent is measured deep enough, a narrow one not (a
+# fixed -0.12 r left the bottom 0.16-0.20 mm above the true one for measured radii of
+# 3-4.5 mm and 0.16-0.26 mm below it over 6 mm, alike on development seeds 3-4 and
+# 5-6). Fitted on 113 rendered dents of seeds 3-6 (w 2.75-3.75 mm, share 0.19-0.23 on
+# each half; the RMS depth error on the other half fell from 0.49 to 0.47 mm and from
+# 0.53 to 0.52 mm).
+DENT_DEPTH_SHARE = 0.22
+STEREO_SMOOTHING_MM = 3.0
 # Dents located partly by their shading under the raking LED (upstream, -X): the true
 # centre lies this share of the measured radius upstream along the surface of the
 # centroid (negative: downstream). A dent's region leans to its dark upstream inner
 # wall (same fit). A bump's response peak needs no such shift: it lies on the top,
 # the shading's slope towards the light being largest there.
 UPSTREAM_SHIFT: dict[str, float] = {"dent": -0.10}
+# The LED lights the object from above: on a flank, a dent's inner wall on the up-slope
+# side faces away from it and is darker than the one below, and the dent's region
+# leans up the slope, the more the steeper the flank. The true centre lies this share
+# of the measured radius times sin^2 of the slope down the slope (along the surface)
+# from the centroid. On development seeds 3-6 (240 rendered objects, 114 dents) the
+# error up the slope was +0.57 mm on average where sin(slope) > 0.8, about 0 under 0.6;
+# this share took the dents' lateral error p90 from 1.05 to 1.01 mm, and its RMS from
+# 1.23 to 1.20 mm on seeds 3-4 and 1.05 to 0.96 mm on seeds 5-6 fitted apart (0.10-0.16
+# did as well on each). Colour defects have no inner wall and show no such lean.
+DOWNSLOPE_SHIFT: dict[str, float] = {"dent": 0.12}
 # A detection made by one module alone needs at least this score (after the prior
 # shift). On development seeds 3 and 7 (120 objects, production mix) all 12 of the
 # SVM's false detections were single-view, 10 of them bumps scoring 0.62-0.64; of its
@@ -171,6 +193,15 @@ SAME_VIEW_MERGE_SHARE = 0.5
 # of all defects from 1.41 and 1.57 mm (shading centroid, shifted upstream 0.10 r) to
 # 1.25 and 1.48 mm.
 PEAK_CENTROID = frozenset({"bump"})
+# A group of candidates (seen by both modules) can chain a region beside the defect
+# to it: the defect's rim or a patch of skin, which its own classifier calls ``none``
+# or ``bump`` (probability of the group's class under 0.01) - on development seeds 3-6
+# (240 rendered objects) 4 of 114 dent detections held such members, 3.6-5.3 mm off the
+# true centre, and the group's centroid ended 1.2-2.8 mm off where the members of the
+# class alone were 0.1-1.1 mm off. A detection is located (and sized) by its members
+# of at least this share of its best member's probability of its class, each weighted
+# by that probability.
+MEMBER_SUPPORT = 0.2
 # A dent's downstream rim faces the raking LED and its bump response can look like a
 # bump's. A bump detection seen by a module that also sees a dent detection scoring at
 # least as high, closer to it than DENT_RIM_SHARE x the sum of their equivalent radii,
@@ -823,10 +854,13 @@ class VisionPipeline:
                 continue
             # The centroid leans harder to the module that sees the defect squarely
             # (weights view_cos^4): a grazing view's region is foreshortened, shifted.
-            cw = wts * wts
+            # Each member counts by its own probability of the class too: a group can
+            # hold a region beside the defect that its classifier does not take for it
+            # (see MEMBER_SUPPORT), which is not where the defect is.
+            cw = wts * wts * _support(proba[members, k])
             cents = np.stack([_centroid_of(cands[i], cls) for i in members])
             cen = (cents * cw[:, None]).sum(0) / cw.sum()
-            best = members[int(np.argmax(wts))]
+            best = members[int(np.argmax(cw))]
             area = cands[best].area_mm2
             if 2.0 * math.sqrt(area / math.pi) < min_d:
                 continue
@@ -838,11 +872,13 @@ class VisionPipeline:
             if cls in ON_CLOSED_SURFACE:
                 cen = cen + CLOSED_SURFACE_LIFT_MM * nrm
             # Stereo smooths relief: the measured surface lies above a dent's bottom and
-            # below a bump's top, by a share of the defect's size.
+            # below a bump's top.
             r_meas = math.sqrt(area / math.pi)
             off = RELIEF_OFFSET.get(cls, 0.0)
             if off:
                 cen = cen + off * r_meas * nrm
+            if cls == "dent":
+                cen = cen - dent_depth_below_measured(r_meas) * nrm
             # The shaded flank of a relief defect pulls its region downstream (bump)
             # or upstream (dent) of the centre.
             up_shift = UPSTREAM_SHIFT.get(cls, 0.0)
@@ -850,6 +886,12 @@ class VisionPipeline:
             ntx = float(np.linalg.norm(tx))
             if up_shift and ntx > 0.2:
                 cen = cen - up_shift * r_meas * tx / ntx
+            # ... and the overhead LED shades a dent's up-slope inner wall: on a flank
+            # its region leans up the slope (see DOWNSLOPE_SHIFT).
+            down = DOWNSLOPE_SHIFT.get(cls, 0.0)
+            if down:
+                tz = np.array([0.0, 0.0, 1.0]) - nrm[2] * nrm
+                cen = cen - down * r_meas * float(np.linalg.norm(tz)) * tz
             dets.append(
                 Detection(cls, float(pr[k]), cen, nrm, float(area), [cands[i] for i in members])
             )
@@ -894,6 +936,23 @@ class VisionPipeline:
             size_mm=_v3(hi_p - lo_p),
             surface_mm=surface,
         )
+
+
+def dent_depth_below_measured(r_mm: float) -> float:
+    """How far (mm) a dent of measured radius ``r_mm`` has its bottom below the
+    measured surface (see ``DENT_DEPTH_SHARE``)."""
+    w2 = STEREO_SMOOTHING_MM**2
+    return DENT_DEPTH_SHARE * r_mm * w2 / (0.25 * r_mm * r_mm + w2)
+
+
+def _support(p: FloatArray) -> FloatArray:
+    """Weights of a group's members in its location and size from their own
+    probabilities ``p`` of the group's class: ``p`` itself, members under
+    ``MEMBER_SUPPORT`` of the best member's left out (all of them where none is sure)."""
+    top = float(p.max())
+    if top <= 0.0:
+        return np.ones_like(p)
+    return np.where(p >= MEMBER_SUPPORT * top, p, 0.0)
 
 
 def _dent_rim(det: Detection, dets: list[Detection]) -> bool:

@@ -290,6 +290,87 @@ def test_a_dent_rim_seen_as_a_bump_is_dropped(rig: CameraRig) -> None:
     assert sorted(x.defect_class for x in dets) == ["bump", "dent"]
 
 
+def test_a_member_not_of_the_detections_class_does_not_move_it(rig: CameraRig) -> None:
+    # A dent seen by both modules, 0.5 mm apart, and beside it in module 1 a region
+    # its classifier calls none, 3 mm off: it chains into the group (within the
+    # cross-view merge distance of module 0's dent), but the detection stays where the
+    # two dent regions put it, with their size.
+    model = _cap_model()
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+
+    def cand(module: int, cls: int, x_mm: float, r_mm: float = 2.5) -> Candidate:
+        c = _cap_candidate(module, cls, _unit((x_mm / 20.0, 0.0, 1.0)))
+        c.area_mm2 = math.pi * r_mm**2
+        return c
+
+    dent, none = 2, 4
+    pair = [cand(0, dent, 0.0), cand(1, dent, 0.5)]
+    (ref,) = pipe._classify_and_merge(pair, model)
+    (got,) = pipe._classify_and_merge([*pair, cand(1, none, 3.0, r_mm=4.0)], model)
+    assert got.defect_class == "dent" and len(got.candidates) == 3
+    assert float(np.linalg.norm(got.centroid_b - ref.centroid_b)) < 1e-6
+    assert got.area_mm2 == pytest.approx(ref.area_mm2)
+
+
+def test_a_dent_on_a_flank_is_located_down_the_slope(
+    rig: CameraRig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The overhead LED shades a dent's up-slope inner wall and its region leans up the
+    # slope: the detection is moved down it, along the surface, by
+    # DOWNSLOPE_SHIFT x radius x sin^2(slope); on the top it is not moved.
+    import controller.vision.pipeline as pl
+
+    model = _cap_model()
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+    dent = 2
+    share = pl.DOWNSLOPE_SHIFT["dent"]
+    assert share > 0.0
+
+    def located(u: tuple[float, float, float], shift: float) -> np.ndarray:
+        monkeypatch.setitem(pl.DOWNSLOPE_SHIFT, "dent", shift)
+        (det,) = pipe._classify_and_merge([_cap_candidate(0, dent, u)], model)
+        return np.asarray(det.centroid_b)
+
+    flank = _unit((0.0, 0.8, 0.6))
+    moved = located(flank, share) - located(flank, 0.0)
+    n = np.asarray(model.normal_at(np.asarray([_CAP_CENTRE + 20.0 * np.array(flank)]))[0])
+    tz = np.array([0.0, 0.0, 1.0]) - n[2] * n
+    sin_slope = float(np.linalg.norm(tz))
+    assert sin_slope > 0.7
+    down = -tz / sin_slope
+    assert float(moved @ down) == pytest.approx(share * 2.5 * sin_slope**2, rel=0.05)
+    assert float(np.linalg.norm(moved - (moved @ down) * down)) < 1e-6
+    top = located((0.0, 0.0, 1.0), share) - located((0.0, 0.0, 1.0), 0.0)
+    assert float(np.linalg.norm(top)) < 0.02
+
+
+def test_a_dents_goal_lies_below_the_measured_surface_by_what_stereo_smoothed_off(
+    rig: CameraRig,
+) -> None:
+    # Stereo keeps sigma^2 / (sigma^2 + w^2) of a Gaussian dent's depth: the goal of a
+    # dent goes below its region's measured point along the normal, deeper for a wider
+    # dent up to a few mm of radius, by a share of its radius that falls as the dent
+    # widens (a wide dent is measured nearly as deep as it is).
+    from controller.vision.pipeline import dent_depth_below_measured
+
+    model = _cap_model()
+    pipe = VisionPipeline(rig.calibration, default_settings("svm"), _ByFirstFeature())
+    dent = 2
+    depths = []
+    for r in (2.0, 3.5, 5.0, 7.0):
+        c = _cap_candidate(0, dent, (0.0, 0.0, 1.0))
+        c.area_mm2 = math.pi * r * r
+        (det,) = pipe._classify_and_merge([c], model)
+        n = np.asarray(det.normal_b)
+        depth = float((c.centroid_b - det.centroid_b) @ n)
+        assert depth == pytest.approx(dent_depth_below_measured(r), abs=0.02)
+        depths.append((r, depth))
+    assert depths[0][1] < depths[1][1] < depths[2][1]
+    shares = [d / r for r, d in depths]
+    assert shares[0] > shares[1] > shares[2] > shares[3]
+    assert 0.0 < depths[0][1] < 1.0 and depths[-1][1] < 0.15 * depths[-1][0]
+
+
 def test_a_region_whose_response_peaks_on_a_bump_is_labelled_a_bump() -> None:
     # Training labels: a region holding one flank of a bump has its centroid off the
     # bump, but the pipeline locates a bump detection at the response's peak, so where
