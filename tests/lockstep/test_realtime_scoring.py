@@ -17,9 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("cell_file", ["cell-one-gantry.yaml", "cell.yaml"])
-def test_truth_log_scores_the_run_as_the_lockstep_run_does(
-    tmp_path: Path, cell_file: str
-) -> None:
+def test_truth_log_scores_the_run_as_the_lockstep_run_does(tmp_path: Path, cell_file: str) -> None:
     # the truth log records every station's tool: one gantry, and the shipped four
     cell = load_cell(ROOT / "config" / cell_file)
     recipe = load_recipe(ROOT / "config" / "recipes" / "potato.yaml")
