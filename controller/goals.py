@@ -86,6 +86,10 @@ class DefectGoal:
         radius_mm: radius of the defect region (equivalent disc), mm.
         area_mm2: area of the defect region on the surface, mm^2.
         score: classifier confidence in [0, 1].
+        uncertainty_mm: how far (mm) the true defect centre may lie from
+            ``surface_mm``, as the source estimates it (0: known exactly, as sim_hw's
+            truth is). The treatment covers it where the recipe says so (a milling
+            pocket of ``uncertainty_mm - tolerance_mm``).
     """
 
     defect_id: int
@@ -98,6 +102,7 @@ class DefectGoal:
     radius_mm: float
     area_mm2: float
     score: float = 1.0
+    uncertainty_mm: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -40,8 +40,25 @@ defects:
 treatment:
   l_offset_mm: 10.0       # > sqrt(3) x planning.voxel_mm
   tolerance_mm: 1.0
-  water_jet: {feed_mm_s: 300.0, coverage_margin_mm: 1.0, pitch_mm: 2.5}
-  mill: {depth_mm: 3.0, feed_mm_s: 60.0, dwell_s: 0.03}
+  water_jet:
+    feed_mm_s: 300.0
+    coverage_margin_mm: 1.0
+    pitch_mm: 2.5
+    # The spiral goes out further by what the vision's uncertainty of the goal's
+    # centre exceeds tolerance_mm by, at most uncertainty_max_mm (docs/operations.md,
+    # Recipes, "Treatments").
+    cover_uncertainty: true
+    uncertainty_max_mm: 4.0
+  mill:
+    depth_mm: 3.0
+    feed_mm_s: 60.0
+    dwell_s: 0.03
+    # A dent whose centre the vision is unsure of by more than tolerance_mm is milled
+    # as a pocket at the depth, out to that uncertainty less the tolerance
+    # (docs/operations.md, Recipes, "Treatments").
+    pocket: true
+    pocket_pitch_mm: 2.0
+    pocket_max_mm: 3.0
 
 planning:
   voxel_mm: 4.0

@@ -35,7 +35,8 @@ class ActiveTreatment:
     step: int = 0
     """Water jet: the index of the next path point (one per scan)."""
     phase: int = 0
-    """Mill: 0 to plunge, 1 plunging, 2 dwelling, 3 back to the goal."""
+    """Mill: 0 to plunge, 1 plunging, 2 dwelling, 4 milling the pocket, 5 back to its
+    centre, 3 back to the goal."""
     dwell_left_s: float = 0.0
     program: Any = None
     point: tuple[float, float, float] | None = None
@@ -48,11 +49,19 @@ def treatment_duration_s(task: DefectTask, recipe: Recipe, kind: Treatment) -> f
     tr = recipe.treatment
     if kind is Treatment.WATER_JET:
         return jet_duration_s(
-            task.goal.radius_mm + tr.water_jet.coverage_margin_mm,
+            tr.water_jet.spiral_radius_mm(task.goal, tr.tolerance_mm),
             tr.water_jet.pitch_mm,
             tr.water_jet.feed_mm_s,
         )
-    return mill_duration_s(tr.l_offset_mm, tr.mill.depth_mm, tr.mill.feed_mm_s, tr.mill.dwell_s)
+    m = tr.mill
+    return mill_duration_s(
+        tr.l_offset_mm,
+        m.depth_mm,
+        m.feed_mm_s,
+        m.dwell_s,
+        m.pocket_radius_mm(task.goal, tr.tolerance_mm),
+        m.pocket_pitch_mm,
+    )
 
 
 def start_treatment(task: DefectTask, recipe: Recipe, period_s: float) -> ActiveTreatment:
@@ -62,7 +71,7 @@ def start_treatment(task: DefectTask, recipe: Recipe, period_s: float) -> Active
     if kind is Treatment.WATER_JET:
         wj = recipe.treatment.water_jet
         tr.program = water_jet_program(
-            task.goal.radius_mm + wj.coverage_margin_mm,
+            wj.spiral_radius_mm(task.goal, recipe.treatment.tolerance_mm),
             wj.pitch_mm,
             wj.feed_mm_s,
             period_s,
@@ -75,6 +84,9 @@ def start_treatment(task: DefectTask, recipe: Recipe, period_s: float) -> Active
             m.depth_mm,
             m.feed_mm_s,
             m.dwell_s,
+            m.pocket_radius_mm(task.goal, recipe.treatment.tolerance_mm),
+            m.pocket_pitch_mm,
+            period_s,
         )
     return tr
 
@@ -119,9 +131,36 @@ def advance_treatment(
     elif tr.phase == 2:
         tr.dwell_left_s -= period_s
         if tr.dwell_left_s <= 0:
-            gen.set_target_belt(task.s0_mm, g)
-            tr.phase = 3
+            if prog.pocket_offsets:
+                tr.phase = 4
+                tr.step = 0
+                _pocket_step(tr, gen, g)
+            else:
+                gen.set_target_belt(task.s0_mm, g)
+                tr.phase = 3
+    elif tr.phase == 4:
+        _pocket_step(tr, gen, g)
+    elif tr.phase == 5 and gen.finished:
+        gen.set_target_belt(task.s0_mm, g)
+        tr.phase = 3
     elif tr.phase == 3 and gen.finished:
         out.spindle = False
         return True
     return False
+
+
+def _pocket_step(
+    tr: ActiveTreatment, gen: TrajectoryGenerator, g: tuple[float, float, float]
+) -> None:
+    """The pocket's next path point, streamed as it is (like the jet's); after the last,
+    back to the pocket's centre with Ruckig (phase 5)."""
+    prog = tr.program
+    b = prog.plunge_offset
+    if tr.step < len(prog.pocket_offsets):
+        off = prog.pocket_offsets[tr.step]
+        tr.point = (g[0] + b[0] + off[0], g[1] + b[1] + off[1], g[2] + b[2] + off[2])
+        tr.point_velocity = prog.pocket_velocities[tr.step]
+        tr.step += 1
+        return
+    gen.set_target_belt(tr.task.s0_mm, (g[0] + b[0], g[1] + b[1], g[2] + b[2]))
+    tr.phase = 5

@@ -29,7 +29,7 @@ from controller.configuration.schema import (
     rule,
     safe_name,
 )
-from controller.goals import Treatment, goal_offset_ok, min_goal_offset_mm
+from controller.goals import DefectGoal, Treatment, goal_offset_ok, min_goal_offset_mm
 
 
 class Classifier(enum.StrEnum):
@@ -205,20 +205,46 @@ class DefectClass:
 
 @dataclass(frozen=True)
 class WaterJetSettings:
-    """Water-jet cut: the jet (pointing down) spirals over the defect disc."""
+    """Water-jet cut: the jet (pointing down) spirals over the defect disc, out to its
+    radius plus ``coverage_margin_mm``; with ``cover_uncertainty``, plus what the
+    goal's ``uncertainty_mm`` exceeds the treatment tolerance by (at most
+    ``uncertainty_max_mm``)."""
 
     feed_mm_s: float = field(default=150.0, metadata=rule(gt=0, le=MAX_FEED_MM_S))
     coverage_margin_mm: float = field(default=1.0, metadata=rule(ge=0, le=20))
     pitch_mm: float = field(default=2.0, metadata=rule(gt=0, le=20, check=at_least(0.1)))
+    cover_uncertainty: bool = False
+    uncertainty_max_mm: float = field(default=4.0, metadata=rule(gt=0, le=20))
+
+    def spiral_radius_mm(self, goal: DefectGoal, tolerance_mm: float) -> float:
+        """How far out the spiral goes for ``goal`` (mm)."""
+        r = goal.radius_mm + self.coverage_margin_mm
+        if self.cover_uncertainty:
+            r += min(max(goal.uncertainty_mm - tolerance_mm, 0.0), self.uncertainty_max_mm)
+        return r
 
 
 @dataclass(frozen=True)
 class MillSettings:
-    """Milling plunge along the approach direction to the depth, then retract."""
+    """Milling plunge along the approach direction to the depth, then retract. With
+    ``pocket``, a goal whose centre the vision is unsure of by more than the treatment
+    tolerance (its ``uncertainty_mm``) is milled as a pocket at the depth: a spiral
+    across the approach out to ``uncertainty - tolerance`` (at most ``pocket_max_mm``
+    and the defect's radius), ``pocket_pitch_mm`` between turns."""
 
     depth_mm: float = field(default=3.0, metadata=rule(gt=0, le=20))
     feed_mm_s: float = field(default=60.0, metadata=rule(gt=0, le=500))
     dwell_s: float = field(default=0.03, metadata=rule(ge=0, le=5))
+    pocket: bool = False
+    pocket_pitch_mm: float = field(default=2.0, metadata=rule(ge=0.1, le=20))
+    pocket_max_mm: float = field(default=3.0, metadata=rule(gt=0, le=20))
+
+    def pocket_radius_mm(self, goal: DefectGoal, tolerance_mm: float) -> float:
+        """The pocket's radius for ``goal`` (0: a plunge only)."""
+        if not self.pocket:
+            return 0.0
+        r = min(goal.uncertainty_mm - tolerance_mm, self.pocket_max_mm, goal.radius_mm)
+        return max(r, 0.0)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ RING_SLOTS: Final[dict[str, tuple[int, int]]] = {
     "recipes": (4, 16 * 1024),
     "events": (1024, 320),
     "captures": (64, 192),
-    "inspections": (8, 2432),
+    "inspections": (8, 2560),
 }
 """Suggested (capacity, slot bytes) per ring; every record of the ring fits a slot.
 An inspection ring's capacity stays below its surface arena's slabs (16)."""

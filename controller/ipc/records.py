@@ -46,7 +46,7 @@ from controller.goals import DefectGoal, InspectionStatus, ObjectInspection, Tre
 from controller.ipc.arena import SurfaceRef
 from controller.ipc.errors import RecordError
 
-SCHEMA_VERSION: Final = 6
+SCHEMA_VERSION: Final = 7
 """The record schema of this module; rings and blocks carry it (bump on any layout change)."""
 
 TAG_STATUS: Final = 1
@@ -927,7 +927,7 @@ class InspectionMessage:
 
 
 class InspectionCodec:
-    """:class:`InspectionMessage` <-> at most 2408 bytes (fewer goals, fewer bytes).
+    """:class:`InspectionMessage` <-> at most 2536 bytes (fewer goals, fewer bytes).
 
     Each goal carries its defect class by name (<= 16 bytes) rather than by a
     code: the producer may classify under a newer recipe than the scan runs, and a
@@ -940,7 +940,7 @@ class InspectionCodec:
         f"<BBBBHHqd3d3d{REASON_BYTES}s{SOURCE_BYTES}sIIQ"
     )  # tag, flags, status, n_goals, goals_dropped, slab, object_id, latency_ms,
     # centroid, size, reason, source, surface points, pad, surface seq
-    _goal = struct.Struct(f"<HBB{CLASS_NAME_BYTES}s12d3d")
+    _goal = struct.Struct(f"<HBB{CLASS_NAME_BYTES}s12d4d")
     size = _head.size + MAX_GOALS * _goal.size
 
     def pack_into(self, buf: Any, offset: int, msg: InspectionMessage) -> int:
@@ -968,6 +968,7 @@ class InspectionCodec:
                 g.radius_mm,
                 g.area_mm2,
                 g.score,
+                g.uncertainty_mm,
             )
             pos += self._goal.size
         reason, c1 = fit_text(insp.reason, REASON_BYTES)
@@ -1020,6 +1021,7 @@ class InspectionCodec:
                     radius_mm=g[16],
                     area_mm2=g[17],
                     score=g[18],
+                    uncertainty_mm=g[19],
                 )
             )
         insp = ObjectInspection(

@@ -7,7 +7,12 @@
   centre and ramped at both ends. The program is a list of per-scan offsets and
   velocities; the motion layer follows it with Ruckig a few scans ahead.
 * Milling: with the spindle on, plunge from the goal along the approach direction by
-  ``l_offset + depth`` at the feed rate, dwell, retract to the goal.
+  ``l_offset + depth`` at the feed rate, dwell; where the recipe asks for a pocket, mill
+  a spiral at that depth, in the plane across the approach, out to the pocket radius
+  (the same spiral as the jet's, at the mill's feed), and come back to its centre; then
+  retract to the goal. A pocket of radius ``rho`` passes within ``pitch / 2`` of every
+  point of its disc, so a dent located up to ``rho + tolerance`` off its true axis still
+  has the tool through its bottom.
 """
 
 from __future__ import annotations
@@ -33,6 +38,13 @@ class JetProgram:
 
 
 def water_jet_program(
+    radius_mm: float, pitch_mm: float, feed_mm_s: float, period_s: float
+) -> JetProgram:
+    """The jet's path: :func:`spiral_program` in the belt plane (X, Y)."""
+    return spiral_program(radius_mm, pitch_mm, feed_mm_s, period_s)
+
+
+def spiral_program(
     radius_mm: float, pitch_mm: float, feed_mm_s: float, period_s: float
 ) -> JetProgram:
     """Spiral out to ``radius_mm`` with ``pitch_mm`` between turns, then one ring.
@@ -99,6 +111,11 @@ def water_jet_program(
 
 def jet_duration_s(radius_mm: float, pitch_mm: float, feed_mm_s: float) -> float:
     """Estimate of the jet program's duration (s) without building it."""
+    return spiral_duration_s(radius_mm, pitch_mm, feed_mm_s)
+
+
+def spiral_duration_s(radius_mm: float, pitch_mm: float, feed_mm_s: float) -> float:
+    """Estimate of :func:`spiral_program`'s duration (s) without building it."""
     radius_mm = max(radius_mm, pitch_mm / 2.0)
     length = math.pi * radius_mm**2 / pitch_mm + 2.0 * math.pi * radius_mm
     return length / feed_mm_s + 2.0 * RAMP_S + 0.06
@@ -106,16 +123,46 @@ def jet_duration_s(radius_mm: float, pitch_mm: float, feed_mm_s: float) -> float
 
 @dataclass(frozen=True)
 class MillProgram:
-    """Plunge target (offset from the goal, B), feed cap per axis, dwell."""
+    """Plunge target (offset from the goal, B), feed cap per axis, dwell, and the
+    pocket's path: per-scan offsets and velocities relative to the plunge's end (empty
+    without a pocket)."""
 
     plunge_offset: Vec3
     feed_cap: Vec3
     dwell_s: float
     plunge_mm: float
+    pocket_offsets: tuple[Vec3, ...] = ()
+    pocket_velocities: tuple[Vec3, ...] = ()
+    pocket_radius_mm: float = 0.0
+
+
+def across(d: Vec3) -> tuple[Vec3, Vec3]:
+    """Two unit vectors that make a right-handed frame with the unit vector ``d``."""
+    # Start from the machine axis least aligned with d.
+    ax = min(range(3), key=lambda i: abs(d[i]))
+    e = [0.0, 0.0, 0.0]
+    e[ax] = 1.0
+    dot = e[0] * d[0] + e[1] * d[1] + e[2] * d[2]
+    u = (e[0] - dot * d[0], e[1] - dot * d[1], e[2] - dot * d[2])
+    nu = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    u = (u[0] / nu, u[1] / nu, u[2] / nu)
+    v = (
+        d[1] * u[2] - d[2] * u[1],
+        d[2] * u[0] - d[0] * u[2],
+        d[0] * u[1] - d[1] * u[0],
+    )
+    return u, v
 
 
 def mill_program(
-    approach_dir: Vec3, l_offset_mm: float, depth_mm: float, feed_mm_s: float, dwell_s: float
+    approach_dir: Vec3,
+    l_offset_mm: float,
+    depth_mm: float,
+    feed_mm_s: float,
+    dwell_s: float,
+    pocket_radius_mm: float = 0.0,
+    pocket_pitch_mm: float = 2.0,
+    period_s: float = 0.002,
 ) -> MillProgram:
     n = math.sqrt(sum(c * c for c in approach_dir)) or 1.0
     d = (approach_dir[0] / n, approach_dir[1] / n, approach_dir[2] / n)
@@ -126,10 +173,36 @@ def mill_program(
         max(abs(d[1]) * feed_mm_s, 1.0),
         max(abs(d[2]) * feed_mm_s, 1.0),
     )
-    return MillProgram(offset, cap, dwell_s, length)
+    if pocket_radius_mm <= 0.0:
+        return MillProgram(offset, cap, dwell_s, length)
+    flat = spiral_program(pocket_radius_mm, pocket_pitch_mm, feed_mm_s, period_s)
+    u, v = across(d)
+    offs = tuple(
+        (a * u[0] + b * v[0], a * u[1] + b * v[1], a * u[2] + b * v[2]) for a, b, _ in flat.offsets
+    )
+    vels = tuple(
+        (a * u[0] + b * v[0], a * u[1] + b * v[1], a * u[2] + b * v[2])
+        for a, b, _ in flat.velocities
+    )
+    return MillProgram(offset, cap, dwell_s, length, offs, vels, flat.radius_mm)
 
 
-def mill_duration_s(l_offset_mm: float, depth_mm: float, feed_mm_s: float, dwell_s: float) -> float:
-    """Estimate of plunge + dwell + retract (s)."""
+def mill_duration_s(
+    l_offset_mm: float,
+    depth_mm: float,
+    feed_mm_s: float,
+    dwell_s: float,
+    pocket_radius_mm: float = 0.0,
+    pocket_pitch_mm: float = 2.0,
+) -> float:
+    """Estimate of plunge + dwell (+ pocket and back to its centre) + retract (s)."""
     length = l_offset_mm + depth_mm
-    return length / feed_mm_s * 1.3 + dwell_s + 0.08
+    t = length / feed_mm_s * 1.3 + dwell_s + 0.08
+    if pocket_radius_mm > 0.0:
+        # The spiral at the feed with its two ramps, and the short way back to its
+        # centre at the axes' own speed (within 0.02 s of the programs built at
+        # 60 mm/s, radii 1-6 mm).
+        r = max(pocket_radius_mm, pocket_pitch_mm / 2.0)
+        length = math.pi * r**2 / pocket_pitch_mm + 2.0 * math.pi * r
+        t += length / feed_mm_s + 2.0 * RAMP_S + 0.05
+    return t

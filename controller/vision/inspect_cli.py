@@ -265,6 +265,7 @@ def _object_doc(folder: Path, res: Any, cpu_ms: float, pipe: Any) -> dict[str, A
                 "centroid_mm": _r(g.surface_mm),
                 "normal": _r(g.normal, 3),
                 "area_mm2": round(g.area_mm2, 1),
+                "uncertainty_mm": round(g.uncertainty_mm, 2),
                 "goal": _r(g.goal_mm),
                 "treatment": str(g.treatment),
                 "approach_dir": _r(g.approach_dir, 3),

@@ -209,6 +209,24 @@ MEMBER_SUPPORT = 0.2
 # ``training.label_candidates``: 7 of its 15 false detections on development seed 3,
 # 1 of 6 on seed 7, no true defect lost on either).
 DENT_RIM_SHARE = 1.0
+# How far a detection's located centre may be from the true one, per class, as
+# (share of its measured radius, mm): the goal's ``uncertainty_mm`` (a recipe's milling
+# pocket covers it, ``treatment.mill.pocket``). On development seeds 3-6 (240 rendered
+# objects, 111 dent detections) the located dent centre was 0.2-2.98 mm from the true
+# one, more the larger the dent (over 1 mm for 24 dents, all of them larger than 3 mm
+# in radius); 0.35 r + 0.1 mm bounds all but 6 of the 111, and all but 3 of the 24
+# that are more than the tolerance of 1 mm off. Classes without an entry: 0.
+LOCATION_UNCERTAINTY: dict[str, tuple[float, float]] = {"dent": (0.35, 0.1)}
+# A spot or greening seen by one module only, and by it at a grazing angle (the best
+# member's view_cos under GRAZING_VIEW_COS), has no second view to hold its place and
+# a foreshortened region: on development seeds 3 and 5 (120 objects, 93 detections of
+# true spots and greening) the 19 of this kind were 0.07-6.2 mm off the true centre (8
+# over 1.5 mm, 3 over 4 mm), the other 74 at most 2.1 mm (2 over 1.5 mm).
+# Their uncertainty is GRAZING_UNCERTAINTY_MM (a recipe's `water_jet.cover_uncertainty`
+# widens the jet's spiral by it, less the tolerance).
+GRAZING_VIEW_COS = 0.8
+GRAZING_UNCERTAINTY_MM = 4.0
+GRAZING_CLASSES = frozenset({"dark_spot", "greening"})
 # The belt is the colour cameras' white reference: its colour (B, G, R over G, the
 # median of the darker half of nominal LED images, which is belt) is what a colour
 # LED or relief image is brought back to, channel by channel, before anything else
@@ -907,6 +925,7 @@ class VisionPipeline:
             s = _v3(det.centroid_b)
             n = _v3(det.normal_b)
             goal, approach = goal_for(s, n, tr, lo)
+            r = float(math.sqrt(det.area_mm2 / math.pi))
             goals.append(
                 DefectGoal(
                     defect_id=len(goals),
@@ -916,9 +935,10 @@ class VisionPipeline:
                     normal=n,
                     goal_mm=goal,
                     approach_dir=approach,
-                    radius_mm=float(math.sqrt(det.area_mm2 / math.pi)),
+                    radius_mm=r,
                     area_mm2=det.area_mm2,
                     score=det.score,
+                    uncertainty_mm=location_uncertainty_mm(det),
                 )
             )
         pts = an.model.sample_points()
@@ -936,6 +956,19 @@ class VisionPipeline:
             size_mm=_v3(hi_p - lo_p),
             surface_mm=surface,
         )
+
+
+def location_uncertainty_mm(det: Detection) -> float:
+    """How far (mm) the true centre of ``det`` may be from its located one (see
+    ``LOCATION_UNCERTAINTY`` and ``GRAZING_UNCERTAINTY_MM``)."""
+    r = math.sqrt(det.area_mm2 / math.pi)
+    share, plus = LOCATION_UNCERTAINTY.get(det.defect_class, (0.0, 0.0))
+    unsure = share * r + plus if share or plus else 0.0
+    if det.defect_class in GRAZING_CLASSES and det.candidates:
+        one_view = len({c.module for c in det.candidates}) == 1
+        if one_view and max(c.view_cos for c in det.candidates) < GRAZING_VIEW_COS:
+            unsure = max(unsure, GRAZING_UNCERTAINTY_MM)
+    return unsure
 
 
 def dent_depth_below_measured(r_mm: float) -> float:

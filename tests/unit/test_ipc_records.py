@@ -246,7 +246,7 @@ def _goal(k: int, cls: str = "dark_spot") -> DefectGoal:
     return DefectGoal(
         k, cls, Treatment.MILL if k % 2 else Treatment.WATER_JET, (1.0 / 3, k, -2.5),
         (0.0, math.sqrt(0.5), math.sqrt(0.5)), (1.1, 2.2, 3.3), (0.0, -math.sqrt(0.5), -0.7),
-        2.5 + k, 19.6, 0.875,
+        2.5 + k, 19.6, 0.875, 0.25 * k,
     )  # fmt: skip
 
 
