@@ -164,6 +164,9 @@ def mill_program(
     pocket_pitch_mm: float = 2.0,
     period_s: float = 0.002,
 ) -> MillProgram:
+    """The plunge along ``approach_dir`` to ``depth_mm`` below the surface (the goal is
+    ``l_offset_mm`` above it) and, with ``pocket_radius_mm`` > 0, the pocket's spiral at
+    that depth in the plane across the approach, one point per ``period_s``."""
     n = math.sqrt(sum(c * c for c in approach_dir)) or 1.0
     d = (approach_dir[0] / n, approach_dir[1] / n, approach_dir[2] / n)
     length = l_offset_mm + depth_mm
