@@ -187,6 +187,21 @@ def _no_more(options: dict[str, object], method: str) -> None:
 # --------------------------------------------------------------------------- padded grid
 
 
+_DELTAS: npt.NDArray[np.int64] = np.array(
+    [
+        (dx, dy, dz)
+        for dx in (-1, 0, 1)
+        for dy in (-1, 0, 1)
+        for dz in (-1, 0, 1)
+        if (dx, dy, dz) != (0, 0, 0)
+    ],
+    dtype=np.int64,
+)
+"""The 26 neighbour steps, in (dx, dy, dz) lexicographic order."""
+_WEIGHTS: npt.NDArray[np.float64] = np.sqrt(np.abs(_DELTAS).sum(axis=1)).astype(np.float64)
+"""Their lengths (cells): 1, sqrt2 or sqrt3."""
+
+
 class _Padded:
     """The grid with a one-cell occupied border, flattened: neighbours never leave it."""
 
@@ -195,26 +210,19 @@ class _Padded:
         padded = np.ones((nx + 2, ny + 2, nz + 2), dtype=np.bool_)
         padded[1:-1, 1:-1, 1:-1] = grid
         self.shape = padded.shape
-        self.free: npt.NDArray[np.bool_] = ~padded.ravel()
-        self.size = self.free.size
+        self.blocked: npt.NDArray[np.bool_] = padded.ravel()
+        self.size = self.blocked.size
         self.sy = nz + 2
         self.sx = (ny + 2) * (nz + 2)
-        deltas = np.array(
-            [
-                (dx, dy, dz)
-                for dx in (-1, 0, 1)
-                for dy in (-1, 0, 1)
-                for dz in (-1, 0, 1)
-                if (dx, dy, dz) != (0, 0, 0)
-            ],
-            dtype=np.int64,
-        )
-        self.deltas = deltas
-        self.offsets: npt.NDArray[np.int64] = deltas @ np.array([self.sx, self.sy, 1])
-        self.weights: npt.NDArray[np.float64] = np.sqrt(np.abs(deltas).sum(axis=1)).astype(
-            np.float64
-        )
-        self.blocked: npt.NDArray[np.bool_] = padded.ravel()
+        self.deltas = _DELTAS
+        self.offsets: npt.NDArray[np.int64] = _DELTAS @ np.array([self.sx, self.sy, 1])
+        self.weights = _WEIGHTS
+
+    @property
+    def free(self) -> npt.NDArray[np.bool_]:
+        """Flat mask of the free cells (a new array; the A* reads :attr:`blocked`)."""
+        out: npt.NDArray[np.bool_] = ~self.blocked
+        return out
 
     def index(self, cell: Cell) -> int:
         return (cell[0] + 1) * self.sx + (cell[1] + 1) * self.sy + (cell[2] + 1)
@@ -309,30 +317,91 @@ def _straight(a: Cell, b: Cell) -> list[Cell]:
 # --------------------------------------------------------------------------- complete
 
 
+class _BoxCounts:
+    """Blocked cells in boxes of the padded grid, within the index box ``[lo, hi)``.
+
+    A summed-volume table of the blocked cells there: the count in any box between
+    two of its cells is eight look-ups (inclusion-exclusion), so whether a cell's whole
+    box to a target is free costs the same for any box size. Cells outside ``[lo, hi)``
+    count as not free, which only costs the shortcut (see :meth:`free_to`). Both fronts
+    of a search share one table (the box is spanned by start and goal).
+    """
+
+    def __init__(self, pad: _Padded, lo: Sequence[int], hi: Sequence[int]) -> None:
+        x0, y0, z0 = lo
+        x1, y1, z1 = hi
+        self.lo = (x0, y0, z0)
+        self.hi = (x1, y1, z1)
+        blocked = pad.blocked.reshape(pad.shape)[x0:x1, y0:y1, z0:z1]
+        table = np.zeros((x1 - x0 + 1, y1 - y0 + 1, z1 - z0 + 1), dtype=np.int32)
+        inner = table[1:, 1:, 1:]
+        np.cumsum(blocked, axis=0, dtype=np.int32, out=inner)
+        np.cumsum(inner, axis=1, out=inner)
+        np.cumsum(inner, axis=2, out=inner)
+        self.table = table
+        self.sy = table.shape[2]
+        self.sx = table.shape[1] * table.shape[2]
+
+    def free_to(
+        self,
+        x: npt.NDArray[np.int64],
+        y: npt.NDArray[np.int64],
+        z: npt.NDArray[np.int64],
+        target: tuple[int, int, int],
+    ) -> npt.NDArray[np.bool_]:
+        """For padded cells ``(x, y, z)``: whether each lies in ``[lo, hi)`` and its whole
+        box to ``target`` (a padded cell in ``[lo, hi)``; box ends included) is free.
+
+        From such a cell the target is exactly ``octile`` away (a straight staircase
+        inside the box is a shortest path), so a search need not go on from there.
+        """
+        x0, y0, z0 = self.lo
+        x1, y1, z1 = self.hi
+        tx, ty, tz = target
+        inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1) & (z >= z0) & (z < z1)
+        # table index of the box's low corner (exclusive prefix) and high corner
+        ax = (np.minimum(x, tx) - x0) * self.sx
+        bx = (np.maximum(x, tx) - x0 + 1) * self.sx
+        ay = (np.minimum(y, ty) - y0) * self.sy
+        by = (np.maximum(y, ty) - y0 + 1) * self.sy
+        az = np.minimum(z, tz) - z0
+        bz = np.maximum(z, tz) - z0 + 1
+        # outside the box the indices may leave the table: look up cell 0 there instead
+        for a in (ax, bx, ay, by, az, bz):
+            a[~inside] = 0
+        t = self.table.ravel()
+        count = (
+            t[bx + by + bz]
+            - t[ax + by + bz]
+            - t[bx + ay + bz]
+            - t[bx + by + az]
+            + t[ax + ay + bz]
+            + t[ax + by + az]
+            + t[bx + ay + az]
+            - t[ax + ay + az]
+        )
+        out: npt.NDArray[np.bool_] = inside & (count == 0)
+        return out
+
+
 def _free_boxes(
     pad: _Padded, target: tuple[int, int, int], lo: Sequence[int], hi: Sequence[int]
 ) -> npt.NDArray[np.bool_]:
-    """Flat mask of the padded grid: cells whose whole box to ``target`` is free.
+    """Flat mask of the padded grid: cells in the padded-index box ``[lo, hi)`` (which
+    holds the target) whose whole box to ``target`` is free (:meth:`_BoxCounts.free_to`
+    for every cell; the search asks the table for the cells it reaches only)."""
+    x, y, z = pad.coords(np.arange(pad.size, dtype=np.int64))
+    return _BoxCounts(pad, lo, hi).free_to(x, y, z, target)
 
-    From such a cell the target is exactly ``octile`` away (a straight staircase inside
-    the box is a shortest path), so a search need not go on from there. Only cells in
-    the padded-index box ``[lo, hi)`` (which holds the target) are looked at; the rest
-    are left False, which only costs the shortcut. Computed per octant around the
-    target by running ANDs along x, then y, then z.
-    """
-    free = pad.free.reshape(pad.shape)
-    out = np.zeros(pad.shape, dtype=np.bool_)
-    tx, ty, tz = target
-    x0, y0, z0 = lo
-    x1, y1, z1 = hi
-    for sx in (slice(tx, x1), slice(tx, x0 - 1 if x0 > 0 else None, -1)):
-        for sy in (slice(ty, y1), slice(ty, y0 - 1 if y0 > 0 else None, -1)):
-            for sz in (slice(tz, z1), slice(tz, z0 - 1 if z0 > 0 else None, -1)):
-                m = np.logical_and.accumulate(free[sx, sy, sz], axis=0)
-                m = np.logical_and.accumulate(m, axis=1)
-                out[sx, sy, sz] = np.logical_and.accumulate(m, axis=2)
-    flat: npt.NDArray[np.bool_] = out.ravel()
-    return flat
+
+def _direct_boxes(pad: _Padded, s: Cell, g: Cell) -> _BoxCounts:
+    """The table of the free-box shortcut between ``s`` and ``g``: it is looked for
+    around their box only (it is an optimisation), the same box from either end."""
+    lo = [max(1, min(a, b) + 1 - _DIRECT_MARGIN) for a, b in zip(s, g, strict=True)]
+    hi = [
+        min(n - 1, max(a, b) + 2 + _DIRECT_MARGIN) for a, b, n in zip(s, g, pad.shape, strict=True)
+    ]
+    return _BoxCounts(pad, lo, hi)
 
 
 class _Front:
@@ -343,23 +412,24 @@ class _Front:
     best path cost found so far. A node is pushed again whenever its cost improves
     (label-correcting), so the order of expansion never changes the result, only the
     work. A node with a free box to the target is not pushed: its exact completion is
-    offered as a candidate path instead (see :func:`_free_boxes`). ``work`` counts
+    offered as a candidate path instead (see :meth:`_BoxCounts.free_to`). ``work`` counts
     expanded nodes plus a per-round overhead.
     """
 
     # one numpy round costs about as much as expanding this many nodes in it
     ROUND_WORK = 150
 
-    def __init__(self, pad: _Padded, source: Cell, target: Cell, slot: str = "") -> None:
+    def __init__(
+        self,
+        pad: _Padded,
+        source: Cell,
+        target: Cell,
+        slot: str = "",
+        boxes: _BoxCounts | None = None,
+    ) -> None:
         self.pad, self.source, self.target = pad, source, target
         self.target_pad = (target[0] + 1, target[1] + 1, target[2] + 1)
-        # the shortcut is looked for around the start-goal box only (it is an optimisation)
-        lo = [max(1, min(a, b) + 1 - _DIRECT_MARGIN) for a, b in zip(source, target, strict=True)]
-        hi = [
-            min(n - 1, max(a, b) + 2 + _DIRECT_MARGIN)
-            for a, b, n in zip(source, target, pad.shape, strict=True)
-        ]
-        self.direct = _free_boxes(pad, self.target_pad, lo, hi)
+        self.boxes = boxes if boxes is not None else _direct_boxes(pad, source, target)
         self.src = pad.index(source)
         # Costs before the search are inf on free cells and -inf on blocked ones (so
         # that no candidate cost ever improves on a blocked cell). They are written
@@ -400,7 +470,7 @@ class _Front:
         t = self.target_pad
         h = _octile_xyz(x - t[0], y - t[1], z - t[2])
         f = costs + h
-        direct = self.direct[nodes]
+        direct = self.boxes.free_to(x, y, z, t)
         if direct.any():
             k = int(np.argmin(np.where(direct, f, np.inf)))
             if f[k] < self.done_cost:
@@ -495,7 +565,8 @@ def _astar(grid: BoolGrid, s: Cell, g: Cell) -> list[Cell]:
     if s == g:
         return [s]
     pad = _Padded(grid)
-    fwd, bwd = _Front(pad, s, g, "fwd"), _Front(pad, g, s, "bwd")
+    boxes = _direct_boxes(pad, s, g)
+    fwd, bwd = _Front(pad, s, g, "fwd", boxes), _Front(pad, g, s, "bwd", boxes)
     stamp = _SCRATCH.int64("stamp", pad.size)
     best, meet = math.inf, -1
     fwd.prune(best)
