@@ -570,6 +570,13 @@ class TraceRecorder:
                     out.append(f"{prefix}{ident}{text}{end}")
         return out
 
+    def spill(self) -> None:
+        """Hand the pending lines to the file (its buffer; no flush). The pending
+        batches hold the frames they will format: a caller about to run the garbage
+        collector spills first, so that those die by reference count instead of being
+        traversed by the collection."""
+        self._spill()
+
     def flush(self) -> None:
         """Hand the pending lines to the file and flush it."""
         self._spill()

@@ -541,6 +541,9 @@ class LockstepRun:
         self.oracle.process(self.time_s(ctx.now_ns))
         self._drain_events()
         if self._gc_controlled:
+            if self.trace is not None:
+                # the trace's pending frames die here rather than go through the collection
+                self.trace.spill()
             rtsetup.collect_garbage(0)
 
     def _drain_events(self) -> None:
