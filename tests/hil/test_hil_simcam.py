@@ -70,8 +70,11 @@ def test_frames_fired_by_the_io_trigger(hil: HilNamespace, tmp_path: Path) -> No
         "sim",
         "--camera-socket",
         str(sockets),
+        # One render worker leaves a core to sim_hw's bus and to the controller side:
+        # with two, both cores fill and this VM's host pauses it for ~100 ms at a time
+        # (docs/reliability.md), and 4 of 10 runs lost objects or frames.
         "--camera-workers",
-        "2",
+        "1",
         "--camera-tolerance-counts",
         str(TOLERANCE_COUNTS),
         "--camera-dir",
